@@ -1,0 +1,30 @@
+# sero_ros — every target sets itself up on a fresh clone.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+
+.PHONY: setup test demo bench clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.txt requirements-dev.txt setup.py
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements-dev.txt
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+test: $(STAMP)
+	@# pytest exits 5 when it collects no tests: that is not a failure of the code.
+	$(PY) -m pytest -q test; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
+
+demo: $(STAMP)
+	$(VENV)/bin/sero demo
+
+bench: $(STAMP)
+	$(VENV)/bin/sero bench learner --json
+
+clean:
+	rm -rf $(VENV) build install log .pytest_cache

@@ -1,0 +1,83 @@
+"""What a robot task is, independent of any simulator or middleware.
+
+A task turns the robot's generalised state (MuJoCo-ordered ``qpos`` and ``qvel``) into the
+policy's observation, scores a transition with the task reward, says whether a state is
+in-distribution (the Normal task's "not terminated" predicate) and gives the Normal and
+OOD spawn states. The gymnasium envs in ``sim_bridge`` and the ROS nodes both call these
+functions, so offline and online compute the same numbers.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+EPISODE_STEPS = 1000
+"""Time limit of every task's episode (a truncation, not a termination)."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Static facts about a robot task."""
+
+    name: str
+    """Registry key, also the ``task`` ROS parameter: ``half_cheetah``, ``hopper``, ..."""
+    env_prefix: str
+    """Prefix of the gymnasium ids: ``SeRO/<env_prefix>Normal-v0``."""
+    model_file: str
+    """Gymnasium's MuJoCo XML file for this robot (loaded from the installed package)."""
+    frame_skip: int
+    """MuJoCo steps per control step."""
+    dt: float
+    """Control period in seconds: model timestep times frame_skip."""
+    joint_names: tuple[str, ...]
+    """The 1-DOF joints in qpos order (planar root joints included); the free joint of a
+    floating base is not listed."""
+    floating_base: bool
+    """True when qpos starts with a free joint (x y z qw qx qy qz), carried on /odom."""
+    obs_size: int
+    action_size: int
+    ctrl_cost_weight: float
+    healthy_reward: float
+    """Alive bonus per step while in-distribution (0 for HalfCheetah)."""
+    aux_coef: float
+    """The study's lambda for this task (SERO_METHOD.md)."""
+    upc_coef: float
+    """The study's c for this task (SERO_METHOD.md)."""
+
+
+class Task(ABC):
+    """A robot task. Subclasses fill ``spec`` and the state-dependent methods."""
+
+    spec: TaskSpec
+
+    @abstractmethod
+    def observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        """The policy's observation (float32, length ``spec.obs_size``)."""
+
+    @abstractmethod
+    def is_in_distribution(self, qpos: np.ndarray, qvel: np.ndarray) -> bool:
+        """True while the Normal task would not terminate in this state."""
+
+    @abstractmethod
+    def forward_position(self, qpos: np.ndarray) -> float:
+        """The x position whose rate of change is the forward-velocity reward."""
+
+    def task_reward(self, qpos_before: np.ndarray, qpos_after: np.ndarray,
+                    qvel_after: np.ndarray, action: np.ndarray) -> float:
+        """r^e of one control step: forward velocity - control cost (+ alive bonus)."""
+        velocity = (self.forward_position(qpos_after) - self.forward_position(qpos_before)) / self.spec.dt
+        ctrl_cost = self.spec.ctrl_cost_weight * float(np.sum(np.square(action)))
+        alive = self.spec.healthy_reward if self.is_in_distribution(qpos_after, qvel_after) else 0.0
+        return float(velocity - ctrl_cost + alive)
+
+    @abstractmethod
+    def normal_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
+                     init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Initial state of the Normal task: the model's rest pose plus the standard noise."""
+
+    @abstractmethod
+    def ood_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
+                  init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Initial state of the OOD task (upside down / lying on the floor)."""
