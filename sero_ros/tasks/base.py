@@ -48,7 +48,10 @@ class TaskSpec:
 
 
 class Task(ABC):
-    """A robot task. Subclasses fill ``spec`` and the state-dependent methods."""
+    """A robot task. Subclasses fill ``spec`` and the state-dependent methods.
+
+    Tasks are stateless: every method is a pure function of its arguments.
+    """
 
     spec: TaskSpec
 
@@ -60,13 +63,19 @@ class Task(ABC):
     def is_in_distribution(self, qpos: np.ndarray, qvel: np.ndarray) -> bool:
         """True while the Normal task would not terminate in this state."""
 
-    @abstractmethod
     def forward_position(self, qpos: np.ndarray) -> float:
-        """The x position whose rate of change is the forward-velocity reward."""
+        """The x position whose rate of change is the forward-velocity reward.
+
+        ``qpos[0]`` for every robot here: the planar ``rootx`` slide, or the free joint's x.
+        """
+        return float(qpos[0])
 
     def task_reward(self, qpos_before: np.ndarray, qpos_after: np.ndarray,
                     qvel_after: np.ndarray, action: np.ndarray) -> float:
-        """r^e of one control step: forward velocity - control cost (+ alive bonus)."""
+        """r^e of one control step: forward velocity - control cost (+ alive bonus).
+
+        ``action`` is the control actually applied (``Simulation.step`` returns it, clipped).
+        """
         velocity = (self.forward_position(qpos_after) - self.forward_position(qpos_before)) / self.spec.dt
         ctrl_cost = self.spec.ctrl_cost_weight * float(np.sum(np.square(action)))
         alive = self.spec.healthy_reward if self.is_in_distribution(qpos_after, qvel_after) else 0.0
