@@ -1,0 +1,99 @@
+"""Benchmarks measured side by side in one process, so machine noise hits both sides alike."""
+from __future__ import annotations
+
+import copy
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from sero_ros.core.learner import Learner, method_config
+from sero_ros.core.networks import GaussianPolicy, TwinCritic
+from sero_ros.core.replay import ReplayBuffer
+from sero_ros.core.uncertainty import UncertaintyEstimator
+from sero_ros.tasks import get_task
+
+
+def _filled_replay(obs_size: int, action_size: int, rows: int, rng: np.random.Generator) -> ReplayBuffer:
+    replay = ReplayBuffer(obs_size, action_size, rows)
+    for _ in range(rows):
+        replay.add(rng.normal(size=obs_size), rng.uniform(-1, 1, action_size), rng.normal(size=obs_size),
+                   rng.normal(), rng.random() < 0.01, rng.random() < 0.5, rng.random(), rng.random())
+    return replay
+
+
+def _sb3_sac(obs_size: int, action_size: int, rows: int, batch_size: int, rng: np.random.Generator):
+    """Stable-Baselines3's SAC with the study's sizes, its buffer filled with random rows."""
+    try:
+        import gymnasium as gym
+        from stable_baselines3 import SAC
+        from stable_baselines3.common.logger import configure
+    except ImportError as error:  # bench-only dependency
+        raise SystemExit(f"sero bench learner needs stable-baselines3 for its baseline ({error}); "
+                         "`make setup` installs it") from error
+
+    class _Spaces(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_size,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (action_size,), np.float32)
+
+    model = SAC("MlpPolicy", _Spaces(), batch_size=batch_size, buffer_size=rows, learning_starts=0,
+                learning_rate=3e-4, gamma=0.99, tau=0.005, ent_coef="auto", device="cpu",
+                policy_kwargs={"net_arch": [256, 256]})
+    model.set_logger(configure(None, []))
+    for _ in range(rows):
+        model.replay_buffer.add(rng.normal(size=(1, obs_size)), rng.normal(size=(1, obs_size)),
+                                rng.uniform(-1, 1, (1, action_size)), np.array([rng.normal()]),
+                                np.array([False]), [{}])
+    return model
+
+
+def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_round: int = 50,
+                  batch_size: int = 256, states: int = 2000) -> dict:
+    """SeRO retraining updates/s (sampling, all losses, UPC with pi_org) against SB3's SAC
+    update on the same sizes, alternating in rounds; and d^u latency per single state."""
+    spec = get_task(task_name).spec
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    policy = GaussianPolicy(spec.obs_size, spec.action_size)
+    learner = Learner(policy, TwinCritic(spec.obs_size, spec.action_size),
+                      method_config("sero", spec.aux_coef, spec.upc_coef, batch_size=batch_size),
+                      copy.deepcopy(policy))
+    replay = _filled_replay(spec.obs_size, spec.action_size, 10_000, rng)
+    baseline = _sb3_sac(spec.obs_size, spec.action_size, 10_000, batch_size, rng)
+
+    def ours() -> None:
+        for _ in range(updates_per_round):
+            learner.update(replay.sample(batch_size, rng))
+
+    def theirs() -> None:
+        baseline.train(gradient_steps=updates_per_round, batch_size=batch_size)
+
+    ours(), theirs()  # warm-up
+    our_rates, their_rates = [], []
+    for _ in range(rounds):
+        for run, rates in ((ours, our_rates), (theirs, their_rates)):
+            start = time.perf_counter()
+            run()
+            rates.append(updates_per_round / (time.perf_counter() - start))
+    updates_per_s = statistics.median(our_rates)
+    baseline_updates_per_s = statistics.median(their_rates)
+
+    estimator = UncertaintyEstimator(policy, torch.rand(policy.hidden_size) + 0.1, n_samples=30)
+    observations = torch.randn(states, spec.obs_size)
+    for obs in observations[:100]:
+        estimator(obs)
+    start = time.perf_counter()
+    for obs in observations:
+        estimator(obs)
+    uncertainty_us = (time.perf_counter() - start) / states * 1e6
+
+    return {
+        "task": task_name, "batch_size": batch_size, "rounds": rounds,
+        "updates_per_round": updates_per_round, "torch_threads": torch.get_num_threads(),
+        "updates_per_s": round(updates_per_s, 2),
+        "baseline_updates_per_s": round(baseline_updates_per_s, 2),
+        "ratio": round(updates_per_s / baseline_updates_per_s, 3),
+        "uncertainty_us_per_state": round(uncertainty_us, 1),
+        "mc_samples": 30,
+    }

@@ -1,0 +1,162 @@
+"""The ``sero`` command: the study's training and retraining phases offline, evaluation, benchmarks."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from sero_ros.core.learner import RETRAIN_METHODS
+from sero_ros.tasks import TASK_NAMES
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _add_common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", required=True, choices=TASK_NAMES)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=_positive_int, default=None,
+                        help="torch CPU threads (default: torch's choice)")
+
+
+def _add_run_options(parser: argparse.ArgumentParser, steps: int, random_steps: int) -> None:
+    parser.add_argument("--steps", type=_positive_int, default=steps, help=f"environment steps (default {steps})")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run directory (default runs/<task>-<method>-seed<seed>); "
+                             "a resume file there is continued")
+    parser.add_argument("--eval-every", type=_positive_int, default=5000)
+    parser.add_argument("--eval-episodes", type=_positive_int, default=5)
+    parser.add_argument("--save-every", type=_positive_int, default=50_000,
+                        help="steps between resume files (default 50000)")
+    parser.add_argument("--random-steps", type=_non_negative_int, default=random_steps,
+                        help=f"uniform random actions before the policy acts (default {random_steps})")
+    parser.add_argument("--replay", type=_positive_int, default=1_000_000, help="replay capacity")
+    parser.add_argument("--batch-size", type=_positive_int, default=256)
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sero", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    train = commands.add_parser("train", help="training phase: SAC on the Normal task, records sigma_max")
+    _add_common(train)
+    _add_run_options(train, steps=1_000_000, random_steps=10_000)
+    train.add_argument("--hidden", type=_positive_int, default=256)
+    train.add_argument("--dropout", type=float, default=0.1)
+    train.add_argument("--mc-samples", type=int, default=30)
+
+    retrain = commands.add_parser("retrain", help="retraining phase on the OOD task from a trained checkpoint")
+    _add_common(retrain)
+    _add_run_options(retrain, steps=200_000, random_steps=0)
+    retrain.add_argument("--method", choices=RETRAIN_METHODS, default="sero")
+    retrain.add_argument("--checkpoint", type=Path, default=None,
+                         help="trained policy (default: the shipped checkpoints/<task>.safetensors)")
+    retrain.add_argument("--divergence", choices=("sampled", "kl"), default="sampled",
+                         help="UPC divergence: the study code's -log pi(a_org|s) (default) or KL(pi||pi_org)")
+
+    evaluate = commands.add_parser("eval", help="mean and std of the return on Normal and OOD")
+    _add_common(evaluate)
+    evaluate.add_argument("--checkpoint", type=Path, default=None)
+    evaluate.add_argument("--episodes", type=_positive_int, default=20)
+    evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    bench = commands.add_parser("bench", help="benchmarks")
+    bench_kinds = bench.add_subparsers(dest="bench", required=True)
+    learner = bench_kinds.add_parser("learner", help="SeRO update rate vs SB3 SAC; d^u latency")
+    learner.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
+    learner.add_argument("--rounds", type=_positive_int, default=7)
+    learner.add_argument("--updates", type=_positive_int, default=50, help="updates per round")
+    learner.add_argument("--threads", type=_positive_int, default=None)
+    learner.add_argument("--json", action="store_true")
+    return parser
+
+
+def shipped_checkpoint(task: str) -> Path:
+    """The trained policy shipped for ``task`` (source tree or installed share/)."""
+    here = Path(__file__).resolve().parent.parent / "checkpoints" / f"{task}.safetensors"
+    if here.exists():
+        return here
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return Path(get_package_share_directory("sero_ros")) / "checkpoints" / f"{task}.safetensors"
+    except (ImportError, LookupError):
+        return here
+
+
+def _run_options(args, method: str):
+    from sero_ros.offline import RunOptions
+
+    out = args.out or Path("runs") / f"{args.task}-{method}-seed{args.seed}"
+    return RunOptions(task=args.task, steps=args.steps, out_dir=out, seed=args.seed,
+                      eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                      save_every=args.save_every, replay_capacity=args.replay,
+                      random_steps=args.random_steps, batch_size=args.batch_size,
+                      progress=not args.no_progress)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    import torch
+
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
+    from sero_ros.core.checkpoint import CheckpointError
+
+    try:
+        if args.command == "train":
+            from sero_ros.offline import train
+
+            final = train(_run_options(args, "sac"), args.hidden, args.dropout, args.mc_samples)
+            print(f"trained policy: {final}")
+        elif args.command == "retrain":
+            from sero_ros.offline import retrain
+
+            checkpoint = args.checkpoint or shipped_checkpoint(args.task)
+            final = retrain(_run_options(args, args.method), checkpoint, args.method, args.divergence)
+            print(f"retrained policy: {final}")
+        elif args.command == "eval":
+            from sero_ros.offline import evaluate_checkpoint
+
+            result = evaluate_checkpoint(args.checkpoint or shipped_checkpoint(args.task), args.task,
+                                         args.episodes, args.seed)
+            if args.json:
+                print(json.dumps(result, indent=2))
+            else:
+                print(f"{'task':<14}{'Normal':>22}{'OOD':>22}   ({result['episodes']} episodes, "
+                      f"{result['training_steps']} training steps)")
+                print(f"{args.task:<14}{result['normal']['mean']:>12.1f} +- {result['normal']['std']:<7.1f}"
+                      f"{result['ood']['mean']:>12.1f} +- {result['ood']['std']:<7.1f}")
+        elif args.command == "bench" and args.bench == "learner":
+            from sero_ros.bench import bench_learner
+
+            result = bench_learner(args.task, args.rounds, args.updates)
+            if args.json:
+                print(json.dumps(result))
+            else:
+                for key, value in result.items():
+                    print(f"{key:>28}: {value}")
+    except CheckpointError as error:
+        print(f"sero: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("sero: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

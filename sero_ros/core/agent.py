@@ -1,0 +1,174 @@
+"""An agent: the networks, the learner, sigma_max and pi_org of one robot, and their checkpoint.
+
+The offline CLI and the online policy node both build this, so acting, d^u and what a
+checkpoint holds have one definition.
+"""
+from __future__ import annotations
+
+import copy
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import (CheckpointError, CheckpointHeader, check_sizes, load_checkpoint,
+                         load_module_state, module_tensors, save_checkpoint)
+from .learner import Learner, LearnerConfig
+from .networks import GaussianPolicy, TwinCritic
+from .replay import ReplayBuffer
+from .uncertainty import UncertaintyEstimator
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """Sizes of an agent's networks and its uncertainty estimate."""
+
+    task: str
+    obs_size: int
+    action_size: int
+    hidden_size: int = 256
+    dropout_p: float = 0.1
+    mc_samples: int = 30
+    action_low: tuple[float, ...] = field(default=())
+    action_high: tuple[float, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        if self.mc_samples < 2:
+            raise ValueError(f"mc_samples must be >= 2, got {self.mc_samples}")
+        for name in ("action_low", "action_high"):
+            bounds = getattr(self, name)
+            if bounds and len(bounds) != self.action_size:
+                raise ValueError(f"{name} has {len(bounds)} values, action_size is {self.action_size}")
+
+
+class Agent:
+    """Policy, twin critic and learner; sigma_max and pi_org once training has produced them."""
+
+    def __init__(self, spec: AgentSpec, config: LearnerConfig, sigma_max: torch.Tensor | None = None,
+                 policy_org: GaussianPolicy | None = None):
+        self.spec = spec
+        low = spec.action_low or -1.0
+        high = spec.action_high or 1.0
+        self.policy = GaussianPolicy(spec.obs_size, spec.action_size, spec.hidden_size, spec.dropout_p,
+                                     torch.as_tensor(low, dtype=torch.float32),
+                                     torch.as_tensor(high, dtype=torch.float32))
+        self.critic = TwinCritic(spec.obs_size, spec.action_size, spec.hidden_size)
+        self.sigma_max = sigma_max
+        self.policy_org = policy_org
+        self.learner = Learner(self.policy, self.critic, config, policy_org)
+        self.training_steps = 0
+
+    # -- acting -------------------------------------------------------------------------
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        """Action for one observation (float32 array)."""
+        with torch.no_grad():
+            action = self.policy.act(torch.as_tensor(obs, dtype=torch.float32), deterministic)
+        return action.numpy()
+
+    # -- uncertainty --------------------------------------------------------------------
+    def begin_retraining(self, config: LearnerConfig) -> None:
+        """Start the retraining phase: pi_org becomes a frozen copy of the current policy and
+        the learner switches to ``config`` (a retraining method)."""
+        if self.sigma_max is None:
+            raise ValueError("the agent has no sigma_max: train it first (sero train) to get one")
+        self.policy_org = copy.deepcopy(self.policy).requires_grad_(False)
+        self.learner.policy_org = self.policy_org
+        self.learner.set_config(**config.as_dict())
+
+    def uncertainty_estimator(self) -> UncertaintyEstimator:
+        """d^u under pi_org (or the current policy before retraining) and sigma_max."""
+        if self.sigma_max is None:
+            raise ValueError("the agent has no sigma_max: train it first (sero train) to get one")
+        reference = self.policy_org if self.policy_org is not None else self.policy
+        return UncertaintyEstimator(reference, self.sigma_max, self.spec.mc_samples)
+
+    # -- checkpoints --------------------------------------------------------------------
+    def state_tensors(self, replay: ReplayBuffer | None = None) -> dict[str, torch.Tensor]:
+        """Everything needed to carry on learning, as named tensors."""
+        tensors = {
+            **module_tensors(self.policy, "policy"),
+            **module_tensors(self.critic, "critic"),
+            **module_tensors(self.learner.target_critic, "target_critic"),
+            "log_alpha": self.learner.log_alpha.detach().reshape(1),
+        }
+        if self.policy_org is not None:
+            tensors.update(module_tensors(self.policy_org, "policy_org"))
+        if self.sigma_max is not None:
+            tensors["sigma_max"] = self.sigma_max
+        for index, state in self.learner.optimizer.state_dict()["state"].items():
+            for key, value in state.items():
+                tensors[f"optimizer.{index}.{key}"] = torch.as_tensor(value).reshape(-1) if key == "step" else value
+        if replay is not None:
+            tensors.update({f"replay.{name}": torch.from_numpy(array)
+                            for name, array in replay.state_dict().items()})
+        return tensors
+
+    def save(self, path: str | os.PathLike, method: str, replay: ReplayBuffer | None = None,
+             extra: dict | None = None) -> Path:
+        header = CheckpointHeader(
+            task=self.spec.task, obs_size=self.spec.obs_size, action_size=self.spec.action_size,
+            hidden_size=self.spec.hidden_size, dropout_p=self.spec.dropout_p,
+            mc_samples=self.spec.mc_samples, training_steps=self.training_steps,
+            updates=self.learner.updates, method=method, learner_config=self.learner.config.as_dict(),
+            extra={"action_low": list(self.spec.action_low), "action_high": list(self.spec.action_high),
+                   **(extra or {})},
+        )
+        return save_checkpoint(path, header, self.state_tensors(replay))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, task: str, obs_size: int, action_size: int,
+             replay: ReplayBuffer | None = None,
+             mc_samples: int | None = None) -> tuple["Agent", CheckpointHeader]:
+        """Rebuild an agent from ``path`` for ``task``; sizes are checked before anything loads.
+
+        ``replay`` is refilled from the checkpoint when it holds one.
+        """
+        header, tensors = load_checkpoint(path, task)
+        check_sizes(path, header, obs_size, action_size)
+        extra = header.extra
+        spec = AgentSpec(task, obs_size, action_size, header.hidden_size, header.dropout_p,
+                         mc_samples or header.mc_samples,
+                         tuple(extra.get("action_low", ())), tuple(extra.get("action_high", ())))
+        try:
+            config = LearnerConfig(**header.learner_config)
+        except (TypeError, ValueError) as error:
+            raise CheckpointError(f"{path}: unreadable learner settings ({error})") from error
+        sigma_max = tensors.get("sigma_max")
+        if sigma_max is not None and sigma_max.shape != (spec.hidden_size,):
+            raise CheckpointError(f"{path}: sigma_max has shape {tuple(sigma_max.shape)}, "
+                                  f"expected ({spec.hidden_size},)")
+        policy_org = None
+        if any(name.startswith("policy_org.") for name in tensors):
+            policy_org = GaussianPolicy(obs_size, action_size, spec.hidden_size, spec.dropout_p)
+            load_module_state(policy_org, tensors, "policy_org", path)
+            policy_org.requires_grad_(False)
+        agent = cls(spec, config, sigma_max, policy_org)
+        load_module_state(agent.policy, tensors, "policy", path)
+        load_module_state(agent.critic, tensors, "critic", path)
+        load_module_state(agent.learner.target_critic, tensors, "target_critic", path)
+        with torch.no_grad():
+            agent.learner.log_alpha.copy_(tensors["log_alpha"].reshape(()))
+        agent._load_optimizer(tensors, path)
+        agent.learner.updates = header.updates
+        agent.training_steps = header.training_steps
+        if replay is not None and "replay.obs" in tensors:
+            replay.load_state_dict({name[len("replay."):]: t.numpy() for name, t in tensors.items()
+                                    if name.startswith("replay.")})
+        return agent, header
+
+    def _load_optimizer(self, tensors: dict[str, torch.Tensor], path) -> None:
+        state: dict[int, dict[str, torch.Tensor]] = {}
+        for name, value in tensors.items():
+            if name.startswith("optimizer."):
+                _, index, key = name.split(".", 2)
+                state.setdefault(int(index), {})[key] = value.reshape(()) if key == "step" else value
+        if not state:
+            return  # a policy-only checkpoint: the optimiser starts fresh
+        optimizer_state = self.learner.optimizer.state_dict()
+        optimizer_state["state"] = state
+        try:
+            self.learner.optimizer.load_state_dict(optimizer_state)
+        except (ValueError, RuntimeError) as error:
+            raise CheckpointError(f"{path}: optimiser state does not fit the networks ({error})") from error

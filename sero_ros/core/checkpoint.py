@@ -1,0 +1,167 @@
+"""Checkpoints: safetensors for the tensors, a JSON header in the safetensors metadata.
+
+Loading never executes code (no pickle), checks the header against the expected task and
+every tensor's shape against the networks it is loaded into, and fails with a
+``CheckpointError`` that names the mismatch. Writes are atomic: a temporary file in the
+same directory, fsync, then rename, so a crash mid-save leaves the previous file intact.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save
+
+FORMAT_VERSION = 1
+_HEADER_KEY = "sero"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, damaged, or made for something else."""
+
+
+@dataclass
+class CheckpointHeader:
+    """What a checkpoint is for; stored as JSON beside the tensors."""
+
+    task: str
+    obs_size: int
+    action_size: int
+    hidden_size: int
+    dropout_p: float
+    mc_samples: int
+    training_steps: int = 0
+    """Environment steps of the training phase behind this policy."""
+    updates: int = 0
+    """Gradient updates done by the learner saved here."""
+    method: str = "sac"
+    learner_config: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
+    """Counters of whoever saved it (retraining steps, episode counts, ...)."""
+    format_version: int = FORMAT_VERSION
+    versions: dict = field(default_factory=dict)
+
+
+def _library_versions() -> dict:
+    import safetensors
+
+    return {"torch": torch.__version__, "numpy": np.__version__, "safetensors": safetensors.__version__}
+
+
+def save_checkpoint(path: str | os.PathLike, header: CheckpointHeader,
+                    tensors: dict[str, torch.Tensor]) -> Path:
+    """Write ``tensors`` and ``header`` to ``path`` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header.versions = _library_versions()
+    data = save({name: t.detach().contiguous().cpu() for name, t in tensors.items()},
+                metadata={_HEADER_KEY: json.dumps(asdict(header))})
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as tmp:
+            tmp.write(data)
+            tmp.flush()
+            os.fsync(tmp.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    # The rename is durable only once the directory entry is on disk.
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+    return path
+
+
+def read_header(path: str | os.PathLike) -> CheckpointHeader:
+    """The header alone (cheap: reads the safetensors preamble)."""
+    return _parse_header(_read_metadata(Path(path)), Path(path))
+
+
+def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> tuple[CheckpointHeader, dict[str, torch.Tensor]]:
+    """Header and tensors of a checkpoint; ``task`` (if given) must match the header's."""
+    path = Path(path)
+    header = read_header(path)
+    if task is not None and header.task != task:
+        raise CheckpointError(f"{path}: checkpoint is for task '{header.task}', not '{task}'")
+    try:
+        tensors = load_file(path)
+    except (SafetensorError, OSError, ValueError) as error:
+        raise CheckpointError(f"{path}: damaged checkpoint ({error})") from error
+    return header, tensors
+
+
+def _read_metadata(path: Path) -> dict:
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    with path.open("rb") as f:
+        preamble = f.read(8)
+        if len(preamble) < 8:
+            raise CheckpointError(f"{path}: truncated checkpoint ({len(preamble)} bytes)")
+        header_size = int.from_bytes(preamble, "little")
+        file_size = path.stat().st_size
+        if header_size > file_size - 8:
+            raise CheckpointError(f"{path}: truncated or not a safetensors file "
+                                  f"(header of {header_size} bytes in a {file_size}-byte file)")
+        raw = f.read(header_size)
+    try:
+        meta = json.loads(raw)
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{path}: not a safetensors file ({error})") from error
+    # The data section must be as long as the tensor table says, or the file was cut.
+    data_end = max((entry["data_offsets"][1] for name, entry in meta.items() if name != "__metadata__"),
+                   default=0)
+    if 8 + header_size + data_end > file_size:
+        raise CheckpointError(f"{path}: truncated checkpoint ({file_size} bytes, "
+                              f"{8 + header_size + data_end} expected)")
+    return meta.get("__metadata__") or {}
+
+
+def _parse_header(metadata: dict, path: Path) -> CheckpointHeader:
+    if _HEADER_KEY not in metadata:
+        raise CheckpointError(f"{path}: not a sero_ros checkpoint (no '{_HEADER_KEY}' header)")
+    try:
+        fields = json.loads(metadata[_HEADER_KEY])
+        header = CheckpointHeader(**fields)
+    except (json.JSONDecodeError, TypeError) as error:
+        raise CheckpointError(f"{path}: unreadable sero_ros header ({error})") from error
+    if header.format_version != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format {header.format_version}, this sero_ros reads {FORMAT_VERSION}")
+    return header
+
+
+def check_sizes(path: str | os.PathLike, header: CheckpointHeader, obs_size: int, action_size: int) -> None:
+    """The header's observation/action sizes must be the task's."""
+    for name, found, expected in (("obs_size", header.obs_size, obs_size),
+                                  ("action_size", header.action_size, action_size)):
+        if found != expected:
+            raise CheckpointError(f"{path}: checkpoint has {name} {found}, task '{header.task}' needs {expected}")
+
+
+def load_module_state(module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str,
+                      path: str | os.PathLike) -> None:
+    """Copy ``prefix.*`` tensors into ``module``; every name and shape must match."""
+    expected = module.state_dict()
+    found = {name[len(prefix) + 1:]: t for name, t in tensors.items() if name.startswith(prefix + ".")}
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: '{prefix}' tensors do not match the network "
+                              f"(missing {missing}, unexpected {unexpected})")
+    for name, tensor in expected.items():
+        if found[name].shape != tensor.shape:
+            raise CheckpointError(f"{path}: {prefix}.{name} has shape {tuple(found[name].shape)}, "
+                                  f"the network needs {tuple(tensor.shape)}")
+    module.load_state_dict(found)
+
+
+def module_tensors(module: torch.nn.Module, prefix: str) -> dict[str, torch.Tensor]:
+    return {f"{prefix}.{name}": t for name, t in module.state_dict().items()}

@@ -1,0 +1,216 @@
+"""The SAC / SeRO learner: one update reads top to bottom like SERO_METHOD.md.
+
+Every method of the study is a setting of this one learner (``METHODS``):
+
+    reward r_t = r^e_t                          if s_t is in-distribution
+               = -lambda * d^u(s_{t+1})          otherwise        (SeRO, its ablations)
+    policy loss = E[ alpha log pi(a|s) - min_k Q_k(s,a)
+                     + c (1 - d^u(s)) D(pi(.|s), pi_org(.|s)) ]   (UPC)
+
+SAC-env uses r^e everywhere; SAC-zero uses 0 instead of the auxiliary reward; the
+training phase is plain SAC (r^e, c = 0).
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass, replace
+from typing import Literal
+
+import torch
+from .networks import GaussianPolicy, TwinCritic
+from .replay import Batch
+
+RewardMode = Literal["task", "zero", "sero"]
+Criterion = Literal["explicit", "own"]
+Divergence = Literal["sampled", "kl"]
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """Hyperparameters (the study's by default) and the method switches."""
+
+    gamma: float = 0.99
+    tau: float = 0.005
+    policy_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-5
+    batch_size: int = 256
+    initial_alpha: float = 1.0
+    target_entropy: float | None = None
+    """None: -|A|."""
+    reward: RewardMode = "task"
+    """task: r^e everywhere; zero: r^e in-distribution, 0 otherwise; sero: r^e or -lambda d^u(s')."""
+    criterion: Criterion = "explicit"
+    """explicit: the task's predicate; own: d^u(s) < uncertainty_threshold."""
+    aux_coef: float = 0.0
+    """lambda of the auxiliary reward."""
+    upc_coef: float = 0.0
+    """c of uncertainty-aware policy consolidation; 0 turns UPC off."""
+    divergence: Divergence = "sampled"
+    """sampled: -log pi(a_org|s), a_org ~ pi_org (the study's code); kl: KL(pi || pi_org)."""
+    uncertainty_threshold: float = 0.4
+    """epsilon of the own criterion."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "reward": (self.reward, ("task", "zero", "sero")),
+            "criterion": (self.criterion, ("explicit", "own")),
+            "divergence": (self.divergence, ("sampled", "kl")),
+        }
+        for name, (value, allowed) in checks.items():
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        for name in ("aux_coef", "upc_coef", "tau", "gamma"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.uncertainty_threshold <= 1.0:
+            raise ValueError(f"uncertainty_threshold must be in [0, 1], got {self.uncertainty_threshold}")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+# The study's methods as settings. aux_coef / upc_coef of 1.0 are placeholders for the
+# task's lambda and c, filled in by method_config.
+METHODS: dict[str, dict] = {
+    "sac": dict(reward="task"),
+    "sac-env": dict(reward="task"),
+    "sac-zero": dict(reward="zero", criterion="explicit"),
+    "sero": dict(reward="sero", criterion="explicit", aux_coef=1.0, upc_coef=1.0),
+    "sero-oc": dict(reward="sero", criterion="own", aux_coef=1.0, upc_coef=1.0),
+    "sero-aux": dict(reward="sero", criterion="explicit", aux_coef=1.0, upc_coef=0.0),
+    "sero-upc": dict(reward="sero", criterion="explicit", aux_coef=0.0, upc_coef=1.0),
+}
+RETRAIN_METHODS = tuple(name for name in METHODS if name != "sac")
+
+
+def method_config(method: str, aux_coef: float, upc_coef: float, **overrides) -> LearnerConfig:
+    """The LearnerConfig of one of the study's methods with the task's lambda and c."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    settings = dict(METHODS[method])
+    settings["aux_coef"] = settings.get("aux_coef", 0.0) * aux_coef
+    settings["upc_coef"] = settings.get("upc_coef", 0.0) * upc_coef
+    settings.update(overrides)
+    return LearnerConfig(**settings)
+
+
+def in_distribution_mask(batch: Batch, config: LearnerConfig) -> torch.Tensor:
+    """Which s_t count as in-distribution under the configured criterion."""
+    if config.criterion == "own":
+        return batch.uncertainty < config.uncertainty_threshold
+    return batch.in_distribution > 0.5
+
+
+def training_reward(batch: Batch, config: LearnerConfig) -> torch.Tensor:
+    """The reward the critic learns from, per transition."""
+    if config.reward == "task":
+        return batch.task_reward
+    if config.reward == "zero":
+        ood_reward = torch.zeros_like(batch.task_reward)
+    else:
+        ood_reward = -config.aux_coef * batch.next_uncertainty
+    return torch.where(in_distribution_mask(batch, config), batch.task_reward, ood_reward)
+
+
+def gaussian_kl(mean: torch.Tensor, log_std: torch.Tensor, mean_org: torch.Tensor,
+                log_std_org: torch.Tensor) -> torch.Tensor:
+    """KL(N(mean, std) || N(mean_org, std_org)) of diagonal Gaussians, summed over dims.
+
+    tanh squashing is a bijection, so this is also the KL of the squashed policies.
+    """
+    var, var_org = (2 * log_std).exp(), (2 * log_std_org).exp()
+    return (log_std_org - log_std + (var + (mean - mean_org) ** 2) / (2 * var_org) - 0.5).sum(-1)
+
+
+def upc_divergence(policy: GaussianPolicy, policy_org: GaussianPolicy, obs: torch.Tensor,
+                   mean: torch.Tensor, log_std: torch.Tensor, kind: Divergence) -> torch.Tensor:
+    """D(pi(.|s), pi_org(.|s)) per state; gradients flow into pi only."""
+    with torch.no_grad():
+        mean_org, log_std_org = policy_org.distribution(obs)
+    if kind == "kl":
+        return gaussian_kl(mean, log_std, mean_org, log_std_org)
+    pre_tanh_org = mean_org + log_std_org.exp() * torch.randn_like(mean_org)
+    return -policy.log_prob(pre_tanh_org, mean, log_std)
+
+
+class Learner:
+    """SAC with automatic entropy tuning, the SeRO reward and UPC.
+
+    One update is one loss: critic, policy and temperature terms touch disjoint
+    parameters (the policy term sees the critic as constants, the temperature term sees
+    log pi as a constant), so their sum has one backward pass and one optimiser step.
+    The policy term therefore uses the critic from before this step's critic update.
+    ``policy_org`` (a frozen copy of the trained policy) is needed only when UPC is on.
+    """
+
+    def __init__(self, policy: GaussianPolicy, critic: TwinCritic, config: LearnerConfig,
+                 policy_org: GaussianPolicy | None = None):
+        if config.upc_coef > 0 and policy_org is None:
+            raise ValueError("UPC (upc_coef > 0) needs the frozen trained policy pi_org")
+        self.policy = policy
+        self.critic = critic
+        self.target_critic = copy.deepcopy(critic).requires_grad_(False)
+        self.policy_org = policy_org.requires_grad_(False) if policy_org is not None else None
+        self.config = config
+        self.target_entropy = (-float(policy.action_size) if config.target_entropy is None
+                               else config.target_entropy)
+        self.log_alpha = torch.tensor(math.log(config.initial_alpha), requires_grad=True)
+        self.optimizer = torch.optim.Adam([
+            {"params": list(critic.parameters()), "lr": config.critic_lr},
+            {"params": list(policy.parameters()), "lr": config.policy_lr},
+            {"params": [self.log_alpha], "lr": config.alpha_lr},
+        ], fused=True)
+        self.updates = 0
+
+    @property
+    def alpha(self) -> float:
+        return self.log_alpha.detach().exp().item()
+
+    def set_config(self, **changes) -> None:
+        """Change run-time settings (lambda, c, threshold, ...), validated as a whole."""
+        config = replace(self.config, **changes)
+        if config.upc_coef > 0 and self.policy_org is None:
+            raise ValueError("UPC (upc_coef > 0) needs the frozen trained policy pi_org")
+        self.config = config
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One gradient step of critic, policy and temperature. Returns the losses."""
+        cfg = self.config
+        alpha = self.log_alpha.detach().exp()
+        reward = training_reward(batch, cfg)
+
+        # Critic: soft Bellman target from the target critic; truncations bootstrap.
+        with torch.no_grad():
+            next_action, next_log_prob, *_ = self.policy.sample(batch.next_obs)
+            next_q = self.target_critic(batch.next_obs, next_action).min(dim=0).values
+            q_target = reward + cfg.gamma * (1.0 - batch.terminated) * (next_q - alpha * next_log_prob)
+        q = self.critic(batch.obs, batch.action)
+        critic_loss = (q - q_target).square().mean(dim=1).sum()
+
+        # Policy: maximise min Q + entropy, held near pi_org where the state is familiar.
+        action, log_prob, _, mean, log_std = self.policy.sample(batch.obs)
+        q_pi = self.critic(batch.obs, action, frozen=True).min(dim=0).values
+        policy_loss_per_state = alpha * log_prob - q_pi
+        divergence = None
+        if cfg.upc_coef > 0:
+            divergence = upc_divergence(self.policy, self.policy_org, batch.obs, mean, log_std, cfg.divergence)
+            policy_loss_per_state = policy_loss_per_state + cfg.upc_coef * (1.0 - batch.uncertainty) * divergence
+        policy_loss = policy_loss_per_state.mean()
+
+        # Temperature: keep the policy's entropy near the target.
+        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+
+        self.optimizer.zero_grad(set_to_none=True)
+        (critic_loss + policy_loss + alpha_loss).backward()
+        self.optimizer.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.target_critic.parameters()), list(self.critic.parameters()), cfg.tau)
+        self.updates += 1
+        return {
+            "critic_loss": critic_loss.item(), "policy_loss": policy_loss.item(),
+            "alpha_loss": alpha_loss.item(), "alpha": alpha.item(),
+            "upc_divergence": divergence.mean().item() if divergence is not None else 0.0,
+            "reward_mean": reward.mean().item(),
+        }

@@ -1,0 +1,97 @@
+"""Replay buffer with preallocated arrays.
+
+Besides the usual (s, a, s', done) it stores the ingredients of every method's reward
+rather than one reward, so the same buffer serves SAC-env, SAC-zero and SeRO and a
+change of lambda at run time applies to old transitions too: the raw task reward r^e,
+whether s was in-distribution by the task's own predicate, and d^u(s) and d^u(s').
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Batch:
+    obs: torch.Tensor               # (B, obs)
+    action: torch.Tensor            # (B, act)
+    next_obs: torch.Tensor          # (B, obs)
+    task_reward: torch.Tensor       # (B,) r^e of the step
+    terminated: torch.Tensor        # (B,) 1.0 when s' is terminal (no bootstrap); truncations are 0
+    in_distribution: torch.Tensor   # (B,) 1.0 when s is in-distribution by the task's predicate
+    uncertainty: torch.Tensor       # (B,) d^u(s)
+    next_uncertainty: torch.Tensor  # (B,) d^u(s')
+
+
+_SCALAR_FIELDS = ("task_reward", "terminated", "in_distribution", "uncertainty", "next_uncertainty")
+
+
+class ReplayBuffer:
+    """Ring buffer of transitions; ``add`` overwrites the oldest once full."""
+
+    def __init__(self, obs_size: int, action_size: int, capacity: int):
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.obs_size = obs_size
+        self.action_size = action_size
+        self.capacity = capacity
+        self.arrays: dict[str, np.ndarray] = {
+            "obs": np.zeros((capacity, obs_size), np.float32),
+            "action": np.zeros((capacity, action_size), np.float32),
+            "next_obs": np.zeros((capacity, obs_size), np.float32),
+            **{name: np.zeros(capacity, np.float32) for name in _SCALAR_FIELDS},
+        }
+        self.position = 0   # next slot to write
+        self.size = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, task_reward: float,
+            terminated: bool, in_distribution: bool, uncertainty: float, next_uncertainty: float) -> None:
+        """Store one transition. Rejects wrong sizes and non-finite values before writing anything."""
+        row = {
+            "obs": np.asarray(obs, np.float32), "action": np.asarray(action, np.float32),
+            "next_obs": np.asarray(next_obs, np.float32), "task_reward": task_reward,
+            "terminated": float(terminated), "in_distribution": float(in_distribution),
+            "uncertainty": uncertainty, "next_uncertainty": next_uncertainty,
+        }
+        for name, value in row.items():
+            expected = self.arrays[name].shape[1:]
+            if np.shape(value) != expected:
+                raise ValueError(f"replay: {name} has shape {np.shape(value)}, expected {expected}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"replay: {name} is not finite: {value}")
+        for name, value in row.items():
+            self.arrays[name][self.position] = value
+        self.position = (self.position + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        """A uniform batch (with replacement) as float32 tensors."""
+        if self.size == 0:
+            raise ValueError("replay: cannot sample from an empty buffer")
+        index = rng.integers(0, self.size, size=batch_size)
+        return Batch(**{name: torch.from_numpy(array[index]) for name, array in self.arrays.items()})
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The filled part of the buffer in insertion order, oldest first."""
+        order = np.arange(self.size) if self.size < self.capacity else \
+            (np.arange(self.capacity) + self.position) % self.capacity
+        return {name: array[order] for name, array in self.arrays.items()}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Refill from ``state_dict`` output (keeps the newest ``capacity`` rows)."""
+        sizes = {name: len(state[name]) for name in self.arrays}
+        if len(set(sizes.values())) != 1:
+            raise ValueError(f"replay: columns of different lengths: {sizes}")
+        for name, array in self.arrays.items():
+            if state[name].shape[1:] != array.shape[1:]:
+                raise ValueError(f"replay: {name} rows have shape {state[name].shape[1:]}, expected {array.shape[1:]}")
+        count = min(next(iter(sizes.values())), self.capacity)
+        for name, array in self.arrays.items():
+            array[:count] = state[name][len(state[name]) - count:]
+        self.size = count
+        self.position = count % self.capacity

@@ -1,0 +1,85 @@
+"""MC-dropout uncertainty and the uncertainty distance d^u (SERO_METHOD.md).
+
+sigma_u(s) = unbiased variance of the encoder output of pi_org over N dropout passes;
+u = sigma_u / sigma_max element-wise; d^u = sum_i w_i u_i with w_i = u_i / sum_j u_j,
+clamped to [0, 1].
+"""
+from __future__ import annotations
+
+import torch
+
+from .networks import GaussianPolicy
+
+
+@torch.no_grad()
+def mc_dropout_variance(policy: GaussianPolicy, obs: torch.Tensor, n_samples: int = 30,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+    """Unbiased variance over ``n_samples`` dropout passes of the policy's encoder output.
+
+    ``obs`` is one state (obs_size,) or a batch (B, obs_size); the result has the same
+    leading shape with the hidden size last. All samples run in one batched forward and
+    the first linear layer, which precedes any dropout, is computed once.
+    """
+    if n_samples < 2:
+        raise ValueError(f"n_samples must be >= 2 for an unbiased variance, got {n_samples}")
+    single = obs.dim() == 1
+    batch = obs.reshape(1, -1) if single else obs
+    mask1, mask2 = policy.encoder.draw_masks((n_samples, batch.shape[0], policy.hidden_size), generator)
+    features = policy.encoder.forward_masked(batch, mask1, mask2)
+    # Written out: Tensor.var takes several times longer on these small CPU tensors.
+    deviation = features - features.mean(dim=0)
+    variance = deviation.square_().sum(dim=0) / (n_samples - 1)
+    return variance[0] if single else variance
+
+
+def uncertainty_distance(variance: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
+    """d^u in [0, 1] of a variance vector (H,) or a batch of them (B, H).
+
+    Elements whose sigma_max is 0 (never varied in training) count as maximally
+    uncertain as soon as they vary at all.
+    """
+    if variance.shape[-1] != sigma_max.shape[-1]:
+        raise ValueError(f"variance has {variance.shape[-1]} elements, sigma_max {sigma_max.shape[-1]}")
+    normalised = torch.where(sigma_max > 0, variance / sigma_max.clamp_min(torch.finfo(variance.dtype).tiny),
+                             torch.where(variance > 0, torch.ones_like(variance), torch.zeros_like(variance)))
+    total = normalised.sum(-1, keepdim=True)
+    weights = torch.where(total > 0, normalised / total.clamp_min(torch.finfo(variance.dtype).tiny),
+                          torch.zeros_like(normalised))
+    return (weights * normalised).sum(-1).clamp(0.0, 1.0)
+
+
+class SigmaMax:
+    """Element-wise running maximum of the MC-dropout variance over visited states."""
+
+    def __init__(self, hidden_size: int):
+        self.value = torch.zeros(hidden_size)
+
+    def update(self, variance: torch.Tensor) -> None:
+        """Fold in one variance vector (H,) or a batch (B, H)."""
+        batch_max = variance.reshape(-1, variance.shape[-1]).amax(dim=0)
+        self.value = torch.maximum(self.value, batch_max)
+
+
+def sigma_max_over(policy: GaussianPolicy, states: torch.Tensor, n_samples: int = 30,
+                   chunk_size: int = 1024) -> torch.Tensor:
+    """sigma_max of ``policy``: the element-wise maximum MC-dropout variance over ``states``."""
+    if len(states) == 0:
+        raise ValueError("sigma_max needs at least one visited state")
+    running = SigmaMax(policy.hidden_size)
+    for start in range(0, len(states), chunk_size):
+        running.update(mc_dropout_variance(policy, states[start:start + chunk_size], n_samples))
+    return running.value
+
+
+class UncertaintyEstimator:
+    """d^u of states under a frozen policy pi_org and a frozen sigma_max."""
+
+    def __init__(self, policy_org: GaussianPolicy, sigma_max: torch.Tensor, n_samples: int = 30):
+        if sigma_max.shape != (policy_org.hidden_size,):
+            raise ValueError(f"sigma_max must have shape ({policy_org.hidden_size},), got {tuple(sigma_max.shape)}")
+        self.policy_org = policy_org
+        self.sigma_max = sigma_max
+        self.n_samples = n_samples
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return uncertainty_distance(mc_dropout_variance(self.policy_org, obs, self.n_samples), self.sigma_max)

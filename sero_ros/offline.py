@@ -1,0 +1,230 @@
+"""The study's two phases run offline on the gymnasium envs (no ROS): train, retrain, evaluate.
+
+A run directory holds ``progress.csv`` (one row per evaluation), TensorBoard event files,
+``resume.safetensors`` (everything, replay buffer included, written periodically) and
+``final.safetensors`` (the policy, critic, learner state and sigma_max: small, shippable).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from sero_ros.core.agent import Agent, AgentSpec
+from sero_ros.core.learner import method_config
+from sero_ros.core.replay import ReplayBuffer
+from sero_ros.core.uncertainty import sigma_max_over
+from sero_ros.tasks import get_task
+from sim_bridge.envs import SeROEnv, make_env
+
+RESUME_FILE = "resume.safetensors"
+FINAL_FILE = "final.safetensors"
+
+
+@dataclass
+class RunOptions:
+    """Options shared by ``train`` and ``retrain``."""
+
+    task: str
+    steps: int
+    out_dir: Path
+    seed: int = 0
+    eval_every: int = 5000
+    eval_episodes: int = 5
+    save_every: int = 50_000
+    replay_capacity: int = 1_000_000
+    random_steps: int = 10_000
+    """Uniform random actions before the policy acts (the study's start steps)."""
+    batch_size: int = 256
+    progress: bool = True
+
+
+def agent_spec_for(task_name: str, env: SeROEnv, **sizes) -> AgentSpec:
+    spec = get_task(task_name).spec
+    return AgentSpec(task_name, spec.obs_size, spec.action_size,
+                     action_low=tuple(float(x) for x in env.action_space.low),
+                     action_high=tuple(float(x) for x in env.action_space.high), **sizes)
+
+
+def evaluate(agent: Agent, env: SeROEnv, episodes: int, seed: int) -> list[float]:
+    """Returns of deterministic episodes (the env's reward: OOD states score 0 in the OOD task)."""
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
+            total += reward
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+class RunLog:
+    """progress.csv plus TensorBoard scalars of one run (appends on resume)."""
+
+    FIELDS = ("step", "eval_return_mean", "eval_return_std", "episodes", "updates", "alpha",
+              "critic_loss", "policy_loss", "steps_per_s", "wall_s")
+
+    def __init__(self, out_dir: Path):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.path = out_dir / "progress.csv"
+        new = not self.path.exists()
+        self.file = self.path.open("a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=self.FIELDS)
+        if new:
+            self.writer.writeheader()
+        self.tensorboard = SummaryWriter(str(out_dir / "tb"))
+
+    def write(self, row: dict) -> None:
+        self.writer.writerow({k: row.get(k, "") for k in self.FIELDS})
+        self.file.flush()
+        for key, value in row.items():
+            if key != "step" and isinstance(value, (int, float)) and math.isfinite(value):
+                self.tensorboard.add_scalar(key, value, row["step"])
+        self.tensorboard.flush()
+
+    def close(self) -> None:
+        self.file.close()
+        self.tensorboard.close()
+
+
+def _seed_everything(seed: int) -> np.random.Generator:
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: ReplayBuffer,
+         start_step: int, uncertainty=None) -> Agent:
+    """The interaction loop of both phases: act, store, update once per step, evaluate, save."""
+    rng = _seed_everything(options.seed + start_step)
+    env = make_env(options.task, variant)
+    eval_env = make_env(options.task, variant)
+    env.action_space.seed(options.seed + start_step)
+    options.out_dir.mkdir(parents=True, exist_ok=True)
+    log = RunLog(options.out_dir)
+    obs, info = env.reset(seed=options.seed + start_step)
+    in_distribution = info["in_distribution"]
+    d_u = uncertainty(obs) if uncertainty else 0.0
+    losses: dict[str, float] = {}
+    started = time.perf_counter()
+    bar = tqdm(total=options.steps, initial=start_step, disable=not options.progress,
+               desc=f"{method} {options.task}", unit="step", smoothing=0.05,
+               mininterval=1.0 if sys.stderr.isatty() else 60.0)
+    try:
+        for step in range(start_step, options.steps):
+            if step < options.random_steps:
+                action = env.action_space.sample()
+            else:
+                action = agent.act(obs, deterministic=False)
+            next_obs, _, terminated, truncated, info = env.step(action)
+            next_d_u = uncertainty(next_obs) if uncertainty else 0.0
+            replay.add(obs, action, next_obs, info["task_reward"], terminated, in_distribution, d_u, next_d_u)
+            obs, in_distribution, d_u = next_obs, info["in_distribution"], next_d_u
+            if terminated or truncated:
+                obs, info = env.reset()
+                in_distribution = info["in_distribution"]
+                d_u = uncertainty(obs) if uncertainty else 0.0
+            if len(replay) >= options.batch_size:
+                losses = agent.learner.update(replay.sample(options.batch_size, rng))
+            done = step + 1
+            bar.update(1)
+            if done % options.eval_every == 0 or done == options.steps:
+                returns = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done)
+                elapsed = time.perf_counter() - started
+                log.write({"step": done, "eval_return_mean": float(np.mean(returns)),
+                           "eval_return_std": float(np.std(returns)), "episodes": len(returns),
+                           "updates": agent.learner.updates, "alpha": agent.learner.alpha,
+                           "critic_loss": losses.get("critic_loss", float("nan")),
+                           "policy_loss": losses.get("policy_loss", float("nan")),
+                           "steps_per_s": (done - start_step) / elapsed, "wall_s": elapsed})
+                bar.set_postfix(eval_return=f"{np.mean(returns):.1f}", alpha=f"{agent.learner.alpha:.3f}")
+            if done % options.save_every == 0 and done < options.steps:
+                agent.save(options.out_dir / RESUME_FILE, method, replay, extra={"run_step": done})
+    finally:
+        bar.close()
+        log.close()
+    agent.save(options.out_dir / RESUME_FILE, method, replay, extra={"run_step": options.steps})
+    return agent
+
+
+def _resume_or_new(options: RunOptions, build) -> tuple[Agent, ReplayBuffer, int]:
+    """Continue from the run directory's resume file when there is one, else ``build()``."""
+    resume = options.out_dir / RESUME_FILE
+    task = get_task(options.task).spec
+    replay = ReplayBuffer(task.obs_size, task.action_size, options.replay_capacity)
+    if resume.exists():
+        agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
+        step = int(header.extra.get("run_step", 0))
+        print(f"resuming {resume} at step {step} ({len(replay)} transitions, {agent.learner.updates} updates)")
+        return agent, replay, step
+    return build(), replay, 0
+
+
+def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, mc_samples: int = 30) -> Path:
+    """Training phase: SAC on the Normal task; sigma_max from every visited state at the end."""
+    def build() -> Agent:
+        _seed_everything(options.seed)
+        spec = agent_spec_for(options.task, make_env(options.task, "normal"),
+                              hidden_size=hidden_size, dropout_p=dropout_p, mc_samples=mc_samples)
+        return Agent(spec, method_config("sac", 0.0, 0.0, batch_size=options.batch_size))
+
+    agent, replay, start = _resume_or_new(options, build)
+    agent = _run(agent, "sac", options, "normal", replay, start)
+    agent.training_steps = options.steps
+    # The replay buffer holds every visited state while steps <= capacity (1e6 by default).
+    states = torch.from_numpy(replay.state_dict()["obs"])
+    agent.sigma_max = sigma_max_over(agent.policy, states, agent.spec.mc_samples)
+    final = agent.save(options.out_dir / FINAL_FILE, "sac",
+                       extra={"sigma_max_states": len(states), "seed": options.seed})
+    return final
+
+
+def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str = "sampled") -> Path:
+    """Retraining phase: the trained agent in the OOD task with one of the study's methods."""
+    task = get_task(options.task)
+
+    def build() -> Agent:
+        _seed_everything(options.seed)
+        config = method_config(method, task.spec.aux_coef, task.spec.upc_coef,
+                               batch_size=options.batch_size, divergence=divergence)
+        agent, _ = Agent.load(checkpoint, options.task, task.spec.obs_size, task.spec.action_size)
+        agent.begin_retraining(config)
+        return agent
+
+    agent, replay, start = _resume_or_new(options, build)
+    estimator = agent.uncertainty_estimator()
+
+    def uncertainty(obs: np.ndarray) -> float:
+        return float(estimator(torch.as_tensor(obs)))
+
+    agent = _run(agent, method, options, "ood", replay, start, uncertainty)
+    return agent.save(options.out_dir / FINAL_FILE, method, extra={"seed": options.seed,
+                                                                   "checkpoint": str(checkpoint)})
+
+
+def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: int = 0) -> dict:
+    """Mean and std of the return on the Normal and the OOD task (the study's Table 1 layout)."""
+    task = get_task(task_name)
+    agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size)
+    _seed_everything(seed)
+    result = {"checkpoint": str(checkpoint), "task": task_name, "episodes": episodes,
+              "training_steps": header.training_steps, "method": header.method}
+    for variant in ("normal", "ood"):
+        returns = evaluate(agent, make_env(task_name, variant), episodes, seed)
+        result[variant] = {"mean": float(np.mean(returns)), "std": float(np.std(returns))}
+    return result
+
+
+def write_json(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2) + "\n")
