@@ -131,10 +131,10 @@ class GaussianPolicy(nn.Module):
 
 
 class TwinCritic(nn.Module):
-    """Two Q networks Linear(obs+act,H)-ReLU-Linear(H,H)-ReLU-Linear(H,1), run as one.
+    """Two Q networks, each Linear(obs+act,H)-ReLU-Linear(H,H)-ReLU-Linear(H,1).
 
-    The twin weights are stacked on a leading dimension so both critics cost one batched
-    matmul per layer instead of two.
+    (Stacking the twins' weights into batched matmuls was measured slower on the CPU than
+    two plain MLPs: torch's bmm backward copies its operands.)
     """
 
     def __init__(self, obs_size: int, action_size: int, hidden_size: int = 256, n_critics: int = 2):
@@ -142,14 +142,11 @@ class TwinCritic(nn.Module):
         self.obs_size = obs_size
         self.action_size = action_size
         self.hidden_size = hidden_size
-        sizes = [obs_size + action_size, hidden_size, hidden_size, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-            # Same initialisation as nn.Linear, drawn independently for each critic.
-            layers = [nn.Linear(fan_in, fan_out) for _ in range(n_critics)]
-            self.weights.append(nn.Parameter(torch.stack([l.weight.T for l in layers]).detach().clone()))
-            self.biases.append(nn.Parameter(torch.stack([l.bias[None, :] for l in layers]).detach().clone()))
+        self.q_networks = nn.ModuleList(
+            nn.Sequential(nn.Linear(obs_size + action_size, hidden_size), nn.ReLU(),
+                          nn.Linear(hidden_size, hidden_size), nn.ReLU(),
+                          nn.Linear(hidden_size, 1))
+            for _ in range(n_critics))
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, frozen: bool = False) -> torch.Tensor:
         """Q values of shape (n_critics, B) for a batch (B, obs), (B, act).
@@ -157,12 +154,13 @@ class TwinCritic(nn.Module):
         ``frozen``: use the weights as constants, so gradients reach the inputs only
         (the policy loss differentiates Q through the action, never into the critic).
         """
-        x = torch.cat([obs, action], dim=-1).expand(len(self.weights[0]), *obs.shape[:-1], -1)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            if frozen:
-                w, b = w.detach(), b.detach()
-            x = torch.baddbmm(b, x, w)
-            if i < last:
-                x = F.relu(x)
-        return x.squeeze(-1)
+        x = torch.cat([obs, action], dim=-1)
+        if not frozen:
+            return torch.stack([q(x).squeeze(-1) for q in self.q_networks])
+        return torch.stack([_frozen_mlp(q, x).squeeze(-1) for q in self.q_networks])
+
+
+def _frozen_mlp(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    for layer in mlp:
+        x = F.linear(x, layer.weight.detach(), layer.bias.detach()) if isinstance(layer, nn.Linear) else layer(x)
+    return x
