@@ -32,20 +32,24 @@ def mc_dropout_variance(policy: GaussianPolicy, obs: torch.Tensor, n_samples: in
     return variance[0] if single else variance
 
 
+SIGMA_MAX_FLOOR = 1e-12
+"""sigma_max elements below this count as this: a unit that never varied in training
+and varies now has an enormous u, which drives d^u to 1 (the equation's limit)."""
+
+
 def uncertainty_distance(variance: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
     """d^u in [0, 1] of a variance vector (H,) or a batch of them (B, H).
 
-    Elements whose sigma_max is 0 (never varied in training) count as maximally
-    uncertain as soon as they vary at all.
+    With u = variance / sigma_max and w_i = u_i / sum_j u_j, d^u = sum_i w_i u_i
+    = sum_i u_i^2 / sum_j u_j; zero variance everywhere gives 0.
     """
     if variance.shape[-1] != sigma_max.shape[-1]:
         raise ValueError(f"variance has {variance.shape[-1]} elements, sigma_max {sigma_max.shape[-1]}")
-    normalised = torch.where(sigma_max > 0, variance / sigma_max.clamp_min(torch.finfo(variance.dtype).tiny),
-                             torch.where(variance > 0, torch.ones_like(variance), torch.zeros_like(variance)))
-    total = normalised.sum(-1, keepdim=True)
-    weights = torch.where(total > 0, normalised / total.clamp_min(torch.finfo(variance.dtype).tiny),
-                          torch.zeros_like(normalised))
-    return (weights * normalised).sum(-1).clamp(0.0, 1.0)
+    normalised = variance / sigma_max.clamp_min(SIGMA_MAX_FLOOR)
+    total = normalised.sum(-1)
+    # 0/0 (no variance at all) is distance 0; a NaN input stays NaN so callers see it.
+    weighted_mean = torch.where(total == 0, 0.0, normalised.square().sum(-1) / total)
+    return weighted_mean.clamp_(0.0, 1.0)
 
 
 class SigmaMax:
