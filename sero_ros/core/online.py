@@ -1,0 +1,338 @@
+"""Online learning beside a control loop: replay buffer + learner in a thread + weight publishing.
+
+The policy node (and any other online loop) owns one ``OnlineLearner``. Its contract:
+
+- The control thread calls ``add_transition`` (cheap: one row under a short lock) and acts
+  with ``acting_policy``: a *copy* of the learning policy that the learner never touches.
+  The learner publishes a fresh copy every ``publish_every`` updates by swapping one
+  reference, so the control path never waits for an update and never sees weights that
+  are half written.
+- The learner thread runs SAC/SeRO updates (``Learner.update``) while ``enabled``, at most
+  ``updates_per_step`` updates per stored transition (the study's 1 update per env step).
+  When it cannot keep up, updates fall behind (see ``stats().update_to_data``); the
+  control loop is never slowed down. When transitions stop coming (stale input, task
+  mode), the learner runs out of credit within ``max_backlog`` updates and waits.
+- An exception in an update (or non-finite losses or weights) stops learning and is
+  reported in ``error``; the acting policy stays the last good copy. Re-enabling after a
+  failure restores the learning policy from that copy and tries again.
+- ``save`` writes the full learning state (networks, optimiser, alpha, replay buffer,
+  counters, sigma_max, pi_org) atomically between two updates. It pauses the learner,
+  never the control thread: the replay buffer is snapshotted without holding its lock
+  for the copy.
+
+ROS-free: torch and numpy only.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .agent import Agent
+from .networks import GaussianPolicy
+from .replay import ReplayBuffer
+
+
+@dataclass(frozen=True)
+class OnlineStats:
+    """A consistent view of the learner for diagnostics."""
+
+    enabled: bool
+    updates: int
+    """Gradient updates of the learner (including those of the loaded checkpoint)."""
+    online_updates: int
+    """Updates done by this OnlineLearner."""
+    updates_per_s: float
+    """Since the previous ``stats()`` call."""
+    stored: int
+    """Transitions added by this OnlineLearner."""
+    buffer_size: int
+    update_to_data: float
+    """online_updates / transitions stored since learning started (1.0 in the study)."""
+    alpha: float
+    policy_version: int
+    """How many times improved weights were published to the acting policy."""
+    losses: dict[str, float] = field(default_factory=dict)
+    error: str | None = None
+    saving: bool = False
+
+
+class _ReplaySnapshot:
+    """A consistent copy of a replay buffer's contents, in the shape ``Agent.save`` wants."""
+
+    def __init__(self, state: dict[str, np.ndarray]):
+        self._state = state
+
+    def __len__(self) -> int:
+        return len(next(iter(self._state.values())))
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return self._state
+
+
+def _frozen_copy(policy: GaussianPolicy) -> GaussianPolicy:
+    clone = copy.deepcopy(policy)
+    for parameter in clone.parameters():
+        parameter.grad = None
+        parameter.requires_grad_(False)
+    return clone
+
+
+def _all_finite(module: torch.nn.Module) -> bool:
+    return all(bool(torch.isfinite(p).all()) for p in module.parameters())
+
+
+class LearnerFailure(RuntimeError):
+    """An update produced non-finite losses or weights."""
+
+
+class OnlineLearner:
+    """Thread-safe replay buffer + learner thread + atomic weight publishing (module docstring)."""
+
+    def __init__(self, agent: Agent, replay: ReplayBuffer, *, learning_starts: int = 256,
+                 updates_per_step: float = 1.0, publish_every: int = 10, max_backlog: float = 10.0,
+                 seed: int = 0, on_error: Callable[[str], None] | None = None,
+                 save_every_updates: int = 0,
+                 periodic_save: Callable[["OnlineLearner"], object] | None = None):
+        if learning_starts < 1:
+            raise ValueError(f"learning_starts must be >= 1, got {learning_starts}")
+        if updates_per_step <= 0:
+            raise ValueError(f"updates_per_step must be > 0, got {updates_per_step}")
+        if publish_every < 1:
+            raise ValueError(f"publish_every must be >= 1, got {publish_every}")
+        if max_backlog < 1:
+            raise ValueError(f"max_backlog must be >= 1, got {max_backlog}")
+        self.agent = agent
+        self.replay = replay
+        self.learning_starts = learning_starts
+        self.updates_per_step = float(updates_per_step)
+        self.publish_every = publish_every
+        self.max_backlog = float(max_backlog)
+        self.save_every_updates = save_every_updates
+        self._periodic_save = periodic_save
+        self._on_error = on_error
+        self._rng = np.random.default_rng(seed)
+
+        self._acting = _frozen_copy(agent.policy)
+        self._version = 0
+        # _replay_lock: rows of the buffer (held for one add or one sample).
+        # _learn_lock: the learner's networks and optimiser (held for one update or a save).
+        # _cond: the learner's scheduling state (enabled, credit, stop).
+        self._replay_lock = threading.Lock()
+        self._learn_lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._enabled = False
+        self._stop = False
+        self._credit = 0.0
+        self._stored = 0
+        self._replay_adds = 0       # rows written into the buffer (under _replay_lock)
+        self._stored_learning = 0   # transitions stored while learning was possible
+        self._online_updates = 0
+        self._losses: dict[str, float] = {}
+        self._error: str | None = None
+        self._saving = False
+        self._rate_mark = (time.monotonic(), 0)
+        self._thread: threading.Thread | None = None
+
+    # -- the control thread's side ------------------------------------------------------
+    @property
+    def acting_policy(self) -> GaussianPolicy:
+        """The latest published weights. Never modified after publication: use freely."""
+        return self._acting
+
+    @property
+    def policy_version(self) -> int:
+        return self._version
+
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        """An action of the acting policy for one observation."""
+        with torch.no_grad():
+            return self._acting.act(torch.as_tensor(obs, dtype=torch.float32), deterministic).numpy()
+
+    def add_transition(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray,
+                       task_reward: float, terminated: bool, in_distribution: bool,
+                       uncertainty: float, next_uncertainty: float) -> None:
+        """Store one transition (ValueError, nothing stored, for bad sizes or values)."""
+        with self._replay_lock:
+            self.replay.add(obs, action, next_obs, task_reward, terminated, in_distribution,
+                            uncertainty, next_uncertainty)
+            self._replay_adds += 1
+            size = len(self.replay)
+        with self._cond:
+            self._stored += 1
+            if self._enabled and self._error is None and size >= self.learning_starts:
+                self._stored_learning += 1
+                self._credit = min(self._credit + self.updates_per_step, self.max_backlog)
+                self._cond.notify()
+
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    def set_enabled(self, enabled: bool) -> None:
+        """Learn (retraining) or not (task mode). Re-enabling clears a previous failure."""
+        with self._cond:
+            if enabled and not self._enabled and self._error is not None:
+                self._recover()
+            self._enabled = enabled
+            if not enabled:
+                self._credit = 0.0
+            self._cond.notify()
+
+    def set_config(self, **changes) -> None:
+        """Change learner settings (lambda, c, threshold, criterion) at run time.
+
+        ``Learner.update`` reads its config once per update, so the new settings apply
+        from the next update on; ValueError (nothing changed) for invalid settings.
+        """
+        self.agent.learner.set_config(**changes)
+
+    @property
+    def error(self) -> str | None:
+        return self._error
+
+    # -- thread -------------------------------------------------------------------------
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("the learner thread is already running")
+        self._thread = threading.Thread(target=self._run, name="sero-learner", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the learner thread after its current update."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def _ready(self) -> bool:
+        return (self._enabled and self._error is None and self._credit >= 1.0
+                and len(self.replay) >= max(self.learning_starts, 1))
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not (self._stop or self._ready()):
+                    self._cond.wait(timeout=0.5)
+                if self._stop:
+                    return
+                self._credit -= 1.0
+            try:
+                self.update_once()
+            except Exception as error:  # noqa: BLE001 - any failure stops learning, not control
+                self._fail(error)
+
+    def update_once(self) -> dict[str, float]:
+        """One update (the thread's body; callable directly in tests)."""
+        batch_size = self.agent.learner.config.batch_size
+        with self._replay_lock:
+            batch = self.replay.sample(batch_size, self._rng)
+        with self._learn_lock:
+            losses = self.agent.learner.update(batch)
+            bad = [name for name, value in losses.items() if not math.isfinite(value)]
+            if bad:
+                raise LearnerFailure(f"non-finite losses after update {self.agent.learner.updates}: "
+                                     + ", ".join(f"{name}={losses[name]}" for name in bad))
+            self._online_updates += 1
+            self._losses = losses
+            if self._online_updates % self.publish_every == 0:
+                self._publish()
+            due = bool(self.save_every_updates) and self._online_updates % self.save_every_updates == 0
+        if due and self._periodic_save is not None:
+            self._periodic_save(self)   # in the learner thread, between two updates
+        return losses
+
+    def _publish(self) -> None:
+        policy = self.agent.policy
+        if not _all_finite(policy):
+            raise LearnerFailure(f"the policy has non-finite weights after update {self.agent.learner.updates}")
+        self._acting = _frozen_copy(policy)   # one reference swap: atomic for the control thread
+        self._version += 1
+
+    def publish_now(self) -> None:
+        """Publish the current learning weights immediately (e.g. when retraining ends)."""
+        with self._learn_lock:
+            if self._error is None:
+                self._publish()
+
+    def _fail(self, error: Exception) -> None:
+        detail = "".join(traceback.format_exception_only(type(error), error)).strip()
+        with self._cond:
+            self._error = detail
+            self._credit = 0.0
+        if self._on_error is not None:
+            self._on_error(detail)
+
+    def _recover(self) -> None:
+        # Called with _cond held: the learner thread is waiting, not updating.
+        with self._learn_lock:
+            self.agent.policy.load_state_dict(self._acting.state_dict())
+        self._error = None
+
+    # -- saving -------------------------------------------------------------------------
+    def _replay_snapshot(self) -> _ReplaySnapshot:
+        """The buffer's contents without holding its lock for the long copy: copy the filled
+        rows, then fetch under the lock the rows written meanwhile, so the result is the
+        buffer at one instant while the control thread goes on adding."""
+        replay = self.replay
+        with self._replay_lock:
+            start_adds, start_position, start_size = self._replay_adds, replay.position, replay.size
+        copied = {name: array[:start_size].copy() for name, array in replay.arrays.items()}
+        with self._replay_lock:
+            written = min(self._replay_adds - start_adds, replay.capacity)
+            rows = (start_position + np.arange(written)) % replay.capacity
+            fresh = {name: array[rows] for name, array in replay.arrays.items()}
+            position, size = replay.position, replay.size
+        arrays = {}
+        for name, array in copied.items():
+            full = np.empty((size, *array.shape[1:]), array.dtype)
+            full[:start_size] = array
+            full[rows] = fresh[name]
+            arrays[name] = full
+        order = (np.arange(size) if size < replay.capacity
+                 else (np.arange(replay.capacity) + position) % replay.capacity)
+        return _ReplaySnapshot({name: array[order] for name, array in arrays.items()})
+
+    def save(self, path: str | Path, method: str, extra: dict | None = None,
+             include_replay: bool = True) -> Path:
+        """Atomic checkpoint of the whole learning state between two updates (blocks the caller)."""
+        with self._cond:
+            self._saving = True
+        try:
+            with self._learn_lock:
+                return self._save_locked(path, method, extra, include_replay)
+        finally:
+            with self._cond:
+                self._saving = False
+
+    def _save_locked(self, path: str | Path, method: str, extra: dict | None,
+                     include_replay: bool) -> Path:
+        snapshot = self._replay_snapshot() if include_replay else None
+        extra = {"online_updates": self._online_updates, "stored_transitions": self._stored,
+                 **(extra or {})}
+        return self.agent.save(path, method, snapshot, extra=extra)
+
+    # -- diagnostics --------------------------------------------------------------------
+    def stats(self) -> OnlineStats:
+        now = time.monotonic()
+        with self._cond:
+            last_time, last_updates = self._rate_mark
+            self._rate_mark = (now, self._online_updates)
+            rate = (self._online_updates - last_updates) / max(now - last_time, 1e-9)
+            return OnlineStats(
+                enabled=self._enabled, updates=self.agent.learner.updates,
+                online_updates=self._online_updates, updates_per_s=rate, stored=self._stored,
+                buffer_size=len(self.replay),
+                update_to_data=self._online_updates / self._stored_learning if self._stored_learning else 0.0,
+                alpha=self.agent.learner.alpha, policy_version=self._version, losses=dict(self._losses),
+                error=self._error, saving=self._saving)

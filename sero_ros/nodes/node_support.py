@@ -1,0 +1,157 @@
+"""Pieces shared by policy_node and ood_monitor_node: parameter descriptors, rebuilding the
+robot state from /joint_states (+ /odom), latency statistics and the ``main`` boilerplate.
+"""
+from __future__ import annotations
+
+import sys
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from sero_ros.core.checkpoint import CheckpointError
+from sero_ros.nodes.ros_conversions import stamp_nanoseconds, state_from_msgs
+from sero_ros.tasks import TaskSpec
+
+STRING = ParameterType.PARAMETER_STRING
+DOUBLE = ParameterType.PARAMETER_DOUBLE
+INTEGER = ParameterType.PARAMETER_INTEGER
+BOOL = ParameterType.PARAMETER_BOOL
+
+
+def descriptor(type_: int, description: str, *, read_only: bool = False, constraints: str = "",
+               floating_range: tuple[float, float] | None = None,
+               integer_range: tuple[int, int] | None = None) -> ParameterDescriptor:
+    """A ParameterDescriptor; rclpy itself rejects values of another type or out of range."""
+    return ParameterDescriptor(
+        type=type_, description=description, read_only=read_only, additional_constraints=constraints,
+        floating_point_range=[] if floating_range is None else [
+            FloatingPointRange(from_value=float(floating_range[0]), to_value=float(floating_range[1]))],
+        integer_range=[] if integer_range is None else [
+            IntegerRange(from_value=int(integer_range[0]), to_value=int(integer_range[1]))])
+
+
+class StartupError(Exception):
+    """A node cannot start (bad checkpoint, bad parameters): main exits non-zero with it."""
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """One state of the robot in the task's MuJoCo order."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    stamp_ns: int
+    received_ns: int
+    """Wall-clock (system time) ns when the message arrived; 0 when the middleware does not say."""
+
+    def same_as(self, other: RobotState | None) -> bool:
+        """The same stamp and the same numbers: a republication of ``other``."""
+        return (other is not None and self.stamp_ns == other.stamp_ns
+                and np.array_equal(self.qpos, other.qpos) and np.array_equal(self.qvel, other.qvel))
+
+
+class StateAssembler:
+    """Rebuilds ``RobotState`` from /joint_states, paired by stamp with /odom for a floating base.
+
+    sim_bridge publishes /odom just before /joint_states with the same stamp; the pairing
+    also works the other way round. ``on_joint_state`` / ``on_odom`` return a state when
+    one is complete, else None; a malformed message raises ValueError naming the problem.
+    """
+
+    _KEEP = 8  # odometry messages kept for pairing
+
+    def __init__(self, spec: TaskSpec):
+        self.spec = spec
+        self._odom: dict[int, Odometry] = {}
+        self._waiting: tuple[JointState, int] | None = None  # a joint state without its odom yet
+
+    def on_joint_state(self, msg: JointState, received_ns: int = 0) -> RobotState | None:
+        if not self.spec.floating_base:
+            qpos, qvel = state_from_msgs(self.spec, msg)
+            return RobotState(qpos, qvel, stamp_nanoseconds(msg.header.stamp), received_ns)
+        stamp = stamp_nanoseconds(msg.header.stamp)
+        odom = self._odom.get(stamp)
+        if odom is None:
+            self._waiting = (msg, received_ns)
+            return None
+        self._waiting = None
+        qpos, qvel = state_from_msgs(self.spec, msg, odom)
+        return RobotState(qpos, qvel, stamp, received_ns)
+
+    def on_odom(self, msg: Odometry) -> RobotState | None:
+        stamp = stamp_nanoseconds(msg.header.stamp)
+        self._odom[stamp] = msg
+        while len(self._odom) > self._KEEP:
+            del self._odom[next(iter(self._odom))]
+        if self._waiting is not None and stamp_nanoseconds(self._waiting[0].header.stamp) == stamp:
+            joint_state, received_ns = self._waiting
+            self._waiting = None
+            qpos, qvel = state_from_msgs(self.spec, joint_state, msg)
+            return RobotState(qpos, qvel, stamp, received_ns)
+        return None
+
+
+class LatencyStats:
+    """Percentiles of the last ``window`` samples (milliseconds)."""
+
+    def __init__(self, window: int = 2000):
+        self._samples: deque[float] = deque(maxlen=window)
+
+    def add(self, milliseconds: float) -> None:
+        self._samples.append(milliseconds)
+
+    def __len__(self) -> int:
+        return len(self._samples)
+
+    def percentiles(self) -> dict[str, float]:
+        if not self._samples:
+            return {}
+        values = np.fromiter(self._samples, float)
+        p50, p99 = np.percentile(values, [50, 99])
+        return {"p50_ms": round(float(p50), 3), "p99_ms": round(float(p99), 3),
+                "max_ms": round(float(values.max()), 3)}
+
+
+def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThreadedExecutor,
+             args: list[str] | None = None) -> None:
+    """``main`` of a node: init, build, spin until Ctrl-C / SIGTERM, clean up, exit.
+
+    Exits 0 after a signal (no traceback) and non-zero with the reason when the node cannot
+    start (``StartupError``, a bad checkpoint, an invalid parameter).
+    """
+    rclpy.init(args=args)
+    node = None
+    failure: str | None = None
+    try:
+        node = build()
+        executor = executor_factory()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass  # Ctrl-C or SIGTERM: the normal way to stop
+    except (StartupError, CheckpointError, ParameterException, ValueError) as error:
+        failure = f"{name}: {error}"
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close is not None:
+                try:
+                    close()
+                except Exception as error:  # noqa: BLE001 - report, still shut down
+                    print(f"{name}: error while closing: {error}", file=sys.stderr)
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001 - the context may be gone already
+                pass
+        rclpy.try_shutdown()
+    if failure is not None:
+        sys.exit(failure)

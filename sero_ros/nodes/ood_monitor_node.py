@@ -1,0 +1,205 @@
+"""ood_monitor_node: the uncertainty distance d^u of every robot state, and an OOD flag.
+
+Loads a checkpoint (pi_org: its frozen ``policy_org`` when it has one, else its policy;
+and sigma_max), rebuilds the policy's observation from /joint_states (+ /odom for a
+floating base) with the task definition and publishes, for every state received:
+
+- /sero/uncertainty_distance (std_msgs/Float32): d^u in [0, 1] (N MC-dropout passes);
+- /sero/is_ood (std_msgs/Bool): d^u above ``uncertainty_threshold``, with hysteresis: the
+  flag rises when d^u > threshold and falls only when d^u < threshold - hysteresis.
+
+A state that cannot be used (missing joints, wrong lengths, NaN/inf) gets no d^u: it is
+counted, named in a throttled warning and reported as ERROR on /diagnostics.
+Parameters ``uncertainty_threshold``, ``hysteresis`` and ``mc_samples`` can be changed at
+run time (``ros2 param set``).
+"""
+from __future__ import annotations
+
+import time
+
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float32
+
+from sero_ros.core.agent import Agent
+from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, RobotState, StartupError,
+                                         StateAssembler, descriptor, run_node)
+from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, ODOM_TOPIC,
+                                            STATE_QOS, diagnostic_array, diagnostic_status)
+from sero_ros.tasks import TASK_NAMES, get_task
+
+NODE_NAME = "ood_monitor_node"
+UNCERTAINTY_TOPIC = "/sero/uncertainty_distance"
+IS_OOD_TOPIC = "/sero/is_ood"
+_WARN_THROTTLE_S = 2.0
+
+
+class OodFlag:
+    """Threshold with hysteresis: rises above ``threshold``, falls below ``threshold - hysteresis``."""
+
+    def __init__(self, threshold: float, hysteresis: float):
+        self.threshold = threshold
+        self.hysteresis = hysteresis
+        self.value = False
+
+    def update(self, distance: float) -> bool:
+        if self.value:
+            self.value = not distance < self.threshold - self.hysteresis
+        else:
+            self.value = distance > self.threshold
+        return self.value
+
+
+class OodMonitorNode(Node):
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.declare_parameter("task", "half_cheetah", descriptor(
+            STRING, "Robot task (observation layout)", read_only=True,
+            constraints=f"one of: {', '.join(TASK_NAMES)}"))
+        self.declare_parameter("checkpoint", "", descriptor(
+            STRING, "Trained policy (.safetensors with sigma_max): pi_org of d^u", read_only=True))
+        self.declare_parameter("uncertainty_threshold", 0.4, descriptor(
+            DOUBLE, "epsilon: /sero/is_ood rises when d^u exceeds it", floating_range=(0.0, 1.0)))
+        self.declare_parameter("hysteresis", 0.05, descriptor(
+            DOUBLE, "/sero/is_ood falls only when d^u < threshold - hysteresis",
+            floating_range=(0.0, 0.5)))
+        self.declare_parameter("mc_samples", 30, descriptor(
+            INTEGER, "MC-dropout passes per state (N)", integer_range=(2, 1000)))
+        self.declare_parameter("diagnostics_period_s", 1.0, descriptor(
+            DOUBLE, "Wall-clock seconds between /diagnostics messages", read_only=True,
+            floating_range=(0.05, 60.0)))
+        self.declare_parameter("torch_threads", 1, descriptor(
+            INTEGER, "CPU threads for torch", read_only=True, integer_range=(1, 64)))
+        self.declare_parameter("publish_is_ood", True, descriptor(
+            BOOL, "Publish /sero/is_ood beside every d^u", read_only=True))
+        value = lambda name: self.get_parameter(name).value  # noqa: E731
+
+        torch.set_num_threads(value("torch_threads"))
+        self._task = get_task(value("task"))
+        spec = self._task.spec
+        checkpoint = value("checkpoint")
+        if not checkpoint:
+            raise StartupError("parameter 'checkpoint' is empty: give the trained policy's .safetensors file")
+        agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size)
+        if agent.sigma_max is None:
+            raise StartupError(f"{checkpoint}: has no sigma_max (train it with `sero train` to get one)")
+        self._estimator = agent.uncertainty_estimator()
+        self._estimator.n_samples = value("mc_samples")
+        self._flag = OodFlag(value("uncertainty_threshold"), value("hysteresis"))
+        self._assembler = StateAssembler(spec)
+
+        self._states = self._published = self._bad = 0
+        self._last_error = ""
+        self._last_bad_wall = 0.0
+        self._last_distance = float("nan")
+        self._max_distance = 0.0
+        self._ood_count = 0
+        self._report = (time.monotonic(), 0)
+
+        self._distance_pub = self.create_publisher(Float32, UNCERTAINTY_TOPIC, STATE_QOS)
+        self._ood_pub = self.create_publisher(Bool, IS_OOD_TOPIC, STATE_QOS) if value("publish_is_ood") else None
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS)
+        if spec.floating_base:
+            self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS)
+        self.create_timer(value("diagnostics_period_s"), self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(
+            f"monitoring {spec.name} with {checkpoint} ({header.method}, {header.training_steps} training "
+            f"steps), N={self._estimator.n_samples}, threshold {self._flag.threshold}")
+
+    # --- parameters --------------------------------------------------------------------
+    def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        for parameter in parameters:
+            if parameter.name == "task" and parameter.value not in TASK_NAMES:
+                return SetParametersResult(successful=False, reason=(
+                    f"task must be one of {', '.join(TASK_NAMES)}, got {parameter.value!r}"))
+        # Called for the startup values too: apply only once the node is built.
+        if not hasattr(self, "_flag"):
+            return SetParametersResult(successful=True)
+        for parameter in parameters:
+            if parameter.name == "uncertainty_threshold":
+                self._flag.threshold = parameter.value
+            elif parameter.name == "hysteresis":
+                self._flag.hysteresis = parameter.value
+            elif parameter.name == "mc_samples":
+                self._estimator.n_samples = parameter.value
+        return SetParametersResult(successful=True)
+
+    # --- states ------------------------------------------------------------------------
+    def _on_joint_state(self, msg: JointState) -> None:
+        self._take(lambda: self._assembler.on_joint_state(msg))
+
+    def _on_odom(self, msg: Odometry) -> None:
+        self._take(lambda: self._assembler.on_odom(msg))
+
+    def _take(self, assemble) -> None:
+        try:
+            state = assemble()
+        except ValueError as error:
+            self._reject(str(error))
+            return
+        if state is not None:
+            self._on_state(state)
+
+    def _reject(self, reason: str) -> None:
+        self._bad += 1
+        self._last_error = reason
+        self._last_bad_wall = time.monotonic()
+        self.get_logger().warning(f"bad state, no d^u published: {reason}",
+                                  throttle_duration_sec=_WARN_THROTTLE_S)
+
+    def _on_state(self, state: RobotState) -> None:
+        self._states += 1
+        obs = self._task.observation(state.qpos, state.qvel)
+        if obs.shape != (self._task.spec.obs_size,) or not bool(torch.isfinite(torch.as_tensor(obs)).all()):
+            self._reject(f"observation of shape {obs.shape} is not {self._task.spec.obs_size} finite values")
+            return
+        distance = float(self._estimator(torch.as_tensor(obs)))
+        self._last_distance = distance
+        self._max_distance = max(self._max_distance, distance)
+        self._distance_pub.publish(Float32(data=distance))
+        ood = self._flag.update(distance)
+        self._ood_count += ood
+        if self._ood_pub is not None:
+            self._ood_pub.publish(Bool(data=ood))
+        self._published += 1
+
+    # --- diagnostics -------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        last_time, last_published = self._report
+        self._report = (now, self._published)
+        rate = (self._published - last_published) / max(now - last_time, 1e-9)
+        recent_error = self._bad and now - self._last_bad_wall < 2.0 * _WARN_THROTTLE_S
+        if recent_error:
+            level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_error}"
+        elif self._flag.value:
+            level, message = DiagnosticStatus.WARN, "robot is out of distribution"
+        else:
+            level, message = DiagnosticStatus.OK, "in distribution" if self._published else "waiting for states"
+        status = diagnostic_status(
+            f"{self.get_name()}: uncertainty", {
+                "task": self._task.spec.name, "states": self._states, "published": self._published,
+                "rate_hz": round(rate, 3), "uncertainty_distance": round(self._last_distance, 6),
+                "max_uncertainty_distance": round(self._max_distance, 6), "is_ood": self._flag.value,
+                "ood_states": self._ood_count, "threshold": self._flag.threshold,
+                "hysteresis": self._flag.hysteresis, "mc_samples": self._estimator.n_samples,
+                "bad_states": self._bad, "last_error": self._last_error},
+            level=level, message=message, hardware_id=self._task.spec.name)
+        self._diagnostics_pub.publish(diagnostic_array([status], self.get_clock().now().to_msg()))
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(NODE_NAME, OodMonitorNode, args=args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,743 @@
+"""policy_node: runs a trained SeRO policy, notices OOD states by itself and retrains online.
+
+For every robot state (/joint_states, + /odom for a floating base) it computes the
+observation, the task's in-distribution predicate and its own d^u (MC dropout of pi_org,
+the checkpoint's frozen policy, normalised by sigma_max), then answers with one command on
+/effort_controller/commands (std_msgs/Float64MultiArray, one value per actuator).
+
+Modes (published on /sero/mode, latched; every switch is logged):
+- ``task``: the deterministic (mean) action of the current policy; nothing is learned.
+- ``retraining``: stochastic actions; every transition (s, a, s', r^e, terminated,
+  in-distribution of s, d^u(s), d^u(s')) is stored with the d^u of exactly those states,
+  and SeRO updates ('sero' with the explicit criterion, 'sero-oc' with the own one) run in
+  a learner thread (``sero_ros.core.online``) that never blocks this node's callbacks.
+  Improved weights reach the acting policy by one reference swap every
+  ``publish_every_updates`` updates.
+Switches: to ``retraining`` when d^u > ``uncertainty_threshold`` (and ``retraining_enabled``)
+or on /sero/set_retraining true; to ``task`` on /sero/set_retraining false, after
+``in_distribution_exit_s`` seconds (robot time: state stamps) continuously in-distribution
+by the configured criterion, or when the learner fails (last good weights are kept).
+
+Episodes (``reset_service`` non-empty: a simulator). In ``retraining`` the study's OOD-task
+rules: an episode ends when the robot, having been in-distribution in it, leaves again
+(a termination: no bootstrap) or after ``max_episode_steps`` (a truncation). In ``task``
+mode only the time limit ends an episode: a robot that leaves the distribution is not reset
+away, since noticing that and recovering is this node's job. At an episode's end the node
+sets the simulator's ``spawn`` parameter through its parameter service (``sim_node``:
+``ood`` in retraining, ``normal`` in task mode), calls the reset service asynchronously and
+ignores states until the reset's new state arrives. With ``reset_service: ''`` (a real
+robot) it runs non-episodically: nothing terminates.
+
+Input faults: a malformed state (missing joints, wrong lengths, NaN/inf) is rejected with a
+throttled warning and an ERROR on /diagnostics; no command is sent for it (the actuators
+hold the last command) and nothing is stored. No valid state for ``stale_timeout_s``: one
+zero command is sent, the transition in progress is dropped and learning pauses by itself
+(no new transitions, no update credit) until states return. The node never needs the
+ood_monitor_node: /sero/uncertainty_distance is only watched and reported on /diagnostics.
+"""
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue, SetParametersResult
+from rcl_interfaces.srv import SetParameters
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.task import Future
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32, Float64MultiArray, String
+from std_srvs.srv import SetBool, Trigger
+
+from sero_ros.core.agent import Agent
+from sero_ros.core.learner import method_config
+from sero_ros.core.online import OnlineLearner
+from sero_ros.core.replay import ReplayBuffer
+from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, LatencyStats, RobotState,
+                                         StartupError, StateAssembler, descriptor, run_node)
+from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
+                                            LATCHED_QOS, ODOM_TOPIC, RESET_SERVICE, STATE_QOS,
+                                            command_msg, diagnostic_array, diagnostic_status)
+from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, get_task
+
+NODE_NAME = "policy_node"
+MODE_TOPIC = "/sero/mode"
+SET_RETRAINING_SERVICE = "/sero/set_retraining"
+SAVE_SERVICE = "/sero/save_checkpoint"
+UNCERTAINTY_TOPIC = "/sero/uncertainty_distance"
+TASK_MODE, RETRAINING_MODE = "task", "retraining"
+MODES = (TASK_MODE, RETRAINING_MODE)
+CRITERIA = ("own", "explicit")
+DIVERGENCES = ("sampled", "kl")
+_WARN_THROTTLE_S = 2.0
+_RESEND_AFTER_S = 0.2
+"""A republished state we already answered gets its command again only if that command went
+out this long ago (it was lost); a republication crossing a fresh command is left alone."""
+
+
+@dataclass
+class _Pending:
+    """The state acted on last, waiting for its successor to become a transition."""
+
+    state: RobotState
+    obs: np.ndarray
+    action: np.ndarray
+    in_distribution: bool
+    uncertainty: float
+    mode: str
+
+
+def default_save_path(task: str) -> Path:
+    """$ROS_HOME/sero/<task>_retrained.safetensors (ROS_HOME defaults to ~/.ros)."""
+    ros_home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
+    return Path(ros_home) / "sero" / f"{task}_retrained.safetensors"
+
+
+class PolicyNode(Node):
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        self._ready = False
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._declare_parameters()
+        p = lambda name: self.get_parameter(name).value  # noqa: E731
+
+        torch.set_num_threads(p("torch_threads"))
+        torch.manual_seed(p("seed"))
+        self._task = get_task(p("task"))
+        spec = self._task.spec
+        self._save_path = Path(p("save_path")) if p("save_path") else default_save_path(spec.name)
+        self._replay = ReplayBuffer(spec.obs_size, spec.action_size, p("replay_capacity"))
+        self._agent, source = self._load_agent(p)
+        self._method = "sero-oc" if p("criterion") == "own" else "sero"
+        config = method_config(self._method, p("aux_coef"), p("upc_coef"), batch_size=p("batch_size"),
+                               divergence=p("divergence"), uncertainty_threshold=p("uncertainty_threshold"))
+        if self._agent.policy_org is None:
+            self._agent.begin_retraining(config)   # pi_org: a frozen copy of the trained policy
+        else:
+            self._agent.learner.set_config(**config.as_dict())  # a retrained checkpoint keeps its pi_org
+        self._estimator = self._agent.uncertainty_estimator()
+        self._initial_updates = self._saved_updates = self._agent.learner.updates
+        self._save_replay: bool = p("save_replay")
+        self._save_on_shutdown: bool = p("save_on_shutdown")
+        self._action_low = np.asarray(self._agent.spec.action_low or [-1.0] * spec.action_size)
+        self._action_high = np.asarray(self._agent.spec.action_high or [1.0] * spec.action_size)
+        self._online = OnlineLearner(
+            self._agent, self._replay, learning_starts=p("learning_starts"),
+            updates_per_step=p("updates_per_step"), publish_every=p("publish_every_updates"),
+            seed=p("seed"), on_error=self._on_learner_error,
+            save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save)
+
+        # Settings read on the control path (kept as attributes: get_parameter is slow).
+        self._threshold: float = p("uncertainty_threshold")
+        self._auto_retraining: bool = p("retraining_enabled")
+        self._exit_s: float = p("in_distribution_exit_s")
+        self._criterion: str = p("criterion")
+        self._episodic = bool(p("reset_service"))
+        self._max_steps: int = p("max_episode_steps")
+        self._stale_timeout_s: float = p("stale_timeout_s")
+        self._reset_timeout_s: float = p("reset_timeout_s")
+
+        # Control state (touched only by this node's single executor thread).
+        self._mode = TASK_MODE
+        self._assembler = StateAssembler(spec)
+        self._last_state: RobotState | None = None
+        self._answered: RobotState | None = None
+        self._answered_at = 0.0
+        self._last_command: Float64MultiArray | None = None
+        self._pending: _Pending | None = None
+        self._new_episode = True
+        self._episode_steps = 0
+        self._episode_return = 0.0
+        self._been_in_distribution = False
+        self._in_since_ns: int | None = None
+        self._awaiting_reset = False
+        self._terminal: RobotState | None = None
+        self._buffered: RobotState | None = None
+        self._reset_future: Future | None = None
+        self._reset_sent_at = 0.0
+        self._sim_spawn: str | None = None
+        self._last_valid_wall = time.monotonic()
+        self._stale = False
+        self._uncertainty = float("nan")
+        self._learner_failure: str | None = None
+        self._counts = dict(states=0, bad_states=0, commands=0, resent=0, transitions=0, episodes=0,
+                            terminations=0, truncations=0, resets=0, switches=0, store_errors=0)
+        self._last_episode_return = float("nan")
+        self._last_bad = ""
+        self._last_bad_wall = 0.0
+        self._last_warning = ""
+        self._latency = LatencyStats()
+        self._compute = LatencyStats()
+        self._monitor_distance = float("nan")
+        self._monitor_wall: float | None = None
+        self._save_thread: threading.Thread | None = None
+        self._last_save = ""
+
+        self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
+        self._mode_pub = self.create_publisher(String, MODE_TOPIC, LATCHED_QOS)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS)
+        if spec.floating_base:
+            self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS)
+        self.create_subscription(Float32, UNCERTAINTY_TOPIC, self._on_monitor, STATE_QOS)
+        self.create_service(SetBool, SET_RETRAINING_SERVICE, self._on_set_retraining)
+        self.create_service(Trigger, SAVE_SERVICE, self._on_save)
+        self._reset_client = self.create_client(Trigger, p("reset_service")) if self._episodic else None
+        sim_node = p("sim_node").rstrip("/")
+        self._spawn_client = (self.create_client(SetParameters, f"{sim_node}/set_parameters")
+                              if self._episodic and sim_node else None)
+        self._wake = self.create_guard_condition(lambda: None)
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall)
+        self.create_timer(0.1, self._housekeeping, clock=wall)
+
+        self._online.start()
+        self._publish_mode()
+        if p("initial_mode") == RETRAINING_MODE:
+            self._set_mode(RETRAINING_MODE, "initial_mode parameter")
+        self._ready = True
+        self.get_logger().info(
+            f"{spec.name}: policy from {source}, method {self._method} (lambda {p('aux_coef')}, "
+            f"c {p('upc_coef')}), threshold {self._threshold}, N={self._estimator.n_samples}, "
+            f"{'episodic via ' + p('reset_service') if self._episodic else 'non-episodic'}; "
+            f"checkpoints go to {self._save_path}")
+
+    # --- setup -------------------------------------------------------------------------
+    def _declare_parameters(self) -> None:
+        task_name = self.declare_parameter("task", "half_cheetah", descriptor(
+            STRING, "Robot task", read_only=True, constraints=f"one of: {', '.join(TASK_NAMES)}")).value
+        if task_name not in TASK_NAMES:
+            raise StartupError(f"task must be one of {', '.join(TASK_NAMES)}, got {task_name!r}")
+        spec = get_task(task_name).spec
+        declare = self.declare_parameter
+        declare("checkpoint", "", descriptor(
+            STRING, "Trained policy (.safetensors with sigma_max); pi_org of d^u", read_only=True))
+        declare("uncertainty_threshold", 0.4, descriptor(
+            DOUBLE, "epsilon: d^u above it switches to retraining; the own criterion's in-distribution "
+            "bound", floating_range=(0.0, 1.0)))
+        declare("retraining_enabled", True, descriptor(
+            BOOL, "Switch to retraining by itself when d^u exceeds the threshold"))
+        declare("in_distribution_exit_s", 10.0, descriptor(
+            DOUBLE, "Back to task mode after this many seconds (state stamps) continuously "
+            "in-distribution by the criterion; 0: never by itself", floating_range=(0.0, 3600.0)))
+        declare("aux_coef", spec.aux_coef, descriptor(
+            DOUBLE, "lambda: weight of the auxiliary reward -d^u(s') in OOD states",
+            floating_range=(0.0, 100.0)))
+        declare("upc_coef", spec.upc_coef, descriptor(
+            DOUBLE, "c: weight of uncertainty-aware policy consolidation (0: off)",
+            floating_range=(0.0, 100.0)))
+        declare("criterion", "own", descriptor(
+            STRING, "In-distribution criterion of the reward and of leaving retraining: own "
+            "(d^u < threshold, SeRO+OC) or explicit (the task's predicate, SeRO)",
+            constraints="own or explicit"))
+        declare("divergence", "sampled", descriptor(
+            STRING, "UPC divergence: sampled (-log pi(a_org|s), the study's code) or kl",
+            read_only=True, constraints="sampled or kl"))
+        declare("mc_samples", 30, descriptor(
+            INTEGER, "MC-dropout passes per state for d^u (N)", read_only=True, integer_range=(2, 1000)))
+        declare("batch_size", 256, descriptor(
+            INTEGER, "Minibatch size of an update", read_only=True, integer_range=(1, 65536)))
+        declare("learning_starts", 256, descriptor(
+            INTEGER, "Transitions in the buffer before updates start", read_only=True,
+            integer_range=(1, 10_000_000)))
+        declare("updates_per_step", 1.0, descriptor(
+            DOUBLE, "Updates per stored transition at most (the study: 1); the learner never "
+            "slows the control loop, so it may do fewer", floating_range=(0.01, 64.0)))
+        declare("publish_every_updates", 10, descriptor(
+            INTEGER, "Updates between two swaps of improved weights into the acting policy",
+            read_only=True, integer_range=(1, 1_000_000)))
+        declare("replay_capacity", 1_000_000, descriptor(
+            INTEGER, "Replay buffer capacity (transitions)", read_only=True, integer_range=(1000, 50_000_000)))
+        declare("reset_service", RESET_SERVICE, descriptor(
+            STRING, "Trigger service that resets the simulator at an episode's end; '' for a real "
+            "robot (non-episodic)", read_only=True))
+        declare("sim_node", "/sim_bridge", descriptor(
+            STRING, "Simulator node whose 'spawn' parameter is set before each reset (ood in "
+            "retraining, normal in task mode); '' leaves it alone", read_only=True))
+        declare("max_episode_steps", EPISODE_STEPS, descriptor(
+            INTEGER, "Time limit of an episode (a truncation)", read_only=True, integer_range=(1, 10_000_000)))
+        declare("reset_timeout_s", 5.0, descriptor(
+            DOUBLE, "Retry a reset that got no answer within this time", read_only=True,
+            floating_range=(0.1, 600.0)))
+        declare("stale_timeout_s", 2.0, descriptor(
+            DOUBLE, "No valid state for this long: zero command, transition dropped, learning "
+            "pauses", read_only=True, floating_range=(0.05, 600.0)))
+        declare("save_path", "", descriptor(
+            STRING, "Where /sero/save_checkpoint writes ('': $ROS_HOME/sero/<task>_retrained.safetensors)",
+            read_only=True))
+        declare("save_replay", True, descriptor(
+            BOOL, "Include the replay buffer in saved checkpoints", read_only=True))
+        declare("save_on_shutdown", True, descriptor(
+            BOOL, "Save on shutdown when learning happened since the last save", read_only=True))
+        declare("save_every_updates", 0, descriptor(
+            INTEGER, "Also save every this many updates (0: only on request and shutdown)",
+            read_only=True, integer_range=(0, 1_000_000_000)))
+        declare("resume", False, descriptor(
+            BOOL, "Start from save_path (learner state and replay buffer) when it exists", read_only=True))
+        declare("initial_mode", TASK_MODE, descriptor(
+            STRING, "Mode at startup", read_only=True, constraints="task or retraining"))
+        declare("seed", 0, descriptor(
+            INTEGER, "Seed of torch and of replay sampling", read_only=True, integer_range=(0, 2**31 - 1)))
+        declare("diagnostics_period_s", 1.0, descriptor(
+            DOUBLE, "Wall-clock seconds between /diagnostics messages", read_only=True,
+            floating_range=(0.05, 60.0)))
+        declare("torch_threads", 1, descriptor(
+            INTEGER, "CPU threads of torch (control and learner threads share them)", read_only=True,
+            integer_range=(1, 64)))
+
+    def _load_agent(self, p) -> tuple[Agent, str]:
+        spec = self._task.spec
+        mc_samples = p("mc_samples")
+        if p("resume") and self._save_path.exists():
+            agent, header = Agent.load(self._save_path, spec.name, spec.obs_size, spec.action_size,
+                                       replay=self._replay, mc_samples=mc_samples)
+            source = f"{self._save_path} (resumed: {header.updates} updates, {len(self._replay)} transitions)"
+        else:
+            checkpoint = p("checkpoint")
+            if not checkpoint:
+                raise StartupError("parameter 'checkpoint' is empty: give the trained policy's .safetensors file")
+            agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
+                                       mc_samples=mc_samples)
+            source = f"{checkpoint} ({header.method}, {header.training_steps} training steps)"
+        if agent.sigma_max is None:
+            raise StartupError(f"{source}: the checkpoint has no sigma_max (train it with `sero train`)")
+        return agent, source
+
+    # --- parameters --------------------------------------------------------------------
+    def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """Validation beyond the descriptors' types and ranges; changes nothing."""
+        choices = {"task": TASK_NAMES, "criterion": CRITERIA, "divergence": DIVERGENCES,
+                   "initial_mode": MODES}
+        for parameter in parameters:
+            allowed = choices.get(parameter.name)
+            if allowed is not None and parameter.value not in allowed:
+                return SetParametersResult(successful=False, reason=(
+                    f"{parameter.name} must be one of {', '.join(allowed)}, got {parameter.value!r}"))
+        if self._ready:
+            changes = self._learner_changes(parameters)
+            if changes:
+                try:
+                    replace(self._agent.learner.config, **changes)
+                except (TypeError, ValueError) as error:
+                    return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    @staticmethod
+    def _learner_changes(parameters: list[Parameter]) -> dict:
+        changes = {}
+        for parameter in parameters:
+            if parameter.name in ("aux_coef", "upc_coef", "uncertainty_threshold", "criterion"):
+                changes[parameter.name] = parameter.value
+        return changes
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        if not self._ready:
+            return
+        changes = self._learner_changes(parameters)
+        for parameter in parameters:
+            if parameter.name == "uncertainty_threshold":
+                self._threshold = parameter.value
+            elif parameter.name == "retraining_enabled":
+                self._auto_retraining = parameter.value
+            elif parameter.name == "in_distribution_exit_s":
+                self._exit_s = parameter.value
+            elif parameter.name == "criterion":
+                self._criterion = parameter.value
+                self._method = "sero-oc" if parameter.value == "own" else "sero"
+            elif parameter.name == "updates_per_step":
+                self._online.updates_per_step = parameter.value
+        if changes:
+            self._online.set_config(**changes)
+        self.get_logger().info("parameters set: " + ", ".join(f"{q.name}={q.value}" for q in parameters))
+
+    # --- modes -------------------------------------------------------------------------
+    def _set_mode(self, mode: str, reason: str) -> None:
+        if mode == self._mode:
+            return
+        previous, self._mode = self._mode, mode
+        self._pending = None          # the action in flight belongs to the other mode
+        self._in_since_ns = None
+        self._counts["switches"] += 1
+        if mode == RETRAINING_MODE:
+            self._learner_failure = None
+            self._online.set_enabled(True)
+            self._new_episode = True  # a retraining episode starts at the next state
+        else:
+            self._online.set_enabled(False)
+            self._online.publish_now()   # act with the latest learned weights
+        self._publish_mode()
+        self.get_logger().info(f"mode: {previous} -> {mode} ({reason})")
+
+    def _publish_mode(self) -> None:
+        self._mode_pub.publish(String(data=self._mode))
+
+    def _on_set_retraining(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        mode = RETRAINING_MODE if request.data else TASK_MODE
+        self._set_mode(mode, f"{SET_RETRAINING_SERVICE} {str(request.data).lower()}")
+        response.success = True
+        response.message = self._mode
+        return response
+
+    def _on_learner_error(self, detail: str) -> None:
+        # Learner thread: only log and flag; the control thread switches the mode.
+        self._learner_failure = detail
+        self.get_logger().error(f"learner failed, retraining stops, last good weights kept: {detail}")
+
+    def _check_learner(self) -> None:
+        if self._learner_failure is not None and self._mode == RETRAINING_MODE:
+            self._set_mode(TASK_MODE, f"learner error: {self._learner_failure}")
+
+    # --- state input -------------------------------------------------------------------
+    def _on_joint_state(self, msg: JointState, info: dict) -> None:
+        self._take(lambda: self._assembler.on_joint_state(msg, info.get("received_timestamp", 0)))
+
+    def _on_odom(self, msg: Odometry) -> None:
+        self._take(lambda: self._assembler.on_odom(msg))
+
+    def _take(self, assemble) -> None:
+        started = time.perf_counter()
+        try:
+            state = assemble()
+        except ValueError as error:
+            self._reject(str(error))
+            return
+        if state is None:
+            return
+        self._last_valid_wall = time.monotonic()
+        if self._stale:
+            self._stale = False
+            self.get_logger().info("states are back")
+        self._counts["states"] += 1
+        try:
+            self._on_state(state, started)
+        except Exception as error:  # noqa: BLE001 - a bug must not silence the robot for good
+            self._last_warning = f"control step failed: {error!r}"
+            self.get_logger().error(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
+
+    def _reject(self, reason: str) -> None:
+        self._counts["bad_states"] += 1
+        self._last_bad = reason
+        self._last_bad_wall = time.monotonic()
+        self.get_logger().warning(f"bad state ignored (no command, nothing stored): {reason}",
+                                  throttle_duration_sec=_WARN_THROTTLE_S)
+
+    def _on_state(self, state: RobotState, started: float) -> None:
+        last = self._last_state
+        if state.same_as(last):
+            # A republication (lockstep sim waiting for a command): resend a lost answer.
+            if self._answered is last and time.monotonic() - self._answered_at > _RESEND_AFTER_S:
+                self._command_pub.publish(self._last_command)
+                self._answered_at = time.monotonic()
+                self._counts["resent"] += 1
+            return
+        if self._awaiting_reset:
+            if not state.same_as(self._terminal):
+                self._buffered = state  # the reset's state, or one racing it: used once the reset answers
+            return
+        # Same stamp, other numbers: the robot was moved (reset, /sim/push_ood). If we answered
+        # the previous state, that command is still in flight and will be applied to this one.
+        jump = last is not None and state.stamp_ns == last.stamp_ns
+        command_in_flight = jump and self._answered is last
+        self._last_state = state
+
+        obs = self._task.observation(state.qpos, state.qvel)
+        if not np.all(np.isfinite(obs)):
+            self._reject("observation has non-finite values")
+            return
+        in_distribution = self._task.is_in_distribution(state.qpos, state.qvel)
+        distance = float(self._estimator(torch.as_tensor(obs)))
+        self._uncertainty = distance
+        self._check_learner()
+
+        terminated = truncated = False
+        if self._new_episode:
+            self._start_episode(in_distribution)
+        elif jump:
+            self._pending = None   # s -> this state is no physical transition
+        elif self._pending is not None:
+            terminated, truncated = self._complete_transition(state, obs, in_distribution, distance)
+
+        if self._update_mode(state, in_distribution, distance):
+            terminated = truncated = False   # a retraining episode has just begun at this state
+        if self._episodic and (terminated or truncated):
+            self._end_episode(state, terminated)
+            return
+        if command_in_flight:
+            return   # the in-flight command acts on this state; the next state is answered
+        self._act(state, obs, in_distribution, distance, started)
+
+    def _start_episode(self, in_distribution: bool) -> None:
+        self._new_episode = False
+        self._pending = None
+        self._episode_steps = 0
+        self._episode_return = 0.0
+        self._been_in_distribution = in_distribution
+
+    def _complete_transition(self, state: RobotState, obs: np.ndarray, in_distribution: bool,
+                             distance: float) -> tuple[bool, bool]:
+        pending = self._pending
+        self._pending = None
+        task_reward = self._task.task_reward(pending.state.qpos, state.qpos, state.qvel, pending.action)
+        self._episode_steps += 1
+        self._episode_return += task_reward if in_distribution else 0.0  # OOD states score 0
+        # The OOD task's rule (sim_bridge.envs): leaving the distribution again ends the episode.
+        terminated = (self._episodic and self._mode == RETRAINING_MODE
+                      and self._been_in_distribution and not in_distribution)
+        self._been_in_distribution |= in_distribution
+        truncated = self._episodic and not terminated and self._episode_steps >= self._max_steps
+        if pending.mode == RETRAINING_MODE and self._mode == RETRAINING_MODE:
+            try:
+                self._online.add_transition(pending.obs, pending.action, obs, task_reward, terminated,
+                                            pending.in_distribution, pending.uncertainty, distance)
+                self._counts["transitions"] += 1
+            except ValueError as error:
+                self._counts["store_errors"] += 1
+                self._last_warning = f"transition not stored: {error}"
+                self.get_logger().warning(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
+        return terminated, truncated
+
+    def _update_mode(self, state: RobotState, in_distribution: bool, distance: float) -> bool:
+        """Automatic switches; True when a retraining episode starts at this state."""
+        if self._mode == TASK_MODE:
+            if distance > self._threshold:
+                if self._auto_retraining:
+                    self._set_mode(RETRAINING_MODE, f"d^u {distance:.3f} > threshold {self._threshold:g}")
+                    self._start_episode(in_distribution)  # the retraining episode starts here
+                    return True
+                self.get_logger().warning(
+                    f"d^u {distance:.3f} > threshold {self._threshold:g}, retraining_enabled is false",
+                    throttle_duration_sec=_WARN_THROTTLE_S)
+            return False
+        inside = distance < self._threshold if self._criterion == "own" else in_distribution
+        if not inside:
+            self._in_since_ns = None
+            return False
+        now_ns = state.stamp_ns or state.received_ns or time.time_ns()
+        if self._in_since_ns is None:
+            self._in_since_ns = now_ns
+        elif self._exit_s > 0 and (now_ns - self._in_since_ns) * 1e-9 >= self._exit_s:
+            self._set_mode(TASK_MODE, f"in-distribution ({self._criterion} criterion) for "
+                                      f"{(now_ns - self._in_since_ns) * 1e-9:.1f} s")
+        return False
+
+    def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, distance: float,
+             started: float) -> None:
+        action = self._online.act(obs, deterministic=self._mode == TASK_MODE).astype(np.float64)
+        np.clip(action, self._action_low, self._action_high, out=action)
+        command = command_msg(action)
+        self._command_pub.publish(command)
+        done_ns = time.time_ns()
+        self._counts["commands"] += 1
+        self._last_command = command
+        self._answered = state
+        self._answered_at = time.monotonic()
+        self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
+        self._compute.add((time.perf_counter() - started) * 1e3)
+        if state.received_ns:
+            self._latency.add((done_ns - state.received_ns) * 1e-6)
+
+    # --- episodes and resets -------------------------------------------------------------
+    def _end_episode(self, state: RobotState, terminated: bool) -> None:
+        self._counts["episodes"] += 1
+        self._counts["terminations" if terminated else "truncations"] += 1
+        self._last_episode_return = self._episode_return
+        self.get_logger().info(
+            f"episode {self._counts['episodes']} ({self._mode}) "
+            f"{'terminated' if terminated else 'truncated'} after {self._episode_steps} steps, "
+            f"return {self._episode_return:.1f}")
+        self._pending = None
+        self._awaiting_reset = True
+        self._terminal = state
+        self._buffered = None
+        self._new_episode = True
+        self._request_reset()
+
+    def _request_reset(self) -> None:
+        spawn = "ood" if self._mode == RETRAINING_MODE else "normal"
+        self._reset_sent_at = time.monotonic()
+        if self._spawn_client is not None and spawn != self._sim_spawn:
+            if not self._spawn_client.service_is_ready():
+                self._warn(f"{self._spawn_client.srv_name} is not available: resetting with the "
+                           f"simulator's own spawn")
+                self._call_reset()
+                return
+            value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=spawn)
+            request = SetParameters.Request(parameters=[ParameterMsg(name="spawn", value=value)])
+            future = self._spawn_client.call_async(request)
+            self._reset_future = future
+            future.add_done_callback(lambda f, spawn=spawn: self._on_spawn_set(f, spawn))
+            return
+        self._call_reset()
+
+    def _on_spawn_set(self, future: Future, spawn: str) -> None:
+        if future is not self._reset_future or not self._awaiting_reset:
+            return
+        try:
+            result = future.result().results[0]
+            if result.successful:
+                self._sim_spawn = spawn
+            else:
+                self._warn(f"the simulator refused spawn={spawn}: {result.reason}")
+        except Exception as error:  # noqa: BLE001
+            self._warn(f"setting the simulator's spawn failed: {error!r}")
+        self._call_reset()
+
+    def _call_reset(self) -> None:
+        self._reset_sent_at = time.monotonic()
+        if not self._reset_client.service_is_ready():
+            self._reset_future = None
+            self._warn(f"reset service {self._reset_client.srv_name} is not available; retrying")
+            return
+        future = self._reset_client.call_async(Trigger.Request())
+        self._reset_future = future
+        future.add_done_callback(self._on_reset_done)
+
+    def _on_reset_done(self, future: Future) -> None:
+        if future is not self._reset_future or not self._awaiting_reset:
+            return
+        self._reset_future = None
+        try:
+            response = future.result()
+        except Exception as error:  # noqa: BLE001
+            self._warn(f"reset failed: {error!r}; retrying")
+            return
+        if not response.success:
+            self._warn(f"reset refused: {response.message}; retrying")
+            return
+        self._counts["resets"] += 1
+        self._awaiting_reset = False
+        buffered, self._buffered = self._buffered, None
+        if buffered is not None:
+            self._take(lambda: buffered)
+
+    def _warn(self, message: str) -> None:
+        self._last_warning = message
+        self.get_logger().warning(message, throttle_duration_sec=_WARN_THROTTLE_S)
+
+    def _housekeeping(self) -> None:
+        now = time.monotonic()
+        self._check_learner()
+        if self._awaiting_reset and now - self._reset_sent_at > (
+                self._reset_timeout_s if self._reset_future is not None else 0.5):
+            if self._reset_future is not None:
+                self._warn(f"no answer to the reset within {self._reset_timeout_s} s; retrying")
+                self._reset_future.cancel()
+                self._reset_future = None
+            self._request_reset()
+        if not self._stale and now - self._last_valid_wall > self._stale_timeout_s:
+            self._stale = True
+            self._pending = None
+            self._new_episode = True
+            self._last_state = self._answered = None
+            self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))
+            self._warn(f"no valid state for {self._stale_timeout_s} s: zero command sent, learning pauses")
+
+    # --- monitor -----------------------------------------------------------------------
+    def _on_monitor(self, msg: Float32) -> None:
+        self._monitor_distance = msg.data
+        self._monitor_wall = time.monotonic()
+
+    # --- checkpoints -------------------------------------------------------------------
+    async def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self._save_thread is not None:
+            response.success = False
+            response.message = "a save is already running; try again when it has finished"
+            return response
+        done = Future()
+
+        def work() -> None:
+            try:
+                done.set_result(self._save("service"))
+            except Exception as error:  # noqa: BLE001 - reported in the response
+                done.set_exception(error)
+            self._wake.trigger()
+
+        self._save_thread = threading.Thread(target=work, name="sero-save", daemon=True)
+        self._save_thread.start()
+        try:
+            path = await done
+            response.success, response.message = True, f"saved {path}"
+        except Exception as error:  # noqa: BLE001
+            response.success, response.message = False, f"save failed: {error}"
+        finally:
+            self._save_thread = None
+        self.get_logger().info(response.message)
+        return response
+
+    def _save(self, why: str, locked_by_learner: bool = False) -> Path:
+        extra = {"online": True, "mode": self._mode, "episodes": self._counts["episodes"],
+                 "saved_because": why}
+        path = self._online.save(self._save_path, self._method, extra, self._save_replay)
+        self._saved_updates = self._agent.learner.updates
+        self._last_save = f"{path} at {self._agent.learner.updates} updates ({why})"
+        return path
+
+    def _periodic_save(self, online: OnlineLearner) -> None:
+        self._save("periodic")
+
+    def close(self) -> None:
+        """Stop the learner and save what it learned (called by main on shutdown)."""
+        self._online.stop()
+        if self._save_thread is not None:
+            self._save_thread.join(10.0)
+        if self._save_on_shutdown and self._agent.learner.updates != self._saved_updates:
+            path = self._save("shutdown")
+            print(f"{NODE_NAME}: saved {path}", flush=True)
+
+    # --- diagnostics -------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        stats = self._online.stats()
+        values: dict[str, object] = {
+            "mode": self._mode, "task": self._task.spec.name, "method": self._method,
+            "updates": stats.updates, "online_updates": stats.online_updates,
+            "updates_per_s": round(stats.updates_per_s, 3), "update_to_data": round(stats.update_to_data, 4),
+            "buffer_size": stats.buffer_size, "alpha": round(stats.alpha, 6),
+            "policy_version": stats.policy_version,
+            **{k: round(v, 6) for k, v in stats.losses.items()},
+            "uncertainty_distance": round(self._uncertainty, 6), "threshold": self._threshold,
+            "retraining_enabled": self._auto_retraining, "criterion": self._criterion,
+            "aux_coef": self._agent.learner.config.aux_coef, "upc_coef": self._agent.learner.config.upc_coef,
+            "episode_steps": self._episode_steps, "episode_return": round(self._episode_return, 3),
+            "last_episode_return": round(self._last_episode_return, 3),
+            "awaiting_reset": self._awaiting_reset, "stale": self._stale,
+            "state_age_s": round(now - self._last_valid_wall, 3),
+            **self._counts,
+            "monitor_uncertainty_distance": round(self._monitor_distance, 6),
+            "monitor_age_s": round(now - self._monitor_wall, 3) if self._monitor_wall else "never",
+            **{f"latency_{k}": v for k, v in self._latency.percentiles().items()},
+            **{f"compute_{k}": v for k, v in self._compute.percentiles().items()},
+            "saving": stats.saving, "last_save": self._last_save,
+            "last_bad_state": self._last_bad, "last_warning": self._last_warning,
+            "last_error": stats.error or "",
+        }
+        if stats.error:
+            level, message = DiagnosticStatus.ERROR, f"learner failed: {stats.error}"
+        elif self._counts["bad_states"] and now - self._last_bad_wall < 2 * _WARN_THROTTLE_S:
+            level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_bad}"
+        elif self._stale:
+            level, message = DiagnosticStatus.WARN, f"no valid state for {now - self._last_valid_wall:.1f} s"
+        else:
+            level, message = DiagnosticStatus.OK, self._mode
+        status = diagnostic_status(f"{self.get_name()}: control", values, level=level, message=message,
+                                   hardware_id=self._task.spec.name)
+        self._diagnostics_pub.publish(diagnostic_array([status], self.get_clock().now().to_msg()))
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(NODE_NAME, PolicyNode, args=args)
+
+
+if __name__ == "__main__":
+    main()
