@@ -214,12 +214,7 @@ NON_SAFETENSORS = ("text", "random", "zeros", "pickled", "json-list", "json-numb
 # Known bug (reported): checkpoint._read_metadata assumes the JSON table is an object of objects;
 # a length-prefixed JSON list/number, or entries/metadata that are not objects, escape as
 # AttributeError/TypeError instead of CheckpointError. strict: these turn red once it is fixed.
-_TABLE_BUG = pytest.mark.xfail(strict=True, raises=(AttributeError, TypeError),
-                               reason="checkpoint._read_metadata does not check the JSON table's types")
-
-
-@pytest.mark.parametrize("kind", [pytest.param(kind, marks=_TABLE_BUG) if kind in (
-    "json-list", "json-number", "entry-not-a-table", "metadata-not-a-table") else kind for kind in NON_SAFETENSORS])
+@pytest.mark.parametrize("kind", NON_SAFETENSORS)
 def test_non_safetensors_files(tmp_path: Path, kind: str) -> None:
     files = _non_safetensors_files(tmp_path)
     assert set(files) == set(NON_SAFETENSORS)

@@ -114,15 +114,24 @@ def _read_metadata(path: Path) -> dict:
         raw = f.read(header_size)
     try:
         meta = json.loads(raw)
-    except json.JSONDecodeError as error:
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CheckpointError(f"{path}: not a safetensors file ({error})") from error
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path}: not a safetensors file (its header is not a JSON object)")
+    metadata = meta.pop("__metadata__", None) or {}
+    if not isinstance(metadata, dict):
+        raise CheckpointError(f"{path}: not a safetensors file (__metadata__ is not a JSON object)")
     # The data section must be as long as the tensor table says, or the file was cut.
-    data_end = max((entry["data_offsets"][1] for name, entry in meta.items() if name != "__metadata__"),
-                   default=0)
+    data_end = 0
+    for name, entry in meta.items():
+        offsets = entry.get("data_offsets") if isinstance(entry, dict) else None
+        if not (isinstance(offsets, list) and len(offsets) == 2 and all(isinstance(o, int) for o in offsets)):
+            raise CheckpointError(f"{path}: not a safetensors file (bad table entry for '{name}')")
+        data_end = max(data_end, offsets[1])
     if 8 + header_size + data_end > file_size:
         raise CheckpointError(f"{path}: truncated checkpoint ({file_size} bytes, "
                               f"{8 + header_size + data_end} expected)")
-    return meta.get("__metadata__") or {}
+    return metadata
 
 
 def _parse_header(metadata: dict, path: Path) -> CheckpointHeader:
