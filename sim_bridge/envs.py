@@ -35,6 +35,16 @@ def _checked_variant(variant: str) -> str:
     return variant
 
 
+def spawn(task: Task, sim: Simulation, variant: str, rng: np.random.Generator) -> None:
+    """Reset ``sim`` to an initial state of ``variant`` drawn from ``rng``.
+
+    The one place that starts an episode: the envs' ``reset`` and sim_bridge_node's
+    /sim/reset both call it, so the same seed gives the same initial state in both.
+    """
+    draw = task.normal_spawn if _checked_variant(variant) == "normal" else task.ood_spawn
+    sim.reset(*draw(rng, sim.init_qpos, sim.init_qvel))
+
+
 class SeROEnv(gym.Env[np.ndarray, np.ndarray]):
     """A task's Normal or OOD variant as a gymnasium env (see the module docstring)."""
 
@@ -59,8 +69,7 @@ class SeROEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        spawn = self.task.normal_spawn if self.variant == "normal" else self.task.ood_spawn
-        self.sim.reset(*spawn(self.np_random, self.sim.init_qpos, self.sim.init_qvel))
+        spawn(self.task, self.sim, self.variant, self.np_random)
         self._steps = 0
         qpos, qvel = self.sim.qpos, self.sim.qvel
         in_distribution = self.task.is_in_distribution(qpos, qvel)
