@@ -197,7 +197,9 @@ def _non_safetensors_files(tmp_path: Path) -> dict[str, Path]:
     torch.save({"policy": torch.zeros(3)}, tmp_path / "pickled.pt")
     files["pickled"] = tmp_path / "pickled.pt"
     for name, header in (("json-list", b"[1, 2, 3]"), ("json-number", b"42"), ("not-json", b"{{{{{"),
-                         ("entry-not-a-table", b'{"x": 5}'), ("metadata-not-a-table", b'{"__metadata__": 7}')):
+                         ("entry-not-a-table", b'{"x": 5}'), ("metadata-not-a-table", b'{"__metadata__": 7}'),
+                         ("not-utf8", b'\xff\xfe{}'),
+                         ("bad-offsets", b'{"x": {"dtype": "F32", "shape": [1], "data_offsets": [0]}}')):
         write(name, len(header).to_bytes(8, "little") + header)
     save_file({"x": torch.zeros(2)}, tmp_path / "plain.safetensors")   # valid safetensors, no sero header
     files["plain"] = tmp_path / "plain.safetensors"
@@ -210,10 +212,12 @@ def _non_safetensors_files(tmp_path: Path) -> dict[str, Path]:
 
 
 NON_SAFETENSORS = ("text", "random", "zeros", "pickled", "json-list", "json-number", "not-json",
-                   "entry-not-a-table", "metadata-not-a-table", "plain", "bad-header", "foreign-header")
-# Known bug (reported): checkpoint._read_metadata assumes the JSON table is an object of objects;
-# a length-prefixed JSON list/number, or entries/metadata that are not objects, escape as
-# AttributeError/TypeError instead of CheckpointError. strict: these turn red once it is fixed.
+                   "entry-not-a-table", "metadata-not-a-table", "not-utf8", "bad-offsets", "plain", "bad-header",
+                   "foreign-header")
+# json-list ... bad-offsets: a length-prefixed JSON header of the wrong types (once an
+# AttributeError/TypeError escaped from the table check instead of a CheckpointError; fixed in 2c6a549).
+
+
 @pytest.mark.parametrize("kind", NON_SAFETENSORS)
 def test_non_safetensors_files(tmp_path: Path, kind: str) -> None:
     files = _non_safetensors_files(tmp_path)

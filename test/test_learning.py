@@ -1,0 +1,181 @@
+"""End to end: a short SAC run that has to learn, and the `sero` CLI on tiny step counts."""
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sero_ros import cli
+from sero_ros.core.checkpoint import load_checkpoint, read_header
+from sero_ros.core.learner import RETRAIN_METHODS
+from sero_ros.offline import FINAL_FILE, RESUME_FILE, RunLog, RunOptions, train
+from sim_bridge.envs import make_env
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    """2 shared cores: one torch thread is faster here, and leaves the other core to the rest."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+# -- SAC learns ---------------------------------------------------------------------------------
+
+def _random_policy_return(task: str, episodes: int, seed: int) -> float:
+    env = make_env(task, "normal")
+    env.action_space.seed(seed)
+    returns = []
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+            total += reward
+            done = terminated or truncated
+        returns.append(total)
+    return float(np.mean(returns))
+
+
+LEARN_STEPS = 3000
+LEARN_MARGIN = 75.0
+"""Hopper, SAC, 3000 steps (1000 of them uniform random), hidden 64, batch 128, one thread.
+
+Measured on the 2-core machine (the run's own final evaluation: deterministic, 3 episodes; a
+uniform random policy over 3 episodes), seeds 0-5:
+    trained  264.9 175.3 174.7 182.2 185.1 194.8
+    random    24.9  22.3  10.1  10.8  46.2  14.6     (gap >= 139, median ~170)
+taking 18-32 s each with the machine busy. The same set-up with 2000 steps gave 47-157, too
+close to random (9-65) to test on. The margin, 75, is about half the smallest gap seen; the
+random return is averaged over 10 episodes here (they are short: Hopper falls at once).
+"""
+
+
+def test_sac_beats_the_random_policy(tmp_path: Path) -> None:
+    options = RunOptions(task="hopper", steps=LEARN_STEPS, out_dir=tmp_path, seed=0, eval_every=LEARN_STEPS,
+                         eval_episodes=3, save_every=10 ** 9, replay_capacity=LEARN_STEPS, random_steps=1000,
+                         batch_size=128, progress=False)
+    final = train(options, hidden_size=64)
+    (row,) = _rows(tmp_path / "progress.csv")
+    trained = float(row["eval_return_mean"])
+    random_return = _random_policy_return("hopper", 10, seed=0)
+    assert trained > random_return + LEARN_MARGIN, (trained, random_return)
+    assert int(row["updates"]) == LEARN_STEPS - 127
+    header = read_header(final)
+    assert header.training_steps == LEARN_STEPS and header.extra["sigma_max_states"] == LEARN_STEPS
+
+
+# -- the CLI ------------------------------------------------------------------------------------
+
+TINY = ["--batch-size", "32", "--eval-episodes", "1", "--replay", "2000", "--no-progress", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`sero train` on Hopper for 300 steps; the run directory."""
+    out = tmp_path_factory.mktemp("train") / "run"
+    code = cli.main(["train", "--task", "hopper", "--steps", "300", "--random-steps", "100", "--eval-every", "150",
+                     "--hidden", "32", "--mc-samples", "5", "--seed", "3", "--out", str(out), *TINY])
+    assert code == 0
+    return out
+
+
+def test_train_writes_progress_and_checkpoints(trained: Path) -> None:
+    rows = _rows(trained / "progress.csv")
+    assert [int(r["step"]) for r in rows] == [150, 300]
+    assert list(rows[0]) == list(RunLog.FIELDS)
+    # One update per step once the buffer holds a batch (from step 32 on).
+    assert [int(r["updates"]) for r in rows] == [150 - 31, 300 - 31]
+    for row in rows:
+        assert np.isfinite(float(row["eval_return_mean"])) and float(row["eval_return_std"]) == 0.0
+        assert int(row["episodes"]) == 1 and float(row["alpha"]) > 0
+        assert np.isfinite(float(row["critic_loss"])) and float(row["steps_per_s"]) > 0
+    assert list((trained / "tb").glob("events.out.tfevents.*"))
+    header, tensors = load_checkpoint(trained / FINAL_FILE, task="hopper")
+    assert (header.task, header.method, header.training_steps, header.hidden_size, header.mc_samples) == \
+        ("hopper", "sac", 300, 32, 5)
+    assert header.extra["sigma_max_states"] == 300 and header.extra["seed"] == 3
+    assert tensors["sigma_max"].shape == (32,) and (tensors["sigma_max"] >= 0).all()
+    assert tensors["sigma_max"].sum() > 0
+    assert not any(name.startswith("replay.") for name in tensors)      # final: small, shippable
+    _, resume = load_checkpoint(trained / RESUME_FILE)
+    assert resume["replay.obs"].shape == (300, 11)                     # resume: everything
+
+
+def test_train_resumes(trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(trained, out)
+    code = cli.main(["train", "--task", "hopper", "--steps", "400", "--random-steps", "100", "--eval-every", "150",
+                     "--hidden", "32", "--mc-samples", "5", "--seed", "3", "--out", str(out), *TINY])
+    assert code == 0
+    assert "resuming" in capsys.readouterr().out
+    rows = _rows(out / "progress.csv")
+    assert [int(r["step"]) for r in rows] == [150, 300, 400]
+    assert int(rows[-1]["updates"]) == 400 - 31
+    assert read_header(out / FINAL_FILE).training_steps == 400
+
+
+@pytest.mark.parametrize("method", RETRAIN_METHODS)
+def test_retrain_each_method(trained: Path, tmp_path: Path, method: str) -> None:
+    out = tmp_path / method
+    code = cli.main(["retrain", "--task", "hopper", "--method", method, "--checkpoint", str(trained / FINAL_FILE),
+                     "--steps", "60", "--eval-every", "60", "--out", str(out), *TINY])
+    assert code == 0
+    (row,) = _rows(out / "progress.csv")
+    header, tensors = load_checkpoint(out / FINAL_FILE, task="hopper")
+    trained_updates = read_header(trained / FINAL_FILE).updates
+    assert int(row["step"]) == 60 and int(row["updates"]) == header.updates == trained_updates + 60 - 31
+    assert header.method == method and header.learner_config["reward"] == {
+        "sac-env": "task", "sac-zero": "zero"}.get(method, "sero")
+    _, original = load_checkpoint(trained / FINAL_FILE)
+    assert torch.equal(tensors["sigma_max"], original["sigma_max"])     # frozen in retraining
+    # pi_org is the trained policy, unchanged; the policy itself has moved.
+    assert torch.equal(tensors["policy_org.heads.weight"], original["policy.heads.weight"])
+    assert not torch.equal(tensors["policy.heads.weight"], original["policy.heads.weight"])
+
+
+def test_eval_prints_both_tasks(trained: Path, capsys: pytest.CaptureFixture) -> None:
+    assert cli.main(["eval", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--episodes", "1",
+                     "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["task"] == "hopper" and result["training_steps"] == 300 and result["episodes"] == 1
+    for variant in ("normal", "ood"):
+        assert np.isfinite(result[variant]["mean"]) and result[variant]["std"] == 0.0
+    assert cli.main(["eval", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--episodes", "1"]) == 0
+    table = capsys.readouterr().out
+    assert "Normal" in table and "OOD" in table and "hopper" in table
+
+
+def test_eval_on_the_wrong_task_exits_2_naming_both(trained: Path, capsys: pytest.CaptureFixture) -> None:
+    code = cli.main(["eval", "--task", "half_cheetah", "--checkpoint", str(trained / FINAL_FILE), "--episodes", "1"])
+    assert code == 2
+    error = capsys.readouterr().err
+    assert "hopper" in error and "half_cheetah" in error and error.startswith("sero: error:")
+
+
+def test_cli_rejects_unknown_tasks_and_methods(capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as caught:
+        cli.main(["eval", "--task", "humanoid"])
+    assert caught.value.code == 2
+    assert "half_cheetah" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as caught:
+        cli.main(["retrain", "--task", "hopper", "--method", "sero-xyz"])
+    assert caught.value.code == 2 and "sero-oc" in capsys.readouterr().err
+
+
+def test_missing_checkpoint_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert cli.main(["eval", "--task", "hopper", "--checkpoint", str(tmp_path / "none.safetensors")]) == 2
+    assert "not found" in capsys.readouterr().err
