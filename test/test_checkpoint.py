@@ -260,6 +260,36 @@ def test_tensors_that_do_not_fit_the_header(tmp_path: Path, saved: Path) -> None
         Agent.load(tmp_path / "sigma.safetensors", "half_cheetah", OBS, ACT)
 
 
+def _damage(tensors: dict[str, torch.Tensor], kind: str) -> None:
+    if kind == "no-log-alpha":
+        del tensors["log_alpha"]
+    elif kind == "no-replay-column":
+        del tensors["replay.next_uncertainty"]
+    elif kind == "replay-width":
+        tensors["replay.obs"] = torch.zeros(len(tensors["replay.obs"]), OBS + 1)
+    elif kind == "optimizer-moment-shape":
+        name = next(n for n in tensors if n.startswith("optimizer.") and n.endswith(".exp_avg"))
+        tensors[name] = torch.zeros(3)
+    elif kind == "optimizer-moment-missing":
+        del tensors[next(n for n in tensors if n.startswith("optimizer.") and n.endswith(".exp_avg_sq"))]
+
+
+# Known gaps (reported): these damaged tables load with a KeyError/ValueError that the CLI does not
+# catch, or - the moment of the wrong shape - load silently, after which the fused Adam step writes
+# non-finite weights. strict: each turns red once loading names the problem.
+_DAMAGE_GAP = pytest.mark.xfail(strict=True, reason="Agent.load does not check these tensors")
+
+
+@pytest.mark.parametrize("kind", [pytest.param(k, marks=_DAMAGE_GAP) for k in (
+    "no-log-alpha", "no-replay-column", "replay-width", "optimizer-moment-shape", "optimizer-moment-missing")])
+def test_damaged_tensor_table_is_a_checkpoint_error(tmp_path: Path, saved: Path, kind: str) -> None:
+    header, tensors = load_checkpoint(saved)
+    _damage(tensors, kind)
+    save_checkpoint(tmp_path / "damaged.safetensors", header, tensors)
+    with pytest.raises(CheckpointError):
+        Agent.load(tmp_path / "damaged.safetensors", "half_cheetah", OBS, ACT, replay=ReplayBuffer(OBS, ACT, 100))
+
+
 def test_loading_never_unpickles(saved: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     def refuse(*args, **kwargs):
         raise AssertionError("a checkpoint load tried to unpickle")
