@@ -274,14 +274,10 @@ def _damage(tensors: dict[str, torch.Tensor], kind: str) -> None:
         del tensors[next(n for n in tensors if n.startswith("optimizer.") and n.endswith(".exp_avg_sq"))]
 
 
-# Known gaps (reported): these damaged tables load with a KeyError/ValueError that the CLI does not
-# catch, or - the moment of the wrong shape - load silently, after which the fused Adam step writes
-# non-finite weights. strict: each turns red once loading names the problem.
-_DAMAGE_GAP = pytest.mark.xfail(strict=True, reason="Agent.load does not check these tensors")
-
-
-@pytest.mark.parametrize("kind", [pytest.param(k, marks=_DAMAGE_GAP) for k in (
-    "no-log-alpha", "no-replay-column", "replay-width", "optimizer-moment-shape", "optimizer-moment-missing")])
+# Each of these once loaded with a bare KeyError/ValueError, or (a moment of the wrong shape)
+# silently, after which the fused Adam step wrote non-finite weights.
+@pytest.mark.parametrize("kind", ["no-log-alpha", "no-replay-column", "replay-width",
+                                  "optimizer-moment-shape", "optimizer-moment-missing"])
 def test_damaged_tensor_table_is_a_checkpoint_error(tmp_path: Path, saved: Path, kind: str) -> None:
     header, tensors = load_checkpoint(saved)
     _damage(tensors, kind)

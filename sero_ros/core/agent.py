@@ -148,27 +148,47 @@ class Agent:
         load_module_state(agent.policy, tensors, "policy", path)
         load_module_state(agent.critic, tensors, "critic", path)
         load_module_state(agent.learner.target_critic, tensors, "target_critic", path)
+        if "log_alpha" not in tensors or tensors["log_alpha"].numel() != 1:
+            raise CheckpointError(f"{path}: log_alpha is missing or not one value")
         with torch.no_grad():
             agent.learner.log_alpha.copy_(tensors["log_alpha"].reshape(()))
         agent._load_optimizer(tensors, path)
         agent.learner.updates = header.updates
         agent.training_steps = header.training_steps
         if replay is not None and "replay.obs" in tensors:
-            replay.load_state_dict({name[len("replay."):]: t.numpy() for name, t in tensors.items()
-                                    if name.startswith("replay.")})
+            columns = {name[len("replay."):]: t.numpy() for name, t in tensors.items() if name.startswith("replay.")}
+            try:
+                replay.load_state_dict(columns)
+            except (KeyError, ValueError) as error:
+                raise CheckpointError(f"{path}: replay buffer does not fit ({error!r})") from error
         return agent, header
 
     def _load_optimizer(self, tensors: dict[str, torch.Tensor], path) -> None:
-        state: dict[int, dict[str, torch.Tensor]] = {}
+        """Adam's moments, each checked against the parameter it belongs to (torch does not)."""
+        parameters = [p for group in self.learner.optimizer.param_groups for p in group["params"]]
+        found: dict[int, dict[str, torch.Tensor]] = {}
         for name, value in tensors.items():
-            if name.startswith("optimizer."):
-                _, index, key = name.split(".", 2)
-                state.setdefault(int(index), {})[key] = value.reshape(()) if key == "step" else value
-        if not state:
+            if not name.startswith("optimizer."):
+                continue
+            parts = name.split(".", 2)
+            if len(parts) != 3 or not parts[1].isdigit() or int(parts[1]) >= len(parameters):
+                raise CheckpointError(f"{path}: unexpected optimiser tensor '{name}'")
+            found.setdefault(int(parts[1]), {})[parts[2]] = value
+        if not found:
             return  # a policy-only checkpoint: the optimiser starts fresh
+        state = {}
+        for index, parameter in enumerate(parameters):
+            entry = found.get(index, {})
+            if set(entry) != {"step", "exp_avg", "exp_avg_sq"}:
+                raise CheckpointError(f"{path}: optimiser state of parameter {index} has {sorted(entry)}, "
+                                      "expected ['exp_avg', 'exp_avg_sq', 'step']")
+            for key in ("exp_avg", "exp_avg_sq"):
+                if entry[key].shape != parameter.shape:
+                    raise CheckpointError(f"{path}: optimizer.{index}.{key} has shape {tuple(entry[key].shape)}, "
+                                          f"its parameter {tuple(parameter.shape)}")
+            if entry["step"].numel() != 1:
+                raise CheckpointError(f"{path}: optimizer.{index}.step must hold one value")
+            state[index] = {**entry, "step": entry["step"].reshape(())}
         optimizer_state = self.learner.optimizer.state_dict()
         optimizer_state["state"] = state
-        try:
-            self.learner.optimizer.load_state_dict(optimizer_state)
-        except (ValueError, RuntimeError) as error:
-            raise CheckpointError(f"{path}: optimiser state does not fit the networks ({error})") from error
+        self.learner.optimizer.load_state_dict(optimizer_state)
