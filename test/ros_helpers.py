@@ -29,6 +29,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
@@ -119,7 +120,7 @@ class RosClient:
         self.node = Node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self._publishers: dict[str, Any] = {}
+        self._publishers: dict[str, Publisher] = {}
 
     def spin_until(self, condition: Callable[[], bool], timeout: float, what: str) -> None:
         """Process callbacks until ``condition()`` is true; TimeoutError naming ``what``."""
@@ -138,14 +139,18 @@ class RosClient:
     def inbox(self, msg_type: type[Message], topic: str, qos: QoSProfile | int = STATE_QOS) -> Inbox[Message]:
         return Inbox(self, msg_type, topic, qos)
 
-    def publish(self, msg_type: type, topic: str, msg: Any, qos: QoSProfile | int = STATE_QOS,
-                timeout: float = 10.0) -> None:
-        """Publish ``msg``, first waiting (once per topic) until a subscriber is matched."""
+    def publisher(self, msg_type: type, topic: str, qos: QoSProfile | int = STATE_QOS,
+                  timeout: float = 10.0) -> Publisher:
+        """The client's publisher on ``topic`` (made once), after a subscriber has matched it:
+        a message published earlier would reach no one."""
         publisher = self._publishers.get(topic)
         if publisher is None:
             publisher = self._publishers[topic] = self.node.create_publisher(msg_type, topic, qos)
-            self.spin_until(lambda: publisher.get_subscription_count() > 0, timeout, f"subscriber of {topic}")
-        publisher.publish(msg)
+        self.spin_until(lambda: publisher.get_subscription_count() > 0, timeout, f"subscriber of {topic}")
+        return publisher
+
+    def publish(self, msg_type: type, topic: str, msg: Any, qos: QoSProfile | int = STATE_QOS) -> None:
+        self.publisher(msg_type, topic, qos).publish(msg)
 
     def call(self, srv_type: type, name: str, request: Any = None, timeout: float = 10.0) -> Any:
         """Call a service and return its response; TimeoutError if it is absent or silent."""
@@ -170,8 +175,8 @@ class RosClient:
 class NodeProcess:
     """A node run as its own process, like ``ros2 run``: ``python -m <module> --ros-args -p ...``.
 
-    stdout and stderr go to a file (a pipe could fill up and block the node); read them
-    with ``output()``.
+    stdout and stderr go to a log file (a pipe could fill up and block the node); the node
+    appends to it and ``output()`` reads it through a file description of its own.
     """
 
     def __init__(self, module: str, params: dict[str, Any], domain_id: int) -> None:
@@ -179,9 +184,11 @@ class NodeProcess:
         command = [sys.executable, "-m", module, "--ros-args"]
         for key, value in params.items():
             command += ["-p", f"{key}:={_param_text(value)}"]
-        self._log = tempfile.TemporaryFile(mode="w+")
+        descriptor, self._log_path = tempfile.mkstemp(prefix="sero_ros_node_", suffix=".log")
+        os.close(descriptor)
         env = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "PYTHONUNBUFFERED": "1"}
-        self.process = subprocess.Popen(command, stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        with open(self._log_path, "ab") as log:
+            self.process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
 
     @property
     def pid(self) -> int:
@@ -191,8 +198,8 @@ class NodeProcess:
         return self.process.poll() is None
 
     def output(self) -> str:
-        self._log.seek(0)
-        return self._log.read()
+        with open(self._log_path, encoding="utf-8", errors="replace") as log:
+            return log.read()
 
     def interrupt(self, sig: int = signal.SIGINT) -> None:
         """Send ``sig`` (if still running) without waiting."""
@@ -221,7 +228,7 @@ class NodeProcess:
                 self.stop(signal.SIGINT, timeout=3.0)
             except TimeoutError:
                 pass
-        self._log.close()
+        os.unlink(self._log_path)
 
 
 def _param_text(value: Any) -> str:

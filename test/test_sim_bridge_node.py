@@ -48,8 +48,10 @@ class Bridge:
         self.odoms = ros.inbox(Odometry, ODOM_TOPIC)
         self.clocks = ros.inbox(Clock, CLOCK_TOPIC, CLOCK_QOS)
         self.diagnostics = ros.inbox(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-        # In lockstep the bridge republishes its state until a command comes.
-        self.last: JointState = self.states.wait(timeout=START_TIMEOUT)
+        try:  # in lockstep the bridge republishes its state until a command comes
+            self.last: JointState = self.states.wait(timeout=START_TIMEOUT)
+        except TimeoutError as error:
+            raise TimeoutError(f"{error}; the node's output:\n{process.output()}") from None
 
     @property
     def stamp(self) -> int:
@@ -180,7 +182,7 @@ def test_commands_before_the_next_state_are_counted_not_applied(cheetah: Bridge)
     cheetah.step([0.0] * 6)  # the publisher is matched and the loop is idle
     start = cheetah.counters()
     stamp = cheetah.stamp
-    publisher = cheetah.ros._publishers[COMMAND_TOPIC]
+    publisher = cheetah.ros.publisher(Float64MultiArray, COMMAND_TOPIC)
     for _ in range(10):  # a burst, all answering the same state
         publisher.publish(command_msg([0.1] * 6))
     end = cheetah.counters(commands_received=start["commands_received"] + 10)
