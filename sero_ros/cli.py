@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from sero_ros.core.learner import RETRAIN_METHODS
+from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES
 
 
@@ -73,6 +74,17 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--episodes", type=_positive_int, default=20)
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
+    demo = commands.add_parser("demo", help="the whole ROS stack: run, flip the robot, watch it retrain")
+    demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
+    demo.add_argument("--checkpoint", type=Path, default=None,
+                      help="policy to run (default: the shipped checkpoints/<task>.safetensors)")
+    demo.add_argument("--duration", type=float, default=90.0, help="seconds before it stops (default 90)")
+    demo.add_argument("--push-after", type=float, default=8.0,
+                      help="seconds of normal running before the robot is flipped (negative: never)")
+    demo.add_argument("--no-retraining", action="store_true",
+                      help="only act: watch a (retrained) policy without learning")
+    demo.add_argument("--out", type=Path, default=None, help="log directory (default runs/demo-<task>-<time>)")
+
     bench = commands.add_parser("bench", help="benchmarks")
     bench_kinds = bench.add_subparsers(dest="bench", required=True)
     learner = bench_kinds.add_parser("learner", help="SeRO update rate vs SB3 SAC; d^u latency")
@@ -82,19 +94,6 @@ def build_parser() -> argparse.ArgumentParser:
     learner.add_argument("--threads", type=_positive_int, default=None)
     learner.add_argument("--json", action="store_true")
     return parser
-
-
-def shipped_checkpoint(task: str) -> Path:
-    """The trained policy shipped for ``task`` (source tree or installed share/)."""
-    here = Path(__file__).resolve().parent.parent / "checkpoints" / f"{task}.safetensors"
-    if here.exists():
-        return here
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        return Path(get_package_share_directory("sero_ros")) / "checkpoints" / f"{task}.safetensors"
-    except (ImportError, LookupError):
-        return here
 
 
 def _run_options(args, method: str):
@@ -140,6 +139,12 @@ def main(argv: list[str] | None = None) -> int:
                       f"{result['training_steps']} training steps)")
                 print(f"{args.task:<14}{result['normal']['mean']:>12.1f} +- {result['normal']['std']:<7.1f}"
                       f"{result['ood']['mean']:>12.1f} +- {result['ood']['std']:<7.1f}")
+        elif args.command == "demo":
+            from sero_ros.demo import DemoOptions, run_demo
+
+            return run_demo(DemoOptions(task=args.task, checkpoint=args.checkpoint, duration_s=args.duration,
+                                        push_after_s=args.push_after, retraining=not args.no_retraining,
+                                        out_dir=args.out))
         elif args.command == "bench" and args.bench == "learner":
             from sero_ros.bench import bench_learner
 
@@ -149,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 for key, value in result.items():
                     print(f"{key:>28}: {value}")
-    except CheckpointError as error:
+    except (CheckpointError, FileNotFoundError) as error:
         print(f"sero: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

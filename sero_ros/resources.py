@@ -1,0 +1,32 @@
+"""Files shipped with the package: trained checkpoints and per-robot parameter files.
+
+Found in the source tree first (a clone, an editable install), then in the installed
+share directory of a colcon workspace (``share/sero_ros/...`` via the ament index).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+_SOURCE_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _shipped(folder: str, filename: str) -> Path:
+    here = _SOURCE_ROOT / folder / filename
+    if here.exists():
+        return here
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return Path(get_package_share_directory("sero_ros")) / folder / filename
+    except (ImportError, LookupError):
+        return here  # the caller's error then names the expected source-tree path
+
+
+def shipped_checkpoint(task: str) -> Path:
+    """The trained policy shipped for ``task``."""
+    return _shipped("checkpoints", f"{task}.safetensors")
+
+
+def params_file(task: str) -> Path:
+    """The ROS parameter file of ``task`` (``params/<task>.yaml``)."""
+    return _shipped("params", f"{task}.yaml")
