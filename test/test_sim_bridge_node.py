@@ -170,8 +170,7 @@ def test_lockstep_steps_once_per_command_and_waits_otherwise(cheetah: Bridge) ->
         before = cheetah.stamp
         cheetah.step(action)
         assert cheetah.stamp - before == cheetah.dt_ns
-    cheetah.ros.spin_until(lambda: stamp_nanoseconds(cheetah.clocks.messages[-1].clock) == cheetah.stamp, 2.0,
-                           "/clock at the latest state's time")
+    cheetah.clocks.wait(lambda clock: stamp_nanoseconds(clock.clock) == cheetah.stamp, timeout=2.0)
     # The effort at each actuated joint is the applied command times the gear.
     effort = dict(zip(cheetah.last.name, cheetah.last.effort))
     for name, value, gear in zip(sim.actuator_names, action, sim.model.actuator_gear[:, 0]):
@@ -304,14 +303,16 @@ def test_bad_parameters_end_the_node_with_a_message(ros_domain: Callable[[], Ros
     assert "Traceback" not in output
 
 
-@pytest.mark.parametrize("name", ["half_cheetah", "ant"])
-def test_same_seed_and_actions_give_the_gym_envs_numbers(name: str, ros_domain: Callable[[], RosClient],
+@pytest.mark.parametrize(("name", "variant"), [("half_cheetah", "normal"), ("ant", "normal"),
+                                               ("half_cheetah", "ood")])
+def test_same_seed_and_actions_give_the_gym_envs_numbers(name: str, variant: str,
+                                                         ros_domain: Callable[[], RosClient],
                                                          launch: Callable[..., NodeProcess]) -> None:
     """Observation, reward and in-distribution recomputed from the messages equal the env's."""
     seed = 3
     client = ros_domain()
-    bridge = Bridge(client, launch(NODE, ros=client, task=name, seed=seed, spawn="normal", **FAST), name)
-    env = SeROEnv(name, "normal")
+    bridge = Bridge(client, launch(NODE, ros=client, task=name, seed=seed, spawn=variant, **FAST), name)
+    env = SeROEnv(name, variant)
     task = bridge.task
 
     def assert_same(obs: np.ndarray, info: dict, qpos: np.ndarray, qvel: np.ndarray) -> None:
@@ -330,9 +331,10 @@ def test_same_seed_and_actions_give_the_gym_envs_numbers(name: str, ros_domain: 
         qpos, qvel = bridge.step(action)
         assert_same(obs, info, qpos, qvel)
         applied = np.clip(action, env.action_space.low, env.action_space.high)
-        ros_reward = task.task_reward(qpos_before, qpos, qvel, applied)
-        assert ros_reward == pytest.approx(reward, rel=1e-6, abs=1e-6)
-        assert ros_reward == pytest.approx(info["task_reward"], rel=1e-6, abs=1e-6)
+        task_reward = task.task_reward(qpos_before, qpos, qvel, applied)
+        assert task_reward == pytest.approx(info["task_reward"], rel=1e-6, abs=1e-6)
+        if variant == "normal":  # the OOD env pays 0 out of distribution
+            assert task_reward == pytest.approx(reward, rel=1e-6, abs=1e-6)
     obs, info = env.reset()  # the next episode: /sim/reset draws like a later env.reset()
     bridge.trigger(RESET_SERVICE)
     assert_same(obs, info, *bridge.state())
