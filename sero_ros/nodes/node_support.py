@@ -15,6 +15,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from sero_ros.core.checkpoint import CheckpointError
@@ -25,6 +26,13 @@ STRING = ParameterType.PARAMETER_STRING
 DOUBLE = ParameterType.PARAMETER_DOUBLE
 INTEGER = ParameterType.PARAMETER_INTEGER
 BOOL = ParameterType.PARAMETER_BOOL
+
+
+EVERY_STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
+                             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+"""Compatible with ``STATE_QOS`` (reliable, volatile) but 200 deep: for a consumer that must
+see every state (ood_monitor_node publishes one d^u per state) and for what it publishes, so a
+process descheduled for a while on a busy machine catches up instead of dropping messages."""
 
 
 def descriptor(type_: int, description: str, *, read_only: bool = False, constraints: str = "",

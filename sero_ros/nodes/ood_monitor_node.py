@@ -28,10 +28,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32
 
 from sero_ros.core.agent import Agent
-from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, RobotState, StartupError,
-                                         StateAssembler, descriptor, run_node)
+from sero_ros.nodes.node_support import (BOOL, DOUBLE, EVERY_STATE_QOS, INTEGER, STRING, RobotState,
+                                         StartupError, StateAssembler, descriptor, run_node)
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, ODOM_TOPIC,
-                                            STATE_QOS, diagnostic_array, diagnostic_status)
+                                            diagnostic_array, diagnostic_status)
 from sero_ros.tasks import TASK_NAMES, get_task
 
 NODE_NAME = "ood_monitor_node"
@@ -103,12 +103,12 @@ class OodMonitorNode(Node):
         self._ood_count = 0
         self._report = (time.monotonic(), 0)
 
-        self._distance_pub = self.create_publisher(Float32, UNCERTAINTY_TOPIC, STATE_QOS)
-        self._ood_pub = self.create_publisher(Bool, IS_OOD_TOPIC, STATE_QOS) if value("publish_is_ood") else None
+        self._distance_pub = self.create_publisher(Float32, UNCERTAINTY_TOPIC, EVERY_STATE_QOS)
+        self._ood_pub = self.create_publisher(Bool, IS_OOD_TOPIC, EVERY_STATE_QOS) if value("publish_is_ood") else None
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-        self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS)
+        self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, EVERY_STATE_QOS)
         if spec.floating_base:
-            self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS)
+            self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, EVERY_STATE_QOS)
         self.create_timer(value("diagnostics_period_s"), self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(

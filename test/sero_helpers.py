@@ -1,0 +1,76 @@
+"""Helpers of the policy_node / ood_monitor_node tests: a quickly trained checkpoint, shared by
+every test module of a session, and parameter / diagnostics access over rclpy."""
+from __future__ import annotations
+
+import fcntl
+from pathlib import Path
+from typing import Any
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.parameter import Parameter
+
+from ros_helpers import Inbox, RosClient
+from sero_ros.nodes.ros_conversions import diagnostic_values
+
+TINY_STEPS = 1500
+"""Training steps of the test checkpoint: 1000 random, 500 learned (about 20 s on 1 CPU).
+Measured on HalfCheetah with batch 64: d^u of Normal states mean 0.01 (max 0.06 over 300
+steps), of the flipped OOD states mean 0.94 (95 % above 0.4): enough contrast for the
+threshold tests, though the policy itself has barely learned to run."""
+
+
+def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory, task: str = "half_cheetah") -> Path:
+    """final.safetensors of a ``TINY_STEPS`` training run, trained once per test session."""
+    root = tmp_path_factory.getbasetemp() / f"tiny-checkpoint-{task}"
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / "final.safetensors"
+    with open(root / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not final.exists():
+            import torch
+
+            from sero_ros.offline import RunOptions, train
+
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                train(RunOptions(task=task, steps=TINY_STEPS, random_steps=1000, out_dir=root,
+                                 eval_every=TINY_STEPS, eval_episodes=1, batch_size=64, progress=False))
+            finally:
+                torch.set_num_threads(threads)
+    return final
+
+
+def set_parameter(ros: RosClient, node: str, name: str, value: Any) -> SetParametersResult:
+    """``ros2 param set`` over the node's parameter service."""
+    request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+    return ros.call(SetParameters, f"/{node}/set_parameters", request).results[0]
+
+
+def get_parameter(ros: RosClient, node: str, name: str) -> Any:
+    response = ros.call(GetParameters, f"/{node}/get_parameters", GetParameters.Request(names=[name]))
+    return Parameter.from_parameter_msg(ParameterMsg(name=name, value=response.values[0])).value
+
+
+def wait_diagnostics(inbox: Inbox[DiagnosticArray], node: str, predicate=lambda values, status: True,
+                     timeout: float = 20.0, after: int = 0) -> dict[str, str]:
+    """The values of the first /diagnostics status of ``node`` that satisfies ``predicate``."""
+    found: list[dict[str, str]] = []
+
+    def match(msg: DiagnosticArray) -> bool:
+        for status in msg.status:
+            if status.name.startswith(f"{node}:"):
+                values = diagnostic_values(status)
+                values["_level"] = str(status.level[0] if isinstance(status.level, bytes) else status.level)
+                values["_message"] = status.message
+                if predicate(values, status):
+                    found.append(values)
+                    return True
+        return False
+
+    inbox.wait(match, timeout=timeout, after=after)
+    return found[-1]

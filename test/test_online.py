@@ -1,0 +1,220 @@
+"""OnlineLearner (sero_ros.core.online): the learner thread beside a control loop, no ROS."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from sero_ros.core.agent import Agent, AgentSpec
+from sero_ros.core.learner import method_config
+from sero_ros.core.online import OnlineLearner
+from sero_ros.core.replay import ReplayBuffer
+
+OBS, ACT, HIDDEN = 5, 2, 32
+
+
+def make_online(capacity: int = 10_000, **options) -> OnlineLearner:
+    torch.manual_seed(0)
+    agent = Agent(AgentSpec("half_cheetah", OBS, ACT, hidden_size=HIDDEN, mc_samples=4),
+                  method_config("sac", 0.0, 0.0, batch_size=16), sigma_max=torch.ones(HIDDEN))
+    agent.begin_retraining(method_config("sero-oc", 3.0, 0.5, batch_size=16))
+    defaults = dict(learning_starts=16, updates_per_step=1.0, publish_every=5, max_backlog=10.0)
+    return OnlineLearner(agent, ReplayBuffer(OBS, ACT, capacity), **{**defaults, **options})
+
+
+def add(online: OnlineLearner, count: int, rng: np.random.Generator) -> None:
+    for _ in range(count):
+        online.add_transition(rng.standard_normal(OBS), rng.uniform(-1, 1, ACT), rng.standard_normal(OBS),
+                              float(rng.standard_normal()), False, bool(rng.random() < 0.5),
+                              float(rng.random()), float(rng.random()))
+
+
+def wait_for(condition, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        time.sleep(0.01)
+
+
+def weights(policy) -> torch.Tensor:
+    return torch.cat([p.detach().flatten() for p in policy.parameters()])
+
+
+@pytest.fixture
+def online():
+    learner = make_online()
+    learner.start()
+    yield learner
+    learner.stop()
+
+
+def test_disabled_learner_does_not_update(online: OnlineLearner) -> None:
+    add(online, 100, np.random.default_rng(0))
+    time.sleep(0.3)
+    assert online.stats().online_updates == 0
+    assert online.stats().buffer_size == 100
+
+
+def test_updates_follow_the_data_and_pause_without_it(online: OnlineLearner) -> None:
+    rng = np.random.default_rng(1)
+    online.set_enabled(True)
+    add(online, 15, rng)                  # below learning_starts: no credit
+    time.sleep(0.2)
+    assert online.stats().online_updates == 0
+    add(online, 5, rng)                   # 20 in the buffer, 5 transitions with credit
+    wait_for(lambda: online.stats().online_updates == 5)
+    time.sleep(0.3)
+    stats = online.stats()
+    assert stats.online_updates == 5      # no more data, no more updates: learning pauses
+    assert stats.update_to_data == pytest.approx(1.0)
+    assert set(stats.losses) >= {"critic_loss", "policy_loss", "alpha_loss"}
+
+
+def test_backlog_is_bounded(online: OnlineLearner) -> None:
+    rng = np.random.default_rng(2)
+    add(online, 16, rng)
+    online.set_enabled(False)
+    with online._cond:                    # hold the learner off while 50 transitions arrive
+        online._enabled = True
+    online._learn_lock.acquire()
+    try:
+        add(online, 50, rng)
+    finally:
+        online._learn_lock.release()
+    wait_for(lambda: online.stats().online_updates >= 10)
+    time.sleep(0.3)
+    # One update was already waiting on the lock when the rest of the credit was capped.
+    assert online.stats().online_updates <= 11
+
+
+def test_published_weights_are_a_copy_swapped_every_k_updates() -> None:
+    online = make_online(max_backlog=100.0)
+    online.start()
+    try:
+        check_publication(online)
+    finally:
+        online.stop()
+
+
+def check_publication(online: OnlineLearner) -> None:
+    rng = np.random.default_rng(3)
+    first = online.acting_policy
+    before = weights(first).clone()
+    assert first is not online.agent.policy
+    online.set_enabled(True)
+    add(online, 15 + 12, rng)             # credit from the 16th transition on: 12 updates
+    wait_for(lambda: online.stats().online_updates == 12)
+    assert online.policy_version == 2     # publish_every=5: after updates 5 and 10
+    assert online.acting_policy is not first and online.acting_policy is not online.agent.policy
+    assert torch.equal(weights(first), before), "a published policy must never change"
+    assert not torch.equal(weights(online.acting_policy), before)
+    online.publish_now()
+    assert torch.equal(weights(online.acting_policy), weights(online.agent.policy))
+    action = online.act(np.zeros(OBS, np.float32), deterministic=True)
+    assert action.shape == (ACT,)
+
+
+def test_bad_transition_is_rejected_and_nothing_stored(online: OnlineLearner) -> None:
+    with pytest.raises(ValueError, match="not finite"):
+        online.add_transition(np.full(OBS, np.nan), np.zeros(ACT), np.zeros(OBS), 0.0, False, True, 0.1, 0.1)
+    with pytest.raises(ValueError, match="shape"):
+        online.add_transition(np.zeros(OBS + 1), np.zeros(ACT), np.zeros(OBS), 0.0, False, True, 0.1, 0.1)
+    assert online.stats().buffer_size == 0 and online.stats().stored == 0
+
+
+def test_learner_exception_stops_learning_and_keeps_the_last_good_weights() -> None:
+    errors: list[str] = []
+    online = make_online(on_error=errors.append)
+    online.start()
+    try:
+        rng = np.random.default_rng(4)
+        online.set_enabled(True)
+        add(online, 26, rng)
+        wait_for(lambda: online.stats().online_updates == 10)
+        good = online.acting_policy
+        good_weights = weights(good).clone()
+
+        real_update = online.agent.learner.update
+
+        def broken(batch):
+            real_update(batch)
+            with torch.no_grad():
+                next(online.agent.policy.parameters()).fill_(float("nan"))
+            return {"critic_loss": float("nan")}
+
+        online.agent.learner.update = broken
+        add(online, 1, rng)
+        wait_for(lambda: online.error is not None)
+        assert "non-finite losses" in online.error and errors == [online.error]
+        assert online.acting_policy is good and torch.equal(weights(good), good_weights)
+        add(online, 5, rng)
+        time.sleep(0.2)
+        assert online.stats().error is not None    # no more updates while failed
+
+        # Re-enabling restores the learning policy from the last good copy and carries on.
+        online.agent.learner.update = real_update
+        online.set_enabled(False)
+        online.set_enabled(True)
+        assert online.error is None
+        assert torch.equal(weights(online.agent.policy), good_weights)
+        updates = online.stats().online_updates
+        add(online, 3, rng)
+        wait_for(lambda: online.stats().online_updates == updates + 3)
+    finally:
+        online.stop()
+
+
+def test_set_config_applies_to_the_next_update(online: OnlineLearner) -> None:
+    online.set_config(aux_coef=1.5, upc_coef=0.0, uncertainty_threshold=0.3)
+    config = online.agent.learner.config
+    assert (config.aux_coef, config.upc_coef, config.uncertainty_threshold) == (1.5, 0.0, 0.3)
+    with pytest.raises(ValueError):
+        online.set_config(uncertainty_threshold=2.0)
+    assert online.agent.learner.config.uncertainty_threshold == 0.3
+
+
+@pytest.mark.parametrize("capacity", [100_000, 300])
+def test_save_while_the_control_thread_adds(tmp_path, capacity: int) -> None:
+    """A save between updates, with transitions arriving all the while, is one instant of the
+    buffer (whole rows, consecutive, none torn) and loads back with the learner's counters;
+    also after the ring has wrapped."""
+    online = make_online(capacity=capacity)
+    online.start()
+    online.set_enabled(True)
+    stop = threading.Event()
+    counter = iter(range(10**9))
+
+    def numbered() -> None:
+        k = float(next(counter))
+        online.add_transition(np.full(OBS, k), np.zeros(ACT), np.full(OBS, k + 0.5), k, False, True, 0.1, 0.1)
+
+    for _ in range(200):
+        numbered()
+
+    def control() -> None:
+        while not stop.is_set():
+            numbered()
+
+    writer = threading.Thread(target=control)
+    writer.start()
+    try:
+        wait_for(lambda: online.stats().online_updates > 0)
+        path = online.save(tmp_path / "online.safetensors", "sero-oc", extra={"note": "test"})
+    finally:
+        stop.set()
+        writer.join()
+        online.stop()
+    replay = ReplayBuffer(OBS, ACT, capacity)
+    agent, header = Agent.load(path, "half_cheetah", OBS, ACT, replay=replay)
+    assert header.method == "sero-oc" and header.extra["note"] == "test"
+    assert header.updates == agent.learner.updates > 0
+    assert agent.policy_org is not None and torch.equal(agent.sigma_max, torch.ones(HIDDEN))
+    state = replay.state_dict()
+    ks = state["task_reward"]
+    assert len(ks) == min(capacity, int(ks[-1]) + 1)
+    np.testing.assert_array_equal(np.diff(ks), 1.0)           # consecutive, oldest first
+    np.testing.assert_array_equal(state["obs"], np.repeat(ks[:, None], OBS, axis=1))
+    np.testing.assert_array_equal(state["next_obs"], state["obs"] + 0.5)

@@ -1,0 +1,186 @@
+"""ood_monitor_node as its own process beside sim_bridge_node, observed with rclpy only."""
+from __future__ import annotations
+
+import shutil
+import signal
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float32, Float64MultiArray
+from std_srvs.srv import Trigger
+
+from sero_ros.nodes.node_support import EVERY_STATE_QOS
+from sero_helpers import get_parameter, set_parameter, tiny_checkpoint, wait_diagnostics
+from sero_ros.nodes.ood_monitor_node import OodFlag
+from sero_ros.nodes.ros_conversions import STATE_QOS, command_msg, joint_state_msg, to_stamp
+from sero_ros.tasks import get_task
+
+MONITOR = "ood_monitor_node"
+SPEC = get_task("half_cheetah").spec
+START_TIMEOUT = 60.0  # process start: the ROS wheels re-exec, torch imports (slow on a busy machine)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return tiny_checkpoint(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def stack(ros, launch, checkpoint):
+    """A lockstep sim that publishes only when stepped (no republication) and the monitor."""
+    sim = launch("sim_bridge.sim_bridge_node", task="half_cheetah", lockstep=True, republish_period_s=0.0)
+    monitor = launch("sero_ros.nodes.ood_monitor_node", task="half_cheetah", checkpoint=str(checkpoint),
+                     diagnostics_period_s=0.2)
+    inboxes = {
+        "states": ros.inbox(JointState, "/joint_states", EVERY_STATE_QOS),
+        "distance": ros.inbox(Float32, "/sero/uncertainty_distance", EVERY_STATE_QOS),
+        "ood": ros.inbox(Bool, "/sero/is_ood", EVERY_STATE_QOS),
+        "diagnostics": ros.inbox(DiagnosticArray, "/diagnostics", 10),
+    }
+    ros.spin_until(lambda: ros.node.count_subscribers("/effort_controller/commands") > 0,
+                   START_TIMEOUT, f"the sim's command subscription:\n{sim.output()}")
+    # Step the sim until the monitor answers a state: both processes are up and matched.
+    for _ in range(int(START_TIMEOUT / 0.5)):
+        step(ros, inboxes["states"])
+        try:
+            inboxes["distance"].wait(timeout=0.5, after=0)
+            break
+        except TimeoutError:
+            assert sim.running() and monitor.running(), sim.output() + monitor.output()
+    else:
+        raise TimeoutError(f"the monitor published no d^u:\n{monitor.output()}")
+    ros.spin_for(0.3)
+    yield dict(sim=sim, monitor=monitor, **inboxes)
+
+
+def step(ros, states, action=None) -> JointState:
+    """One lockstep step: send a command, wait for the new state."""
+    count = len(states)
+    ros.publish(Float64MultiArray, "/effort_controller/commands",
+                command_msg(np.zeros(SPEC.action_size) if action is None else action))
+    return states.wait(after=count, timeout=START_TIMEOUT)
+
+
+def test_topics_exist_with_their_types(ros, stack) -> None:
+    types = ros.topic_types()
+    assert types["/sero/uncertainty_distance"] == ["std_msgs/msg/Float32"]
+    assert types["/sero/is_ood"] == ["std_msgs/msg/Bool"]
+    assert types["/diagnostics"] == ["diagnostic_msgs/msg/DiagnosticArray"]
+
+
+def test_one_distance_per_state_low_in_distribution(ros, stack) -> None:
+    states, distances, flags = stack["states"], stack["distance"], stack["ood"]
+    first_state, first_distance, first_flag = len(states), len(distances), len(flags)
+    for _ in range(40):
+        step(ros, states)
+    ros.spin_until(lambda: len(distances) - first_distance >= 40 and len(flags) - first_flag >= 40,
+                   10.0, f"a d^u for every state ({len(distances) - first_distance} d^u, {len(flags) - first_flag} flags, {len(states) - first_state} states)")
+    ros.spin_for(0.5)
+    assert len(states) - first_state == 40
+    assert len(distances) - first_distance == 40
+    assert len(flags) - first_flag == 40
+    values = np.array([msg.data for msg in distances.messages[first_distance:]])
+    assert np.all((values >= 0.0) & (values <= 1.0))
+    # Normal spawn, zero torques for 2 s: the training distribution. (Uniform random torques
+    # are not: the tiny policy saw them only for 1000 steps and its d^u is then 0.25 on
+    # average, 13 % of states above 0.4. Zero torques: mean 0.01, max 0.13, measured.)
+    assert np.median(values) < 0.2, values
+    flagged = sum(msg.data for msg in flags.messages[first_flag:])
+    assert flagged <= 2, values
+
+
+def test_flipped_robot_has_high_distance_and_is_ood(ros, stack) -> None:
+    states, distances, flags = stack["states"], stack["distance"], stack["ood"]
+    first_distance, first_flag = len(distances), len(flags)
+    count = len(states)
+    response = ros.call(Trigger, "/sim/push_ood")
+    assert response.success, response.message
+    states.wait(after=count, timeout=5.0)
+    for _ in range(30):
+        step(ros, states)
+    ros.spin_until(lambda: len(distances) - first_distance >= 31, 10.0, "d^u of the flipped states")
+    values = np.array([msg.data for msg in distances.messages[first_distance:]])
+    # Measured with the tiny checkpoint: mean about 0.9, most states above 0.4.
+    assert values.mean() > 0.4, values
+    assert any(msg.data for msg in flags.messages[first_flag:])
+    diagnostics = wait_diagnostics(stack["diagnostics"], MONITOR,
+                                   lambda values, _: int(values["ood_states"]) > 0, after=0)
+    assert float(diagnostics["max_uncertainty_distance"]) > 0.4
+    ros.call(Trigger, "/sim/reset")
+
+
+def test_bad_states_get_no_distance_and_an_error(ros, stack) -> None:
+    distances = stack["distance"]
+    names = ["rootx", "rootz", "rooty", "bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"]
+    good = np.zeros(len(names))
+    bad_messages = [
+        joint_state_msg(names, [*good[:-1], float("nan")], good, None, to_stamp(1000.0)),   # NaN
+        joint_state_msg(names[:-1], good[:-1], good[:-1], None, to_stamp(1001.0)),           # joint missing
+        joint_state_msg(names, good, good[:-2], None, to_stamp(1002.0)),                     # wrong length
+    ]
+    publisher = ros.node.create_publisher(JointState, "/joint_states", STATE_QOS)
+    ros.spin_until(lambda: publisher.get_subscription_count() >= 2, 10.0, "the monitor's subscription")
+    before = len(distances)
+    diagnostics_before = len(stack["diagnostics"])
+    for msg in bad_messages:
+        publisher.publish(msg)
+    values = wait_diagnostics(stack["diagnostics"], MONITOR,
+                              lambda values, _: int(values["bad_states"]) >= 3, after=diagnostics_before)
+    assert values["_level"] == "2", values                  # ERROR
+    assert "JointState" in values["last_error"], values
+    ros.spin_for(0.3)
+    assert len(distances) == before, "a bad state must not get a d^u"
+    output = stack["monitor"].output()
+    assert "non-finite" in output or "lacks joints" in output or "values" in output
+    # A good state afterwards still gets its d^u.
+    publisher.publish(joint_state_msg(names, good, good, None, to_stamp(1003.0)))
+    distances.wait(after=before, timeout=5.0)
+
+
+def test_threshold_and_hysteresis_at_run_time(ros, stack) -> None:
+    assert set_parameter(ros, MONITOR, "uncertainty_threshold", 0.6).successful
+    assert get_parameter(ros, MONITOR, "uncertainty_threshold") == pytest.approx(0.6)
+    rejected = set_parameter(ros, MONITOR, "uncertainty_threshold", 1.5)
+    assert not rejected.successful and rejected.reason
+    rejected = set_parameter(ros, MONITOR, "hysteresis", "wide")
+    assert not rejected.successful and rejected.reason
+    assert set_parameter(ros, MONITOR, "mc_samples", 10).successful
+    values = wait_diagnostics(stack["diagnostics"], MONITOR,
+                              lambda values, _: values["threshold"] == "0.6" and values["mc_samples"] == "10")
+    assert values["hysteresis"] == "0.05"
+    assert set_parameter(ros, MONITOR, "uncertainty_threshold", 0.4).successful
+    assert set_parameter(ros, MONITOR, "mc_samples", 30).successful
+
+
+def test_hysteresis_flag() -> None:
+    flag = OodFlag(threshold=0.4, hysteresis=0.05)
+    sequence = [0.3, 0.41, 0.39, 0.36, 0.349, 0.399, 0.401]
+    assert [flag.update(d) for d in sequence] == [False, True, True, True, False, False, True]
+
+
+def test_sigint_exits_cleanly(stack) -> None:
+    monitor = stack["monitor"]
+    assert monitor.stop(signal.SIGINT) == 0
+    assert "Traceback" not in monitor.output()
+
+
+def test_bad_checkpoints_exit_nonzero_with_the_reason(launch, checkpoint, tmp_path) -> None:
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(checkpoint.read_bytes()[:5000])
+    other_task = tmp_path / "cheetah.safetensors"
+    shutil.copy(checkpoint, other_task)
+    cases = {
+        "missing": (dict(checkpoint=str(tmp_path / "nowhere.safetensors")), "nowhere.safetensors"),
+        "truncated": (dict(checkpoint=str(truncated)), "truncated.safetensors"),
+        "other robot": (dict(checkpoint=str(other_task), task="hopper"), "half_cheetah"),
+        "empty": (dict(), "checkpoint"),
+    }
+    processes = {name: launch("sero_ros.nodes.ood_monitor_node", **params) for name, (params, _) in cases.items()}
+    for name, process in processes.items():
+        code = process.wait(START_TIMEOUT)
+        output = process.output()
+        assert code != 0, f"{name}: exit code {code}\n{output}"
+        assert cases[name][1] in output, f"{name}: the reason is not named:\n{output}"
+        assert "Traceback" not in output, output
