@@ -111,7 +111,7 @@ def check_publication(online: OnlineLearner) -> None:
     assert online.acting_policy is not first and online.acting_policy is not online.agent.policy
     assert torch.equal(weights(first), before), "a published policy must never change"
     assert not torch.equal(weights(online.acting_policy), before)
-    online.publish_now()
+    online.publish_now(wait=True)
     assert torch.equal(weights(online.acting_policy), weights(online.agent.policy))
     action = online.act(np.zeros(OBS, np.float32), deterministic=True)
     assert action.shape == (ACT,)

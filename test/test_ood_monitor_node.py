@@ -175,7 +175,6 @@ def test_bad_checkpoints_exit_nonzero_with_the_reason(launch, checkpoint, tmp_pa
         "missing": (dict(checkpoint=str(tmp_path / "nowhere.safetensors")), "nowhere.safetensors"),
         "truncated": (dict(checkpoint=str(truncated)), "truncated.safetensors"),
         "other robot": (dict(checkpoint=str(other_task), task="hopper"), "half_cheetah"),
-        "empty": (dict(), "checkpoint"),
     }
     processes = {name: launch("sero_ros.nodes.ood_monitor_node", **params) for name, (params, _) in cases.items()}
     for name, process in processes.items():

@@ -139,6 +139,8 @@ class OnlineLearner:
         self._losses: dict[str, float] = {}
         self._error: str | None = None
         self._saving = False
+        self._pause_requests = 0    # saves waiting for the learner to step aside
+        self._publish_requested = False
         self._rate_mark = (time.monotonic(), 0)
         self._thread: threading.Thread | None = None
 
@@ -217,18 +219,29 @@ class OnlineLearner:
 
     def _ready(self) -> bool:
         return (self._enabled and self._error is None and self._credit >= 1.0
-                and len(self.replay) >= max(self.learning_starts, 1))
+                and self._pause_requests == 0 and len(self.replay) >= max(self.learning_starts, 1))
 
     def _run(self) -> None:
+        # Python locks are not fair: a thread that releases a lock and takes it again at once
+        # can starve a waiter. So others never queue for _learn_lock behind this loop: a save
+        # asks it to pause (_pause_requests), a publication is done here on request.
         while True:
             with self._cond:
-                while not (self._stop or self._ready()):
+                while not (self._stop or self._publish_requested or self._ready()):
                     self._cond.wait(timeout=0.5)
                 if self._stop:
                     return
-                self._credit -= 1.0
+                publish, self._publish_requested = self._publish_requested, False
+                update = self._ready()
+                if update:
+                    self._credit -= 1.0
             try:
-                self.update_once()
+                if publish:
+                    with self._learn_lock:
+                        if self._error is None:
+                            self._publish()
+                if update:
+                    self.update_once()
             except Exception as error:  # noqa: BLE001 - any failure stops learning, not control
                 self._fail(error)
 
@@ -259,11 +272,20 @@ class OnlineLearner:
         self._acting = _frozen_copy(policy)   # one reference swap: atomic for the control thread
         self._version += 1
 
-    def publish_now(self) -> None:
-        """Publish the current learning weights immediately (e.g. when retraining ends)."""
-        with self._learn_lock:
-            if self._error is None:
-                self._publish()
+    def publish_now(self, wait: bool = False) -> None:
+        """Have the learner publish its current weights (e.g. when retraining ends) after the
+        update in progress; never blocks unless ``wait`` (or the thread is not running)."""
+        if self._thread is None:
+            with self._learn_lock:
+                if self._error is None:
+                    self._publish()
+            return
+        version = self._version
+        with self._cond:
+            self._publish_requested = True
+            self._cond.notify_all()
+        while wait and self._version == version and self._error is None and self._thread is not None:
+            time.sleep(0.001)
 
     def _fail(self, error: Exception) -> None:
         detail = "".join(traceback.format_exception_only(type(error), error)).strip()
@@ -308,12 +330,15 @@ class OnlineLearner:
         """Atomic checkpoint of the whole learning state between two updates (blocks the caller)."""
         with self._cond:
             self._saving = True
+            self._pause_requests += 1
         try:
             with self._learn_lock:
                 return self._save_locked(path, method, extra, include_replay)
         finally:
             with self._cond:
                 self._saving = False
+                self._pause_requests -= 1
+                self._cond.notify_all()
 
     def _save_locked(self, path: str | Path, method: str, extra: dict | None,
                      include_replay: bool) -> Path:

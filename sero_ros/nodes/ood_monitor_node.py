@@ -32,6 +32,7 @@ from sero_ros.nodes.node_support import (BOOL, DOUBLE, EVERY_STATE_QOS, INTEGER,
                                          StartupError, StateAssembler, descriptor, run_node)
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, ODOM_TOPIC,
                                             diagnostic_array, diagnostic_status)
+from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, get_task
 
 NODE_NAME = "ood_monitor_node"
@@ -64,7 +65,8 @@ class OodMonitorNode(Node):
             STRING, "Robot task (observation layout)", read_only=True,
             constraints=f"one of: {', '.join(TASK_NAMES)}"))
         self.declare_parameter("checkpoint", "", descriptor(
-            STRING, "Trained policy (.safetensors with sigma_max): pi_org of d^u", read_only=True))
+            STRING, "Trained policy (.safetensors with sigma_max): pi_org of d^u ('': the shipped "
+            "checkpoints/<task>.safetensors)", read_only=True))
         self.declare_parameter("uncertainty_threshold", 0.4, descriptor(
             DOUBLE, "epsilon: /sero/is_ood rises when d^u exceeds it", floating_range=(0.0, 1.0)))
         self.declare_parameter("hysteresis", 0.05, descriptor(
@@ -84,9 +86,7 @@ class OodMonitorNode(Node):
         torch.set_num_threads(value("torch_threads"))
         self._task = get_task(value("task"))
         spec = self._task.spec
-        checkpoint = value("checkpoint")
-        if not checkpoint:
-            raise StartupError("parameter 'checkpoint' is empty: give the trained policy's .safetensors file")
+        checkpoint = value("checkpoint") or str(shipped_checkpoint(spec.name))
         agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size)
         if agent.sigma_max is None:
             raise StartupError(f"{checkpoint}: has no sigma_max (train it with `sero train` to get one)")

@@ -16,7 +16,10 @@ Modes (published on /sero/mode, latched; every switch is logged):
 Switches: to ``retraining`` when d^u > ``uncertainty_threshold`` (and ``retraining_enabled``)
 or on /sero/set_retraining true; to ``task`` on /sero/set_retraining false, after
 ``in_distribution_exit_s`` seconds (robot time: state stamps) continuously in-distribution
-by the configured criterion, or when the learner fails (last good weights are kept).
+by the configured criterion, or when the learner fails (last good weights are kept). After
+a switch to ``task`` by the service or a learner failure, the automatic switch re-arms only
+once d^u has been below the threshold for 10 states in a row, so the next OOD state does not
+undo it.
 
 Episodes (``reset_service`` non-empty: a simulator). In ``retraining`` the study's OOD-task
 rules: an episode ends when the robot, having been in-distribution in it, leaves again
@@ -51,6 +54,7 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue, SetParametersResult
 from rcl_interfaces.srv import SetParameters
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -68,6 +72,7 @@ from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, LatencyS
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
                                             LATCHED_QOS, ODOM_TOPIC, RESET_SERVICE, STATE_QOS,
                                             command_msg, diagnostic_array, diagnostic_status)
+from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, get_task
 
 NODE_NAME = "policy_node"
@@ -80,6 +85,8 @@ MODES = (TASK_MODE, RETRAINING_MODE)
 CRITERIA = ("own", "explicit")
 DIVERGENCES = ("sampled", "kl")
 _WARN_THROTTLE_S = 2.0
+_REARM_STATES = 10
+"""Consecutive states with d^u below the threshold that re-arm the automatic switch."""
 _RESEND_AFTER_S = 0.2
 """A republished state we already answered gets its command again only if that command went
 out this long ago (it was lost); a republication crossing a fresh command is left alone."""
@@ -166,11 +173,12 @@ class PolicyNode(Node):
         self._buffered: RobotState | None = None
         self._reset_future: Future | None = None
         self._reset_sent_at = 0.0
-        self._sim_spawn: str | None = None
         self._last_valid_wall = time.monotonic()
         self._stale = False
         self._uncertainty = float("nan")
         self._learner_failure: str | None = None
+        self._auto_armed = True
+        self._below_count = 0
         self._counts = dict(states=0, bad_states=0, commands=0, resent=0, transitions=0, episodes=0,
                             terminations=0, truncations=0, resets=0, switches=0, store_errors=0)
         self._last_episode_return = float("nan")
@@ -192,12 +200,16 @@ class PolicyNode(Node):
             self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS)
         self.create_subscription(Float32, UNCERTAINTY_TOPIC, self._on_monitor, STATE_QOS)
         self.create_service(SetBool, SET_RETRAINING_SERVICE, self._on_set_retraining)
-        self.create_service(Trigger, SAVE_SERVICE, self._on_save)
+        # The save service awaits its worker thread: its own callback group keeps the default
+        # one (states, timers, the other services) free meanwhile, and the guard condition
+        # the worker triggers wakes the executor to finish the reply.
+        save_group = MutuallyExclusiveCallbackGroup()
+        self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=save_group)
         self._reset_client = self.create_client(Trigger, p("reset_service")) if self._episodic else None
         sim_node = p("sim_node").rstrip("/")
         self._spawn_client = (self.create_client(SetParameters, f"{sim_node}/set_parameters")
                               if self._episodic and sim_node else None)
-        self._wake = self.create_guard_condition(lambda: None)
+        self._wake = self.create_guard_condition(lambda: None, callback_group=save_group)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall)
         self.create_timer(0.1, self._housekeeping, clock=wall)
@@ -222,7 +234,8 @@ class PolicyNode(Node):
         spec = get_task(task_name).spec
         declare = self.declare_parameter
         declare("checkpoint", "", descriptor(
-            STRING, "Trained policy (.safetensors with sigma_max); pi_org of d^u", read_only=True))
+            STRING, "Trained policy (.safetensors with sigma_max); pi_org of d^u ('': the shipped "
+            "checkpoints/<task>.safetensors)", read_only=True))
         declare("uncertainty_threshold", 0.4, descriptor(
             DOUBLE, "epsilon: d^u above it switches to retraining; the own criterion's in-distribution "
             "bound", floating_range=(0.0, 1.0)))
@@ -304,9 +317,7 @@ class PolicyNode(Node):
                                        replay=self._replay, mc_samples=mc_samples)
             source = f"{self._save_path} (resumed: {header.updates} updates, {len(self._replay)} transitions)"
         else:
-            checkpoint = p("checkpoint")
-            if not checkpoint:
-                raise StartupError("parameter 'checkpoint' is empty: give the trained policy's .safetensors file")
+            checkpoint = p("checkpoint") or str(shipped_checkpoint(spec.name))
             agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
                                        mc_samples=mc_samples)
             source = f"{checkpoint} ({header.method}, {header.training_steps} training steps)"
@@ -371,6 +382,7 @@ class PolicyNode(Node):
         self._counts["switches"] += 1
         if mode == RETRAINING_MODE:
             self._learner_failure = None
+            self._auto_armed = True
             self._online.set_enabled(True)
             self._new_episode = True  # a retraining episode starts at the next state
         else:
@@ -385,6 +397,8 @@ class PolicyNode(Node):
     def _on_set_retraining(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
         mode = RETRAINING_MODE if request.data else TASK_MODE
         self._set_mode(mode, f"{SET_RETRAINING_SERVICE} {str(request.data).lower()}")
+        if mode == TASK_MODE:
+            self._disarm("asked for task mode")
         response.success = True
         response.message = self._mode
         return response
@@ -397,6 +411,15 @@ class PolicyNode(Node):
     def _check_learner(self) -> None:
         if self._learner_failure is not None and self._mode == RETRAINING_MODE:
             self._set_mode(TASK_MODE, f"learner error: {self._learner_failure}")
+            self._disarm("the learner failed")
+
+    def _disarm(self, why: str) -> None:
+        """No automatic switch to retraining until d^u has been below the threshold again: an
+        operator's 'task' (or a learner failure) is not undone by the very next OOD state."""
+        if self._auto_armed and self._uncertainty > self._threshold:
+            self.get_logger().info(f"{why}: automatic retraining resumes once d^u < {self._threshold:g}")
+        self._auto_armed = False
+        self._below_count = 0
 
     # --- state input -------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState, info: dict) -> None:
@@ -510,7 +533,13 @@ class PolicyNode(Node):
     def _update_mode(self, state: RobotState, in_distribution: bool, distance: float) -> bool:
         """Automatic switches; True when a retraining episode starts at this state."""
         if self._mode == TASK_MODE:
-            if distance > self._threshold:
+            if distance < self._threshold:
+                self._below_count += 1
+                if self._below_count >= _REARM_STATES:
+                    self._auto_armed = True
+            else:
+                self._below_count = 0
+            if distance > self._threshold and self._auto_armed:
                 if self._auto_retraining:
                     self._set_mode(RETRAINING_MODE, f"d^u {distance:.3f} > threshold {self._threshold:g}")
                     self._start_episode(in_distribution)  # the retraining episode starts here
@@ -566,7 +595,8 @@ class PolicyNode(Node):
     def _request_reset(self) -> None:
         spawn = "ood" if self._mode == RETRAINING_MODE else "normal"
         self._reset_sent_at = time.monotonic()
-        if self._spawn_client is not None and spawn != self._sim_spawn:
+        # Set every time: someone else may have changed the simulator's spawn meanwhile.
+        if self._spawn_client is not None:
             if not self._spawn_client.service_is_ready():
                 self._warn(f"{self._spawn_client.srv_name} is not available: resetting with the "
                            f"simulator's own spawn")
@@ -585,9 +615,7 @@ class PolicyNode(Node):
             return
         try:
             result = future.result().results[0]
-            if result.successful:
-                self._sim_spawn = spawn
-            else:
+            if not result.successful:
                 self._warn(f"the simulator refused spawn={spawn}: {result.reason}")
         except Exception as error:  # noqa: BLE001
             self._warn(f"setting the simulator's spawn failed: {error!r}")
@@ -707,7 +735,8 @@ class PolicyNode(Node):
             "policy_version": stats.policy_version,
             **{k: round(v, 6) for k, v in stats.losses.items()},
             "uncertainty_distance": round(self._uncertainty, 6), "threshold": self._threshold,
-            "retraining_enabled": self._auto_retraining, "criterion": self._criterion,
+            "retraining_enabled": self._auto_retraining, "auto_armed": self._auto_armed,
+            "criterion": self._criterion,
             "aux_coef": self._agent.learner.config.aux_coef, "upc_coef": self._agent.learner.config.upc_coef,
             "episode_steps": self._episode_steps, "episode_return": round(self._episode_return, 3),
             "last_episode_return": round(self._last_episode_return, 3),

@@ -1,0 +1,43 @@
+# ROS 2 parameters of the sero_ros stack for HalfCheetah (half_cheetah).
+#   ros2 run sero_ros policy_node --ros-args --params-file params/half_cheetah.yaml
+# One section per node (keys are node names). lambda (aux_coef) and c (upc_coef) are the
+# study's values for this robot (SERO_METHOD.md). The checkpoint is left to the command
+# line ('-p checkpoint:=...'); empty means the shipped checkpoints/half_cheetah.safetensors.
+policy_node:
+  ros__parameters:
+    task: half_cheetah
+    uncertainty_threshold: 0.4      # epsilon: d^u above it -> retraining (run-time)
+    retraining_enabled: true        # switch to retraining by itself (run-time)
+    in_distribution_exit_s: 10.0    # back to task after this long in-distribution; 0: never (run-time)
+    aux_coef: 3.0                   # lambda (run-time)
+    upc_coef: 0.5                   # c (run-time)
+    criterion: own                  # own: d^u < epsilon (SeRO+OC); explicit: the task's predicate
+    divergence: sampled             # UPC divergence: sampled (study code) or kl
+    mc_samples: 30
+    batch_size: 256
+    learning_starts: 256
+    updates_per_step: 1.0
+    publish_every_updates: 10
+    replay_capacity: 1000000
+    reset_service: /sim/reset       # '' on a real robot: non-episodic
+    sim_node: /sim_bridge           # its 'spawn' is set before each reset (ood in retraining)
+    max_episode_steps: 1000
+    stale_timeout_s: 2.0
+    save_replay: true
+    save_on_shutdown: true
+    save_every_updates: 0
+    seed: 0
+
+ood_monitor_node:
+  ros__parameters:
+    task: half_cheetah
+    uncertainty_threshold: 0.4
+    hysteresis: 0.05
+    mc_samples: 30
+
+sim_bridge:                         # the node name of sim_bridge_node
+  ros__parameters:
+    task: half_cheetah
+    spawn: normal
+    lockstep: true
+    seed: 0

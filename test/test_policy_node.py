@@ -1,0 +1,278 @@
+"""policy_node as its own process with sim_bridge_node and ood_monitor_node, observed with rclpy.
+
+The nodes of this module run for all its tests, which run in file order: task mode, the
+service round trip, an OOD push detected by the policy itself, episodes and resets in
+retraining, the automatic return to task, run-time parameters, a checkpoint save, SIGTERM.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.srv import ListParameters
+from std_msgs.msg import Bool, Float64MultiArray, String
+from std_srvs.srv import SetBool, Trigger
+
+from sero_helpers import get_parameter, set_parameter, tiny_checkpoint, wait_diagnostics
+from sero_ros.core.agent import Agent
+from sero_ros.core.replay import ReplayBuffer
+from sero_ros.nodes.node_support import EVERY_STATE_QOS
+from sero_ros.nodes.ros_conversions import LATCHED_QOS
+from sero_ros.tasks import TASK_NAMES, get_task
+
+POLICY = "policy_node"
+TASK = get_task("half_cheetah")
+START_TIMEOUT = 60.0
+PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return tiny_checkpoint(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def save_path(tmp_path_factory):
+    return tmp_path_factory.mktemp("policy") / "online.safetensors"
+
+
+@pytest.fixture(scope="module")
+def stack(ros, launch, checkpoint, save_path):
+    inboxes = {
+        "mode": ros.inbox(String, "/sero/mode", LATCHED_QOS),
+        "commands": ros.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS),
+        "ood": ros.inbox(Bool, "/sero/is_ood", EVERY_STATE_QOS),
+        "diagnostics": ros.inbox(DiagnosticArray, "/diagnostics", 50),
+    }
+    sim = launch("sim_bridge.sim_bridge_node", task="half_cheetah", lockstep=True)
+    monitor = launch("sero_ros.nodes.ood_monitor_node", task="half_cheetah", checkpoint=str(checkpoint))
+    policy = launch("sero_ros.nodes.policy_node", task="half_cheetah", checkpoint=str(checkpoint),
+                    save_path=str(save_path), batch_size=64, learning_starts=64, in_distribution_exit_s=0.0,
+                    max_episode_steps=300, diagnostics_period_s=0.25, seed=1)
+    processes = dict(sim=sim, monitor=monitor, policy=policy)
+    try:
+        inboxes["mode"].wait(timeout=START_TIMEOUT)
+        inboxes["commands"].wait(timeout=START_TIMEOUT)
+    except TimeoutError:
+        raise TimeoutError("\n".join(f"--- {name}\n{p.output()}" for name, p in processes.items())) from None
+    yield dict(processes, **inboxes)
+
+
+def policy_diagnostics(stack, predicate=lambda values: True, timeout: float = 30.0) -> dict[str, str]:
+    """The first policy diagnostics from now on that satisfy ``predicate``."""
+    inbox = stack["diagnostics"]
+    return wait_diagnostics(inbox, POLICY, lambda values, _: predicate(values), timeout=timeout,
+                            after=len(inbox))
+
+
+def wait_mode(stack, mode: str, after: int, timeout: float = 20.0) -> None:
+    stack["mode"].wait(lambda msg: msg.data == mode, after=after, timeout=timeout)
+
+
+def wait_output(ros, process, text: str, timeout: float = 5.0) -> None:
+    """Until ``text`` is in the process's log (it may come a moment after the message)."""
+    ros.spin_until(lambda: text in process.output(), timeout, f"{text!r} in the log of {process.module}")
+
+
+def test_topics_and_services_exist_with_their_types(ros, stack) -> None:
+    topics = ros.topic_types()
+    assert topics["/effort_controller/commands"] == ["std_msgs/msg/Float64MultiArray"]
+    assert topics["/sero/mode"] == ["std_msgs/msg/String"]
+    assert topics["/diagnostics"] == ["diagnostic_msgs/msg/DiagnosticArray"]
+    assert topics["/sero/uncertainty_distance"] == ["std_msgs/msg/Float32"]
+    services = dict(ros.node.get_service_names_and_types())
+    assert services["/sero/set_retraining"] == ["std_srvs/srv/SetBool"]
+    assert services["/sero/save_checkpoint"] == ["std_srvs/srv/Trigger"]
+
+
+def test_task_mode_publishes_one_bounded_command_per_state(stack) -> None:
+    assert stack["mode"].messages[-1].data == "task"          # latched: a late subscriber gets it
+    commands = stack["commands"]
+    start = len(commands)
+    commands.wait(after=start + 50, timeout=20.0)
+    actions = np.array([msg.data for msg in commands.messages[start:start + 50]])
+    assert actions.shape == (50, TASK.spec.action_size)
+    assert np.all(np.abs(actions) <= 1.0)
+    values = policy_diagnostics(stack, lambda v: int(v["commands"]) > 50)
+    assert values["mode"] == "task" and values["online_updates"] == "0"
+    assert float(values["uncertainty_distance"]) < 0.4
+
+
+def test_service_switches_mode_and_learning_runs(ros, stack) -> None:
+    mode_count = len(stack["mode"])
+    response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True))
+    assert response.success and response.message == "retraining"
+    wait_mode(stack, "retraining", mode_count)
+    first = policy_diagnostics(stack, lambda v: int(v["online_updates"]) > 0)
+    later = policy_diagnostics(stack, lambda v: int(v["online_updates"]) > int(first["online_updates"]) + 20)
+    assert later["mode"] == "retraining"
+    assert int(later["buffer_size"]) >= 64 and float(later["updates_per_s"]) > 0
+    for key in ("alpha", "critic_loss", "policy_loss"):
+        assert np.isfinite(float(later[key])), later
+
+    mode_count = len(stack["mode"])
+    response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
+    assert response.success and response.message == "task"
+    wait_mode(stack, "task", mode_count)
+    settled = policy_diagnostics(stack, lambda v: v["mode"] == "task")
+    ros.spin_for(1.0)
+    assert policy_diagnostics(stack)["online_updates"] == settled["online_updates"], "task mode must not learn"
+
+
+def test_push_ood_makes_the_policy_retrain_by_itself(ros, stack) -> None:
+    # The robot may still lie flipped from retraining: wait for the task-mode episode to end
+    # (time limit, reset to the normal spawn) and the automatic switch to re-arm.
+    policy_diagnostics(stack, lambda v: v["mode"] == "task" and v["auto_armed"] == "True"
+                       and float(v["uncertainty_distance"]) < 0.3)
+    mode_count, ood_count = len(stack["mode"]), len(stack["ood"])
+    switches = int(policy_diagnostics(stack)["switches"])
+    response = ros.call(Trigger, "/sim/push_ood")
+    assert response.success, response.message
+    wait_mode(stack, "retraining", mode_count)
+    values = policy_diagnostics(stack, lambda v: int(v["switches"]) > switches)
+    assert values["mode"] == "retraining"
+    wait_output(ros, stack["policy"], "retraining (d^u")         # the switch is logged with its reason
+    stack["ood"].wait(lambda msg: msg.data, after=ood_count, timeout=10.0)   # the monitor agrees
+    updates = int(values["online_updates"])
+    policy_diagnostics(stack, lambda v: int(v["online_updates"]) > updates + 20)
+
+
+def test_retraining_episodes_end_and_reset_to_the_ood_spawn(ros, stack) -> None:
+    # max_episode_steps 300: a flipped robot that does not recover is truncated, then reset.
+    before = policy_diagnostics(stack)
+    assert before["mode"] == "retraining"
+    values = policy_diagnostics(stack, lambda v: int(v["resets"]) > int(before["resets"]), timeout=60.0)
+    assert values["mode"] == "retraining"
+    assert int(values["episodes"]) > int(before["episodes"])
+    assert int(values["terminations"]) + int(values["truncations"]) == int(values["episodes"])
+    assert get_parameter(ros, "sim_bridge", "spawn") == "ood"
+    wait_output(ros, stack["sim"], "reset half_cheetah to its ood spawn")
+
+
+def test_service_brings_it_back_to_task(ros, stack) -> None:
+    mode_count = len(stack["mode"])
+    response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
+    assert response.success and response.message == "task"
+    wait_mode(stack, "task", mode_count)
+    assert policy_diagnostics(stack)["mode"] == "task"
+
+
+def test_back_to_task_after_staying_in_distribution(ros, stack) -> None:
+    assert set_parameter(ros, POLICY, "retraining_enabled", False).successful
+    assert set_parameter(ros, "sim_bridge", "spawn", "normal").successful
+    assert ros.call(Trigger, "/sim/reset").success
+    policy_diagnostics(stack, lambda v: float(v["uncertainty_distance"]) < 0.2)
+    assert set_parameter(ros, POLICY, "in_distribution_exit_s", 1.0).successful
+    mode_count = len(stack["mode"])
+    assert ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True)).message == "retraining"
+    wait_mode(stack, "retraining", mode_count)
+    wait_mode(stack, "task", mode_count + 1, timeout=30.0)     # 1 s of sim time in-distribution
+    wait_output(ros, stack["policy"], "in-distribution (own criterion)")
+    assert set_parameter(ros, POLICY, "in_distribution_exit_s", 0.0).successful
+    assert set_parameter(ros, POLICY, "retraining_enabled", True).successful
+
+
+def test_parameters_at_run_time(ros, stack) -> None:
+    assert set_parameter(ros, POLICY, "uncertainty_threshold", 0.5).successful
+    assert get_parameter(ros, POLICY, "uncertainty_threshold") == pytest.approx(0.5)
+    assert set_parameter(ros, POLICY, "aux_coef", 1.5).successful
+    assert set_parameter(ros, POLICY, "upc_coef", 0.25).successful
+    values = policy_diagnostics(stack, lambda v: v["threshold"] == "0.5")
+    assert values["aux_coef"] == "1.5" and values["upc_coef"] == "0.25"
+    rejected = {
+        "uncertainty_threshold": 1.5,     # out of range
+        "aux_coef": -1.0,                 # out of range
+        "upc_coef": "strong",             # wrong type
+        "retraining_enabled": 1,          # wrong type
+        "criterion": "telepathy",         # not a choice
+        "checkpoint": "/elsewhere",       # read-only
+    }
+    for name, value in rejected.items():
+        result = set_parameter(ros, POLICY, name, value)
+        assert not result.successful and result.reason, (name, value)
+    assert "own" in set_parameter(ros, POLICY, "criterion", "telepathy").reason
+    assert get_parameter(ros, POLICY, "uncertainty_threshold") == pytest.approx(0.5)
+    assert set_parameter(ros, POLICY, "criterion", "explicit").successful
+    assert policy_diagnostics(stack, lambda v: v["criterion"] == "explicit")["method"] == "sero"
+    for name, value in (("uncertainty_threshold", 0.4), ("aux_coef", TASK.spec.aux_coef),
+                        ("upc_coef", TASK.spec.upc_coef), ("criterion", "own")):
+        assert set_parameter(ros, POLICY, name, value).successful
+
+
+def test_params_files_name_only_declared_parameters(ros, stack) -> None:
+    response = ros.call(ListParameters, f"/{POLICY}/list_parameters", ListParameters.Request())
+    declared = set(response.result.names)
+    for task in TASK_NAMES:
+        spec = get_task(task).spec
+        sections = yaml.safe_load((PARAMS_DIR / f"{task}.yaml").read_text())
+        policy = sections["policy_node"]["ros__parameters"]
+        assert set(policy) <= declared, set(policy) - declared
+        assert policy["task"] == task
+        assert (policy["aux_coef"], policy["upc_coef"]) == (spec.aux_coef, spec.upc_coef)
+        assert sections["ood_monitor_node"]["ros__parameters"]["task"] == task
+        assert sections["sim_bridge"]["ros__parameters"]["task"] == task
+
+
+def test_save_checkpoint_holds_the_learning_state(ros, stack, save_path) -> None:
+    mode_count = len(stack["mode"])
+    ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True))
+    wait_mode(stack, "retraining", mode_count)
+    updates = int(policy_diagnostics(stack)["online_updates"])
+    policy_diagnostics(stack, lambda v: int(v["online_updates"]) > updates + 10)
+    response = ros.call(Trigger, "/sero/save_checkpoint", timeout=30.0)
+    assert response.success, response.message
+    assert str(save_path) in response.message
+    replay = ReplayBuffer(TASK.spec.obs_size, TASK.spec.action_size, 1_000_000)
+    agent, header = Agent.load(save_path, "half_cheetah", TASK.spec.obs_size, TASK.spec.action_size,
+                               replay=replay)
+    assert header.method == "sero-oc" and header.updates > 0 and header.extra["online"]
+    assert agent.policy_org is not None and agent.sigma_max is not None
+    assert len(replay) >= 64
+    rows = replay.state_dict()
+    # The stored d^u(s') of a transition is the d^u(s) stored with the next one (same state).
+    follows = np.all(rows["next_obs"][:-1] == rows["obs"][1:], axis=1)
+    assert follows.sum() > 10
+    np.testing.assert_array_equal(rows["next_uncertainty"][:-1][follows], rows["uncertainty"][1:][follows])
+    # in_distribution is the task's predicate of s (rooty is obs[1]).
+    expected = np.abs(rows["obs"][:, 1]) <= np.pi / 2
+    np.testing.assert_array_equal(rows["in_distribution"] > 0.5, expected)
+    assert np.all((rows["uncertainty"] >= 0) & (rows["uncertainty"] <= 1))
+
+
+def test_sigterm_saves_and_exits_cleanly(stack, save_path) -> None:
+    policy = stack["policy"]
+    before = save_path.stat().st_mtime_ns
+    assert policy.stop(signal.SIGTERM, timeout=20.0) == 0
+    output = policy.output()
+    assert "Traceback" not in output, output
+    assert f"saved {save_path}" in output
+    assert save_path.stat().st_mtime_ns > before
+
+
+def _run_once(domain_id: int, *arguments: str, timeout: float = START_TIMEOUT) -> subprocess.Popen:
+    env = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "sero_ros.nodes.policy_node", "--ros-args", *arguments],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+
+
+def test_bad_checkpoints_and_params_files(ros, checkpoint, tmp_path) -> None:
+    """Each params file is accepted (every value has its parameter's type); a missing or
+    foreign checkpoint ends the node at start, non-zero, with the reason."""
+    missing = tmp_path / "missing.safetensors"
+    cases = {f"{task}.yaml": (["--params-file", str(PARAMS_DIR / f"{task}.yaml"),
+                               "-p", f"checkpoint:={missing}"], "checkpoint not found")
+             for task in TASK_NAMES}
+    cases["other robot"] = (["-p", "task:=walker2d", "-p", f"checkpoint:={checkpoint}"], "half_cheetah")
+    processes = {name: _run_once(ros.domain_id, *arguments) for name, (arguments, _) in cases.items()}
+    for name, process in processes.items():
+        output, _ = process.communicate(timeout=START_TIMEOUT)
+        assert process.returncode != 0, f"{name}: exit code 0\n{output}"
+        assert cases[name][1] in output, f"{name}: reason not named\n{output}"
+        assert "Traceback" not in output, output
