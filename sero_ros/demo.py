@@ -24,6 +24,7 @@ NODES = (("sim_bridge", "sim_bridge.sim_bridge_node"),
          ("ood_monitor_node", "sero_ros.nodes.ood_monitor_node"),
          ("policy_node", "sero_ros.nodes.policy_node"))
 STOP_TIMEOUT_S = 10.0
+STARTUP_TIMEOUT_S = 60.0
 
 
 @dataclass
@@ -157,6 +158,16 @@ def run_demo(options: DemoOptions) -> int:
     try:
         for name, module in NODES:
             processes[name] = _start(name, module, arguments[name], env, out_dir)
+        # The clock starts once the policy is up (loading torch and the checkpoint takes a while).
+        while status.mode == "?" and time.monotonic() - started < STARTUP_TIMEOUT_S:
+            status.spin_for(0.25)
+            if any(process.poll() is not None for process in processes.values()):
+                break
+        if status.mode == "?":
+            print(f"sero demo: the policy did not come up within {STARTUP_TIMEOUT_S:.0f} s; "
+                  f"see {out_dir}/policy_node.log")
+        print(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
+        started = time.monotonic()
         pushed = options.push_after_s < 0
         last_print = 0.0
         while (elapsed := time.monotonic() - started) < options.duration_s:
