@@ -74,6 +74,14 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--episodes", type=_positive_int, default=20)
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
+    render = commands.add_parser("render", help="offscreen GIF of one deterministic episode")
+    _add_common(render)
+    render.add_argument("--checkpoint", type=Path, default=None)
+    render.add_argument("--variant", choices=("normal", "ood"), default="ood")
+    render.add_argument("--out", type=Path, required=True, help="GIF file to write")
+    render.add_argument("--steps", type=_positive_int, default=300)
+    render.add_argument("--every", type=_positive_int, default=2, help="keep every n-th frame")
+
     demo = commands.add_parser("demo", help="the whole ROS stack: run, flip the robot, watch it retrain")
     demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
     demo.add_argument("--checkpoint", type=Path, default=None,
@@ -93,6 +101,20 @@ def build_parser() -> argparse.ArgumentParser:
     learner.add_argument("--updates", type=_positive_int, default=50, help="updates per round")
     learner.add_argument("--threads", type=_positive_int, default=None)
     learner.add_argument("--json", action="store_true")
+    ros = bench_kinds.add_parser("ros", help="ROS stack: lock-step steps/s vs the in-process loop; "
+                                             "real-time control latency and missed periods")
+    ros.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
+    ros.add_argument("--checkpoint", type=Path, default=None,
+                     help="policy (default: the shipped one; without it a tiny one is trained for the bench)")
+    ros.add_argument("--seconds", type=float, default=30.0, help="measured seconds per phase (default 30)")
+    ros.add_argument("--threads", type=_positive_int, default=1, help="torch threads of each side (default 1)")
+    ros.add_argument("--updates-per-step", type=float, default=1.0, help="policy_node's updates_per_step")
+    ros.add_argument("--inprocess-updates", choices=("matched", "setting"), default="matched",
+                     help="in-process updates per step: what the ROS learner achieved (default) or the setting")
+    ros.add_argument("--phase", choices=("both", "lockstep", "latency"), default="both")
+    ros.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
+    ros.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a quiet one)")
+    ros.add_argument("--json", action="store_true")
     return parser
 
 
@@ -139,12 +161,23 @@ def main(argv: list[str] | None = None) -> int:
                       f"{result['training_steps']} training steps)")
                 print(f"{args.task:<14}{result['normal']['mean']:>12.1f} +- {result['normal']['std']:<7.1f}"
                       f"{result['ood']['mean']:>12.1f} +- {result['ood']['std']:<7.1f}")
+        elif args.command == "render":
+            from sero_ros.render import render_episode
+
+            result = render_episode(args.checkpoint or shipped_checkpoint(args.task), args.task, args.variant,
+                                    args.out, args.steps, args.every, seed=args.seed)
+            print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "
+                  f"in-distribution at the end: {result['in_distribution_at_end']}")
         elif args.command == "demo":
             from sero_ros.demo import DemoOptions, run_demo
 
             return run_demo(DemoOptions(task=args.task, checkpoint=args.checkpoint, duration_s=args.duration,
                                         push_after_s=args.push_after, retraining=not args.no_retraining,
                                         out_dir=args.out))
+        elif args.command == "bench" and args.bench == "ros":
+            from sero_ros.bench_ros import run_cli
+
+            return run_cli(args)
         elif args.command == "bench" and args.bench == "learner":
             from sero_ros.bench import bench_learner
 

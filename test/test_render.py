@@ -1,0 +1,33 @@
+"""`sero render` writes a GIF of a real offscreen MuJoCo episode."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from sero_ros.cli import main
+from sero_ros.offline import RunOptions, train
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("train")
+    return train(RunOptions(task="half_cheetah", steps=300, out_dir=out, random_steps=300, eval_every=300,
+                            eval_episodes=1, batch_size=64, progress=False), hidden_size=32)
+
+
+def test_render_writes_the_episode(tmp_path: Path, checkpoint: Path, capsys) -> None:
+    gif = tmp_path / "flipped.gif"
+    assert main(["render", "--task", "half_cheetah", "--checkpoint", str(checkpoint), "--variant", "ood",
+                 "--out", str(gif), "--steps", "10", "--every", "2"]) == 0
+    frames = imageio.mimread(gif)
+    assert len(frames) == 1 + 10 // 2
+    assert frames[0].shape == (240, 320, 3)
+    # The robot moves: consecutive frames differ.
+    assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 0
+    assert "in-distribution at the end: False" in capsys.readouterr().out
