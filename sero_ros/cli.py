@@ -3,8 +3,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+
+# Offscreen MuJoCo rendering (sero render); MuJoCo reads this when it is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sero_ros.core.learner import RETRAIN_METHODS
 from sero_ros.resources import shipped_checkpoint

@@ -1,7 +1,10 @@
-"""``sero render``: an offscreen video (GIF) of one deterministic episode of a checkpoint."""
+"""``sero render``: an offscreen video (GIF) of one deterministic episode of a checkpoint.
+
+Offscreen rendering needs ``MUJOCO_GL=egl`` (or osmesa) in the environment before MuJoCo is
+imported; the ``sero`` command sets it by default.
+"""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +20,6 @@ def render_episode(checkpoint: Path, task_name: str, variant: str, out: Path, st
     Returns the episode's return (the env's reward: OOD states score 0 in the OOD task),
     whether the robot was in-distribution at the end, and the frame count.
     """
-    os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must be set before MuJoCo renders
     import imageio.v2 as imageio
 
     from sim_bridge.envs import make_env

@@ -2,16 +2,17 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
-import imageio.v2 as imageio
-import numpy as np
-import pytest
+os.environ.setdefault("MUJOCO_GL", "egl")  # read when mujoco is first imported
 
-from sero_ros.cli import main
-from sero_ros.offline import RunOptions, train
+from pathlib import Path  # noqa: E402
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import imageio.v2 as imageio  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from sero_ros.cli import main  # noqa: E402
+from sero_ros.offline import RunOptions, train  # noqa: E402
 
 
 @pytest.fixture(scope="module")
