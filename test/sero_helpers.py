@@ -74,3 +74,19 @@ def wait_diagnostics(inbox: Inbox[DiagnosticArray], node: str, predicate=lambda 
 
     inbox.wait(match, timeout=timeout, after=after)
     return found[-1]
+
+
+def untrained_checkpoint(path: Path, task: str) -> Path:
+    """A checkpoint of freshly initialised networks with a made-up sigma_max: for tests of
+    the plumbing (message pairing, command sizes), not of d^u's meaning."""
+    import torch
+
+    from sero_ros.core.agent import Agent
+    from sero_ros.offline import agent_spec_for
+    from sero_ros.core.learner import method_config
+    from sim_bridge.envs import make_env
+
+    torch.manual_seed(0)
+    spec = agent_spec_for(task, make_env(task, "normal"))
+    agent = Agent(spec, method_config("sac", 0.0, 0.0), sigma_max=torch.full((spec.hidden_size,), 1e-2))
+    return agent.save(path, "sac")

@@ -3,10 +3,14 @@ from __future__ import annotations
 
 import shutil
 import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import DescribeParameters, ListParameters
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32, Float64MultiArray
 from std_srvs.srv import Trigger
@@ -15,10 +19,11 @@ from sero_ros.nodes.node_support import EVERY_STATE_QOS
 from sero_helpers import get_parameter, set_parameter, tiny_checkpoint, wait_diagnostics
 from sero_ros.nodes.ood_monitor_node import OodFlag
 from sero_ros.nodes.ros_conversions import STATE_QOS, command_msg, joint_state_msg, to_stamp
-from sero_ros.tasks import get_task
+from sero_ros.tasks import TASK_NAMES, get_task
 
 MONITOR = "ood_monitor_node"
 SPEC = get_task("half_cheetah").spec
+PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
 START_TIMEOUT = 60.0  # process start: the ROS wheels re-exec, torch imports (slow on a busy machine)
 
 
@@ -108,7 +113,9 @@ def test_flipped_robot_has_high_distance_and_is_ood(ros, stack) -> None:
     diagnostics = wait_diagnostics(stack["diagnostics"], MONITOR,
                                    lambda values, _: int(values["ood_states"]) > 0, after=0)
     assert float(diagnostics["max_uncertainty_distance"]) > 0.4
+    count = len(distances)
     ros.call(Trigger, "/sim/reset")
+    distances.wait(after=count, timeout=10.0)        # the reset state's d^u, before the next test
 
 
 def test_bad_states_get_no_distance_and_an_error(ros, stack) -> None:
@@ -152,6 +159,21 @@ def test_threshold_and_hysteresis_at_run_time(ros, stack) -> None:
     assert values["hysteresis"] == "0.05"
     assert set_parameter(ros, MONITOR, "uncertainty_threshold", 0.4).successful
     assert set_parameter(ros, MONITOR, "mc_samples", 30).successful
+
+
+def test_params_files_name_declared_parameters_with_their_types(ros, stack) -> None:
+    names = ros.call(ListParameters, f"/{MONITOR}/list_parameters", ListParameters.Request()).result.names
+    described = ros.call(DescribeParameters, f"/{MONITOR}/describe_parameters",
+                         DescribeParameters.Request(names=names)).descriptors
+    declared = {descriptor.name: descriptor.type for descriptor in described}
+    yaml_type = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+    for task in TASK_NAMES:
+        sections = yaml.safe_load((PARAMS_DIR / f"{task}.yaml").read_text())
+        monitor = sections[MONITOR]["ros__parameters"]
+        assert monitor["task"] == task
+        for name, value in monitor.items():
+            assert name in declared and yaml_type[type(value)] == declared[name], (task, name, value)
 
 
 def test_hysteresis_flag() -> None:

@@ -16,11 +16,13 @@ import numpy as np
 import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.srv import ListParameters
-from std_msgs.msg import Bool, Float64MultiArray, String
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import DescribeParameters, ListParameters
+from std_msgs.msg import Bool, Float32, Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from sero_helpers import get_parameter, set_parameter, tiny_checkpoint, wait_diagnostics
+from sero_helpers import (get_parameter, set_parameter, tiny_checkpoint, untrained_checkpoint,
+                          wait_diagnostics)
 from sero_ros.core.agent import Agent
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
@@ -165,18 +167,25 @@ def test_service_brings_it_back_to_task(ros, stack) -> None:
 
 
 def test_back_to_task_after_staying_in_distribution(ros, stack) -> None:
+    # The explicit criterion (the task's predicate) here: with the stochastic actions of
+    # retraining the tiny policy's d^u often spikes over 0.4 even upright, so 1 s without a
+    # spike (the own criterion) can take long; its exit path is the same code.
     assert set_parameter(ros, POLICY, "retraining_enabled", False).successful
+    assert set_parameter(ros, POLICY, "criterion", "explicit").successful
     assert set_parameter(ros, "sim_bridge", "spawn", "normal").successful
     assert ros.call(Trigger, "/sim/reset").success
     policy_diagnostics(stack, lambda v: float(v["uncertainty_distance"]) < 0.2)
     assert set_parameter(ros, POLICY, "in_distribution_exit_s", 1.0).successful
     mode_count = len(stack["mode"])
-    assert ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True)).message == "retraining"
-    wait_mode(stack, "retraining", mode_count)
-    wait_mode(stack, "task", mode_count + 1, timeout=30.0)     # 1 s of sim time in-distribution
-    wait_output(ros, stack["policy"], "in-distribution (own criterion)")
-    assert set_parameter(ros, POLICY, "in_distribution_exit_s", 0.0).successful
-    assert set_parameter(ros, POLICY, "retraining_enabled", True).successful
+    try:
+        assert ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True)).message == "retraining"
+        wait_mode(stack, "retraining", mode_count)
+        wait_mode(stack, "task", mode_count + 1, timeout=30.0)     # 1 s of sim time in-distribution
+        wait_output(ros, stack["policy"], "in-distribution (explicit criterion)")
+    finally:
+        ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
+        for name, value in (("in_distribution_exit_s", 0.0), ("criterion", "own"), ("retraining_enabled", True)):
+            assert set_parameter(ros, POLICY, name, value).successful
 
 
 def test_parameters_at_run_time(ros, stack) -> None:
@@ -206,14 +215,20 @@ def test_parameters_at_run_time(ros, stack) -> None:
         assert set_parameter(ros, POLICY, name, value).successful
 
 
-def test_params_files_name_only_declared_parameters(ros, stack) -> None:
-    response = ros.call(ListParameters, f"/{POLICY}/list_parameters", ListParameters.Request())
-    declared = set(response.result.names)
+def test_params_files_name_declared_parameters_with_their_types(ros, stack) -> None:
+    names = ros.call(ListParameters, f"/{POLICY}/list_parameters", ListParameters.Request()).result.names
+    described = ros.call(DescribeParameters, f"/{POLICY}/describe_parameters",
+                         DescribeParameters.Request(names=names)).descriptors
+    declared = {descriptor.name: descriptor.type for descriptor in described}
+    yaml_type = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
     for task in TASK_NAMES:
         spec = get_task(task).spec
         sections = yaml.safe_load((PARAMS_DIR / f"{task}.yaml").read_text())
         policy = sections["policy_node"]["ros__parameters"]
-        assert set(policy) <= declared, set(policy) - declared
+        assert set(policy) <= set(declared), set(policy) - set(declared)
+        for name, value in policy.items():   # a 3 where a double is declared would fail at start
+            assert yaml_type[type(value)] == declared[name], (task, name, value)
         assert policy["task"] == task
         assert (policy["aux_coef"], policy["upc_coef"]) == (spec.aux_coef, spec.upc_coef)
         assert sections["ood_monitor_node"]["ros__parameters"]["task"] == task
@@ -221,9 +236,7 @@ def test_params_files_name_only_declared_parameters(ros, stack) -> None:
 
 
 def test_save_checkpoint_holds_the_learning_state(ros, stack, save_path) -> None:
-    mode_count = len(stack["mode"])
-    ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True))
-    wait_mode(stack, "retraining", mode_count)
+    assert ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True)).message == "retraining"
     updates = int(policy_diagnostics(stack)["online_updates"])
     policy_diagnostics(stack, lambda v: int(v["online_updates"]) > updates + 10)
     response = ros.call(Trigger, "/sero/save_checkpoint", timeout=30.0)
@@ -262,17 +275,42 @@ def _run_once(domain_id: int, *arguments: str, timeout: float = START_TIMEOUT) -
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
 
-def test_bad_checkpoints_and_params_files(ros, checkpoint, tmp_path) -> None:
-    """Each params file is accepted (every value has its parameter's type); a missing or
-    foreign checkpoint ends the node at start, non-zero, with the reason."""
-    missing = tmp_path / "missing.safetensors"
-    cases = {f"{task}.yaml": (["--params-file", str(PARAMS_DIR / f"{task}.yaml"),
-                               "-p", f"checkpoint:={missing}"], "checkpoint not found")
-             for task in TASK_NAMES}
-    cases["other robot"] = (["-p", "task:=walker2d", "-p", f"checkpoint:={checkpoint}"], "half_cheetah")
+def test_bad_checkpoints_exit_nonzero_with_the_reason(ros, checkpoint, tmp_path) -> None:
+    """A missing or foreign checkpoint ends the node at start, non-zero, with the reason
+    (also when everything else comes from a params file)."""
+    cases = {
+        "missing": (["--params-file", str(PARAMS_DIR / "hopper.yaml"),
+                     "-p", f"checkpoint:={tmp_path / 'missing.safetensors'}"], "checkpoint not found"),
+        "other robot": (["-p", "task:=walker2d", "-p", f"checkpoint:={checkpoint}"], "half_cheetah"),
+    }
     processes = {name: _run_once(ros.domain_id, *arguments) for name, (arguments, _) in cases.items()}
     for name, process in processes.items():
         output, _ = process.communicate(timeout=START_TIMEOUT)
         assert process.returncode != 0, f"{name}: exit code 0\n{output}"
         assert cases[name][1] in output, f"{name}: reason not named\n{output}"
         assert "Traceback" not in output, output
+
+
+def test_floating_base_robot_over_joint_states_and_odom(ros_domain, launch, tmp_path) -> None:
+    """Ant: the nodes pair /joint_states with /odom; the policy drives the lockstep sim with one
+    8-value command per state and the monitor answers every state (untrained networks: only
+    the plumbing is under test here)."""
+    client = ros_domain()
+    checkpoint = untrained_checkpoint(tmp_path / "ant.safetensors", "ant")
+    commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
+    distances = client.inbox(Float32, "/sero/uncertainty_distance", EVERY_STATE_QOS)
+    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 50)
+    launch("sim_bridge.sim_bridge_node", ros=client, task="ant", lockstep=True)
+    monitor = launch("sero_ros.nodes.ood_monitor_node", ros=client, task="ant", checkpoint=str(checkpoint))
+    policy = launch("sero_ros.nodes.policy_node", ros=client, task="ant", checkpoint=str(checkpoint),
+                    save_on_shutdown=False, retraining_enabled=False, diagnostics_period_s=0.25)
+    try:
+        commands.wait(lambda msg: True, after=100, timeout=START_TIMEOUT)
+        distances.wait(timeout=START_TIMEOUT)
+    except TimeoutError:
+        raise TimeoutError(f"--- policy\n{policy.output()}\n--- monitor\n{monitor.output()}") from None
+    assert {len(msg.data) for msg in commands.messages} == {get_task("ant").spec.action_size}
+    values = wait_diagnostics(diagnostics, POLICY, lambda v, _: int(v["states"]) > 100, after=len(diagnostics))
+    assert values["bad_states"] == "0" and values["stale"] == "False", values
+    monitor_values = wait_diagnostics(diagnostics, "ood_monitor_node", lambda v, _: int(v["published"]) > 100)
+    assert monitor_values["bad_states"] == "0", monitor_values

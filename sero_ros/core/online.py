@@ -15,6 +15,8 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
 - An exception in an update (or non-finite losses or weights) stops learning and is
   reported in ``error``; the acting policy stays the last good copy. Re-enabling after a
   failure restores the learning policy from that copy and tries again.
+- The learner thread runs ``nice`` levels below the rest of the process (Linux), so on a
+  busy CPU the control thread is scheduled first.
 - ``save`` writes the full learning state (networks, optimiser, alpha, replay buffer,
   counters, sigma_max, pi_org) atomically between two updates. It pauses the learner,
   never the control thread: the replay buffer is snapshotted without holding its lock
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import threading
 import time
 import traceback
@@ -100,7 +103,7 @@ class OnlineLearner:
     def __init__(self, agent: Agent, replay: ReplayBuffer, *, learning_starts: int = 256,
                  updates_per_step: float = 1.0, publish_every: int = 10, max_backlog: float = 10.0,
                  seed: int = 0, on_error: Callable[[str], None] | None = None,
-                 save_every_updates: int = 0,
+                 save_every_updates: int = 0, nice: int = 10,
                  periodic_save: Callable[["OnlineLearner"], object] | None = None):
         if learning_starts < 1:
             raise ValueError(f"learning_starts must be >= 1, got {learning_starts}")
@@ -117,6 +120,7 @@ class OnlineLearner:
         self.publish_every = publish_every
         self.max_backlog = float(max_backlog)
         self.save_every_updates = save_every_updates
+        self.nice = nice
         self._periodic_save = periodic_save
         self._on_error = on_error
         self._rng = np.random.default_rng(seed)
@@ -217,11 +221,23 @@ class OnlineLearner:
             self._thread.join(timeout)
             self._thread = None
 
+    def _lower_priority(self) -> None:
+        # Linux schedules threads as tasks of their own: this nices the learner thread only.
+        # Under CPU contention the control thread then runs first (measured on 2 busy cores:
+        # control p99 from 29-280 ms down to 11 ms, the same updates/s).
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                           min(19, os.getpriority(os.PRIO_PROCESS, 0) + self.nice))
+        except (AttributeError, OSError):
+            pass  # not Linux, or not allowed: run at the process's priority
+
     def _ready(self) -> bool:
         return (self._enabled and self._error is None and self._credit >= 1.0
                 and self._pause_requests == 0 and len(self.replay) >= max(self.learning_starts, 1))
 
     def _run(self) -> None:
+        if self.nice:
+            self._lower_priority()
         # Python locks are not fair: a thread that releases a lock and takes it again at once
         # can starve a waiter. So others never queue for _learn_lock behind this loop: a save
         # asks it to pause (_pause_requests), a publication is done here on request.

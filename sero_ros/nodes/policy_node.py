@@ -143,7 +143,8 @@ class PolicyNode(Node):
             self._agent, self._replay, learning_starts=p("learning_starts"),
             updates_per_step=p("updates_per_step"), publish_every=p("publish_every_updates"),
             seed=p("seed"), on_error=self._on_learner_error,
-            save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save)
+            save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save,
+            nice=p("learner_nice"))
 
         # Settings read on the control path (kept as attributes: get_parameter is slow).
         self._threshold: float = p("uncertainty_threshold")
@@ -305,6 +306,9 @@ class PolicyNode(Node):
         declare("diagnostics_period_s", 1.0, descriptor(
             DOUBLE, "Wall-clock seconds between /diagnostics messages", read_only=True,
             floating_range=(0.05, 60.0)))
+        declare("learner_nice", 10, descriptor(
+            INTEGER, "Scheduling priority of the learner thread below the control thread (Linux "
+            "nice levels; 0: the same)", read_only=True, integer_range=(0, 19)))
         declare("torch_threads", 1, descriptor(
             INTEGER, "CPU threads of torch (control and learner threads share them)", read_only=True,
             integer_range=(1, 64)))
@@ -484,21 +488,24 @@ class PolicyNode(Node):
         self._check_learner()
 
         terminated = truncated = False
+        transition = None
         if self._new_episode:
             self._start_episode(in_distribution)
         elif jump:
             self._pending = None   # s -> this state is no physical transition
         elif self._pending is not None:
-            terminated, truncated = self._complete_transition(state, obs, in_distribution, distance)
+            terminated, truncated, transition = self._complete_transition(state, obs, in_distribution, distance)
 
         if self._update_mode(state, in_distribution, distance):
             terminated = truncated = False   # a retraining episode has just begun at this state
         if self._episodic and (terminated or truncated):
             self._end_episode(state, terminated)
-            return
-        if command_in_flight:
-            return   # the in-flight command acts on this state; the next state is answered
-        self._act(state, obs, in_distribution, distance, started)
+        elif not command_in_flight:   # else the in-flight command acts on this state
+            self._act(state, obs, in_distribution, distance, started)
+        if transition is not None:
+            # Stored once the command is out: the learner's next update then overlaps the wait
+            # for the next state, not this state's computation.
+            self._store(transition)
 
     def _start_episode(self, in_distribution: bool) -> None:
         self._new_episode = False
@@ -508,7 +515,9 @@ class PolicyNode(Node):
         self._been_in_distribution = in_distribution
 
     def _complete_transition(self, state: RobotState, obs: np.ndarray, in_distribution: bool,
-                             distance: float) -> tuple[bool, bool]:
+                             distance: float) -> tuple[bool, bool, tuple | None]:
+        """Episode bookkeeping of the step that ended in ``state``; its transition when it is
+        to be stored (taken and completed in retraining)."""
         pending = self._pending
         self._pending = None
         task_reward = self._task.task_reward(pending.state.qpos, state.qpos, state.qvel, pending.action)
@@ -519,16 +528,20 @@ class PolicyNode(Node):
                       and self._been_in_distribution and not in_distribution)
         self._been_in_distribution |= in_distribution
         truncated = self._episodic and not terminated and self._episode_steps >= self._max_steps
+        transition = None
         if pending.mode == RETRAINING_MODE and self._mode == RETRAINING_MODE:
-            try:
-                self._online.add_transition(pending.obs, pending.action, obs, task_reward, terminated,
-                                            pending.in_distribution, pending.uncertainty, distance)
-                self._counts["transitions"] += 1
-            except ValueError as error:
-                self._counts["store_errors"] += 1
-                self._last_warning = f"transition not stored: {error}"
-                self.get_logger().warning(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
-        return terminated, truncated
+            transition = (pending.obs, pending.action, obs, task_reward, terminated,
+                          pending.in_distribution, pending.uncertainty, distance)
+        return terminated, truncated, transition
+
+    def _store(self, transition: tuple) -> None:
+        try:
+            self._online.add_transition(*transition)
+            self._counts["transitions"] += 1
+        except ValueError as error:
+            self._counts["store_errors"] += 1
+            self._last_warning = f"transition not stored: {error}"
+            self.get_logger().warning(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
 
     def _update_mode(self, state: RobotState, in_distribution: bool, distance: float) -> bool:
         """Automatic switches; True when a retraining episode starts at this state."""
@@ -668,8 +681,12 @@ class PolicyNode(Node):
             self._pending = None
             self._new_episode = True
             self._last_state = self._answered = None
-            self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))
-            self._warn(f"no valid state for {self._stale_timeout_s} s: zero command sent, learning pauses")
+            if self._last_command is not None:
+                # The actuators would hold the last command with no feedback: release them.
+                self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))
+                self._last_command = None
+            self._warn(f"no valid state for {self._stale_timeout_s} s: zero command, transition "
+                       f"in progress dropped, learning pauses until states return")
 
     # --- monitor -----------------------------------------------------------------------
     def _on_monitor(self, msg: Float32) -> None:

@@ -1,0 +1,89 @@
+"""node_support: pairing /joint_states with /odom for a floating base, republication check."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sero_ros.nodes.node_support import LatencyStats, RobotState, StateAssembler
+from sero_ros.nodes.ros_conversions import joint_state_msg, odometry_msg, to_stamp
+from sero_ros.tasks import get_task
+from sim_bridge.simulation import Simulation
+
+ANT = get_task("ant").spec
+CHEETAH = get_task("half_cheetah").spec
+
+
+def messages(sim: Simulation, seconds: float):
+    stamp = to_stamp(seconds)
+    joint_state = joint_state_msg(sim.joint_names, sim.joint_positions(), sim.joint_velocities(), None, stamp)
+    base = sim.floating_base()
+    odom = odometry_msg(base.position, base.orientation, base.linear_velocity, base.angular_velocity, stamp)
+    return joint_state, odom
+
+
+@pytest.fixture(scope="module")
+def ant_sim() -> Simulation:
+    sim = Simulation(ANT)
+    rng = np.random.default_rng(0)
+    sim.reset(sim.init_qpos + rng.uniform(-0.1, 0.1, sim.model.nq), rng.standard_normal(sim.model.nv))
+    sim.step(rng.uniform(-1, 1, sim.model.nu))
+    return sim
+
+
+@pytest.mark.parametrize("odom_first", [True, False])
+def test_floating_base_state_is_paired_by_stamp(ant_sim: Simulation, odom_first: bool) -> None:
+    assembler = StateAssembler(ANT)
+    joint_state, odom = messages(ant_sim, 1.25)
+    if odom_first:
+        assert assembler.on_odom(odom) is None
+        state = assembler.on_joint_state(joint_state, received_ns=7)
+    else:
+        assert assembler.on_joint_state(joint_state, received_ns=7) is None
+        state = assembler.on_odom(odom)
+    assert state is not None and state.stamp_ns == 1_250_000_000 and state.received_ns == 7
+    np.testing.assert_allclose(state.qpos, ant_sim.qpos, atol=1e-12)
+    np.testing.assert_allclose(state.qvel, ant_sim.qvel, atol=1e-9)
+
+
+def test_odometry_of_another_stamp_is_not_used(ant_sim: Simulation) -> None:
+    assembler = StateAssembler(ANT)
+    _, old_odom = messages(ant_sim, 1.0)
+    joint_state, odom = messages(ant_sim, 1.05)
+    assert assembler.on_odom(old_odom) is None
+    assert assembler.on_joint_state(joint_state) is None      # waits for its own odometry
+    assert assembler.on_odom(odom) is not None
+
+
+def test_planar_robot_needs_no_odometry() -> None:
+    sim = Simulation(CHEETAH)
+    joint_state = joint_state_msg(sim.joint_names, sim.joint_positions(), sim.joint_velocities(), None,
+                                  to_stamp(0.5))
+    state = StateAssembler(CHEETAH).on_joint_state(joint_state)
+    np.testing.assert_array_equal(state.qpos, sim.qpos)
+
+
+def test_bad_joint_state_raises_with_the_reason() -> None:
+    sim = Simulation(CHEETAH)
+    positions = sim.joint_positions()
+    positions[3] = np.nan
+    joint_state = joint_state_msg(sim.joint_names, positions, sim.joint_velocities(), None, to_stamp(0.5))
+    with pytest.raises(ValueError, match="non-finite"):
+        StateAssembler(CHEETAH).on_joint_state(joint_state)
+
+
+def test_republication_is_recognised() -> None:
+    a = RobotState(np.zeros(3), np.ones(3), 5, 1)
+    assert a.same_as(RobotState(np.zeros(3), np.ones(3), 5, 2))
+    assert not a.same_as(RobotState(np.zeros(3), np.ones(3), 6, 1))        # a newer state
+    assert not a.same_as(RobotState(np.full(3, 0.1), np.ones(3), 5, 1))    # moved (reset, push)
+    assert not a.same_as(None)
+
+
+def test_latency_percentiles() -> None:
+    stats = LatencyStats(window=100)
+    assert stats.percentiles() == {}
+    for value in range(1, 201):
+        stats.add(float(value))
+    summary = stats.percentiles()
+    assert len(stats) == 100 and summary["max_ms"] == 200.0
+    assert summary["p50_ms"] == pytest.approx(150.5) and summary["p99_ms"] == pytest.approx(199.01)
