@@ -218,3 +218,23 @@ def test_save_while_the_control_thread_adds(tmp_path, capacity: int) -> None:
     np.testing.assert_array_equal(np.diff(ks), 1.0)           # consecutive, oldest first
     np.testing.assert_array_equal(state["obs"], np.repeat(ks[:, None], OBS, axis=1))
     np.testing.assert_array_equal(state["next_obs"], state["obs"] + 0.5)
+
+
+def test_behind_and_caught_up_let_a_lockstep_loop_wait_for_the_learner() -> None:
+    caught_up = threading.Event()
+    online = make_online(on_caught_up=caught_up.set)
+    online.start()
+    try:
+        rng = np.random.default_rng(7)
+        online.set_enabled(True)
+        add(online, 15, rng)
+        assert not online.behind()                # below learning_starts: nothing owed
+        for step in range(10):
+            caught_up.clear()
+            add(online, 1, rng)                   # one transition, one update owed
+            assert caught_up.wait(10.0)
+            assert not online.behind()
+        assert online.stats().online_updates == 10
+        assert online.stats().update_to_data == pytest.approx(1.0)
+    finally:
+        online.stop()

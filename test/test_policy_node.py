@@ -291,10 +291,11 @@ def test_bad_checkpoints_exit_nonzero_with_the_reason(ros, checkpoint, tmp_path)
         assert "Traceback" not in output, output
 
 
-def test_floating_base_robot_over_joint_states_and_odom(ros_domain, launch, tmp_path) -> None:
-    """Ant: the nodes pair /joint_states with /odom; the policy drives the lockstep sim with one
-    8-value command per state and the monitor answers every state (untrained networks: only
-    the plumbing is under test here)."""
+def test_floating_base_robot_retraining_in_sync_with_the_learner(ros_domain, launch, tmp_path) -> None:
+    """Ant: the nodes pair /joint_states with /odom; the policy retrains from the start with
+    ``sync_updates`` (each command held until the learner has done its update), so the
+    lock-step loop runs at exactly one update per stored transition; the monitor answers
+    every state. Untrained networks: only the plumbing is under test here."""
     client = ros_domain()
     checkpoint = untrained_checkpoint(tmp_path / "ant.safetensors", "ant")
     commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
@@ -303,14 +304,18 @@ def test_floating_base_robot_over_joint_states_and_odom(ros_domain, launch, tmp_
     launch("sim_bridge.sim_bridge_node", ros=client, task="ant", lockstep=True)
     monitor = launch("sero_ros.nodes.ood_monitor_node", ros=client, task="ant", checkpoint=str(checkpoint))
     policy = launch("sero_ros.nodes.policy_node", ros=client, task="ant", checkpoint=str(checkpoint),
-                    save_on_shutdown=False, retraining_enabled=False, diagnostics_period_s=0.25)
+                    initial_mode="retraining", sync_updates=True, batch_size=32, learning_starts=32,
+                    in_distribution_exit_s=0.0, save_on_shutdown=False, diagnostics_period_s=0.25)
     try:
         commands.wait(lambda msg: True, after=100, timeout=START_TIMEOUT)
         distances.wait(timeout=START_TIMEOUT)
     except TimeoutError:
         raise TimeoutError(f"--- policy\n{policy.output()}\n--- monitor\n{monitor.output()}") from None
     assert {len(msg.data) for msg in commands.messages} == {get_task("ant").spec.action_size}
-    values = wait_diagnostics(diagnostics, POLICY, lambda v, _: int(v["states"]) > 100, after=len(diagnostics))
-    assert values["bad_states"] == "0" and values["stale"] == "False", values
+    values = wait_diagnostics(diagnostics, POLICY, lambda v, _: int(v["online_updates"]) > 100,
+                              after=len(diagnostics), timeout=60.0)
+    assert values["mode"] == "retraining" and values["bad_states"] == "0" and values["stale"] == "False"
+    assert float(values["update_to_data"]) >= 0.95, values
+    assert int(values["held_commands"]) > 0, values
     monitor_values = wait_diagnostics(diagnostics, "ood_monitor_node", lambda v, _: int(v["published"]) > 100)
     assert monitor_values["bad_states"] == "0", monitor_values

@@ -17,6 +17,10 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
   failure restores the learning policy from that copy and tries again.
 - The learner thread runs ``nice`` levels below the rest of the process (Linux), so on a
   busy CPU the control thread is scheduled first.
+- ``behind()`` / ``on_caught_up``: a loop that wants exactly ``updates_per_step`` (a lock-step
+  simulation) can hold its next step while the learner is behind; the learner thread calls
+  ``on_caught_up`` after the update that clears the backlog (also on failure or disabling,
+  the loop must not wait for ever: check ``behind()`` again).
 - ``save`` writes the full learning state (networks, optimiser, alpha, replay buffer,
   counters, sigma_max, pi_org) atomically between two updates. It pauses the learner,
   never the control thread: the replay buffer is snapshotted without holding its lock
@@ -104,6 +108,7 @@ class OnlineLearner:
                  updates_per_step: float = 1.0, publish_every: int = 10, max_backlog: float = 10.0,
                  seed: int = 0, on_error: Callable[[str], None] | None = None,
                  save_every_updates: int = 0, nice: int = 10,
+                 on_caught_up: Callable[[], None] | None = None,
                  periodic_save: Callable[["OnlineLearner"], object] | None = None):
         if learning_starts < 1:
             raise ValueError(f"learning_starts must be >= 1, got {learning_starts}")
@@ -121,6 +126,7 @@ class OnlineLearner:
         self.max_backlog = float(max_backlog)
         self.save_every_updates = save_every_updates
         self.nice = nice
+        self._on_caught_up = on_caught_up
         self._periodic_save = periodic_save
         self._on_error = on_error
         self._rng = np.random.default_rng(seed)
@@ -178,6 +184,10 @@ class OnlineLearner:
                 self._stored_learning += 1
                 self._credit = min(self._credit + self.updates_per_step, self.max_backlog)
                 self._cond.notify()
+
+    def behind(self) -> bool:
+        """True while updates are owed for the transitions stored so far (see ``on_caught_up``)."""
+        return self._ready()
 
     @property
     def enabled(self) -> bool:
@@ -260,6 +270,8 @@ class OnlineLearner:
                     self.update_once()
             except Exception as error:  # noqa: BLE001 - any failure stops learning, not control
                 self._fail(error)
+            if update and self._on_caught_up is not None and not self.behind():
+                self._on_caught_up()
 
     def update_once(self) -> dict[str, float]:
         """One update (the thread's body; callable directly in tests)."""
@@ -310,6 +322,8 @@ class OnlineLearner:
             self._credit = 0.0
         if self._on_error is not None:
             self._on_error(detail)
+        if self._on_caught_up is not None:
+            self._on_caught_up()
 
     def _recover(self) -> None:
         # Called with _cond held: the learner thread is waiting, not updating.

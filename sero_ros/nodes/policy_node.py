@@ -144,7 +144,7 @@ class PolicyNode(Node):
             updates_per_step=p("updates_per_step"), publish_every=p("publish_every_updates"),
             seed=p("seed"), on_error=self._on_learner_error,
             save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save,
-            nice=p("learner_nice"))
+            nice=p("learner_nice"), on_caught_up=self._on_caught_up)
 
         # Settings read on the control path (kept as attributes: get_parameter is slow).
         self._threshold: float = p("uncertainty_threshold")
@@ -181,7 +181,8 @@ class PolicyNode(Node):
         self._auto_armed = True
         self._below_count = 0
         self._counts = dict(states=0, bad_states=0, commands=0, resent=0, transitions=0, episodes=0,
-                            terminations=0, truncations=0, resets=0, switches=0, store_errors=0)
+                            terminations=0, truncations=0, resets=0, switches=0, store_errors=0,
+                            held_commands=0)
         self._last_episode_return = float("nan")
         self._last_bad = ""
         self._last_bad_wall = 0.0
@@ -192,6 +193,8 @@ class PolicyNode(Node):
         self._monitor_wall: float | None = None
         self._save_thread: threading.Thread | None = None
         self._last_save = ""
+        self._deferred: tuple | None = None
+        self._sync_updates: bool = p("sync_updates")
 
         self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
         self._mode_pub = self.create_publisher(String, MODE_TOPIC, LATCHED_QOS)
@@ -211,6 +214,7 @@ class PolicyNode(Node):
         self._spawn_client = (self.create_client(SetParameters, f"{sim_node}/set_parameters")
                               if self._episodic and sim_node else None)
         self._wake = self.create_guard_condition(lambda: None, callback_group=save_group)
+        self._caught_up_guard = self.create_guard_condition(self._send_deferred)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall)
         self.create_timer(0.1, self._housekeeping, clock=wall)
@@ -268,6 +272,10 @@ class PolicyNode(Node):
         declare("updates_per_step", 1.0, descriptor(
             DOUBLE, "Updates per stored transition at most (the study: 1); the learner never "
             "slows the control loop, so it may do fewer", floating_range=(0.01, 64.0)))
+        declare("sync_updates", False, descriptor(
+            BOOL, "Lock-step simulation only: in retraining, hold each command until the learner has "
+            "done updates_per_step updates per stored transition (the study's retraining phase over "
+            "ROS, at the learner's pace); never on a real robot", read_only=True))
         declare("publish_every_updates", 10, descriptor(
             INTEGER, "Updates between two swaps of improved weights into the acting policy",
             read_only=True, integer_range=(1, 1_000_000)))
@@ -380,6 +388,7 @@ class PolicyNode(Node):
     def _set_mode(self, mode: str, reason: str) -> None:
         if mode == self._mode:
             return
+        self._send_deferred()         # a held command answers its state in any mode
         previous, self._mode = self._mode, mode
         self._pending = None          # the action in flight belongs to the other mode
         self._in_since_ns = None
@@ -501,10 +510,9 @@ class PolicyNode(Node):
         if self._episodic and (terminated or truncated):
             self._end_episode(state, terminated)
         elif not command_in_flight:   # else the in-flight command acts on this state
-            self._act(state, obs, in_distribution, distance, started)
+            self._act(state, obs, in_distribution, distance, started, transition)
+            transition = None
         if transition is not None:
-            # Stored once the command is out: the learner's next update then overlaps the wait
-            # for the next state, not this state's computation.
             self._store(transition)
 
     def _start_episode(self, in_distribution: bool) -> None:
@@ -574,20 +582,50 @@ class PolicyNode(Node):
         return False
 
     def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, distance: float,
-             started: float) -> None:
+             started: float, transition: tuple | None) -> None:
         action = self._online.act(obs, deterministic=self._mode == TASK_MODE).astype(np.float64)
         np.clip(action, self._action_low, self._action_high, out=action)
         command = command_msg(action)
+        self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
+        if self._sync_updates and self._mode == RETRAINING_MODE:
+            # Lock-step sim: the sim waits for this command, so holding it until the learner
+            # has done its updates for the transitions so far keeps updates_per_step exact.
+            if transition is not None:
+                self._store(transition)
+            if self._online.behind():
+                self._deferred = (command, state, started)
+                self._counts["held_commands"] += 1
+                return
+            self._send(command, state, started)
+            return
+        self._send(command, state, started)
+        if transition is not None:
+            # Stored once the command is out: the learner's next update then overlaps the wait
+            # for the next state, not this state's computation.
+            self._store(transition)
+
+    def _send(self, command: Float64MultiArray, state: RobotState, started: float) -> None:
         self._command_pub.publish(command)
         done_ns = time.time_ns()
         self._counts["commands"] += 1
         self._last_command = command
         self._answered = state
         self._answered_at = time.monotonic()
-        self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
         self._compute.add((time.perf_counter() - started) * 1e3)
         if state.received_ns:
             self._latency.add((done_ns - state.received_ns) * 1e-6)
+
+    def _send_deferred(self) -> None:
+        """The held command goes out once the learner has caught up (or stopped learning)."""
+        if self._deferred is not None:
+            command, state, started = self._deferred
+            self._deferred = None
+            self._send(command, state, started)
+
+    def _on_caught_up(self) -> None:
+        # Learner thread: hand over to the executor thread.
+        if self._deferred is not None:
+            self._caught_up_guard.trigger()
 
     # --- episodes and resets -------------------------------------------------------------
     def _end_episode(self, state: RobotState, terminated: bool) -> None:
@@ -669,6 +707,9 @@ class PolicyNode(Node):
     def _housekeeping(self) -> None:
         now = time.monotonic()
         self._check_learner()
+        if self._deferred is not None and (not self._online.behind()
+                                           or time.perf_counter() - self._deferred[2] > 1.0):
+            self._send_deferred()   # caught up meanwhile, or the learner is stuck: never hold longer
         if self._awaiting_reset and now - self._reset_sent_at > (
                 self._reset_timeout_s if self._reset_future is not None else 0.5):
             if self._reset_future is not None:
@@ -681,6 +722,7 @@ class PolicyNode(Node):
             self._pending = None
             self._new_episode = True
             self._last_state = self._answered = None
+            self._deferred = None
             if self._last_command is not None:
                 # The actuators would hold the last command with no feedback: release them.
                 self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))
