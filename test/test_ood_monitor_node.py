@@ -15,8 +15,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32, Float64MultiArray
 from std_srvs.srv import Trigger
 
-from sero_ros.nodes.node_support import EVERY_STATE_QOS
 from sero_helpers import get_parameter, set_parameter, tiny_checkpoint, wait_diagnostics
+from sero_ros.nodes.node_support import EVERY_STATE_QOS
 from sero_ros.nodes.ood_monitor_node import OodFlag
 from sero_ros.nodes.ros_conversions import STATE_QOS, command_msg, joint_state_msg, to_stamp
 from sero_ros.tasks import TASK_NAMES, get_task
@@ -80,8 +80,9 @@ def test_one_distance_per_state_low_in_distribution(ros, stack) -> None:
     first_state, first_distance, first_flag = len(states), len(distances), len(flags)
     for _ in range(40):
         step(ros, states)
-    ros.spin_until(lambda: len(distances) - first_distance >= 40 and len(flags) - first_flag >= 40,
-                   10.0, f"a d^u for every state ({len(distances) - first_distance} d^u, {len(flags) - first_flag} flags, {len(states) - first_state} states)")
+    ros.spin_until(lambda: len(distances) - first_distance >= 40 and len(flags) - first_flag >= 40, 10.0,
+                   f"a d^u for every state ({len(distances) - first_distance} d^u, "
+                   f"{len(flags) - first_flag} flags, {len(states) - first_state} states)")
     ros.spin_for(0.5)
     assert len(states) - first_state == 40
     assert len(distances) - first_distance == 40

@@ -12,7 +12,16 @@ Modes (published on /sero/mode, latched; every switch is logged):
   and SeRO updates ('sero' with the explicit criterion, 'sero-oc' with the own one) run in
   a learner thread (``sero_ros.core.online``) that never blocks this node's callbacks.
   Improved weights reach the acting policy by one reference swap every
-  ``publish_every_updates`` updates.
+  ``publish_every_updates`` updates. The learner does at most ``updates_per_step`` updates
+  per stored transition and fewer when it cannot keep up; with ``sync_updates: true`` (a
+  lock-step simulation only) each retraining command is held until it has caught up, so
+  the loop runs at the learner's pace with exactly ``updates_per_step``.
+
+Services: /sero/set_retraining (SetBool; the reply's message is the new mode) and
+/sero/save_checkpoint (Trigger: an atomic write of the full learning state, replay buffer
+included, to ``save_path``; the save runs beside control, and a second request while one
+runs is refused). The learning state is also saved on shutdown (SIGINT/SIGTERM) when it
+changed, and every ``save_every_updates`` updates if set; ``resume: true`` starts from it.
 Switches: to ``retraining`` when d^u > ``uncertainty_threshold`` (and ``retraining_enabled``)
 or on /sero/set_retraining true; to ``task`` on /sero/set_retraining false, after
 ``in_distribution_exit_s`` seconds (robot time: state stamps) continuously in-distribution
@@ -40,7 +49,6 @@ ood_monitor_node: /sero/uncertainty_distance is only watched and reported on /di
 """
 from __future__ import annotations
 
-import math
 import os
 import threading
 import time
@@ -144,7 +152,8 @@ class PolicyNode(Node):
             updates_per_step=p("updates_per_step"), publish_every=p("publish_every_updates"),
             seed=p("seed"), on_error=self._on_learner_error,
             save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save,
-            nice=p("learner_nice"), on_caught_up=self._on_caught_up)
+            # In sync the learner is the loop's critical path and latency does not matter.
+            nice=0 if p("sync_updates") else p("learner_nice"), on_caught_up=self._on_caught_up)
 
         # Settings read on the control path (kept as attributes: get_parameter is slow).
         self._threshold: float = p("uncertainty_threshold")
@@ -316,7 +325,7 @@ class PolicyNode(Node):
             floating_range=(0.05, 60.0)))
         declare("learner_nice", 10, descriptor(
             INTEGER, "Scheduling priority of the learner thread below the control thread (Linux "
-            "nice levels; 0: the same)", read_only=True, integer_range=(0, 19)))
+            "nice levels; 0: the same; not used with sync_updates)", read_only=True, integer_range=(0, 19)))
         declare("torch_threads", 1, descriptor(
             INTEGER, "CPU threads of torch (control and learner threads share them)", read_only=True,
             integer_range=(1, 64)))
@@ -816,6 +825,10 @@ class PolicyNode(Node):
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_bad}"
         elif self._stale:
             level, message = DiagnosticStatus.WARN, f"no valid state for {now - self._last_valid_wall:.1f} s"
+        elif self._monitor_wall is not None and now - self._monitor_wall > self._stale_timeout_s:
+            level, message = DiagnosticStatus.WARN, (
+                f"{self._mode}; /sero/uncertainty_distance silent for {now - self._monitor_wall:.1f} s "
+                f"(the monitor's d^u is stale; this node uses its own)")
         else:
             level, message = DiagnosticStatus.OK, self._mode
         status = diagnostic_status(f"{self.get_name()}: control", values, level=level, message=message,
