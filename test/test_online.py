@@ -133,7 +133,7 @@ def test_learner_exception_stops_learning_and_keeps_the_last_good_weights() -> N
         rng = np.random.default_rng(4)
         online.set_enabled(True)
         add(online, 26, rng)
-        wait_for(lambda: online.stats().online_updates == 10)
+        wait_for(lambda: online.stats().online_updates == 10 and online.policy_version == 2)
         good = online.acting_policy
         good_weights = weights(good).clone()
 
