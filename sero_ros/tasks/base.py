@@ -90,3 +90,26 @@ class Task(ABC):
     def ood_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
                   init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Initial state of the OOD task (upside down / lying on the floor)."""
+
+
+class PlanarWalker(Task):
+    """Hopper and Walker2d: planar robots whose observation clips qvel, whose Normal spawn
+    is the rest pose with small uniform noise on both qpos and qvel, and whose OOD spawn is
+    a fixed lying pose at rest. Subclasses set ``spec`` and ``ood_qpos``."""
+
+    ood_qpos: np.ndarray
+    velocity_clip = 10.0
+    spawn_noise = 5e-3
+
+    def observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        return np.concatenate([qpos[1:], np.clip(qvel, -self.velocity_clip, self.velocity_clip)]).astype(np.float32)
+
+    def normal_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
+                     init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        qpos = init_qpos + rng.uniform(-self.spawn_noise, self.spawn_noise, size=init_qpos.shape)
+        qvel = init_qvel + rng.uniform(-self.spawn_noise, self.spawn_noise, size=init_qvel.shape)
+        return qpos, qvel
+
+    def ood_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
+                  init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.ood_qpos.copy(), np.zeros_like(init_qvel)

@@ -3,15 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from sero_ros.tasks.base import Task, TaskSpec
-
-# Lying face up, from the study's OOD task.
-_OOD_QPOS = np.array([-1.27287638, 0.10, -1.745327778, 0.0, 0.0, 0.0])
-_NOISE = 5e-3
-_VEL_CLIP = 10.0
+from sero_ros.tasks.base import PlanarWalker, TaskSpec
 
 
-class Hopper(Task):
+class Hopper(PlanarWalker):
+    # Lying face up, from the study's OOD task.
+    ood_qpos = np.array([-1.27287638, 0.10, -1.745327778, 0.0, 0.0, 0.0])
     spec = TaskSpec(
         name="hopper",
         env_prefix="Hopper",
@@ -28,21 +25,8 @@ class Hopper(Task):
         upc_coef=0.5,
     )
 
-    def observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-        return np.concatenate([qpos[1:], np.clip(qvel, -_VEL_CLIP, _VEL_CLIP)]).astype(np.float32)
-
     def is_in_distribution(self, qpos: np.ndarray, qvel: np.ndarray) -> bool:
         if not (np.all(np.isfinite(qpos)) and np.all(np.isfinite(qvel))):
             return False
         bounded = np.all(np.abs(qpos[2:]) < 100.0) and np.all(np.abs(qvel) < 100.0)
         return bool(bounded and qpos[1] > 0.7 and abs(qpos[2]) < 0.2)
-
-    def normal_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
-                     init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        qpos = init_qpos + rng.uniform(-_NOISE, _NOISE, size=init_qpos.shape)
-        qvel = init_qvel + rng.uniform(-_NOISE, _NOISE, size=init_qvel.shape)
-        return qpos, qvel
-
-    def ood_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
-                  init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return _OOD_QPOS.copy(), np.zeros_like(init_qvel)

@@ -3,16 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from sero_ros.tasks.base import Task, TaskSpec
-
-# Lying face down, from the study's OOD task.
-_OOD_QPOS = np.array([-1.27287638, 0.10, 1.5740085, -0.122172944, 0.0, -0.7853975,
-                      -0.122172944, 0.0, -0.7853975])
-_NOISE = 5e-3
-_VEL_CLIP = 10.0
+from sero_ros.tasks.base import PlanarWalker, TaskSpec
 
 
-class Walker2d(Task):
+class Walker2d(PlanarWalker):
+    # Lying face down, from the study's OOD task.
+    ood_qpos = np.array([-1.27287638, 0.10, 1.5740085, -0.122172944, 0.0, -0.7853975,
+                         -0.122172944, 0.0, -0.7853975])
     spec = TaskSpec(
         name="walker2d",
         env_prefix="Walker2d",
@@ -31,19 +28,6 @@ class Walker2d(Task):
         upc_coef=0.3,
     )
 
-    def observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-        return np.concatenate([qpos[1:], np.clip(qvel, -_VEL_CLIP, _VEL_CLIP)]).astype(np.float32)
-
     def is_in_distribution(self, qpos: np.ndarray, qvel: np.ndarray) -> bool:
         height, angle = qpos[1], qpos[2]
         return bool(0.9 < height < 2.0 and -0.3 < angle < 0.3)
-
-    def normal_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
-                     init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        qpos = init_qpos + rng.uniform(-_NOISE, _NOISE, size=init_qpos.shape)
-        qvel = init_qvel + rng.uniform(-_NOISE, _NOISE, size=init_qvel.shape)
-        return qpos, qvel
-
-    def ood_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
-                  init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return _OOD_QPOS.copy(), np.zeros_like(init_qvel)
