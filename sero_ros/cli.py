@@ -115,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     ros.add_argument("--updates-per-step", type=float, default=1.0, help="policy_node's updates_per_step")
     ros.add_argument("--inprocess-updates", choices=("matched", "setting"), default="matched",
                      help="in-process updates per step: what the ROS learner achieved (default) or the setting")
+    ros.add_argument("--no-sync-updates", action="store_true",
+                     help="lock-step phase: let policy_node's learner fall behind instead of holding commands")
     ros.add_argument("--phase", choices=("both", "lockstep", "latency"), default="both")
     ros.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
     ros.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a quiet one)")

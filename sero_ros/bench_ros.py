@@ -1,0 +1,823 @@
+"""``sero bench ros``: the ROS stack measured against the in-process loop, in one run.
+
+Two phases, each on a fresh three-process stack (sim_bridge_node, ood_monitor_node,
+policy_node in ``retraining`` mode with learning on), started like ``sero demo`` on a ROS
+domain of its own, stopped with SIGINT (policy first) and waited for.
+
+(a) Lock-step throughput (``sim_bridge lockstep: true``). Environment steps per second
+    through the three processes, side by side with the in-process loop: the gym env of the
+    same task variant (OOD, the retraining phase) and the same Agent / OnlineLearner doing
+    the same work per step as policy_node (stochastic action of the acting copy, d^u of the
+    new state with the same N, one stored transition, updates, a weight swap every
+    ``publish_every`` updates), from the same checkpoint. The two sides alternate in rounds
+    (``ros, in-process, ros, in-process, ...``) of equal length, so a change in the
+    machine's load hits both: during an in-process round the policy process is frozen
+    (SIGSTOP; the lock-step loop then waits with it, and the sim and the monitor are idle),
+    then continued (SIGCONT). Only whole rounds count, each measured between two of the
+    simulator's /diagnostics messages (their stamps and step counters), warm-up excluded.
+
+    Like for like: policy_node's learner thread never slows control unless told to, so by
+    itself it may do fewer updates per stored transition than asked. The bench therefore
+    runs it with ``sync_updates: true`` (each retraining command is held until the learner
+    has caught up: exactly ``updates_per_step``, the study's retraining phase over ROS), and
+    the in-process loop runs each round at the update-to-data ratio the ROS learner has
+    achieved so far (``--inprocess-updates matched``, the default). The JSON gives both
+    achieved ratios (``ros_updates_per_step``, ``inprocess_updates_per_step``) and says in
+    ``updates_per_step_matched`` whether they agree (and in ``note`` when the ROS side did
+    fewer than asked). ``--no-sync-updates`` measures the free-running learner;
+    ``--inprocess-updates setting`` makes the in-process loop do exactly the setting.
+    ``ratio`` = ``ros_steps_per_s / inprocess_steps_per_s`` (target >= 0.8).
+
+(b) Real-time control (``lockstep: false``, ``rate_hz`` = 1/dt of the task, 20 Hz for
+    HalfCheetah) with the learner running (policy_node resumes the learner state and replay
+    buffer that phase (a) saved, so updates run from the first state; non-episodic,
+    ``reset_service: ''``, so no reset handshake interrupts control).
+
+    - ``control_latency_p50_ms`` / ``_p99_ms`` / ``_max_ms``: over the measurement window
+      only, from the sim's publication of a state to policy_node's publication of its
+      command, both DDS source timestamps (taken by the publishers, so the bench's own
+      scheduling does not enter). That is the node's "state received -> command published"
+      plus the state's transport: an upper bound of it. A state is paired with the one
+      command published in its period (below); periods with none are missed, periods with
+      more are ambiguous (``extra_commands``) and give no sample. Target p99 <= 5 ms.
+      ``policy_reported_latency_*`` is the node's own measure (``latency_*`` on its
+      /diagnostics: reception -> publication, over its last <= 2000 states, so it also
+      holds the node's start-up and warm-up).
+    - ``missed_periods``: the sim publishes one state per control period; period k is the
+      interval [t_k, t_k+1) between the source timestamps of the k-th and the (k+1)-th
+      state the sim published in the window. A period is *missed* when policy_node
+      published no command in it: the sim's next step then applies a command computed for
+      an older state (held), or none. Counted over the window's ``control_periods``; a
+      period across a state the bench did not see (a stamp step of more than one dt,
+      ``unobserved_states``) is not judged. ``latency_sim_steps`` and
+      ``latency_policy_commands`` (the nodes' counters over the window) cross-check it.
+      Target 0. The raw timestamps are kept in ``latency_timing.csv`` in the log directory.
+
+Everything a node writes goes to the log directory (``--log-dir``, default a new temporary
+one, kept and named in the output). Without a shipped checkpoint for the task, a tiny
+policy is trained for the bench into the log directory (``checkpoint_source`` says so).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sero_ros.resources import params_file, shipped_checkpoint
+from sero_ros.tasks import get_task
+
+NODES = (("sim_bridge", "sim_bridge.sim_bridge_node"),
+         ("ood_monitor_node", "sero_ros.nodes.ood_monitor_node"),
+         ("policy_node", "sero_ros.nodes.policy_node"))
+SIM_STATUS, POLICY_STATUS = "sim_bridge: simulation", "policy_node: control"
+RATIO_TARGET, P99_TARGET_MS, MISSED_TARGET = 0.8, 5.0, 0
+MAX_ROUND_S = 8.0
+"""Longest round of phase (a): the frozen policy process must stay well inside DDS's
+participant lease (Fast DDS: 20 s by default) of the processes that watch it."""
+STOP_TIMEOUT_S = 15.0
+TINY_TRAINING_STEPS = 600
+UNCERTAINTY_THRESHOLD = 0.4
+
+# Fast DDS announces a new participant a few times at startup and then every 3 s; on a busy
+# machine the first announcements are often missed and a node is found seconds late. The
+# bench's processes announce every 0.2 s (as the tests do), unless the user has a profile.
+_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="sero_bench_ros" is_default_profile="true">
+    <rtps><builtin><discovery_config>
+      <leaseDuration><sec>60</sec><nanosec>0</nanosec></leaseDuration>
+      <leaseAnnouncement><sec>0</sec><nanosec>200000000</nanosec></leaseAnnouncement>
+    </discovery_config></builtin></rtps>
+  </participant>
+</profiles>
+"""
+
+
+class BenchError(RuntimeError):
+    """The bench could not measure (a node died, nothing moved): the message says why."""
+
+
+@dataclass
+class BenchRosOptions:
+    task: str = "half_cheetah"
+    checkpoint: Path | None = None
+    """Default: the shipped checkpoints/<task>.safetensors (a tiny one is trained if absent)."""
+    seconds: float = 30.0
+    """Measured seconds per phase; phase (a) gives each side this long in total."""
+    torch_threads: int = 1
+    updates_per_step: float = 1.0
+    inprocess_updates: str = "matched"
+    """matched: the in-process loop does the updates per step the ROS learner achieved;
+    setting: exactly ``updates_per_step``."""
+    sync_updates: bool = True
+    """Phase (a): policy_node holds each command until its learner has caught up
+    (``sync_updates``), so the ROS side does exactly ``updates_per_step``. False: the
+    learner runs free and falls behind when it cannot keep up."""
+    batch_size: int = 256
+    learning_starts: int = 256
+    mc_samples: int = 30
+    replay_capacity: int = 100_000
+    publish_every: int = 10
+    seed: int = 0
+    phases: tuple[str, ...] = ("lockstep", "latency")
+    log_dir: Path | None = None
+    domain_id: int | None = None
+    warmup_s: float = 2.0
+    startup_timeout_s: float = 120.0
+    progress: Callable[[str], None] | None = None
+
+
+# --- the bench's own view of the graph ------------------------------------------------------
+class _Graph:
+    """The bench's rclpy node on the stack's domain: /diagnostics (and, in phase (b), the
+    source timestamps of every state and command)."""
+
+    def __init__(self, domain_id: int):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(f"sero_bench_ros_{os.getpid()}", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.status: dict[str, list[tuple[int, dict[str, str]]]] = {}
+        """status name -> [(header stamp ns, values)] in arrival order."""
+        self._since_ns = 0
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
+        self.states: list[tuple[int, int]] = []      # (source timestamp ns, state stamp ns)
+        self.commands: list[int] = []                # source timestamp ns
+        self._timing_subscriptions: list = []
+
+    def _on_diagnostics(self, msg) -> None:
+        from sero_ros.nodes.ros_conversions import diagnostic_values, stamp_nanoseconds
+
+        stamp = stamp_nanoseconds(msg.header.stamp)
+        if stamp < self._since_ns:
+            return   # from an earlier stack, still queued here
+        for status in msg.status:
+            self.status.setdefault(status.name, []).append((stamp, diagnostic_values(status)))
+
+    def forget(self) -> None:
+        """From now on only diagnostics stamped from now on (the nodes' clocks are the system
+        clock): messages of a stack stopped earlier may still wait in this node's queue."""
+        self.status.clear()
+        self._since_ns = time.time_ns()
+
+    def watch_timing(self) -> None:
+        """Record the source timestamp of every /joint_states and command message."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+
+        from sero_ros.nodes.ros_conversions import COMMAND_TOPIC, JOINT_STATES_TOPIC, stamp_nanoseconds
+
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+
+        def on_state(msg, info) -> None:
+            self.states.append((int(info["source_timestamp"]), stamp_nanoseconds(msg.header.stamp)))
+
+        def on_command(msg, info) -> None:
+            self.commands.append(int(info["source_timestamp"]))
+
+        self._timing_subscriptions = [
+            self.node.create_subscription(JointState, JOINT_STATES_TOPIC, on_state, qos),
+            self.node.create_subscription(Float64MultiArray, COMMAND_TOPIC, on_command, qos)]
+
+    def unwatch_timing(self) -> None:
+        for subscription in self._timing_subscriptions:
+            self.node.destroy_subscription(subscription)
+        self._timing_subscriptions = []
+        self.states, self.commands = [], []
+
+    def spin_for(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            self.executor.spin_once(timeout_sec=min(0.05, left))
+
+    def spin_until(self, condition: Callable[[], bool], timeout: float, what: str,
+                   check: Callable[[], None] = lambda: None) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            check()
+            if time.monotonic() > deadline:
+                raise BenchError(f"no {what} within {timeout:g} s")
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def count(self, name: str) -> int:
+        return len(self.status.get(name, ()))
+
+    def latest(self, name: str) -> tuple[int, dict[str, str]] | None:
+        messages = self.status.get(name)
+        return messages[-1] if messages else None
+
+    def next_status(self, name: str, check: Callable[[], None],
+                    timeout: float = 10.0) -> tuple[int, dict[str, str]]:
+        """The first message of ``name`` that arrives from now on."""
+        seen = self.count(name)
+        self.spin_until(lambda: self.count(name) > seen, timeout, f"/diagnostics from '{name}'", check)
+        return self.status[name][seen]
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def _wait_for_learning(graph: _Graph, stack: "_Stack", timeout: float) -> None:
+    """Until policy_node reports online updates (this stack's: see ``_Graph.forget``)."""
+    def learning() -> bool:
+        latest = graph.latest(POLICY_STATUS)
+        return latest is not None and _number(latest[1], "online_updates", 0) > 0
+
+    graph.spin_until(learning, timeout, "learning in policy_node (online_updates > 0)", stack.check)
+
+
+def _number(values: dict[str, str], key: str, default: float = math.nan) -> float:
+    try:
+        return float(values[key])
+    except (KeyError, ValueError):
+        return default
+
+
+# --- the node processes ----------------------------------------------------------------------
+class _Stack:
+    """sim_bridge_node, ood_monitor_node and policy_node as processes (like ``sero demo``)."""
+
+    def __init__(self, label: str, arguments: dict[str, list[str]], env: dict[str, str], log_dir: Path):
+        self.label = label
+        self.log_dir = log_dir
+        self.processes: dict[str, subprocess.Popen] = {}
+        self.exit_codes: dict[str, int] = {}
+        for name, module in NODES:
+            log = (log_dir / f"{label}_{name}.log").open("w")
+            # A session of their own: a Ctrl-C in the terminal reaches only the bench, which
+            # then stops them in order.
+            self.processes[name] = subprocess.Popen(
+                [sys.executable, "-m", module, "--ros-args", *arguments[name]], env=env,
+                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+            log.close()
+        self._frozen = False
+
+    def check(self) -> None:
+        """BenchError naming the node (and its log) when one has stopped by itself."""
+        for name, process in self.processes.items():
+            code = process.poll()
+            if code is not None:
+                log = self.log_dir / f"{self.label}_{name}.log"
+                tail = "\n".join(log.read_text(errors="replace").splitlines()[-15:])
+                raise BenchError(f"{name} exited with code {code} during the {self.label} phase "
+                                 f"(log {log}):\n{tail}")
+
+    def freeze_policy(self) -> None:
+        self.processes["policy_node"].send_signal(signal.SIGSTOP)
+        self._frozen = True
+
+    def thaw_policy(self) -> None:
+        self.processes["policy_node"].send_signal(signal.SIGCONT)
+        self._frozen = False
+
+    def cpu_seconds(self) -> float:
+        """User + system CPU time of the three processes (all their threads) so far."""
+        ticks = os.sysconf("SC_CLK_TCK")
+        total = 0.0
+        for process in self.processes.values():
+            try:
+                with open(f"/proc/{process.pid}/stat") as stat:
+                    fields = stat.read().rsplit(")", 1)[1].split()
+                total += (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
+            except (OSError, IndexError, ValueError):
+                return math.nan
+        return total
+
+    def stop(self) -> dict[str, int]:
+        """SIGINT, policy first (it saves while the others still run), then wait for all."""
+        if self._frozen:
+            self.thaw_policy()
+        for name in reversed(list(self.processes)):
+            if self.processes[name].poll() is None:
+                self.processes[name].send_signal(signal.SIGINT)
+        for name, process in self.processes.items():
+            try:
+                self.exit_codes[name] = process.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+                self.exit_codes[name] = -signal.SIGKILL
+        return self.exit_codes
+
+
+def _param(value: object) -> str:
+    """A value as ``-p name:=VALUE`` takes it (YAML): '' for an empty string."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    text = str(value)
+    return text if text else "''"
+
+
+def _learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
+    """policy_node's parameters that fix the work per step, as the in-process loop has them
+    (given explicitly, whatever the params file says)."""
+    spec = get_task(options.task).spec
+    return {"checkpoint": checkpoint, "initial_mode": "retraining", "retraining_enabled": True,
+            "in_distribution_exit_s": 0.0, "criterion": "own", "divergence": "sampled",
+            "aux_coef": float(spec.aux_coef), "upc_coef": float(spec.upc_coef),
+            "uncertainty_threshold": UNCERTAINTY_THRESHOLD, "mc_samples": options.mc_samples,
+            "updates_per_step": float(options.updates_per_step), "batch_size": options.batch_size,
+            "replay_capacity": options.replay_capacity, "publish_every_updates": options.publish_every,
+            "torch_threads": options.torch_threads, "diagnostics_period_s": 0.2}
+
+
+def _arguments(task: str, sim: dict, monitor: dict, policy: dict) -> dict[str, list[str]]:
+    params = params_file(task)
+    common = ["--params-file", str(params)] if params.is_file() else []
+    result = {}
+    for name, values in (("sim_bridge", sim), ("ood_monitor_node", monitor), ("policy_node", policy)):
+        args = list(common)
+        for key, value in {"task": task, **values}.items():
+            args += ["-p", f"{key}:={_param(value)}"]
+        result[name] = args
+    return result
+
+
+# --- the in-process loop -----------------------------------------------------------------------
+class _InProcessLoop:
+    """policy_node's work per step without ROS: gym env (OOD variant), the same Agent and
+    OnlineLearner (its thread not started: updates run inline, the study's loop)."""
+
+    def __init__(self, options: BenchRosOptions, checkpoint: Path):
+        import torch
+
+        from sero_ros.core.agent import Agent
+        from sero_ros.core.learner import method_config
+        from sero_ros.core.online import OnlineLearner
+        from sero_ros.core.replay import ReplayBuffer
+        from sim_bridge.envs import make_env
+
+        torch.manual_seed(options.seed)
+        self._torch = torch
+        task = get_task(options.task)
+        spec = task.spec
+        self.replay = ReplayBuffer(spec.obs_size, spec.action_size, options.replay_capacity)
+        agent, _ = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
+                              mc_samples=options.mc_samples)
+        # What policy_node is given (``_learner_params``): sero-oc, the task's lambda and c.
+        config = method_config("sero-oc", spec.aux_coef, spec.upc_coef, batch_size=options.batch_size,
+                               divergence="sampled", uncertainty_threshold=UNCERTAINTY_THRESHOLD)
+        if agent.policy_org is None:
+            agent.begin_retraining(config)
+        else:
+            agent.learner.set_config(**config.as_dict())
+        self.agent = agent
+        self.estimator = agent.uncertainty_estimator()
+        self.online = OnlineLearner(agent, self.replay, learning_starts=options.learning_starts,
+                                    publish_every=options.publish_every, seed=options.seed)
+        self.learning_starts = options.learning_starts
+        self.env = make_env(options.task, "ood")
+        self.low, self.high = self.env.action_space.low, self.env.action_space.high
+        self.obs, info = self.env.reset(seed=options.seed)
+        self.in_distribution = info["in_distribution"]
+        self.distance = self._distance(self.obs)
+        self.transitions = self.updates = 0
+        """Measured so far (``run``): the in-process loop's own update-to-data bookkeeping."""
+
+    def _distance(self, obs: np.ndarray) -> float:
+        return float(self.estimator(self._torch.as_tensor(obs)))
+
+    def _step(self) -> None:
+        """policy_node's control work for one state: act, step, d^u of the new state, store."""
+        action = self.online.act(self.obs, deterministic=False).astype(np.float64)
+        np.clip(action, self.low, self.high, out=action)
+        next_obs, _, terminated, truncated, info = self.env.step(action)
+        next_distance = self._distance(next_obs)
+        self.online.add_transition(self.obs, action, next_obs, info["task_reward"], terminated,
+                                   self.in_distribution, self.distance, next_distance)
+        if terminated or truncated:
+            next_obs, info = self.env.reset()
+            next_distance = self._distance(next_obs)
+        self.obs, self.in_distribution, self.distance = next_obs, info["in_distribution"], next_distance
+
+    def warm_up(self, seconds: float, updates_per_step: float, timeout_s: float) -> None:
+        """Fill the buffer to ``learning_starts`` (no updates, as the node's first states),
+        then run ``seconds`` with updates; nothing of it is measured."""
+        deadline = time.monotonic() + timeout_s
+        while len(self.replay) < self.learning_starts and time.monotonic() < deadline:
+            self._step()
+        credit, started = 0.0, time.perf_counter()
+        while time.perf_counter() - started < seconds:
+            self._step()
+            credit += updates_per_step
+            while credit >= 1.0:
+                self.online.update_once()
+                credit -= 1.0
+
+    def run(self, seconds: float, updates_per_step: float) -> dict[str, float]:
+        """Steps for ``seconds``. Updates keep the loop's cumulative updates / transitions over
+        all measured runs at ``updates_per_step`` (the ROS side's cumulative ratio so far when
+        matched), so rounds of different step counts still add up to the same ratio."""
+        transitions, updates = self.transitions, self.updates
+        cpu, started = time.process_time(), time.perf_counter()
+        while time.perf_counter() - started < seconds:
+            self._step()
+            self.transitions += 1
+            if len(self.replay) >= self.learning_starts:
+                while self.updates < math.floor(updates_per_step * self.transitions + 1e-9):
+                    self.online.update_once()
+                    self.updates += 1
+        return {"seconds": time.perf_counter() - started, "cpu_s": time.process_time() - cpu,
+                "steps": self.transitions - transitions, "updates": self.updates - updates,
+                "transitions": self.transitions - transitions}
+
+
+# --- helpers ---------------------------------------------------------------------------------------
+def _use_discovery_profile(log_dir: Path) -> None:
+    """Fast discovery for this process and the nodes (they inherit it), unless the user has
+    a Fast DDS profile of their own. Fast DDS reads it at this process's first participant."""
+    if "FASTRTPS_DEFAULT_PROFILES_FILE" not in os.environ:
+        profile = log_dir / "fastdds_profile.xml"
+        profile.write_text(_DISCOVERY_PROFILE)
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
+
+
+def _environment(log_dir: Path, domain_id: int) -> dict[str, str]:
+    return dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1",
+                ROS_LOG_DIR=str(log_dir / "ros_log"))
+
+
+def _quiet_domain(requested: int | None) -> tuple[int, _Graph]:
+    """The bench's graph on a domain where nobody else is heard (others' tests, a demo)."""
+    if requested is not None:
+        return requested, _Graph(requested)
+    start = zlib.crc32(f"sero_bench_ros:{os.getpid()}".encode())
+    for attempt in range(12):
+        domain_id = 1 + (start + attempt * 37) % 232   # Fast DDS's default ports allow <= 232
+        graph = _Graph(domain_id)
+        graph.spin_for(0.3)
+        if len(graph.node.get_node_names()) <= 1:
+            return domain_id, graph
+        graph.close()
+    raise BenchError("no quiet ROS domain found (12 tried); pass one with --domain-id")
+
+
+def _checkpoint(options: BenchRosOptions, log_dir: Path, say: Callable[[str], None]) -> tuple[Path, str]:
+    if options.checkpoint is not None:
+        if not Path(options.checkpoint).is_file():
+            raise FileNotFoundError(f"checkpoint not found: {options.checkpoint}")
+        return Path(options.checkpoint).resolve(), "given"
+    shipped = shipped_checkpoint(options.task)
+    if shipped.is_file():
+        return shipped.resolve(), "shipped"
+    from sero_ros.offline import RunOptions, train
+
+    say(f"no shipped checkpoint {shipped}: training a tiny one ({TINY_TRAINING_STEPS} steps) for the bench")
+    out = log_dir / "tiny_checkpoint"
+    path = train(RunOptions(task=options.task, steps=TINY_TRAINING_STEPS, out_dir=out, seed=options.seed,
+                            eval_every=10**9, eval_episodes=1, save_every=10**9, replay_capacity=10_000,
+                            random_steps=TINY_TRAINING_STEPS, progress=False))
+    return path.resolve(), (f"trained for the bench: {TINY_TRAINING_STEPS} SAC steps on random actions "
+                            f"(no shipped checkpoint at {shipped}); same network sizes, untrained behaviour")
+
+
+def _percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(values, [50, 99])
+    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(float(max(values)), 3)}
+
+
+def _round(value: float, digits: int = 3) -> float | None:
+    return None if value is None or not math.isfinite(value) else round(value, digits)
+
+
+def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: int) -> dict:
+    """Missed control periods and state-to-command times from source timestamps.
+
+    ``states``: (publication time, stamp) of every state the sim published in the window, in
+    order; ``commands``: publication times of the policy's commands. Period k runs from the
+    k-th state's publication to the (k+1)-th's; it is missed when no command was published in
+    it. ``latencies_ms``: publication of a state to that of the one command in its period
+    (periods with two or more, ``extra_commands``, are ambiguous and give none). A stamp step
+    other than one ``dt`` means the bench did not see a state: the period across the gap is
+    not judged (``unobserved_states`` counts the missing states).
+    """
+    commands = sorted(commands)
+    index = np.searchsorted(np.asarray(commands, dtype=np.int64),
+                            np.asarray([t for t, _ in states], dtype=np.int64), side="left")
+    periods = missed = extra = unobserved = 0
+    latencies: list[float] = []
+    tolerance = max(dt_ns // 1000, 1000)
+    for k in range(len(states) - 1):
+        (start, stamp), (end, next_stamp) = states[k], states[k + 1]
+        gap = next_stamp - stamp
+        if abs(gap - dt_ns) > tolerance:
+            if gap > dt_ns:
+                unobserved += max(round(gap / dt_ns) - 1, 0)
+            continue
+        periods += 1
+        first, last = int(index[k]), int(index[k + 1])
+        published = last - first
+        if published == 0:
+            missed += 1
+        elif published == 1:   # then it answers this state: the node answers in order
+            latencies.append((commands[first] - start) * 1e-6)
+        else:                  # a late answer and this state's: which is which is unknown
+            extra += published - 1
+    return {"control_periods": periods, "missed_periods": missed, "extra_commands": extra,
+            "unobserved_states": unobserved, "latencies_ms": latencies}
+
+
+# --- phase (a) ---------------------------------------------------------------------------------------
+def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph: _Graph, log_dir: Path,
+                    say: Callable[[str], None]) -> tuple[dict, Path]:
+    saved = log_dir / "lockstep_policy.safetensors"
+    arguments = _arguments(
+        options.task,
+        sim={"spawn": "ood", "lockstep": True, "seed": options.seed, "diagnostics_period_s": 0.2},
+        monitor={"checkpoint": checkpoint, "torch_threads": options.torch_threads,
+                 "mc_samples": options.mc_samples},
+        policy={**_learner_params(options, checkpoint), "learning_starts": options.learning_starts,
+                "sync_updates": options.sync_updates, "seed": options.seed, "save_path": saved,
+                "save_on_shutdown": True, "save_replay": True,
+                # A frozen round is neither stale input nor a lost reset: without these the
+                # node would send a zero command (a second command in flight in the lock-step
+                # loop) or a second reset on thawing.
+                "stale_timeout_s": 600.0, "reset_timeout_s": 600.0})
+    say("phase (a): lock-step stack starting")
+    loop = _InProcessLoop(options, checkpoint)
+    graph.forget()   # only this stack's diagnostics count
+    stack = _Stack("lockstep", arguments, env, log_dir)
+    try:
+        _wait_for_learning(graph, stack, options.startup_timeout_s)
+        graph.spin_for(options.warmup_s)
+        stack.check()
+        stack.freeze_policy()
+        loop.warm_up(options.warmup_s, options.updates_per_step, options.startup_timeout_s)
+
+        rounds = max(2, math.ceil(options.seconds / MAX_ROUND_S))
+        round_s = options.seconds / rounds
+        say(f"phase (a): {rounds} rounds of {round_s:.1f} s per side")
+        details = []
+        ros_updates = ros_transitions = 0.0
+        for _ in range(rounds):
+            stack.thaw_policy()
+            graph.spin_for(0.5)                                      # settle, not counted
+            sim0 = graph.next_status(SIM_STATUS, stack.check)
+            policy0 = graph.next_status(POLICY_STATUS, stack.check)
+            cpu0 = stack.cpu_seconds()
+            graph.spin_for(round_s)
+            sim1 = graph.next_status(SIM_STATUS, stack.check)
+            policy1 = graph.next_status(POLICY_STATUS, stack.check)
+            cpu1 = stack.cpu_seconds()
+            stack.freeze_policy()
+            seconds = (sim1[0] - sim0[0]) * 1e-9
+            steps = _number(sim1[1], "steps") - _number(sim0[1], "steps")
+            transitions = _number(policy1[1], "transitions") - _number(policy0[1], "transitions")
+            updates = _number(policy1[1], "online_updates") - _number(policy0[1], "online_updates")
+            if steps <= 0:
+                raise BenchError(f"the lock-step loop did not move in a {seconds:.1f} s round "
+                                 f"(logs in {log_dir})")
+            ros_updates, ros_transitions = ros_updates + updates, ros_transitions + transitions
+            ros_utd = ros_updates / ros_transitions if ros_transitions > 0 else 0.0
+            inprocess_setting = ros_utd if options.inprocess_updates == "matched" else options.updates_per_step
+            local = loop.run(round_s, inprocess_setting)
+            details.append({"ros_seconds": seconds, "ros_steps": steps, "ros_transitions": transitions,
+                            "ros_updates": updates, "ros_cpu_s": cpu1 - cpu0,
+                            **{f"inprocess_{key}": value for key, value in local.items()},
+                            "inprocess_updates_per_step_setting": inprocess_setting})
+        stack.thaw_policy()
+        final = graph.latest(POLICY_STATUS)[1]
+        sim_final = graph.latest(SIM_STATUS)[1]
+    finally:
+        codes = stack.stop()
+
+    total = lambda key: sum(d[key] for d in details)  # noqa: E731
+    ros_rate = total("ros_steps") / total("ros_seconds")
+    local_rate = total("inprocess_steps") / total("inprocess_seconds")
+    ros_utd = total("ros_updates") / max(total("ros_transitions"), 1)
+    local_utd = total("inprocess_updates") / max(total("inprocess_transitions"), 1)
+    result = {
+        "ros_steps_per_s": round(ros_rate, 2),
+        "inprocess_steps_per_s": round(local_rate, 2),
+        "ratio": round(ros_rate / local_rate, 3),
+        "ratio_target": RATIO_TARGET,
+        "updates_per_step_setting": options.updates_per_step,
+        "sync_updates": options.sync_updates,
+        "inprocess_updates": options.inprocess_updates,
+        "ros_updates_per_step": round(ros_utd, 3),
+        "inprocess_updates_per_step": round(local_utd, 3),
+        "updates_per_step_matched": abs(ros_utd - local_utd) <= 0.05 * max(ros_utd, local_utd, 0.1),
+        "ros_updates_per_s": round(total("ros_updates") / total("ros_seconds"), 2),
+        "inprocess_updates_per_s": round(total("inprocess_updates") / total("inprocess_seconds"), 2),
+        "ros_cpu_cores": _round(total("ros_cpu_s") / total("ros_seconds")),
+        "inprocess_cpu_cores": _round(total("inprocess_cpu_s") / total("inprocess_seconds")),
+        "ros_cpu_ms_per_step": _round(total("ros_cpu_s") / total("ros_steps") * 1e3),
+        "inprocess_cpu_ms_per_step": _round(total("inprocess_cpu_s") / total("inprocess_steps") * 1e3),
+        "cpu_per_step_ratio": _round(total("inprocess_cpu_s") / total("inprocess_steps")
+                                     / (total("ros_cpu_s") / total("ros_steps"))),
+        "lockstep_policy_compute_p50_ms": _round(_number(final, "compute_p50_ms")),
+        "lockstep_policy_compute_p99_ms": _round(_number(final, "compute_p99_ms")),
+        "lockstep_rounds": len(details),
+        "lockstep_ros_seconds": round(total("ros_seconds"), 2),
+        "lockstep_inprocess_seconds": round(total("inprocess_seconds"), 2),
+        "ros_steps": int(total("ros_steps")), "inprocess_steps": int(total("inprocess_steps")),
+        "ros_resent_commands": int(_number(final, "resent", 0)),
+        "sim_commands_ignored": int(_number(sim_final, "commands_ignored", 0)),
+        "ros_episodes": int(_number(final, "episodes", 0)),
+        "lockstep_rounds_detail": [{k: _round(v) for k, v in d.items()} for d in details],
+        "lockstep_exit_codes": codes,
+    }
+    if ros_utd < 0.95 * options.updates_per_step:
+        result["note"] = (
+            f"policy_node's learner did {ros_utd:.3f} updates per step of the "
+            f"{options.updates_per_step:g} asked"
+            + ("" if options.sync_updates else " (sync_updates off: it never slows the lock-step loop)")
+            + "; "
+            + (f"the in-process loop was run at the same {local_utd:.3f} (like for like)"
+               if options.inprocess_updates == "matched" else
+               f"the in-process loop did {local_utd:.3f}: NOT like for like"))
+    return result, saved
+
+
+def _write_timing(path: Path, states: list[tuple[int, int]], commands: list[int]) -> None:
+    """The raw source timestamps of phase (b), one event a line, for a closer look."""
+    events = [(t, "state", stamp) for t, stamp in states] + [(t, "command", "") for t in commands]
+    with path.open("w") as out:
+        out.write("source_timestamp_ns,event,state_stamp_ns\n")
+        for t, kind, stamp in sorted(events):
+            out.write(f"{t},{kind},{stamp}\n")
+
+
+# --- phase (b) ---------------------------------------------------------------------------------------
+def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path | None, env: dict,
+                   graph: _Graph, log_dir: Path, say: Callable[[str], None]) -> dict:
+    spec = get_task(options.task).spec
+    rate_hz = 1.0 / spec.dt
+    resume = resume_from is not None and resume_from.is_file()
+    arguments = _arguments(
+        options.task,
+        sim={"spawn": "ood", "lockstep": False, "rate_hz": rate_hz, "seed": options.seed + 1,
+             "diagnostics_period_s": 0.2},
+        monitor={"checkpoint": checkpoint, "torch_threads": options.torch_threads,
+                 "mc_samples": options.mc_samples},
+        policy={**_learner_params(options, checkpoint),
+                "learning_starts": options.learning_starts if resume else options.batch_size,
+                "sync_updates": False,   # real time: the learner never holds a command
+                "seed": options.seed + 1,
+                "save_path": resume_from if resume else log_dir / "latency_policy.safetensors",
+                "resume": resume, "save_on_shutdown": False, "reset_service": ""})
+    say(f"phase (b): real-time stack at {rate_hz:g} Hz starting"
+        + (" (resuming the learner of phase (a))" if resume else ""))
+    graph.forget()   # only this stack's diagnostics count
+    stack = _Stack("latency", arguments, env, log_dir)
+    try:
+        _wait_for_learning(graph, stack, options.startup_timeout_s)
+        graph.spin_for(options.warmup_s)
+        graph.watch_timing()
+        graph.spin_for(0.5)   # the new subscriptions match; not counted
+        sim0 = graph.next_status(SIM_STATUS, stack.check)
+        policy0 = graph.next_status(POLICY_STATUS, stack.check)
+        say(f"phase (b): measuring {options.seconds:g} s")
+        wall = time.monotonic()
+        graph.spin_for(options.seconds)
+        sim1 = graph.next_status(SIM_STATUS, stack.check)
+        policy1 = graph.next_status(POLICY_STATUS, stack.check)
+        wall = time.monotonic() - wall
+        stack.check()
+        states = [s for s in graph.states if sim0[0] <= s[0] <= sim1[0]]
+        commands = [c for c in graph.commands if sim0[0] <= c <= sim1[0] + 10**9]
+        graph.unwatch_timing()
+        _write_timing(log_dir / "latency_timing.csv", states, commands)
+    finally:
+        codes = stack.stop()
+
+    window_s = (sim1[0] - sim0[0]) * 1e-9
+    periods = control_periods(states, commands, round(spec.dt * 1e9))
+    latencies = periods.pop("latencies_ms")
+    window = _percentiles(latencies)
+    values = policy1[1]
+    reported = {k: _round(_number(values, f"latency_{k}_ms")) for k in ("p50", "p99", "max")}
+    updates = _number(values, "online_updates") - _number(policy0[1], "online_updates")
+    return {
+        "control_rate_hz": round(rate_hz, 3),
+        "control_latency_p50_ms": window["p50"],
+        "control_latency_p99_ms": window["p99"],
+        "control_latency_max_ms": window["max"],
+        "control_latency_samples": len(latencies),
+        "control_latency_definition": "sim publishes state -> policy_node publishes its command "
+                                      "(DDS source timestamps), measurement window only",
+        "control_latency_p99_target_ms": P99_TARGET_MS,
+        "policy_reported_latency_p50_ms": reported["p50"],
+        "policy_reported_latency_p99_ms": reported["p99"],
+        "policy_reported_latency_max_ms": reported["max"],
+        "policy_compute_p50_ms": _round(_number(values, "compute_p50_ms")),
+        "policy_compute_p99_ms": _round(_number(values, "compute_p99_ms")),
+        "missed_periods": int(periods["missed_periods"]),
+        "missed_periods_target": MISSED_TARGET,
+        **{k: int(v) for k, v in periods.items() if k != "missed_periods"},
+        "latency_seconds": round(window_s, 2),
+        "latency_wall_s": round(wall, 2),
+        "latency_sim_steps": int(_number(sim1[1], "steps") - _number(sim0[1], "steps")),
+        "latency_policy_commands": int(_number(values, "commands") - _number(policy0[1], "commands")),
+        "latency_sim_step_rate_hz": _round(_number(sim1[1], "step_rate_hz")),
+        "latency_learner_updates": int(updates),
+        "latency_learner_updates_per_s": _round(updates / window_s if window_s > 0 else math.nan),
+        "latency_learner_resumed": resume,
+        "latency_exit_codes": codes,
+    }
+
+
+# --- the bench -----------------------------------------------------------------------------------------
+def bench_ros(options: BenchRosOptions) -> dict:
+    """Both phases (``options.phases``); the JSON-ready result (module docstring)."""
+    import torch
+
+    say = options.progress or (lambda message: None)
+    if options.seconds <= 0:
+        raise ValueError(f"seconds must be > 0, got {options.seconds}")
+    if options.inprocess_updates not in ("matched", "setting"):
+        raise ValueError(f"inprocess_updates must be matched or setting, got {options.inprocess_updates!r}")
+    get_task(options.task)  # an unknown task fails here, before anything starts
+    log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="sero_bench_ros_")).resolve()
+    log_dir.mkdir(parents=True, exist_ok=True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(options.torch_threads)
+    try:
+        return _bench(options, log_dir, say)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _bench(options: BenchRosOptions, log_dir: Path, say: Callable[[str], None]) -> dict:
+    started = time.monotonic()
+    checkpoint, checkpoint_source = _checkpoint(options, log_dir, say)
+    domain_id, graph = None, None
+    result: dict = {"task": options.task, "checkpoint": str(checkpoint), "checkpoint_source": checkpoint_source,
+                    "seconds_per_phase": options.seconds, "torch_threads": options.torch_threads,
+                    "batch_size": options.batch_size, "learning_starts": options.learning_starts,
+                    "mc_samples": options.mc_samples,
+                    "cpu_count": os.cpu_count(), "load_average_1m": round(os.getloadavg()[0], 2)}
+    try:
+        _use_discovery_profile(log_dir)
+        domain_id, graph = _quiet_domain(options.domain_id)
+        env = _environment(log_dir, domain_id)
+        result["ros_domain_id"] = domain_id
+        saved = None
+        if "lockstep" in options.phases:
+            lockstep, saved = _lockstep_phase(options, checkpoint, env, graph, log_dir, say)
+            result.update(lockstep)
+        if "latency" in options.phases:
+            result.update(_latency_phase(options, checkpoint, saved, env, graph, log_dir, say))
+    finally:
+        if graph is not None:
+            graph.close()
+    met = {}
+    if "ratio" in result:
+        met["ratio"] = result["ratio"] >= RATIO_TARGET
+    if "control_latency_p99_ms" in result:
+        p99 = result["control_latency_p99_ms"]
+        met["control_latency_p99"] = p99 is not None and p99 <= P99_TARGET_MS
+        met["missed_periods"] = result["missed_periods"] <= MISSED_TARGET
+    result["targets_met"] = met
+    result["wall_s"] = round(time.monotonic() - started, 1)
+    result["log_dir"] = str(log_dir)
+    return result
+
+
+def run_cli(args) -> int:
+    """``sero bench ros`` (arguments from sero_ros.cli)."""
+    def say(message: str) -> None:
+        print(f"sero bench ros: {message}", file=sys.stderr, flush=True)
+
+    options = BenchRosOptions(task=args.task, checkpoint=args.checkpoint, seconds=args.seconds,
+                              torch_threads=args.threads or 1, updates_per_step=args.updates_per_step,
+                              inprocess_updates=args.inprocess_updates, sync_updates=not args.no_sync_updates,
+                              phases=("lockstep", "latency") if args.phase == "both" else (args.phase,),
+                              log_dir=args.log_dir, domain_id=args.domain_id, progress=say)
+    try:
+        result = bench_ros(options)
+    except BenchError as error:
+        print(f"sero bench ros: error: {error}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            if key.endswith("_detail"):
+                continue
+            print(f"{key:>34}: {value}")
+    return 0

@@ -1,0 +1,146 @@
+"""``sero bench ros``: a short run of both phases gives every key with sane values (not the
+targets: those belong to the benchmark), and the control-period bookkeeping on hand-made
+timestamps."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+import sero_ros.bench_ros as bench_ros_module
+from sero_ros.bench_ros import BenchRosOptions, bench_ros, control_periods
+from sero_ros.cli import build_parser
+from sero_ros.offline import RunOptions, train
+
+DT_NS = 50_000_000  # HalfCheetah: 20 Hz
+KEYS = ("ros_steps_per_s", "inprocess_steps_per_s", "ratio", "control_latency_p50_ms",
+        "control_latency_p99_ms", "missed_periods")
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bench-ros-tiny")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # on a busy 2-core machine torch's default of 2 is ~20x slower here
+    try:
+        return train(RunOptions(task="half_cheetah", steps=300, out_dir=out, eval_every=10**9, eval_episodes=1,
+                                save_every=10**9, replay_capacity=1000, random_steps=300, batch_size=64,
+                                progress=False))
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def result(tiny_checkpoint: Path, tmp_path_factory) -> dict:
+    return bench_ros(BenchRosOptions(checkpoint=tiny_checkpoint, seconds=2.0, batch_size=64, learning_starts=64,
+                                     warmup_s=0.5, log_dir=tmp_path_factory.mktemp("bench-ros-logs")))
+
+
+def test_the_json_has_every_key(result: dict) -> None:
+    for key in KEYS:
+        assert key in result, key
+    for key in ("ros_updates_per_step", "inprocess_updates_per_step", "ros_updates_per_s",
+                "inprocess_updates_per_s", "control_periods", "latency_seconds", "lockstep_ros_seconds",
+                "lockstep_inprocess_seconds", "torch_threads", "task", "checkpoint", "log_dir"):
+        assert key in result, key
+
+
+def test_rates_are_positive_and_the_ratio_is_theirs(result: dict) -> None:
+    assert result["ros_steps_per_s"] > 0
+    assert result["inprocess_steps_per_s"] > 0
+    assert result["ratio"] == pytest.approx(result["ros_steps_per_s"] / result["inprocess_steps_per_s"], rel=0.01)
+    assert result["lockstep_ros_seconds"] > 0 and result["lockstep_inprocess_seconds"] > 0
+
+
+def test_both_sides_learned_like_for_like(result: dict) -> None:
+    assert result["ros_updates_per_s"] > 0 and result["inprocess_updates_per_s"] > 0
+    # sync_updates (the default): the ROS learner does the setting, 1 per step (window edges
+    # between two /diagnostics messages may catch an update of the step before)
+    assert result["sync_updates"] is True and result["updates_per_step_setting"] == 1.0
+    assert result["ros_updates_per_step"] == pytest.approx(1.0, abs=0.1)
+    # matched (the default): the in-process loop does what the ROS learner achieved
+    assert result["inprocess_updates_per_step"] == pytest.approx(result["ros_updates_per_step"], abs=0.02)
+    assert result["updates_per_step_matched"] is True
+
+
+def test_latency_percentiles_and_missed_periods(result: dict) -> None:
+    p50, p99 = result["control_latency_p50_ms"], result["control_latency_p99_ms"]
+    assert 0 < p50 <= p99 < 1000
+    assert result["control_latency_samples"] > 0
+    assert isinstance(result["missed_periods"], int)
+    assert 0 <= result["missed_periods"] <= result["control_periods"]
+    assert result["control_periods"] > 0
+    assert result["control_rate_hz"] == pytest.approx(20.0)
+    assert result["latency_sim_steps"] > 0 and result["latency_learner_updates"] > 0
+
+
+def test_every_node_stopped_cleanly(result: dict) -> None:
+    assert set(result["lockstep_exit_codes"].values()) == {0}, result["lockstep_exit_codes"]
+    assert set(result["latency_exit_codes"].values()) == {0}, result["latency_exit_codes"]
+    assert (Path(result["log_dir"]) / "latency_timing.csv").is_file()
+
+
+# --- control periods on hand-made timestamps -------------------------------------------------------
+def _states(count: int, start_ns: int = 10**12) -> list[tuple[int, int]]:
+    return [(start_ns + k * DT_NS, k * DT_NS) for k in range(count)]
+
+
+def test_one_command_per_period_gives_its_latency() -> None:
+    states = _states(11)
+    commands = [t + 3_000_000 for t, _ in states]
+    periods = control_periods(states, commands, DT_NS)
+    assert periods["control_periods"] == 10 and periods["missed_periods"] == 0
+    assert periods["extra_commands"] == 0 and periods["unobserved_states"] == 0
+    assert periods["latencies_ms"] == pytest.approx([3.0] * 10)
+
+
+def test_a_period_without_a_command_is_missed_and_a_late_answer_is_no_sample() -> None:
+    states = _states(6)
+    commands = [t + 2_000_000 for t, _ in states]
+    commands[2] = states[3][0] + 1_000_000   # the answer to state 2 comes after state 3
+    periods = control_periods(states, commands, DT_NS)
+    assert periods["missed_periods"] == 1          # period 2: nothing published in it
+    assert periods["extra_commands"] == 1          # period 3: the late answer and its own
+    assert len(periods["latencies_ms"]) == 3       # periods 0, 1, 4
+
+
+def test_a_state_the_bench_did_not_see_leaves_its_period_unjudged() -> None:
+    states = _states(6)
+    del states[3]
+    commands = [t + 2_000_000 for t, _ in states]
+    periods = control_periods(states, commands, DT_NS)
+    assert periods["unobserved_states"] == 1
+    assert periods["control_periods"] == 3 and periods["missed_periods"] == 0   # 4 pairs, 1 across the gap
+
+
+def test_no_states_no_periods() -> None:
+    periods = control_periods([], [], DT_NS)
+    assert periods["control_periods"] == 0 and periods["latencies_ms"] == []
+
+
+# --- the rest of the surface ----------------------------------------------------------------------
+def test_without_a_shipped_checkpoint_a_tiny_one_is_trained(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(bench_ros_module, "shipped_checkpoint", lambda task: tmp_path / "absent.safetensors")
+    monkeypatch.setattr(bench_ros_module, "TINY_TRAINING_STEPS", 300)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)   # as bench_ros does before it trains
+    try:
+        path, source = bench_ros_module._checkpoint(BenchRosOptions(), tmp_path, lambda message: None)
+    finally:
+        torch.set_num_threads(threads)
+    assert path.is_file() and path.is_relative_to(tmp_path)
+    assert "trained for the bench" in source
+
+
+def test_cli_arguments() -> None:
+    args = build_parser().parse_args(["bench", "ros", "--seconds", "3", "--phase", "latency", "--json"])
+    assert (args.bench, args.seconds, args.phase, args.json) == ("ros", 3.0, "latency", True)
+    assert args.task == "half_cheetah" and args.checkpoint is None and args.inprocess_updates == "matched"
+
+
+def test_bad_options_fail_before_anything_starts(tmp_path: Path) -> None:
+    with pytest.raises(ValueError):
+        bench_ros(BenchRosOptions(seconds=0, log_dir=tmp_path))
+    with pytest.raises(ValueError):
+        bench_ros(BenchRosOptions(inprocess_updates="more", log_dir=tmp_path))
