@@ -163,10 +163,12 @@ def main(argv: list[str] | None = None) -> int:
             if args.json:
                 print(json.dumps(result, indent=2))
             else:
-                print(f"{'task':<14}{'Normal':>22}{'OOD':>22}   ({result['episodes']} episodes, "
-                      f"{result['training_steps']} training steps)")
-                print(f"{args.task:<14}{result['normal']['mean']:>12.1f} +- {result['normal']['std']:<7.1f}"
-                      f"{result['ood']['mean']:>12.1f} +- {result['ood']['std']:<7.1f}")
+                print(f"{'task':<14}{'Normal':>22}{'OOD':>22}{'OOD, raw r^e':>22}   ({result['episodes']} "
+                      f"episodes, {result['training_steps']} training steps)")
+                normal, ood = result["normal"], result["ood"]
+                print(f"{args.task:<14}{normal['mean']:>12.1f} +- {normal['std']:<7.1f}"
+                      f"{ood['mean']:>12.1f} +- {ood['std']:<7.1f}"
+                      f"{ood['task_reward_mean']:>12.1f} +- {ood['task_reward_std']:<7.1f}")
         elif args.command == "render":
             from sero_ros.render import render_episode
 

@@ -54,18 +54,21 @@ def agent_spec_for(task_name: str, env: SeROEnv, **sizes) -> AgentSpec:
                      action_high=tuple(float(x) for x in env.action_space.high), **sizes)
 
 
-def evaluate(agent: Agent, env: SeROEnv, episodes: int, seed: int) -> list[float]:
-    """Returns of deterministic episodes (the env's reward: OOD states score 0 in the OOD task)."""
-    returns = []
+def evaluate(agent: Agent, env: SeROEnv, episodes: int, seed: int) -> tuple[list[float], list[float]]:
+    """Deterministic episodes: their returns under the env's reward (OOD states score 0 in the
+    OOD task) and under the raw task reward r^e (what the study's Table 1 reports)."""
+    returns, task_returns = [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
-        total, done = 0.0, False
+        total, task_total, done = 0.0, 0.0, False
         while not done:
-            obs, reward, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
+            obs, reward, terminated, truncated, info = env.step(agent.act(obs, deterministic=True))
             total += reward
+            task_total += info["task_reward"]
             done = terminated or truncated
         returns.append(total)
-    return returns
+        task_returns.append(task_total)
+    return returns, task_returns
 
 
 class RunLog:
@@ -139,7 +142,7 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
             done = step + 1
             bar.update(1)
             if done % options.eval_every == 0 or done == options.steps:
-                returns = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done)
+                returns, _ = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done)
                 elapsed = time.perf_counter() - started
                 log.write({"step": done, "eval_return_mean": float(np.mean(returns)),
                            "eval_return_std": float(np.std(returns)), "episodes": len(returns),
@@ -213,15 +216,18 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
 
 
 def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: int = 0) -> dict:
-    """Mean and std of the return on the Normal and the OOD task (the study's Table 1 layout)."""
+    """Mean and std of the return on the Normal and the OOD task (the study's Table 1 layout),
+    with OOD states zeroed (the env's reward) and under the raw task reward."""
     task = get_task(task_name)
     agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size)
     _seed_everything(seed)
     result = {"checkpoint": str(checkpoint), "task": task_name, "episodes": episodes,
               "training_steps": header.training_steps, "method": header.method}
     for variant in ("normal", "ood"):
-        returns = evaluate(agent, make_env(task_name, variant), episodes, seed)
-        result[variant] = {"mean": float(np.mean(returns)), "std": float(np.std(returns))}
+        returns, task_returns = evaluate(agent, make_env(task_name, variant), episodes, seed)
+        result[variant] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)),
+                           "task_reward_mean": float(np.mean(task_returns)),
+                           "task_reward_std": float(np.std(task_returns))}
     return result
 
 
