@@ -479,8 +479,11 @@ def _checkpoint(options: BenchRosOptions, log_dir: Path, say: Callable[[str], No
         if not Path(options.checkpoint).is_file():
             raise FileNotFoundError(f"checkpoint not found: {options.checkpoint}")
         return Path(options.checkpoint).resolve(), "given"
-    shipped = shipped_checkpoint(options.task)
-    if shipped.is_file():
+    try:
+        shipped: Path | str = shipped_checkpoint(options.task)
+    except OSError as error:   # the ament index lookup without a ROS environment
+        shipped = f"checkpoints/{options.task}.safetensors, nor an installed one: {error}"
+    if isinstance(shipped, Path) and shipped.is_file():
         return shipped.resolve(), "shipped"
     from sero_ros.offline import RunOptions, train
 
@@ -631,6 +634,8 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
                                      / (total("ros_cpu_s") / total("ros_steps"))),
         "lockstep_policy_compute_p50_ms": _round(_number(final, "compute_p50_ms")),
         "lockstep_policy_compute_p99_ms": _round(_number(final, "compute_p99_ms")),
+        "ratio_per_round": [round(d["ros_steps"] / d["ros_seconds"]
+                                  / (d["inprocess_steps"] / d["inprocess_seconds"]), 3) for d in details],
         "lockstep_rounds": len(details),
         "lockstep_ros_seconds": round(total("ros_seconds"), 2),
         "lockstep_inprocess_seconds": round(total("inprocess_seconds"), 2),

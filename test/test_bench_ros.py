@@ -49,7 +49,9 @@ def test_the_json_has_every_key(result: dict) -> None:
 def test_rates_are_positive_and_the_ratio_is_theirs(result: dict) -> None:
     assert result["ros_steps_per_s"] > 0
     assert result["inprocess_steps_per_s"] > 0
-    assert result["ratio"] == pytest.approx(result["ros_steps_per_s"] / result["inprocess_steps_per_s"], rel=0.01)
+    ratio = result["ros_steps_per_s"] / result["inprocess_steps_per_s"]
+    assert result["ratio"] == pytest.approx(ratio, rel=0.01)
+    assert len(result["ratio_per_round"]) == result["lockstep_rounds"] >= 2
     assert result["lockstep_ros_seconds"] > 0 and result["lockstep_inprocess_seconds"] > 0
 
 
@@ -120,8 +122,14 @@ def test_no_states_no_periods() -> None:
 
 
 # --- the rest of the surface ----------------------------------------------------------------------
-def test_without_a_shipped_checkpoint_a_tiny_one_is_trained(tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setattr(bench_ros_module, "shipped_checkpoint", lambda task: tmp_path / "absent.safetensors")
+def _no_ament_index(task: str) -> Path:
+    raise OSError("Environment variable 'AMENT_PREFIX_PATH' is not set or empty")
+
+
+@pytest.mark.parametrize("shipped", [lambda task: Path("/nonexistent/absent.safetensors"), _no_ament_index],
+                         ids=["absent", "no-ament-index"])
+def test_without_a_shipped_checkpoint_a_tiny_one_is_trained(tmp_path: Path, monkeypatch, shipped) -> None:
+    monkeypatch.setattr(bench_ros_module, "shipped_checkpoint", shipped)
     monkeypatch.setattr(bench_ros_module, "TINY_TRAINING_STEPS", 300)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)   # as bench_ros does before it trains
