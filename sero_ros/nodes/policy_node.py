@@ -22,7 +22,8 @@ Services: /sero/set_retraining (SetBool; the reply's message is the new mode) an
 included, to ``save_path``; the save runs beside control, and a second request while one
 runs is refused). The learning state is also saved on shutdown (SIGINT/SIGTERM) when it
 changed, and every ``save_every_updates`` updates if set; ``resume: true`` starts from it.
-Switches: to ``retraining`` when d^u > ``uncertainty_threshold`` (and ``retraining_enabled``)
+Switches: to ``retraining`` when d^u > ``uncertainty_threshold`` for ``ood_confirm_states``
+states in a row (and ``retraining_enabled``)
 or on /sero/set_retraining true; to ``task`` on /sero/set_retraining false, after
 ``in_distribution_exit_s`` seconds (robot time: state stamps) continuously in-distribution
 by the configured criterion, or when the learner fails (last good weights are kept). After
@@ -189,6 +190,8 @@ class PolicyNode(Node):
         self._learner_failure: str | None = None
         self._auto_armed = True
         self._below_count = 0
+        self._above_count = 0
+        self._confirm_states: int = p("ood_confirm_states")
         self._counts = dict(states=0, bad_states=0, commands=0, resent=0, transitions=0, episodes=0,
                             terminations=0, truncations=0, resets=0, switches=0, store_errors=0,
                             held_commands=0)
@@ -253,6 +256,10 @@ class PolicyNode(Node):
         declare("uncertainty_threshold", 0.4, descriptor(
             DOUBLE, "epsilon: d^u above it switches to retraining; the own criterion's in-distribution "
             "bound", floating_range=(0.0, 1.0)))
+        declare("ood_confirm_states", 3, descriptor(
+            INTEGER, "Consecutive states with d^u above the threshold before the automatic switch "
+            "(d^u of one state is an MC estimate: a single spike must not start retraining)",
+            read_only=True, integer_range=(1, 1000)))
         declare("retraining_enabled", True, descriptor(
             BOOL, "Switch to retraining by itself when d^u exceeds the threshold"))
         declare("in_distribution_exit_s", 10.0, descriptor(
@@ -397,6 +404,7 @@ class PolicyNode(Node):
     def _set_mode(self, mode: str, reason: str) -> None:
         if mode == self._mode:
             return
+        self._above_count = 0
         self._send_deferred()         # a held command answers its state in any mode
         previous, self._mode = self._mode, mode
         self._pending = None          # the action in flight belongs to the other mode
@@ -569,7 +577,8 @@ class PolicyNode(Node):
                     self._auto_armed = True
             else:
                 self._below_count = 0
-            if distance > self._threshold and self._auto_armed:
+            self._above_count = self._above_count + 1 if distance > self._threshold else 0
+            if self._above_count >= self._confirm_states and self._auto_armed:
                 if self._auto_retraining:
                     self._set_mode(RETRAINING_MODE, f"d^u {distance:.3f} > threshold {self._threshold:g}")
                     self._start_episode(in_distribution)  # the retraining episode starts here
