@@ -26,7 +26,11 @@ domain of its own, stopped with SIGINT (policy first) and waited for.
     ``updates_per_step_matched`` whether they agree (and in ``note`` when the ROS side did
     fewer than asked). ``--no-sync-updates`` measures the free-running learner;
     ``--inprocess-updates setting`` makes the in-process loop do exactly the setting.
-    ``ratio`` = ``ros_steps_per_s / inprocess_steps_per_s`` (target >= 0.8).
+    ``ratio`` = ``ros_steps_per_s / inprocess_steps_per_s`` (target >= 0.8), per round in
+    ``ratio_per_round``. CPU: ``ros_cpu_cores`` / ``inprocess_cpu_cores`` is the CPU each side
+    got while it ran (on a busy machine the side with more runnable threads tends to get
+    more), ``*_cpu_ms_per_step`` the CPU work per step, less sensitive to the load, and
+    ``ros_cpu_ms_per_step_by_node`` where the stack's goes.
 
 (b) Real-time control (``lockstep: false``, ``rate_hz`` = 1/dt of the task, 20 Hz for
     HalfCheetah) with the learner running (policy_node resumes the learner state and replay
@@ -50,7 +54,8 @@ domain of its own, stopped with SIGINT (policy first) and waited for.
       an older state (held), or none. Counted over the window's ``control_periods``; a
       period across a state the bench did not see (a stamp step of more than one dt,
       ``unobserved_states``) is not judged. ``latency_sim_steps`` and
-      ``latency_policy_commands`` (the nodes' counters over the window) cross-check it.
+      ``latency_policy_commands`` (the nodes' counters between /diagnostics messages, so
+      their windows may differ by a diagnostics period, a few states) cross-check it.
       Target 0. The raw timestamps are kept in ``latency_timing.csv`` in the log directory.
 
 Everything a node writes goes to the log directory (``--log-dir``, default a new temporary
@@ -292,18 +297,18 @@ class _Stack:
         self.processes["policy_node"].send_signal(signal.SIGCONT)
         self._frozen = False
 
-    def cpu_seconds(self) -> float:
-        """User + system CPU time of the three processes (all their threads) so far."""
+    def cpu_seconds(self) -> dict[str, float]:
+        """User + system CPU time of each process (all its threads) so far (Linux /proc)."""
         ticks = os.sysconf("SC_CLK_TCK")
-        total = 0.0
-        for process in self.processes.values():
+        seconds = {}
+        for name, process in self.processes.items():
             try:
                 with open(f"/proc/{process.pid}/stat") as stat:
                     fields = stat.read().rsplit(")", 1)[1].split()
-                total += (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
+                seconds[name] = (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
             except (OSError, IndexError, ValueError):
-                return math.nan
-        return total
+                seconds[name] = math.nan
+        return seconds
 
     def stop(self) -> dict[str, int]:
         """SIGINT, policy first (it saves while the others still run), then wait for all."""
@@ -599,7 +604,8 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
             inprocess_setting = ros_utd if options.inprocess_updates == "matched" else options.updates_per_step
             local = loop.run(round_s, inprocess_setting)
             details.append({"ros_seconds": seconds, "ros_steps": steps, "ros_transitions": transitions,
-                            "ros_updates": updates, "ros_cpu_s": cpu1 - cpu0,
+                            "ros_updates": updates, "ros_cpu_s": sum(cpu1.values()) - sum(cpu0.values()),
+                            **{f"ros_cpu_s_{name}": cpu1[name] - cpu0[name] for name in cpu0},
                             **{f"inprocess_{key}": value for key, value in local.items()},
                             "inprocess_updates_per_step_setting": inprocess_setting})
         stack.thaw_policy()
@@ -630,6 +636,8 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
         "inprocess_cpu_cores": _round(total("inprocess_cpu_s") / total("inprocess_seconds")),
         "ros_cpu_ms_per_step": _round(total("ros_cpu_s") / total("ros_steps") * 1e3),
         "inprocess_cpu_ms_per_step": _round(total("inprocess_cpu_s") / total("inprocess_steps") * 1e3),
+        "ros_cpu_ms_per_step_by_node": {name: _round(total(f"ros_cpu_s_{name}") / total("ros_steps") * 1e3)
+                                        for name, _ in NODES},
         "cpu_per_step_ratio": _round(total("inprocess_cpu_s") / total("inprocess_steps")
                                      / (total("ros_cpu_s") / total("ros_steps"))),
         "lockstep_policy_compute_p50_ms": _round(_number(final, "compute_p50_ms")),

@@ -53,6 +53,9 @@ def test_rates_are_positive_and_the_ratio_is_theirs(result: dict) -> None:
     assert result["ratio"] == pytest.approx(ratio, rel=0.01)
     assert len(result["ratio_per_round"]) == result["lockstep_rounds"] >= 2
     assert result["lockstep_ros_seconds"] > 0 and result["lockstep_inprocess_seconds"] > 0
+    by_node = result["ros_cpu_ms_per_step_by_node"]
+    assert set(by_node) == {"sim_bridge", "ood_monitor_node", "policy_node"}
+    assert sum(by_node.values()) == pytest.approx(result["ros_cpu_ms_per_step"], rel=0.02)
 
 
 def test_both_sides_learned_like_for_like(result: dict) -> None:
