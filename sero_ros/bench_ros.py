@@ -13,7 +13,10 @@ domain of its own, stopped with SIGINT (policy first) and waited for.
     (``ros, in-process, ros, in-process, ...``) of equal length, so a change in the
     machine's load hits both: during an in-process round the policy process is frozen
     (SIGSTOP; the lock-step loop then waits with it, and the sim and the monitor are idle),
-    then continued (SIGCONT). Only whole rounds count, each measured between two of the
+    then continued (SIGCONT). The sim runs with ``republish_period_s`` longer than a round:
+    a republication of the state the frozen policy had answered would make the thawed
+    policy resend its command, two commands in flight; the bench starts the loop itself
+    with /sim/reset. Only whole rounds count, each measured between two of the
     simulator's /diagnostics messages (their stamps and step counters), warm-up excluded.
 
     Like for like: policy_node's learner thread never slows control unless told to, so by
@@ -30,7 +33,9 @@ domain of its own, stopped with SIGINT (policy first) and waited for.
     ``ratio_per_round``. CPU: ``ros_cpu_cores`` / ``inprocess_cpu_cores`` is the CPU each side
     got while it ran (on a busy machine the side with more runnable threads tends to get
     more), ``*_cpu_ms_per_step`` the CPU work per step, less sensitive to the load, and
-    ``ros_cpu_ms_per_step_by_node`` where the stack's goes.
+    ``ros_cpu_ms_per_step_by_node`` where the stack's goes. ``lockstep_stalled_s``: time in
+    the ROS rounds in which the sim did not step at all (a message the middleware had to
+    repair, a node descheduled): a stall, not slowness.
 
 (b) Real-time control (``lockstep: false``, ``rate_hz`` = 1/dt of the task, 20 Hz for
     HalfCheetah) with the learner running (policy_node resumes the learner state and replay
@@ -91,6 +96,10 @@ MAX_ROUND_S = 8.0
 """Longest round of phase (a): the frozen policy process must stay well inside DDS's
 participant lease (Fast DDS: 20 s by default) of the processes that watch it."""
 STOP_TIMEOUT_S = 15.0
+DRAIN_S = 3.5
+"""After phase (b)'s window: time for samples the middleware repairs late to reach the bench."""
+REPUBLISH_S = 30.0
+LATE_DELIVERY_NS = 500_000_000
 TINY_TRAINING_STEPS = 600
 UNCERTAINTY_THRESHOLD = 0.4
 
@@ -166,6 +175,8 @@ class _Graph:
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         self.states: list[tuple[int, int]] = []      # (source timestamp ns, state stamp ns)
         self.commands: list[int] = []                # source timestamp ns
+        self.late_deliveries = 0
+        """States and commands that reached the bench more than LATE_DELIVERY_NS after they were sent."""
         self._timing_subscriptions: list = []
 
     def _on_diagnostics(self, msg) -> None:
@@ -194,11 +205,16 @@ class _Graph:
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 
+        def late(info) -> int:
+            source = int(info["source_timestamp"])
+            self.late_deliveries += int(info["received_timestamp"]) - source > LATE_DELIVERY_NS
+            return source
+
         def on_state(msg, info) -> None:
-            self.states.append((int(info["source_timestamp"]), stamp_nanoseconds(msg.header.stamp)))
+            self.states.append((late(info), stamp_nanoseconds(msg.header.stamp)))
 
         def on_command(msg, info) -> None:
-            self.commands.append(int(info["source_timestamp"]))
+            self.commands.append(late(info))
 
         self._timing_subscriptions = [
             self.node.create_subscription(JointState, JOINT_STATES_TOPIC, on_state, qos),
@@ -208,7 +224,7 @@ class _Graph:
         for subscription in self._timing_subscriptions:
             self.node.destroy_subscription(subscription)
         self._timing_subscriptions = []
-        self.states, self.commands = [], []
+        self.states, self.commands, self.late_deliveries = [], [], 0
 
     def spin_for(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds
@@ -549,13 +565,55 @@ def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: i
             "unobserved_states": unobserved, "latencies_ms": latencies}
 
 
+def _kick_lockstep(graph: _Graph, stack: _Stack, timeout: float) -> None:
+    """Start the lock-step loop: /sim/reset (a fresh state) once a second until policy_node
+    has received one. The sim's first state went out before the policy was there, and with
+    ``republish_period_s: REPUBLISH_S`` it would not come again for that long. A reset is
+    only sent while the policy's latest diagnostics (0.2 s old at most) show no state, so
+    no command of it can be in flight (a reset under a command in flight would leave two)."""
+    from std_srvs.srv import Trigger
+
+    from sero_ros.nodes.ros_conversions import RESET_SERVICE
+
+    client = graph.node.create_client(Trigger, RESET_SERVICE)
+    deadline = time.monotonic() + timeout
+    try:
+        while True:
+            latest = graph.latest(POLICY_STATUS)
+            if latest is not None and _number(latest[1], "states", 0) > 0:
+                return
+            stack.check()
+            if time.monotonic() > deadline:
+                raise BenchError(f"policy_node got no state within {timeout:g} s")
+            if latest is not None and time.time_ns() - latest[0] < 250_000_000 and client.service_is_ready():
+                client.call_async(Trigger.Request())
+                graph.spin_for(1.0)
+            else:
+                graph.spin_for(0.05)
+    finally:
+        graph.node.destroy_client(client)
+
+
+def _stalled_seconds(messages: list[tuple[int, dict[str, str]]]) -> float:
+    """Time between consecutive simulator /diagnostics messages in which it did not step."""
+    stalled = 0
+    for (t0, before), (t1, after) in zip(messages, messages[1:]):
+        if _number(after, "steps") <= _number(before, "steps"):
+            stalled += t1 - t0
+    return stalled * 1e-9
+
+
 # --- phase (a) ---------------------------------------------------------------------------------------
 def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph: _Graph, log_dir: Path,
                     say: Callable[[str], None]) -> tuple[dict, Path]:
     saved = log_dir / "lockstep_policy.safetensors"
     arguments = _arguments(
         options.task,
-        sim={"spawn": "ood", "lockstep": True, "seed": options.seed, "diagnostics_period_s": 0.2},
+        # Republishing (of a state the frozen policy answered long ago) would make the thawed
+        # policy resend its command: two commands in flight, one applied to the wrong state.
+        # A round is far shorter; the bench starts the loop itself (_kick_lockstep).
+        sim={"spawn": "ood", "lockstep": True, "seed": options.seed, "diagnostics_period_s": 0.2,
+             "republish_period_s": REPUBLISH_S},
         monitor={"checkpoint": checkpoint, "torch_threads": options.torch_threads,
                  "mc_samples": options.mc_samples},
         policy={**_learner_params(options, checkpoint), "learning_starts": options.learning_starts,
@@ -570,6 +628,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
     graph.forget()   # only this stack's diagnostics count
     stack = _Stack("lockstep", arguments, env, log_dir)
     try:
+        _kick_lockstep(graph, stack, options.startup_timeout_s)
         _wait_for_learning(graph, stack, options.startup_timeout_s)
         graph.spin_for(options.warmup_s)
         stack.check()
@@ -594,6 +653,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
             stack.freeze_policy()
             seconds = (sim1[0] - sim0[0]) * 1e-9
             steps = _number(sim1[1], "steps") - _number(sim0[1], "steps")
+            stalled = _stalled_seconds([m for m in graph.status[SIM_STATUS] if sim0[0] <= m[0] <= sim1[0]])
             transitions = _number(policy1[1], "transitions") - _number(policy0[1], "transitions")
             updates = _number(policy1[1], "online_updates") - _number(policy0[1], "online_updates")
             if steps <= 0:
@@ -604,7 +664,8 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
             inprocess_setting = ros_utd if options.inprocess_updates == "matched" else options.updates_per_step
             local = loop.run(round_s, inprocess_setting)
             details.append({"ros_seconds": seconds, "ros_steps": steps, "ros_transitions": transitions,
-                            "ros_updates": updates, "ros_cpu_s": sum(cpu1.values()) - sum(cpu0.values()),
+                            "ros_updates": updates, "ros_stalled_s": stalled,
+                            "ros_cpu_s": sum(cpu1.values()) - sum(cpu0.values()),
                             **{f"ros_cpu_s_{name}": cpu1[name] - cpu0[name] for name in cpu0},
                             **{f"inprocess_{key}": value for key, value in local.items()},
                             "inprocess_updates_per_step_setting": inprocess_setting})
@@ -644,6 +705,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
         "lockstep_policy_compute_p99_ms": _round(_number(final, "compute_p99_ms")),
         "ratio_per_round": [round(d["ros_steps"] / d["ros_seconds"]
                                   / (d["inprocess_steps"] / d["inprocess_seconds"]), 3) for d in details],
+        "lockstep_stalled_s": _round(total("ros_stalled_s"), 2),
         "lockstep_rounds": len(details),
         "lockstep_ros_seconds": round(total("ros_seconds"), 2),
         "lockstep_inprocess_seconds": round(total("inprocess_seconds"), 2),
@@ -710,9 +772,13 @@ def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path
         sim1 = graph.next_status(SIM_STATUS, stack.check)
         policy1 = graph.next_status(POLICY_STATUS, stack.check)
         wall = time.monotonic() - wall
+        # A sample the middleware lost reaches a reliable reader only when its writer's next
+        # heartbeat (Fast DDS: every 3 s) asks for a repair; the samples after it wait for it.
+        graph.spin_for(DRAIN_S)
         stack.check()
-        states = [s for s in graph.states if sim0[0] <= s[0] <= sim1[0]]
+        states = sorted(s for s in graph.states if sim0[0] <= s[0] <= sim1[0])
         commands = [c for c in graph.commands if sim0[0] <= c <= sim1[0] + 10**9]
+        late = graph.late_deliveries
         graph.unwatch_timing()
         _write_timing(log_dir / "latency_timing.csv", states, commands)
     finally:
@@ -742,6 +808,7 @@ def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path
         "missed_periods": int(periods["missed_periods"]),
         "missed_periods_target": MISSED_TARGET,
         **{k: int(v) for k, v in periods.items() if k != "missed_periods"},
+        "bench_late_deliveries": late,
         "latency_seconds": round(window_s, 2),
         "latency_wall_s": round(wall, 2),
         "latency_sim_steps": int(_number(sim1[1], "steps") - _number(sim0[1], "steps")),
