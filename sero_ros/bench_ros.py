@@ -79,7 +79,7 @@ import tempfile
 import time
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -701,8 +701,10 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
                                         for name, _ in NODES},
         "cpu_per_step_ratio": _round(total("inprocess_cpu_s") / total("inprocess_steps")
                                      / (total("ros_cpu_s") / total("ros_steps"))),
-        "lockstep_policy_compute_p50_ms": _round(_number(final, "compute_p50_ms")),
-        "lockstep_policy_compute_p99_ms": _round(_number(final, "compute_p99_ms")),
+        # policy_node's compute_*: its callback start to the command's publication, here
+        # including the sync_updates hold (the update of the transition just stored).
+        "lockstep_policy_answer_p50_ms": _round(_number(final, "compute_p50_ms")),
+        "lockstep_policy_answer_p99_ms": _round(_number(final, "compute_p99_ms")),
         "ratio_per_round": [round(d["ros_steps"] / d["ros_seconds"]
                                   / (d["inprocess_steps"] / d["inprocess_seconds"]), 3) for d in details],
         "lockstep_stalled_s": _round(total("ros_stalled_s"), 2),
