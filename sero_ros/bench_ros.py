@@ -500,11 +500,8 @@ def _checkpoint(options: BenchRosOptions, log_dir: Path, say: Callable[[str], No
         if not Path(options.checkpoint).is_file():
             raise FileNotFoundError(f"checkpoint not found: {options.checkpoint}")
         return Path(options.checkpoint).resolve(), "given"
-    try:
-        shipped: Path | str = shipped_checkpoint(options.task)
-    except OSError as error:   # the ament index lookup without a ROS environment
-        shipped = f"checkpoints/{options.task}.safetensors, nor an installed one: {error}"
-    if isinstance(shipped, Path) and shipped.is_file():
+    shipped = shipped_checkpoint(options.task)
+    if shipped.is_file():
         return shipped.resolve(), "shipped"
     from sero_ros.offline import RunOptions, train
 

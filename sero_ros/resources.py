@@ -18,7 +18,7 @@ def _shipped(folder: str, filename: str) -> Path:
         from ament_index_python.packages import get_package_share_directory
 
         return Path(get_package_share_directory("sero_ros")) / folder / filename
-    except (ImportError, LookupError):
+    except (ImportError, LookupError, OSError):  # OSError: AMENT_PREFIX_PATH unset (pip install)
         return here  # the caller's error then names the expected source-tree path
 
 
