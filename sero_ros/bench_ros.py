@@ -84,12 +84,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sero_ros.resources import params_file, shipped_checkpoint
+from sero_ros.resources import STACK_NODES as NODES, params_file, shipped_checkpoint
 from sero_ros.tasks import get_task
 
-NODES = (("sim_bridge", "sim_bridge.sim_bridge_node"),
-         ("ood_monitor_node", "sero_ros.nodes.ood_monitor_node"),
-         ("policy_node", "sero_ros.nodes.policy_node"))
 SIM_STATUS, POLICY_STATUS = "sim_bridge: simulation", "policy_node: control"
 RATIO_TARGET, P99_TARGET_MS, MISSED_TARGET = 0.8, 5.0, 0
 MAX_ROUND_S = 8.0

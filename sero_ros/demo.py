@@ -18,11 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
-from sero_ros.resources import params_file, shipped_checkpoint
+from sero_ros.resources import STACK_NODES as NODES, params_file, shipped_checkpoint
 
-NODES = (("sim_bridge", "sim_bridge.sim_bridge_node"),
-         ("ood_monitor_node", "sero_ros.nodes.ood_monitor_node"),
-         ("policy_node", "sero_ros.nodes.policy_node"))
 STOP_TIMEOUT_S = 10.0
 STARTUP_TIMEOUT_S = 60.0
 
@@ -139,7 +136,9 @@ def run_demo(options: DemoOptions) -> int:
         raise FileNotFoundError(f"parameter file not found: {params}")
     out_dir = (options.out_dir or Path("runs") / f"demo-{options.task}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    domain_id = options.domain_id if options.domain_id is not None else 100 + os.getpid() % 100
+    # The user's ROS_DOMAIN_ID if set (as every ROS tool), else one of its own.
+    domain_id = (options.domain_id if options.domain_id is not None
+                 else int(os.environ.get("ROS_DOMAIN_ID", 100 + os.getpid() % 100)))
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
     saved_policy = out_dir / "policy.safetensors"
     print(f"sero demo: {options.task}, checkpoint {checkpoint} ({header.training_steps} training steps), "

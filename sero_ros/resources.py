@@ -9,6 +9,13 @@ from pathlib import Path
 
 _SOURCE_ROOT = Path(__file__).resolve().parent.parent
 
+STACK_NODES: tuple[tuple[str, str], ...] = (
+    ("sim_bridge", "sim_bridge.sim_bridge_node"),
+    ("ood_monitor_node", "sero_ros.nodes.ood_monitor_node"),
+    ("policy_node", "sero_ros.nodes.policy_node"),
+)
+"""The stack's node processes in start order: (node name, module run with ``python -m``)."""
+
 
 def _shipped(folder: str, filename: str) -> Path:
     here = _SOURCE_ROOT / folder / filename
