@@ -125,14 +125,8 @@ def test_no_states_no_periods() -> None:
 
 
 # --- the rest of the surface ----------------------------------------------------------------------
-def _no_ament_index(task: str) -> Path:
-    raise OSError("Environment variable 'AMENT_PREFIX_PATH' is not set or empty")
-
-
-@pytest.mark.parametrize("shipped", [lambda task: Path("/nonexistent/absent.safetensors"), _no_ament_index],
-                         ids=["absent", "no-ament-index"])
-def test_without_a_shipped_checkpoint_a_tiny_one_is_trained(tmp_path: Path, monkeypatch, shipped) -> None:
-    monkeypatch.setattr(bench_ros_module, "shipped_checkpoint", shipped)
+def test_without_a_shipped_checkpoint_a_tiny_one_is_trained(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(bench_ros_module, "shipped_checkpoint", lambda task: Path("/nonexistent/absent.safetensors"))
     monkeypatch.setattr(bench_ros_module, "TINY_TRAINING_STEPS", 300)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)   # as bench_ros does before it trains

@@ -1,0 +1,18 @@
+"""Shipped files are found in the source tree, and a missing one never raises (pip installs
+have no ament environment): the caller's own error then names the expected path."""
+from __future__ import annotations
+
+from sero_ros import resources
+
+
+def test_shipped_files_in_the_source_tree() -> None:
+    assert resources.shipped_checkpoint("half_cheetah").is_file()
+    for task in ("half_cheetah", "hopper", "walker2d", "ant"):
+        assert resources.params_file(task).is_file()
+
+
+def test_missing_file_without_ament_environment_gives_the_source_path(monkeypatch) -> None:
+    monkeypatch.delenv("AMENT_PREFIX_PATH", raising=False)
+    path = resources.shipped_checkpoint("no_such_robot")
+    assert path == resources._SOURCE_ROOT / "checkpoints" / "no_such_robot.safetensors"
+    assert not path.exists()
