@@ -9,8 +9,8 @@ from typing import Any
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import Parameter as ParameterMsg
-from rcl_interfaces.msg import SetParametersResult
-from rcl_interfaces.srv import GetParameters, SetParameters
+from rcl_interfaces.msg import ParameterType, SetParametersResult
+from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
 from rclpy.parameter import Parameter
 
 from ros_helpers import Inbox, RosClient
@@ -90,3 +90,16 @@ def untrained_checkpoint(path: Path, task: str) -> Path:
     spec = agent_spec_for(task, make_env(task, "normal"))
     agent = Agent(spec, method_config("sac", 0.0, 0.0), sigma_max=torch.full((spec.hidden_size,), 1e-2))
     return agent.save(path, "sac")
+
+
+YAML_PARAMETER_TYPE = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+                       float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+"""The ROS parameter type a YAML value of each Python type loads as."""
+
+
+def declared_parameter_types(ros: RosClient, node: str) -> dict[str, int]:
+    """Every parameter the running ``node`` declares, with its declared ParameterType."""
+    names = ros.call(ListParameters, f"/{node}/list_parameters", ListParameters.Request()).result.names
+    described = ros.call(DescribeParameters, f"/{node}/describe_parameters",
+                         DescribeParameters.Request(names=names)).descriptors
+    return {descriptor.name: descriptor.type for descriptor in described}

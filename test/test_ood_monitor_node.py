@@ -9,13 +9,12 @@ import numpy as np
 import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import ParameterType
-from rcl_interfaces.srv import DescribeParameters, ListParameters
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32, Float64MultiArray
 from std_srvs.srv import Trigger
 
-from sero_helpers import get_parameter, set_parameter, tiny_checkpoint, wait_diagnostics
+from sero_helpers import (YAML_PARAMETER_TYPE, declared_parameter_types, get_parameter, set_parameter,
+                          tiny_checkpoint, wait_diagnostics)
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
 from sero_ros.nodes.ood_monitor_node import OodFlag
 from sero_ros.nodes.ros_conversions import STATE_QOS, command_msg, joint_state_msg, to_stamp
@@ -163,18 +162,13 @@ def test_threshold_and_hysteresis_at_run_time(ros, stack) -> None:
 
 
 def test_params_files_name_declared_parameters_with_their_types(ros, stack) -> None:
-    names = ros.call(ListParameters, f"/{MONITOR}/list_parameters", ListParameters.Request()).result.names
-    described = ros.call(DescribeParameters, f"/{MONITOR}/describe_parameters",
-                         DescribeParameters.Request(names=names)).descriptors
-    declared = {descriptor.name: descriptor.type for descriptor in described}
-    yaml_type = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+    declared = declared_parameter_types(ros, MONITOR)
     for task in TASK_NAMES:
         sections = yaml.safe_load((PARAMS_DIR / f"{task}.yaml").read_text())
         monitor = sections[MONITOR]["ros__parameters"]
         assert monitor["task"] == task
         for name, value in monitor.items():
-            assert name in declared and yaml_type[type(value)] == declared[name], (task, name, value)
+            assert name in declared and YAML_PARAMETER_TYPE[type(value)] == declared[name], (task, name, value)
 
 
 def test_hysteresis_flag() -> None:

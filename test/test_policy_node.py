@@ -16,13 +16,11 @@ import numpy as np
 import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import ParameterType
-from rcl_interfaces.srv import DescribeParameters, ListParameters
 from std_msgs.msg import Bool, Float32, Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from sero_helpers import (get_parameter, set_parameter, tiny_checkpoint, untrained_checkpoint,
-                          wait_diagnostics)
+from sero_helpers import (YAML_PARAMETER_TYPE, declared_parameter_types, get_parameter, set_parameter,
+                          tiny_checkpoint, untrained_checkpoint, wait_diagnostics)
 from sero_ros.core.agent import Agent
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
@@ -216,19 +214,14 @@ def test_parameters_at_run_time(ros, stack) -> None:
 
 
 def test_params_files_name_declared_parameters_with_their_types(ros, stack) -> None:
-    names = ros.call(ListParameters, f"/{POLICY}/list_parameters", ListParameters.Request()).result.names
-    described = ros.call(DescribeParameters, f"/{POLICY}/describe_parameters",
-                         DescribeParameters.Request(names=names)).descriptors
-    declared = {descriptor.name: descriptor.type for descriptor in described}
-    yaml_type = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+    declared = declared_parameter_types(ros, POLICY)
     for task in TASK_NAMES:
         spec = get_task(task).spec
         sections = yaml.safe_load((PARAMS_DIR / f"{task}.yaml").read_text())
         policy = sections["policy_node"]["ros__parameters"]
         assert set(policy) <= set(declared), set(policy) - set(declared)
         for name, value in policy.items():   # a 3 where a double is declared would fail at start
-            assert yaml_type[type(value)] == declared[name], (task, name, value)
+            assert YAML_PARAMETER_TYPE[type(value)] == declared[name], (task, name, value)
         assert policy["task"] == task
         assert (policy["aux_coef"], policy["upc_coef"]) == (spec.aux_coef, spec.upc_coef)
         assert sections["ood_monitor_node"]["ros__parameters"]["task"] == task
