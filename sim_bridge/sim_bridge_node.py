@@ -4,9 +4,12 @@ Publishes the robot's state (/joint_states, /odom for a floating base, /clock wi
 time) and steps the physics with the actions on /effort_controller/commands:
 
 - ``lockstep: true`` (default): one step per published state, taken as soon as the first
-  valid command received after that state arrives, so a policy that answers every state
-  drives the sim as fast as it can. Commands received before the latest state was
-  published answer an older state: they are counted (``commands_ignored``), not applied.
+  valid command for that state arrives, so a policy that answers every state drives the
+  sim as fast as it can. A command tagged with the stamp of the state it answers
+  (``ros_conversions.command_msg``, as policy_node sends them) is applied only to that
+  state; an untagged one only if it was received after the latest state was published.
+  Others answer an older state (one before a reset or push, say): they are counted
+  (``commands_ignored``), never applied.
   While no command comes, the latest state is republished unchanged (same stamp) every
   ``republish_period_s``, so a policy that starts after the bridge still gets it.
   Every new state has a stamp of its own (a reset or push advances sim time by one
@@ -51,7 +54,8 @@ from sero_ros.nodes.ros_conversions import (CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPI
                                             JOINT_STATES_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE,
                                             RESET_SERVICE, STATE_QOS, diagnostic_array,
                                             diagnostic_status, joint_state_msg, odometry_msg,
-                                            parse_command, to_stamp)
+                                            answered_stamp, parse_command, stamp_nanoseconds,
+                                            to_stamp)
 from sero_ros.tasks import TASK_NAMES, get_task
 from sim_bridge.envs import VARIANTS, spawn
 from sim_bridge.simulation import Simulation
@@ -124,6 +128,7 @@ class SimBridgeNode(Node):
         self._steps = self._received = self._rejected = self._ignored = self._resets = self._pushes = 0
         self._last_rejection = ""
         self._state_published_ns = 0
+        self._state_stamp_ns = 0
         self._republish_period_s = republish_period_s
         self._last_state: tuple[JointState, Odometry | None] = (JointState(), None)  # set by _publish_state
         self._last_publish = time.monotonic()
@@ -165,6 +170,7 @@ class SimBridgeNode(Node):
         self._received += 1
         try:
             action = parse_command(msg, self._sim.model.nu)
+            answers = answered_stamp(msg)
         except ValueError as error:
             self._rejected += 1
             self._last_rejection = str(error)
@@ -173,10 +179,14 @@ class SimBridgeNode(Node):
         if not self._lockstep:
             self._held_action = action
             return
-        # Received (local wall clock, 0 where the middleware does not tell) before the
-        # latest state went out: it answers an earlier state.
-        received_ns = info.get("received_timestamp", 0)
-        if 0 < received_ns < self._state_published_ns:
+        if answers is not None:
+            stale = answers != self._state_stamp_ns
+        else:
+            # Received (local wall clock, 0 where the middleware does not tell) before the
+            # latest state went out: it answers an earlier state.
+            received_ns = info.get("received_timestamp", 0)
+            stale = 0 < received_ns < self._state_published_ns
+        if stale:
             self._ignored += 1
             return
         self._step(action)
@@ -227,6 +237,7 @@ class SimBridgeNode(Node):
         if self._odom_pub is None:
             odom = None
         self._last_state = (joint_state, odom)
+        self._state_stamp_ns = stamp_nanoseconds(stamp)
         self._state_published_ns = time.time_ns()  # the clock of DDS's received_timestamp
         self._send(joint_state, odom)
 

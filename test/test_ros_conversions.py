@@ -11,7 +11,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from sero_ros.nodes.ros_conversions import (CLOCK_QOS, LATCHED_QOS, STATE_QOS, command_msg, diagnostic_array,
+from sero_ros.nodes.ros_conversions import (CLOCK_QOS, LATCHED_QOS, STATE_QOS, answered_stamp, command_msg, diagnostic_array,
                                             diagnostic_status, diagnostic_values, joint_state_msg, odometry_msg,
                                             parse_command, rotate, stamp_nanoseconds, stamp_seconds,
                                             state_from_msgs, to_stamp)
@@ -146,6 +146,18 @@ def test_commands_round_trip_and_are_validated() -> None:
         parse_command(command_msg([0.0, 0.0]), 3)
     with pytest.raises(ValueError, match=r"non-finite values at indices \[1, 2\]: \[nan, -inf\]"):
         parse_command(command_msg([0.0, math.nan, -math.inf]), 3)
+
+
+def test_a_command_names_the_state_it_answers() -> None:
+    msg = _wire(command_msg([0.5, -1.0], answers_stamp_ns=1_250_000_000))
+    assert answered_stamp(msg) == 1_250_000_000
+    np.testing.assert_array_equal(parse_command(msg, 2), [0.5, -1.0])  # data is untouched
+    assert [(d.size, d.stride) for d in msg.layout.dim] == [(2, 2)]
+    assert answered_stamp(_wire(command_msg([0.5, -1.0]))) is None  # e.g. a plain forward command
+    malformed = command_msg([0.0], answers_stamp_ns=0)
+    malformed.layout.dim[0].label = "answers_stamp_ns=-3"
+    with pytest.raises(ValueError, match="'answers_stamp_ns=-3': expected answers_stamp_ns=<non-negative"):
+        answered_stamp(malformed)
 
 
 def test_stamps() -> None:

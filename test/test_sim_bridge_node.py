@@ -192,15 +192,34 @@ def test_commands_before_the_next_state_are_counted_not_applied(cheetah: Bridge)
     assert latest - stamp == steps * cheetah.dt_ns
 
 
+def test_a_tagged_command_is_applied_to_its_own_state_only(cheetah: Bridge) -> None:
+    cheetah.step([0.0] * 6)
+    before_push = cheetah.stamp
+    cheetah.trigger(PUSH_OOD_SERVICE)  # a command computed for the state before is still in flight
+    start = cheetah.counters()
+    publisher = cheetah.ros.publisher(Float64MultiArray, COMMAND_TOPIC)
+    publisher.publish(command_msg([0.1] * 6, answers_stamp_ns=before_push))
+    end = cheetah.counters(commands_ignored=start["commands_ignored"] + 1)
+    assert end["steps"] == start["steps"]
+    after = len(cheetah.states)
+    publisher.publish(command_msg([0.1] * 6, answers_stamp_ns=cheetah.stamp))
+    cheetah.next_state(after)
+    assert cheetah.counters()["steps"] == start["steps"] + 1
+
+
 def test_bad_commands_are_rejected_counted_and_never_applied(cheetah: Bridge) -> None:
     cheetah.step([0.0] * 6)
     start = cheetah.counters()
     stamp, after = cheetah.stamp, len(cheetah.states)
-    for bad in ([0.0] * 5, [], [math.nan] * 6, [0.0, 0.0, math.inf, 0.0, 0.0, 0.0]):
+    for bad in ([0.0] * 5, [], [math.nan] * 6):
         cheetah.command(bad)
-    status = cheetah.diagnostic(lambda v: int(v["commands_rejected"]) >= start["commands_rejected"] + 4)
+    bad_tag = command_msg([0.0] * 6, answers_stamp_ns=stamp)
+    bad_tag.layout.dim[0].label = "answers_stamp_ns=soon"
+    cheetah.ros.publish(Float64MultiArray, COMMAND_TOPIC, bad_tag)
+    cheetah.command([0.0, 0.0, math.inf, 0.0, 0.0, 0.0])
+    status = cheetah.diagnostic(lambda v: int(v["commands_rejected"]) >= start["commands_rejected"] + 5)
     values = diagnostic_values(status)
-    assert int(values["commands_rejected"]) == start["commands_rejected"] + 4
+    assert int(values["commands_rejected"]) == start["commands_rejected"] + 5
     assert int(values["steps"]) == start["steps"]
     assert status.level == DiagnosticStatus.WARN and "rejecting commands" in status.message
     assert values["last_rejection"] == "command has non-finite values at indices [2]: [inf]"

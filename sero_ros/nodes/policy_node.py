@@ -3,7 +3,11 @@
 For every robot state (/joint_states, + /odom for a floating base) it computes the
 observation, the task's in-distribution predicate and its own d^u (MC dropout of pi_org,
 the checkpoint's frozen policy, normalised by sigma_max), then answers with one command on
-/effort_controller/commands (std_msgs/Float64MultiArray, one value per actuator).
+/effort_controller/commands (std_msgs/Float64MultiArray, one value per actuator, tagged with
+the stamp of the state it answers: ``ros_conversions.command_msg``). A lock-step sim applies
+it to that state only; it cannot say, though, that a state is the result of a reset or push
+rather than of the last command, so a reset or push from outside during retraining stores
+one transition that spans the jump.
 
 Modes (published on /sero/mode, latched; every switch is logged):
 - ``task``: the deterministic (mean) action of the current policy; nothing is learned.
@@ -498,10 +502,11 @@ class PolicyNode(Node):
             if not state.same_as(self._terminal):
                 self._buffered = state  # the reset's state, or one racing it: used once the reset answers
             return
-        # Same stamp, other numbers: the robot was moved (reset, /sim/push_ood). If we answered
-        # the previous state, that command is still in flight and will be applied to this one.
+        # Same stamp, other numbers: the robot was moved without time passing, so the previous
+        # state and this one are no transition. (sim_bridge gives a reset or push state a stamp
+        # of its own; a command still in flight for the old state is then ignored there, being
+        # tagged with the old stamp, and this state is answered like any other.)
         jump = last is not None and state.stamp_ns == last.stamp_ns
-        command_in_flight = jump and self._answered is last
         self._last_state = state
 
         obs = self._task.observation(state.qpos, state.qvel)
@@ -526,7 +531,7 @@ class PolicyNode(Node):
             terminated = truncated = False   # a retraining episode has just begun at this state
         if self._episodic and (terminated or truncated):
             self._end_episode(state, terminated)
-        elif not command_in_flight:   # else the in-flight command acts on this state
+        else:
             self._act(state, obs, in_distribution, distance, started, transition)
             transition = None
         if transition is not None:
@@ -603,7 +608,7 @@ class PolicyNode(Node):
              started: float, transition: tuple | None) -> None:
         action = self._online.act(obs, deterministic=self._mode == TASK_MODE).astype(np.float64)
         np.clip(action, self._action_low, self._action_high, out=action)
-        command = command_msg(action)
+        command = command_msg(action, answers_stamp_ns=state.stamp_ns)
         self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
         if self._sync_updates and self._mode == RETRAINING_MODE:
             # Lock-step sim: the sim waits for this command, so holding it until the learner

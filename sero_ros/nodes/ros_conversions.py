@@ -19,7 +19,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from sero_ros.tasks import TaskSpec
 
@@ -172,9 +172,36 @@ def _check_finite(what: str, values: np.ndarray, names: Sequence[str]) -> None:
 
 
 # --- commands --------------------------------------------------------------------------
-def command_msg(action: Sequence[float]) -> Float64MultiArray:
-    """The /effort_controller/commands message of an action (one value per actuator)."""
-    return Float64MultiArray(data=[float(v) for v in action])
+ANSWERS_LABEL_PREFIX = "answers_stamp_ns="
+"""A command's array dimension label ``answers_stamp_ns=<int>`` names the state it answers."""
+
+
+def command_msg(action: Sequence[float], answers_stamp_ns: int | None = None) -> Float64MultiArray:
+    """The /effort_controller/commands message of an action (one value per actuator).
+
+    ``answers_stamp_ns``: the stamp of the state the action was computed for. A lock-step
+    sim_bridge applies a tagged command only to that state, so a command crossing a reset
+    or a push is never applied to the new state. The tag is the label of the array's one
+    layout dimension: a forward-command controller, which reads ``data`` only, is unaffected.
+    """
+    msg = Float64MultiArray(data=[float(v) for v in action])
+    if answers_stamp_ns is not None:
+        msg.layout.dim = [MultiArrayDimension(label=f"{ANSWERS_LABEL_PREFIX}{answers_stamp_ns}",
+                                              size=len(msg.data), stride=len(msg.data))]
+    return msg
+
+
+def answered_stamp(msg: Float64MultiArray) -> int | None:
+    """The stamp (ns) of the state a command answers, None for an untagged command;
+    ValueError naming a malformed tag."""
+    for dim in msg.layout.dim:
+        if dim.label.startswith(ANSWERS_LABEL_PREFIX):
+            value = dim.label[len(ANSWERS_LABEL_PREFIX):]
+            if not value.isdigit():
+                raise ValueError(f"command layout label {dim.label!r}: expected "
+                                 f"{ANSWERS_LABEL_PREFIX}<non-negative integer nanoseconds>")
+            return int(value)
+    return None
 
 
 def parse_command(msg: Float64MultiArray, size: int) -> np.ndarray:
