@@ -522,7 +522,8 @@ def _round(value: float, digits: int = 3) -> float | None:
     return None if value is None or not math.isfinite(value) else round(value, digits)
 
 
-def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: int) -> dict:
+def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: int,
+                    missed_at: list[int] | None = None) -> dict:
     """Missed control periods and state-to-command times from source timestamps.
 
     ``states``: (publication time, stamp) of every state the sim published in the window, in
@@ -531,7 +532,8 @@ def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: i
     it. ``latencies_ms``: publication of a state to that of the one command in its period
     (periods with two or more, ``extra_commands``, are ambiguous and give none). A stamp step
     other than one ``dt`` means the bench did not see a state: the period across the gap is
-    not judged (``unobserved_states`` counts the missing states).
+    not judged (``unobserved_states`` counts the missing states). ``missed_at``, when given,
+    gets the start (publication time of its state) of every missed period appended.
     """
     commands = sorted(commands)
     index = np.searchsorted(np.asarray(commands, dtype=np.int64),
@@ -551,6 +553,8 @@ def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: i
         published = last - first
         if published == 0:
             missed += 1
+            if missed_at is not None:
+                missed_at.append(start)
         elif published == 1:   # then it answers this state: the node answers in order
             latencies.append((commands[first] - start) * 1e-6)
         else:                  # a late answer and this state's: which is which is unknown
@@ -724,6 +728,19 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
     return result, saved
 
 
+def timed_window(graph: _Graph, stack: _Stack, start_ns: int,
+                 end_ns: int) -> tuple[list[tuple[int, int]], list[int]]:
+    """The states the sim published in [start_ns, end_ns] (source timestamps, sorted) and the
+    commands published from start_ns to 1 s after end_ns, once late samples are in: a sample
+    the middleware lost reaches a reliable reader only when its writer's next heartbeat
+    (Fast DDS: every 3 s) asks for a repair, and the samples after it wait for it."""
+    graph.spin_for(DRAIN_S)
+    stack.check()
+    states = sorted(s for s in graph.states if start_ns <= s[0] <= end_ns)
+    commands = [c for c in graph.commands if start_ns <= c <= end_ns + 10**9]
+    return states, commands
+
+
 def _write_timing(path: Path, states: list[tuple[int, int]], commands: list[int]) -> None:
     """The raw source timestamps of phase (b), one event a line, for a closer look."""
     events = [(t, "state", stamp) for t, stamp in states] + [(t, "command", "") for t in commands]
@@ -768,12 +785,7 @@ def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path
         sim1 = graph.next_status(SIM_STATUS, stack.check)
         policy1 = graph.next_status(POLICY_STATUS, stack.check)
         wall = time.monotonic() - wall
-        # A sample the middleware lost reaches a reliable reader only when its writer's next
-        # heartbeat (Fast DDS: every 3 s) asks for a repair; the samples after it wait for it.
-        graph.spin_for(DRAIN_S)
-        stack.check()
-        states = sorted(s for s in graph.states if sim0[0] <= s[0] <= sim1[0])
-        commands = [c for c in graph.commands if sim0[0] <= c <= sim1[0] + 10**9]
+        states, commands = timed_window(graph, stack, sim0[0], sim1[0])
         late = graph.late_deliveries
         graph.unwatch_timing()
         _write_timing(log_dir / "latency_timing.csv", states, commands)

@@ -29,6 +29,13 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
 def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", required=True, choices=TASK_NAMES)
     parser.add_argument("--seed", type=int, default=0)
@@ -121,6 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     ros.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
     ros.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a quiet one)")
     ros.add_argument("--json", action="store_true")
+    soak = bench_kinds.add_parser("soak", help="real-time stack with retraining on for minutes: memory, "
+                                               "missed periods, dropped messages, updates")
+    soak.add_argument("--minutes", type=_positive_float, default=30.0, help="measured minutes (default 30)")
+    soak.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
+    soak.add_argument("--checkpoint", type=Path, default=None,
+                      help="policy (default: the shipped one; without it a tiny one is trained for the bench)")
+    soak.add_argument("--threads", type=_positive_int, default=1, help="torch threads of each node (default 1)")
+    soak.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
+    soak.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a quiet one)")
+    soak.add_argument("--json", action="store_true")
     return parser
 
 
@@ -186,6 +203,10 @@ def main(argv: list[str] | None = None) -> int:
             from sero_ros.bench_ros import run_cli
 
             return run_cli(args)
+        elif args.command == "bench" and args.bench == "soak":
+            from sero_ros.bench_soak import run_cli as run_soak
+
+            return run_soak(args)
         elif args.command == "bench" and args.bench == "learner":
             from sero_ros.bench import bench_learner
 

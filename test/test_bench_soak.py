@@ -1,0 +1,140 @@
+"""``sero bench soak``: a 12-second soak gives every key with plausible numbers (not the
+benchmark's figures), and the counter bookkeeping on hand-made /diagnostics series."""
+from __future__ import annotations
+
+import math
+import os
+
+import pytest
+
+import sero_ros.bench_soak as soak_module
+from sero_ros.bench_ros import POLICY_STATUS, SIM_STATUS
+from sero_ros.bench_soak import SoakOptions, bench_soak, resident_mb
+from sero_ros.cli import build_parser
+
+NODES = {"sim_bridge", "ood_monitor_node", "policy_node"}
+KEYS = ("minutes", "task", "rss_mb_start", "rss_mb_end", "rss_mb_peak", "rss_mb_samples", "missed_periods",
+        "missed_periods_at_resets", "missed_periods_steady", "control_periods", "sim_steps", "sim_steps_expected",
+        "dropped_states", "dropped_states_monitor", "dropped_commands", "updates", "updates_per_s", "episodes",
+        "control_latency_p50_ms", "control_latency_p99_ms", "exit_codes", "interrupted")
+MINUTES = 0.2
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> tuple[dict, list[str]]:
+    lines: list[str] = []
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(soak_module, "PROGRESS_S", 5.0)   # "once a minute", in a 12 s run
+        result = bench_soak(SoakOptions(minutes=MINUTES, batch_size=64, learning_starts=64, warmup_s=1.0,
+                                        max_episode_steps=60, log_dir=tmp_path_factory.mktemp("soak"),
+                                        progress=lines.append))
+    return result, lines
+
+
+def test_the_json_has_every_key(run) -> None:
+    result, _ = run
+    for key in KEYS:
+        assert key in result, key
+    assert result["minutes"] == MINUTES and result["task"] == "half_cheetah"
+    assert result["interrupted"] is False
+    assert result["window_s"] == pytest.approx(MINUTES * 60, abs=1.0)
+
+
+def test_resident_memory_of_every_node(run) -> None:
+    result, _ = run
+    for key in ("rss_mb_start", "rss_mb_end", "rss_mb_peak", "rss_mb_hwm"):
+        assert set(result[key]) == NODES, key
+        for name, value in result[key].items():
+            assert 20 < value < 4000, (key, name, value)   # a Python process with rclpy and torch
+    for name in NODES:
+        assert result["rss_mb_peak"][name] >= max(result["rss_mb_start"][name], result["rss_mb_end"][name])
+        assert result["rss_mb_hwm"][name] >= result["rss_mb_peak"][name] - 0.1
+    samples = result["rss_mb_samples"]
+    assert len(samples) >= 3 and samples[0]["elapsed_s"] == 0.0
+    assert [s["elapsed_s"] for s in samples] == sorted(s["elapsed_s"] for s in samples)
+    assert 20 < resident_mb(os.getpid()) < 4000
+    assert math.isnan(resident_mb(2**22 + 12345))   # no such process
+
+
+def test_it_learned_through_episodes(run) -> None:
+    result, _ = run
+    assert result["updates"] > 0 and result["updates_per_s"] > 0
+    assert result["updates_total"] >= result["updates"]
+    assert result["episodes"] >= 2 and result["resets"] >= 1     # 60-step episodes: one every 3 s
+    assert len(result["episode_returns"]) == result["episodes"]
+
+
+def test_control_periods_and_the_sim_clock(run) -> None:
+    result, _ = run
+    expected = MINUTES * 60 * 20
+    assert result["sim_steps_expected"] == pytest.approx(expected, rel=0.05)
+    assert result["sim_steps"] > 0.8 * expected          # the sim's timer kept (about) its rate
+    assert 0.8 * expected < result["control_periods"] <= result["sim_steps_expected"] + result["episodes"] + 5
+    assert 0 <= result["missed_periods"] <= result["control_periods"]
+    assert result["missed_periods"] == result["missed_periods_at_resets"] + result["missed_periods_steady"]
+    assert 0 < result["control_latency_p50_ms"] <= result["control_latency_p99_ms"] < 1000
+
+
+def test_no_messages_lost(run) -> None:
+    result, _ = run
+    # reliable delivery between three processes on one machine: the counters agree to the
+    # +-1 of reading two nodes at different instants (a wrong bookkeeping is off by the
+    # number of resets or more)
+    for key in ("dropped_states", "dropped_states_monitor", "dropped_commands"):
+        assert isinstance(result[key], int), key
+        assert abs(result[key]) <= 2, (key, result[key])
+
+
+def test_progress_lines_and_a_clean_stop(run) -> None:
+    result, lines = run
+    progress = [line for line in lines if " min: RSS MiB " in line]
+    assert progress, lines
+    assert "updates" in progress[0] and "missed periods" in progress[0]
+    assert result["exit_codes"] == {name: 0 for name in NODES}, result["exit_codes"]
+
+
+# --- bookkeeping on hand-made series -----------------------------------------------------------------
+def _counters() -> soak_module._Counters:
+    counters = soak_module._Counters()
+    second = 10**9
+    for k in range(7):   # the sim: 20 steps/s, one reset at k = 3
+        counters.series[SIM_STATUS].append((k * second, {"steps": 20.0 * k, "resets": float(k >= 3),
+                                                         "ood_pushes": 0.0, "commands_received": 20.0 * k}))
+    for k in range(6):   # policy_node's messages half a second later; the reset counts its state twice
+        counters.series[POLICY_STATUS].append((k * second + second // 2, {
+            "states": 20.0 * k + 10 + 2 * (k >= 3), "bad_states": 0.0, "resets": float(k >= 3),
+            "episodes": float(k >= 3), "commands": 20.0 * k + 10}))
+    return counters
+
+
+def test_counters_interpolate_between_messages() -> None:
+    counters = _counters()
+    assert counters.at(SIM_STATUS, soak_module._published, 10**9 // 2) == pytest.approx(10.0)
+    assert counters.at(SIM_STATUS, soak_module._published, 3 * 10**9) == pytest.approx(61.0)
+    assert math.isnan(counters.at(SIM_STATUS, soak_module._published, 10 * 10**9))  # after the last
+    first, last = counters.series[POLICY_STATUS][0], counters.series[POLICY_STATUS][-1]
+    published = (counters.at(SIM_STATUS, soak_module._published, last[0])
+                 - counters.at(SIM_STATUS, soak_module._published, first[0]))
+    received = soak_module._received(last[1]) - soak_module._received(first[1])
+    assert published - received == pytest.approx(0.0)   # the reset's double count is taken off
+
+
+def test_reset_intervals_cover_the_handshake() -> None:
+    counters = _counters()
+    spans = counters.reset_intervals(margin_ns=50_000_000)
+    assert spans == [(2 * 10**9 + 10**9 // 2 - 50_000_000, 3 * 10**9 + 10**9 // 2 + 50_000_000)]
+    assert soak_module._in_spans(3 * 10**9, spans) and not soak_module._in_spans(10**9, spans)
+
+
+def test_cli_arguments() -> None:
+    args = build_parser().parse_args(["bench", "soak", "--minutes", "0.3", "--json"])
+    assert (args.bench, args.minutes, args.json, args.task, args.threads) == ("soak", 0.3, True, "half_cheetah", 1)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["bench", "soak", "--minutes", "0"])
+
+
+def test_bad_options_fail_before_anything_starts(tmp_path) -> None:
+    with pytest.raises(ValueError):
+        bench_soak(SoakOptions(minutes=0, log_dir=tmp_path))
+    with pytest.raises(ValueError):
+        bench_soak(SoakOptions(task="no_such_robot", log_dir=tmp_path))
