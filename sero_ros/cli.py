@@ -93,6 +93,16 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--steps", type=_positive_int, default=300)
     render.add_argument("--every", type=_positive_int, default=2, help="keep every n-th frame")
 
+    report = commands.add_parser("report", help="rebuild the plots and tables of docs/RESULTS.md from the "
+                                                "committed results")
+    report.add_argument("--results", type=Path, default=Path("docs/results"),
+                        help="train_*/retrain_* CSVs and eval_*.json (default docs/results)")
+    report.add_argument("--doc", type=Path, default=Path("docs/RESULTS.md"),
+                        help="page whose <!-- report:NAME --> blocks are rewritten (default docs/RESULTS.md)")
+    report.add_argument("--media", type=Path, default=None, help="PNG directory (default: media/ beside --doc)")
+    report.add_argument("--collect", type=Path, default=None, metavar="RUNS",
+                        help="first copy each run's progress.csv from RUNS (e.g. runs) into --results")
+
     demo = commands.add_parser("demo", help="the whole ROS stack: run, flip the robot, watch it retrain")
     demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
     demo.add_argument("--checkpoint", type=Path, default=None,
@@ -193,6 +203,16 @@ def main(argv: list[str] | None = None) -> int:
                                     args.out, args.steps, args.every, seed=args.seed)
             print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "
                   f"in-distribution at the end: {result['in_distribution_at_end']}")
+        elif args.command == "report":
+            from sero_ros.report import ReportError, build_report, collect
+
+            try:
+                notes = collect(args.collect, args.results) if args.collect else []
+                notes += build_report(args.results, args.doc, args.media)
+            except ReportError as error:
+                print(f"sero: error: {error}", file=sys.stderr)
+                return 2
+            print("\n".join(notes))
         elif args.command == "demo":
             from sero_ros.demo import DemoOptions, run_demo
 

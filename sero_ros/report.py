@@ -1,0 +1,609 @@
+"""``sero report``: the plots and tables of docs/RESULTS.md, rebuilt from the committed results.
+
+Inputs (one directory, ``docs/results`` by default), named by this scheme:
+
+- ``train_<task>_seed<s>.csv``: ``progress.csv`` of a training run (``runs/<task>-sac-seed<s>``);
+- ``retrain_<task>_<method>_seed<s>.csv``: ``progress.csv`` of a retraining run
+  (``runs/<task>-<method>-seed<s>``);
+- ``eval_<task>.json``: ``sero eval --json`` of the trained policy.
+
+``collect`` copies the ``progress.csv`` of every run directory into that scheme. ``build_report``
+writes one PNG per task and phase (with the plotted numbers as a CSV beside it) and rewrites
+the blocks of the results page that sit between ``<!-- report:NAME -->`` and
+``<!-- /report:NAME -->``; everything outside those markers is left as it is. The output
+depends only on the inputs: running it twice gives the same bytes.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+# The study's Table 1 (average return after 1M training steps of SAC, 100 episodes x 5 seeds),
+# as quoted in /work/shared/SERO_METHOD.md, "What the study reported". (Normal, OOD)
+STUDY_TABLE1: dict[str, tuple[float, float]] = {
+    "half_cheetah": (11896, -635),
+    "hopper": (3411, 758),
+    "walker2d": (4070, 576),
+    "ant": (5555, 0.86),
+}
+
+TASK_TITLES = {"half_cheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d", "ant": "Ant"}
+METHOD_ORDER = ("sero", "sero-oc", "sac-zero", "sac-env", "sero-aux", "sero-upc")
+METHOD_TITLES = {"sero": "SeRO", "sero-oc": "SeRO+OC", "sac-zero": "SAC-zero", "sac-env": "SAC-env",
+                 "sero-aux": "SeRO-aux", "sero-upc": "SeRO-UPC"}
+REACH_FRACTION = 0.9
+"""A retraining run has recovered once its evaluation return reaches this share of the
+trained policy's Normal-task return."""
+
+BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "retraining-figures")
+REQUIRED_COLUMNS = ("step", "eval_return_mean")
+
+_TRAIN_NAME = re.compile(r"train_(?P<task>[a-z0-9_]+?)_seed(?P<seed>\d+)\.csv")
+_RETRAIN_NAME = re.compile(r"retrain_(?P<task>[a-z0-9_]+?)_(?P<method>[a-z0-9-]+)_seed(?P<seed>\d+)\.csv")
+_EVAL_NAME = re.compile(r"eval_(?P<task>[a-z0-9_]+)\.json")
+_RUN_DIR = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<method>[a-z0-9-]+)-seed(?P<seed>\d+)")
+_MARKER = re.compile(r"<!-- (/?)report:([a-z0-9-]+) -->")
+
+
+class ReportError(Exception):
+    """Missing or malformed input; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One run's evaluations: steps ascending, one row per step (the last one logged wins,
+    as a resumed run logs the evaluations after its resume point again)."""
+
+    path: Path
+    steps: tuple[int, ...]
+    returns: tuple[float, ...]
+    episodes: int | None = None
+
+    @property
+    def last_step(self) -> int:
+        return self.steps[-1]
+
+
+@dataclass(frozen=True)
+class Stat:
+    mean: float
+    std: float
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    path: Path
+    training_steps: int | None
+    episodes: int
+    normal: Stat
+    ood: Stat
+    ood_raw: Stat
+
+
+@dataclass
+class Results:
+    directory: Path
+    train: dict[str, dict[int, Curve]] = field(default_factory=dict)
+    retrain: dict[str, dict[str, dict[int, Curve]]] = field(default_factory=dict)
+    evals: dict[str, EvalResult] = field(default_factory=dict)
+
+    def tasks(self) -> list[str]:
+        return _task_order(set(self.train) | set(self.retrain) | set(self.evals))
+
+
+def _task_order(tasks) -> list[str]:
+    known = list(STUDY_TABLE1)
+    return sorted(tasks, key=lambda t: (known.index(t) if t in known else len(known), t))
+
+
+def _method_order(methods) -> list[str]:
+    return sorted(methods, key=lambda m: (METHOD_ORDER.index(m) if m in METHOD_ORDER else len(METHOD_ORDER), m))
+
+
+def _title(task: str) -> str:
+    return TASK_TITLES.get(task, task)
+
+
+# ---------------------------------------------------------------------------------------------
+# reading
+
+
+def read_curve(path: Path) -> Curve:
+    """A progress.csv: ReportError naming the file, and the line, for anything malformed."""
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise ReportError(f"{path}: cannot read: {error.strerror or error}") from None
+    rows = csv.DictReader(io.StringIO(text))
+    if not rows.fieldnames:
+        raise ReportError(f"{path}: empty file (no header line)")
+    missing = [name for name in REQUIRED_COLUMNS if name not in rows.fieldnames]
+    if missing:
+        raise ReportError(f"{path}: header lacks column(s) {', '.join(missing)} "
+                          f"(has {', '.join(rows.fieldnames)})")
+    by_step: dict[int, float] = {}
+    episodes = None
+    for row in rows:
+        line = rows.line_num
+        if None in row or None in row.values():
+            raise ReportError(f"{path}, line {line}: wrong number of fields")
+        try:
+            step = int(row["step"])
+        except ValueError:
+            raise ReportError(f"{path}, line {line}: step {row['step']!r} is not an integer") from None
+        try:
+            value = float(row["eval_return_mean"])
+        except ValueError:
+            raise ReportError(f"{path}, line {line}: eval_return_mean {row['eval_return_mean']!r} "
+                              "is not a number") from None
+        if not math.isfinite(value) or step < 0:
+            raise ReportError(f"{path}, line {line}: step {step} / eval_return_mean {value} out of range")
+        by_step[step] = value
+        if row.get("episodes"):
+            try:
+                episodes = int(row["episodes"])
+            except ValueError:
+                raise ReportError(f"{path}, line {line}: episodes {row['episodes']!r} "
+                                  "is not an integer") from None
+    if not by_step:
+        raise ReportError(f"{path}: no evaluation rows")
+    steps = tuple(sorted(by_step))
+    return Curve(path, steps, tuple(by_step[s] for s in steps), episodes)
+
+
+def read_eval(path: Path) -> EvalResult:
+    try:
+        payload = json.loads(path.read_text())
+    except OSError as error:
+        raise ReportError(f"{path}: cannot read: {error.strerror or error}") from None
+    except json.JSONDecodeError as error:
+        raise ReportError(f"{path}: not valid JSON ({error})") from None
+
+    def number(*keys: str) -> float:
+        value = payload
+        for key in keys:
+            if not isinstance(value, dict) or key not in value:
+                raise ReportError(f"{path}: missing key {'.'.join(keys)}")
+            value = value[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ReportError(f"{path}: {'.'.join(keys)} is not a number: {value!r}")
+        return float(value)
+
+    steps = payload.get("training_steps") if isinstance(payload, dict) else None
+    return EvalResult(path, int(steps) if isinstance(steps, (int, float)) else None, int(number("episodes")),
+                      Stat(number("normal", "mean"), number("normal", "std")),
+                      Stat(number("ood", "mean"), number("ood", "std")),
+                      Stat(number("ood", "task_reward_mean"), number("ood", "task_reward_std")))
+
+
+def load_results(directory: Path) -> Results:
+    """Every file of ``directory`` that follows the naming scheme (others are ignored)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ReportError(f"results directory {directory} does not exist")
+    results = Results(directory)
+    for path in sorted(directory.iterdir()):
+        name = path.name
+        if match := _RETRAIN_NAME.fullmatch(name):
+            results.retrain.setdefault(match["task"], {}).setdefault(match["method"], {})[
+                int(match["seed"])] = read_curve(path)
+        elif match := _TRAIN_NAME.fullmatch(name):
+            results.train.setdefault(match["task"], {})[int(match["seed"])] = read_curve(path)
+        elif match := _EVAL_NAME.fullmatch(name):
+            results.evals[match["task"]] = read_eval(path)
+        elif name.startswith(("train_", "retrain_", "eval_")):
+            raise ReportError(f"{path}: name does not follow the scheme train_<task>_seed<s>.csv, "
+                              "retrain_<task>_<method>_seed<s>.csv or eval_<task>.json")
+    if not (results.train or results.retrain or results.evals):
+        raise ReportError(f"results directory {directory} holds no train_*.csv, retrain_*.csv or eval_*.json")
+    return results
+
+
+def collect(runs: Path, results: Path) -> list[str]:
+    """Copies the complete lines of each run directory's progress.csv into ``results`` under
+    the naming scheme; runs without an evaluation yet are skipped. Returns one line per run."""
+    runs, results = Path(runs), Path(results)
+    if not runs.is_dir():
+        raise ReportError(f"runs directory {runs} does not exist")
+    results.mkdir(parents=True, exist_ok=True)
+    notes = []
+    for run in sorted(p for p in runs.iterdir() if p.is_dir()):
+        match = _RUN_DIR.fullmatch(run.name)
+        progress = run / "progress.csv"
+        if not match or not progress.is_file():
+            continue
+        data = progress.read_bytes()
+        data = data[:data.rfind(b"\n") + 1]  # a run still writing may have a partial last line
+        if data.count(b"\n") < 2:
+            notes.append(f"skipped {run}: no evaluation yet")
+            continue
+        task, method, seed = match["task"], match["method"], int(match["seed"])
+        name = f"train_{task}_seed{seed}.csv" if method == "sac" else f"retrain_{task}_{method}_seed{seed}.csv"
+        state = "finished" if (run / "final.safetensors").exists() else "in progress"
+        changed = _write_if_changed(results / name, data)
+        notes.append(f"{'copied' if changed else 'unchanged'} {progress} -> {results / name} ({state})")
+    return notes
+
+
+# ---------------------------------------------------------------------------------------------
+# numbers
+
+
+@dataclass(frozen=True)
+class Point:
+    step: int
+    seeds: int
+    mean: float
+    low: float
+    high: float
+
+
+def aggregate(curves: list[Curve]) -> list[Point]:
+    """Mean, min and max over the runs that have an evaluation at each step."""
+    steps = sorted({s for c in curves for s in c.steps})
+    lookup = [dict(zip(c.steps, c.returns)) for c in curves]
+    points = []
+    for step in steps:
+        values = [table[step] for table in lookup if step in table]
+        points.append(Point(step, len(values), sum(values) / len(values), min(values), max(values)))
+    return points
+
+
+def reference_return(results: Results, task: str) -> tuple[float, str] | None:
+    """The trained policy's Normal-task return and where it comes from: the eval JSON, else
+    the last evaluation of the training run (mean over seeds)."""
+    if task in results.evals:
+        result = results.evals[task]
+        return result.normal.mean, f"{_rel_name(result.path)}, {result.episodes} episodes"
+    if task in results.train:
+        curves = list(results.train[task].values())
+        value = sum(c.returns[-1] for c in curves) / len(curves)
+        return value, "last evaluation of the training run"
+    return None
+
+
+def first_reach(curve: Curve, threshold: float) -> int | None:
+    """The first step at which the evaluation return is at least ``threshold``."""
+    return next((s for s, r in zip(curve.steps, curve.returns) if r >= threshold), None)
+
+
+@dataclass(frozen=True)
+class RetrainSummary:
+    task: str
+    method: str
+    seeds: tuple[int, ...]
+    last_steps: tuple[int, ...]
+    final_mean: float
+    final_low: float
+    final_high: float
+    best_mean: float
+    """Mean over seeds of each seed's best evaluation."""
+    reach: tuple[int | None, ...] | None
+    """Per seed, the first step at REACH_FRACTION of the reference return (None: not reached);
+    None when there is no reference return."""
+
+
+def retrain_summary(results: Results, task: str, method: str) -> RetrainSummary:
+    runs = results.retrain[task][method]
+    seeds = tuple(sorted(runs))
+    curves = [runs[s] for s in seeds]
+    finals = [c.returns[-1] for c in curves]
+    reference = reference_return(results, task)
+    reach = None
+    if reference is not None:
+        reach = tuple(first_reach(c, REACH_FRACTION * reference[0]) for c in curves)
+    return RetrainSummary(task, method, seeds, tuple(c.last_step for c in curves), sum(finals) / len(finals),
+                          min(finals), max(finals), sum(max(c.returns) for c in curves) / len(curves), reach)
+
+
+# ---------------------------------------------------------------------------------------------
+# formatting
+
+
+def _num(value: float, decimals: int) -> str:
+    text = f"{value:.{decimals}f}"
+    return text[1:] if text.startswith("-") and float(text) == 0 else text  # no "-0.0"
+
+
+def mean_std(stat: Stat) -> str:
+    """``8314 ± 115``; one decimal when the std is below 10."""
+    decimals = 0 if stat.std >= 10 else 1
+    return f"{_num(stat.mean, decimals)} ± {_num(stat.std, decimals)}"
+
+
+def _ret(value: float) -> str:
+    return _num(value, 0 if abs(value) >= 100 else 1)
+
+
+def _study(value: float) -> str:
+    return f"{value:g}"
+
+
+def kilo(step: int) -> str:
+    """300000 -> ``300k``, 12500 -> ``12.5k``."""
+    if step % 1000 == 0:
+        return f"{step // 1000}k"
+    return f"{step / 1000:g}k" if step >= 1000 else str(step)
+
+
+def _span(values) -> str:
+    low, high = min(values), max(values)
+    return kilo(low) if low == high else f"{kilo(low)}–{kilo(high)}"
+
+
+def _rel_name(path: Path) -> str:
+    return f"{path.parent.name}/{path.name}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def training_table(results: Results, link: str) -> str:
+    rows = []
+    for task in _task_order(results.train):
+        for seed, curve in sorted(results.train[task].items()):
+            best = max(range(len(curve.steps)), key=lambda i: curve.returns[i])
+            rows.append([_title(task), str(seed), kilo(curve.last_step), _ret(curve.returns[-1]),
+                         f"{_ret(curve.returns[best])} at {kilo(curve.steps[best])}",
+                         f"`{link}/{curve.path.name}`"])
+    if not rows:
+        return "No training runs in the results yet."
+    return _table(["robot", "seed", "steps so far", "last evaluation", "best evaluation", "data"], rows)
+
+
+def table1(results: Results) -> str:
+    rows = []
+    for task in _task_order(set(results.evals) | set(STUDY_TABLE1)):
+        study = STUDY_TABLE1.get(task)
+        study_cells = [_study(study[0]), _study(study[1])] if study else ["", ""]
+        result = results.evals.get(task)
+        if result is None:
+            rows.append([_title(task), "not evaluated yet", "", "", ""] + study_cells)
+            continue
+        steps = kilo(result.training_steps) if result.training_steps is not None else "?"
+        rows.append([_title(task), steps, mean_std(result.normal), mean_std(result.ood),
+                     mean_std(result.ood_raw)] + study_cells)
+    return _table(["robot", "training steps", "Normal", "OOD", "OOD, raw r^e",
+                   "study (1M steps): Normal", "study: OOD, raw r^e"], rows)
+
+
+def retraining_table(results: Results) -> str:
+    rows = []
+    for task in _task_order(results.retrain):
+        reference = reference_return(results, task)
+        for method in _method_order(results.retrain[task]):
+            summary = retrain_summary(results, task, method)
+            n = len(summary.seeds)
+            final = _ret(summary.final_mean)
+            if n > 1:
+                final += f" ({_ret(summary.final_low)} to {_ret(summary.final_high)})"
+            if summary.reach is None:
+                reach = "no Normal return"
+            else:
+                reach = " / ".join(kilo(s) if s is not None else "not reached" for s in summary.reach)
+            target = f"{_ret(REACH_FRACTION * reference[0])}" if reference else "–"
+            rows.append([_title(task), METHOD_TITLES.get(method, method),
+                         ", ".join(str(s) for s in summary.seeds), _span(summary.last_steps), final,
+                         _ret(summary.best_mean), target, reach])
+    if not rows:
+        return "No retraining runs in the results yet."
+    table = _table(["robot", "method", "seeds", "steps so far", "last evaluation (mean; min to max over seeds)",
+                    "best evaluation (mean over seeds of each seed's best)", f"{REACH_FRACTION:.0%} of Normal",
+                    "first step at it (per seed)"], rows)
+    sources = []
+    for task in _task_order(results.retrain):
+        reference = reference_return(results, task)
+        if reference:
+            sources.append(f"{_title(task)} {_ret(reference[0])} ({reference[1]})")
+    if sources:
+        table += "\n\nNormal return of the trained policy: " + "; ".join(sources) + "."
+    return table
+
+
+# ---------------------------------------------------------------------------------------------
+# figures
+
+_RC = {"font.size": 9, "axes.titlesize": 10, "legend.fontsize": 8, "svg.hashsalt": "sero-report",
+       "path.simplify": True}
+_COLORS = {m: f"C{i}" for i, m in enumerate(METHOD_ORDER)}
+
+
+def _png(figure: Figure) -> bytes:
+    buffer = io.BytesIO()
+    FigureCanvasAgg(figure)
+    # No Software/date entries: the bytes depend on the data only.
+    figure.savefig(buffer, format="png", dpi=100, metadata={"Software": None})
+    return buffer.getvalue()
+
+
+def _seeds_label(points: list[Point]) -> str:
+    counts = sorted({p.seeds for p in points})
+    return f"n={counts[0]}" if len(counts) == 1 else f"n={counts[0]}–{counts[-1]}"
+
+
+def _draw(axes, points: list[Point], color: str, label: str) -> None:
+    x = [p.step / 1000 for p in points]
+    axes.plot(x, [p.mean for p in points], color=color, linewidth=1.4, label=f"{label} ({_seeds_label(points)})")
+    if any(p.seeds > 1 for p in points):
+        axes.fill_between(x, [p.low for p in points], [p.high for p in points], color=color, alpha=0.2,
+                          linewidth=0)
+
+
+def _figure(title: str, xlabel: str, series: list[tuple[str, str, list[Point]]],
+            reference: tuple[float, str] | None) -> bytes:
+    with matplotlib.rc_context(_RC):
+        figure = Figure(figsize=(7.6, 3.4), layout="constrained")
+        axes = figure.add_subplot()
+        for label, color, points in series:
+            _draw(axes, points, color, label)
+        if reference is not None:
+            axes.axhline(reference[0], color="0.35", linestyle="--", linewidth=1,
+                         label=f"trained policy,\nNormal task ({reference[0]:.0f})")
+        axes.set_title(title)
+        axes.set_xlabel(xlabel)
+        axes.set_ylabel("evaluation return")
+        axes.set_xlim(left=0)
+        axes.grid(alpha=0.3)
+        if any(p.seeds > 1 for _, _, s in series for p in s):
+            axes.plot([], [], " ", label="line: mean over seeds\nband: min–max over seeds")
+        figure.legend(loc="outside right upper", frameon=False)
+        return _png(figure)
+
+
+def _curve_csv(rows: list[tuple[str, Point]]) -> bytes:
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(["series", "step", "seeds", "mean", "min", "max"])
+    for name, p in rows:
+        writer.writerow([name, p.step, p.seeds, f"{p.mean:.3f}", f"{p.low:.3f}", f"{p.high:.3f}"])
+    return out.getvalue().encode()
+
+
+def _write_if_changed(path: Path, data: bytes) -> bool:
+    if path.exists() and path.read_bytes() == data:
+        return False
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+    return True
+
+
+def figures(results: Results, media: Path) -> dict[str, list[tuple[str, Path, Path]]]:
+    """Writes the PNGs (and the plotted numbers as CSV beside them) into ``media``.
+    Returns, per phase, (task, png, csv) of every figure; the paths are relative to ``media``."""
+    out: dict[str, list[tuple[str, Path, Path]]] = {"training": [], "retraining": []}
+    for task in _task_order(results.train):
+        points = aggregate([results.train[task][s] for s in sorted(results.train[task])])
+        png = _figure(f"{_title(task)}: training phase (Normal task)", "training steps (thousands)",
+                      [("SAC", "C0", points)], _eval_reference(results, task))
+        out["training"].append((task, *_save(media, f"train_{task}", png, [("sac", p) for p in points])))
+    for task in _task_order(results.retrain):
+        series, rows = [], []
+        for method in _method_order(results.retrain[task]):
+            runs = results.retrain[task][method]
+            points = aggregate([runs[s] for s in sorted(runs)])
+            series.append((METHOD_TITLES.get(method, method), _COLORS.get(method, "C9"), points))
+            rows += [(method, p) for p in points]
+        png = _figure(f"{_title(task)}OOD: retraining (reward of OOD states zeroed)", "retraining steps (thousands)",
+                      series, _eval_reference(results, task))
+        out["retraining"].append((task, *_save(media, f"retrain_{task}", png, rows)))
+    return out
+
+
+def _eval_reference(results: Results, task: str) -> tuple[float, str] | None:
+    reference = reference_return(results, task)
+    return reference if task in results.evals else None
+
+
+def _save(media: Path, stem: str, png: bytes, rows: list[tuple[str, Point]]) -> tuple[Path, Path]:
+    _write_if_changed(media / f"{stem}.png", png)
+    _write_if_changed(media / f"{stem}.csv", _curve_csv(rows))
+    return Path(f"{stem}.png"), Path(f"{stem}.csv")
+
+
+def _figure_block(phase: str, entries, results: Results, media_link: str) -> str:
+    if not entries:
+        return f"No {phase} runs in the results yet."
+    parts = []
+    for task, png, data in entries:
+        episodes = {c.episodes for runs in _curves_of(results, phase, task) for c in runs if c.episodes}
+        each = f"{episodes.pop()} deterministic episodes" if len(episodes) == 1 else "deterministic episodes"
+        what = ("evaluation return on the Normal task" if phase == "training" else
+                "evaluation return on the OOD task with the reward of OOD states zeroed, vs retraining steps")
+        caption = f"{_title(task)}: {what} (each point: mean of {each}, every evaluation of `progress.csv`)"
+        if any(len(runs) > 1 for runs in _curves_of(results, phase, task)):
+            caption += "; line: mean over the seeds that reached each step, band: min–max over seeds"
+        caption += "; n in the legend: seeds"
+        if task in results.evals:
+            caption += (f"; dashed: the trained policy's Normal-task return "
+                        f"(`{_rel_name(results.evals[task].path)}`)")
+        parts.append(f"![{_title(task)} {phase}]({media_link}/{png})\n\n{caption}. "
+                     f"Plotted numbers: `{media_link}/{data}`.")
+    return "\n\n".join(parts)
+
+
+def _curves_of(results: Results, phase: str, task: str):
+    if phase == "training":
+        return [list(results.train[task].values())]
+    return [list(runs.values()) for runs in results.retrain[task].values()]
+
+
+# ---------------------------------------------------------------------------------------------
+# the page
+
+
+def rewrite_blocks(text: str, blocks: dict[str, str], source: str = "document") -> tuple[str, list[str]]:
+    """Replaces what sits between each ``<!-- report:NAME -->`` and ``<!-- /report:NAME -->``
+    with ``blocks[NAME]``. Returns the new text and the names of the blocks it did not find."""
+    out, position, open_name, found = [], 0, None, set()
+    for match in _MARKER.finditer(text):
+        closing, name = match.group(1) == "/", match.group(2)
+        line = text.count("\n", 0, match.start()) + 1
+        if not closing:
+            if open_name is not None:
+                raise ReportError(f"{source}, line {line}: <!-- report:{name} --> inside the open block {open_name}")
+            if name not in blocks:
+                raise ReportError(f"{source}, line {line}: unknown block report:{name} "
+                                  f"(known: {', '.join(blocks)})")
+            if name in found:
+                raise ReportError(f"{source}, line {line}: block report:{name} appears twice")
+            out.append(text[position:match.end()])
+            open_name = name
+        else:
+            if name != open_name:
+                raise ReportError(f"{source}, line {line}: <!-- /report:{name} --> closes no open block")
+            out.append("\n" + blocks[name].strip("\n") + "\n" + match.group(0))
+            found.add(name)
+            open_name = None
+        position = match.end()
+    if open_name is not None:
+        raise ReportError(f"{source}: block report:{open_name} is never closed (<!-- /report:{open_name} -->)")
+    out.append(text[position:])
+    return "".join(out), [name for name in blocks if name not in found]
+
+
+def _link(target: Path, base: Path) -> str:
+    return Path(os.path.relpath(target.resolve(), base.resolve())).as_posix()
+
+
+def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> list[str]:
+    """Figures into ``media`` (default: ``media/`` beside ``doc``) and the generated blocks of
+    ``doc``. Returns notes (what was written, blocks the page lacks)."""
+    results_dir, doc = Path(results_dir), Path(doc)
+    media = Path(media) if media is not None else doc.parent / "media"
+    if not doc.is_file():
+        raise ReportError(f"results page {doc} does not exist")
+    results = load_results(results_dir)
+    text = doc.read_text()
+    rewrite_blocks(text, {name: "" for name in BLOCKS}, str(doc))  # check the markers before writing
+    drawn = figures(results, media)
+    media_link, results_link = _link(media, doc.parent), _link(results_dir, doc.parent)
+    blocks = {
+        "training-table": training_table(results, results_link),
+        "training-figures": _figure_block("training", drawn["training"], results, media_link),
+        "table1": table1(results),
+        "retraining-table": retraining_table(results),
+        "retraining-figures": _figure_block("retraining", drawn["retraining"], results, media_link),
+    }
+    new_text, missing = rewrite_blocks(text, blocks, str(doc))
+    changed = _write_if_changed(doc, new_text.encode())
+    notes = [f"{len(drawn['training']) + len(drawn['retraining'])} figures in {media}",
+             f"{'rewrote' if changed else 'unchanged'} {doc}"]
+    notes += [f"note: {doc} has no <!-- report:{name} --> block; not written" for name in missing]
+    return notes

@@ -1,0 +1,231 @@
+"""`sero report`: tables, figures and the marker blocks of the results page, on small fixtures."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from sero_ros import report
+from sero_ros.report import ReportError
+
+HEADER = ("step,eval_return_mean,eval_return_std,episodes,updates,alpha,critic_loss,policy_loss,"
+          "steps_per_s,wall_s\n")
+
+
+def write_csv(path: Path, rows: list[tuple[int, float]], newline: str = "\n") -> Path:
+    lines = [HEADER.strip()] + [f"{step},{value},1.0,5,{step},0.1,1.0,-1.0,50.0,{step / 50}" for step, value in rows]
+    path.write_bytes((newline.join(lines) + newline).encode())
+    return path
+
+
+def write_eval(path: Path, normal=(1000.0, 20.0), ood=(0.0, 0.0), raw=(-500.0, 2.5), steps=300000) -> Path:
+    path.write_text(json.dumps({
+        "checkpoint": "c.safetensors", "task": "half_cheetah", "episodes": 20, "training_steps": steps,
+        "method": "sac",
+        "normal": {"mean": normal[0], "std": normal[1], "task_reward_mean": normal[0], "task_reward_std": normal[1]},
+        "ood": {"mean": ood[0], "std": ood[1], "task_reward_mean": raw[0], "task_reward_std": raw[1]}}))
+    return path
+
+
+PAGE = """# Results
+
+Hand-written intro that must stay.
+
+<!-- report:training-table -->
+old training table
+<!-- /report:training-table -->
+
+<!-- report:training-figures -->
+<!-- /report:training-figures -->
+
+Prose between blocks.
+
+<!-- report:table1 -->
+| stale | row |
+<!-- /report:table1 -->
+
+<!-- report:retraining-table -->
+<!-- /report:retraining-table -->
+
+<!-- report:retraining-figures -->
+<!-- /report:retraining-figures -->
+
+Closing prose.
+"""
+
+
+@pytest.fixture
+def docs(tmp_path: Path) -> Path:
+    """docs/ with results for HalfCheetah: training, eval, sero over seeds 0-2, sac-zero seed 0."""
+    root = tmp_path / "docs"
+    results = root / "results"
+    results.mkdir(parents=True)
+    write_csv(results / "train_half_cheetah_seed0.csv", [(5000, 10.0), (10000, 500.0), (15000, 950.0)])
+    write_eval(results / "eval_half_cheetah.json")
+    write_csv(results / "retrain_half_cheetah_sero_seed0.csv", [(5000, 0.0), (10000, 400.0), (15000, 900.0)])
+    write_csv(results / "retrain_half_cheetah_sero_seed1.csv", [(5000, 100.0), (10000, 950.0), (15000, 800.0)])
+    # seed 2 still running: only two evaluations
+    write_csv(results / "retrain_half_cheetah_sero_seed2.csv", [(5000, 200.0), (10000, 200.0)])
+    write_csv(results / "retrain_half_cheetah_sac-zero_seed0.csv", [(5000, 0.0), (10000, 0.0)])
+    (results / "soak_30min.json").write_text("{}")  # not part of the scheme: ignored
+    (root / "RESULTS.md").write_text(PAGE)
+    return root
+
+
+def test_aggregate_mean_and_min_max_over_seeds_present(docs: Path) -> None:
+    results = report.load_results(docs / "results")
+    runs = results.retrain["half_cheetah"]["sero"]
+    points = report.aggregate([runs[s] for s in sorted(runs)])
+    assert [(p.step, p.seeds) for p in points] == [(5000, 3), (10000, 3), (15000, 2)]
+    assert points[0].mean == pytest.approx(100.0) and (points[0].low, points[0].high) == (0.0, 200.0)
+    assert points[1].mean == pytest.approx((400 + 950 + 200) / 3)
+    assert (points[2].mean, points[2].low, points[2].high) == (850.0, 800.0, 900.0)
+
+
+def test_retraining_summary_numbers_and_reach_step(docs: Path) -> None:
+    results = report.load_results(docs / "results")
+    summary = report.retrain_summary(results, "half_cheetah", "sero")
+    assert summary.seeds == (0, 1, 2) and summary.last_steps == (15000, 15000, 10000)
+    assert summary.final_mean == pytest.approx((900 + 800 + 200) / 3)
+    assert (summary.final_low, summary.final_high) == (200.0, 900.0)
+    assert summary.best_mean == pytest.approx((900 + 950 + 200) / 3)
+    # 90% of the eval JSON's Normal return 1000 is 900: seed 0 at 15k, seed 1 at 10k, seed 2 never
+    assert summary.reach == (15000, 10000, None)
+    table = report.retraining_table(results)
+    assert "| HalfCheetah | SeRO | 0, 1, 2 | 10k–15k | 633 (200 to 900) | 683 | 900 | 15k / 10k / not reached |" in table
+    assert "Normal return of the trained policy: HalfCheetah 1000 (results/eval_half_cheetah.json, 20 episodes)." in table
+    assert "| HalfCheetah | SAC-zero | 0 | 10k | 0.0 | 0.0 | 900 | not reached |" in table
+    assert table.index("SeRO |") < table.index("SAC-zero |")
+
+
+def test_reach_falls_back_to_the_training_curve_without_eval_json(docs: Path) -> None:
+    (docs / "results" / "eval_half_cheetah.json").unlink()
+    results = report.load_results(docs / "results")
+    assert report.reference_return(results, "half_cheetah")[0] == 950.0  # last training evaluation
+    assert "| HalfCheetah | SeRO | 0, 1, 2 | 10k–15k | 633 (200 to 900) | 683 | 855 | 15k / 10k / not reached |" \
+        in report.retraining_table(results)
+
+
+def test_table1_from_eval_json_with_the_study_numbers(docs: Path) -> None:
+    results = report.load_results(docs / "results")
+    table = report.table1(results)
+    assert "| HalfCheetah | 300k | 1000 ± 20 | 0.0 ± 0.0 | -500.0 ± 2.5 | 11896 | -635 |" in table
+    assert "| Ant | not evaluated yet |  |  |  | 5555 | 0.86 |" in table
+
+
+def test_number_formats() -> None:
+    assert report.mean_std(report.Stat(8313.52, 114.7)) == "8314 ± 115"
+    assert report.mean_std(report.Stat(-527.667, 2.43)) == "-527.7 ± 2.4"
+    assert report.mean_std(report.Stat(-0.01, 0.0)) == "0.0 ± 0.0"
+    assert [report.kilo(s) for s in (300000, 12500, 5000, 500)] == ["300k", "12.5k", "5k", "500"]
+
+
+def test_report_rewrites_only_the_blocks_and_is_idempotent(docs: Path) -> None:
+    page = docs / "RESULTS.md"
+    notes = report.build_report(docs / "results", page)
+    text = page.read_text()
+    for prose in ("Hand-written intro that must stay.", "Prose between blocks.", "Closing prose."):
+        assert prose in text
+    assert "old training table" not in text and "| stale | row |" not in text
+    assert "| HalfCheetah | 0 | 15k | 950 | 950 at 15k | `results/train_half_cheetah_seed0.csv` |" in text
+    assert "![HalfCheetah retraining](media/retrain_half_cheetah.png)" in text
+    assert "band: min–max over seeds" in text
+    assert any(n.startswith("rewrote") for n in notes)
+    media = docs / "media"
+    names = sorted(p.name for p in media.iterdir())
+    assert names == ["retrain_half_cheetah.csv", "retrain_half_cheetah.png", "train_half_cheetah.csv",
+                     "train_half_cheetah.png"]
+    for png in media.glob("*.png"):
+        data = png.read_bytes()
+        assert data.startswith(b"\x89PNG") and 5_000 < len(data) < 150_000
+        assert b"Matplotlib" not in data  # no Software entry
+    before = {p: p.read_bytes() for p in [page, *media.iterdir()]}
+    notes = report.build_report(docs / "results", page)
+    assert any(n.startswith("unchanged") for n in notes)
+    assert {p: p.read_bytes() for p in [page, *media.iterdir()]} == before
+    curve = (media / "retrain_half_cheetah.csv").read_text().splitlines()
+    assert curve[0] == "series,step,seeds,mean,min,max"
+    assert "sero,15000,2,850.000,800.000,900.000" in curve
+
+
+def test_rewrite_blocks_reports_missing_and_rejects_bad_markers() -> None:
+    text, missing = report.rewrite_blocks("a\n<!-- report:x -->\nold\n<!-- /report:x -->\nb\n", {"x": "new", "y": "-"})
+    assert text == "a\n<!-- report:x -->\nnew\n<!-- /report:x -->\nb\n" and missing == ["y"]
+    with pytest.raises(ReportError, match="line 1: unknown block report:z"):
+        report.rewrite_blocks("<!-- report:z -->\n<!-- /report:z -->", {"x": ""})
+    with pytest.raises(ReportError, match="report:x is never closed"):
+        report.rewrite_blocks("<!-- report:x -->\n", {"x": ""})
+    with pytest.raises(ReportError, match="line 2: <!-- /report:y --> closes no open block"):
+        report.rewrite_blocks("<!-- report:x -->\n<!-- /report:y -->", {"x": "", "y": ""})
+
+
+@pytest.mark.parametrize("content, problem", [
+    ("", "empty file"),
+    ("step,return\n5000,1\n", "header lacks column(s) eval_return_mean"),
+    (HEADER, "no evaluation rows"),
+    (HEADER + "5000,abc,1,5,1,1,1,1,1,1\n", "line 2: eval_return_mean 'abc' is not a number"),
+    (HEADER + "5000,1,1,5,1,1,1,1,1,1\nfive,1,1,5,1,1,1,1,1,1\n", "line 3: step 'five' is not an integer"),
+    (HEADER + "5000,1,1\n", "line 2: wrong number of fields"),
+])
+def test_malformed_csv_names_file_and_problem(docs: Path, content: str, problem: str) -> None:
+    bad = docs / "results" / "retrain_half_cheetah_sero_seed0.csv"
+    bad.write_text(content)
+    with pytest.raises(ReportError) as error:
+        report.build_report(docs / "results", docs / "RESULTS.md")
+    assert str(bad) in str(error.value) and problem in str(error.value)
+    assert (docs / "RESULTS.md").read_text() == PAGE  # nothing written
+
+
+def test_missing_inputs_and_bad_names(tmp_path: Path, docs: Path) -> None:
+    with pytest.raises(ReportError, match="results directory .*nowhere does not exist"):
+        report.build_report(tmp_path / "nowhere", docs / "RESULTS.md")
+    with pytest.raises(ReportError, match="results page .*MISSING.md does not exist"):
+        report.build_report(docs / "results", docs / "MISSING.md")
+    (docs / "results" / "eval_hopper.json").write_text('{"episodes": 5, "normal": {"mean": 1}}')
+    with pytest.raises(ReportError, match="eval_hopper.json: missing key normal.std"):
+        report.load_results(docs / "results")
+    (docs / "results" / "eval_hopper.json").unlink()
+    (docs / "results" / "retrain_half_cheetah.csv").write_text(HEADER)
+    with pytest.raises(ReportError, match="retrain_half_cheetah.csv: name does not follow the scheme"):
+        report.load_results(docs / "results")
+
+
+def test_duplicate_steps_of_a_resumed_run_keep_the_last(tmp_path: Path) -> None:
+    curve = report.read_curve(write_csv(tmp_path / "p.csv", [(5000, 1.0), (10000, 2.0), (10000, 3.0)], "\r\n"))
+    assert curve.steps == (5000, 10000) and curve.returns == (1.0, 3.0) and curve.episodes == 5
+
+
+def test_collect_copies_progress_under_the_scheme(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    (runs / "half_cheetah-sac-seed0").mkdir(parents=True)
+    write_csv(runs / "half_cheetah-sac-seed0" / "progress.csv", [(5000, 1.0)], "\r\n")
+    (runs / "half_cheetah-sac-seed0" / "final.safetensors").write_bytes(b"")
+    running = runs / "hopper-sac-zero-seed2"
+    running.mkdir()
+    # a run still writing: the partial last line is left out
+    (running / "progress.csv").write_bytes((HEADER + "5000,7,1,5,1,1,1,1,1,1\n10000,8").encode())
+    (runs / "ant-sero-seed0").mkdir()
+    (runs / "ant-sero-seed0" / "progress.csv").write_text(HEADER)  # no evaluation yet
+    (runs / "demo-half_cheetah-x").mkdir()  # not a run of the scheme
+    results = tmp_path / "results"
+    notes = report.collect(runs, results)
+    assert sorted(p.name for p in results.iterdir()) == ["retrain_hopper_sac-zero_seed2.csv",
+                                                          "train_half_cheetah_seed0.csv"]
+    assert (results / "train_half_cheetah_seed0.csv").read_bytes() == \
+        (runs / "half_cheetah-sac-seed0" / "progress.csv").read_bytes()
+    assert (results / "retrain_hopper_sac-zero_seed2.csv").read_text() == HEADER + "5000,7,1,5,1,1,1,1,1,1\n"
+    assert any("(finished)" in n for n in notes) and any("(in progress)" in n for n in notes)
+    assert any(n.startswith("skipped") and "ant-sero-seed0" in n for n in notes)
+    assert all(n.startswith("unchanged") or n.startswith("skipped") for n in report.collect(runs, results))
+    with pytest.raises(ReportError, match="runs directory .*absent does not exist"):
+        report.collect(tmp_path / "absent", results)
+
+
+def test_cli_report(docs: Path, capsys) -> None:
+    from sero_ros.cli import main
+
+    assert main(["report", "--results", str(docs / "results"), "--doc", str(docs / "RESULTS.md")]) == 0
+    assert "rewrote" in capsys.readouterr().out
+    assert main(["report", "--results", str(docs / "nope"), "--doc", str(docs / "RESULTS.md")]) == 2
+    assert "sero: error: results directory" in capsys.readouterr().err
