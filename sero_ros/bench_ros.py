@@ -84,7 +84,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sero_ros.resources import STACK_NODES as NODES, params_file, shipped_checkpoint
+from sero_ros.resources import STACK_NODES as NODES, parameter_arguments, params_file, shipped_checkpoint
 from sero_ros.tasks import get_task
 
 SIM_STATUS, POLICY_STATUS = "sim_bridge: simulation", "policy_node: control"
@@ -340,14 +340,6 @@ class _Stack:
         return self.exit_codes
 
 
-def _param(value: object) -> str:
-    """A value as ``-p name:=VALUE`` takes it (YAML): '' for an empty string."""
-    if isinstance(value, bool):
-        return str(value).lower()
-    text = str(value)
-    return text if text else "''"
-
-
 def _learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
     """policy_node's parameters that fix the work per step, as the in-process loop has them
     (given explicitly, whatever the params file says)."""
@@ -366,10 +358,7 @@ def _arguments(task: str, sim: dict, monitor: dict, policy: dict) -> dict[str, l
     common = ["--params-file", str(params)] if params.is_file() else []
     result = {}
     for name, values in (("sim_bridge", sim), ("ood_monitor_node", monitor), ("policy_node", policy)):
-        args = list(common)
-        for key, value in {"task": task, **values}.items():
-            args += ["-p", f"{key}:={_param(value)}"]
-        result[name] = args
+        result[name] = common + parameter_arguments({"task": task, **values})
     return result
 
 

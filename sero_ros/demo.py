@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
-from sero_ros.resources import STACK_NODES as NODES, params_file, shipped_checkpoint
+from sero_ros.resources import STACK_NODES as NODES, parameter_arguments, params_file, shipped_checkpoint
 
 STOP_TIMEOUT_S = 10.0
 STARTUP_TIMEOUT_S = 60.0
@@ -143,13 +143,15 @@ def run_demo(options: DemoOptions) -> int:
     saved_policy = out_dir / "policy.safetensors"
     print(f"sero demo: {options.task}, checkpoint {checkpoint} ({header.training_steps} training steps), "
           f"ROS_DOMAIN_ID={domain_id}, logs in {out_dir}")
-    common = ["--params-file", str(params), "-p", f"task:={options.task}"]
-    arguments = {
-        "sim_bridge": [*common, "-p", "spawn:=normal", "-p", "lockstep:=true"],
-        "ood_monitor_node": [*common, "-p", f"checkpoint:={checkpoint}"],
-        "policy_node": [*common, "-p", f"checkpoint:={checkpoint}", "-p", f"save_path:={saved_policy}",
-                        "-p", f"retraining_enabled:={str(options.retraining).lower()}"],
+    common = ["--params-file", str(params)]
+    parameters = {
+        "sim_bridge": {"spawn": "normal", "lockstep": True},
+        "ood_monitor_node": {"checkpoint": checkpoint},
+        "policy_node": {"checkpoint": checkpoint, "save_path": saved_policy,
+                        "retraining_enabled": options.retraining},
     }
+    arguments = {name: common + parameter_arguments({"task": options.task, **values})
+                 for name, values in parameters.items()}
     status = _Status(domain_id)
     processes: dict[str, subprocess.Popen] = {}
     interactive = sys.stdout.isatty()

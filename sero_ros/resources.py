@@ -17,6 +17,17 @@ STACK_NODES: tuple[tuple[str, str], ...] = (
 """The stack's node processes in start order: (node name, module run with ``python -m``)."""
 
 
+def parameter_arguments(parameters: dict[str, object]) -> list[str]:
+    """``--ros-args`` overrides ``-p name:=value`` of ``parameters``, each value written as
+    YAML reads it back: booleans lower case, an empty string as ``''`` (a bare ``name:=``
+    does not parse)."""
+    arguments = []
+    for name, value in parameters.items():
+        text = str(value).lower() if isinstance(value, bool) else str(value)
+        arguments += ["-p", f"{name}:={text or repr('')}"]
+    return arguments
+
+
 def _shipped(folder: str, filename: str) -> Path:
     here = _SOURCE_ROOT / folder / filename
     if here.exists():

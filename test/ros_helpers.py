@@ -34,6 +34,7 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from sero_ros.nodes.ros_conversions import STATE_QOS
+from sero_ros.resources import parameter_arguments
 
 Message = TypeVar("Message")
 
@@ -181,9 +182,7 @@ class NodeProcess:
 
     def __init__(self, module: str, params: dict[str, Any], domain_id: int) -> None:
         self.module = module
-        command = [sys.executable, "-m", module, "--ros-args"]
-        for key, value in params.items():
-            command += ["-p", f"{key}:={_param_text(value)}"]
+        command = [sys.executable, "-m", module, "--ros-args", *parameter_arguments(params)]
         descriptor, self._log_path = tempfile.mkstemp(prefix="sero_ros_node_", suffix=".log")
         os.close(descriptor)
         env = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "PYTHONUNBUFFERED": "1"}
@@ -229,9 +228,3 @@ class NodeProcess:
             except TimeoutError:
                 pass
         os.unlink(self._log_path)
-
-
-def _param_text(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    return str(value)

@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32, Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
@@ -24,8 +26,10 @@ from sero_helpers import (YAML_PARAMETER_TYPE, declared_parameter_types, get_par
 from sero_ros.core.agent import Agent
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
-from sero_ros.nodes.ros_conversions import LATCHED_QOS
+from sero_ros.nodes.ros_conversions import LATCHED_QOS, answered_stamp, to_stamp
 from sero_ros.tasks import TASK_NAMES, get_task
+from sim_bridge.sim_bridge_node import state_messages
+from sim_bridge.simulation import Simulation
 
 POLICY = "policy_node"
 TASK = get_task("half_cheetah")
@@ -312,3 +316,52 @@ def test_floating_base_robot_retraining_in_sync_with_the_learner(ros_domain, lau
     assert int(values["held_commands"]) > 0, values
     monitor_values = wait_diagnostics(diagnostics, "ood_monitor_node", lambda v, _: int(v["published"]) > 100)
     assert monitor_values["bad_states"] == "0", monitor_values
+
+
+def test_the_automatic_switch_waits_for_ood_confirm_states_in_a_row(ros_domain, launch, checkpoint) -> None:
+    """States published by the test itself (no simulator, non-episodic): two far-OOD states
+    between normal ones never switch; the third in a row does, and only then."""
+    client = ros_domain()
+    sim = Simulation(TASK.spec)
+    agent, _ = Agent.load(checkpoint, TASK.spec.name, TASK.spec.obs_size, TASK.spec.action_size)
+    estimator = agent.uncertainty_estimator()
+    normal = (sim.init_qpos, sim.init_qvel)
+    far_ood = (sim.init_qpos, np.full_like(sim.init_qvel, 40.0))   # spinning fast: d^u saturates
+    for (qpos, qvel), low in ((normal, True), (far_ood, False)):
+        distances = [float(estimator(torch.as_tensor(TASK.observation(qpos, qvel)))) for _ in range(50)]
+        assert (max(distances) < 0.2) if low else (min(distances) > 0.9), distances  # precondition
+    modes = client.inbox(String, "/sero/mode", LATCHED_QOS)
+    commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
+    policy = launch("sero_ros.nodes.policy_node", ros=client, task="half_cheetah", checkpoint=str(checkpoint),
+                    reset_service="", ood_confirm_states=3, save_on_shutdown=False)
+    try:
+        modes.wait(lambda msg: msg.data == "task", timeout=START_TIMEOUT)
+    except TimeoutError:
+        raise TimeoutError(policy.output()) from None
+    stamps = iter(range(1, 1000))
+
+    def answer(state) -> None:
+        """Publish one state and wait for the command that answers it."""
+        sim.reset(*state)
+        stamp = next(stamps) * 50_000_000
+        joint_state, _ = state_messages(sim, to_stamp(stamp * 1e-9))
+        for _ in range(int(START_TIMEOUT / 0.5)):   # the first states may go out before matching
+            client.publish(JointState, "/joint_states", joint_state)
+            try:
+                commands.wait(lambda msg: answered_stamp(msg) == stamp, timeout=0.5, after=0)
+                return
+            except TimeoutError:
+                continue
+        raise TimeoutError(f"no command for the state stamped {stamp}")
+
+    for sequence in ([normal] * 3, [far_ood] * 2, [normal], [far_ood] * 2, [normal]):
+        for state in sequence:
+            answer(state)
+    client.spin_for(0.3)
+    assert [msg.data for msg in modes.messages] == ["task"]
+    answer(far_ood)
+    answer(far_ood)
+    client.spin_for(0.3)
+    assert [msg.data for msg in modes.messages] == ["task"]
+    answer(far_ood)   # the third in a row
+    modes.wait(lambda msg: msg.data == "retraining", timeout=5.0)

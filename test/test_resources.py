@@ -16,3 +16,8 @@ def test_missing_file_without_ament_environment_gives_the_source_path(monkeypatc
     path = resources.shipped_checkpoint("no_such_robot")
     assert path == resources._SOURCE_ROOT / "checkpoints" / "no_such_robot.safetensors"
     assert not path.exists()
+
+
+def test_parameter_arguments_are_written_as_yaml_reads_them() -> None:
+    assert resources.parameter_arguments({"reset_service": "", "lockstep": False, "rate_hz": 20.0, "seed": 3}) == [
+        "-p", "reset_service:=''", "-p", "lockstep:=false", "-p", "rate_hz:=20.0", "-p", "seed:=3"]

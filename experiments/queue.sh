@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# The study's experiments on this 2-core machine, as two lanes of sequential runs.
+# Every run resumes from its run directory (runs/<task>-<method>-seed<seed>/resume.safetensors)
+# so this script can be started again after an interruption: finished runs are skipped.
+#   nohup experiments/queue.sh a > runs/lane-a.log 2>&1 &
+#   nohup experiments/queue.sh b > runs/lane-b.log 2>&1 &
+set -u
+cd "$(dirname "$0")/.."
+SERO=.venv/bin/sero
+export MUJOCO_GL=egl
+
+# A run is done when its final checkpoint exists; one already running elsewhere is waited for.
+done_run() {
+  while pgrep -f -- "--out $1\$" > /dev/null; do sleep 60; done
+  [ -f "$1/final.safetensors" ]
+}
+
+train() {  # task steps
+  local out=runs/$1-sac-seed0
+  done_run "$out" || nice -n 19 $SERO train --task "$1" --steps "$2" --threads 1 --seed 0 \
+    --save-every 25000 --no-progress --out "$out"
+}
+
+retrain() {  # task method seed checkpoint
+  local out=runs/$1-$2-seed$3
+  done_run "$out" || nice -n 19 $SERO retrain --task "$1" --method "$2" --seed "$3" --threads 1 \
+    --steps 200000 --save-every 25000 --no-progress --checkpoint "$4" --out "$out"
+}
+
+case "${1:-}" in
+  a)  # HalfCheetahOOD from the shipped checkpoint
+    for method in sero sac-zero sac-env sero-oc; do retrain half_cheetah $method 0 checkpoints/half_cheetah.safetensors; done
+    for seed in 1 2; do for method in sero sac-zero; do retrain half_cheetah $method $seed checkpoints/half_cheetah.safetensors; done; done
+    ;;
+  b)  # Hopper: training phase, then HopperOOD from that checkpoint
+    train hopper 300000
+    for method in sero sac-zero sac-env sero-oc; do retrain hopper $method 0 runs/hopper-sac-seed0/final.safetensors; done
+    train walker2d 300000
+    train ant 300000
+    ;;
+  *) echo "usage: $0 a|b" >&2; exit 2 ;;
+esac
