@@ -27,7 +27,7 @@ policy_node:
     stale_timeout_s: 2.0
     save_replay: true
     save_on_shutdown: true
-    save_every_updates: 0
+    save_every_updates: 10000       # periodic crash-safe save (full state, replay included); 0: only on request and shutdown
     seed: 0
 
 ood_monitor_node:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from glob import escape as glob_escape
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -79,6 +80,29 @@ def save_checkpoint(path: str | os.PathLike, header: CheckpointHeader,
     finally:
         os.close(dir_fd)
     return path
+
+
+def stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Temporary files that ``save_checkpoint`` left beside ``path`` when the process died
+    between creating and renaming them (kill -9 or power loss mid-save). They are never a
+    checkpoint: the file at ``path`` is the last complete save."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    return sorted(path.parent.glob(f".{glob_escape(path.name)}.*.tmp"))
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Delete ``stale_temporaries(path)`` (call it before anyone saves to ``path`` again);
+    returns the files removed."""
+    removed = []
+    for tmp in stale_temporaries(path):
+        try:
+            tmp.unlink()
+            removed.append(tmp)
+        except FileNotFoundError:
+            pass
+    return removed
 
 
 def read_header(path: str | os.PathLike) -> CheckpointHeader:

@@ -24,7 +24,7 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
 - ``save`` writes the full learning state (networks, optimiser, alpha, replay buffer,
   counters, sigma_max, pi_org) atomically between two updates. It pauses the learner,
   never the control thread: the replay buffer is snapshotted without holding its lock
-  for the copy.
+  for the copy. After a failed update it refuses (the file keeps the last good state).
 
 ROS-free: torch and numpy only.
 """
@@ -355,10 +355,23 @@ class OnlineLearner:
                  else (np.arange(replay.capacity) + position) % replay.capacity)
         return _ReplaySnapshot({name: array[order] for name, array in arrays.items()})
 
+    @property
+    def saving(self) -> bool:
+        """True while a ``save`` (from any thread) is in progress."""
+        return self._pause_requests > 0
+
     def save(self, path: str | Path, method: str, extra: dict | None = None,
              include_replay: bool = True) -> Path:
-        """Atomic checkpoint of the whole learning state between two updates (blocks the caller)."""
+        """Atomic checkpoint of the whole learning state between two updates (blocks the caller).
+
+        Refused (``LearnerFailure``, nothing written) after a failed update: the networks and
+        optimiser then hold that update's damage, and the file at ``path`` stays the last good
+        save. Re-enabling learning (``set_enabled``) clears the failure.
+        """
         with self._cond:
+            if self._error is not None:
+                raise LearnerFailure(f"not saved: the learner failed ({self._error}); "
+                                     f"{path} keeps the last good state")
             self._saving = True
             self._pause_requests += 1
         try:

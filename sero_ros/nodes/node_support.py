@@ -3,6 +3,7 @@ robot state from /joint_states (+ /odom), latency statistics and the ``main`` bo
 """
 from __future__ import annotations
 
+import os
 import sys
 from collections import deque
 from collections.abc import Callable
@@ -163,3 +164,9 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
         rclpy.try_shutdown()
     if failure is not None:
         sys.exit(failure)
+    # Stopped by a signal, everything saved and closed: skip the interpreter's teardown.
+    # Unloading torch and the ROS libraries takes 1-2 s more on a busy 2-core machine
+    # (measured: 0.8 s for torch alone), which would stretch a clean stop past 2 s.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)

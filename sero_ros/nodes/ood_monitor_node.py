@@ -10,6 +10,9 @@ floating base) with the task definition and publishes, for every state received:
 
 A state that cannot be used (missing joints, wrong lengths, NaN/inf) gets no d^u: it is
 counted, named in a throttled warning and reported as ERROR on /diagnostics.
+No valid state for ``stale_timeout_s`` (the robot or the simulator is gone): logged once,
+reported as WARN on /diagnostics (``stale``, ``state_age_s``) until states return; nothing
+is published meanwhile, since there is nothing to measure.
 Parameters ``uncertainty_threshold``, ``hysteresis`` and ``mc_samples`` can be changed at
 run time (``ros2 param set``).
 """
@@ -77,6 +80,9 @@ class OodMonitorNode(Node):
         self.declare_parameter("diagnostics_period_s", 1.0, descriptor(
             DOUBLE, "Wall-clock seconds between /diagnostics messages", read_only=True,
             floating_range=(0.05, 60.0)))
+        self.declare_parameter("stale_timeout_s", 2.0, descriptor(
+            DOUBLE, "No valid state for this long: the input is reported stale", read_only=True,
+            floating_range=(0.05, 600.0)))
         self.declare_parameter("torch_threads", 1, descriptor(
             INTEGER, "CPU threads for torch", read_only=True, integer_range=(1, 64)))
         self.declare_parameter("publish_is_ood", True, descriptor(
@@ -102,6 +108,9 @@ class OodMonitorNode(Node):
         self._max_distance = 0.0
         self._ood_count = 0
         self._report = (time.monotonic(), 0)
+        self._stale_timeout_s: float = value("stale_timeout_s")
+        self._last_state_wall: float | None = None   # None: no state yet
+        self._stale = False
 
         self._distance_pub = self.create_publisher(Float32, UNCERTAINTY_TOPIC, EVERY_STATE_QOS)
         self._ood_pub = self.create_publisher(Bool, IS_OOD_TOPIC, EVERY_STATE_QOS) if value("publish_is_ood") else None
@@ -158,6 +167,10 @@ class OodMonitorNode(Node):
 
     def _on_state(self, state: RobotState) -> None:
         self._states += 1
+        self._last_state_wall = time.monotonic()
+        if self._stale:
+            self._stale = False
+            self.get_logger().info("states are back")
         obs = self._task.observation(state.qpos, state.qvel)
         if obs.shape != (self._task.spec.obs_size,) or not bool(torch.isfinite(torch.as_tensor(obs)).all()):
             self._reject(f"observation of shape {obs.shape} is not {self._task.spec.obs_size} finite values")
@@ -179,8 +192,14 @@ class OodMonitorNode(Node):
         self._report = (now, self._published)
         rate = (self._published - last_published) / max(now - last_time, 1e-9)
         recent_error = self._bad and now - self._last_bad_wall < 2.0 * _WARN_THROTTLE_S
+        age = None if self._last_state_wall is None else now - self._last_state_wall
+        if age is not None and age > self._stale_timeout_s and not self._stale:
+            self._stale = True
+            self.get_logger().warning(f"no valid state for {age:.1f} s: no d^u until states return")
         if recent_error:
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_error}"
+        elif self._stale:
+            level, message = DiagnosticStatus.WARN, f"no valid state for {age:.1f} s"
         elif self._flag.value:
             level, message = DiagnosticStatus.WARN, "robot is out of distribution"
         else:
@@ -192,7 +211,8 @@ class OodMonitorNode(Node):
                 "max_uncertainty_distance": round(self._max_distance, 6), "is_ood": self._flag.value,
                 "ood_states": self._ood_count, "threshold": self._flag.threshold,
                 "hysteresis": self._flag.hysteresis, "mc_samples": self._estimator.n_samples,
-                "bad_states": self._bad, "last_error": self._last_error},
+                "bad_states": self._bad, "last_error": self._last_error, "stale": self._stale,
+                "state_age_s": "never" if age is None else round(age, 3)},
             level=level, message=message, hardware_id=self._task.spec.name)
         self._diagnostics_pub.publish(diagnostic_array([status], self.get_clock().now().to_msg()))
 

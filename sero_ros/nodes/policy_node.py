@@ -23,9 +23,14 @@ Modes (published on /sero/mode, latched; every switch is logged):
 
 Services: /sero/set_retraining (SetBool; the reply's message is the new mode) and
 /sero/save_checkpoint (Trigger: an atomic write of the full learning state, replay buffer
-included, to ``save_path``; the save runs beside control, and a second request while one
-runs is refused). The learning state is also saved on shutdown (SIGINT/SIGTERM) when it
-changed, and every ``save_every_updates`` updates if set; ``resume: true`` starts from it.
+included, to ``save_path``; the save runs beside control, and a request while a save runs,
+the service's or a periodic one, is refused with that reason). The learning state is also
+saved on shutdown (SIGINT/SIGTERM) when it changed, and every ``save_every_updates``
+updates (default 10 000; 0: never); ``resume: true`` starts from it. Every save writes a
+temporary file, fsyncs and renames it, so a crash at any moment (kill -9 mid-save
+included) leaves the last complete save at ``save_path``; the temporary file such a crash
+leaves is removed at the next start. After a learner failure nothing is saved (the file
+keeps the last good state).
 Switches: to ``retraining`` when d^u > ``uncertainty_threshold`` for ``ood_confirm_states``
 states in a row (and ``retraining_enabled``)
 or on /sero/set_retraining true; to ``task`` on /sero/set_retraining false, after
@@ -67,7 +72,7 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue, SetParametersResult
 from rcl_interfaces.srv import SetParameters
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -77,6 +82,7 @@ from std_msgs.msg import Float32, Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from sero_ros.core.agent import Agent
+from sero_ros.core.checkpoint import remove_stale_temporaries
 from sero_ros.core.learner import method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
@@ -100,6 +106,11 @@ DIVERGENCES = ("sampled", "kl")
 _WARN_THROTTLE_S = 2.0
 _REARM_STATES = 10
 """Consecutive states with d^u below the threshold that re-arm the automatic switch."""
+SAVE_EVERY_UPDATES = 10_000
+"""Default of ``save_every_updates``. Measured on this project's 2-core machine: one update
+(batch 256) 15-17 ms, one save with a full 1e6 buffer 0.5-1.5 s (HalfCheetah, 183 MB) and
+0.7-2.2 s (Ant, 272 MB); every 10 000 updates (2.5-3 min of learning) that is about 1 % of
+the learner's time, and a crash loses at most those minutes."""
 _RESEND_AFTER_S = 0.2
 """A republished state we already answered gets its command again only if that command went
 out this long ago (it was lost); a republication crossing a fresh command is left alone."""
@@ -137,6 +148,8 @@ class PolicyNode(Node):
         self._task = get_task(p("task"))
         spec = self._task.spec
         self._save_path = Path(p("save_path")) if p("save_path") else default_save_path(spec.name)
+        for stale in remove_stale_temporaries(self._save_path):   # a save cut off by a crash
+            self.get_logger().warning(f"removed {stale}: a save that did not finish (the process died)")
         self._replay = ReplayBuffer(spec.obs_size, spec.action_size, p("replay_capacity"))
         self._agent, source = self._load_agent(p)
         self._method = "sero-oc" if p("criterion") == "own" else "sero"
@@ -222,8 +235,9 @@ class PolicyNode(Node):
         self.create_service(SetBool, SET_RETRAINING_SERVICE, self._on_set_retraining)
         # The save service awaits its worker thread: its own callback group keeps the default
         # one (states, timers, the other services) free meanwhile, and the guard condition
-        # the worker triggers wakes the executor to finish the reply.
-        save_group = MutuallyExclusiveCallbackGroup()
+        # the worker triggers wakes the executor to finish the reply. Reentrant, so that a
+        # second request is answered (refused) while the first save runs, not queued.
+        save_group = ReentrantCallbackGroup()
         self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=save_group)
         self._reset_client = self.create_client(Trigger, p("reset_service")) if self._episodic else None
         sim_node = p("sim_node").rstrip("/")
@@ -322,8 +336,9 @@ class PolicyNode(Node):
             BOOL, "Include the replay buffer in saved checkpoints", read_only=True))
         declare("save_on_shutdown", True, descriptor(
             BOOL, "Save on shutdown when learning happened since the last save", read_only=True))
-        declare("save_every_updates", 0, descriptor(
-            INTEGER, "Also save every this many updates (0: only on request and shutdown)",
+        declare("save_every_updates", SAVE_EVERY_UPDATES, descriptor(
+            INTEGER, "Also save every this many updates (0: only on request and shutdown); a save "
+            "of a full 1e6-transition buffer takes 0.5-2 s, about 1 % of the learner's time at the default",
             read_only=True, integer_range=(0, 1_000_000_000)))
         declare("resume", False, descriptor(
             BOOL, "Start from save_path (learner state and replay buffer) when it exists", read_only=True))
@@ -760,7 +775,7 @@ class PolicyNode(Node):
 
     # --- checkpoints -------------------------------------------------------------------
     async def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        if self._save_thread is not None:
+        if self._save_thread is not None or self._online.saving:
             response.success = False
             response.message = "a save is already running; try again when it has finished"
             return response
@@ -802,6 +817,10 @@ class PolicyNode(Node):
         if self._save_thread is not None:
             self._save_thread.join(10.0)
         if self._save_on_shutdown and self._agent.learner.updates != self._saved_updates:
+            if self._online.error is not None:
+                print(f"{NODE_NAME}: not saved on shutdown: the learner failed ({self._online.error}); "
+                      f"{self._save_path} keeps the last good state", flush=True)
+                return
             path = self._save("shutdown")
             print(f"{NODE_NAME}: saved {path}", flush=True)
 
