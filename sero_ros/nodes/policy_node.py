@@ -60,6 +60,7 @@ ood_monitor_node: /sero/uncertainty_distance is only watched and reported on /di
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -869,7 +870,14 @@ class PolicyNode(Node):
         self._diagnostics_pub.publish(diagnostic_array([status], self.get_clock().now().to_msg()))
 
 
+_GIL_SWITCH_INTERVAL_S = 0.0005
+"""The learner thread runs Python between its torch ops; a state callback that wants the GIL
+meanwhile waits up to the switch interval (CPython's default: 5 ms) before the interpreter
+forces a hand-over. A shorter interval bounds that wait well below a control period."""
+
+
 def main(args: list[str] | None = None) -> None:
+    sys.setswitchinterval(_GIL_SWITCH_INTERVAL_S)
     run_node(NODE_NAME, PolicyNode, args=args)
 
 
