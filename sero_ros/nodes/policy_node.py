@@ -804,7 +804,9 @@ class PolicyNode(Node):
     def _save(self, why: str, locked_by_learner: bool = False) -> Path:
         extra = {"online": True, "mode": self._mode, "episodes": self._counts["episodes"],
                  "saved_because": why}
-        path = self._online.save(self._save_path, self._method, extra, self._save_replay)
+        # On shutdown the executor and the learner have stopped: nothing adds transitions.
+        path = self._online.save(self._save_path, self._method, extra, self._save_replay,
+                                 quiescent=why == "shutdown")
         self._saved_updates = self._agent.learner.updates
         self._last_save = f"{path} at {self._agent.learner.updates} updates ({why})"
         return path
