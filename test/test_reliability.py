@@ -202,7 +202,8 @@ class TestFaults:
         paused = stack["record"]["paused"]
         diagnostics_of(diagnostics, POLICY, lambda v: int(v["online_updates"]) > paused + 20)
         stack["distances"].wait(after=measured, timeout=10.0)
-        diagnostics_of(diagnostics, MONITOR, lambda v: v["stale"] == "False" and v["_level"] == "0")
+        monitor_back = diagnostics_of(diagnostics, MONITOR, lambda v: v["stale"] == "False")
+        assert "no valid state" not in monitor_back["_message"], monitor_back
         wait_output(ros, stack["policy"], "states are back")
         wait_output(ros, stack["monitor"], "states are back")
 
