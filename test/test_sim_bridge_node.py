@@ -128,15 +128,20 @@ def test_topics_services_and_qos(cheetah: Bridge, ant: Bridge) -> None:
     for bridge, odom in ((cheetah, False), (ant, True)):
         want = {**expected, ODOM_TOPIC: "nav_msgs/msg/Odometry"} if odom else expected
 
-        def graph_complete() -> bool:
-            topics = bridge.ros.topic_types()
-            return all(topics.get(name) == [type_] for name, type_ in want.items())
-
-        bridge.ros.spin_until(graph_complete, 5.0, f"topics {want}")
-        assert bridge.ros.node.count_publishers(ODOM_TOPIC) == int(odom)
-        services = dict(bridge.ros.node.get_service_names_and_types())
-        assert services[RESET_SERVICE] == services[PUSH_OOD_SERVICE] == ["std_srvs/srv/Trigger"]
         node = bridge.ros.node
+
+        def graph_complete() -> bool:
+            # Discovery of a node's topics, services and their endpoints' QoS comes in pieces.
+            topics = bridge.ros.topic_types()
+            services = dict(node.get_service_names_and_types())
+            return (all(topics.get(name) == [type_] for name, type_ in want.items())
+                    and RESET_SERVICE in services and PUSH_OOD_SERVICE in services
+                    and any(i.node_name == "sim_bridge" for i in node.get_subscriptions_info_by_topic(COMMAND_TOPIC)))
+
+        bridge.ros.spin_until(graph_complete, 20.0, f"topics {want}, the services and the command subscription")
+        assert node.count_publishers(ODOM_TOPIC) == int(odom)
+        services = dict(node.get_service_names_and_types())
+        assert services[RESET_SERVICE] == services[PUSH_OOD_SERVICE] == ["std_srvs/srv/Trigger"]
         assert [i.qos_profile.reliability for i in node.get_publishers_info_by_topic(JOINT_STATES_TOPIC)] == [
             ReliabilityPolicy.RELIABLE]
         assert [i.qos_profile.reliability for i in node.get_subscriptions_info_by_topic(COMMAND_TOPIC)
