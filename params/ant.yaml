@@ -18,7 +18,7 @@ policy_node:
     batch_size: 256
     learning_starts: 256
     updates_per_step: 1.0
-    sync_updates: true              # lock-step sim: hold commands until the learner caught up; false on a real robot
+    sync_updates: true              # lock-step sim: a new state waits until the learner caught up; false on a real robot
     publish_every_updates: 10
     replay_capacity: 1000000
     reset_service: /sim/reset       # '' on a real robot: non-episodic

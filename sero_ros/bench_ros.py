@@ -21,9 +21,10 @@ domain of its own, stopped with SIGINT (policy first) and waited for.
 
     Like for like: policy_node's learner thread never slows control unless told to, so by
     itself it may do fewer updates per stored transition than asked. The bench therefore
-    runs it with ``sync_updates: true`` (each retraining command is held until the learner
-    has caught up: exactly ``updates_per_step``, the study's retraining phase over ROS), and
-    the in-process loop runs each round at the update-to-data ratio the ROS learner has
+    runs it with ``sync_updates: true`` (a new state waits until the learner has caught up:
+    exactly ``updates_per_step``, the study's retraining phase over ROS, with each update
+    overlapping the next step's round trip), the in-process loop does the same with its own
+    learner thread, and it runs each round at the update-to-data ratio the ROS learner has
     achieved so far (``--inprocess-updates matched``, the default). The JSON gives both
     achieved ratios (``ros_updates_per_step``, ``inprocess_updates_per_step``) and says in
     ``updates_per_step_matched`` whether they agree (and in ``note`` when the ROS side did
@@ -76,6 +77,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import zlib
 from collections.abc import Callable
@@ -132,7 +134,7 @@ class BenchRosOptions:
     """matched: the in-process loop does the updates per step the ROS learner achieved;
     setting: exactly ``updates_per_step``."""
     sync_updates: bool = True
-    """Phase (a): policy_node holds each command until its learner has caught up
+    """Phase (a): policy_node holds each new state until its learner has caught up
     (``sync_updates``), so the ROS side does exactly ``updates_per_step``. False: the
     learner runs free and falls behind when it cannot keep up."""
     batch_size: int = 256
@@ -365,7 +367,7 @@ def _arguments(task: str, sim: dict, monitor: dict, policy: dict) -> dict[str, l
 # --- the in-process loop -----------------------------------------------------------------------
 class _InProcessLoop:
     """policy_node's work per step without ROS: gym env (OOD variant), the same Agent and
-    OnlineLearner (its thread not started: updates run inline, the study's loop)."""
+    OnlineLearner with its learner thread, held like policy_node with ``sync_updates``."""
 
     def __init__(self, options: BenchRosOptions, checkpoint: Path):
         import torch
@@ -392,22 +394,34 @@ class _InProcessLoop:
             agent.learner.set_config(**config.as_dict())
         self.agent = agent
         self.estimator = agent.uncertainty_estimator()
+        # As policy_node with sync_updates: its learner thread at the same priority, and a
+        # new state waits until the updates owed for the transitions before it are done.
+        self._caught_up = threading.Event()
         self.online = OnlineLearner(agent, self.replay, learning_starts=options.learning_starts,
-                                    publish_every=options.publish_every, seed=options.seed)
-        self.learning_starts = options.learning_starts
+                                    publish_every=options.publish_every, seed=options.seed, nice=0,
+                                    on_caught_up=self._caught_up.set)
+        self.online.set_enabled(True)
+        self.online.start()
         self.env = make_env(options.task, "ood")
         self.low, self.high = self.env.action_space.low, self.env.action_space.high
         self.obs, info = self.env.reset(seed=options.seed)
         self.in_distribution = info["in_distribution"]
         self.distance = self._distance(self.obs)
-        self.transitions = self.updates = 0
-        """Measured so far (``run``): the in-process loop's own update-to-data bookkeeping."""
 
     def _distance(self, obs: np.ndarray) -> float:
         return float(self.estimator(self._torch.as_tensor(obs)))
 
+    def _wait_for_learner(self) -> None:
+        while True:
+            self._caught_up.clear()
+            if not self.online.behind():
+                return
+            self._caught_up.wait(0.05)
+
     def _step(self) -> None:
-        """policy_node's control work for one state: act, step, d^u of the new state, store."""
+        """policy_node's control work for one state: wait for the learner, act, step, d^u of
+        the new state, store (the learner's update of it overlaps the next step)."""
+        self._wait_for_learner()
         action = self.online.act(self.obs, deterministic=False).astype(np.float64)
         np.clip(action, self.low, self.high, out=action)
         next_obs, _, terminated, truncated, info = self.env.step(action)
@@ -422,33 +436,32 @@ class _InProcessLoop:
     def warm_up(self, seconds: float, updates_per_step: float, timeout_s: float) -> None:
         """Fill the buffer to ``learning_starts`` (no updates, as the node's first states),
         then run ``seconds`` with updates; nothing of it is measured."""
+        self.online.updates_per_step = updates_per_step
         deadline = time.monotonic() + timeout_s
-        while len(self.replay) < self.learning_starts and time.monotonic() < deadline:
+        while len(self.replay) < self.online.learning_starts and time.monotonic() < deadline:
             self._step()
-        credit, started = 0.0, time.perf_counter()
+        started = time.perf_counter()
         while time.perf_counter() - started < seconds:
             self._step()
-            credit += updates_per_step
-            while credit >= 1.0:
-                self.online.update_once()
-                credit -= 1.0
 
     def run(self, seconds: float, updates_per_step: float) -> dict[str, float]:
-        """Steps for ``seconds``. Updates keep the loop's cumulative updates / transitions over
-        all measured runs at ``updates_per_step`` (the ROS side's cumulative ratio so far when
-        matched), so rounds of different step counts still add up to the same ratio."""
-        transitions, updates = self.transitions, self.updates
+        """Steps for ``seconds`` at ``updates_per_step`` (the ROS side's ratio so far when
+        matched); the round ends once the learner has caught up, so its updates count in it."""
+        self.online.updates_per_step = updates_per_step
+        before = self.online.stats()
         cpu, started = time.process_time(), time.perf_counter()
+        steps = 0
         while time.perf_counter() - started < seconds:
             self._step()
-            self.transitions += 1
-            if len(self.replay) >= self.learning_starts:
-                while self.updates < math.floor(updates_per_step * self.transitions + 1e-9):
-                    self.online.update_once()
-                    self.updates += 1
+            steps += 1
+        self._wait_for_learner()
+        after = self.online.stats()
         return {"seconds": time.perf_counter() - started, "cpu_s": time.process_time() - cpu,
-                "steps": self.transitions - transitions, "updates": self.updates - updates,
-                "transitions": self.transitions - transitions}
+                "steps": steps, "updates": after.online_updates - before.online_updates,
+                "transitions": steps}
+
+    def close(self) -> None:
+        self.online.stop()
 
 
 # --- helpers ---------------------------------------------------------------------------------------
@@ -661,6 +674,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
         sim_final = graph.latest(SIM_STATUS)[1]
     finally:
         codes = stack.stop()
+        loop.close()
 
     total = lambda key: sum(d[key] for d in details)  # noqa: E731
     ros_rate = total("ros_steps") / total("ros_seconds")
@@ -689,7 +703,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
         "cpu_per_step_ratio": _round(total("inprocess_cpu_s") / total("inprocess_steps")
                                      / (total("ros_cpu_s") / total("ros_steps"))),
         # policy_node's compute_*: its callback start to the command's publication, here
-        # including the sync_updates hold (the update of the transition just stored).
+        # including the sync_updates hold (waiting for the update of the transition before).
         "lockstep_policy_answer_p50_ms": _round(_number(final, "compute_p50_ms")),
         "lockstep_policy_answer_p99_ms": _round(_number(final, "compute_p99_ms")),
         "ratio_per_round": [round(d["ros_steps"] / d["ros_seconds"]

@@ -290,7 +290,7 @@ def test_bad_checkpoints_exit_nonzero_with_the_reason(ros, checkpoint, tmp_path)
 
 def test_floating_base_robot_retraining_in_sync_with_the_learner(ros_domain, launch, tmp_path) -> None:
     """Ant: the nodes pair /joint_states with /odom; the policy retrains from the start with
-    ``sync_updates`` (each command held until the learner has done its update), so the
+    ``sync_updates`` (a new state waits until the learner has done its updates), so the
     lock-step loop runs at exactly one update per stored transition; the monitor answers
     every state. Untrained networks: only the plumbing is under test here."""
     client = ros_domain()
@@ -313,7 +313,7 @@ def test_floating_base_robot_retraining_in_sync_with_the_learner(ros_domain, lau
                               after=len(diagnostics), timeout=60.0)
     assert values["mode"] == "retraining" and values["bad_states"] == "0" and values["stale"] == "False"
     assert float(values["update_to_data"]) >= 0.95, values
-    assert int(values["held_commands"]) > 0, values
+    assert int(values["held_states"]) > 0, values
     monitor_values = wait_diagnostics(diagnostics, "ood_monitor_node", lambda v, _: int(v["published"]) > 100)
     assert monitor_values["bad_states"] == "0", monitor_values
 

@@ -18,8 +18,11 @@ Modes (published on /sero/mode, latched; every switch is logged):
   Improved weights reach the acting policy by one reference swap every
   ``publish_every_updates`` updates. The learner does at most ``updates_per_step`` updates
   per stored transition and fewer when it cannot keep up; with ``sync_updates: true`` (a
-  lock-step simulation only) each retraining command is held until it has caught up, so
-  the loop runs at the learner's pace with exactly ``updates_per_step``.
+  lock-step simulation only) a retraining state that arrives while updates are owed for
+  the transitions before it waits until the learner has caught up, so the loop runs at the
+  learner's pace with exactly ``updates_per_step``. Its command then goes out at once and
+  its transition is stored: the update of that transition overlaps the simulator's step
+  and the messages' round trip instead of adding to them.
 
 Services: /sero/set_retraining (SetBool; the reply's message is the new mode) and
 /sero/save_checkpoint (Trigger: an atomic write of the full learning state, replay buffer
@@ -212,7 +215,7 @@ class PolicyNode(Node):
         self._confirm_states: int = p("ood_confirm_states")
         self._counts = dict(states=0, bad_states=0, commands=0, resent=0, transitions=0, episodes=0,
                             terminations=0, truncations=0, resets=0, switches=0, store_errors=0,
-                            held_commands=0)
+                            held_states=0)
         self._last_episode_return = float("nan")
         self._last_bad = ""
         self._last_bad_wall = 0.0
@@ -223,7 +226,8 @@ class PolicyNode(Node):
         self._monitor_wall: float | None = None
         self._save_thread: threading.Thread | None = None
         self._last_save = ""
-        self._deferred: tuple | None = None
+        self._held: tuple[RobotState, float] | None = None
+        """sync_updates: the state waiting for the learner to catch up, with its arrival time."""
         self._sync_updates: bool = p("sync_updates")
 
         self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
@@ -245,7 +249,7 @@ class PolicyNode(Node):
         self._spawn_client = (self.create_client(SetParameters, f"{sim_node}/set_parameters")
                               if self._episodic and sim_node else None)
         self._wake = self.create_guard_condition(lambda: None, callback_group=save_group)
-        self._caught_up_guard = self.create_guard_condition(self._send_deferred)
+        self._caught_up_guard = self.create_guard_condition(self._release_held)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall)
         self.create_timer(0.1, self._housekeeping, clock=wall)
@@ -308,7 +312,7 @@ class PolicyNode(Node):
             DOUBLE, "Updates per stored transition at most (the study: 1); the learner never "
             "slows the control loop, so it may do fewer", floating_range=(0.01, 64.0)))
         declare("sync_updates", False, descriptor(
-            BOOL, "Lock-step simulation only: in retraining, hold each command until the learner has "
+            BOOL, "Lock-step simulation only: in retraining, hold each new state until the learner has "
             "done updates_per_step updates per stored transition (the study's retraining phase over "
             "ROS, at the learner's pace); never on a real robot", read_only=True))
         declare("publish_every_updates", 10, descriptor(
@@ -425,7 +429,8 @@ class PolicyNode(Node):
         if mode == self._mode:
             return
         self._above_count = 0
-        self._send_deferred()         # a held command answers its state in any mode
+        if self._held is not None:
+            self._caught_up_guard.trigger()   # a held state is answered in any mode, next spin
         previous, self._mode = self._mode, mode
         self._pending = None          # the action in flight belongs to the other mode
         self._in_since_ns = None
@@ -492,8 +497,11 @@ class PolicyNode(Node):
             self._stale = False
             self.get_logger().info("states are back")
         self._counts["states"] += 1
+        self._process(state, started, may_hold=True)
+
+    def _process(self, state: RobotState, started: float, may_hold: bool) -> None:
         try:
-            self._on_state(state, started)
+            self._on_state(state, started, may_hold)
         except Exception as error:  # noqa: BLE001 - a bug must not silence the robot for good
             self._last_warning = f"control step failed: {error!r}"
             self.get_logger().error(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
@@ -505,7 +513,7 @@ class PolicyNode(Node):
         self.get_logger().warning(f"bad state ignored (no command, nothing stored): {reason}",
                                   throttle_duration_sec=_WARN_THROTTLE_S)
 
-    def _on_state(self, state: RobotState, started: float) -> None:
+    def _on_state(self, state: RobotState, started: float, may_hold: bool) -> None:
         last = self._last_state
         if state.same_as(last):
             # A republication (lockstep sim waiting for a command): resend a lost answer.
@@ -517,6 +525,11 @@ class PolicyNode(Node):
         if self._awaiting_reset:
             if not state.same_as(self._terminal):
                 self._buffered = state  # the reset's state, or one racing it: used once the reset answers
+            return
+        if may_hold and self._sync_updates and self._mode == RETRAINING_MODE and self._online.behind():
+            # Lock-step sim: the sim waits for this state's command, the learner for nothing.
+            self._held = (state, started)
+            self._counts["held_states"] += 1
             return
         # Same stamp, other numbers: the robot was moved without time passing, so the previous
         # state and this one are no transition. (sim_bridge gives a reset or push state a stamp
@@ -626,17 +639,6 @@ class PolicyNode(Node):
         np.clip(action, self._action_low, self._action_high, out=action)
         command = command_msg(action, answers_stamp_ns=state.stamp_ns)
         self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
-        if self._sync_updates and self._mode == RETRAINING_MODE:
-            # Lock-step sim: the sim waits for this command, so holding it until the learner
-            # has done its updates for the transitions so far keeps updates_per_step exact.
-            if transition is not None:
-                self._store(transition)
-            if self._online.behind():
-                self._deferred = (command, state, started)
-                self._counts["held_commands"] += 1
-                return
-            self._send(command, state, started)
-            return
         self._send(command, state, started)
         if transition is not None:
             # Stored once the command is out: the learner's next update then overlaps the wait
@@ -654,16 +656,15 @@ class PolicyNode(Node):
         if state.received_ns:
             self._latency.add((done_ns - state.received_ns) * 1e-6)
 
-    def _send_deferred(self) -> None:
-        """The held command goes out once the learner has caught up (or stopped learning)."""
-        if self._deferred is not None:
-            command, state, started = self._deferred
-            self._deferred = None
-            self._send(command, state, started)
+    def _release_held(self) -> None:
+        """The held state goes on once the learner has caught up (or stopped learning)."""
+        if self._held is not None:
+            (state, started), self._held = self._held, None
+            self._process(state, started, may_hold=False)
 
     def _on_caught_up(self) -> None:
         # Learner thread: hand over to the executor thread.
-        if self._deferred is not None:
+        if self._held is not None:
             self._caught_up_guard.trigger()
 
     # --- episodes and resets -------------------------------------------------------------
@@ -746,9 +747,8 @@ class PolicyNode(Node):
     def _housekeeping(self) -> None:
         now = time.monotonic()
         self._check_learner()
-        if self._deferred is not None and (not self._online.behind()
-                                           or time.perf_counter() - self._deferred[2] > 1.0):
-            self._send_deferred()   # caught up meanwhile, or the learner is stuck: never hold longer
+        if self._held is not None and (not self._online.behind() or time.perf_counter() - self._held[1] > 1.0):
+            self._release_held()   # caught up meanwhile, or the learner is stuck: never hold longer
         if self._awaiting_reset and now - self._reset_sent_at > (
                 self._reset_timeout_s if self._reset_future is not None else 0.5):
             if self._reset_future is not None:
@@ -761,7 +761,7 @@ class PolicyNode(Node):
             self._pending = None
             self._new_episode = True
             self._last_state = self._answered = None
-            self._deferred = None
+            self._held = None
             if self._last_command is not None:
                 # The actuators would hold the last command with no feedback: release them.
                 self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))
