@@ -62,6 +62,7 @@ ood_monitor_node: /sero/uncertainty_distance is only watched and reported on /di
 """
 from __future__ import annotations
 
+import gc
 import os
 import sys
 import threading
@@ -259,6 +260,10 @@ class PolicyNode(Node):
         if p("initial_mode") == RETRAINING_MODE:
             self._set_mode(RETRAINING_MODE, "initial_mode parameter")
         self._ready = True
+        # Everything built so far (torch, the networks, the node) lives as long as the process:
+        # out of the collector's sight, a full collection no longer walks it (milliseconds
+        # with the GIL held, in whichever thread it strikes).
+        gc.freeze()
         self.get_logger().info(
             f"{spec.name}: policy from {source}, method {self._method} (lambda {p('aux_coef')}, "
             f"c {p('upc_coef')}), threshold {self._threshold}, N={self._estimator.n_samples}, "
