@@ -20,8 +20,9 @@ test: $(STAMP)
 	@# pytest exits 5 when it collects no tests: that is not a failure of the code.
 	$(PY) -m pytest -q test; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
 
+# make demo DEMO_ARGS=--recovered: the retrained policy turns the flipped robot over itself.
 demo: $(STAMP)
-	$(VENV)/bin/sero demo
+	$(VENV)/bin/sero demo $(DEMO_ARGS)
 
 bench: $(STAMP)
 	$(VENV)/bin/sero bench learner --json

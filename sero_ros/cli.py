@@ -112,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="seconds of normal running before the robot is flipped (negative: never)")
     demo.add_argument("--no-retraining", action="store_true",
                       help="only act: watch a (retrained) policy without learning")
+    demo.add_argument("--recovered", action="store_true",
+                      help="the shipped retrained policy (checkpoints/<task>_retrained.safetensors) with "
+                           "retraining off: it turns the flipped robot over by itself")
     demo.add_argument("--out", type=Path, default=None, help="log directory (default runs/demo-<task>-<time>)")
 
     bench = commands.add_parser("bench", help="benchmarks")
@@ -163,7 +166,8 @@ def _run_options(args, method: str):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     import torch
 
     if getattr(args, "threads", None):
@@ -216,9 +220,12 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "demo":
             from sero_ros.demo import DemoOptions, run_demo
 
-            return run_demo(DemoOptions(task=args.task, checkpoint=args.checkpoint, duration_s=args.duration,
-                                        push_after_s=args.push_after, retraining=not args.no_retraining,
-                                        out_dir=args.out))
+            if args.recovered and args.checkpoint is not None:
+                parser.error("--recovered runs the shipped retrained checkpoint: leave out --checkpoint")
+            checkpoint = shipped_checkpoint(args.task, retrained=True) if args.recovered else args.checkpoint
+            return run_demo(DemoOptions(task=args.task, checkpoint=checkpoint, duration_s=args.duration,
+                                        push_after_s=args.push_after,
+                                        retraining=not (args.no_retraining or args.recovered), out_dir=args.out))
         elif args.command == "bench" and args.bench == "ros":
             from sero_ros.bench_ros import run_cli
 

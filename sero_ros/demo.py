@@ -196,5 +196,5 @@ def run_demo(options: DemoOptions) -> int:
     failed = {name: code for name, code in codes.items() if code != 0}
     print(f"sero demo: nodes stopped ({'all cleanly' if not failed else f'exit codes {failed}'}); "
           f"logs: {out_dir}; policy checkpoint: "
-          f"{saved_policy if saved_policy.exists() else 'not written (see policy_node.log)'}")
+          f"{saved_policy if saved_policy.exists() else 'none' if not options.retraining else 'not written (see policy_node.log)'}")
     return 0 if not failed else 1

@@ -47,12 +47,13 @@ REACH_FRACTION = 0.9
 """A retraining run has recovered once its evaluation return reaches this share of the
 trained policy's Normal-task return."""
 
-BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "retraining-figures")
+BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "retraining-figures",
+          "retrained-table")
 REQUIRED_COLUMNS = ("step", "eval_return_mean")
 
 _TRAIN_NAME = re.compile(r"train_(?P<task>[a-z0-9_]+?)_seed(?P<seed>\d+)\.csv")
 _RETRAIN_NAME = re.compile(r"retrain_(?P<task>[a-z0-9_]+?)_(?P<method>[a-z0-9-]+)_seed(?P<seed>\d+)\.csv")
-_EVAL_NAME = re.compile(r"eval_(?P<task>[a-z0-9_]+)\.json")
+_EVAL_NAME = re.compile(r"eval_(?P<task>[a-z0-9_]+?)(?P<retrained>_retrained)?\.json")
 _RUN_DIR = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<method>[a-z0-9-]+)-seed(?P<seed>\d+)")
 _MARKER = re.compile(r"<!-- (/?)report:([a-z0-9-]+) -->")
 
@@ -90,6 +91,8 @@ class EvalResult:
     normal: Stat
     ood: Stat
     ood_raw: Stat
+    method: str = ""
+    """The checkpoint's method: sac (trained) or the retraining method."""
 
 
 @dataclass
@@ -98,6 +101,8 @@ class Results:
     train: dict[str, dict[int, Curve]] = field(default_factory=dict)
     retrain: dict[str, dict[str, dict[int, Curve]]] = field(default_factory=dict)
     evals: dict[str, EvalResult] = field(default_factory=dict)
+    retrained_evals: dict[str, EvalResult] = field(default_factory=dict)
+    """``sero eval`` of the shipped retrained policies (eval_<task>_retrained.json)."""
 
     def tasks(self) -> list[str]:
         return _task_order(set(self.train) | set(self.retrain) | set(self.evals))
@@ -182,10 +187,12 @@ def read_eval(path: Path) -> EvalResult:
         return float(value)
 
     steps = payload.get("training_steps") if isinstance(payload, dict) else None
+    method = payload.get("method") if isinstance(payload, dict) else None
     return EvalResult(path, int(steps) if isinstance(steps, (int, float)) else None, int(number("episodes")),
                       Stat(number("normal", "mean"), number("normal", "std")),
                       Stat(number("ood", "mean"), number("ood", "std")),
-                      Stat(number("ood", "task_reward_mean"), number("ood", "task_reward_std")))
+                      Stat(number("ood", "task_reward_mean"), number("ood", "task_reward_std")),
+                      method if isinstance(method, str) else "")
 
 
 def load_results(directory: Path) -> Results:
@@ -202,10 +209,10 @@ def load_results(directory: Path) -> Results:
         elif match := _TRAIN_NAME.fullmatch(name):
             results.train.setdefault(match["task"], {})[int(match["seed"])] = read_curve(path)
         elif match := _EVAL_NAME.fullmatch(name):
-            results.evals[match["task"]] = read_eval(path)
+            (results.retrained_evals if match["retrained"] else results.evals)[match["task"]] = read_eval(path)
         elif name.startswith(("train_", "retrain_", "eval_")):
             raise ReportError(f"{path}: name does not follow the scheme train_<task>_seed<s>.csv, "
-                              "retrain_<task>_<method>_seed<s>.csv or eval_<task>.json")
+                              "retrain_<task>_<method>_seed<s>.csv or eval_<task>[_retrained].json")
     if not (results.train or results.retrain or results.evals):
         raise ReportError(f"results directory {directory} holds no train_*.csv, retrain_*.csv or eval_*.json")
     return results
@@ -380,6 +387,21 @@ def table1(results: Results) -> str:
                      mean_std(result.ood_raw)] + study_cells)
     return _table(["robot", "training steps", "Normal", "OOD", "OOD, raw r^e",
                    "study (1M steps): Normal", "study: OOD, raw r^e"], rows)
+
+
+def retrained_table(results: Results) -> str:
+    """The shipped retrained policies on Normal and OOD, beside the trained ones."""
+    rows = []
+    for task in _task_order(results.retrained_evals):
+        retrained, trained = results.retrained_evals[task], results.evals.get(task)
+        for label, result in (("trained", trained), (f"retrained ({METHOD_TITLES.get(retrained.method, retrained.method)})",
+                                                     retrained)):
+            if result is not None:
+                rows.append([_title(task), label, mean_std(result.normal), mean_std(result.ood),
+                             mean_std(result.ood_raw)])
+    if not rows:
+        return "No retrained policy evaluated yet."
+    return _table(["robot", "policy", "Normal", "OOD", "OOD, raw r^e"], rows)
 
 
 def retraining_table(results: Results) -> str:
@@ -600,6 +622,7 @@ def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> lis
         "table1": table1(results),
         "retraining-table": retraining_table(results),
         "retraining-figures": _figure_block("retraining", drawn["retraining"], results, media_link),
+        "retrained-table": retrained_table(results),
     }
     new_text, missing = rewrite_blocks(text, blocks, str(doc))
     changed = _write_if_changed(doc, new_text.encode())

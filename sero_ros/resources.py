@@ -40,9 +40,9 @@ def _shipped(folder: str, filename: str) -> Path:
         return here  # the caller's error then names the expected source-tree path
 
 
-def shipped_checkpoint(task: str) -> Path:
-    """The trained policy shipped for ``task``."""
-    return _shipped("checkpoints", f"{task}.safetensors")
+def shipped_checkpoint(task: str, retrained: bool = False) -> Path:
+    """The trained policy shipped for ``task``, or its version retrained on the OOD task."""
+    return _shipped("checkpoints", f"{task}{'_retrained' if retrained else ''}.safetensors")
 
 
 def params_file(task: str) -> Path:

@@ -19,10 +19,11 @@ def write_csv(path: Path, rows: list[tuple[int, float]], newline: str = "\n") ->
     return path
 
 
-def write_eval(path: Path, normal=(1000.0, 20.0), ood=(0.0, 0.0), raw=(-500.0, 2.5), steps=300000) -> Path:
+def write_eval(path: Path, normal=(1000.0, 20.0), ood=(0.0, 0.0), raw=(-500.0, 2.5), steps=300000,
+               method: str = "sac") -> Path:
     path.write_text(json.dumps({
         "checkpoint": "c.safetensors", "task": "half_cheetah", "episodes": 20, "training_steps": steps,
-        "method": "sac",
+        "method": method,
         "normal": {"mean": normal[0], "std": normal[1], "task_reward_mean": normal[0], "task_reward_std": normal[1]},
         "ood": {"mean": ood[0], "std": ood[1], "task_reward_mean": raw[0], "task_reward_std": raw[1]}}))
     return path
@@ -112,6 +113,17 @@ def test_table1_from_eval_json_with_the_study_numbers(docs: Path) -> None:
     table = report.table1(results)
     assert "| HalfCheetah | 300k | 1000 ± 20 | 0.0 ± 0.0 | -500.0 ± 2.5 | 11896 | -635 |" in table
     assert "| Ant | not evaluated yet |  |  |  | 5555 | 0.86 |" in table
+
+
+def test_retrained_policy_beside_the_trained_one_not_in_table1(docs: Path) -> None:
+    write_eval(docs / "results" / "eval_half_cheetah_retrained.json", normal=(990.0, 10.0), ood=(900.0, 50.0),
+               raw=(880.0, 55.0), method="sero")
+    results = report.load_results(docs / "results")
+    assert set(results.evals) == set(results.retrained_evals) == {"half_cheetah"}
+    table = report.retrained_table(results)
+    assert "| HalfCheetah | trained | 1000 ± 20 | 0.0 ± 0.0 | -500.0 ± 2.5 |" in table
+    assert "| HalfCheetah | retrained (SeRO) | 990 ± 10 | 900 ± 50 | 880 ± 55 |" in table
+    assert "retrained" not in report.table1(results)
 
 
 def test_number_formats() -> None:

@@ -7,6 +7,7 @@ from sero_ros import resources
 
 def test_shipped_files_in_the_source_tree() -> None:
     assert resources.shipped_checkpoint("half_cheetah").is_file()
+    assert resources.shipped_checkpoint("half_cheetah", retrained=True).is_file()
     for task in ("half_cheetah", "hopper", "walker2d", "ant"):
         assert resources.params_file(task).is_file()
 
