@@ -904,11 +904,17 @@ def run_cli(args) -> int:
     except BenchError as error:
         print(f"sero bench ros: error: {error}", file=sys.stderr)
         return 1
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for key, value in result.items():
-            if key.endswith("_detail"):
-                continue
-            print(f"{key:>34}: {value}")
+    print_result(result, args.json)
     return 0
+
+
+def print_result(result: dict, as_json: bool) -> None:
+    """A bench's result on stdout: one JSON line, or a key: value table (without the
+    per-round ``*_detail`` lists)."""
+    if as_json:
+        print(json.dumps(result))
+        return
+    width = max(len(key) for key in result)
+    for key, value in result.items():
+        if not key.endswith("_detail"):
+            print(f"{key:>{width}}: {value}")

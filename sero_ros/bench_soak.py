@@ -56,7 +56,6 @@ JSON keys:
 from __future__ import annotations
 
 import bisect
-import json
 import math
 import os
 import signal
@@ -69,7 +68,8 @@ from pathlib import Path
 
 from sero_ros.bench_ros import (POLICY_STATUS, SIM_STATUS, BenchError, BenchRosOptions, _arguments, _checkpoint,
                                 _environment, _Graph, _learner_params, _percentiles, _quiet_domain, _round,
-                                _Stack, _use_discovery_profile, _wait_for_learning, control_periods, timed_window)
+                                _Stack, _use_discovery_profile, _wait_for_learning, control_periods, print_result,
+                                timed_window)
 from sero_ros.resources import STACK_NODES
 from sero_ros.tasks import get_task
 
@@ -212,10 +212,8 @@ def _published(values: dict[str, float]) -> float:
 
 
 def _received(values: dict[str, float]) -> float:
-    """States a node has received. policy_node counts the state it buffered during a reset
-    handshake a second time when it takes it up after the reset (one per answered reset):
-    taken off here. ood_monitor_node has no resets."""
-    return values["states"] + values["bad_states"] - values.get("resets", 0.0)
+    """States a node has received (good and bad ones)."""
+    return values["states"] + values["bad_states"]
 
 
 def _in_spans(stamp: int, spans: list[tuple[int, int]]) -> bool:
@@ -439,9 +437,5 @@ def run_cli(args) -> int:
     except BenchError as error:
         print(f"sero bench soak: error: {error}", file=sys.stderr)
         return 1
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for key, value in result.items():
-            print(f"{key:>28}: {value}")
+    print_result(result, args.json)
     return 130 if result["interrupted"] else 0

@@ -79,8 +79,8 @@ def test_no_messages_lost(run) -> None:
     result, _ = run
     # Reliable delivery (KEEP_LAST 10) loses a message only when a reader falls 10 behind
     # (0.5 s at 20 Hz: a node descheduled on a loaded machine), so a few may go. Below zero
-    # only by the +-1 of reading two nodes at different instants: a wrong bookkeeping (the
-    # reset's double count) would go negative by the number of resets.
+    # only by the +-1 of reading two nodes at different instants: a state counted twice (say,
+    # the one policy_node buffers during a reset handshake) would go negative by the resets.
     for key in ("dropped_states", "dropped_states_monitor", "dropped_commands"):
         assert isinstance(result[key], int), key
         assert -2 <= result[key] <= 0.05 * result["sim_steps"], (key, result[key])
@@ -101,9 +101,9 @@ def _counters() -> soak_module._Counters:
     for k in range(7):   # the sim: 20 steps/s, one reset at k = 3
         counters.series[SIM_STATUS].append((k * second, {"steps": 20.0 * k, "resets": float(k >= 3),
                                                          "ood_pushes": 0.0, "commands_received": 20.0 * k}))
-    for k in range(6):   # policy_node's messages half a second later; the reset counts its state twice
+    for k in range(6):   # policy_node's messages half a second later; the reset's state counts once
         counters.series[POLICY_STATUS].append((k * second + second // 2, {
-            "states": 20.0 * k + 10 + 2 * (k >= 3), "bad_states": 0.0, "resets": float(k >= 3),
+            "states": 20.0 * k + 10 + (k >= 3), "bad_states": 0.0, "resets": float(k >= 3),
             "episodes": float(k >= 3), "commands": 20.0 * k + 10}))
     return counters
 
@@ -117,7 +117,7 @@ def test_counters_interpolate_between_messages() -> None:
     published = (counters.at(SIM_STATUS, soak_module._published, last[0])
                  - counters.at(SIM_STATUS, soak_module._published, first[0]))
     received = soak_module._received(last[1]) - soak_module._received(first[1])
-    assert published - received == pytest.approx(0.0)   # the reset's double count is taken off
+    assert published - received == pytest.approx(0.0)   # the reset's state is one state
 
 
 def test_reset_intervals_cover_the_handshake() -> None:

@@ -742,8 +742,8 @@ class PolicyNode(Node):
         self._counts["resets"] += 1
         self._awaiting_reset = False
         buffered, self._buffered = self._buffered, None
-        if buffered is not None:
-            self._take(lambda: buffered)
+        if buffered is not None:   # counted and checked when it came
+            self._process(buffered, time.perf_counter(), may_hold=True)
 
     def _warn(self, message: str) -> None:
         self._last_warning = message
