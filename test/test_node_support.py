@@ -1,5 +1,8 @@
-"""node_support: pairing /joint_states with /odom for a floating base, republication check."""
+"""node_support: pairing /joint_states with /odom for a floating base, republication check, startup errors."""
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -87,3 +90,11 @@ def test_latency_percentiles() -> None:
     summary = stats.percentiles()
     assert len(stats) == 100 and summary["max_ms"] == 200.0
     assert summary["p50_ms"] == pytest.approx(150.5) and summary["p99_ms"] == pytest.approx(199.01)
+
+
+def test_a_malformed_ros_argument_ends_the_node_with_the_reason() -> None:
+    result = subprocess.run([sys.executable, "-m", "sero_ros.nodes.ood_monitor_node", "--ros-args", "-p", "task:="],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    assert "ood_monitor_node: failed to initialize rcl" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr, result.stderr

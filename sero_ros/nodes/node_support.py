@@ -4,7 +4,9 @@ robot state from /joint_states (+ /odom), latency statistics and the ``main`` bo
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -15,13 +17,17 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 
 from sero_ros.core.checkpoint import CheckpointError
 from sero_ros.nodes.ros_conversions import stamp_nanoseconds, state_from_msgs
 from sero_ros.tasks import TaskSpec
+
+_RCLError = rclpy_implementation.RCLError
 
 STRING = ParameterType.PARAMETER_STRING
 DOUBLE = ParameterType.PARAMETER_DOUBLE
@@ -130,23 +136,37 @@ class LatencyStats:
                 "max_ms": round(float(values.max()), 3)}
 
 
+_STOP_POLL_S = 0.1
+"""The longest a stop request waits while the node is idle."""
+
+
 def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThreadedExecutor,
              args: list[str] | None = None) -> None:
     """``main`` of a node: init, build, spin until Ctrl-C / SIGTERM, clean up, exit.
 
     Exits 0 after a signal (no traceback) and non-zero with the reason when the node cannot
-    start (``StartupError``, a bad checkpoint, an invalid parameter).
+    start (``StartupError``, a bad checkpoint, an invalid parameter or ROS argument).
+    Ctrl-C and SIGTERM only set a flag, seen between callbacks: rclpy's own handlers shut
+    the context down at once, and a callback still taking a message then failed (exit code
+    1 with a traceback, seen now and then in CI).
     """
-    rclpy.init(args=args)
+    stop = threading.Event()
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except _RCLError as error:   # e.g. a malformed -p override
+        sys.exit(f"{name}: {error}")
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     node = None
     failure: str | None = None
     try:
         node = build()
         executor = executor_factory()
         executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass  # Ctrl-C or SIGTERM: the normal way to stop
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=_STOP_POLL_S)
+    except ExternalShutdownException:
+        pass  # someone shut the context down: stop like after a signal
     except (StartupError, CheckpointError, ParameterException, ValueError) as error:
         failure = f"{name}: {error}"
     finally:
