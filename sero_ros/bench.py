@@ -7,11 +7,12 @@ import time
 
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from sero_ros.core.learner import Learner, method_config
 from sero_ros.core.networks import GaussianPolicy, TwinCritic
 from sero_ros.core.replay import ReplayBuffer
-from sero_ros.core.uncertainty import UncertaintyEstimator
+from sero_ros.core.uncertainty import UncertaintyEstimator, uncertainty_distance
 from sero_ros.tasks import get_task
 
 
@@ -48,10 +49,26 @@ def _sb3_sac(obs_size: int, action_size: int, rows: int, batch_size: int, rng: n
     return model
 
 
+MC_SAMPLES = 30
+
+
+@torch.no_grad()
+def _reference_distance(policy: GaussianPolicy, obs: torch.Tensor, sigma_max: torch.Tensor) -> float:
+    """d^u the straightforward way (as in the study's code): a Python loop of N encoder
+    passes with nn.Dropout semantics, then torch's unbiased variance."""
+    encoder = policy.encoder
+    samples = []
+    for _ in range(MC_SAMPLES):
+        hidden = F.dropout(F.relu(encoder.fc1(obs)), encoder.dropout_p, training=True)
+        samples.append(F.dropout(F.relu(encoder.fc2(hidden)), encoder.dropout_p, training=True))
+    return float(uncertainty_distance(torch.stack(samples).var(dim=0), sigma_max))
+
+
 def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_round: int = 50,
                   batch_size: int = 256, states: int = 2000) -> dict:
     """SeRO retraining updates/s (sampling, all losses, UPC with pi_org) against SB3's SAC
-    update on the same sizes, alternating in rounds; and d^u latency per single state."""
+    update on the same sizes, alternating in rounds; and d^u time per single state against
+    the straightforward per-sample loop, also in alternating rounds."""
     spec = get_task(task_name).spec
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
@@ -79,14 +96,28 @@ def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_
     updates_per_s = statistics.median(our_rates)
     baseline_updates_per_s = statistics.median(their_rates)
 
-    estimator = UncertaintyEstimator(policy, torch.rand(policy.hidden_size) + 0.1, n_samples=30)
+    # d^u of one state at a time, as the nodes compute it, against the study's way: N
+    # separate dropout passes and torch's variance. Alternating rounds; medians.
+    sigma_max = torch.rand(policy.hidden_size) + 0.1
+    estimator = UncertaintyEstimator(policy, sigma_max, n_samples=MC_SAMPLES)
     observations = torch.randn(states, spec.obs_size)
-    for obs in observations[:100]:
-        estimator(obs)
-    start = time.perf_counter()
-    for obs in observations:
-        estimator(obs)
-    uncertainty_us = (time.perf_counter() - start) / states * 1e6
+    per_round = max(1, states // rounds)
+    our_us, reference_us = [], []
+
+    def timed(distance, chunk) -> float:
+        start = time.perf_counter()
+        for obs in chunk:
+            distance(obs)
+        return (time.perf_counter() - start) / len(chunk) * 1e6
+
+    for distance in (estimator, lambda obs: _reference_distance(policy, obs, sigma_max)):
+        timed(distance, observations[:100])  # warm-up
+    for index in range(rounds):
+        chunk = observations[index * per_round:(index + 1) * per_round]
+        our_us.append(timed(estimator, chunk))
+        reference_us.append(timed(lambda obs: _reference_distance(policy, obs, sigma_max), chunk))
+    uncertainty_us = statistics.median(our_us)
+    reference_uncertainty_us = statistics.median(reference_us)
 
     return {
         "task": task_name, "batch_size": batch_size, "rounds": rounds,
@@ -95,5 +126,7 @@ def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_
         "baseline_updates_per_s": round(baseline_updates_per_s, 2),
         "ratio": round(updates_per_s / baseline_updates_per_s, 3),
         "uncertainty_us_per_state": round(uncertainty_us, 1),
-        "mc_samples": 30,
+        "reference_uncertainty_us_per_state": round(reference_uncertainty_us, 1),
+        "uncertainty_speedup": round(reference_uncertainty_us / uncertainty_us, 2),
+        "mc_samples": MC_SAMPLES,
     }

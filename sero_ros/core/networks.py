@@ -31,9 +31,11 @@ def keep_mask(shape: tuple[int, ...], keep_prob: float,
     words = torch.randint(-(1 << 63), (1 << 63) - 1, ((count + 3) // 4,), dtype=torch.int64,
                           generator=generator)
     levels = round(keep_prob * _MASK_LEVELS)
-    # int16 covers [-32768, 32767]: the lowest `levels` values are kept.
-    keep = words.view(torch.int16)[:count] < (levels - _MASK_LEVELS // 2)
-    return keep.reshape(shape).to(torch.float32).mul_(_MASK_LEVELS / levels)
+    # int16 covers [-32768, 32767]: the lowest `levels` values are kept. Comparing in
+    # float32, in place, is exact for these integers and several times faster than making
+    # a bool tensor and converting it.
+    mask = words.view(torch.int16)[:count].to(torch.float32)
+    return mask.lt_(levels - _MASK_LEVELS // 2).mul_(_MASK_LEVELS / levels).view(shape)
 
 
 class DropoutEncoder(nn.Module):
@@ -62,8 +64,8 @@ class DropoutEncoder(nn.Module):
         if self.dropout_p == 0.0:
             ones = torch.ones(shape)
             return ones, ones
-        masks = keep_mask((2, *shape), 1.0 - self.dropout_p, generator)
-        return masks[0], masks[1]
+        mask1, mask2 = keep_mask((2, *shape), 1.0 - self.dropout_p, generator).unbind(0)
+        return mask1, mask2
 
     def forward_masked(self, obs: torch.Tensor, mask1: torch.Tensor,
                        mask2: torch.Tensor) -> torch.Tensor:

@@ -11,7 +11,7 @@ import torch
 from .networks import GaussianPolicy
 
 
-@torch.no_grad()
+@torch.inference_mode()  # cheaper per op than no_grad: these tensors never meet autograd
 def mc_dropout_variance(policy: GaussianPolicy, obs: torch.Tensor, n_samples: int = 30,
                         generator: torch.Generator | None = None) -> torch.Tensor:
     """Unbiased variance over ``n_samples`` dropout passes of the policy's encoder output.
@@ -37,6 +37,7 @@ SIGMA_MAX_FLOOR = 1e-12
 and varies now has an enormous u, which drives d^u to 1 (the equation's limit)."""
 
 
+@torch.inference_mode()
 def uncertainty_distance(variance: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
     """d^u in [0, 1] of a variance vector (H,) or a batch of them (B, H).
 
@@ -48,7 +49,7 @@ def uncertainty_distance(variance: torch.Tensor, sigma_max: torch.Tensor) -> tor
     normalised = variance / sigma_max.clamp_min(SIGMA_MAX_FLOOR)
     total = normalised.sum(-1)
     # 0/0 (no variance at all) is distance 0; a NaN input stays NaN so callers see it.
-    weighted_mean = torch.where(total == 0, 0.0, normalised.square().sum(-1) / total)
+    weighted_mean = torch.where(total == 0, 0.0, torch.linalg.vecdot(normalised, normalised) / total)
     return weighted_mean.clamp_(0.0, 1.0)
 
 
