@@ -123,7 +123,7 @@ class GaussianPolicy(nn.Module):
         pre_tanh = mean + log_std.exp() * torch.randn_like(mean)
         return self.squash(pre_tanh), self.log_prob(pre_tanh, mean, log_std), pre_tanh, mean, log_std
 
-    @torch.no_grad()
+    @torch.inference_mode()  # acting never meets autograd; cheaper per op than no_grad
     def act(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
         """Action for acting: the squashed mean (task mode) or a sample (exploration)."""
         mean, log_std = self.distribution(obs)

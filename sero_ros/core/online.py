@@ -166,8 +166,7 @@ class OnlineLearner:
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         """An action of the acting policy for one observation."""
-        with torch.no_grad():
-            return self._acting.act(torch.as_tensor(obs, dtype=torch.float32), deterministic).numpy()
+        return self._acting.act(torch.as_tensor(obs, dtype=torch.float32), deterministic).numpy()
 
     def add_transition(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray,
                        task_reward: float, terminated: bool, in_distribution: bool,

@@ -1,10 +1,12 @@
 """policy_node: runs a trained SeRO policy, notices OOD states by itself and retrains online.
 
 For every robot state (/joint_states, + /odom for a floating base) it computes the
-observation, the task's in-distribution predicate and its own d^u (MC dropout of pi_org,
-the checkpoint's frozen policy, normalised by sigma_max), then answers with one command on
+observation and the task's in-distribution predicate, answers with one command on
 /effort_controller/commands (std_msgs/Float64MultiArray, one value per actuator, tagged with
-the stamp of the state it answers: ``ros_conversions.command_msg``). A lock-step sim applies
+the stamp of the state it answers: ``ros_conversions.command_msg``), and then computes its
+own d^u of the state (MC dropout of pi_org, the checkpoint's frozen policy, normalised by
+sigma_max): d^u is half the work per state and the command need not wait for it, so a mode
+switch it triggers applies from the next state on. A lock-step sim applies
 it to that state only; it cannot say, though, that a state is the result of a reset or push
 rather than of the last command, so a reset or push from outside during retraining stores
 one transition that spans the jump.
@@ -548,28 +550,45 @@ class PolicyNode(Node):
             self._reject("observation has non-finite values")
             return
         in_distribution = self._task.is_in_distribution(state.qpos, state.qvel)
-        distance = float(self._estimator(torch.as_tensor(obs)))
-        self._uncertainty = distance
         self._check_learner()
 
         terminated = truncated = False
-        transition = None
+        step = None   # the step that ended in this state, when it is to be stored
         if self._new_episode:
             self._start_episode(in_distribution)
         elif jump:
             self._pending = None   # s -> this state is no physical transition
         elif self._pending is not None:
-            terminated, truncated, transition = self._complete_transition(state, obs, in_distribution, distance)
+            terminated, truncated, step = self._complete_step(state, in_distribution)
 
-        if self._update_mode(state, in_distribution, distance):
-            terminated = truncated = False   # a retraining episode has just begun at this state
         if self._episodic and (terminated or truncated):
-            self._end_episode(state, terminated)
+            # No command for an episode's last state, so d^u has no deadline here.
+            distance = self._distance(obs)
+            if not self._update_mode(state, in_distribution, distance):
+                self._end_episode(state, terminated)
+                self._store(step, obs, terminated, distance)
+                return
+            # A retraining episode begins at this state instead: answered like any other.
+            self._act(state, obs, in_distribution, started)
         else:
-            self._act(state, obs, in_distribution, distance, started, transition)
-            transition = None
-        if transition is not None:
-            self._store(transition)
+            # The command goes out first, in the mode the states before chose; this state's
+            # d^u, which takes about as long as everything else, follows. A switch it
+            # triggers applies from the next state (after ood_confirm_states anyway).
+            self._act(state, obs, in_distribution, started)
+            distance = self._distance(obs)
+            acted = self._pending
+            if self._update_mode(state, in_distribution, distance):
+                # The retraining episode starts here, with a step the task policy took.
+                self._pending = acted
+        self._pending.uncertainty = distance
+        # Stored once the command is out: the learner's next update then overlaps the wait
+        # for the next state, not this state's computation.
+        self._store(step, obs, terminated, distance)
+
+    def _distance(self, obs: np.ndarray) -> float:
+        distance = float(self._estimator(torch.as_tensor(obs)))
+        self._uncertainty = distance
+        return distance
 
     def _start_episode(self, in_distribution: bool) -> None:
         self._new_episode = False
@@ -578,10 +597,10 @@ class PolicyNode(Node):
         self._episode_return = 0.0
         self._been_in_distribution = in_distribution
 
-    def _complete_transition(self, state: RobotState, obs: np.ndarray, in_distribution: bool,
-                             distance: float) -> tuple[bool, bool, tuple | None]:
-        """Episode bookkeeping of the step that ended in ``state``; its transition when it is
-        to be stored (taken and completed in retraining)."""
+    def _complete_step(self, state: RobotState, in_distribution: bool
+                       ) -> tuple[bool, bool, tuple[_Pending, float] | None]:
+        """Episode bookkeeping of the step that ended in ``state``; the step and its task
+        reward when its transition is to be stored (taken and completed in retraining)."""
         pending = self._pending
         self._pending = None
         task_reward = self._task.task_reward(pending.state.qpos, state.qpos, state.qvel, pending.action)
@@ -592,15 +611,18 @@ class PolicyNode(Node):
                       and self._been_in_distribution and not in_distribution)
         self._been_in_distribution |= in_distribution
         truncated = self._episodic and not terminated and self._episode_steps >= self._max_steps
-        transition = None
-        if pending.mode == RETRAINING_MODE and self._mode == RETRAINING_MODE:
-            transition = (pending.obs, pending.action, obs, task_reward, terminated,
-                          pending.in_distribution, pending.uncertainty, distance)
-        return terminated, truncated, transition
+        stored = pending.mode == RETRAINING_MODE and self._mode == RETRAINING_MODE
+        return terminated, truncated, (pending, task_reward) if stored else None
 
-    def _store(self, transition: tuple) -> None:
+    def _store(self, step: tuple[_Pending, float] | None, next_obs: np.ndarray, terminated: bool,
+               next_distance: float) -> None:
+        """Store the transition of ``step`` ending in ``next_obs`` (nothing for None)."""
+        if step is None:
+            return
+        pending, task_reward = step
         try:
-            self._online.add_transition(*transition)
+            self._online.add_transition(pending.obs, pending.action, next_obs, task_reward, terminated,
+                                        pending.in_distribution, pending.uncertainty, next_distance)
             self._counts["transitions"] += 1
         except ValueError as error:
             self._counts["store_errors"] += 1
@@ -638,17 +660,13 @@ class PolicyNode(Node):
                                       f"{(now_ns - self._in_since_ns) * 1e-9:.1f} s")
         return False
 
-    def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, distance: float,
-             started: float, transition: tuple | None) -> None:
+    def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, started: float) -> None:
         action = self._online.act(obs, deterministic=self._mode == TASK_MODE).astype(np.float64)
         np.clip(action, self._action_low, self._action_high, out=action)
         command = command_msg(action, answers_stamp_ns=state.stamp_ns)
-        self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
+        # d^u(s) is filled in once the command is out.
+        self._pending = _Pending(state, obs, action, in_distribution, float("nan"), self._mode)
         self._send(command, state, started)
-        if transition is not None:
-            # Stored once the command is out: the learner's next update then overlaps the wait
-            # for the next state, not this state's computation.
-            self._store(transition)
 
     def _send(self, command: Float64MultiArray, state: RobotState, started: float) -> None:
         self._command_pub.publish(command)
