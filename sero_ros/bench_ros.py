@@ -77,7 +77,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import zlib
 from collections.abc import Callable
@@ -395,11 +394,9 @@ class _InProcessLoop:
         self.agent = agent
         self.estimator = agent.uncertainty_estimator()
         # As policy_node with sync_updates: its learner thread at the same priority, and a
-        # new state waits until the updates owed for the transitions before it are done.
-        self._caught_up = threading.Event()
+        # new state waits until the learner has taken the updates owed before it.
         self.online = OnlineLearner(agent, self.replay, learning_starts=options.learning_starts,
-                                    publish_every=options.publish_every, seed=options.seed, nice=0,
-                                    on_caught_up=self._caught_up.set)
+                                    publish_every=options.publish_every, seed=options.seed, nice=0)
         self.online.set_enabled(True)
         self.online.start()
         self.env = make_env(options.task, "ood")
@@ -411,17 +408,10 @@ class _InProcessLoop:
     def _distance(self, obs: np.ndarray) -> float:
         return float(self.estimator(self._torch.as_tensor(obs)))
 
-    def _wait_for_learner(self) -> None:
-        while True:
-            self._caught_up.clear()
-            if not self.online.behind():
-                return
-            self._caught_up.wait(0.05)
-
     def _step(self) -> None:
         """policy_node's control work for one state: wait for the learner, act, step, d^u of
         the new state, store (the learner's update of it overlaps the next step)."""
-        self._wait_for_learner()
+        self.online.wait_until_caught_up()
         action = self.online.act(self.obs, deterministic=False).astype(np.float64)
         np.clip(action, self.low, self.high, out=action)
         next_obs, _, terminated, truncated, info = self.env.step(action)
@@ -446,7 +436,8 @@ class _InProcessLoop:
 
     def run(self, seconds: float, updates_per_step: float) -> dict[str, float]:
         """Steps for ``seconds`` at ``updates_per_step`` (the ROS side's ratio so far when
-        matched); the round ends once the learner has caught up, so its updates count in it."""
+        matched); the round ends once the learner has taken the updates owed (the one in flight counts in
+        the next round)."""
         self.online.updates_per_step = updates_per_step
         before = self.online.stats()
         cpu, started = time.process_time(), time.perf_counter()
@@ -454,7 +445,7 @@ class _InProcessLoop:
         while time.perf_counter() - started < seconds:
             self._step()
             steps += 1
-        self._wait_for_learner()
+        self.online.wait_until_caught_up()
         after = self.online.stats()
         return {"seconds": time.perf_counter() - started, "cpu_s": time.process_time() - cpu,
                 "steps": steps, "updates": after.online_updates - before.online_updates,

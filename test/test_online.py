@@ -220,9 +220,8 @@ def test_save_while_the_control_thread_adds(tmp_path, capacity: int) -> None:
     np.testing.assert_array_equal(state["next_obs"], state["obs"] + 0.5)
 
 
-def test_behind_and_caught_up_let_a_lockstep_loop_wait_for_the_learner() -> None:
-    caught_up = threading.Event()
-    online = make_online(on_caught_up=caught_up.set)
+def test_wait_until_caught_up_lets_a_lockstep_loop_keep_pace_with_the_learner() -> None:
+    online = make_online()
     online.start()
     try:
         rng = np.random.default_rng(7)
@@ -230,11 +229,31 @@ def test_behind_and_caught_up_let_a_lockstep_loop_wait_for_the_learner() -> None
         add(online, 15, rng)
         assert not online.behind()                # below learning_starts: nothing owed
         for step in range(10):
-            caught_up.clear()
             add(online, 1, rng)                   # one transition, one update owed
-            assert caught_up.wait(10.0)
-            assert not online.behind()
+            assert online.wait_until_caught_up(10.0)
+            assert not online.behind()            # taken: it may still be running
+        online.set_enabled(False)                 # the update in flight still finishes
+        deadline = time.monotonic() + 10.0
+        while online.stats().online_updates < 10 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert online.stats().online_updates == 10
         assert online.stats().update_to_data == pytest.approx(1.0)
     finally:
         online.stop()
+
+
+def test_wait_until_caught_up_times_out_while_updates_are_owed_and_ends_on_failure() -> None:
+    online = make_online()            # thread not started: owed updates are never taken
+    rng = np.random.default_rng(8)
+    online.set_enabled(True)
+    add(online, 17, rng)
+    assert online.behind()
+    started = time.monotonic()
+    assert not online.wait_until_caught_up(0.2)
+    assert time.monotonic() - started >= 0.19
+    waiter = threading.Thread(target=lambda: results.append(online.wait_until_caught_up(10.0)))
+    results: list[bool] = []
+    waiter.start()
+    online._fail(RuntimeError("provoked"))  # what the learner thread does when an update fails
+    waiter.join(5.0)
+    assert results == [True] and not online.behind()

@@ -17,10 +17,10 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
   failure restores the learning policy from that copy and tries again.
 - The learner thread runs ``nice`` levels below the rest of the process (Linux), so on a
   busy CPU the control thread is scheduled first.
-- ``behind()`` / ``on_caught_up``: a loop that wants exactly ``updates_per_step`` (a lock-step
-  simulation) can hold its next step while the learner is behind; the learner thread calls
-  ``on_caught_up`` after the update that clears the backlog (also on failure or disabling,
-  the loop must not wait for ever: check ``behind()`` again).
+- ``behind()`` / ``wait_until_caught_up``: a loop that wants exactly ``updates_per_step`` (a
+  lock-step simulation) waits before its next step until the learner has taken every update
+  owed; the last one may still be running, so that update overlaps the loop's next step.
+  Failure, disabling and stopping end the wait too.
 - ``save`` writes the full learning state (networks, optimiser, alpha, replay buffer,
   counters, sigma_max, pi_org) atomically between two updates. It pauses the learner,
   never the control thread: the replay buffer is snapshotted without holding its lock
@@ -97,6 +97,11 @@ def _all_finite(module: torch.nn.Module) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in module.parameters())
 
 
+HOLD_LIMIT_S = 1.0
+"""How long a lock-step loop waits for the learner at most (``wait_until_caught_up``): a
+periodic save of a full buffer pauses it for 1-2 s; the step then goes on anyway."""
+
+
 class LearnerFailure(RuntimeError):
     """An update produced non-finite losses or weights."""
 
@@ -108,7 +113,6 @@ class OnlineLearner:
                  updates_per_step: float = 1.0, publish_every: int = 10, max_backlog: float = 10.0,
                  seed: int = 0, on_error: Callable[[str], None] | None = None,
                  save_every_updates: int = 0, nice: int = 10,
-                 on_caught_up: Callable[[], None] | None = None,
                  periodic_save: Callable[["OnlineLearner"], object] | None = None):
         if learning_starts < 1:
             raise ValueError(f"learning_starts must be >= 1, got {learning_starts}")
@@ -126,7 +130,6 @@ class OnlineLearner:
         self.max_backlog = float(max_backlog)
         self.save_every_updates = save_every_updates
         self.nice = nice
-        self._on_caught_up = on_caught_up
         self._periodic_save = periodic_save
         self._on_error = on_error
         self._rng = np.random.default_rng(seed)
@@ -182,11 +185,16 @@ class OnlineLearner:
             if self._enabled and self._error is None and size >= self.learning_starts:
                 self._stored_learning += 1
                 self._credit = min(self._credit + self.updates_per_step, self.max_backlog)
-                self._cond.notify()
+                self._cond.notify_all()
 
     def behind(self) -> bool:
-        """True while updates are owed for the transitions stored so far (see ``on_caught_up``)."""
+        """True while updates are owed for the transitions stored so far (one being done is not)."""
         return self._ready()
+
+    def wait_until_caught_up(self, timeout_s: float = HOLD_LIMIT_S) -> bool:
+        """Block (GIL released) until no update is owed: True, or False after ``timeout_s``."""
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._ready(), timeout_s)
 
     @property
     def enabled(self) -> bool:
@@ -200,7 +208,7 @@ class OnlineLearner:
             self._enabled = enabled
             if not enabled:
                 self._credit = 0.0
-            self._cond.notify()
+            self._cond.notify_all()
 
     def set_config(self, **changes) -> None:
         """Change learner settings (lambda, c, threshold, criterion) at run time.
@@ -260,6 +268,8 @@ class OnlineLearner:
                 update = self._ready()
                 if update:
                     self._credit -= 1.0
+                    if not self._ready():
+                        self._cond.notify_all()   # a loop waiting in wait_until_caught_up goes on
             try:
                 if publish:
                     with self._learn_lock:
@@ -269,8 +279,6 @@ class OnlineLearner:
                     self.update_once()
             except Exception as error:  # noqa: BLE001 - any failure stops learning, not control
                 self._fail(error)
-            if update and self._on_caught_up is not None and not self.behind():
-                self._on_caught_up()
 
     def update_once(self) -> dict[str, float]:
         """One update (the thread's body; callable directly in tests)."""
@@ -319,10 +327,9 @@ class OnlineLearner:
         with self._cond:
             self._error = detail
             self._credit = 0.0
+            self._cond.notify_all()
         if self._on_error is not None:
             self._on_error(detail)
-        if self._on_caught_up is not None:
-            self._on_caught_up()
 
     def _recover(self) -> None:
         # Called with _cond held: the learner thread is waiting, not updating.

@@ -21,10 +21,10 @@ Modes (published on /sero/mode, latched; every switch is logged):
   ``publish_every_updates`` updates. The learner does at most ``updates_per_step`` updates
   per stored transition and fewer when it cannot keep up; with ``sync_updates: true`` (a
   lock-step simulation only) a retraining state that arrives while updates are owed for
-  the transitions before it waits until the learner has caught up, so the loop runs at the
-  learner's pace with exactly ``updates_per_step``. Its command then goes out at once and
-  its transition is stored: the update of that transition overlaps the simulator's step
-  and the messages' round trip instead of adding to them.
+  the transitions before it waits until the learner has taken them (the last one may still
+  be running), so the loop runs at the learner's pace with exactly ``updates_per_step``.
+  Its transition is then stored and its command sent at once: the learner never idles,
+  and its update overlaps the simulator's step and the messages' round trip.
 
 Services: /sero/set_retraining (SetBool; the reply's message is the new mode) and
 /sero/save_checkpoint (Trigger: an atomic write of the full learning state, replay buffer
@@ -178,7 +178,7 @@ class PolicyNode(Node):
             seed=p("seed"), on_error=self._on_learner_error,
             save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save,
             # In sync the learner is the loop's critical path and latency does not matter.
-            nice=0 if p("sync_updates") else p("learner_nice"), on_caught_up=self._on_caught_up)
+            nice=0 if p("sync_updates") else p("learner_nice"))
 
         # Settings read on the control path (kept as attributes: get_parameter is slow).
         self._threshold: float = p("uncertainty_threshold")
@@ -229,8 +229,6 @@ class PolicyNode(Node):
         self._monitor_wall: float | None = None
         self._save_thread: threading.Thread | None = None
         self._last_save = ""
-        self._held: tuple[RobotState, float] | None = None
-        """sync_updates: the state waiting for the learner to catch up, with its arrival time."""
         self._sync_updates: bool = p("sync_updates")
 
         self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
@@ -252,7 +250,6 @@ class PolicyNode(Node):
         self._spawn_client = (self.create_client(SetParameters, f"{sim_node}/set_parameters")
                               if self._episodic and sim_node else None)
         self._wake = self.create_guard_condition(lambda: None, callback_group=save_group)
-        self._caught_up_guard = self.create_guard_condition(self._release_held)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall)
         self.create_timer(0.1, self._housekeeping, clock=wall)
@@ -436,8 +433,6 @@ class PolicyNode(Node):
         if mode == self._mode:
             return
         self._above_count = 0
-        if self._held is not None:
-            self._caught_up_guard.trigger()   # a held state is answered in any mode, next spin
         previous, self._mode = self._mode, mode
         self._pending = None          # the action in flight belongs to the other mode
         self._in_since_ns = None
@@ -504,11 +499,11 @@ class PolicyNode(Node):
             self._stale = False
             self.get_logger().info("states are back")
         self._counts["states"] += 1
-        self._process(state, started, may_hold=True)
+        self._process(state, started)
 
-    def _process(self, state: RobotState, started: float, may_hold: bool) -> None:
+    def _process(self, state: RobotState, started: float) -> None:
         try:
-            self._on_state(state, started, may_hold)
+            self._on_state(state, started)
         except Exception as error:  # noqa: BLE001 - a bug must not silence the robot for good
             self._last_warning = f"control step failed: {error!r}"
             self.get_logger().error(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
@@ -520,7 +515,7 @@ class PolicyNode(Node):
         self.get_logger().warning(f"bad state ignored (no command, nothing stored): {reason}",
                                   throttle_duration_sec=_WARN_THROTTLE_S)
 
-    def _on_state(self, state: RobotState, started: float, may_hold: bool) -> None:
+    def _on_state(self, state: RobotState, started: float) -> None:
         last = self._last_state
         if state.same_as(last):
             # A republication (lockstep sim waiting for a command): resend a lost answer.
@@ -533,11 +528,12 @@ class PolicyNode(Node):
             if not state.same_as(self._terminal):
                 self._buffered = state  # the reset's state, or one racing it: used once the reset answers
             return
-        if may_hold and self._sync_updates and self._mode == RETRAINING_MODE and self._online.behind():
-            # Lock-step sim: the sim waits for this state's command, the learner for nothing.
-            self._held = (state, started)
+        if self._sync_updates and self._mode == RETRAINING_MODE and self._online.behind():
+            # Lock-step sim: the sim waits for this state's command, so this state waits until
+            # the learner has taken the updates owed. Blocking here (the GIL is released) goes
+            # on sooner than a callback would; at most core.online.HOLD_LIMIT_S.
             self._counts["held_states"] += 1
-            return
+            self._online.wait_until_caught_up()
         # Same stamp, other numbers: the robot was moved without time passing, so the previous
         # state and this one are no transition. (sim_bridge gives a reset or push state a stamp
         # of its own; a command still in flight for the old state is then ignored there, being
@@ -571,11 +567,20 @@ class PolicyNode(Node):
             # A retraining episode begins at this state instead: answered like any other.
             self._act(state, obs, in_distribution, started)
         else:
-            # The command goes out first, in the mode the states before chose; this state's
-            # d^u, which takes about as long as everything else, follows. A switch it
+            if self._sync_updates:
+                # Lock-step: the sim waits for the command, the learner for this transition,
+                # and the learner sets the pace. So the transition goes first.
+                distance = self._distance(obs)
+                self._store(step, obs, terminated, distance)
+                step = None
+                self._act(state, obs, in_distribution, started)
+            else:
+                # Real time: the command goes out first; this state's d^u, which takes about
+                # as long as everything else, follows.
+                self._act(state, obs, in_distribution, started)
+                distance = self._distance(obs)
+            # The command went out in the mode the states before chose: a switch this d^u
             # triggers applies from the next state (after ood_confirm_states anyway).
-            self._act(state, obs, in_distribution, started)
-            distance = self._distance(obs)
             acted = self._pending
             if self._update_mode(state, in_distribution, distance):
                 # The retraining episode starts here, with a step the task policy took.
@@ -679,17 +684,6 @@ class PolicyNode(Node):
         if state.received_ns:
             self._latency.add((done_ns - state.received_ns) * 1e-6)
 
-    def _release_held(self) -> None:
-        """The held state goes on once the learner has caught up (or stopped learning)."""
-        if self._held is not None:
-            (state, started), self._held = self._held, None
-            self._process(state, started, may_hold=False)
-
-    def _on_caught_up(self) -> None:
-        # Learner thread: hand over to the executor thread.
-        if self._held is not None:
-            self._caught_up_guard.trigger()
-
     # --- episodes and resets -------------------------------------------------------------
     def _end_episode(self, state: RobotState, terminated: bool) -> None:
         self._counts["episodes"] += 1
@@ -761,7 +755,7 @@ class PolicyNode(Node):
         self._awaiting_reset = False
         buffered, self._buffered = self._buffered, None
         if buffered is not None:   # counted and checked when it came
-            self._process(buffered, time.perf_counter(), may_hold=True)
+            self._process(buffered, time.perf_counter())
 
     def _warn(self, message: str) -> None:
         self._last_warning = message
@@ -770,8 +764,6 @@ class PolicyNode(Node):
     def _housekeeping(self) -> None:
         now = time.monotonic()
         self._check_learner()
-        if self._held is not None and (not self._online.behind() or time.perf_counter() - self._held[1] > 1.0):
-            self._release_held()   # caught up meanwhile, or the learner is stuck: never hold longer
         if self._awaiting_reset and now - self._reset_sent_at > (
                 self._reset_timeout_s if self._reset_future is not None else 0.5):
             if self._reset_future is not None:
@@ -784,7 +776,6 @@ class PolicyNode(Node):
             self._pending = None
             self._new_episode = True
             self._last_state = self._answered = None
-            self._held = None
             if self._last_command is not None:
                 # The actuators would hold the last command with no feedback: release them.
                 self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))
