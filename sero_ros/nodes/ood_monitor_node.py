@@ -25,6 +25,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -218,7 +219,10 @@ class OodMonitorNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(NODE_NAME, OodMonitorNode, args=args)
+    # rclpy's C++ executor: about 30 % less CPU per state here than the Python one (1.3-1.5
+    # against 2.0 ms in `sero bench ros`). This node uses none of what it lacks (guard
+    # conditions, message info, coroutine callbacks); policy_node and sim_bridge do.
+    run_node(NODE_NAME, OodMonitorNode, executor_factory=EventsExecutor, args=args)
 
 
 if __name__ == "__main__":
