@@ -67,6 +67,9 @@ def stack(ros, launch, checkpoint, save_path):
     except TimeoutError:
         raise TimeoutError("\n".join(f"--- {name}\n{p.output()}" for name, p in processes.items())) from None
     yield dict(processes, **inboxes)
+    # Whatever the tests did to it, no control step may have failed (they are caught and
+    # logged so that a bug cannot silence the robot, which would hide it from the tests).
+    assert "control step failed" not in policy.output()
 
 
 def policy_diagnostics(stack, predicate=lambda values: True, timeout: float = 30.0) -> dict[str, str]:
@@ -184,6 +187,8 @@ def test_back_to_task_after_staying_in_distribution(ros, stack) -> None:
         wait_mode(stack, "retraining", mode_count)
         wait_mode(stack, "task", mode_count + 1, timeout=30.0)     # 1 s of sim time in-distribution
         wait_output(ros, stack["policy"], "in-distribution (explicit criterion)")
+        # The switch happens inside a control step: that step must not fail.
+        assert "control step failed" not in stack["policy"].output()
     finally:
         ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
         for name, value in (("in_distribution_exit_s", 0.0), ("criterion", "own"), ("retraining_enabled", True)):

@@ -65,6 +65,7 @@ ood_monitor_node: /sero/uncertainty_distance is only watched and reported on /di
 from __future__ import annotations
 
 import gc
+import math
 import os
 import sys
 import threading
@@ -560,35 +561,31 @@ class PolicyNode(Node):
         if self._episodic and (terminated or truncated):
             # No command for an episode's last state, so d^u has no deadline here.
             distance = self._distance(obs)
-            if not self._update_mode(state, in_distribution, distance):
-                self._end_episode(state, terminated)
-                self._store(step, obs, terminated, distance)
-                return
-            # A retraining episode begins at this state instead: answered like any other.
-            self._act(state, obs, in_distribution, started)
-        else:
-            if self._sync_updates:
-                # Lock-step: the sim waits for the command, the learner for this transition,
-                # and the learner sets the pace. So the transition goes first.
-                distance = self._distance(obs)
-                self._store(step, obs, terminated, distance)
-                step = None
-                self._act(state, obs, in_distribution, started)
-            else:
-                # Real time: the command goes out first; this state's d^u, which takes about
-                # as long as everything else, follows.
-                self._act(state, obs, in_distribution, started)
-                distance = self._distance(obs)
-            # The command went out in the mode the states before chose: a switch this d^u
-            # triggers applies from the next state (after ood_confirm_states anyway).
-            acted = self._pending
             if self._update_mode(state, in_distribution, distance):
-                # The retraining episode starts here, with a step the task policy took.
-                self._pending = acted
-        self._pending.uncertainty = distance
-        # Stored once the command is out: the learner's next update then overlaps the wait
-        # for the next state, not this state's computation.
-        self._store(step, obs, terminated, distance)
+                # A retraining episode begins at this state instead: answered like any other.
+                self._act(state, obs, in_distribution, distance, started)
+            else:
+                self._end_episode(state, terminated)
+            self._store(step, obs, terminated, distance)
+            return
+        if self._sync_updates:
+            # Lock-step: the sim waits for the command, the learner for this transition, and
+            # the learner sets the pace. So the transition goes first.
+            distance = self._distance(obs)
+            self._store(step, obs, terminated, distance)
+            self._act(state, obs, in_distribution, distance, started)
+        else:
+            # Real time: the command goes out first; this state's d^u, which takes about as
+            # long as everything else, follows. The learner's update of the transition then
+            # overlaps the wait for the next state.
+            self._act(state, obs, in_distribution, math.nan, started)
+            distance = self._pending.uncertainty = self._distance(obs)
+            self._store(step, obs, terminated, distance)
+        # The command went out in the mode the states before chose: a switch this d^u
+        # triggers applies from the next state (after ood_confirm_states anyway).
+        acted = self._pending
+        if self._update_mode(state, in_distribution, distance):
+            self._pending = acted   # the retraining episode starts here, with a task-mode step
 
     def _distance(self, obs: np.ndarray) -> float:
         distance = float(self._estimator(torch.as_tensor(obs)))
@@ -665,12 +662,14 @@ class PolicyNode(Node):
                                       f"{(now_ns - self._in_since_ns) * 1e-9:.1f} s")
         return False
 
-    def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, started: float) -> None:
+    def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, distance: float,
+             started: float) -> None:
+        """Send the command for ``state``; its step waits in ``_pending`` (``distance``: its
+        d^u, NaN until known)."""
         action = self._online.act(obs, deterministic=self._mode == TASK_MODE).astype(np.float64)
         np.clip(action, self._action_low, self._action_high, out=action)
         command = command_msg(action, answers_stamp_ns=state.stamp_ns)
-        # d^u(s) is filled in once the command is out.
-        self._pending = _Pending(state, obs, action, in_distribution, float("nan"), self._mode)
+        self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
         self._send(command, state, started)
 
     def _send(self, command: Float64MultiArray, state: RobotState, started: float) -> None:
