@@ -3,10 +3,12 @@ robot state from /joint_states (+ /odom), latency statistics and the ``main`` bo
 """
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -16,15 +18,17 @@ import rclpy
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.exceptions import ParameterException
+from rclpy.experimental import EventsExecutor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32
 
 from sero_ros.core.checkpoint import CheckpointError
-from sero_ros.nodes.ros_conversions import stamp_nanoseconds, state_from_msgs
+from sero_ros.nodes.ros_conversions import STATE_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.tasks import TaskSpec
 
 _RCLError = rclpy_implementation.RCLError
@@ -138,6 +142,41 @@ class LatencyStats:
 
 _STOP_POLL_S = 0.1
 """The longest a stop request waits while the node is idle."""
+
+
+class TopicWatch:
+    """The latest value of a std_msgs/Float32 topic and when it came (``time.monotonic``),
+    for reporting only.
+
+    The subscription lives in a node of its own, ``<owner>_watch`` in the owner's namespace
+    (the topic name resolved with the owner's remappings), spun by rclpy's C++
+    EventsExecutor in a thread. Taking a message per state through the owner's Python
+    executor cost the owner's control thread about 0.3 ms each.
+    """
+
+    def __init__(self, owner: Node, topic: str):
+        self.value = math.nan
+        self.wall: float | None = None
+        self._node = Node(f"{owner.get_name()}_watch", namespace=owner.get_namespace(),
+                          context=owner.context, use_global_arguments=False, start_parameter_services=False)
+        self._node.create_subscription(Float32, owner.resolve_topic_name(topic), self._on_message, STATE_QOS)
+        self._executor = EventsExecutor(context=owner.context)
+        self._executor.add_node(self._node)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name=f"watch {topic}", daemon=True)
+        self._thread.start()
+
+    def _on_message(self, msg: Float32) -> None:
+        self.value, self.wall = msg.data, time.monotonic()
+
+    def _spin(self) -> None:
+        while not self._stop.is_set() and self._node.context.ok():
+            self._executor.spin_once(timeout_sec=_STOP_POLL_S)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2 * _STOP_POLL_S + 1.0)
+        self._node.destroy_node()
 
 
 def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThreadedExecutor,

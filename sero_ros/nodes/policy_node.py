@@ -60,7 +60,8 @@ throttled warning and an ERROR on /diagnostics; no command is sent for it (the a
 hold the last command) and nothing is stored. No valid state for ``stale_timeout_s``: one
 zero command is sent, the transition in progress is dropped and learning pauses by itself
 (no new transitions, no update credit) until states return. The node never needs the
-ood_monitor_node: /sero/uncertainty_distance is only watched and reported on /diagnostics.
+ood_monitor_node: /sero/uncertainty_distance is only watched (by a side node,
+``<name>_watch``: ``node_support.TopicWatch``) and reported on /diagnostics.
 """
 from __future__ import annotations
 
@@ -86,7 +87,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32, Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from sero_ros.core.agent import Agent
@@ -95,7 +96,7 @@ from sero_ros.core.learner import method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, LatencyStats, RobotState,
-                                         StartupError, StateAssembler, descriptor, run_node)
+                                         StartupError, StateAssembler, TopicWatch, descriptor, run_node)
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
                                             LATCHED_QOS, ODOM_TOPIC, RESET_SERVICE, STATE_QOS,
                                             command_msg, diagnostic_array, diagnostic_status)
@@ -226,8 +227,6 @@ class PolicyNode(Node):
         self._last_warning = ""
         self._latency = LatencyStats()
         self._compute = LatencyStats()
-        self._monitor_distance = float("nan")
-        self._monitor_wall: float | None = None
         self._save_thread: threading.Thread | None = None
         self._last_save = ""
         self._sync_updates: bool = p("sync_updates")
@@ -238,7 +237,7 @@ class PolicyNode(Node):
         self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS)
         if spec.floating_base:
             self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS)
-        self.create_subscription(Float32, UNCERTAINTY_TOPIC, self._on_monitor, STATE_QOS)
+        self._monitor = TopicWatch(self, UNCERTAINTY_TOPIC)
         self.create_service(SetBool, SET_RETRAINING_SERVICE, self._on_set_retraining)
         # The save service awaits its worker thread: its own callback group keeps the default
         # one (states, timers, the other services) free meanwhile, and the guard condition
@@ -783,10 +782,6 @@ class PolicyNode(Node):
                        f"in progress dropped, learning pauses until states return")
 
     # --- monitor -----------------------------------------------------------------------
-    def _on_monitor(self, msg: Float32) -> None:
-        self._monitor_distance = msg.data
-        self._monitor_wall = time.monotonic()
-
     # --- checkpoints -------------------------------------------------------------------
     async def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         if self._save_thread is not None or self._online.saving:
@@ -829,6 +824,7 @@ class PolicyNode(Node):
 
     def close(self) -> None:
         """Stop the learner and save what it learned (called by main on shutdown)."""
+        self._monitor.close()
         self._online.stop()
         if self._save_thread is not None:
             self._save_thread.join(10.0)
@@ -860,8 +856,8 @@ class PolicyNode(Node):
             "awaiting_reset": self._awaiting_reset, "stale": self._stale,
             "state_age_s": round(now - self._last_valid_wall, 3),
             **self._counts,
-            "monitor_uncertainty_distance": round(self._monitor_distance, 6),
-            "monitor_age_s": round(now - self._monitor_wall, 3) if self._monitor_wall else "never",
+            "monitor_uncertainty_distance": round(self._monitor.value, 6),
+            "monitor_age_s": round(now - self._monitor.wall, 3) if self._monitor.wall else "never",
             **{f"latency_{k}": v for k, v in self._latency.percentiles().items()},
             **{f"compute_{k}": v for k, v in self._compute.percentiles().items()},
             "saving": stats.saving, "last_save": self._last_save,
@@ -874,9 +870,9 @@ class PolicyNode(Node):
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_bad}"
         elif self._stale:
             level, message = DiagnosticStatus.WARN, f"no valid state for {now - self._last_valid_wall:.1f} s"
-        elif self._monitor_wall is not None and now - self._monitor_wall > self._stale_timeout_s:
+        elif self._monitor.wall is not None and now - self._monitor.wall > self._stale_timeout_s:
             level, message = DiagnosticStatus.WARN, (
-                f"{self._mode}; /sero/uncertainty_distance silent for {now - self._monitor_wall:.1f} s "
+                f"{self._mode}; /sero/uncertainty_distance silent for {now - self._monitor.wall:.1f} s "
                 f"(the monitor's d^u is stale; this node uses its own)")
         else:
             level, message = DiagnosticStatus.OK, self._mode
