@@ -3,11 +3,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
-from sero_ros.nodes.node_support import LatencyStats, RobotState, StateAssembler
+from rclpy.node import Node
+from std_msgs.msg import Float32
+
+from sero_ros.nodes.node_support import LatencyStats, RobotState, StateAssembler, TopicWatch
 from sero_ros.nodes.ros_conversions import joint_state_msg, odometry_msg, to_stamp
 from sero_ros.tasks import get_task
 from sim_bridge.simulation import Simulation
@@ -98,3 +102,22 @@ def test_a_malformed_ros_argument_ends_the_node_with_the_reason() -> None:
     assert result.returncode == 1
     assert "ood_monitor_node: failed to initialize rcl" in result.stderr, result.stderr
     assert "Traceback" not in result.stderr, result.stderr
+
+
+def test_topic_watch_keeps_the_latest_value_from_a_side_node(ros) -> None:
+    owner = Node("owner", namespace="/robot", context=ros.context)
+    watch = TopicWatch(owner, "watched")       # relative: resolved in the owner's namespace
+    try:
+        assert watch.wall is None and np.isnan(watch.value)
+        ros.spin_until(lambda: ("owner_watch", "/robot") in ros.node.get_node_names_and_namespaces(),
+                       10.0, "the watch node")
+        before = time.monotonic()
+        for value in (0.25, 0.75):
+            ros.publish(Float32, "/robot/watched", Float32(data=value))
+            ros.spin_until(lambda: watch.value == value, 5.0, f"value {value}")
+        assert watch.wall >= before
+    finally:
+        started = time.monotonic()
+        watch.close()
+        owner.destroy_node()
+    assert time.monotonic() - started < 1.0

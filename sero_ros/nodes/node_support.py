@@ -170,8 +170,11 @@ class TopicWatch:
         self.value, self.wall = msg.data, time.monotonic()
 
     def _spin(self) -> None:
-        while not self._stop.is_set() and self._node.context.ok():
-            self._executor.spin_once(timeout_sec=_STOP_POLL_S)
+        try:
+            while not self._stop.is_set() and self._node.context.ok():
+                self._executor.spin_once(timeout_sec=_STOP_POLL_S)
+        except ExternalShutdownException:
+            pass  # the context is shutting down: the owner stops too
 
     def close(self) -> None:
         self._stop.set()
