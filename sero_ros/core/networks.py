@@ -74,8 +74,9 @@ class DropoutEncoder(nn.Module):
         Masks broadcast against the hidden layers, so the first linear layer runs once
         however many masks there are: obs (B, obs) with masks (N, B, H) gives (N, B, H).
         """
-        h = F.relu(self.fc1(obs)) * mask1
-        return F.relu(self.fc2(h)) * mask2
+        # In-place ReLU on a fresh layer output: autograd keeps only what relu's backward needs.
+        h = F.relu(self.fc1(obs), inplace=True) * mask1
+        return F.relu(self.fc2(h), inplace=True) * mask2
 
 
 class GaussianPolicy(nn.Module):
@@ -145,8 +146,8 @@ class TwinCritic(nn.Module):
         self.action_size = action_size
         self.hidden_size = hidden_size
         self.q_networks = nn.ModuleList(
-            nn.Sequential(nn.Linear(obs_size + action_size, hidden_size), nn.ReLU(),
-                          nn.Linear(hidden_size, hidden_size), nn.ReLU(),
+            nn.Sequential(nn.Linear(obs_size + action_size, hidden_size), nn.ReLU(inplace=True),
+                          nn.Linear(hidden_size, hidden_size), nn.ReLU(inplace=True),
                           nn.Linear(hidden_size, 1))
             for _ in range(n_critics))
 
