@@ -436,8 +436,8 @@ class _InProcessLoop:
 
     def run(self, seconds: float, updates_per_step: float) -> dict[str, float]:
         """Steps for ``seconds`` at ``updates_per_step`` (the ROS side's ratio so far when
-        matched); the round ends once the learner has taken the updates owed (the one in flight counts in
-        the next round)."""
+        matched); the round ends once the learner has taken the updates owed (the one in
+        flight counts in the next round)."""
         self.online.updates_per_step = updates_per_step
         before = self.online.stats()
         cpu, started = time.process_time(), time.perf_counter()

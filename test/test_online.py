@@ -257,3 +257,18 @@ def test_wait_until_caught_up_times_out_while_updates_are_owed_and_ends_on_failu
     online._fail(RuntimeError("provoked"))  # what the learner thread does when an update fails
     waiter.join(5.0)
     assert results == [True] and not online.behind()
+
+
+def test_stopping_the_learner_ends_a_wait_for_it() -> None:
+    online = make_online()            # thread not started: owed updates are never taken
+    rng = np.random.default_rng(9)
+    online.set_enabled(True)
+    add(online, 17, rng)
+    results: list[bool] = []
+    waiter = threading.Thread(target=lambda: results.append(online.wait_until_caught_up(10.0)))
+    waiter.start()
+    time.sleep(0.1)
+    started = time.monotonic()
+    online.stop()
+    waiter.join(5.0)
+    assert results == [True] and time.monotonic() - started < 1.0

@@ -192,9 +192,10 @@ class OnlineLearner:
         return self._ready()
 
     def wait_until_caught_up(self, timeout_s: float = HOLD_LIMIT_S) -> bool:
-        """Block (GIL released) until no update is owed: True, or False after ``timeout_s``."""
+        """Block (GIL released) until no update is owed or the thread stops: True, or False
+        after ``timeout_s``."""
         with self._cond:
-            return self._cond.wait_for(lambda: not self._ready(), timeout_s)
+            return self._cond.wait_for(lambda: self._stop or not self._ready(), timeout_s)
 
     @property
     def enabled(self) -> bool:
