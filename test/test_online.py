@@ -1,6 +1,7 @@
 """OnlineLearner (sero_ros.core.online): the learner thread beside a control loop, no ROS."""
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -140,9 +141,12 @@ def test_learner_exception_stops_learning_and_keeps_the_last_good_weights() -> N
         real_update = online.agent.learner.update
 
         def broken(batch):
+            # What an overflowing loss does: the step writes non-finite values everywhere.
             real_update(batch)
             with torch.no_grad():
                 next(online.agent.policy.parameters()).fill_(float("nan"))
+                next(online.agent.critic.parameters()).fill_(float("nan"))
+                online.agent.learner.log_alpha.fill_(float("nan"))
             return {"critic_loss": float("nan")}
 
         online.agent.learner.update = broken
@@ -154,15 +158,19 @@ def test_learner_exception_stops_learning_and_keeps_the_last_good_weights() -> N
         time.sleep(0.2)
         assert online.stats().error is not None    # no more updates while failed
 
-        # Re-enabling restores the learning policy from the last good copy and carries on.
+        # Re-enabling restores the whole learning state of the last good copy and carries on
+        # (with the critic or alpha left damaged, the next update would fail again).
         online.agent.learner.update = real_update
         online.set_enabled(False)
         online.set_enabled(True)
         assert online.error is None
         assert torch.equal(weights(online.agent.policy), good_weights)
+        assert all(bool(torch.isfinite(p).all()) for p in online.agent.critic.parameters())
+        assert math.isfinite(online.agent.learner.alpha)
         updates = online.stats().online_updates
         add(online, 3, rng)
         wait_for(lambda: online.stats().online_updates == updates + 3)
+        assert online.error is None
     finally:
         online.stop()
 

@@ -145,14 +145,7 @@ class Agent:
             load_module_state(policy_org, tensors, "policy_org", path)
             policy_org.requires_grad_(False)
         agent = cls(spec, config, sigma_max, policy_org)
-        load_module_state(agent.policy, tensors, "policy", path)
-        load_module_state(agent.critic, tensors, "critic", path)
-        load_module_state(agent.learner.target_critic, tensors, "target_critic", path)
-        if "log_alpha" not in tensors or tensors["log_alpha"].numel() != 1:
-            raise CheckpointError(f"{path}: log_alpha is missing or not one value")
-        with torch.no_grad():
-            agent.learner.log_alpha.copy_(tensors["log_alpha"].reshape(()))
-        agent._load_optimizer(tensors, path)
+        agent.load_learning_state(tensors, path)
         agent.learner.updates = header.updates
         agent.training_steps = header.training_steps
         if replay is not None and "replay.obs" in tensors:
@@ -162,6 +155,18 @@ class Agent:
             except (KeyError, ValueError) as error:
                 raise CheckpointError(f"{path}: replay buffer does not fit ({error!r})") from error
         return agent, header
+
+    def load_learning_state(self, tensors: dict[str, torch.Tensor], path) -> None:
+        """Policy, critic, target critic, alpha and optimiser state from ``tensors``, named as
+        ``state_tensors`` names them; ``path`` names their source in errors."""
+        load_module_state(self.policy, tensors, "policy", path)
+        load_module_state(self.critic, tensors, "critic", path)
+        load_module_state(self.learner.target_critic, tensors, "target_critic", path)
+        if "log_alpha" not in tensors or tensors["log_alpha"].numel() != 1:
+            raise CheckpointError(f"{path}: log_alpha is missing or not one value")
+        with torch.no_grad():
+            self.learner.log_alpha.copy_(tensors["log_alpha"].reshape(()))
+        self._load_optimizer(tensors, path)
 
     def _load_optimizer(self, tensors: dict[str, torch.Tensor], path) -> None:
         """Adam's moments, each checked against the parameter it belongs to (torch does not)."""

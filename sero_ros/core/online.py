@@ -14,7 +14,8 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
   mode), the learner runs out of credit within ``max_backlog`` updates and waits.
 - An exception in an update (or non-finite losses or weights) stops learning and is
   reported in ``error``; the acting policy stays the last good copy. Re-enabling after a
-  failure restores the learning policy from that copy and tries again.
+  failure restores the whole learning state (policy, critic, target, alpha, optimiser) as
+  it was at that copy's publication, and tries again.
 - The learner thread runs ``nice`` levels below the rest of the process (Linux), so on a
   busy CPU the control thread is scheduled first.
 - ``behind()`` / ``wait_until_caught_up``: a loop that wants exactly ``updates_per_step`` (a
@@ -93,8 +94,14 @@ def _frozen_copy(policy: GaussianPolicy) -> GaussianPolicy:
     return clone
 
 
-def _all_finite(module: torch.nn.Module) -> bool:
-    return all(bool(torch.isfinite(p).all()) for p in module.parameters())
+def _learning_state_copy(agent: Agent) -> dict[str, torch.Tensor]:
+    """A copy of everything an update changes (``Agent.state_tensors`` without the replay)."""
+    return {name: tensor.detach().clone() for name, tensor in agent.state_tensors().items()}
+
+
+def _non_finite(tensors: dict[str, torch.Tensor]) -> list[str]:
+    return [name for name, tensor in tensors.items()
+            if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())]
 
 
 HOLD_LIMIT_S = 1.0
@@ -135,6 +142,8 @@ class OnlineLearner:
         self._rng = np.random.default_rng(seed)
 
         self._acting = _frozen_copy(agent.policy)
+        # What re-enabling after a failure goes back to: the state of the last publication.
+        self._last_good = _learning_state_copy(agent)
         self._version = 0
         # _replay_lock: rows of the buffer (held for one add or one sample).
         # _learn_lock: the learner's networks and optimiser (held for one update or a save).
@@ -302,10 +311,13 @@ class OnlineLearner:
         return losses
 
     def _publish(self) -> None:
-        policy = self.agent.policy
-        if not _all_finite(policy):
-            raise LearnerFailure(f"the policy has non-finite weights after update {self.agent.learner.updates}")
-        self._acting = _frozen_copy(policy)   # one reference swap: atomic for the control thread
+        state = _learning_state_copy(self.agent)
+        bad = _non_finite(state)
+        if bad:
+            raise LearnerFailure(f"non-finite values after update {self.agent.learner.updates} in "
+                                 + ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else ""))
+        self._last_good = state
+        self._acting = _frozen_copy(self.agent.policy)   # one reference swap: atomic for the control thread
         self._version += 1
 
     def publish_now(self, wait: bool = False) -> None:
@@ -333,9 +345,12 @@ class OnlineLearner:
             self._on_error(detail)
 
     def _recover(self) -> None:
-        # Called with _cond held: the learner thread is waiting, not updating.
+        # Called with _cond held: the learner thread is waiting, not updating. The failed
+        # update may have damaged the critic and the optimiser too: all goes back.
         with self._learn_lock:
-            self.agent.policy.load_state_dict(self._acting.state_dict())
+            # Copies: the optimiser would otherwise take the snapshot's tensors as its own.
+            self.agent.load_learning_state({name: tensor.clone() for name, tensor in self._last_good.items()},
+                                           "the last good learning state")
         self._error = None
 
     # -- saving -------------------------------------------------------------------------
