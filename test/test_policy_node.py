@@ -136,8 +136,11 @@ def test_service_switches_mode_and_learning_runs(ros, stack) -> None:
 def test_push_ood_makes_the_policy_retrain_by_itself(ros, stack) -> None:
     # The robot may still lie flipped from retraining: wait for the task-mode episode to end
     # (time limit, reset to the normal spawn) and the automatic switch to re-arm.
-    policy_diagnostics(stack, lambda v: v["mode"] == "task" and v["auto_armed"] == "True"
-                       and float(v["uncertainty_distance"]) < 0.3)
+    armed = policy_diagnostics(stack, lambda v: v["mode"] == "task" and v["auto_armed"] == "True"
+                               and float(v["uncertainty_distance"]) < 0.3)
+    # Then push at the start of an episode: a push in its last states was undone by the time
+    # limit's reset to the normal spawn before ood_confirm_states had passed (seen in CI).
+    policy_diagnostics(stack, lambda v: int(v["episodes"]) > int(armed["episodes"]) and v["auto_armed"] == "True")
     mode_count, ood_count = len(stack["mode"]), len(stack["ood"])
     switches = int(policy_diagnostics(stack)["switches"])
     response = ros.call(Trigger, "/sim/push_ood")
