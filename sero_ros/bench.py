@@ -110,12 +110,15 @@ def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_
             distance(obs)
         return (time.perf_counter() - start) / len(chunk) * 1e6
 
-    for distance in (estimator, lambda obs: _reference_distance(policy, obs, sigma_max)):
+    def reference(obs: torch.Tensor) -> float:
+        return _reference_distance(policy, obs, sigma_max)
+
+    for distance in (estimator, reference):
         timed(distance, observations[:100])  # warm-up
     for index in range(rounds):
         chunk = observations[index * per_round:(index + 1) * per_round]
         our_us.append(timed(estimator, chunk))
-        reference_us.append(timed(lambda obs: _reference_distance(policy, obs, sigma_max), chunk))
+        reference_us.append(timed(reference, chunk))
     uncertainty_us = statistics.median(our_us)
     reference_uncertainty_us = statistics.median(reference_us)
 
