@@ -28,15 +28,16 @@ retrain() {  # task method seed checkpoint
 }
 
 case "${1:-}" in
-  a)  # HalfCheetahOOD from the shipped checkpoint
+  a)  # HalfCheetahOOD from the shipped checkpoint, Walker2d's training phase, more seeds
     for method in sero sac-zero sac-env sero-oc; do retrain half_cheetah $method 0 checkpoints/half_cheetah.safetensors; done
+    train walker2d 300000
     for seed in 1 2; do for method in sero sac-zero; do retrain half_cheetah $method $seed checkpoints/half_cheetah.safetensors; done; done
     ;;
-  b)  # Hopper: training phase, then HopperOOD from that checkpoint
+  b)  # Hopper: training phase, HopperOOD from that checkpoint; Ant's training phase; more seeds
     train hopper 300000
     for method in sero sac-zero sac-env sero-oc; do retrain hopper $method 0 runs/hopper-sac-seed0/final.safetensors; done
-    train walker2d 300000
     train ant 300000
+    for seed in 1 2; do for method in sero sac-zero; do retrain hopper $method $seed runs/hopper-sac-seed0/final.safetensors; done; done
     ;;
   *) echo "usage: $0 a|b" >&2; exit 2 ;;
 esac
