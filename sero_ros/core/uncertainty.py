@@ -26,11 +26,14 @@ def mc_dropout_variance(policy: GaussianPolicy, obs: torch.Tensor, n_samples: in
     batch = obs.reshape(1, -1) if single else obs
     mask1, mask2 = policy.encoder.draw_masks((n_samples, batch.shape[0], policy.hidden_size), generator)
     features = policy.encoder.forward_masked(batch, mask1, mask2)
-    # Written out: Tensor.var takes several times longer on these small CPU tensors.
-    deviation = features - features.mean(dim=0)
-    variance = deviation.square_().sum(dim=0) / (n_samples - 1)
+    # Written out, in place on the fresh features: Tensor.var takes several times longer
+    # on these small CPU tensors, and each extra op costs microseconds per state.
+    deviation = features.sub_(features.mean(dim=0))
+    variance = deviation.square_().sum(dim=0).div_(n_samples - 1)
     return variance[0] if single else variance
 
+
+_TINY = torch.finfo(torch.float32).tiny
 
 SIGMA_MAX_FLOOR = 1e-12
 """sigma_max elements below this count as this: a unit that never varied in training
@@ -39,7 +42,7 @@ and varies now has an enormous u, which drives d^u to 1 (the equation's limit)."
 
 @torch.inference_mode()
 def uncertainty_distance(variance: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
-    """d^u in [0, 1] of a variance vector (H,) or a batch of them (B, H).
+    """d^u in [0, 1] of a variance vector (H,) or a batch of them (B, H), variances >= 0.
 
     With u = variance / sigma_max and w_i = u_i / sum_j u_j, d^u = sum_i w_i u_i
     = sum_i u_i^2 / sum_j u_j; zero variance everywhere gives 0.
@@ -47,10 +50,10 @@ def uncertainty_distance(variance: torch.Tensor, sigma_max: torch.Tensor) -> tor
     if variance.shape[-1] != sigma_max.shape[-1]:
         raise ValueError(f"variance has {variance.shape[-1]} elements, sigma_max {sigma_max.shape[-1]}")
     normalised = variance / sigma_max.clamp_min(SIGMA_MAX_FLOOR)
-    total = normalised.sum(-1)
-    # 0/0 (no variance at all) is distance 0; a NaN input stays NaN so callers see it.
-    weighted_mean = torch.where(total == 0, 0.0, torch.linalg.vecdot(normalised, normalised) / total)
-    return weighted_mean.clamp_(0.0, 1.0)
+    # The sum is 0 only when every u_i is, and then so is the numerator: the floor turns
+    # that 0/0 into distance 0. clamp_min passes NaN through, so a NaN input stays NaN.
+    total = normalised.sum(-1).clamp_min_(_TINY)
+    return (torch.linalg.vecdot(normalised, normalised) / total).clamp_(0.0, 1.0)
 
 
 class SigmaMax:
