@@ -85,7 +85,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sero_ros.resources import STACK_NODES as NODES, parameter_arguments, params_file, shipped_checkpoint
+from sero_ros.resources import (MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, parameter_arguments, params_file,
+                                shipped_checkpoint)
 from sero_ros.tasks import get_task
 
 SIM_STATUS, POLICY_STATUS = "sim_bridge: simulation", "policy_node: control"
@@ -476,7 +477,7 @@ def _quiet_domain(requested: int | None) -> tuple[int, _Graph]:
         return requested, _Graph(requested)
     start = zlib.crc32(f"sero_bench_ros:{os.getpid()}".encode())
     for attempt in range(12):
-        domain_id = 1 + (start + attempt * 37) % 232   # Fast DDS's default ports allow <= 232
+        domain_id = 1 + (start + attempt * 37) % MAX_ROS_DOMAIN_ID
         graph = _Graph(domain_id)
         graph.spin_for(0.3)
         if len(graph.node.get_node_names()) <= 1:

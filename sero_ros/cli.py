@@ -11,7 +11,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sero_ros.core.learner import RETRAIN_METHODS
-from sero_ros.resources import shipped_checkpoint
+from sero_ros.resources import MAX_ROS_DOMAIN_ID, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES
 
 
@@ -29,6 +29,27 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    value = int(text)
+    if not 0 <= value < 2 ** 32:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2^32), got {value}")
+    return value
+
+
+def _mc_samples(text: str) -> int:
+    value = int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"must be >= 2 (a variance needs two samples), got {value}")
+    return value
+
+
+def _domain_id(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= MAX_ROS_DOMAIN_ID:
+        raise argparse.ArgumentTypeError(f"must be a ROS domain id in [0, {MAX_ROS_DOMAIN_ID}], got {value}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0:
@@ -36,9 +57,23 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _dropout(text: str) -> float:
+    value = float(text)
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {value}")
+    return value
+
+
 def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", required=True, choices=TASK_NAMES)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=_seed, default=0)
     parser.add_argument("--threads", type=_positive_int, default=None,
                         help="torch CPU threads (default: torch's choice)")
 
@@ -67,8 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(train)
     _add_run_options(train, steps=1_000_000, random_steps=10_000)
     train.add_argument("--hidden", type=_positive_int, default=256)
-    train.add_argument("--dropout", type=float, default=0.1)
-    train.add_argument("--mc-samples", type=int, default=30)
+    train.add_argument("--dropout", type=_dropout, default=0.1, help="dropout p, in [0, 1)")
+    train.add_argument("--mc-samples", type=_mc_samples, default=30, help="MC-dropout samples of d^u (>= 2)")
 
     retrain = commands.add_parser("retrain", help="retraining phase on the OOD task from a trained checkpoint")
     _add_common(retrain)
@@ -107,9 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
     demo.add_argument("--checkpoint", type=Path, default=None,
                       help="policy to run (default: the shipped checkpoints/<task>.safetensors)")
-    demo.add_argument("--duration", type=float, default=90.0, help="seconds before it stops (default 90)")
-    demo.add_argument("--push-after", type=float, default=8.0,
-                      help="seconds of normal running before the robot is flipped (negative: never)")
+    demo.add_argument("--duration", type=_positive_float, default=90.0, help="seconds before it stops (default 90)")
+    demo.add_argument("--push-after", type=_non_negative_float, default=8.0,
+                      help="seconds of normal running before the robot is flipped (default 8)")
+    demo.add_argument("--no-push", action="store_true", help="never flip the robot")
     demo.add_argument("--no-retraining", action="store_true",
                       help="only act: watch a (retrained) policy without learning")
     demo.add_argument("--recovered", action="store_true",
@@ -130,16 +166,17 @@ def build_parser() -> argparse.ArgumentParser:
     ros.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
     ros.add_argument("--checkpoint", type=Path, default=None,
                      help="policy (default: the shipped one; without it a tiny one is trained for the bench)")
-    ros.add_argument("--seconds", type=float, default=30.0, help="measured seconds per phase (default 30)")
+    ros.add_argument("--seconds", type=_positive_float, default=30.0, help="measured seconds per phase (default 30)")
     ros.add_argument("--threads", type=_positive_int, default=1, help="torch threads of each side (default 1)")
-    ros.add_argument("--updates-per-step", type=float, default=1.0, help="policy_node's updates_per_step")
+    ros.add_argument("--updates-per-step", type=_positive_float, default=1.0, help="policy_node's updates_per_step")
     ros.add_argument("--inprocess-updates", choices=("matched", "setting"), default="matched",
                      help="in-process updates per step: what the ROS learner achieved (default) or the setting")
     ros.add_argument("--no-sync-updates", action="store_true",
                      help="lock-step phase: let policy_node's learner fall behind instead of holding commands")
     ros.add_argument("--phase", choices=("both", "lockstep", "latency"), default="both")
     ros.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
-    ros.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a quiet one)")
+    ros.add_argument("--domain-id", type=_domain_id, default=None,
+                     help=f"ROS_DOMAIN_ID, 0-{MAX_ROS_DOMAIN_ID} (default: a quiet one)")
     ros.add_argument("--json", action="store_true")
     soak = bench_kinds.add_parser("soak", help="real-time stack with retraining on for minutes: memory, "
                                                "missed periods, dropped messages, updates")
@@ -149,7 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="policy (default: the shipped one; without it a tiny one is trained for the bench)")
     soak.add_argument("--threads", type=_positive_int, default=1, help="torch threads of each node (default 1)")
     soak.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
-    soak.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a quiet one)")
+    soak.add_argument("--domain-id", type=_domain_id, default=None,
+                      help=f"ROS_DOMAIN_ID, 0-{MAX_ROS_DOMAIN_ID} (default: a quiet one)")
     soak.add_argument("--json", action="store_true")
     return parser
 
@@ -168,6 +206,9 @@ def _run_options(args, method: str):
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in ("train", "retrain") and args.batch_size > args.replay:
+        parser.error(f"--batch-size {args.batch_size} is larger than --replay {args.replay}: "
+                     "the buffer would never hold a batch, so no update would happen")
     import torch
 
     if getattr(args, "threads", None):
@@ -218,14 +259,19 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             print("\n".join(notes))
         elif args.command == "demo":
-            from sero_ros.demo import DemoOptions, run_demo
+            from sero_ros.demo import DemoError, DemoOptions, run_demo
 
             if args.recovered and args.checkpoint is not None:
                 parser.error("--recovered runs the shipped retrained checkpoint: leave out --checkpoint")
             checkpoint = shipped_checkpoint(args.task, retrained=True) if args.recovered else args.checkpoint
-            return run_demo(DemoOptions(task=args.task, checkpoint=checkpoint, duration_s=args.duration,
-                                        push_after_s=args.push_after,
-                                        retraining=not (args.no_retraining or args.recovered), out_dir=args.out))
+            try:
+                return run_demo(DemoOptions(task=args.task, checkpoint=checkpoint, duration_s=args.duration,
+                                            push_after_s=None if args.no_push else args.push_after,
+                                            retraining=not (args.no_retraining or args.recovered),
+                                            out_dir=args.out))
+            except DemoError as error:
+                print(f"sero: error: {error}", file=sys.stderr)
+                return 2
         elif args.command == "bench" and args.bench == "ros":
             from sero_ros.bench_ros import run_cli
 

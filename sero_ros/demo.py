@@ -18,10 +18,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
-from sero_ros.resources import STACK_NODES as NODES, parameter_arguments, params_file, shipped_checkpoint
+from sero_ros.resources import (MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, parameter_arguments, params_file,
+                                shipped_checkpoint)
 
 STOP_TIMEOUT_S = 10.0
 STARTUP_TIMEOUT_S = 60.0
+
+
+class DemoError(Exception):
+    """A demo that cannot start; the message says why."""
 
 
 @dataclass
@@ -29,8 +34,8 @@ class DemoOptions:
     task: str = "half_cheetah"
     checkpoint: Path | None = None
     duration_s: float = 90.0
-    push_after_s: float = 8.0
-    """Seconds of normal running before the robot is flipped (negative: never)."""
+    push_after_s: float | None = 8.0
+    """Seconds of normal running before the robot is flipped (None: never)."""
     retraining: bool = True
     """False: the policy only acts (e.g. to watch a retrained checkpoint run)."""
     out_dir: Path | None = None
@@ -128,17 +133,29 @@ def _stop(processes: dict[str, subprocess.Popen]) -> dict[str, int]:
     return codes
 
 
+def _domain_id(options: DemoOptions) -> int:
+    """``options.domain_id``, else the user's ROS_DOMAIN_ID (as every ROS tool), else one of
+    the demo's own. An empty ROS_DOMAIN_ID counts as unset, as in ROS (rcl)."""
+    if options.domain_id is not None:
+        return options.domain_id
+    text = os.environ.get("ROS_DOMAIN_ID", "")
+    if not text:
+        return 100 + os.getpid() % 100
+    if not (text.isascii() and text.isdigit() and int(text) <= MAX_ROS_DOMAIN_ID):
+        raise DemoError(f"ROS_DOMAIN_ID={text!r} is not a ROS domain id (an integer from 0 to "
+                        f"{MAX_ROS_DOMAIN_ID}); set another or unset it")
+    return int(text)
+
+
 def run_demo(options: DemoOptions) -> int:
     checkpoint = (options.checkpoint or shipped_checkpoint(options.task)).resolve()
     header = read_header(checkpoint)  # fails early, with the reason, on a bad checkpoint
     params = params_file(options.task)
     if not params.is_file():
         raise FileNotFoundError(f"parameter file not found: {params}")
+    domain_id = _domain_id(options)
     out_dir = (options.out_dir or Path("runs") / f"demo-{options.task}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    # The user's ROS_DOMAIN_ID if set (as every ROS tool), else one of its own.
-    domain_id = (options.domain_id if options.domain_id is not None
-                 else int(os.environ.get("ROS_DOMAIN_ID", 100 + os.getpid() % 100)))
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
     saved_policy = out_dir / "policy.safetensors"
     print(f"sero demo: {options.task}, checkpoint {checkpoint} ({header.training_steps} training steps), "
@@ -169,7 +186,7 @@ def run_demo(options: DemoOptions) -> int:
                   f"see {out_dir}/policy_node.log")
         print(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
         started = time.monotonic()
-        pushed = options.push_after_s < 0
+        pushed = options.push_after_s is None
         last_print = 0.0
         while (elapsed := time.monotonic() - started) < options.duration_s:
             status.spin_for(0.25)

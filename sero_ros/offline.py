@@ -7,7 +7,6 @@ A run directory holds ``progress.csv`` (one row per evaluation), TensorBoard eve
 from __future__ import annotations
 
 import csv
-import json
 import math
 import sys
 import time
@@ -19,6 +18,7 @@ import torch
 from tqdm import tqdm
 
 from sero_ros.core.agent import Agent, AgentSpec
+from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_checkpoint, read_header
 from sero_ros.core.learner import method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import sigma_max_over
@@ -152,21 +152,75 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
                            "steps_per_s": (done - start_step) / elapsed, "wall_s": elapsed})
                 bar.set_postfix(eval_return=f"{np.mean(returns):.1f}", alpha=f"{agent.learner.alpha:.3f}")
             if done % options.save_every == 0 and done < options.steps:
-                agent.save(options.out_dir / RESUME_FILE, method, replay, extra={"run_step": done})
+                agent.save(options.out_dir / RESUME_FILE, method, replay, extra=_resume_extra(options, done))
     finally:
         bar.close()
         log.close()
-    agent.save(options.out_dir / RESUME_FILE, method, replay, extra={"run_step": options.steps})
+    agent.save(options.out_dir / RESUME_FILE, method, replay, extra=_resume_extra(options, options.steps))
     return agent
 
 
-def _resume_or_new(options: RunOptions, build) -> tuple[Agent, ReplayBuffer, int]:
-    """Continue from the run directory's resume file when there is one, else ``build()``."""
+def _resume_extra(options: RunOptions, step: int) -> dict:
+    """What a resume file records of its run beyond the agent's own header fields."""
+    return {"run_step": step, "seed": options.seed, "replay_capacity": options.replay_capacity}
+
+
+def _resume_settings(header: CheckpointHeader) -> dict[str, object]:
+    """What a resume file's header says of its run; None where an older file does not record it."""
+    return {"task": header.task, "method": header.method, "seed": header.extra.get("seed"),
+            "replay capacity": header.extra.get("replay_capacity"),
+            "batch size": header.learner_config.get("batch_size"),
+            "UPC divergence": header.learner_config.get("divergence"),
+            "hidden size": header.hidden_size, "dropout p": header.dropout_p, "MC samples": header.mc_samples}
+
+
+def _check_resume(resume: Path, header: CheckpointHeader, requested: dict[str, tuple[str, object]]) -> None:
+    """Stop unless the run in ``resume`` is the one requested: ``requested`` maps settings
+    named as ``_resume_settings`` names them to (the option that asks, the value asked for).
+    The step count and how a run is watched (--save-every, --threads, ...) may change."""
+    stored = _resume_settings(header)
+    mismatches = [f"{what} {stored[what]!r} where {option} asks for {wanted!r}"
+                  for what, (option, wanted) in requested.items()
+                  if stored[what] is not None and stored[what] != wanted]
+    if mismatches:
+        raise CheckpointError(f"{resume} holds another run ({'; '.join(mismatches)}); "
+                              "use a new --out, or the options the run was started with")
+
+
+def _check_started_from(resume: Path, agent: Agent, checkpoint: Path, task: str) -> None:
+    """A retraining run's pi_org and sigma_max are the trained policy's it started from:
+    ``checkpoint`` must hold the same."""
+    _, tensors = load_checkpoint(checkpoint, task)
+    trained = {name[len("policy."):]: t for name, t in tensors.items() if name.startswith("policy.")}
+    started = agent.policy_org.state_dict() if agent.policy_org is not None else {}
+    same = (trained.keys() == started.keys() and all(torch.equal(trained[n], started[n]) for n in trained)
+            and "sigma_max" in tensors and agent.sigma_max is not None
+            and torch.equal(tensors["sigma_max"], agent.sigma_max))
+    if not same:
+        raise CheckpointError(f"{resume} holds a run retrained from another trained policy than --checkpoint "
+                              f"{checkpoint} (its pi_org and sigma_max differ); use a new --out, or the "
+                              "checkpoint the run was started from")
+
+
+def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, object]],
+                   started_from: Path | None = None) -> tuple[Agent, ReplayBuffer, int]:
+    """Continue from the run directory's resume file when there is one, else ``build()``.
+
+    The resume file must hold the requested run: the task, seed, replay capacity and batch
+    size of ``options``, the phase's own ``requested`` settings (see ``_check_resume``) and,
+    for retraining, the trained policy ``started_from``. Nothing is written before that.
+    """
     resume = options.out_dir / RESUME_FILE
     task = get_task(options.task).spec
     replay = ReplayBuffer(task.obs_size, task.action_size, options.replay_capacity)
     if resume.exists():
+        header = read_header(resume)
+        _check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
+                                       "replay capacity": ("--replay", options.replay_capacity),
+                                       "batch size": ("--batch-size", options.batch_size), **requested})
         agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
+        if started_from is not None:
+            _check_started_from(resume, agent, started_from, options.task)
         step = int(header.extra.get("run_step", 0))
         print(f"resuming {resume} at step {step} ({len(replay)} transitions, {agent.learner.updates} updates)")
         return agent, replay, step
@@ -181,7 +235,9 @@ def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, m
                               hidden_size=hidden_size, dropout_p=dropout_p, mc_samples=mc_samples)
         return Agent(spec, method_config("sac", 0.0, 0.0, batch_size=options.batch_size))
 
-    agent, replay, start = _resume_or_new(options, build)
+    agent, replay, start = _resume_or_new(options, build, {
+        "method": ("sero train", "sac"), "hidden size": ("--hidden", hidden_size),
+        "dropout p": ("--dropout", dropout_p), "MC samples": ("--mc-samples", mc_samples)})
     agent = _run(agent, "sac", options, "normal", replay, start)
     agent.training_steps = options.steps
     # The replay buffer holds every visited state while steps <= capacity (1e6 by default).
@@ -201,10 +257,16 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
         config = method_config(method, task.spec.aux_coef, task.spec.upc_coef,
                                batch_size=options.batch_size, divergence=divergence)
         agent, _ = Agent.load(checkpoint, options.task, task.spec.obs_size, task.spec.action_size)
+        if agent.sigma_max is None:
+            raise CheckpointError(f"{checkpoint}: checkpoint has no sigma_max, so it is not a finished training "
+                                  "checkpoint (a mid-training resume.safetensors, for instance); retrain from "
+                                  "the final.safetensors of sero train")
         agent.begin_retraining(config)
         return agent
 
-    agent, replay, start = _resume_or_new(options, build)
+    agent, replay, start = _resume_or_new(options, build, {"method": ("--method", method),
+                                                           "UPC divergence": ("--divergence", divergence)},
+                                          started_from=checkpoint)
     estimator = agent.uncertainty_estimator()
 
     def uncertainty(obs: np.ndarray) -> float:
@@ -229,8 +291,3 @@ def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: i
                            "task_reward_mean": float(np.mean(task_returns)),
                            "task_reward_std": float(np.std(task_returns))}
     return result
-
-
-def write_json(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(payload, indent=2) + "\n")

@@ -16,6 +16,10 @@ STACK_NODES: tuple[tuple[str, str], ...] = (
 )
 """The stack's node processes in start order: (node name, module run with ``python -m``)."""
 
+MAX_ROS_DOMAIN_ID = 232
+"""The highest ROS_DOMAIN_ID whose ports the DDS default port mapping (7400 + 250 * id + ...) keeps
+below 65536 (ROS 2's documented limit)."""
+
 
 def parameter_arguments(parameters: dict[str, object]) -> list[str]:
     """``--ros-args`` overrides ``-p name:=value`` of ``parameters``, each value written as

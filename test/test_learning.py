@@ -179,3 +179,135 @@ def test_cli_rejects_unknown_tasks_and_methods(capsys: pytest.CaptureFixture) ->
 def test_missing_checkpoint_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert cli.main(["eval", "--task", "hopper", "--checkpoint", str(tmp_path / "none.safetensors")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+# -- resuming: only the run that was started ----------------------------------------------------
+
+def _snapshot(directory: Path) -> dict[str, tuple[bytes, int]]:
+    """Every file under ``directory``: its bytes and modification time."""
+    return {str(path.relative_to(directory)): (path.read_bytes(), path.stat().st_mtime_ns)
+            for path in sorted(directory.rglob("*")) if path.is_file()}
+
+
+def _copy_run(run: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(run, tmp_path / "run"))
+
+
+TRAIN_RUN = ["--steps", "400", "--random-steps", "100", "--eval-every", "150", "--hidden", "32", "--mc-samples", "5",
+             "--seed", "3", *TINY]
+"""The options of ``trained`` (but --steps)."""
+
+
+@pytest.fixture(scope="module")
+def retrained(trained: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`sero retrain --method sero` of ``trained`` for 60 steps; the run directory."""
+    out = tmp_path_factory.mktemp("retrain") / "run"
+    assert cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--steps", "60",
+                     "--eval-every", "60", "--out", str(out), *TINY]) == 0
+    return out
+
+
+def test_train_resume_with_other_network_settings_exits_2_naming_each_and_leaves_the_run(
+        trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = _copy_run(trained, tmp_path)
+    before = _snapshot(out)
+    argv = ["train", "--task", "hopper", "--out", str(out), *TRAIN_RUN]
+    argv[argv.index("--hidden") + 1] = "64"
+    argv[argv.index("--mc-samples") + 1] = "6"
+    assert cli.main([*argv, "--dropout", "0.2"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"sero: error: {out / RESUME_FILE} holds another run (") and error.count("\n") == 1
+    for named in ("hidden size 32 where --hidden asks for 64", "dropout p 0.1 where --dropout asks for 0.2",
+                  "MC samples 5 where --mc-samples asks for 6", "use a new --out"):
+        assert named in error, error
+    assert "seed" not in error and "batch size" not in error       # the rest is as started
+    assert _snapshot(out) == before
+
+
+def test_a_resume_file_without_seed_and_replay_capacity_resumes_with_the_same_options(
+        trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """Resume files written before these were recorded (runs under way) still continue."""
+    from sero_ros.core.checkpoint import save_checkpoint
+
+    out = _copy_run(trained, tmp_path)
+    header, tensors = load_checkpoint(out / RESUME_FILE)
+    assert (header.extra["seed"], header.extra["replay_capacity"]) == (3, 2000)
+    del header.extra["seed"], header.extra["replay_capacity"]
+    save_checkpoint(out / RESUME_FILE, header, tensors)
+    assert cli.main(["train", "--task", "hopper", "--out", str(out), *TRAIN_RUN]) == 0
+    assert "resuming" in capsys.readouterr().out
+    assert [int(r["step"]) for r in _rows(out / "progress.csv")] == [150, 300, 400]
+    assert read_header(out / RESUME_FILE).extra["seed"] == 3           # recorded from now on
+
+
+def test_retrain_resumes_with_the_same_options_and_more_steps(retrained: Path, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture) -> None:
+    out = _copy_run(retrained, tmp_path)
+    checkpoint = read_header(out / FINAL_FILE).extra["checkpoint"]
+    assert cli.main(["retrain", "--task", "hopper", "--checkpoint", checkpoint, "--steps", "90", "--eval-every", "30",
+                     "--save-every", "40", "--out", str(out), *TINY]) == 0
+    assert "resuming" in capsys.readouterr().out
+    assert [int(r["step"]) for r in _rows(out / "progress.csv")] == [60, 90]
+    header = read_header(out / FINAL_FILE)
+    assert header.method == "sero" and header.updates == read_header(retrained / FINAL_FILE).updates + 30
+
+
+def _other_trained_policy(trained: Path, tmp_path: Path) -> str:
+    """``trained``'s final checkpoint with another sigma_max."""
+    from sero_ros.core.agent import Agent
+
+    agent, header = Agent.load(trained / FINAL_FILE, "hopper", 11, 3)
+    agent.sigma_max = agent.sigma_max * 2
+    agent.training_steps = header.training_steps
+    return str(agent.save(tmp_path / "other.safetensors", "sac"))
+
+
+@pytest.mark.parametrize("change, named", [
+    (["--method", "sac-zero"], "method 'sero' where --method asks for 'sac-zero'"),
+    (["--divergence", "kl"], "UPC divergence 'sampled' where --divergence asks for 'kl'"),
+    (["--seed", "1"], "seed 0 where --seed asks for 1"),
+    (["--replay", "3000"], "replay capacity 2000 where --replay asks for 3000"),
+    (["--batch-size", "16"], "batch size 32 where --batch-size asks for 16"),
+    (["--checkpoint", None], "retrained from another trained policy than --checkpoint"),
+])
+def test_retrain_resume_that_asks_for_another_run_exits_2_and_leaves_the_run(
+        retrained: Path, tmp_path: Path, capsys: pytest.CaptureFixture, change: list, named: str) -> None:
+    out = _copy_run(retrained, tmp_path)
+    checkpoint = read_header(out / FINAL_FILE).extra["checkpoint"]
+    if change[0] == "--checkpoint":
+        checkpoint = _other_trained_policy(Path(checkpoint).parent, tmp_path)
+        change = []
+    before = _snapshot(out)
+    argv = ["retrain", "--task", "hopper", "--checkpoint", checkpoint, "--steps", "90", "--out", str(out), *TINY]
+    assert cli.main([*argv, *change]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"sero: error: {out / RESUME_FILE} holds ") and named in error, error
+    assert "use a new --out" in error
+    assert _snapshot(out) == before
+
+
+def test_the_cli_process_reports_a_resume_mismatch_in_one_line(retrained: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    out = _copy_run(retrained, tmp_path)
+    before = _snapshot(out)
+    result = subprocess.run([sys.executable, "-m", "sero_ros.cli", "retrain", "--task", "hopper", "--method",
+                             "sac-zero", "--checkpoint", read_header(out / FINAL_FILE).extra["checkpoint"],
+                             "--out", str(out), *TINY], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and result.stdout == "", result.stdout + result.stderr
+    assert result.stderr.startswith("sero: error:") and result.stderr.count("\n") == 1, result.stderr
+    assert "'sac-zero'" in result.stderr and _snapshot(out) == before
+
+
+def test_retrain_from_a_checkpoint_without_sigma_max_exits_2_saying_so(trained: Path, tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "run"
+    code = cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / RESUME_FILE), "--steps", "60",
+                     "--out", str(out), *TINY])
+    assert code == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"sero: error: {trained / RESUME_FILE}: checkpoint has no sigma_max"), error
+    assert "mid-training resume" in error and not out.exists()

@@ -63,9 +63,7 @@ class Agent:
     # -- acting -------------------------------------------------------------------------
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         """Action for one observation (float32 array)."""
-        with torch.no_grad():
-            action = self.policy.act(torch.as_tensor(obs, dtype=torch.float32), deterministic)
-        return action.numpy()
+        return self.policy.act(torch.as_tensor(obs, dtype=torch.float32), deterministic).numpy()
 
     # -- uncertainty --------------------------------------------------------------------
     def begin_retraining(self, config: LearnerConfig) -> None:

@@ -1,0 +1,80 @@
+"""`sero` rejects out-of-range options with argparse's `error:` line and exit status 2 before
+anything runs, and `sero demo` reads ROS_DOMAIN_ID as ROS does."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sero_ros import cli
+from sero_ros.demo import DemoError, DemoOptions, _domain_id
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["train", "--task", "hopper", "--seed", "-1"], "--seed"),
+    (["eval", "--task", "hopper", "--seed", str(2 ** 32)], "--seed"),
+    (["train", "--task", "hopper", "--mc-samples", "1"], "--mc-samples"),
+    (["train", "--task", "hopper", "--dropout", "1.5"], "--dropout"),
+    (["train", "--task", "hopper", "--dropout", "1"], "--dropout"),
+    (["train", "--task", "hopper", "--dropout", "-0.1"], "--dropout"),
+    (["train", "--task", "hopper", "--batch-size", "300", "--replay", "200"], "--batch-size 300"),
+    (["retrain", "--task", "hopper", "--batch-size", "256", "--replay", "100"], "--batch-size 256"),
+    (["demo", "--duration", "0"], "--duration"),
+    (["demo", "--duration", "nan"], "--duration"),
+    (["demo", "--push-after", "-1"], "--push-after"),
+    (["bench", "ros", "--seconds", "0"], "--seconds"),
+    (["bench", "ros", "--updates-per-step", "0"], "--updates-per-step"),
+    (["bench", "ros", "--domain-id", "233"], "--domain-id"),
+    (["bench", "soak", "--domain-id", "-1"], "--domain-id"),
+])
+def test_out_of_range_options_exit_2_naming_the_option(argv: list[str], option: str,
+                                                       capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as caught:
+        cli.main(argv)
+    assert caught.value.code == 2
+    error = capsys.readouterr().err
+    assert "error:" in error and option in error and "Traceback" not in error, error
+
+
+def test_the_edges_of_the_ranges_are_accepted() -> None:
+    parser = cli.build_parser()
+    args = parser.parse_args(["train", "--task", "hopper", "--seed", "0", "--mc-samples", "2", "--dropout", "0",
+                              "--batch-size", "200", "--replay", "200"])
+    assert (args.seed, args.mc_samples, args.dropout, args.batch_size, args.replay) == (0, 2, 0.0, 200, 200)
+    args = parser.parse_args(["demo", "--push-after", "0", "--duration", "0.5"])
+    assert (args.push_after, args.duration, args.no_push) == (0.0, 0.5, False)
+    assert parser.parse_args(["demo", "--no-push"]).no_push
+    assert parser.parse_args(["bench", "ros", "--domain-id", "0", "--updates-per-step", "0.5"]).domain_id == 0
+    assert parser.parse_args(["bench", "soak", "--domain-id", "232"]).domain_id == 232
+
+
+def test_an_empty_ros_domain_id_is_the_default_as_in_ros(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("ROS_DOMAIN_ID", raising=False)
+    unset = _domain_id(DemoOptions())
+    assert 100 <= unset < 200
+    monkeypatch.setenv("ROS_DOMAIN_ID", "")
+    assert _domain_id(DemoOptions()) == unset
+    for text, expected in (("0", 0), ("7", 7), ("232", 232)):
+        monkeypatch.setenv("ROS_DOMAIN_ID", text)
+        assert _domain_id(DemoOptions()) == expected
+    assert _domain_id(DemoOptions(domain_id=5)) == 5
+
+
+@pytest.mark.parametrize("text", ["abc", "-1", "233", "1.5", "٣"])
+def test_a_ros_domain_id_that_is_not_one_is_named(text: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ROS_DOMAIN_ID", text)
+    with pytest.raises(DemoError, match=f"ROS_DOMAIN_ID={text!r} is not a ROS domain id"):
+        _domain_id(DemoOptions())
+
+
+def test_demo_with_a_bad_ros_domain_id_exits_2_before_it_writes_anything(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    result = subprocess.run([sys.executable, "-m", "sero_ros.cli", "demo", "--out", str(out)],
+                            env=dict(os.environ, ROS_DOMAIN_ID="abc"), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert result.stderr.strip() == ("sero: error: ROS_DOMAIN_ID='abc' is not a ROS domain id (an integer "
+                                     "from 0 to 232); set another or unset it")
+    assert not out.exists()
