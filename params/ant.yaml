@@ -2,7 +2,8 @@
 #   ros2 run sero_ros policy_node --ros-args --params-file params/ant.yaml
 # One section per node (keys are node names). lambda (aux_coef) and c (upc_coef) are the
 # study's values for this robot (SERO_METHOD.md). The checkpoint is left to the command
-# line ('-p checkpoint:=...'); empty means the shipped checkpoints/ant.safetensors.
+# line ('-p checkpoint:=...'), and must be given: no ant checkpoint is shipped (only
+# half_cheetah and hopper are); `sero train --task ant` writes one (runs/.../final.safetensors).
 policy_node:
   ros__parameters:
     task: ant

@@ -163,6 +163,8 @@ class _Graph:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
+        from sero_ros.nodes.ros_conversions import DIAGNOSTICS_TOPIC
+
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(f"sero_bench_ros_{os.getpid()}", context=self.context)
@@ -171,7 +173,7 @@ class _Graph:
         self.status: dict[str, list[tuple[int, dict[str, str]]]] = {}
         """status name -> [(header stamp ns, values)] in arrival order."""
         self._since_ns = 0
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, 50)
         self.states: list[tuple[int, int]] = []      # (source timestamp ns, state stamp ns)
         self.commands: list[int] = []                # source timestamp ns
         self.late_deliveries = 0

@@ -10,7 +10,7 @@ from pathlib import Path
 # Offscreen MuJoCo rendering (sero render); MuJoCo reads this when it is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from sero_ros.core.learner import RETRAIN_METHODS
+from sero_ros.core.learner import DIVERGENCES, RETRAIN_METHODS
 from sero_ros.resources import MAX_ROS_DOMAIN_ID, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES
 
@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     retrain.add_argument("--method", choices=RETRAIN_METHODS, default="sero")
     retrain.add_argument("--checkpoint", type=Path, default=None,
                          help="trained policy (default: the shipped checkpoints/<task>.safetensors)")
-    retrain.add_argument("--divergence", choices=("sampled", "kl"), default="sampled",
+    retrain.add_argument("--divergence", choices=DIVERGENCES, default="sampled",
                          help="UPC divergence: the study code's -log pi(a_org|s) (default) or KL(pi||pi_org)")
 
     evaluate = commands.add_parser("eval", help="mean and std of the return on Normal and OOD")

@@ -53,7 +53,8 @@ class _Status:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Float32, String
 
-        from sero_ros.nodes.ros_conversions import LATCHED_QOS, STATE_QOS
+        from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, LATCHED_QOS, MODE_TOPIC, PUSH_OOD_SERVICE,
+                                                     STATE_QOS, UNCERTAINTY_TOPIC)
 
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
@@ -64,12 +65,12 @@ class _Status:
         self.uncertainty = float("nan")
         self.policy: dict[str, str] = {}
         self.switches: list[tuple[float, str]] = []
-        self.node.create_subscription(String, "/sero/mode", self._on_mode, LATCHED_QOS)
-        self.node.create_subscription(Float32, "/sero/uncertainty_distance", self._on_distance, STATE_QOS)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
+        self.node.create_subscription(String, MODE_TOPIC, self._on_mode, LATCHED_QOS)
+        self.node.create_subscription(Float32, UNCERTAINTY_TOPIC, self._on_distance, STATE_QOS)
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, 10)
         from std_srvs.srv import Trigger
 
-        self.push_client = self.node.create_client(Trigger, "/sim/push_ood")
+        self.push_client = self.node.create_client(Trigger, PUSH_OOD_SERVICE)
 
     def _on_mode(self, msg) -> None:
         if msg.data != self.mode:
@@ -93,12 +94,12 @@ class _Status:
         from std_srvs.srv import Trigger
 
         if not self.push_client.wait_for_service(timeout_sec=timeout_s):
-            return "/sim/push_ood is not available"
+            return f"{self.push_client.srv_name} is not available"
         future = self.push_client.call_async(Trigger.Request())
         deadline = time.monotonic() + timeout_s
         while not future.done() and time.monotonic() < deadline:
             self.executor.spin_once(timeout_sec=0.05)
-        return future.result().message if future.done() else "/sim/push_ood did not answer"
+        return future.result().message if future.done() else f"{self.push_client.srv_name} did not answer"
 
     def line(self, elapsed: float) -> str:
         p = self.policy

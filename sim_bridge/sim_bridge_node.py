@@ -13,7 +13,8 @@ time) and steps the physics with the actions on /effort_controller/commands:
   While no command comes, the latest state is republished unchanged (same stamp) every
   ``republish_period_s``, so a policy that starts after the bridge still gets it.
   Every new state has a stamp of its own (a reset or push advances sim time by one
-  ``dt``): answer each stamp once, and pair /odom with /joint_states by stamp.
+  ``dt``): answer each stamp once, and pair /odom with /joint_states by stamp. No state is
+  stamped 0 (ROS's "not stamped"): sim time starts at one ``dt``.
 - ``lockstep: false``: a wall-clock timer steps at ``rate_hz`` with the last valid command
   held (zero before the first one and after a reset).
 
@@ -26,30 +27,23 @@ like ``env.reset(seed=seed)`` of the gymnasium env and each /sim/reset like a la
 """
 from __future__ import annotations
 
-import signal
-import sys
-import threading
 import time
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from gymnasium.utils import seeding
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+from sero_ros.nodes.node_support import BOOL, DOUBLE, INTEGER, STRING, descriptor, run_node
 from sero_ros.nodes.ros_conversions import (CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC,
                                             JOINT_STATES_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE,
                                             RESET_SERVICE, STATE_QOS, diagnostic_array,
@@ -60,8 +54,8 @@ from sero_ros.tasks import TASK_NAMES, get_task
 from sim_bridge.envs import VARIANTS, spawn
 from sim_bridge.simulation import Simulation
 
+NODE_NAME = "sim_bridge_node"
 _WARN_THROTTLE_S = 1.0
-_STOP_POLL_S = 0.1  # the longest a stop request waits while the node is idle
 
 
 def state_messages(sim: Simulation, stamp: Time) -> tuple[JointState, Odometry | None]:
@@ -75,17 +69,6 @@ def state_messages(sim: Simulation, stamp: Time) -> tuple[JointState, Odometry |
                                      base.angular_velocity, stamp)
 
 
-def _descriptor(type_: int, description: str, *, read_only: bool = True, constraints: str = "",
-                floating_range: tuple[float, float] | None = None,
-                integer_range: tuple[int, int] | None = None) -> ParameterDescriptor:
-    return ParameterDescriptor(
-        type=type_, description=description, read_only=read_only, additional_constraints=constraints,
-        floating_point_range=[] if floating_range is None else [
-            FloatingPointRange(from_value=floating_range[0], to_value=floating_range[1])],
-        integer_range=[] if integer_range is None else [
-            IntegerRange(from_value=integer_range[0], to_value=integer_range[1])])
-
-
 class SimBridgeNode(Node):
     """The simulation of one task, stepped by commands (lockstep) or by a wall-clock timer."""
 
@@ -93,29 +76,29 @@ class SimBridgeNode(Node):
         super().__init__("sim_bridge")
         # Registered first so it also checks the values given at startup.
         self.add_on_set_parameters_callback(self._check_parameters)
-        self._task = get_task(self.declare_parameter("task", "half_cheetah", _descriptor(
-            ParameterType.PARAMETER_STRING, "Robot task to simulate",
+        self._task = get_task(self.declare_parameter("task", "half_cheetah", descriptor(
+            STRING, "Robot task to simulate", read_only=True,
             constraints=f"one of: {', '.join(TASK_NAMES)}")).value)
         spec = self._task.spec
-        self.declare_parameter("spawn", "normal", _descriptor(
-            ParameterType.PARAMETER_STRING, "Initial state used at startup and by /sim/reset",
-            read_only=False, constraints=f"one of: {', '.join(VARIANTS)}"))
-        self._lockstep: bool = self.declare_parameter("lockstep", True, _descriptor(
-            ParameterType.PARAMETER_BOOL,
-            "true: step once per state when its command arrives; false: step on a wall-clock timer")).value
-        rate_hz: float = self.declare_parameter("rate_hz", 1.0 / spec.dt, _descriptor(
-            ParameterType.PARAMETER_DOUBLE, "Steps per wall-clock second when lockstep is false "
-            "(default: real time, 1/dt of the task)", floating_range=(0.1, 10_000.0))).value
-        seed: int = self.declare_parameter("seed", 0, _descriptor(
-            ParameterType.PARAMETER_INTEGER, "Seed of the spawn noise (as env.reset(seed=seed))",
+        self.declare_parameter("spawn", "normal", descriptor(
+            STRING, "Initial state used at startup and by /sim/reset",
+            constraints=f"one of: {', '.join(VARIANTS)}"))
+        self._lockstep: bool = self.declare_parameter("lockstep", True, descriptor(
+            BOOL, "true: step once per state when its command arrives; false: step on a wall-clock timer",
+            read_only=True)).value
+        rate_hz: float = self.declare_parameter("rate_hz", 1.0 / spec.dt, descriptor(
+            DOUBLE, "Steps per wall-clock second when lockstep is false (default: real time, 1/dt of "
+            "the task)", read_only=True, floating_range=(0.1, 10_000.0))).value
+        seed: int = self.declare_parameter("seed", 0, descriptor(
+            INTEGER, "Seed of the spawn noise (as env.reset(seed=seed))", read_only=True,
             integer_range=(0, 2**31 - 1))).value
-        publish_odom: bool = self.declare_parameter("publish_odom", spec.floating_base, _descriptor(
-            ParameterType.PARAMETER_BOOL, "Publish /odom (default: true for a floating base)")).value
-        republish_period_s: float = self.declare_parameter("republish_period_s", 0.5, _descriptor(
-            ParameterType.PARAMETER_DOUBLE, "Lockstep: republish the unchanged latest state after this "
-            "many wall-clock seconds without a step (0: never)", floating_range=(0.0, 60.0))).value
-        diagnostics_period_s: float = self.declare_parameter("diagnostics_period_s", 1.0, _descriptor(
-            ParameterType.PARAMETER_DOUBLE, "Wall-clock seconds between /diagnostics messages",
+        publish_odom: bool = self.declare_parameter("publish_odom", spec.floating_base, descriptor(
+            BOOL, "Publish /odom (default: true for a floating base)", read_only=True)).value
+        republish_period_s: float = self.declare_parameter("republish_period_s", 0.5, descriptor(
+            DOUBLE, "Lockstep: republish the unchanged latest state after this many wall-clock "
+            "seconds without a step (0: never)", read_only=True, floating_range=(0.0, 60.0))).value
+        diagnostics_period_s: float = self.declare_parameter("diagnostics_period_s", 1.0, descriptor(
+            DOUBLE, "Wall-clock seconds between /diagnostics messages", read_only=True,
             floating_range=(0.05, 60.0))).value
         if publish_odom and not spec.floating_base:
             raise ValueError(f"publish_odom is true but task {spec.name!r} has no floating base")
@@ -150,6 +133,9 @@ class SimBridgeNode(Node):
         self.create_timer(diagnostics_period_s, self._publish_diagnostics, clock=wall)
 
         spawn(self._task, self._sim, self.get_parameter("spawn").value, self._episode_rng)
+        # Sim time starts at one dt, not 0: a zero stamp is ROS's "not stamped", which
+        # policy_node replaces with the receive time (a real robot's driver that does not stamp).
+        self._sim.data.time += self._sim.dt
         self._publish_state()
         self.get_logger().info(
             f"simulating {spec.name} ({'lockstep' if self._lockstep else f'{rate_hz:g} Hz'}, seed {seed}, "
@@ -273,27 +259,9 @@ class SimBridgeNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    # Ctrl-C and SIGTERM only raise a flag, seen between callbacks: rclpy's own handlers
-    # shut the context down at once, and a callback still publishing then fails.
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        try:
-            node = SimBridgeNode()
-        except (ValueError, ParameterException) as error:  # a bad parameter: say which, exit 1
-            sys.exit(f"sim_bridge_node: {error}")
-        # One thread: every callback reads or steps the one MuJoCo state, and a single
-        # thread without locks is also the fastest loop for a lockstep policy.
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=_STOP_POLL_S)
-        executor.shutdown()
-        node.destroy_node()
-    finally:
-        rclpy.try_shutdown()
+    # run_node's default executor has one thread: every callback reads or steps the one
+    # MuJoCo state, and a single thread without locks is also the fastest lockstep loop.
+    run_node(NODE_NAME, SimBridgeNode, args=args)
 
 
 if __name__ == "__main__":

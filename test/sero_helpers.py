@@ -92,6 +92,24 @@ def untrained_checkpoint(path: Path, task: str) -> Path:
     return agent.save(path, "sac")
 
 
+README = Path(__file__).resolve().parent.parent / "README.md"
+ROS_OWN_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
+"""Parameters rclpy declares on every node by itself."""
+
+
+def readme_parameters(node: str) -> set[str]:
+    """The parameter names in the README's table under the line "Parameters of `<node>`"."""
+    lines = README.read_text(encoding="utf-8").splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"Parameters of `{node}`"))
+    names: list[str] = []
+    for line in lines[start + 1:]:
+        if line.startswith("| `"):
+            names.append(line.split("`")[1])
+        elif names and not line.startswith("|"):
+            break
+    return set(names)
+
+
 YAML_PARAMETER_TYPE = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
                        float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
 """The ROS parameter type a YAML value of each Python type loads as."""

@@ -86,6 +86,28 @@ def test_republication_is_recognised() -> None:
     assert not a.same_as(None)
 
 
+def test_an_unstamped_state_is_stamped_with_its_receive_time(ant_sim: Simulation) -> None:
+    sim = Simulation(CHEETAH)
+    unstamped = joint_state_msg(sim.joint_names, sim.joint_positions(), sim.joint_velocities(), None,
+                                to_stamp(0.0))
+    assembler = StateAssembler(CHEETAH)
+    first = assembler.on_joint_state(unstamped, received_ns=1_000)
+    again = assembler.on_joint_state(unstamped, received_ns=2_000)   # the same numbers: a robot standing still
+    assert (first.stamped, first.stamp_ns) == (False, 1_000)
+    assert not again.same_as(first)                                  # a new state, not a republication
+    before = time.time_ns()
+    unknown = assembler.on_joint_state(unstamped)                     # the middleware gave no receive time
+    assert not unknown.stamped and before <= unknown.stamp_ns <= time.time_ns()
+    stamped = joint_state_msg(sim.joint_names, sim.joint_positions(), sim.joint_velocities(), None, to_stamp(0.5))
+    assert assembler.on_joint_state(stamped, received_ns=3_000).stamped
+    # A floating base: unstamped /odom and /joint_states pair, and the state takes the receive time.
+    ant = StateAssembler(ANT)
+    joint_state, odom = messages(ant_sim, 0.0)
+    assert ant.on_odom(odom) is None
+    state = ant.on_joint_state(joint_state, received_ns=5_000)
+    assert (state.stamped, state.stamp_ns) == (False, 5_000)
+
+
 def test_latency_percentiles() -> None:
     stats = LatencyStats(window=100)
     assert stats.percentiles() == {}

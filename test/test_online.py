@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import queue
 import threading
 import time
 
@@ -226,6 +227,58 @@ def test_save_while_the_control_thread_adds(tmp_path, capacity: int) -> None:
     np.testing.assert_array_equal(np.diff(ks), 1.0)           # consecutive, oldest first
     np.testing.assert_array_equal(state["obs"], np.repeat(ks[:, None], OBS, axis=1))
     np.testing.assert_array_equal(state["next_obs"], state["obs"] + 0.5)
+
+
+def test_a_failed_periodic_save_is_reported_and_learning_goes_on(tmp_path) -> None:
+    with pytest.raises(ValueError, match="on_save_error"):
+        make_online(save_every_updates=5, periodic_save=lambda: None)   # its failures would go nowhere
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    target = blocker / "online.safetensors"   # its parent is a regular file: every save fails
+    failures: list[str] = []
+    online = make_online(save_every_updates=5, on_save_error=failures.append, max_backlog=100.0,
+                         periodic_save=lambda: online.save(target, "sero-oc"))
+    online.start()
+    try:
+        online.set_enabled(True)
+        add(online, 40, np.random.default_rng(6))
+        wait_for(lambda: online.stats().online_updates >= 20)
+    finally:
+        online.stop()
+    stats = online.stats()   # stopped: every update done had its save attempted
+    assert stats.error is None and not stats.saving and online.enabled
+    assert len(failures) == stats.online_updates // 5 >= 4
+    assert all(failure.startswith(("FileExistsError", "NotADirectoryError")) for failure in failures), failures
+    assert sorted(tmp_path.iterdir()) == [blocker] and blocker.read_text() == ""   # nothing partial left
+
+
+def test_saving_lasts_until_the_last_of_two_overlapping_saves_ends(tmp_path) -> None:
+    online = make_online()
+    gates = iter([threading.Event(), threading.Event()])
+    writing: queue.Queue[threading.Event] = queue.Queue()
+    write = online.agent.save
+
+    def held_write(*args, **kwargs):   # the file write, held open until the test lets it go
+        gate = next(gates)
+        writing.put(gate)
+        assert gate.wait(10.0)
+        return write(*args, **kwargs)
+
+    online.agent.save = held_write
+    saves = [threading.Thread(target=online.save, args=(tmp_path / f"{name}.safetensors", "sero-oc"))
+             for name in ("first", "second")]
+    saves[0].start()
+    first = writing.get(timeout=10.0)                 # the first save is writing
+    saves[1].start()
+    wait_for(lambda: online._pause_requests == 2)     # the second is waiting for the first
+    first.set()
+    saves[0].join(10.0)
+    second = writing.get(timeout=10.0)                # the second save is writing
+    assert online.stats().saving and online.saving
+    second.set()
+    saves[1].join(10.0)
+    assert not online.stats().saving and not online.saving
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["first.safetensors", "second.safetensors"]
 
 
 def test_wait_until_caught_up_lets_a_lockstep_loop_keep_pace_with_the_learner() -> None:

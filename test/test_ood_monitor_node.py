@@ -13,8 +13,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32, Float64MultiArray
 from std_srvs.srv import Trigger
 
-from sero_helpers import (YAML_PARAMETER_TYPE, declared_parameter_types, get_parameter, set_parameter,
-                          tiny_checkpoint, wait_diagnostics)
+from sero_helpers import (ROS_OWN_PARAMETERS, YAML_PARAMETER_TYPE, declared_parameter_types, get_parameter,
+                          readme_parameters, set_parameter, tiny_checkpoint, wait_diagnostics)
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
 from sero_ros.nodes.ood_monitor_node import OodFlag
 from sero_ros.nodes.ros_conversions import STATE_QOS, command_msg, joint_state_msg, to_stamp
@@ -169,6 +169,10 @@ def test_params_files_name_declared_parameters_with_their_types(ros, stack) -> N
         assert monitor["task"] == task
         for name, value in monitor.items():
             assert name in declared and YAML_PARAMETER_TYPE[type(value)] == declared[name], (task, name, value)
+
+
+def test_readme_documents_every_declared_parameter(ros, stack) -> None:
+    assert readme_parameters(MONITOR) == set(declared_parameter_types(ros, MONITOR)) - ROS_OWN_PARAMETERS
 
 
 def test_hysteresis_flag() -> None:

@@ -21,8 +21,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32, Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from sero_helpers import (YAML_PARAMETER_TYPE, declared_parameter_types, get_parameter, set_parameter,
-                          tiny_checkpoint, untrained_checkpoint, wait_diagnostics)
+from sero_helpers import (ROS_OWN_PARAMETERS, YAML_PARAMETER_TYPE, declared_parameter_types, get_parameter,
+                          readme_parameters, set_parameter, tiny_checkpoint, untrained_checkpoint,
+                          wait_diagnostics)
 from sero_ros.core.agent import Agent
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
@@ -240,6 +241,10 @@ def test_params_files_name_declared_parameters_with_their_types(ros, stack) -> N
         assert sections["sim_bridge"]["ros__parameters"]["task"] == task
 
 
+def test_readme_documents_every_declared_parameter(ros, stack) -> None:
+    assert readme_parameters(POLICY) == set(declared_parameter_types(ros, POLICY)) - ROS_OWN_PARAMETERS
+
+
 def test_save_checkpoint_holds_the_learning_state(ros, stack, save_path) -> None:
     assert ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True)).message == "retraining"
     updates = int(policy_diagnostics(stack)["online_updates"])
@@ -294,6 +299,18 @@ def test_bad_checkpoints_exit_nonzero_with_the_reason(ros, checkpoint, tmp_path)
         assert process.returncode != 0, f"{name}: exit code 0\n{output}"
         assert cases[name][1] in output, f"{name}: reason not named\n{output}"
         assert "Traceback" not in output, output
+
+
+def test_invalid_service_names_end_the_node_with_a_one_line_reason(ros) -> None:
+    cases = {"reset_service": "bad name", "sim_node": "/bad name"}
+    processes = {name: _run_once(ros.domain_id, "-p", f"{name}:={value}") for name, value in cases.items()}
+    for name, process in processes.items():
+        output, _ = process.communicate(timeout=START_TIMEOUT)
+        assert process.returncode == 1, f"{name}: exit code {process.returncode}\n{output}"
+        assert "Traceback" not in output, output
+        reason = [line for line in output.splitlines() if "Invalid service name" in line]
+        assert len(reason) == 1 and reason[0].startswith("policy_node: "), output
+        assert f"'{cases[name]}" in reason[0], output      # the offending name, on the same line
 
 
 def test_floating_base_robot_retraining_in_sync_with_the_learner(ros_domain, launch, tmp_path) -> None:
@@ -373,3 +390,70 @@ def test_the_automatic_switch_waits_for_ood_confirm_states_in_a_row(ros_domain, 
     assert [msg.data for msg in modes.messages] == ["task"]
     answer(far_ood)   # the third in a row
     modes.wait(lambda msg: msg.data == "retraining", timeout=5.0)
+
+
+def test_unstamped_states_are_answered_and_learned_from(ros_domain, launch, checkpoint) -> None:
+    """A driver that leaves the stamp at 0: the same state published again and again (a
+    robot standing still) is a new state every time, answered by an untagged command and,
+    in retraining, stored as a transition; the node says once that states are unstamped."""
+    client = ros_domain()
+    commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
+    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 50)
+    policy = launch("sero_ros.nodes.policy_node", ros=client, task="half_cheetah", checkpoint=str(checkpoint),
+                    reset_service="", initial_mode="retraining", in_distribution_exit_s=0.0,
+                    learning_starts=100_000, save_on_shutdown=False, diagnostics_period_s=0.25)
+    sim = Simulation(TASK.spec)
+    still, _ = state_messages(sim, to_stamp(0.0))
+    for _ in range(int(START_TIMEOUT / 0.5)):    # the first states may go out before matching
+        client.publish(JointState, "/joint_states", still)
+        try:
+            commands.wait(timeout=0.5)
+            break
+        except TimeoutError:
+            continue
+    else:
+        raise TimeoutError(f"no command for an unstamped state\n{policy.output()}")
+    client.spin_for(0.3)   # answers to the retries above
+    for _ in range(10):
+        after = len(commands)
+        client.publish(JointState, "/joint_states", still)
+        commands.wait(after=after, timeout=5.0)   # one command for each, however alike
+    assert all(answered_stamp(msg) is None for msg in commands.messages)
+    values = wait_diagnostics(diagnostics, POLICY, lambda v, _: int(v["states"]) >= 11, after=len(diagnostics))
+    assert int(values["commands"]) == int(values["states"]) == int(values["unstamped_states"]), values
+    assert values["resent"] == "0" and values["mode"] == "retraining", values
+    assert int(values["transitions"]) == int(values["states"]) - 1, values
+    assert "unstamped" in values["last_warning"], values
+    assert policy.output().count("states arrive unstamped") == 1, policy.output()
+    assert policy.stop(signal.SIGINT, timeout=20.0) == 0
+
+
+def test_a_failed_periodic_save_is_a_warning_and_retraining_goes_on(ros_domain, launch, checkpoint,
+                                                                     tmp_path) -> None:
+    """The save path's parent is a regular file: every periodic save fails. The node warns
+    (log, /diagnostics) and keeps retraining; no file appears."""
+    client = ros_domain()
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 50)
+    launch("sim_bridge.sim_bridge_node", ros=client, task="half_cheetah", lockstep=True)
+    policy = launch("sero_ros.nodes.policy_node", ros=client, task="half_cheetah", checkpoint=str(checkpoint),
+                    save_path=str(blocker / "online.safetensors"), save_every_updates=5, initial_mode="retraining",
+                    batch_size=32, learning_starts=32, in_distribution_exit_s=0.0, save_on_shutdown=False,
+                    diagnostics_period_s=0.25)
+    try:
+        failed = wait_diagnostics(diagnostics, POLICY, lambda v, _: int(v["save_failures"]) >= 2,
+                                  timeout=START_TIMEOUT + 60.0)
+    except TimeoutError:
+        raise TimeoutError(policy.output()) from None
+    assert failed["mode"] == "retraining" and failed["last_error"] == "", failed
+    assert failed["_level"] == "1" and "periodic save failed" in failed["_message"], failed
+    assert "periodic save to" in failed["last_warning"], failed
+    updates = int(failed["online_updates"])
+    later = wait_diagnostics(diagnostics, POLICY, lambda v, _: int(v["online_updates"]) > updates + 20,
+                             after=len(diagnostics), timeout=60.0)
+    assert later["mode"] == "retraining" and int(later["save_failures"]) > int(failed["save_failures"]), later
+    output = policy.output()
+    assert "retraining goes on" in output and "learner failed" not in output, output
+    assert sorted(tmp_path.iterdir()) == [blocker] and blocker.read_text() == ""
+    assert policy.stop(signal.SIGINT, timeout=20.0) == 0

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import math
 import signal
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
 
@@ -23,6 +25,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from ros_helpers import NodeProcess, RosClient
+from sero_helpers import ROS_OWN_PARAMETERS, declared_parameter_types, readme_parameters
 from sero_ros.nodes.ros_conversions import (CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC,
                                             JOINT_STATES_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE, RESET_SERVICE,
                                             command_msg, diagnostic_values, stamp_nanoseconds, state_from_msgs)
@@ -154,6 +157,8 @@ def test_joint_states_carry_every_joint_stamped_with_sim_time(cheetah: Bridge, a
     for bridge in (cheetah, ant):
         sim = Simulation(bridge.spec)
         msg = bridge.last
+        # Sim time starts at one dt: a zero stamp would read as "not stamped" (policy_node).
+        assert stamp_nanoseconds(bridge.states.messages[0].header.stamp) == bridge.dt_ns
         assert list(msg.name) == list(sim.joint_names)
         assert len(msg.position) == len(msg.velocity) == len(msg.effort) == len(sim.joint_names)
         stamp = bridge.stamp
@@ -325,6 +330,22 @@ def test_bad_parameters_end_the_node_with_a_message(ros_domain: Callable[[], Ros
     output = process.output()
     assert "task must be one of half_cheetah, hopper, walker2d, ant, got 'unicycle'" in output
     assert "Traceback" not in output
+
+
+@pytest.mark.parametrize(("arguments", "reason"), [
+    (["-p", "task:="], "sim_bridge_node: failed to initialize rcl: Couldn't parse parameter override rule"),
+    (["-p", "task:=hopper", "stray"], "sim_bridge_node: unknown ROS arguments ['stray']"),
+])
+def test_malformed_ros_arguments_end_the_node_with_a_one_line_reason(arguments: list[str], reason: str) -> None:
+    result = subprocess.run([sys.executable, "-m", NODE, "--ros-args", *arguments],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1, result.stderr
+    assert reason in result.stderr and "Traceback" not in result.stderr, result.stderr
+
+
+def test_readme_documents_every_declared_parameter(cheetah: Bridge) -> None:
+    declared = set(declared_parameter_types(cheetah.ros, "sim_bridge")) - ROS_OWN_PARAMETERS
+    assert readme_parameters("sim_bridge_node") == declared
 
 
 @pytest.mark.parametrize(("name", "variant"), [("half_cheetah", "normal"), ("ant", "normal"),

@@ -15,7 +15,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import asdict, dataclass, replace
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 from .networks import GaussianPolicy, TwinCritic
@@ -24,6 +24,9 @@ from .replay import Batch
 RewardMode = Literal["task", "zero", "sero"]
 Criterion = Literal["explicit", "own"]
 Divergence = Literal["sampled", "kl"]
+REWARD_MODES: tuple[str, ...] = get_args(RewardMode)
+CRITERIA: tuple[str, ...] = get_args(Criterion)
+DIVERGENCES: tuple[str, ...] = get_args(Divergence)
 
 
 @dataclass(frozen=True)
@@ -54,9 +57,9 @@ class LearnerConfig:
 
     def __post_init__(self) -> None:
         checks = {
-            "reward": (self.reward, ("task", "zero", "sero")),
-            "criterion": (self.criterion, ("explicit", "own")),
-            "divergence": (self.divergence, ("sampled", "kl")),
+            "reward": (self.reward, REWARD_MODES),
+            "criterion": (self.criterion, CRITERIA),
+            "divergence": (self.divergence, DIVERGENCES),
         }
         for name, (value, allowed) in checks.items():
             if value not in allowed:

@@ -26,6 +26,9 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
   counters, sigma_max, pi_org) atomically between two updates. It pauses the learner,
   never the control thread: the replay buffer is snapshotted without holding its lock
   for the copy. After a failed update it refuses (the file keeps the last good state).
+- ``periodic_save`` (a callback, every ``save_every_updates`` updates) runs in the learner
+  thread between two updates. Its failure (disk full, no permission) is no learner
+  failure: it goes to ``on_save_error`` and learning goes on.
 
 ROS-free: torch and numpy only.
 """
@@ -113,6 +116,11 @@ class LearnerFailure(RuntimeError):
     """An update produced non-finite losses or weights."""
 
 
+def _detail(error: Exception) -> str:
+    """``Type: message`` of an exception, for logs and diagnostics."""
+    return "".join(traceback.format_exception_only(type(error), error)).strip()
+
+
 class OnlineLearner:
     """Thread-safe replay buffer + learner thread + atomic weight publishing (module docstring)."""
 
@@ -120,7 +128,8 @@ class OnlineLearner:
                  updates_per_step: float = 1.0, publish_every: int = 10, max_backlog: float = 10.0,
                  seed: int = 0, on_error: Callable[[str], None] | None = None,
                  save_every_updates: int = 0, nice: int = 10,
-                 periodic_save: Callable[["OnlineLearner"], object] | None = None):
+                 periodic_save: Callable[[], object] | None = None,
+                 on_save_error: Callable[[str], None] | None = None):
         if learning_starts < 1:
             raise ValueError(f"learning_starts must be >= 1, got {learning_starts}")
         if updates_per_step <= 0:
@@ -129,6 +138,8 @@ class OnlineLearner:
             raise ValueError(f"publish_every must be >= 1, got {publish_every}")
         if max_backlog < 1:
             raise ValueError(f"max_backlog must be >= 1, got {max_backlog}")
+        if periodic_save is not None and on_save_error is None:
+            raise ValueError("periodic_save needs on_save_error, which reports its failures")
         self.agent = agent
         self.replay = replay
         self.learning_starts = learning_starts
@@ -138,6 +149,7 @@ class OnlineLearner:
         self.save_every_updates = save_every_updates
         self.nice = nice
         self._periodic_save = periodic_save
+        self._on_save_error = on_save_error
         self._on_error = on_error
         self._rng = np.random.default_rng(seed)
 
@@ -160,7 +172,6 @@ class OnlineLearner:
         self._online_updates = 0
         self._losses: dict[str, float] = {}
         self._error: str | None = None
-        self._saving = False
         self._pause_requests = 0    # saves waiting for the learner to step aside
         self._publish_requested = False
         self._rate_mark = (time.monotonic(), 0)
@@ -307,7 +318,10 @@ class OnlineLearner:
                 self._publish()
             due = bool(self.save_every_updates) and self._online_updates % self.save_every_updates == 0
         if due and self._periodic_save is not None:
-            self._periodic_save(self)   # in the learner thread, between two updates
+            try:
+                self._periodic_save()   # in the learner thread, between two updates
+            except Exception as error:  # noqa: BLE001 - a failed save is no learner failure
+                self._on_save_error(_detail(error))
         return losses
 
     def _publish(self) -> None:
@@ -336,7 +350,7 @@ class OnlineLearner:
             time.sleep(0.001)
 
     def _fail(self, error: Exception) -> None:
-        detail = "".join(traceback.format_exception_only(type(error), error)).strip()
+        detail = _detail(error)
         with self._cond:
             self._error = detail
             self._credit = 0.0
@@ -411,14 +425,12 @@ class OnlineLearner:
             if self._error is not None:
                 raise LearnerFailure(f"not saved: the learner failed ({self._error}); "
                                      f"{path} keeps the last good state")
-            self._saving = True
             self._pause_requests += 1
         try:
             with self._learn_lock:
                 return self._save_locked(path, method, extra, include_replay, quiescent)
         finally:
             with self._cond:
-                self._saving = False
                 self._pause_requests -= 1
                 self._cond.notify_all()
 
@@ -444,4 +456,4 @@ class OnlineLearner:
                 buffer_size=len(self.replay),
                 update_to_data=self._online_updates / self._stored_learning if self._stored_learning else 0.0,
                 alpha=self.agent.learner.alpha, policy_version=self._version, losses=dict(self._losses),
-                error=self._error, saving=self._saving)
+                error=self._error, saving=self.saving)

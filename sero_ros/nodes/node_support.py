@@ -1,5 +1,6 @@
-"""Pieces shared by policy_node and ood_monitor_node: parameter descriptors, rebuilding the
-robot state from /joint_states (+ /odom), latency statistics and the ``main`` boilerplate.
+"""Pieces shared by the nodes: parameter descriptors and the ``main`` boilerplate (also
+sim_bridge_node's), rebuilding the robot state from /joint_states (+ /odom) and latency
+statistics (policy_node and ood_monitor_node).
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import numpy as np
 import rclpy
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import NameValidationException, ParameterException
 from rclpy.experimental import EventsExecutor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
@@ -27,11 +28,11 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32
 
-from sero_ros.core.checkpoint import CheckpointError
 from sero_ros.nodes.ros_conversions import STATE_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.tasks import TaskSpec
 
 _RCLError = rclpy_implementation.RCLError
+_UnknownROSArgsError = rclpy_implementation.UnknownROSArgsError
 
 STRING = ParameterType.PARAMETER_STRING
 DOUBLE = ParameterType.PARAMETER_DOUBLE
@@ -69,13 +70,24 @@ class RobotState:
     qpos: np.ndarray
     qvel: np.ndarray
     stamp_ns: int
+    """The message's header stamp; for an unstamped message (``stamped`` false) its receive time."""
     received_ns: int
     """Wall-clock (system time) ns when the message arrived; 0 when the middleware does not say."""
+    stamped: bool = True
+    """False: the message's stamp was zero, ROS's "not set" (a driver that does not stamp)."""
 
     def same_as(self, other: RobotState | None) -> bool:
-        """The same stamp and the same numbers: a republication of ``other``."""
+        """The same stamp and the same numbers: a republication of ``other``. Never true for
+        unstamped states: each has its own receive time, so a robot standing still (identical
+        numbers) is a new state every time."""
         return (other is not None and self.stamp_ns == other.stamp_ns
                 and np.array_equal(self.qpos, other.qpos) and np.array_equal(self.qvel, other.qvel))
+
+
+def _robot_state(qpos: np.ndarray, qvel: np.ndarray, stamp_ns: int, received_ns: int) -> RobotState:
+    if stamp_ns == 0:   # not stamped: the receive time stands in (the local clock when unknown)
+        return RobotState(qpos, qvel, received_ns or time.time_ns(), received_ns, stamped=False)
+    return RobotState(qpos, qvel, stamp_ns, received_ns)
 
 
 class StateAssembler:
@@ -84,6 +96,9 @@ class StateAssembler:
     sim_bridge publishes /odom just before /joint_states with the same stamp; the pairing
     also works the other way round. ``on_joint_state`` / ``on_odom`` return a state when
     one is complete, else None; a malformed message raises ValueError naming the problem.
+    A message stamped zero (unstamped) gives a state stamped with its receive time
+    (``RobotState.stamped`` false); unstamped /joint_states pair with the latest unstamped
+    /odom.
     """
 
     _KEEP = 8  # odometry messages kept for pairing
@@ -96,7 +111,7 @@ class StateAssembler:
     def on_joint_state(self, msg: JointState, received_ns: int = 0) -> RobotState | None:
         if not self.spec.floating_base:
             qpos, qvel = state_from_msgs(self.spec, msg)
-            return RobotState(qpos, qvel, stamp_nanoseconds(msg.header.stamp), received_ns)
+            return _robot_state(qpos, qvel, stamp_nanoseconds(msg.header.stamp), received_ns)
         stamp = stamp_nanoseconds(msg.header.stamp)
         odom = self._odom.get(stamp)
         if odom is None:
@@ -104,7 +119,7 @@ class StateAssembler:
             return None
         self._waiting = None
         qpos, qvel = state_from_msgs(self.spec, msg, odom)
-        return RobotState(qpos, qvel, stamp, received_ns)
+        return _robot_state(qpos, qvel, stamp, received_ns)
 
     def on_odom(self, msg: Odometry) -> RobotState | None:
         stamp = stamp_nanoseconds(msg.header.stamp)
@@ -115,7 +130,7 @@ class StateAssembler:
             joint_state, received_ns = self._waiting
             self._waiting = None
             qpos, qvel = state_from_msgs(self.spec, joint_state, msg)
-            return RobotState(qpos, qvel, stamp, received_ns)
+            return _robot_state(qpos, qvel, stamp, received_ns)
         return None
 
 
@@ -186,8 +201,9 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
              args: list[str] | None = None) -> None:
     """``main`` of a node: init, build, spin until Ctrl-C / SIGTERM, clean up, exit.
 
-    Exits 0 after a signal (no traceback) and non-zero with the reason when the node cannot
-    start (``StartupError``, a bad checkpoint, an invalid parameter or ROS argument).
+    Exits 0 after a signal (no traceback) and non-zero with the reason, on one line, when
+    the node cannot start (``StartupError``, a bad checkpoint, an invalid parameter, topic or
+    service name, a malformed or unknown ROS argument).
     Ctrl-C and SIGTERM only set a flag, seen between callbacks: rclpy's own handlers shut
     the context down at once, and a callback still taking a message then failed (exit code
     1 with a traceback, seen now and then in CI).
@@ -196,7 +212,9 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except _RCLError as error:   # e.g. a malformed -p override
-        sys.exit(f"{name}: {error}")
+        sys.exit(f"{name}: {_one_line(error)}")
+    except _UnknownROSArgsError as error:   # e.g. an unquoted space in a -p value
+        sys.exit(f"{name}: unknown ROS arguments {error}")
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     node = None
@@ -209,8 +227,10 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
             executor.spin_once(timeout_sec=_STOP_POLL_S)
     except ExternalShutdownException:
         pass  # someone shut the context down: stop like after a signal
-    except (StartupError, CheckpointError, ParameterException, ValueError) as error:
-        failure = f"{name}: {error}"
+    except (StartupError, ParameterException, NameValidationException, ValueError) as error:
+        # ValueError includes core.checkpoint.CheckpointError (a bad checkpoint); not named
+        # here, so that sim_bridge_node, which has none, does not import torch for it.
+        failure = f"{name}: {_one_line(error)}"
     finally:
         if node is not None:
             close = getattr(node, "close", None)
@@ -232,3 +252,10 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)
+
+
+def _one_line(error: Exception) -> str:
+    """The error's message on one line: rclpy's name errors put the name on a line of its
+    own, with a line holding only a caret under the bad character."""
+    lines = (line.strip() for line in str(error).splitlines())
+    return " ".join(line for line in lines if line and line != "^")

@@ -34,14 +34,13 @@ from std_msgs.msg import Bool, Float32
 from sero_ros.core.agent import Agent
 from sero_ros.nodes.node_support import (BOOL, DOUBLE, EVERY_STATE_QOS, INTEGER, STRING, RobotState,
                                          StartupError, StateAssembler, descriptor, run_node)
-from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, ODOM_TOPIC,
-                                            diagnostic_array, diagnostic_status)
+from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
+                                            ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
+                                            diagnostic_status)
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, get_task
 
 NODE_NAME = "ood_monitor_node"
-UNCERTAINTY_TOPIC = "/sero/uncertainty_distance"
-IS_OOD_TOPIC = "/sero/is_ood"
 _WARN_THROTTLE_S = 2.0
 
 

@@ -35,7 +35,9 @@ updates (default 10 000; 0: never); ``resume: true`` starts from it. Every save 
 temporary file, fsyncs and renames it, so a crash at any moment (kill -9 mid-save
 included) leaves the last complete save at ``save_path``; the temporary file such a crash
 leaves is removed at the next start. After a learner failure nothing is saved (the file
-keeps the last good state).
+keeps the last good state). A save that fails (disk full, no permission) leaves the file as
+it was; a failed periodic save is a warning in the log and on /diagnostics (WARN,
+``last_warning``, ``save_failures``), and retraining goes on.
 Switches: to ``retraining`` when d^u > ``uncertainty_threshold`` for ``ood_confirm_states``
 states in a row (and ``retraining_enabled``)
 or on /sero/set_retraining true; to ``task`` on /sero/set_retraining false, after
@@ -62,6 +64,14 @@ zero command is sent, the transition in progress is dropped and learning pauses 
 (no new transitions, no update credit) until states return. The node never needs the
 ood_monitor_node: /sero/uncertainty_distance is only watched (by a side node,
 ``<name>_watch``: ``node_support.TopicWatch``) and reported on /diagnostics.
+
+Stamps: a state's header stamp tells a republication (same stamp, same numbers: answered
+once) from a new state, and a stamp repeated with other numbers marks a jump (no
+transition). A driver that does not stamp (stamp 0, ROS's "not set") gets every state
+taken as new, stamped with its receive time (which then also times
+``in_distribution_exit_s``); its commands go out untagged (they name no state), and the
+first such state is logged as a warning (``last_warning``, ``unstamped_states`` on
+/diagnostics). A robot standing still is then answered and, in retraining, learned from.
 """
 from __future__ import annotations
 
@@ -92,26 +102,22 @@ from std_srvs.srv import SetBool, Trigger
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import remove_stale_temporaries
-from sero_ros.core.learner import method_config
+from sero_ros.core.learner import CRITERIA, DIVERGENCES, method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, LatencyStats, RobotState,
                                          StartupError, StateAssembler, TopicWatch, descriptor, run_node)
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
-                                            LATCHED_QOS, ODOM_TOPIC, RESET_SERVICE, STATE_QOS,
-                                            command_msg, diagnostic_array, diagnostic_status)
+                                            LATCHED_QOS, MODE_TOPIC, ODOM_TOPIC, RESET_SERVICE,
+                                            SAVE_SERVICE, SET_RETRAINING_SERVICE, STATE_QOS,
+                                            UNCERTAINTY_TOPIC, command_msg, diagnostic_array,
+                                            diagnostic_status)
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, get_task
 
 NODE_NAME = "policy_node"
-MODE_TOPIC = "/sero/mode"
-SET_RETRAINING_SERVICE = "/sero/set_retraining"
-SAVE_SERVICE = "/sero/save_checkpoint"
-UNCERTAINTY_TOPIC = "/sero/uncertainty_distance"
 TASK_MODE, RETRAINING_MODE = "task", "retraining"
 MODES = (TASK_MODE, RETRAINING_MODE)
-CRITERIA = ("own", "explicit")
-DIVERGENCES = ("sampled", "kl")
 _WARN_THROTTLE_S = 2.0
 _REARM_STATES = 10
 """Consecutive states with d^u below the threshold that re-arm the automatic switch."""
@@ -179,6 +185,7 @@ class PolicyNode(Node):
             updates_per_step=p("updates_per_step"), publish_every=p("publish_every_updates"),
             seed=p("seed"), on_error=self._on_learner_error,
             save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save,
+            on_save_error=self._on_periodic_save_error,
             # In sync the learner is the loop's critical path and latency does not matter.
             nice=0 if p("sync_updates") else p("learner_nice"))
 
@@ -220,7 +227,7 @@ class PolicyNode(Node):
         self._confirm_states: int = p("ood_confirm_states")
         self._counts = dict(states=0, bad_states=0, commands=0, resent=0, transitions=0, episodes=0,
                             terminations=0, truncations=0, resets=0, switches=0, store_errors=0,
-                            held_states=0)
+                            held_states=0, unstamped_states=0, save_failures=0)
         self._last_episode_return = float("nan")
         self._last_bad = ""
         self._last_bad_wall = 0.0
@@ -229,6 +236,7 @@ class PolicyNode(Node):
         self._compute = LatencyStats()
         self._save_thread: threading.Thread | None = None
         self._last_save = ""
+        self._save_failure: str | None = None   # why the last save failed; None after a good one
         self._sync_updates: bool = p("sync_updates")
 
         self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
@@ -301,10 +309,10 @@ class PolicyNode(Node):
         declare("criterion", "own", descriptor(
             STRING, "In-distribution criterion of the reward and of leaving retraining: own "
             "(d^u < threshold, SeRO+OC) or explicit (the task's predicate, SeRO)",
-            constraints="own or explicit"))
+            constraints=f"one of: {', '.join(CRITERIA)}"))
         declare("divergence", "sampled", descriptor(
             STRING, "UPC divergence: sampled (-log pi(a_org|s), the study's code) or kl",
-            read_only=True, constraints="sampled or kl"))
+            read_only=True, constraints=f"one of: {', '.join(DIVERGENCES)}"))
         declare("mc_samples", 30, descriptor(
             INTEGER, "MC-dropout passes per state for d^u (N)", read_only=True, integer_range=(2, 1000)))
         declare("batch_size", 256, descriptor(
@@ -352,7 +360,7 @@ class PolicyNode(Node):
         declare("resume", False, descriptor(
             BOOL, "Start from save_path (learner state and replay buffer) when it exists", read_only=True))
         declare("initial_mode", TASK_MODE, descriptor(
-            STRING, "Mode at startup", read_only=True, constraints="task or retraining"))
+            STRING, "Mode at startup", read_only=True, constraints=f"one of: {', '.join(MODES)}"))
         declare("seed", 0, descriptor(
             INTEGER, "Seed of torch and of replay sampling", read_only=True, integer_range=(0, 2**31 - 1)))
         declare("diagnostics_period_s", 1.0, descriptor(
@@ -499,6 +507,11 @@ class PolicyNode(Node):
             self._stale = False
             self.get_logger().info("states are back")
         self._counts["states"] += 1
+        if not state.stamped:
+            self._counts["unstamped_states"] += 1
+            if self._counts["unstamped_states"] == 1:
+                self._warn("states arrive unstamped (header stamp 0): each is taken as a new state, "
+                           "stamped with its receive time, and answered with an untagged command")
         self._process(state, started)
 
     def _process(self, state: RobotState, started: float) -> None:
@@ -653,12 +666,11 @@ class PolicyNode(Node):
         if not inside:
             self._in_since_ns = None
             return False
-        now_ns = state.stamp_ns or state.received_ns or time.time_ns()
         if self._in_since_ns is None:
-            self._in_since_ns = now_ns
-        elif self._exit_s > 0 and (now_ns - self._in_since_ns) * 1e-9 >= self._exit_s:
+            self._in_since_ns = state.stamp_ns
+        elif self._exit_s > 0 and (state.stamp_ns - self._in_since_ns) * 1e-9 >= self._exit_s:
             self._set_mode(TASK_MODE, f"in-distribution ({self._criterion} criterion) for "
-                                      f"{(now_ns - self._in_since_ns) * 1e-9:.1f} s")
+                                      f"{(state.stamp_ns - self._in_since_ns) * 1e-9:.1f} s")
         return False
 
     def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, distance: float,
@@ -667,7 +679,7 @@ class PolicyNode(Node):
         d^u, NaN until known)."""
         action = self._online.act(obs, deterministic=self._mode == TASK_MODE).astype(np.float64)
         np.clip(action, self._action_low, self._action_high, out=action)
-        command = command_msg(action, answers_stamp_ns=state.stamp_ns)
+        command = command_msg(action, answers_stamp_ns=state.stamp_ns if state.stamped else None)
         self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
         self._send(command, state, started)
 
@@ -781,7 +793,6 @@ class PolicyNode(Node):
             self._warn(f"no valid state for {self._stale_timeout_s} s: zero command, transition "
                        f"in progress dropped, learning pauses until states return")
 
-    # --- monitor -----------------------------------------------------------------------
     # --- checkpoints -------------------------------------------------------------------
     async def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         if self._save_thread is not None or self._online.saving:
@@ -809,18 +820,28 @@ class PolicyNode(Node):
         self.get_logger().info(response.message)
         return response
 
-    def _save(self, why: str, locked_by_learner: bool = False) -> Path:
+    def _save(self, why: str) -> Path:
         extra = {"online": True, "mode": self._mode, "episodes": self._counts["episodes"],
                  "saved_because": why}
-        # On shutdown the executor and the learner have stopped: nothing adds transitions.
-        path = self._online.save(self._save_path, self._method, extra, self._save_replay,
-                                 quiescent=why == "shutdown")
+        try:
+            # On shutdown the executor and the learner have stopped: nothing adds transitions.
+            path = self._online.save(self._save_path, self._method, extra, self._save_replay,
+                                     quiescent=why == "shutdown")
+        except Exception as error:
+            self._save_failure = f"{why} save failed: {error}"
+            raise
+        self._save_failure = None
         self._saved_updates = self._agent.learner.updates
         self._last_save = f"{path} at {self._agent.learner.updates} updates ({why})"
         return path
 
-    def _periodic_save(self, online: OnlineLearner) -> None:
+    def _periodic_save(self) -> None:
         self._save("periodic")
+
+    def _on_periodic_save_error(self, detail: str) -> None:
+        # Learner thread: retraining goes on; the file keeps the last complete save (atomic).
+        self._counts["save_failures"] += 1
+        self._warn(f"periodic save to {self._save_path} failed, retraining goes on: {detail}")
 
     def close(self) -> None:
         """Stop the learner and save what it learned (called by main on shutdown)."""
@@ -868,6 +889,8 @@ class PolicyNode(Node):
             level, message = DiagnosticStatus.ERROR, f"learner failed: {stats.error}"
         elif self._counts["bad_states"] and now - self._last_bad_wall < 2 * _WARN_THROTTLE_S:
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_bad}"
+        elif self._save_failure is not None:
+            level, message = DiagnosticStatus.WARN, f"{self._mode}; {self._save_failure}"
         elif self._stale:
             level, message = DiagnosticStatus.WARN, f"no valid state for {now - self._last_valid_wall:.1f} s"
         elif self._monitor.wall is not None and now - self._monitor.wall > self._stale_timeout_s:
