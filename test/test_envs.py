@@ -170,6 +170,48 @@ def test_model_is_gymnasiums_and_loads_silently(name: str, tmp_path: Path,
         np.testing.assert_allclose(getattr(model, field), getattr(reference, field), rtol=1e-9, err_msg=field)
 
 
+# gymnasium's own v5 envs configured as the study's tasks: the same XML (Walker2d-v5 ships
+# a newer walker2d_v5.xml), Ant's observation without contact forces and its reward
+# without the contact cost. Their health predicates differ from the study's, so the
+# comparison stops at the first termination of either env.
+GYMNASIUM_REFERENCE = {
+    "half_cheetah": ("HalfCheetah-v5", {}),
+    "hopper": ("Hopper-v5", {}),
+    "walker2d": ("Walker2d-v5", {"xml_file": "walker2d.xml"}),
+    "ant": ("Ant-v5", {"include_cfrc_ext_in_observation": False, "contact_cost_weight": 0.0}),
+}
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_normal_task_steps_as_gymnasiums_env(name: str) -> None:
+    """Same state and actions: our observation and task reward are gymnasium's, step by step."""
+    ours = make_env(name, "normal")
+    reference_id, kwargs = GYMNASIUM_REFERENCE[name]
+    reference = gym.make(reference_id, **kwargs).unwrapped
+    rng = np.random.default_rng(0)
+    compared = 0
+    for episode in range(5):
+        ours.reset(seed=episode)
+        reference.reset(seed=episode)
+        reference.set_state(ours.unwrapped.sim.qpos, ours.unwrapped.sim.qvel)
+        for _ in range(300):
+            action = rng.uniform(-0.5, 0.5, ours.action_space.shape)
+            x_before = reference.data.qpos[0]
+            obs, reward, terminated, truncated, _ = ours.step(action)
+            reference_obs, reference_reward, reference_terminated, _, info = reference.step(action)
+            if terminated or reference_terminated or truncated:
+                break
+            # Ant-v5 takes the forward velocity from the torso's body xpos, which mj_step
+            # computes before its last integration, a sub-step behind qpos (up to 0.07 per
+            # step here); the study's tasks and the planar v5 envs use qpos. Same footing:
+            reference_reward += (reference.data.qpos[0] - x_before) / reference.dt - info["x_velocity"]
+            np.testing.assert_allclose(obs, reference_obs, atol=1e-5)
+            assert reward == pytest.approx(reference_reward, abs=1e-9)
+            compared += 1
+    assert compared >= 50  # enough steps before the random actions topple the robot
+
+
 def test_reset_sets_the_state_and_keeps_the_clock() -> None:
     sim = Simulation(get_task("half_cheetah").spec)
     sim.step(np.ones(6))
