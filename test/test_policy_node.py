@@ -168,11 +168,21 @@ def test_retraining_episodes_end_and_reset_to_the_ood_spawn(ros, stack) -> None:
 
 
 def test_service_brings_it_back_to_task(ros, stack) -> None:
-    mode_count = len(stack["mode"])
-    response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
-    assert response.success and response.message == "task"
-    wait_mode(stack, "task", mode_count)
-    assert policy_diagnostics(stack)["mode"] == "task"
+    # Automatic switches off: the tiny policy's d^u can dip under the threshold for the
+    # re-arm states and rise again (the designed re-arm), which would race the check.
+    assert set_parameter(ros, POLICY, "retraining_enabled", False).successful
+    try:
+        switches = int(policy_diagnostics(stack)["switches"])
+        mode_count = len(stack["mode"])
+        response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
+        assert response.success and response.message == "task"
+        wait_mode(stack, "task", mode_count)
+        # The first diagnostics published after the switch (one from before may still be in flight).
+        values = policy_diagnostics(stack, lambda v: int(v["switches"]) > switches)
+        mode_lines = [line for line in stack["policy"].output().splitlines() if "mode:" in line]
+        assert values["mode"] == "task", mode_lines[-4:]
+    finally:
+        assert set_parameter(ros, POLICY, "retraining_enabled", True).successful
 
 
 def test_back_to_task_after_staying_in_distribution(ros, stack) -> None:
@@ -180,6 +190,7 @@ def test_back_to_task_after_staying_in_distribution(ros, stack) -> None:
     # retraining the tiny policy's d^u often spikes over 0.4 even upright, so 1 s without a
     # spike (the own criterion) can take long; its exit path is the same code.
     assert set_parameter(ros, POLICY, "retraining_enabled", False).successful
+    assert ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False)).message == "task"
     assert set_parameter(ros, POLICY, "criterion", "explicit").successful
     assert set_parameter(ros, "sim_bridge", "spawn", "normal").successful
     assert ros.call(Trigger, "/sim/reset").success
