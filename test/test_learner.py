@@ -372,7 +372,13 @@ def test_upc_weight_is_per_state() -> None:
 
 def _learner(config: LearnerConfig, seed: int = 0) -> Learner:
     torch.manual_seed(seed)
-    return Learner(GaussianPolicy(3, 2, 32, 0.1), TwinCritic(3, 2, 32), config)
+    learner = Learner(GaussianPolicy(3, 2, 32, 0.1), TwinCritic(3, 2, 32), config)
+    # The target critic starts as a copy; moved off it, a target read from the online
+    # critic by mistake shows.
+    with torch.no_grad():
+        for parameter in learner.target_critic.parameters():
+            parameter.add_(0.1 * torch.randn_like(parameter))
+    return learner
 
 
 def _target_from_gradient(learner: Learner, batch: Batch) -> tuple[torch.Tensor, dict]:
@@ -438,7 +444,9 @@ def test_target_uses_the_sero_reward() -> None:
 
 
 def test_update_moves_target_by_polyak_and_tunes_alpha() -> None:
-    config = method_config("sac", 0.0, 0.0, tau=0.1, batch_size=1)
+    # alpha = 0.2: with alpha = 1 a loss written with alpha instead of log alpha has the
+    # same gradient.
+    config = method_config("sac", 0.0, 0.0, tau=0.1, batch_size=1, initial_alpha=0.2)
     learner = _learner(config)
     target_before = [p.clone() for p in learner.target_critic.parameters()]
     batch = _batch(1, task_reward=[1.0], seed=5)
@@ -455,6 +463,33 @@ def test_update_moves_target_by_polyak_and_tunes_alpha() -> None:
     # d alpha_loss / d log_alpha = -(log pi + target entropy), target entropy -|A| = -2.
     assert learner.target_entropy == -2.0
     assert learner.log_alpha.grad.item() == pytest.approx(-(log_prob.item() - 2.0), rel=1e-4)
+
+
+def test_each_part_has_its_learning_rate() -> None:
+    learner = _learner(method_config("sac", 0.0, 0.0))
+    critic_group, policy_group, alpha_group = learner.optimizer.param_groups
+    assert critic_group["params"] == list(learner.critic.parameters()) and critic_group["lr"] == 3e-4
+    assert policy_group["params"] == list(learner.policy.parameters()) and policy_group["lr"] == 3e-4
+    assert alpha_group["params"] == [learner.log_alpha] and alpha_group["lr"] == 3e-5
+
+
+def test_policy_loss_is_alpha_log_pi_minus_the_smaller_q() -> None:
+    """One transition: policy_loss = alpha log pi(a|s) - min_k Q_k(s, a), a the policy's
+    reparameterised sample, Q the critic from before this step's update."""
+    config = method_config("sac", 0.0, 0.0, batch_size=1, initial_alpha=0.2)
+    learner = _learner(config, seed=3)
+    batch = _batch(1, task_reward=[1.0], seed=6)
+    torch.manual_seed(77)
+    with torch.no_grad():
+        learner.policy.sample(batch.next_obs)               # the update's first draw: a'
+        action, log_prob, *_ = learner.policy.sample(batch.obs)
+        q = learner.critic(batch.obs, action)[:, 0]
+    assert abs(q[0] - q[1]) > 0.01 and abs(log_prob.item()) > 0.1   # min, mean and alpha all tell
+    expected = 0.2 * log_prob.item() - min(q.tolist())
+    torch.manual_seed(77)
+    losses = learner.update(batch)
+    assert losses["policy_loss"] == pytest.approx(expected, abs=1e-5)
+    assert losses["policy_loss"] != pytest.approx(0.2 * log_prob.item() - q.mean().item(), abs=1e-3)
 
 
 # -- the twin critic ------------------------------------------------------------------------------

@@ -153,14 +153,20 @@ def test_sigma_max_over_equals_a_manual_max() -> None:
 
 
 def test_training_states_are_within_sigma_max() -> None:
-    """With the same random stream, every visited state's d^u is at most 1 and some element saturates."""
+    """With the same random stream, every visited state's variance is at most sigma_max, each
+    element's maximum is some visited state's, and so d^u <= 1 without the clamp's help."""
     policy = _policy(1)
     states = torch.randn(40, 5)
     torch.manual_seed(7)
     sigma_max = sigma_max_over(policy, states, 30)
     torch.manual_seed(7)
-    d = uncertainty_distance(mc_dropout_variance(policy, states, 30), sigma_max)
-    assert (d <= 1.0).all() and (d > 0).all()
+    variance = mc_dropout_variance(policy, states, 30)
+    assert (variance <= sigma_max).all()
+    assert (variance == sigma_max).any(dim=0).all()
+    u = variance / sigma_max
+    unclamped = (u * u).sum(-1) / u.sum(-1)
+    assert (unclamped <= 1.0).all()
+    assert torch.allclose(uncertainty_distance(variance, sigma_max), unclamped)
 
 
 # -- MC-dropout variance ----------------------------------------------------------------------
