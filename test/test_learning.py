@@ -14,6 +14,7 @@ from sero_ros import cli
 from sero_ros.core.checkpoint import load_checkpoint, read_header
 from sero_ros.core.learner import RETRAIN_METHODS
 from sero_ros.offline import FINAL_FILE, RESUME_FILE, RunLog, RunOptions, train
+from sero_ros.tasks import get_task
 from sim_bridge.envs import make_env
 
 
@@ -111,6 +112,46 @@ def test_train_writes_progress_and_checkpoints(trained: Path) -> None:
     assert not any(name.startswith("replay.") for name in tensors)      # final: small, shippable
     _, resume = load_checkpoint(trained / RESUME_FILE)
     assert resume["replay.obs"].shape == (300, 11)                     # resume: everything
+
+
+def test_the_replay_holds_each_transition_with_its_own_flags(trained: Path) -> None:
+    """Hopper falls often: every stored row's terminated flag is the task's predicate on s',
+    in_distribution its predicate on s, and a new episode starts after each termination."""
+    _, resume = load_checkpoint(trained / RESUME_FILE)
+    obs, next_obs = resume["replay.obs"].numpy(), resume["replay.next_obs"].numpy()
+    terminated, in_distribution = resume["replay.terminated"].numpy(), resume["replay.in_distribution"].numpy()
+    task = get_task("hopper")
+
+    def inside(observation: np.ndarray) -> bool:  # Hopper's obs is qpos[1:] then qvel (clipped to 10)
+        return task.is_in_distribution(np.concatenate([[0.0], observation[:5]]), observation[5:])
+
+    assert terminated.sum() >= 3
+    for t in range(len(obs)):
+        assert terminated[t] == (not inside(next_obs[t])), t
+        assert in_distribution[t] == inside(obs[t]), t
+        if t + 1 < len(obs):
+            continues = np.array_equal(obs[t + 1], next_obs[t])
+            assert continues != bool(terminated[t]), t   # no truncation within 300 steps
+
+
+def test_a_time_limit_is_stored_as_no_termination(trained: Path, tmp_path: Path) -> None:
+    """HopperOOD: lying on its back under random actions the hopper does not get up, so its
+    episode runs into the 1000-step limit, stored as no termination (the critic bootstraps
+    through it), with d^u(s) and d^u(s') in each row."""
+    out = tmp_path / "run"
+    code = cli.main(["retrain", "--task", "hopper", "--method", "sero", "--checkpoint", str(trained / FINAL_FILE),
+                     "--steps", "1010", "--random-steps", "1010", "--eval-every", "100000", "--out", str(out),
+                     *TINY])
+    assert code == 0
+    _, resume = load_checkpoint(out / RESUME_FILE)
+    obs, next_obs = resume["replay.obs"].numpy(), resume["replay.next_obs"].numpy()
+    uncertainty, next_uncertainty = resume["replay.uncertainty"].numpy(), resume["replay.next_uncertainty"].numpy()
+    assert resume["replay.terminated"].sum() == 0 and resume["replay.in_distribution"].sum() == 0
+    boundaries = [t for t in range(len(obs) - 1) if not np.array_equal(obs[t + 1], next_obs[t])]
+    assert boundaries == [999]
+    continuing = [t for t in range(len(obs) - 1) if t != 999]
+    np.testing.assert_array_equal(uncertainty[1:][continuing], next_uncertainty[:-1][continuing])
+    assert uncertainty[1000] != next_uncertainty[999]   # a fresh spawn, its own d^u
 
 
 def test_train_resumes(trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
