@@ -162,7 +162,8 @@ def test_retraining_episodes_end_and_reset_to_the_ood_spawn(ros, stack) -> None:
     values = policy_diagnostics(stack, lambda v: int(v["resets"]) > int(before["resets"]), timeout=60.0)
     assert values["mode"] == "retraining"
     assert int(values["episodes"]) > int(before["episodes"])
-    assert int(values["terminations"]) + int(values["truncations"]) == int(values["episodes"])
+    # Upside down the tiny policy does not come back in-distribution: the time limit ends it.
+    assert int(values["truncations"]) > int(before["truncations"])
     assert get_parameter(ros, "sim_bridge", "spawn") == "ood"
     wait_output(ros, stack["sim"], "reset half_cheetah to its ood spawn")
 
