@@ -211,6 +211,11 @@ def run_demo(options: DemoOptions) -> int:
         status.close()
     for when, mode in status.switches:
         print(f"  mode -> {mode} at t={when - started:.1f}s")
+    if status.mode == "retraining":
+        # Recovery by retraining takes far longer than the default run (docs/RESULTS.md).
+        print(f"sero demo: still retraining after {status.policy.get('buffer_size', '?')} stored transitions; "
+              "give it longer with --duration, or watch the shipped retrained policy get up with --recovered "
+              "(make demo DEMO_ARGS=--recovered)")
     failed = {name: code for name, code in codes.items() if code != 0}
     print(f"sero demo: nodes stopped ({'all cleanly' if not failed else f'exit codes {failed}'}); "
           f"logs: {out_dir}; policy checkpoint: "

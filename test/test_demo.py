@@ -23,6 +23,7 @@ def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, r
     switches = [line for line in output.splitlines() if line.strip().startswith("mode ->")]
     assert switches[-1].strip().startswith("mode -> retraining"), output
     assert "nodes stopped (all cleanly)" in output, output
+    assert "still retraining after" in output and "--recovered" in output, output   # what to try next
     assert "Traceback" not in output
     assert (tmp_path / "policy.safetensors").is_file()
     for node in ("sim_bridge", "ood_monitor_node", "policy_node"):
