@@ -66,35 +66,40 @@ def _reference_distance(policy: GaussianPolicy, obs: torch.Tensor, sigma_max: to
 
 def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_round: int = 50,
                   batch_size: int = 256, states: int = 2000) -> dict:
-    """SeRO retraining updates/s (sampling, all losses, UPC with pi_org) against SB3's SAC
-    update on the same sizes, alternating in rounds; and d^u time per single state against
-    the straightforward per-sample loop, also in alternating rounds."""
+    """SeRO retraining updates/s (sampling, all losses, UPC with pi_org), in float32 and with
+    bf16 hidden products, against SB3's SAC update on the same sizes, alternating in rounds;
+    and d^u time per single state against the straightforward per-sample loop, also in
+    alternating rounds."""
     spec = get_task(task_name).spec
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
     policy = GaussianPolicy(spec.obs_size, spec.action_size)
-    learner = Learner(policy, TwinCritic(spec.obs_size, spec.action_size),
-                      method_config("sero", spec.aux_coef, spec.upc_coef, batch_size=batch_size),
-                      copy.deepcopy(policy))
+    critic = TwinCritic(spec.obs_size, spec.action_size)
+    learners = {bf16: Learner(copy.deepcopy(policy), copy.deepcopy(critic),
+                              method_config("sero", spec.aux_coef, spec.upc_coef, batch_size=batch_size,
+                                            bf16_matmuls=bf16), copy.deepcopy(policy))
+                for bf16 in (False, True)}
     replay = _filled_replay(spec.obs_size, spec.action_size, 10_000, rng)
     baseline = _sb3_sac(spec.obs_size, spec.action_size, 10_000, batch_size, rng)
 
-    def ours() -> None:
+    def ours(learner: Learner) -> None:
         for _ in range(updates_per_round):
             learner.update(replay.sample(batch_size, rng))
 
     def theirs() -> None:
         baseline.train(gradient_steps=updates_per_round, batch_size=batch_size)
 
-    ours(), theirs()  # warm-up
-    our_rates, their_rates = [], []
+    sides = {"float32": lambda: ours(learners[False]), "bf16": lambda: ours(learners[True]), "sb3": theirs}
+    rates: dict[str, list[float]] = {name: [] for name in sides}
+    for run in sides.values():  # warm-up
+        run()
     for _ in range(rounds):
-        for run, rates in ((ours, our_rates), (theirs, their_rates)):
+        for name, run in sides.items():
             start = time.perf_counter()
             run()
-            rates.append(updates_per_round / (time.perf_counter() - start))
-    updates_per_s = statistics.median(our_rates)
-    baseline_updates_per_s = statistics.median(their_rates)
+            rates[name].append(updates_per_round / (time.perf_counter() - start))
+    updates_per_s, bf16_updates_per_s, baseline_updates_per_s = (
+        statistics.median(rates[name]) for name in ("float32", "bf16", "sb3"))
 
     # d^u of one state at a time, as the nodes compute it, against the study's way: N
     # separate dropout passes and torch's variance. Alternating rounds; medians.
@@ -128,6 +133,8 @@ def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_
         "updates_per_s": round(updates_per_s, 2),
         "baseline_updates_per_s": round(baseline_updates_per_s, 2),
         "ratio": round(updates_per_s / baseline_updates_per_s, 3),
+        "bf16_updates_per_s": round(bf16_updates_per_s, 2),
+        "bf16_ratio": round(bf16_updates_per_s / baseline_updates_per_s, 3),
         "uncertainty_us_per_state": round(uncertainty_us, 1),
         "reference_uncertainty_us_per_state": round(reference_uncertainty_us, 1),
         "uncertainty_speedup": round(reference_uncertainty_us / uncertainty_us, 2),

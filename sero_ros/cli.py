@@ -92,6 +92,9 @@ def _add_run_options(parser: argparse.ArgumentParser, steps: int, random_steps: 
     parser.add_argument("--replay", type=_positive_int, default=1_000_000, help="replay capacity")
     parser.add_argument("--batch-size", type=_positive_int, default=256)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--bf16", action="store_true",
+                        help="the learner's hidden-layer products in bfloat16 (output layers stay float32); "
+                             "faster on CPUs with bf16 instructions")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -200,7 +203,7 @@ def _run_options(args, method: str):
                       eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                       save_every=args.save_every, replay_capacity=args.replay,
                       random_steps=args.random_steps, batch_size=args.batch_size,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, bf16_matmuls=args.bf16)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -45,6 +45,8 @@ class RunOptions:
     """Uniform random actions before the policy acts (the study's start steps)."""
     batch_size: int = 256
     progress: bool = True
+    bf16_matmuls: bool = False
+    """The learner's hidden products in bfloat16 (``LearnerConfig.bf16_matmuls``)."""
 
 
 def agent_spec_for(task_name: str, env: SeROEnv, **sizes) -> AgentSpec:
@@ -171,6 +173,7 @@ def _resume_settings(header: CheckpointHeader) -> dict[str, object]:
             "replay capacity": header.extra.get("replay_capacity"),
             "batch size": header.learner_config.get("batch_size"),
             "UPC divergence": header.learner_config.get("divergence"),
+            "bf16 matmuls": header.learner_config.get("bf16_matmuls", False),  # older files: all float32
             "hidden size": header.hidden_size, "dropout p": header.dropout_p, "MC samples": header.mc_samples}
 
 
@@ -206,8 +209,8 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
                    started_from: Path | None = None) -> tuple[Agent, ReplayBuffer, int]:
     """Continue from the run directory's resume file when there is one, else ``build()``.
 
-    The resume file must hold the requested run: the task, seed, replay capacity and batch
-    size of ``options``, the phase's own ``requested`` settings (see ``_check_resume``) and,
+    The resume file must hold the requested run: the task, seed, replay capacity, batch
+    size and bf16 setting of ``options``, the phase's own ``requested`` settings (see ``_check_resume``) and,
     for retraining, the trained policy ``started_from``. Nothing is written before that.
     """
     resume = options.out_dir / RESUME_FILE
@@ -217,7 +220,8 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
         header = read_header(resume)
         _check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
                                        "replay capacity": ("--replay", options.replay_capacity),
-                                       "batch size": ("--batch-size", options.batch_size), **requested})
+                                       "batch size": ("--batch-size", options.batch_size),
+                                       "bf16 matmuls": ("--bf16", options.bf16_matmuls), **requested})
         agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
         if started_from is not None:
             _check_started_from(resume, agent, started_from, options.task)
@@ -233,7 +237,8 @@ def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, m
         _seed_everything(options.seed)
         spec = agent_spec_for(options.task, make_env(options.task, "normal"),
                               hidden_size=hidden_size, dropout_p=dropout_p, mc_samples=mc_samples)
-        return Agent(spec, method_config("sac", 0.0, 0.0, batch_size=options.batch_size))
+        return Agent(spec, method_config("sac", 0.0, 0.0, batch_size=options.batch_size,
+                                         bf16_matmuls=options.bf16_matmuls))
 
     agent, replay, start = _resume_or_new(options, build, {
         "method": ("sero train", "sac"), "hidden size": ("--hidden", hidden_size),
@@ -255,7 +260,8 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
     def build() -> Agent:
         _seed_everything(options.seed)
         config = method_config(method, task.spec.aux_coef, task.spec.upc_coef,
-                               batch_size=options.batch_size, divergence=divergence)
+                               batch_size=options.batch_size, divergence=divergence,
+                               bf16_matmuls=options.bf16_matmuls)
         agent, _ = Agent.load(checkpoint, options.task, task.spec.obs_size, task.spec.action_size)
         if agent.sigma_max is None:
             raise CheckpointError(f"{checkpoint}: checkpoint has no sigma_max, so it is not a finished training "

@@ -40,9 +40,10 @@ STUDY_TABLE1: dict[str, tuple[float, float]] = {
 }
 
 TASK_TITLES = {"half_cheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d", "ant": "Ant"}
-METHOD_ORDER = ("sero", "sero-oc", "sac-zero", "sac-env", "sero-aux", "sero-upc")
+METHOD_ORDER = ("sero", "sero-oc", "sac-zero", "sac-env", "sero-aux", "sero-upc", "sero-bf16")
 METHOD_TITLES = {"sero": "SeRO", "sero-oc": "SeRO+OC", "sac-zero": "SAC-zero", "sac-env": "SAC-env",
-                 "sero-aux": "SeRO-aux", "sero-upc": "SeRO-UPC"}
+                 "sero-aux": "SeRO-aux", "sero-upc": "SeRO-UPC", "sero-bf16": "SeRO, --bf16"}
+"""``sero-bf16``: not one of the study's methods; SeRO run with ``--bf16`` (out dir so named)."""
 REACH_FRACTION = 0.9
 """A retraining run has recovered once its evaluation return reaches this share of the
 trained policy's Normal-task return."""

@@ -18,10 +18,12 @@ pytest.importorskip("stable_baselines3")
 
 def test_bench_learner_reports_both_sides_and_their_ratios() -> None:
     result = bench_learner("hopper", rounds=2, updates_per_round=2, states=20)
-    for key in ("updates_per_s", "baseline_updates_per_s", "uncertainty_us_per_state",
+    for key in ("updates_per_s", "bf16_updates_per_s", "baseline_updates_per_s", "uncertainty_us_per_state",
                 "reference_uncertainty_us_per_state"):
         assert result[key] > 0, key
     assert result["ratio"] == pytest.approx(result["updates_per_s"] / result["baseline_updates_per_s"], abs=2e-3)
+    assert result["bf16_ratio"] == pytest.approx(result["bf16_updates_per_s"] / result["baseline_updates_per_s"],
+                                                 abs=2e-3)
     assert result["uncertainty_speedup"] == pytest.approx(
         result["reference_uncertainty_us_per_state"] / result["uncertainty_us_per_state"], rel=0.02)
     assert result["mc_samples"] == 30

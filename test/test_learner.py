@@ -553,12 +553,14 @@ def test_frozen_critic_passes_gradients_to_the_action_only() -> None:
 
 # -- learning on a tiny deterministic problem -------------------------------------------------------
 
-def test_updates_fit_the_critic_and_improve_the_policy() -> None:
+@pytest.mark.parametrize("bf16_matmuls", [False, True])
+def test_updates_fit_the_critic_and_improve_the_policy(bf16_matmuls: bool) -> None:
     """A contextual bandit: r = 1 - (a - 0.5 s_0)^2 - (a_1 + 0.3)^2, every step terminal (target = r).
 
     Measured with this set-up for seeds 0-4 (data and network seed alike): the critic loss of the
     last 20 updates is 0.6-0.9 % of the first 10's, and the deterministic action's mean error falls
-    from 0.21-0.30 to 0.025-0.057 (a ratio of 0.10-0.28). The thresholds (5 %, 0.5) leave room.
+    from 0.21-0.30 to 0.025-0.057 (a ratio of 0.10-0.28); with bf16_matmuls 0.6-0.9 % and
+    0.11-0.28 (0.028-0.058). The thresholds (5 %, 0.5) leave room.
     """
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
@@ -572,7 +574,7 @@ def test_updates_fit_the_critic_and_improve_the_policy() -> None:
     policy = GaussianPolicy(3, 2, 64, 0.0)
     learner = Learner(policy, TwinCritic(3, 2, 64),
                       method_config("sac", 0.0, 0.0, critic_lr=1e-3, policy_lr=1e-3, initial_alpha=0.01,
-                                    batch_size=64))
+                                    batch_size=64, bf16_matmuls=bf16_matmuls))
     probe = torch.from_numpy(rng.uniform(-1, 1, (256, 3)).astype(np.float32))
     wanted = torch.stack([0.5 * probe[:, 0], torch.full((256,), -0.3)], dim=1)
 
@@ -584,3 +586,24 @@ def test_updates_fit_the_critic_and_improve_the_policy() -> None:
     start, end = np.mean(losses[:10]), np.mean(losses[-20:])
     assert end < 0.05 * start, (start, end)
     assert action_error() < 0.5 * error_before, (error_before, action_error())
+
+
+def test_bf16_matmuls_round_the_hidden_products_only() -> None:
+    """The same update in float32 and with bf16 hidden products: losses agree to bf16's
+    precision but not exactly, and the outputs (Q values, policy heads) stay float32."""
+    batch = _batch(64, task_reward=np.linspace(-1, 1, 64).tolist(), seed=8)
+    losses = {}
+    for bf16 in (False, True):
+        learner = _learner(method_config("sac", 0.0, 0.0, batch_size=64, bf16_matmuls=bf16))
+        torch.manual_seed(77)
+        losses[bf16] = learner.update(batch)
+    for name in ("critic_loss", "policy_loss", "alpha_loss"):
+        assert losses[True][name] == pytest.approx(losses[False][name], rel=2e-2, abs=1e-3), name
+    assert losses[True]["critic_loss"] != losses[False]["critic_loss"]
+    policy, critic = GaussianPolicy(3, 2, 32, 0.1), TwinCritic(3, 2, 32)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        hidden = policy.encoder.fc1(batch.obs)
+        mean, log_std = policy.distribution(batch.obs)
+        q = critic(batch.obs, batch.action)
+    assert hidden.dtype == torch.bfloat16
+    assert mean.dtype == log_std.dtype == q.dtype == torch.float32

@@ -188,6 +188,14 @@ def test_retrain_each_method(trained: Path, tmp_path: Path, method: str) -> None
     assert not torch.equal(tensors["policy.heads.weight"], original["policy.heads.weight"])
 
 
+def test_bf16_is_a_learner_setting_of_the_run(trained: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--bf16",
+                     "--steps", "40", "--eval-every", "40", "--out", str(out), *TINY]) == 0
+    assert read_header(out / FINAL_FILE).learner_config["bf16_matmuls"] is True
+    assert read_header(trained / FINAL_FILE).learner_config["bf16_matmuls"] is False
+
+
 def test_eval_prints_both_tasks(trained: Path, capsys: pytest.CaptureFixture) -> None:
     assert cli.main(["eval", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--episodes", "1",
                      "--json"]) == 0
@@ -311,6 +319,7 @@ def _other_trained_policy(trained: Path, tmp_path: Path) -> str:
     (["--seed", "1"], "seed 0 where --seed asks for 1"),
     (["--replay", "3000"], "replay capacity 2000 where --replay asks for 3000"),
     (["--batch-size", "16"], "batch size 32 where --batch-size asks for 16"),
+    (["--bf16"], "bf16 matmuls False where --bf16 asks for True"),
     (["--checkpoint", None], "retrained from another trained policy than --checkpoint"),
 ])
 def test_retrain_resume_that_asks_for_another_run_exits_2_and_leaves_the_run(

@@ -54,6 +54,9 @@ class LearnerConfig:
     """sampled: -log pi(a_org|s), a_org ~ pi_org (the study's code); kl: KL(pi || pi_org)."""
     uncertainty_threshold: float = 0.4
     """epsilon of the own criterion."""
+    bf16_matmuls: bool = False
+    """Hidden layers' matrix products in bfloat16 (CPU autocast); output layers, losses and
+    the optimiser stay float32. Faster where the CPU has bf16 instructions."""
 
     def __post_init__(self) -> None:
         checks = {
@@ -184,26 +187,28 @@ class Learner:
         alpha = self.log_alpha.detach().exp()
         reward = training_reward(batch, cfg)
 
-        # Critic: soft Bellman target from the target critic; truncations bootstrap.
-        with torch.no_grad():
-            next_action, next_log_prob, *_ = self.policy.sample(batch.next_obs)
-            next_q = self.target_critic(batch.next_obs, next_action).min(dim=0).values
-            q_target = reward + cfg.gamma * (1.0 - batch.terminated) * (next_q - alpha * next_log_prob)
-        q = self.critic(batch.obs, batch.action)
-        critic_loss = (q - q_target).square().mean(dim=1).sum()
+        # bf16_matmuls: the forward passes' hidden products in bfloat16, all else float32.
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16_matmuls):
+            # Critic: soft Bellman target from the target critic; truncations bootstrap.
+            with torch.no_grad():
+                next_action, next_log_prob, *_ = self.policy.sample(batch.next_obs)
+                next_q = self.target_critic(batch.next_obs, next_action).min(dim=0).values
+                q_target = reward + cfg.gamma * (1.0 - batch.terminated) * (next_q - alpha * next_log_prob)
+            q = self.critic(batch.obs, batch.action)
+            critic_loss = (q - q_target).square().mean(dim=1).sum()
 
-        # Policy: maximise min Q + entropy, held near pi_org where the state is familiar.
-        action, log_prob, _, mean, log_std = self.policy.sample(batch.obs)
-        q_pi = self.critic(batch.obs, action, frozen=True).min(dim=0).values
-        policy_loss_per_state = alpha * log_prob - q_pi
-        divergence = None
-        if cfg.upc_coef > 0:
-            divergence = upc_divergence(self.policy, self.policy_org, batch.obs, mean, log_std, cfg.divergence)
-            policy_loss_per_state = policy_loss_per_state + cfg.upc_coef * (1.0 - batch.uncertainty) * divergence
-        policy_loss = policy_loss_per_state.mean()
+            # Policy: maximise min Q + entropy, held near pi_org where the state is familiar.
+            action, log_prob, _, mean, log_std = self.policy.sample(batch.obs)
+            q_pi = self.critic(batch.obs, action, frozen=True).min(dim=0).values
+            policy_loss_per_state = alpha * log_prob - q_pi
+            divergence = None
+            if cfg.upc_coef > 0:
+                divergence = upc_divergence(self.policy, self.policy_org, batch.obs, mean, log_std, cfg.divergence)
+                policy_loss_per_state = policy_loss_per_state + cfg.upc_coef * (1.0 - batch.uncertainty) * divergence
+            policy_loss = policy_loss_per_state.mean()
 
-        # Temperature: keep the policy's entropy near the target.
-        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+            # Temperature: keep the policy's entropy near the target.
+            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
 
         self.optimizer.zero_grad(set_to_none=True)
         (critic_loss + policy_loss + alpha_loss).backward()

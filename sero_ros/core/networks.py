@@ -103,7 +103,7 @@ class GaussianPolicy(nn.Module):
 
     def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log std of the pre-tanh Gaussian (one dropout draw)."""
-        mean, log_std = self.heads(self.encoder(obs)).chunk(2, dim=-1)
+        mean, log_std = float32_linear(self.heads, self.encoder(obs)).chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def squash(self, pre_tanh: torch.Tensor) -> torch.Tensor:
@@ -158,12 +158,24 @@ class TwinCritic(nn.Module):
         (the policy loss differentiates Q through the action, never into the critic).
         """
         x = torch.cat([obs, action], dim=-1)
-        if not frozen:
-            return torch.stack([q(x).squeeze(-1) for q in self.q_networks])
-        return torch.stack([_frozen_mlp(q, x).squeeze(-1) for q in self.q_networks])
+        return torch.stack([_q_value(q, x, frozen) for q in self.q_networks])
 
 
-def _frozen_mlp(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-    for layer in mlp:
-        x = F.linear(x, layer.weight.detach(), layer.bias.detach()) if isinstance(layer, nn.Linear) else layer(x)
-    return x
+def _q_value(mlp: nn.Sequential, x: torch.Tensor, frozen: bool) -> torch.Tensor:
+    *hidden, output = mlp
+    for layer in hidden:
+        x = F.linear(x, *_weights(layer, frozen)) if isinstance(layer, nn.Linear) else layer(x)
+    return float32_linear(output, x, frozen).squeeze(-1)
+
+
+def _weights(layer: nn.Linear, frozen: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    if frozen:
+        return layer.weight.detach(), layer.bias.detach()
+    return layer.weight, layer.bias
+
+
+def float32_linear(layer: nn.Linear, x: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+    """An output layer, in float32 also under bfloat16 autocast (``LearnerConfig.bf16_matmuls``):
+    bf16's 8-bit mantissa would round a Q value of 800 to steps of 4, more than a TD error."""
+    with torch.autocast("cpu", enabled=False):
+        return F.linear(x.float(), *_weights(layer, frozen))

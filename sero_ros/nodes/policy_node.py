@@ -169,7 +169,8 @@ class PolicyNode(Node):
         self._agent, source = self._load_agent(p)
         self._method = "sero-oc" if p("criterion") == "own" else "sero"
         config = method_config(self._method, p("aux_coef"), p("upc_coef"), batch_size=p("batch_size"),
-                               divergence=p("divergence"), uncertainty_threshold=p("uncertainty_threshold"))
+                               divergence=p("divergence"), uncertainty_threshold=p("uncertainty_threshold"),
+                               bf16_matmuls=p("bf16_matmuls"))
         if self._agent.policy_org is None:
             self._agent.begin_retraining(config)   # pi_org: a frozen copy of the trained policy
         else:
@@ -313,6 +314,9 @@ class PolicyNode(Node):
         declare("divergence", "sampled", descriptor(
             STRING, "UPC divergence: sampled (-log pi(a_org|s), the study's code) or kl",
             read_only=True, constraints=f"one of: {', '.join(DIVERGENCES)}"))
+        declare("bf16_matmuls", False, descriptor(
+            BOOL, "The learner's hidden-layer products in bfloat16 (output layers stay float32)",
+            read_only=True))
         declare("mc_samples", 30, descriptor(
             INTEGER, "MC-dropout passes per state for d^u (N)", read_only=True, integer_range=(2, 1000)))
         declare("batch_size", 256, descriptor(
