@@ -56,7 +56,8 @@ class LearnerConfig:
     """epsilon of the own criterion."""
     bf16_matmuls: bool = False
     """Hidden layers' matrix products in bfloat16 (CPU autocast); output layers, losses and
-    the optimiser stay float32. Faster where the CPU has bf16 instructions."""
+    the optimiser stay float32. Faster where the CPU has bf16 instructions; experimental:
+    docs/RESULTS.md has the one retraining check so far."""
 
     def __post_init__(self) -> None:
         checks = {
