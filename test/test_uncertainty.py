@@ -6,10 +6,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
+from sero_ros.core.agent import Agent, AgentSpec
+from sero_ros.core.learner import method_config
 from sero_ros.core.networks import DropoutEncoder, GaussianPolicy, keep_mask
+from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import (SigmaMax, UncertaintyEstimator, mc_dropout_variance, sigma_max_over,
                                        uncertainty_distance)
 
@@ -309,3 +313,27 @@ def test_estimator_is_the_distance_of_the_variance() -> None:
     assert estimator(obs[0]).shape == ()
     with pytest.raises(ValueError, match="sigma_max must have shape"):
         UncertaintyEstimator(policy, torch.ones(1, 32))
+
+
+def test_retraining_d_u_is_pi_orgs_not_the_moving_policys() -> None:
+    """After retraining updates the policy has moved; d^u still comes from the frozen pi_org."""
+    torch.manual_seed(5)
+    agent = Agent(AgentSpec("half_cheetah", 5, 2, hidden_size=32, mc_samples=10),
+                  method_config("sac", 0.0, 0.0, batch_size=16), sigma_max=torch.rand(32) + 0.01)
+    agent.begin_retraining(method_config("sero", 3.0, 0.5, batch_size=16))
+    rng = np.random.default_rng(0)
+    replay = ReplayBuffer(5, 2, 64)
+    for _ in range(64):
+        replay.add(rng.normal(size=5), rng.uniform(-1, 1, 2), rng.normal(size=5), 1.0, False, False, 0.5, 0.5)
+    for _ in range(20):
+        agent.learner.update(replay.sample(16, rng))
+    obs = torch.randn(5)
+
+    def distance(policy: GaussianPolicy) -> float:
+        torch.manual_seed(9)
+        return float(uncertainty_distance(mc_dropout_variance(policy, obs, 10), agent.sigma_max))
+
+    estimator = agent.uncertainty_estimator()
+    torch.manual_seed(9)
+    assert float(estimator(obs)) == distance(agent.policy_org)
+    assert distance(agent.policy) != distance(agent.policy_org)
