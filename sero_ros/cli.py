@@ -5,6 +5,7 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 # Offscreen MuJoCo rendering (sero render); MuJoCo reads this when it is first imported.
@@ -15,60 +16,25 @@ from sero_ros.resources import MAX_ROS_DOMAIN_ID, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+def _in_range(kind: type, check: Callable[[float], bool], rule: str) -> Callable[[str], float]:
+    """An argparse type: ``kind(text)``, refused unless ``check`` passes ("must be <rule>")."""
+    def parse(text: str):
+        value = kind(text)
+        if not check(value):
+            raise argparse.ArgumentTypeError(f"must be {rule}, got {value}")
+        return value
+    parse.__name__ = kind.__name__  # argparse's "invalid int value: 'x'" names it
+    return parse
 
 
-def _non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    value = int(text)
-    if not 0 <= value < 2 ** 32:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2^32), got {value}")
-    return value
-
-
-def _mc_samples(text: str) -> int:
-    value = int(text)
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"must be >= 2 (a variance needs two samples), got {value}")
-    return value
-
-
-def _domain_id(text: str) -> int:
-    value = int(text)
-    if not 0 <= value <= MAX_ROS_DOMAIN_ID:
-        raise argparse.ArgumentTypeError(f"must be a ROS domain id in [0, {MAX_ROS_DOMAIN_ID}], got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
-
-
-def _non_negative_float(text: str) -> float:
-    value = float(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _dropout(text: str) -> float:
-    value = float(text)
-    if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {value}")
-    return value
+_positive_int = _in_range(int, lambda v: v >= 1, ">= 1")
+_non_negative_int = _in_range(int, lambda v: v >= 0, ">= 0")
+_seed = _in_range(int, lambda v: 0 <= v < 2 ** 32, "in [0, 2^32)")
+_mc_samples = _in_range(int, lambda v: v >= 2, ">= 2 (a variance needs two samples)")
+_domain_id = _in_range(int, lambda v: 0 <= v <= MAX_ROS_DOMAIN_ID, f"a ROS domain id in [0, {MAX_ROS_DOMAIN_ID}]")
+_positive_float = _in_range(float, lambda v: v > 0, "> 0")
+_non_negative_float = _in_range(float, lambda v: v >= 0, ">= 0")
+_dropout = _in_range(float, lambda v: 0 <= v < 1, "in [0, 1)")
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
