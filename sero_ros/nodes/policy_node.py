@@ -899,7 +899,7 @@ class PolicyNode(Node):
             level, message = DiagnosticStatus.WARN, f"no valid state for {now - self._last_valid_wall:.1f} s"
         elif self._monitor.wall is not None and now - self._monitor.wall > self._stale_timeout_s:
             level, message = DiagnosticStatus.WARN, (
-                f"{self._mode}; /sero/uncertainty_distance silent for {now - self._monitor.wall:.1f} s "
+                f"{self._mode}; {UNCERTAINTY_TOPIC} silent for {now - self._monitor.wall:.1f} s "
                 f"(the monitor's d^u is stale; this node uses its own)")
         else:
             level, message = DiagnosticStatus.OK, self._mode
