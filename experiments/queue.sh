@@ -8,6 +8,8 @@ set -u
 cd "$(dirname "$0")/.."
 SERO=.venv/bin/sero
 export MUJOCO_GL=egl
+# Resume files are small (under 20 MB): saving often loses little when a session ends.
+SAVE_EVERY=5000
 
 # A run is done when its final checkpoint exists; one already running elsewhere is waited for.
 done_run() {
@@ -18,13 +20,13 @@ done_run() {
 train() {  # task steps
   local out=runs/$1-sac-seed0
   done_run "$out" || nice -n 19 $SERO train --task "$1" --steps "$2" --threads 1 --seed 0 \
-    --save-every 25000 --no-progress --out "$out"
+    --save-every "$SAVE_EVERY" --no-progress --out "$out"
 }
 
 retrain() {  # task method seed checkpoint
   local out=runs/$1-$2-seed$3
   done_run "$out" || nice -n 19 $SERO retrain --task "$1" --method "$2" --seed "$3" --threads 1 \
-    --steps 200000 --save-every 25000 --no-progress --checkpoint "$4" --out "$out"
+    --steps 200000 --save-every "$SAVE_EVERY" --no-progress --checkpoint "$4" --out "$out"
 }
 
 case "${1:-}" in
@@ -33,10 +35,12 @@ case "${1:-}" in
     train walker2d 300000
     for seed in 1 2; do for method in sero sac-zero; do retrain half_cheetah $method $seed checkpoints/half_cheetah.safetensors; done; done
     ;;
-  b)  # Hopper: training phase, HopperOOD from that checkpoint; Ant's training phase; more seeds
+  b)  # Hopper: training phase, HopperOOD from that checkpoint, Ant's training phase (the longest
+      # run, so before the last HopperOOD method); more seeds
     train hopper 300000
-    for method in sero sac-zero sac-env sero-oc; do retrain hopper $method 0 runs/hopper-sac-seed0/final.safetensors; done
+    for method in sero sac-zero sac-env; do retrain hopper $method 0 runs/hopper-sac-seed0/final.safetensors; done
     train ant 300000
+    retrain hopper sero-oc 0 runs/hopper-sac-seed0/final.safetensors
     for seed in 1 2; do for method in sero sac-zero; do retrain hopper $method $seed runs/hopper-sac-seed0/final.safetensors; done; done
     ;;
   *) echo "usage: $0 a|b" >&2; exit 2 ;;
