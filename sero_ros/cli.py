@@ -258,11 +258,11 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 for key, value in result.items():
                     print(f"{key:>28}: {value}")
-    except (CheckpointError, FileNotFoundError) as error:
+    except (CheckpointError, FileNotFoundError, FileExistsError) as error:
         print(f"sero: error: {error}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("sero: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as stopped:  # train/retrain say where they stopped (offline.RunInterrupted)
+        print(f"sero: {stopped or 'interrupted'}", file=sys.stderr)
         return 130
     return 0
 

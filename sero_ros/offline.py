@@ -8,8 +8,13 @@ from __future__ import annotations
 
 import csv
 import math
+import os
+import signal
 import sys
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,21 +79,30 @@ def evaluate(agent: Agent, env: SeROEnv, episodes: int, seed: int) -> tuple[list
 
 
 class RunLog:
-    """progress.csv plus TensorBoard scalars of one run (appends on resume)."""
+    """progress.csv plus TensorBoard scalars of one run.
+
+    A run resumed at ``start_step`` keeps the rows up to that step and drops later ones:
+    they were logged after the resume file was written, by the part of the run that is lost
+    and is about to be run again. TensorBoard hides them likewise (``purge_step``).
+    """
 
     FIELDS = ("step", "eval_return_mean", "eval_return_std", "episodes", "updates", "alpha",
               "critic_loss", "policy_loss", "steps_per_s", "wall_s")
 
-    def __init__(self, out_dir: Path):
+    def __init__(self, out_dir: Path, start_step: int = 0):
         from torch.utils.tensorboard import SummaryWriter
 
         self.path = out_dir / "progress.csv"
-        new = not self.path.exists()
+        kept = [row for row in _read_rows(self.path) if int(row["step"]) <= start_step]
+        scratch = self.path.with_suffix(".csv.tmp")
+        with scratch.open("w", newline="") as file:
+            writer = csv.DictWriter(file, fieldnames=self.FIELDS)
+            writer.writeheader()
+            writer.writerows(kept)
+        os.replace(scratch, self.path)
         self.file = self.path.open("a", newline="")
         self.writer = csv.DictWriter(self.file, fieldnames=self.FIELDS)
-        if new:
-            self.writer.writeheader()
-        self.tensorboard = SummaryWriter(str(out_dir / "tb"))
+        self.tensorboard = SummaryWriter(str(out_dir / "tb"), purge_step=start_step + 1 if start_step else None)
 
     def write(self, row: dict) -> None:
         self.writer.writerow({k: row.get(k, "") for k in self.FIELDS})
@@ -103,6 +117,50 @@ class RunLog:
         self.tensorboard.close()
 
 
+def _read_rows(path: Path) -> list[dict]:
+    """The rows of a progress.csv ([] when there is none); a cut-off last line is left out."""
+    if not path.exists():
+        return []
+    with path.open(newline="") as file:
+        return [row for row in csv.DictReader(file) if row.get("step") and row.get("wall_s")]
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped a run after its resume file was written (a KeyboardInterrupt,
+    so code that handles Ctrl-C handles this too)."""
+
+    def __init__(self, resume_file: Path, step: int):
+        super().__init__(f"interrupted at step {step}; {resume_file} written: "
+                         "run the same command to continue")
+        self.resume_file = resume_file
+        self.step = step
+
+
+@contextmanager
+def _stop_requests() -> Iterator[threading.Event]:
+    """While open, SIGINT and SIGTERM set the event instead of killing the process, so the
+    loop can finish its step and save; a second signal stops at once (KeyboardInterrupt).
+    Off the main thread, where Python cannot take signals, the event is never set."""
+    requested = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield requested
+        return
+
+    def on_signal(signum, frame) -> None:
+        if requested.is_set():
+            raise KeyboardInterrupt
+        requested.set()
+        print(f"sero: {signal.Signals(signum).name}: stopping after this step (again to stop at once)",
+              file=sys.stderr, flush=True)
+
+    previous = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield requested
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
 def _seed_everything(seed: int) -> np.random.Generator:
     torch.manual_seed(seed)
     return np.random.default_rng(seed)
@@ -110,13 +168,15 @@ def _seed_everything(seed: int) -> np.random.Generator:
 
 def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: ReplayBuffer,
          start_step: int, uncertainty=None) -> Agent:
-    """The interaction loop of both phases: act, store, update once per step, evaluate, save."""
+    """The interaction loop of both phases: act, store, update once per step, evaluate, save.
+
+    SIGINT or SIGTERM ends it after the current step with a resume file (``RunInterrupted``)."""
     rng = _seed_everything(options.seed + start_step)
     env = make_env(options.task, variant)
     eval_env = make_env(options.task, variant)
     env.action_space.seed(options.seed + start_step)
     options.out_dir.mkdir(parents=True, exist_ok=True)
-    log = RunLog(options.out_dir)
+    log = RunLog(options.out_dir, start_step)
     obs, info = env.reset(seed=options.seed + start_step)
     in_distribution = info["in_distribution"]
     d_u = uncertainty(obs) if uncertainty else 0.0
@@ -125,40 +185,44 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
     bar = tqdm(total=options.steps, initial=start_step, disable=not options.progress,
                desc=f"{method} {options.task}", unit="step", smoothing=0.05,
                mininterval=1.0 if sys.stderr.isatty() else 60.0)
-    try:
-        for step in range(start_step, options.steps):
-            if step < options.random_steps:
-                action = env.action_space.sample()
-            else:
-                action = agent.act(obs, deterministic=False)
-            next_obs, _, terminated, truncated, info = env.step(action)
-            next_d_u = uncertainty(next_obs) if uncertainty else 0.0
-            replay.add(obs, action, next_obs, info["task_reward"], terminated, in_distribution, d_u, next_d_u)
-            obs, in_distribution, d_u = next_obs, info["in_distribution"], next_d_u
-            if terminated or truncated:
-                obs, info = env.reset()
-                in_distribution = info["in_distribution"]
-                d_u = uncertainty(obs) if uncertainty else 0.0
-            if len(replay) >= options.batch_size:
-                losses = agent.learner.update(replay.sample(options.batch_size, rng))
-            done = step + 1
-            bar.update(1)
-            if done % options.eval_every == 0 or done == options.steps:
-                returns, _ = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done)
-                elapsed = time.perf_counter() - started
-                log.write({"step": done, "eval_return_mean": float(np.mean(returns)),
-                           "eval_return_std": float(np.std(returns)), "episodes": len(returns),
-                           "updates": agent.learner.updates, "alpha": agent.learner.alpha,
-                           "critic_loss": losses.get("critic_loss", float("nan")),
-                           "policy_loss": losses.get("policy_loss", float("nan")),
-                           "steps_per_s": (done - start_step) / elapsed, "wall_s": elapsed})
-                bar.set_postfix(eval_return=f"{np.mean(returns):.1f}", alpha=f"{agent.learner.alpha:.3f}")
-            if done % options.save_every == 0 and done < options.steps:
-                agent.save(options.out_dir / RESUME_FILE, method, replay, extra=_resume_extra(options, done))
-    finally:
-        bar.close()
-        log.close()
-    agent.save(options.out_dir / RESUME_FILE, method, replay, extra=_resume_extra(options, options.steps))
+    resume_file = options.out_dir / RESUME_FILE
+    with _stop_requests() as stop_requested:
+        try:
+            for step in range(start_step, options.steps):
+                if step < options.random_steps:
+                    action = env.action_space.sample()
+                else:
+                    action = agent.act(obs, deterministic=False)
+                next_obs, _, terminated, truncated, info = env.step(action)
+                next_d_u = uncertainty(next_obs) if uncertainty else 0.0
+                replay.add(obs, action, next_obs, info["task_reward"], terminated, in_distribution, d_u, next_d_u)
+                obs, in_distribution, d_u = next_obs, info["in_distribution"], next_d_u
+                if terminated or truncated:
+                    obs, info = env.reset()
+                    in_distribution = info["in_distribution"]
+                    d_u = uncertainty(obs) if uncertainty else 0.0
+                if len(replay) >= options.batch_size:
+                    losses = agent.learner.update(replay.sample(options.batch_size, rng))
+                done = step + 1
+                bar.update(1)
+                if done % options.eval_every == 0 or done == options.steps:
+                    returns, _ = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done)
+                    elapsed = time.perf_counter() - started
+                    log.write({"step": done, "eval_return_mean": float(np.mean(returns)),
+                               "eval_return_std": float(np.std(returns)), "episodes": len(returns),
+                               "updates": agent.learner.updates, "alpha": agent.learner.alpha,
+                               "critic_loss": losses.get("critic_loss", float("nan")),
+                               "policy_loss": losses.get("policy_loss", float("nan")),
+                               "steps_per_s": (done - start_step) / elapsed, "wall_s": elapsed})
+                    bar.set_postfix(eval_return=f"{np.mean(returns):.1f}", alpha=f"{agent.learner.alpha:.3f}")
+                if done < options.steps and (done % options.save_every == 0 or stop_requested.is_set()):
+                    agent.save(resume_file, method, replay, extra=_resume_extra(options, done))
+                    if stop_requested.is_set():
+                        raise RunInterrupted(resume_file, done)
+        finally:
+            bar.close()
+            log.close()
+    agent.save(resume_file, method, replay, extra=_resume_extra(options, options.steps))
     return agent
 
 
@@ -211,7 +275,8 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
 
     The resume file must hold the requested run: the task, seed, replay capacity, batch
     size and bf16 setting of ``options``, the phase's own ``requested`` settings (see ``_check_resume``) and,
-    for retraining, the trained policy ``started_from``. Nothing is written before that.
+    for retraining, the trained policy ``started_from``. A new run needs a directory without
+    another run's log. Nothing is written before these checks.
     """
     resume = options.out_dir / RESUME_FILE
     task = get_task(options.task).spec
@@ -228,6 +293,10 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
         step = int(header.extra.get("run_step", 0))
         print(f"resuming {resume} at step {step} ({len(replay)} transitions, {agent.learner.updates} updates)")
         return agent, replay, step
+    progress = options.out_dir / "progress.csv"
+    if _read_rows(progress):
+        raise FileExistsError(f"{progress} logs a run that has no {RESUME_FILE} to continue from; use a new "
+                              "--out, or remove that file to start over there")
     return build(), replay, 0
 
 

@@ -361,3 +361,64 @@ def test_retrain_from_a_checkpoint_without_sigma_max_exits_2_saying_so(trained: 
     error = capsys.readouterr().err
     assert error.startswith(f"sero: error: {trained / RESUME_FILE}: checkpoint has no sigma_max"), error
     assert "mid-training resume" in error and not out.exists()
+
+
+# -- stopping and restarting ------------------------------------------------------------------
+
+def test_sigterm_stops_a_run_with_a_resume_file_and_the_same_command_continues(tmp_path: Path) -> None:
+    """A real `sero train` process: SIGTERM ends it after the step it is in, exit 130, with a
+    resume file at that step; the same command then continues from there."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    argv = ["train", "--task", "hopper", "--random-steps", "100", "--eval-every", "100", "--hidden", "32",
+            "--mc-samples", "5", "--out", str(out), *TINY]
+    process = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", *argv, "--steps", "1000000"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "progress.csv").exists() or len(_rows(out / "progress.csv")) < 2:
+            assert process.poll() is None and time.monotonic() < deadline, process.communicate()
+            time.sleep(0.2)
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 130, stderr
+    step = read_header(out / RESUME_FILE).extra["run_step"]
+    assert 200 <= step < 1_000_000
+    assert f"interrupted at step {step}; {out / RESUME_FILE} written" in stderr
+    assert not (out / FINAL_FILE).exists()
+
+    assert cli.main([*argv, "--steps", str(step + 50)]) == 0
+    assert read_header(out / FINAL_FILE).training_steps == step + 50
+    steps = [int(r["step"]) for r in _rows(out / "progress.csv")]
+    assert steps == [*range(100, step + 1, 100), step + 50]
+
+
+def test_a_resumed_run_drops_the_rows_logged_after_its_resume_file(trained: Path, tmp_path: Path) -> None:
+    """Rows past the resume file's step come from the part of a run that was cut off (a
+    killed process): they are logged again when the run redoes those steps."""
+    out = _copy_run(trained, tmp_path)
+    lost = {**_rows(out / "progress.csv")[-1], "step": "450", "eval_return_mean": "-1"}
+    with (out / "progress.csv").open("a", newline="") as file:
+        csv.DictWriter(file, fieldnames=RunLog.FIELDS).writerow(lost)
+    assert cli.main(["train", "--task", "hopper", "--out", str(out), *TRAIN_RUN[:1], "500", *TRAIN_RUN[2:]]) == 0
+    rows = _rows(out / "progress.csv")
+    assert [int(r["step"]) for r in rows] == [150, 300, 450, 500]
+    assert float(rows[2]["eval_return_mean"]) != -1
+
+
+def test_a_new_run_where_another_run_logged_exits_2_and_leaves_it(trained: Path, tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture) -> None:
+    out = _copy_run(trained, tmp_path)
+    (out / RESUME_FILE).unlink()
+    before = _snapshot(out)
+    assert cli.main(["train", "--task", "hopper", "--out", str(out), *TRAIN_RUN]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"sero: error: {out / 'progress.csv'} logs a run that has no {RESUME_FILE}")
+    assert "use a new --out" in error
+    assert _snapshot(out) == before
