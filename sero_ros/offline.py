@@ -82,8 +82,8 @@ class RunLog:
     """progress.csv plus TensorBoard scalars of one run.
 
     A run resumed at ``start_step`` keeps the rows up to that step and drops later ones:
-    they were logged after the resume file was written, by the part of the run that is lost
-    and is about to be run again. TensorBoard hides them likewise (``purge_step``).
+    they were logged after the resume file was written, by the part of the run that was
+    cut off and is about to be run again. TensorBoard hides them likewise (``purge_step``).
     """
 
     FIELDS = ("step", "eval_return_mean", "eval_return_std", "episodes", "updates", "alpha",
@@ -93,12 +93,14 @@ class RunLog:
         from torch.utils.tensorboard import SummaryWriter
 
         self.path = out_dir / "progress.csv"
-        kept = [row for row in _read_rows(self.path) if int(row["step"]) <= start_step]
+        # Per step the last row logged is the one of the run that went on (a log written
+        # before this rule may hold a lost part's rows twice).
+        kept = {int(row["step"]): row for row in _read_rows(self.path) if int(row["step"]) <= start_step}
         scratch = self.path.with_suffix(".csv.tmp")
         with scratch.open("w", newline="") as file:
             writer = csv.DictWriter(file, fieldnames=self.FIELDS)
             writer.writeheader()
-            writer.writerows(kept)
+            writer.writerows(row for _, row in sorted(kept.items()))
         os.replace(scratch, self.path)
         self.file = self.path.open("a", newline="")
         self.writer = csv.DictWriter(self.file, fieldnames=self.FIELDS)

@@ -403,9 +403,11 @@ def test_a_resumed_run_drops_the_rows_logged_after_its_resume_file(trained: Path
     """Rows past the resume file's step come from the part of a run that was cut off (a
     killed process): they are logged again when the run redoes those steps."""
     out = _copy_run(trained, tmp_path)
-    lost = {**_rows(out / "progress.csv")[-1], "step": "450", "eval_return_mean": "-1"}
+    first, last = _rows(out / "progress.csv")
     with (out / "progress.csv").open("a", newline="") as file:
-        csv.DictWriter(file, fieldnames=RunLog.FIELDS).writerow(lost)
+        writer = csv.DictWriter(file, fieldnames=RunLog.FIELDS)
+        writer.writerow({**last, "step": "450", "eval_return_mean": "-1"})  # cut off after its resume file
+        writer.writerow(first)  # as a log from before this rule has it: a step redone, logged twice
     assert cli.main(["train", "--task", "hopper", "--out", str(out), *TRAIN_RUN[:1], "500", *TRAIN_RUN[2:]]) == 0
     rows = _rows(out / "progress.csv")
     assert [int(r["step"]) for r in rows] == [150, 300, 450, 500]
