@@ -396,7 +396,7 @@ def test_sigterm_stops_a_run_with_a_resume_file_and_the_same_command_continues(t
     assert cli.main([*argv, "--steps", str(step + 50)]) == 0
     assert read_header(out / FINAL_FILE).training_steps == step + 50
     steps = [int(r["step"]) for r in _rows(out / "progress.csv")]
-    assert steps == [*range(100, step + 1, 100), step + 50]
+    assert steps == sorted({*range(100, step + 51, 100), step + 50})   # every 100 steps and the last
 
 
 def test_a_resumed_run_drops_the_rows_logged_after_its_resume_file(trained: Path, tmp_path: Path) -> None:
