@@ -210,6 +210,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{args.task:<14}{normal['mean']:>12.1f} +- {normal['std']:<7.1f}"
                       f"{ood['mean']:>12.1f} +- {ood['std']:<7.1f}"
                       f"{ood['task_reward_mean']:>12.1f} +- {ood['task_reward_std']:<7.1f}")
+                if "uncertainty_distance" in normal:
+                    for name, variant in (("Normal", normal), ("OOD", ood)):
+                        spread = variant["uncertainty_distance"]
+                        print(f"d^u on {name:<7} median {spread['median']:.3f}, p99 {spread['p99']:.3f}, "
+                              f"max {spread['max']:.3f}; above {spread['threshold']:g} at "
+                              f"{100 * spread['fraction_above_threshold']:.1f}% of {spread['states']} states")
         elif args.command == "render":
             from sero_ros.render import render_episode
 

@@ -13,7 +13,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from sero_ros.core.agent import Agent, AgentSpec
 from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_checkpoint, read_header
-from sero_ros.core.learner import method_config
+from sero_ros.core.learner import LearnerConfig, method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import sigma_max_over
 from sero_ros.tasks import get_task
@@ -61,21 +61,36 @@ def agent_spec_for(task_name: str, env: SeROEnv, **sizes) -> AgentSpec:
                      action_high=tuple(float(x) for x in env.action_space.high), **sizes)
 
 
-def evaluate(agent: Agent, env: SeROEnv, episodes: int, seed: int) -> tuple[list[float], list[float]]:
-    """Deterministic episodes: their returns under the env's reward (OOD states score 0 in the
-    OOD task) and under the raw task reward r^e (what the study's Table 1 reports)."""
-    returns, task_returns = [], []
+@dataclass
+class Evaluation:
+    """What deterministic episodes scored, per episode, and d^u along them when asked for."""
+
+    returns: list[float]
+    """Under the env's reward (OOD states score 0 in the OOD task)."""
+    task_returns: list[float]
+    """Under the raw task reward r^e (what the study's Table 1 reports)."""
+    uncertainty_distances: list[float]
+    """d^u of every state the episodes visited, in order; empty unless asked for."""
+
+
+def evaluate(agent: Agent, env: SeROEnv, episodes: int, seed: int,
+             uncertainty: Callable[[np.ndarray], float] | None = None) -> Evaluation:
+    """Deterministic episodes from resets seeded ``seed``, ``seed + 1``, ...; ``uncertainty``
+    (d^u of an observation), when given, is recorded at every state before the agent acts."""
+    evaluation = Evaluation([], [], [])
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
         total, task_total, done = 0.0, 0.0, False
         while not done:
+            if uncertainty is not None:
+                evaluation.uncertainty_distances.append(uncertainty(obs))
             obs, reward, terminated, truncated, info = env.step(agent.act(obs, deterministic=True))
             total += reward
             task_total += info["task_reward"]
             done = terminated or truncated
-        returns.append(total)
-        task_returns.append(task_total)
-    return returns, task_returns
+        evaluation.returns.append(total)
+        evaluation.task_returns.append(task_total)
+    return evaluation
 
 
 class RunLog:
@@ -208,7 +223,7 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
                 done = step + 1
                 bar.update(1)
                 if done % options.eval_every == 0 or done == options.steps:
-                    returns, _ = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done)
+                    returns = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done).returns
                     elapsed = time.perf_counter() - started
                     log.write({"step": done, "eval_return_mean": float(np.mean(returns)),
                                "eval_return_std": float(np.std(returns)), "episodes": len(returns),
@@ -356,15 +371,28 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
 
 def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: int = 0) -> dict:
     """Mean and std of the return on the Normal and the OOD task (the study's Table 1 layout),
-    with OOD states zeroed (the env's reward) and under the raw task reward."""
+    with OOD states zeroed (the env's reward) and under the raw task reward; and how d^u is
+    spread over the visited states (what an uncertainty threshold would see)."""
     task = get_task(task_name)
     agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size)
     _seed_everything(seed)
+    # d^u's dropout masks come from a generator of their own, so the episodes (whose policy
+    # draws dropout from torch's global one) are the same with or without it.
+    estimator = (agent.uncertainty_estimator(torch.Generator().manual_seed(seed))
+                 if agent.sigma_max is not None else None)
+    threshold = LearnerConfig().uncertainty_threshold
     result = {"checkpoint": str(checkpoint), "task": task_name, "episodes": episodes,
               "training_steps": header.training_steps, "method": header.method}
     for variant in ("normal", "ood"):
-        returns, task_returns = evaluate(agent, make_env(task_name, variant), episodes, seed)
-        result[variant] = {"mean": float(np.mean(returns)), "std": float(np.std(returns)),
-                           "task_reward_mean": float(np.mean(task_returns)),
-                           "task_reward_std": float(np.std(task_returns))}
+        evaluation = evaluate(agent, make_env(task_name, variant), episodes, seed,
+                              (lambda obs: float(estimator(torch.as_tensor(obs)))) if estimator else None)
+        result[variant] = {"mean": float(np.mean(evaluation.returns)), "std": float(np.std(evaluation.returns)),
+                           "task_reward_mean": float(np.mean(evaluation.task_returns)),
+                           "task_reward_std": float(np.std(evaluation.task_returns))}
+        if estimator is not None:
+            distances = np.asarray(evaluation.uncertainty_distances)
+            result[variant]["uncertainty_distance"] = {
+                "states": len(distances), "median": float(np.median(distances)),
+                "p99": float(np.percentile(distances, 99)), "max": float(distances.max()),
+                "threshold": threshold, "fraction_above_threshold": float(np.mean(distances > threshold))}
     return result

@@ -203,9 +203,35 @@ def test_eval_prints_both_tasks(trained: Path, capsys: pytest.CaptureFixture) ->
     assert result["task"] == "hopper" and result["training_steps"] == 300 and result["episodes"] == 1
     for variant in ("normal", "ood"):
         assert np.isfinite(result[variant]["mean"]) and result[variant]["std"] == 0.0
+        spread = result[variant]["uncertainty_distance"]
+        assert spread["states"] >= 1 and 0.0 <= spread["median"] <= spread["p99"] <= spread["max"] <= 1.0
+        assert spread["threshold"] == 0.4 and 0.0 <= spread["fraction_above_threshold"] <= 1.0
+    assert result["ood"]["uncertainty_distance"]["states"] == 1000   # lying down it never gets up: the time limit
     assert cli.main(["eval", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--episodes", "1"]) == 0
     table = capsys.readouterr().out
     assert "Normal" in table and "OOD" in table and "hopper" in table
+    assert "d^u on Normal  median" in table and "of 1000 states" in table
+
+
+def test_recording_d_u_leaves_the_evaluation_episodes_as_they_were(trained: Path) -> None:
+    """The episodes' policy draws dropout from torch's global generator; d^u with its own
+    generator does not touch it, with the global one it would."""
+    from sero_ros.core.agent import Agent
+    from sero_ros.offline import evaluate
+
+    agent, _ = Agent.load(trained / FINAL_FILE, "hopper", 11, 3)
+    env = make_env("hopper", "normal")
+
+    def returns(estimator) -> list[float]:
+        torch.manual_seed(5)
+        uncertainty = (lambda obs: float(estimator(torch.as_tensor(obs)))) if estimator else None
+        evaluation = evaluate(agent, env, 2, seed=0, uncertainty=uncertainty)
+        assert bool(evaluation.uncertainty_distances) == (estimator is not None)
+        return evaluation.returns
+
+    alone = returns(None)
+    assert returns(agent.uncertainty_estimator(torch.Generator().manual_seed(0))) == alone
+    assert returns(agent.uncertainty_estimator()) != alone
 
 
 def test_eval_on_the_wrong_task_exits_2_naming_both(trained: Path, capsys: pytest.CaptureFixture) -> None:

@@ -75,12 +75,13 @@ class Agent:
         self.learner.policy_org = self.policy_org
         self.learner.set_config(**config.as_dict())
 
-    def uncertainty_estimator(self) -> UncertaintyEstimator:
-        """d^u under pi_org (or the current policy before retraining) and sigma_max."""
+    def uncertainty_estimator(self, generator: torch.Generator | None = None) -> UncertaintyEstimator:
+        """d^u under pi_org (or the current policy before retraining) and sigma_max; dropout
+        masks from ``generator`` (torch's global generator when None)."""
         if self.sigma_max is None:
             raise ValueError("the agent has no sigma_max: train it first (sero train) to get one")
         reference = self.policy_org if self.policy_org is not None else self.policy
-        return UncertaintyEstimator(reference, self.sigma_max, self.spec.mc_samples)
+        return UncertaintyEstimator(reference, self.sigma_max, self.spec.mc_samples, generator)
 
     # -- checkpoints --------------------------------------------------------------------
     def state_tensors(self, replay: ReplayBuffer | None = None) -> dict[str, torch.Tensor]:

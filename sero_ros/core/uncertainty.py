@@ -82,12 +82,16 @@ def sigma_max_over(policy: GaussianPolicy, states: torch.Tensor, n_samples: int 
 class UncertaintyEstimator:
     """d^u of states under a frozen policy pi_org and a frozen sigma_max."""
 
-    def __init__(self, policy_org: GaussianPolicy, sigma_max: torch.Tensor, n_samples: int = 30):
+    def __init__(self, policy_org: GaussianPolicy, sigma_max: torch.Tensor, n_samples: int = 30,
+                 generator: torch.Generator | None = None):
         if sigma_max.shape != (policy_org.hidden_size,):
             raise ValueError(f"sigma_max must have shape ({policy_org.hidden_size},), got {tuple(sigma_max.shape)}")
         self.policy_org = policy_org
         self.sigma_max = sigma_max
         self.n_samples = n_samples
+        self.generator = generator
+        """Where the dropout masks come from; None: torch's global generator."""
 
     def __call__(self, obs: torch.Tensor) -> torch.Tensor:
-        return uncertainty_distance(mc_dropout_variance(self.policy_org, obs, self.n_samples), self.sigma_max)
+        variance = mc_dropout_variance(self.policy_org, obs, self.n_samples, self.generator)
+        return uncertainty_distance(variance, self.sigma_max)
