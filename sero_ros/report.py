@@ -94,6 +94,9 @@ class EvalResult:
     ood_raw: Stat
     method: str = ""
     """The checkpoint's method: sac (trained) or the retraining method."""
+    uncertainty: dict[str, tuple[float, float]] | None = None
+    """d^u along the episodes per variant ("normal", "ood"): (median, p99); None in files
+    written before `sero eval` recorded it."""
 
 
 @dataclass
@@ -189,11 +192,15 @@ def read_eval(path: Path) -> EvalResult:
 
     steps = payload.get("training_steps") if isinstance(payload, dict) else None
     method = payload.get("method") if isinstance(payload, dict) else None
+    normal = Stat(number("normal", "mean"), number("normal", "std"))  # checks payload["normal"] is a dict
+    uncertainty = None
+    if "uncertainty_distance" in payload["normal"]:
+        uncertainty = {variant: (number(variant, "uncertainty_distance", "median"),
+                                 number(variant, "uncertainty_distance", "p99")) for variant in ("normal", "ood")}
     return EvalResult(path, int(steps) if isinstance(steps, (int, float)) else None, int(number("episodes")),
-                      Stat(number("normal", "mean"), number("normal", "std")),
-                      Stat(number("ood", "mean"), number("ood", "std")),
+                      normal, Stat(number("ood", "mean"), number("ood", "std")),
                       Stat(number("ood", "task_reward_mean"), number("ood", "task_reward_std")),
-                      method if isinstance(method, str) else "")
+                      method if isinstance(method, str) else "", uncertainty)
 
 
 def load_results(directory: Path) -> Results:
@@ -381,13 +388,15 @@ def table1(results: Results) -> str:
         study_cells = [_study(study[0]), _study(study[1])] if study else ["", ""]
         result = results.evals.get(task)
         if result is None:
-            rows.append([_title(task), "not evaluated yet", "", "", ""] + study_cells)
+            rows.append([_title(task), "not evaluated yet", "", "", ""] + study_cells + [""])
             continue
         steps = kilo(result.training_steps) if result.training_steps is not None else "?"
+        uncertainty = (" / ".join(f"{median:.2f} ({p99:.2f})" for median, p99 in result.uncertainty.values())
+                       if result.uncertainty else "")
         rows.append([_title(task), steps, mean_std(result.normal), mean_std(result.ood),
-                     mean_std(result.ood_raw)] + study_cells)
+                     mean_std(result.ood_raw)] + study_cells + [uncertainty])
     return _table(["robot", "training steps", "Normal", "OOD", "OOD, raw r^e",
-                   "study (1M steps): Normal", "study: OOD, raw r^e"], rows)
+                   "study (1M steps): Normal", "study: OOD, raw r^e", "d^u median (p99): Normal / OOD"], rows)
 
 
 def retrained_table(results: Results) -> str:

@@ -111,8 +111,22 @@ def test_reach_falls_back_to_the_training_curve_without_eval_json(docs: Path) ->
 def test_table1_from_eval_json_with_the_study_numbers(docs: Path) -> None:
     results = report.load_results(docs / "results")
     table = report.table1(results)
-    assert "| HalfCheetah | 300k | 1000 ± 20 | 0.0 ± 0.0 | -500.0 ± 2.5 | 11896 | -635 |" in table
-    assert "| Ant | not evaluated yet |  |  |  | 5555 | 0.86 |" in table
+    assert "| HalfCheetah | 300k | 1000 ± 20 | 0.0 ± 0.0 | -500.0 ± 2.5 | 11896 | -635 |  |" in table
+    assert "| Ant | not evaluated yet |  |  |  | 5555 | 0.86 |  |" in table
+
+
+def test_table1_shows_d_u_along_the_episodes_when_the_eval_recorded_it(docs: Path) -> None:
+    path = docs / "results" / "eval_half_cheetah.json"
+    payload = json.loads(path.read_text())
+    payload["normal"]["uncertainty_distance"] = {"median": 0.0839, "p99": 0.2387}
+    payload["ood"]["uncertainty_distance"] = {"median": 1.0, "p99": 1.0}
+    path.write_text(json.dumps(payload))
+    table = report.table1(report.load_results(docs / "results"))
+    assert "| -635 | 0.08 (0.24) / 1.00 (1.00) |" in table
+    del payload["ood"]["uncertainty_distance"]["p99"]
+    path.write_text(json.dumps(payload))
+    with pytest.raises(report.ReportError, match="missing key ood.uncertainty_distance.p99"):
+        report.load_results(docs / "results")
 
 
 def test_retrained_policy_beside_the_trained_one_not_in_table1(docs: Path) -> None:
