@@ -3,7 +3,7 @@
 # One section per node (keys are node names). lambda (aux_coef) and c (upc_coef) are the
 # study's values for this robot (SERO_METHOD.md). The checkpoint is left to the command
 # line ('-p checkpoint:=...'), and must be given: no ant checkpoint is shipped (only
-# half_cheetah and hopper are); `sero train --task ant` writes one (runs/.../final.safetensors).
+# half_cheetah, hopper and walker2d are); `sero train --task ant` writes one (runs/.../final.safetensors).
 policy_node:
   ros__parameters:
     task: ant

@@ -2,8 +2,7 @@
 #   ros2 run sero_ros policy_node --ros-args --params-file params/walker2d.yaml
 # One section per node (keys are node names). lambda (aux_coef) and c (upc_coef) are the
 # study's values for this robot (SERO_METHOD.md). The checkpoint is left to the command
-# line ('-p checkpoint:=...'), and must be given: no walker2d checkpoint is shipped (only
-# half_cheetah and hopper are); `sero train --task walker2d` writes one (runs/.../final.safetensors).
+# line ('-p checkpoint:=...'); empty means the shipped checkpoints/walker2d.safetensors.
 policy_node:
   ros__parameters:
     task: walker2d
