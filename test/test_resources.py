@@ -22,3 +22,15 @@ def test_missing_file_without_ament_environment_gives_the_source_path(monkeypatc
 def test_parameter_arguments_are_written_as_yaml_reads_them() -> None:
     assert resources.parameter_arguments({"reset_service": "", "lockstep": False, "rate_hz": 20.0, "seed": 3}) == [
         "-p", "reset_service:=''", "-p", "lockstep:=false", "-p", "rate_hz:=20.0", "-p", "seed:=3"]
+
+
+def test_every_shipped_checkpoint_loads_for_its_robot_with_sigma_max() -> None:
+    """The trained policies in checkpoints/ (issue 4: 300k training steps at least)."""
+    from sero_ros.core.checkpoint import load_checkpoint
+
+    shipped = sorted((resources._SOURCE_ROOT / "checkpoints").glob("*.safetensors"))
+    assert {path.stem for path in shipped} >= {"half_cheetah", "half_cheetah_retrained", "hopper", "walker2d"}
+    for path in shipped:
+        header, tensors = load_checkpoint(path, task=path.stem.removesuffix("_retrained"))
+        assert tensors["sigma_max"].shape == (header.hidden_size,) and (tensors["sigma_max"] > 0).any(), path
+        assert header.training_steps >= 300_000, path
