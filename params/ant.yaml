@@ -2,8 +2,7 @@
 #   ros2 run sero_ros policy_node --ros-args --params-file params/ant.yaml
 # One section per node (keys are node names). lambda (aux_coef) and c (upc_coef) are the
 # study's values for this robot (SERO_METHOD.md). The checkpoint is left to the command
-# line ('-p checkpoint:=...'), and must be given: no ant checkpoint is shipped (only
-# half_cheetah, hopper and walker2d are); `sero train --task ant` writes one (runs/.../final.safetensors).
+# line ('-p checkpoint:=...'); empty means the shipped checkpoints/ant.safetensors.
 policy_node:
   ros__parameters:
     task: ant

@@ -29,7 +29,7 @@ def test_every_shipped_checkpoint_loads_for_its_robot_with_sigma_max() -> None:
     from sero_ros.core.checkpoint import load_checkpoint
 
     shipped = sorted((resources._SOURCE_ROOT / "checkpoints").glob("*.safetensors"))
-    assert {path.stem for path in shipped} >= {"half_cheetah", "half_cheetah_retrained", "hopper", "walker2d"}
+    assert {path.stem for path in shipped} >= {"half_cheetah", "half_cheetah_retrained", "hopper", "walker2d", "ant"}
     for path in shipped:
         header, tensors = load_checkpoint(path, task=path.stem.removesuffix("_retrained"))
         assert tensors["sigma_max"].shape == (header.hidden_size,) and (tensors["sigma_max"] > 0).any(), path
