@@ -255,3 +255,21 @@ def test_cli_report(docs: Path, capsys) -> None:
     assert "rewrote" in capsys.readouterr().out
     assert main(["report", "--results", str(docs / "nope"), "--doc", str(docs / "RESULTS.md")]) == 2
     assert "sero: error: results directory" in capsys.readouterr().err
+
+
+def test_the_committed_results_page_is_what_the_committed_data_gives(tmp_path: Path) -> None:
+    """docs/RESULTS.md's generated tables come from docs/results as committed (issue 4:
+    `sero report` rebuilds them), so a collect without a rebuild, or a hand edit inside a
+    marker, shows here."""
+    import shutil
+
+    committed = Path(__file__).resolve().parent.parent / "docs"
+    copy = Path(shutil.copytree(committed, tmp_path / "docs", ignore=shutil.ignore_patterns("*.png", "*.gif")))
+    for plotted in (copy / "media").glob("*.csv"):
+        plotted.unlink()
+    report.build_report(copy / "results", copy / "RESULTS.md")
+    assert (copy / "RESULTS.md").read_text() == (committed / "RESULTS.md").read_text()
+    rebuilt = sorted((copy / "media").glob("*.csv"))      # the numbers behind each figure
+    assert [p.name for p in rebuilt] == sorted(p.name for p in (committed / "media").glob("*.csv"))
+    for plotted in rebuilt:
+        assert plotted.read_text() == (committed / "media" / plotted.name).read_text(), plotted.name
