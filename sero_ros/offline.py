@@ -26,7 +26,7 @@ from sero_ros.core.agent import Agent, AgentSpec
 from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_checkpoint, read_header
 from sero_ros.core.learner import LearnerConfig, method_config
 from sero_ros.core.replay import ReplayBuffer
-from sero_ros.core.uncertainty import sigma_max_over
+from sero_ros.core.uncertainty import UncertaintyEstimator, sigma_max_over
 from sero_ros.tasks import get_task
 from sim_bridge.envs import SeROEnv, make_env
 
@@ -71,6 +71,11 @@ class Evaluation:
     """Under the raw task reward r^e (what the study's Table 1 reports)."""
     uncertainty_distances: list[float]
     """d^u of every state the episodes visited, in order; empty unless asked for."""
+
+
+def _observation_distance(estimator: UncertaintyEstimator) -> Callable[[np.ndarray], float]:
+    """d^u of an env observation, as a float."""
+    return lambda obs: float(estimator(torch.as_tensor(obs)))
 
 
 def evaluate(agent: Agent, env: SeROEnv, episodes: int, seed: int,
@@ -359,12 +364,7 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
     agent, replay, start = _resume_or_new(options, build, {"method": ("--method", method),
                                                            "UPC divergence": ("--divergence", divergence)},
                                           started_from=checkpoint)
-    estimator = agent.uncertainty_estimator()
-
-    def uncertainty(obs: np.ndarray) -> float:
-        return float(estimator(torch.as_tensor(obs)))
-
-    agent = _run(agent, method, options, "ood", replay, start, uncertainty)
+    agent = _run(agent, method, options, "ood", replay, start, _observation_distance(agent.uncertainty_estimator()))
     return agent.save(options.out_dir / FINAL_FILE, method, extra={"seed": options.seed,
                                                                    "checkpoint": str(checkpoint)})
 
@@ -385,7 +385,7 @@ def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: i
               "training_steps": header.training_steps, "method": header.method}
     for variant in ("normal", "ood"):
         evaluation = evaluate(agent, make_env(task_name, variant), episodes, seed,
-                              (lambda obs: float(estimator(torch.as_tensor(obs)))) if estimator else None)
+                              _observation_distance(estimator) if estimator else None)
         result[variant] = {"mean": float(np.mean(evaluation.returns)), "std": float(np.std(evaluation.returns)),
                            "task_reward_mean": float(np.mean(evaluation.task_returns)),
                            "task_reward_std": float(np.std(evaluation.task_returns))}
