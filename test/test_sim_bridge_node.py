@@ -36,7 +36,7 @@ from sim_bridge.simulation import Simulation
 NODE = "sim_bridge.sim_bridge_node"
 FAST = {"diagnostics_period_s": 0.2, "republish_period_s": 0.2}
 """Shorter periods than the defaults, so the tests wait less."""
-START_TIMEOUT = 20.0  # a loaded machine may take a while to start a process
+START_TIMEOUT = 60.0  # process start: the ROS wheels re-exec, MuJoCo loads (slow on a busy machine)
 
 
 class Bridge:
@@ -314,8 +314,8 @@ def test_sigint_and_sigterm_end_the_node_cleanly(ros_domain: Callable[[], RosCli
     # Free running fast, so the signal most likely comes while a step is being published.
     processes = {sig: launch(NODE, ros=client, task="ant", lockstep=False, rate_hz=500.0)
                  for sig, client in clients.items()}
-    for client in clients.values():
-        client.inbox(JointState, JOINT_STATES_TOPIC).wait(timeout=START_TIMEOUT)  # up and spinning
+    for sig, client in clients.items():
+        Bridge(client, processes[sig], "ant")  # up and spinning (or its output in the error)
     for sig, process in processes.items():
         started = time.monotonic()
         assert process.stop(sig, timeout=2.0) == 0, process.output()
