@@ -31,9 +31,11 @@ retrain() {  # task method seed checkpoint
 
 case "${1:-}" in
   a)  # HalfCheetahOOD from the shipped checkpoint, Walker2d's training phase, more seeds
+      # (SeRO and SAC-zero first: the study's claims rest on those two)
     for method in sero sac-zero sac-env sero-oc; do retrain half_cheetah $method 0 checkpoints/half_cheetah.safetensors; done
     train walker2d 300000
     for seed in 1 2; do for method in sero sac-zero; do retrain half_cheetah $method $seed checkpoints/half_cheetah.safetensors; done; done
+    for seed in 1 2; do for method in sero-oc sac-env; do retrain half_cheetah $method $seed checkpoints/half_cheetah.safetensors; done; done
     ;;
   b)  # Hopper: training phase, HopperOOD from that checkpoint, Ant's training phase (the longest
       # run, so before the last HopperOOD method); more seeds
@@ -42,6 +44,7 @@ case "${1:-}" in
     train ant 300000
     retrain hopper sero-oc 0 runs/hopper-sac-seed0/final.safetensors
     for seed in 1 2; do for method in sero sac-zero; do retrain hopper $method $seed runs/hopper-sac-seed0/final.safetensors; done; done
+    for seed in 1 2; do for method in sero-oc sac-env; do retrain hopper $method $seed runs/hopper-sac-seed0/final.safetensors; done; done
     ;;
   *) echo "usage: $0 a|b" >&2; exit 2 ;;
 esac
