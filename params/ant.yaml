@@ -6,7 +6,7 @@
 policy_node:
   ros__parameters:
     task: ant
-    uncertainty_threshold: 0.4      # epsilon: d^u above it -> retraining (run-time)
+    uncertainty_threshold: 0.3      # epsilon (the study: 0.3 for Ant): d^u above it -> retraining (run-time)
     ood_confirm_states: 3           # states in a row above epsilon before the automatic switch
     retraining_enabled: true        # switch to retraining by itself (run-time)
     in_distribution_exit_s: 10.0    # back to task after this long in-distribution; 0: never (run-time)
@@ -33,7 +33,7 @@ policy_node:
 ood_monitor_node:
   ros__parameters:
     task: ant
-    uncertainty_threshold: 0.4
+    uncertainty_threshold: 0.3
     hysteresis: 0.05
     mc_samples: 30
 

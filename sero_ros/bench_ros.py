@@ -100,7 +100,6 @@ DRAIN_S = 3.5
 REPUBLISH_S = 30.0
 LATE_DELIVERY_NS = 500_000_000
 TINY_TRAINING_STEPS = 600
-UNCERTAINTY_THRESHOLD = 0.4
 
 # Fast DDS announces a new participant a few times at startup and then every 3 s; on a busy
 # machine the first announcements are often missed and a node is found seconds late. The
@@ -351,7 +350,7 @@ def _learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
     return {"checkpoint": checkpoint, "initial_mode": "retraining", "retraining_enabled": True,
             "in_distribution_exit_s": 0.0, "criterion": "own", "divergence": "sampled",
             "aux_coef": float(spec.aux_coef), "upc_coef": float(spec.upc_coef),
-            "uncertainty_threshold": UNCERTAINTY_THRESHOLD, "mc_samples": options.mc_samples,
+            "uncertainty_threshold": spec.own_criterion_epsilon, "mc_samples": options.mc_samples,
             "updates_per_step": float(options.updates_per_step), "batch_size": options.batch_size,
             "replay_capacity": options.replay_capacity, "publish_every_updates": options.publish_every,
             "torch_threads": options.torch_threads, "diagnostics_period_s": 0.2}
@@ -389,7 +388,7 @@ class _InProcessLoop:
                               mc_samples=options.mc_samples)
         # What policy_node is given (``_learner_params``): sero-oc, the task's lambda and c.
         config = method_config("sero-oc", spec.aux_coef, spec.upc_coef, batch_size=options.batch_size,
-                               divergence="sampled", uncertainty_threshold=UNCERTAINTY_THRESHOLD)
+                               divergence="sampled", uncertainty_threshold=spec.own_criterion_epsilon)
         if agent.policy_org is None:
             agent.begin_retraining(config)
         else:

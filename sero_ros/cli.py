@@ -76,12 +76,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     retrain = commands.add_parser("retrain", help="retraining phase on the OOD task from a trained checkpoint")
     _add_common(retrain)
-    _add_run_options(retrain, steps=200_000, random_steps=0)
+    _add_run_options(retrain, steps=200_000, random_steps=10_000)
     retrain.add_argument("--method", choices=RETRAIN_METHODS, default="sero")
     retrain.add_argument("--checkpoint", type=Path, default=None,
                          help="trained policy (default: the shipped checkpoints/<task>.safetensors)")
     retrain.add_argument("--divergence", choices=DIVERGENCES, default="sampled",
                          help="UPC divergence: the study code's -log pi(a_org|s) (default) or KL(pi||pi_org)")
+    retrain.add_argument("--keep-learner-state", action="store_true",
+                         help="keep the trained critic, target critic, alpha and optimiser state (default: "
+                              "only the actor carries over, as in the study)")
 
     evaluate = commands.add_parser("eval", help="mean and std of the return on Normal and OOD")
     _add_common(evaluate)
@@ -194,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
             from sero_ros.offline import retrain
 
             checkpoint = args.checkpoint or shipped_checkpoint(args.task)
-            final = retrain(_run_options(args, args.method), checkpoint, args.method, args.divergence)
+            final = retrain(_run_options(args, args.method), checkpoint, args.method, args.divergence,
+                            args.keep_learner_state)
             print(f"retrained policy: {final}")
         elif args.command == "eval":
             from sero_ros.offline import evaluate_checkpoint

@@ -73,9 +73,17 @@ class Evaluation:
     """d^u of every state the episodes visited, in order; empty unless asked for."""
 
 
-def _observation_distance(estimator: UncertaintyEstimator) -> Callable[[np.ndarray], float]:
-    """d^u of an env observation, as a float."""
-    return lambda obs: float(estimator(torch.as_tensor(obs)))
+def _observation_distance(estimator: UncertaintyEstimator, clamp: bool = True) -> Callable[[np.ndarray], float]:
+    """d^u of an env observation, as a float (``clamp=False``: not clamped to 1)."""
+    return lambda obs: float(estimator(torch.as_tensor(obs), clamp))
+
+
+def q_at(agent: Agent, obs: np.ndarray) -> float:
+    """min over the twin critic of Q(s, a) with a the policy's deterministic action at ``obs``."""
+    with torch.no_grad():
+        state = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
+        action = agent.policy.act(state, deterministic=True)
+        return float(agent.critic(state, action).min())
 
 
 def evaluate(agent: Agent, env: SeROEnv, episodes: int, seed: int,
@@ -107,7 +115,11 @@ class RunLog:
     """
 
     FIELDS = ("step", "eval_return_mean", "eval_return_std", "episodes", "updates", "alpha",
-              "critic_loss", "policy_loss", "steps_per_s", "wall_s")
+              "critic_loss", "policy_loss", "steps_per_s", "wall_s", "q_at_spawn",
+              "ood_states", "ood_share_below_1", "ood_median_unclamped")
+    """The last four: min Q of the deterministic action at the evaluation's first spawn state;
+    the OOD states visited since the last row, the share of them with d^u < 1 and the median
+    of their unclamped d^u (retraining only; empty in training)."""
 
     def __init__(self, out_dir: Path, start_step: int = 0):
         from torch.utils.tensorboard import SummaryWriter
@@ -189,19 +201,23 @@ def _seed_everything(seed: int) -> np.random.Generator:
 
 
 def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: ReplayBuffer,
-         start_step: int, uncertainty=None) -> Agent:
+         start_step: int, uncertainty=None, extra: dict | None = None) -> Agent:
     """The interaction loop of both phases: act, store, update once per step, evaluate, save.
 
-    SIGINT or SIGTERM ends it after the current step with a resume file (``RunInterrupted``)."""
+    ``uncertainty`` gives the unclamped d^u of an observation (retraining); the replay
+    stores it clamped to 1, as the method defines it. SIGINT or SIGTERM ends the loop after
+    the current step with a resume file (``RunInterrupted``)."""
     rng = _seed_everything(options.seed + start_step)
     env = make_env(options.task, variant)
     eval_env = make_env(options.task, variant)
     env.action_space.seed(options.seed + start_step)
     options.out_dir.mkdir(parents=True, exist_ok=True)
     log = RunLog(options.out_dir, start_step)
+    distance = (lambda obs: min(uncertainty(obs), 1.0)) if uncertainty else (lambda obs: 0.0)
+    ood_distances: list[float] = []   # unclamped d^u of the OOD states since the last evaluation
     obs, info = env.reset(seed=options.seed + start_step)
     in_distribution = info["in_distribution"]
-    d_u = uncertainty(obs) if uncertainty else 0.0
+    d_u = distance(obs)
     losses: dict[str, float] = {}
     started = time.perf_counter()
     bar = tqdm(total=options.steps, initial=start_step, disable=not options.progress,
@@ -216,47 +232,67 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
                 else:
                     action = agent.act(obs, deterministic=False)
                 next_obs, _, terminated, truncated, info = env.step(action)
-                next_d_u = uncertainty(next_obs) if uncertainty else 0.0
+                if uncertainty:
+                    unclamped = uncertainty(next_obs)
+                    next_d_u = min(unclamped, 1.0)
+                    if not info["in_distribution"]:
+                        ood_distances.append(unclamped)
+                else:
+                    next_d_u = 0.0
                 replay.add(obs, action, next_obs, info["task_reward"], terminated, in_distribution, d_u, next_d_u)
                 obs, in_distribution, d_u = next_obs, info["in_distribution"], next_d_u
                 if terminated or truncated:
                     obs, info = env.reset()
                     in_distribution = info["in_distribution"]
-                    d_u = uncertainty(obs) if uncertainty else 0.0
-                if len(replay) >= options.batch_size:
+                    d_u = distance(obs)
+                # The study's start: no update during the random phase (the first comes at step
+                # random_steps + 1).
+                if step >= options.random_steps and len(replay) >= options.batch_size:
                     losses = agent.learner.update(replay.sample(options.batch_size, rng))
                 done = step + 1
                 bar.update(1)
                 if done % options.eval_every == 0 or done == options.steps:
                     returns = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done).returns
                     elapsed = time.perf_counter() - started
-                    log.write({"step": done, "eval_return_mean": float(np.mean(returns)),
-                               "eval_return_std": float(np.std(returns)), "episodes": len(returns),
-                               "updates": agent.learner.updates, "alpha": agent.learner.alpha,
-                               "critic_loss": losses.get("critic_loss", float("nan")),
-                               "policy_loss": losses.get("policy_loss", float("nan")),
-                               "steps_per_s": (done - start_step) / elapsed, "wall_s": elapsed})
+                    row = {"step": done, "eval_return_mean": float(np.mean(returns)),
+                           "eval_return_std": float(np.std(returns)), "episodes": len(returns),
+                           "updates": agent.learner.updates, "alpha": agent.learner.alpha,
+                           "critic_loss": losses.get("critic_loss", float("nan")),
+                           "policy_loss": losses.get("policy_loss", float("nan")),
+                           "steps_per_s": (done - start_step) / elapsed, "wall_s": elapsed,
+                           "q_at_spawn": q_at(agent, eval_env.reset(seed=10_000 + done)[0])}
+                    if uncertainty:
+                        row.update(ood_states=len(ood_distances),
+                                   ood_share_below_1=float(np.mean(np.less(ood_distances, 1.0)))
+                                   if ood_distances else float("nan"),
+                                   ood_median_unclamped=float(np.median(ood_distances))
+                                   if ood_distances else float("nan"))
+                        ood_distances.clear()
+                    log.write(row)
                     bar.set_postfix(eval_return=f"{np.mean(returns):.1f}", alpha=f"{agent.learner.alpha:.3f}")
                 if done < options.steps and (done % options.save_every == 0 or stop_requested.is_set()):
-                    agent.save(resume_file, method, replay, extra=_resume_extra(options, done))
+                    agent.save(resume_file, method, replay, extra={**_resume_extra(options, done), **(extra or {})})
                     if stop_requested.is_set():
                         raise RunInterrupted(resume_file, done)
         finally:
             bar.close()
             log.close()
-    agent.save(resume_file, method, replay, extra=_resume_extra(options, options.steps))
+    agent.save(resume_file, method, replay, extra={**_resume_extra(options, options.steps), **(extra or {})})
     return agent
 
 
 def _resume_extra(options: RunOptions, step: int) -> dict:
     """What a resume file records of its run beyond the agent's own header fields."""
-    return {"run_step": step, "seed": options.seed, "replay_capacity": options.replay_capacity}
+    return {"run_step": step, "seed": options.seed, "replay_capacity": options.replay_capacity,
+            "random_steps": options.random_steps}
 
 
 def _resume_settings(header: CheckpointHeader) -> dict[str, object]:
     """What a resume file's header says of its run; None where an older file does not record it."""
     return {"task": header.task, "method": header.method, "seed": header.extra.get("seed"),
             "replay capacity": header.extra.get("replay_capacity"),
+            "random steps": header.extra.get("random_steps"),
+            "learner start": header.extra.get("learner_start"),
             "batch size": header.learner_config.get("batch_size"),
             "UPC divergence": header.learner_config.get("divergence"),
             "bf16 matmuls": header.learner_config.get("bf16_matmuls", False),  # older files: all float32
@@ -307,6 +343,7 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
         header = read_header(resume)
         _check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
                                        "replay capacity": ("--replay", options.replay_capacity),
+                                       "random steps": ("--random-steps", options.random_steps),
                                        "batch size": ("--batch-size", options.batch_size),
                                        "bf16 matmuls": ("--bf16", options.bf16_matmuls), **requested})
         agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
@@ -344,13 +381,19 @@ def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, m
     return final
 
 
-def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str = "sampled") -> Path:
-    """Retraining phase: the trained agent in the OOD task with one of the study's methods."""
+def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str = "sampled",
+            keep_learner_state: bool = False) -> Path:
+    """Retraining phase: the trained agent in the OOD task with one of the study's methods.
+
+    As the study starts it: only the trained actor carries over (``Agent.begin_retraining``)
+    and the first ``options.random_steps`` steps act at random without updates;
+    ``keep_learner_state`` keeps the trained critic, alpha and optimiser state instead."""
     task = get_task(options.task)
 
     def build() -> Agent:
         _seed_everything(options.seed)
         config = method_config(method, task.spec.aux_coef, task.spec.upc_coef,
+                               uncertainty_threshold=task.spec.own_criterion_epsilon,
                                batch_size=options.batch_size, divergence=divergence,
                                bf16_matmuls=options.bf16_matmuls)
         agent, _ = Agent.load(checkpoint, options.task, task.spec.obs_size, task.spec.action_size)
@@ -358,15 +401,25 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
             raise CheckpointError(f"{checkpoint}: checkpoint has no sigma_max, so it is not a finished training "
                                   "checkpoint (a mid-training resume.safetensors, for instance); retrain from "
                                   "the final.safetensors of sero train")
-        agent.begin_retraining(config)
+        agent.begin_retraining(config, keep_learner_state)
         return agent
 
     agent, replay, start = _resume_or_new(options, build, {"method": ("--method", method),
-                                                           "UPC divergence": ("--divergence", divergence)},
+                                                           "UPC divergence": ("--divergence", divergence),
+                                                           "learner start": ("--keep-learner-state",
+                                                                             _learner_start(keep_learner_state))},
                                           started_from=checkpoint)
-    agent = _run(agent, method, options, "ood", replay, start, _observation_distance(agent.uncertainty_estimator()))
+    agent = _run(agent, method, options, "ood", replay, start,
+                 _observation_distance(agent.uncertainty_estimator(), clamp=False),
+                 extra={"learner_start": _learner_start(keep_learner_state)})
     return agent.save(options.out_dir / FINAL_FILE, method, extra={"seed": options.seed,
-                                                                   "checkpoint": str(checkpoint)})
+                                                                   "checkpoint": str(checkpoint),
+                                                                   "learner_start": _learner_start(keep_learner_state)})
+
+
+def _learner_start(keep_learner_state: bool) -> str:
+    """How a retraining run's learner started, as its resume file records it."""
+    return "kept" if keep_learner_state else "fresh"
 
 
 def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: int = 0) -> dict:

@@ -80,7 +80,7 @@ class SeROEnv(gym.Env[np.ndarray, np.ndarray]):
         qpos_before = self.sim.qpos
         applied = self.sim.step(action)
         qpos, qvel = self.sim.qpos, self.sim.qvel
-        task_reward = self.task.task_reward(qpos_before, qpos, qvel, applied)
+        task_reward = self.task.task_reward(qpos_before, qpos, qvel, applied, ood_task=self.variant == "ood")
         in_distribution = self.task.is_in_distribution(qpos, qvel)
         self._steps += 1
         if self.variant == "normal":

@@ -90,7 +90,7 @@ def test_agent_round_trip(tmp_path: Path, retraining: bool) -> None:
     assert loaded.learner.log_alpha.item() == agent.learner.log_alpha.item() != 0.0
     assert loaded.learner.log_alpha.requires_grad
     _assert_same_optimizer(loaded.learner.optimizer, agent.learner.optimizer)
-    assert loaded.learner.updates == agent.learner.updates == (5 if retraining else 3)
+    assert loaded.learner.updates == agent.learner.updates == (2 if retraining else 3)  # retraining: a new learner
     assert loaded.training_steps == 1234
     assert loaded.learner.config == agent.learner.config
     if retraining:

@@ -74,8 +74,11 @@ def test_ood_reward_is_zero_while_ood_but_task_reward_is_reported(name: str) -> 
         _, reward, terminated, truncated, info = env.step(action)
         assert not info["in_distribution"] and not terminated and not truncated
         assert reward == 0.0
-        expected = env.task.task_reward(before, env.sim.qpos, env.sim.qvel, action)
+        expected = env.task.task_reward(before, env.sim.qpos, env.sim.qvel, action, ood_task=True)
         assert info["task_reward"] == pytest.approx(expected) and info["task_reward"] != 0.0
+        # The study's OOD tasks pay the alive bonus also out of distribution.
+        without_bonus = env.task.task_reward(before, env.sim.qpos, env.sim.qvel, action)
+        assert info["task_reward"] - without_bonus == pytest.approx(env.task.spec.healthy_reward)
 
 
 @pytest.mark.parametrize("name", TASK_NAMES)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -50,29 +51,30 @@ def _random_policy_return(task: str, episodes: int, seed: int) -> float:
 
 
 LEARN_STEPS = 3000
+LEARN_RANDOM_STEPS = 300
 LEARN_MARGIN = 75.0
-"""Hopper, SAC, 3000 steps (1000 of them uniform random), hidden 64, batch 128, one thread.
+"""Hopper, SAC, 3000 steps (the first 300 uniform random, without updates), hidden 64, batch
+128, one thread.
 
-Measured on the 2-core machine (the run's own final evaluation: deterministic, 3 episodes; a
-uniform random policy over 3 episodes), seeds 0-5:
-    trained  264.9 175.3 174.7 182.2 185.1 194.8
-    random    24.9  22.3  10.1  10.8  46.2  14.6     (gap >= 139, median ~170)
-taking 18-32 s each with the machine busy. The same set-up with 2000 steps gave 47-157, too
-close to random (9-65) to test on. The margin, 75, is about half the smallest gap seen; the
-random return is averaged over 10 episodes here (they are short: Hopper falls at once).
+Measured on the 2-core machine (Intel Xeon; the run's own final evaluation: deterministic,
+3 episodes; a uniform random policy over 10 episodes), seeds 0-5:
+    trained  213.5 212.3 192.0 191.5 176.5 113.1
+    random    31.1  16.4  10.8  12.4  34.3  12.5     (gap >= 100, median ~180)
+about 25 s each with two training runs on the cores. With 1000 random steps (2000 updates)
+seed 0 reached only 51 against 31. The margin, 75, is below the smallest gap seen.
 """
 
 
 def test_sac_beats_the_random_policy(tmp_path: Path) -> None:
     options = RunOptions(task="hopper", steps=LEARN_STEPS, out_dir=tmp_path, seed=0, eval_every=LEARN_STEPS,
-                         eval_episodes=3, save_every=10 ** 9, replay_capacity=LEARN_STEPS, random_steps=1000,
+                         eval_episodes=3, save_every=10 ** 9, replay_capacity=LEARN_STEPS, random_steps=LEARN_RANDOM_STEPS,
                          batch_size=128, progress=False)
     final = train(options, hidden_size=64)
     (row,) = _rows(tmp_path / "progress.csv")
     trained = float(row["eval_return_mean"])
     random_return = _random_policy_return("hopper", 10, seed=0)
     assert trained > random_return + LEARN_MARGIN, (trained, random_return)
-    assert int(row["updates"]) == LEARN_STEPS - 127
+    assert int(row["updates"]) == LEARN_STEPS - LEARN_RANDOM_STEPS  # none during the random steps
     header = read_header(final)
     assert header.training_steps == LEARN_STEPS and header.extra["sigma_max_states"] == LEARN_STEPS
 
@@ -97,7 +99,7 @@ def test_train_writes_progress_and_checkpoints(trained: Path) -> None:
     assert [int(r["step"]) for r in rows] == [150, 300]
     assert list(rows[0]) == list(RunLog.FIELDS)
     # One update per step once the buffer holds a batch (from step 32 on).
-    assert [int(r["updates"]) for r in rows] == [150 - 31, 300 - 31]
+    assert [int(r["updates"]) for r in rows] == [150 - 100, 300 - 100]  # none in the random phase
     for row in rows:
         assert np.isfinite(float(row["eval_return_mean"])) and float(row["eval_return_std"]) == 0.0
         assert int(row["episodes"]) == 1 and float(row["alpha"]) > 0
@@ -165,7 +167,7 @@ def test_train_resumes(trained: Path, tmp_path: Path, capsys: pytest.CaptureFixt
     assert "resuming" in capsys.readouterr().out
     rows = _rows(out / "progress.csv")
     assert [int(r["step"]) for r in rows] == [150, 300, 400]
-    assert int(rows[-1]["updates"]) == 400 - 31
+    assert int(rows[-1]["updates"]) == 400 - 100
     assert read_header(out / FINAL_FILE).training_steps == 400
 
 
@@ -173,12 +175,15 @@ def test_train_resumes(trained: Path, tmp_path: Path, capsys: pytest.CaptureFixt
 def test_retrain_each_method(trained: Path, tmp_path: Path, method: str) -> None:
     out = tmp_path / method
     code = cli.main(["retrain", "--task", "hopper", "--method", method, "--checkpoint", str(trained / FINAL_FILE),
-                     "--steps", "60", "--eval-every", "60", "--out", str(out), *TINY])
+                     "--steps", "60", "--random-steps", "40", "--eval-every", "60", "--out", str(out), *TINY])
     assert code == 0
     (row,) = _rows(out / "progress.csv")
     header, tensors = load_checkpoint(out / FINAL_FILE, task="hopper")
-    trained_updates = read_header(trained / FINAL_FILE).updates
-    assert int(row["step"]) == 60 and int(row["updates"]) == header.updates == trained_updates + 60 - 31
+    # The study's start: a new learner, and its first update at step 41, after the random phase.
+    assert int(row["step"]) == 60 and int(row["updates"]) == header.updates == 60 - 40
+    # Beside the returns: Q at the OOD spawn and how d^u is spread over the OOD states visited.
+    assert math.isfinite(float(row["q_at_spawn"])) and int(row["ood_states"]) > 0
+    assert 0.0 <= float(row["ood_share_below_1"]) <= 1.0 and float(row["ood_median_unclamped"]) >= 0.0
     assert header.method == method and header.learner_config["reward"] == {
         "sac-env": "task", "sac-zero": "zero"}.get(method, "sero")
     _, original = load_checkpoint(trained / FINAL_FILE)
@@ -280,8 +285,43 @@ def retrained(trained: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """`sero retrain --method sero` of ``trained`` for 60 steps; the run directory."""
     out = tmp_path_factory.mktemp("retrain") / "run"
     assert cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--steps", "60",
-                     "--eval-every", "60", "--out", str(out), *TINY]) == 0
+                     "--random-steps", "20", "--eval-every", "60", "--out", str(out), *TINY]) == 0
     return out
+
+
+def _retrain_start(trained: Path, out: Path, *options: str) -> tuple[dict, dict]:
+    """The learner tensors of a retraining run of ``trained`` stopped before its first update
+    (all steps random), and those of the trained checkpoint."""
+    assert cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--steps", "30",
+                     "--random-steps", "30", "--eval-every", "30", "--out", str(out), *TINY, *options]) == 0
+    return load_checkpoint(out / FINAL_FILE, task="hopper")[1], load_checkpoint(trained / FINAL_FILE)[1]
+
+
+def test_retraining_starts_as_the_study_from_the_trained_actor_only(trained: Path, tmp_path: Path) -> None:
+    started, original = _retrain_start(trained, tmp_path / "run")
+    assert read_header(tmp_path / "run" / FINAL_FILE).updates == 0
+    for name in original:
+        if name.startswith("policy."):
+            assert torch.equal(started[name], original[name]), name          # the actor carries over
+            assert torch.equal(started["policy_org." + name[len("policy."):]], original[name])
+        elif name.startswith(("critic.", "target_critic.")):
+            assert not torch.equal(started[name], original[name]), name      # a new critic and target
+    critic = [name for name in started if name.startswith("critic.")]
+    assert critic and all(torch.equal(started[name], started["target_" + name]) for name in critic)
+    assert started["log_alpha"].item() == 0.0 and original["log_alpha"].item() != 0.0   # alpha = 1
+    assert not any(name.startswith("optimizer.") for name in started)          # fresh Adam, no step yet
+
+
+def test_keep_learner_state_retrains_with_the_trained_critic_alpha_and_adam(trained: Path, tmp_path: Path) -> None:
+    started, original = _retrain_start(trained, tmp_path / "run", "--keep-learner-state")
+    assert read_header(tmp_path / "run" / FINAL_FILE).updates == read_header(trained / FINAL_FILE).updates
+    for name in original:
+        if name.startswith(("policy.", "critic.", "target_critic.", "log_alpha", "optimizer.")):
+            assert torch.equal(started[name], original[name]), name
+    # And a resume must ask for the same start.
+    code = cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--steps", "40",
+                     "--random-steps", "30", "--eval-every", "40", "--out", str(tmp_path / "run"), *TINY])
+    assert code == 2
 
 
 def test_train_resume_with_other_network_settings_exits_2_naming_each_and_leaves_the_run(
@@ -322,7 +362,7 @@ def test_retrain_resumes_with_the_same_options_and_more_steps(retrained: Path, t
     out = _copy_run(retrained, tmp_path)
     checkpoint = read_header(out / FINAL_FILE).extra["checkpoint"]
     assert cli.main(["retrain", "--task", "hopper", "--checkpoint", checkpoint, "--steps", "90", "--eval-every", "30",
-                     "--save-every", "40", "--out", str(out), *TINY]) == 0
+                     "--random-steps", "20", "--save-every", "40", "--out", str(out), *TINY]) == 0
     assert "resuming" in capsys.readouterr().out
     assert [int(r["step"]) for r in _rows(out / "progress.csv")] == [60, 90]
     header = read_header(out / FINAL_FILE)
@@ -346,6 +386,8 @@ def _other_trained_policy(trained: Path, tmp_path: Path) -> str:
     (["--replay", "3000"], "replay capacity 2000 where --replay asks for 3000"),
     (["--batch-size", "16"], "batch size 32 where --batch-size asks for 16"),
     (["--bf16"], "bf16 matmuls False where --bf16 asks for True"),
+    (["--random-steps", "0"], "random steps 20 where --random-steps asks for 0"),
+    (["--keep-learner-state"], "learner start 'fresh' where --keep-learner-state asks for 'kept'"),
     (["--checkpoint", None], "retrained from another trained policy than --checkpoint"),
 ])
 def test_retrain_resume_that_asks_for_another_run_exits_2_and_leaves_the_run(
@@ -356,7 +398,8 @@ def test_retrain_resume_that_asks_for_another_run_exits_2_and_leaves_the_run(
         checkpoint = _other_trained_policy(Path(checkpoint).parent, tmp_path)
         change = []
     before = _snapshot(out)
-    argv = ["retrain", "--task", "hopper", "--checkpoint", checkpoint, "--steps", "90", "--out", str(out), *TINY]
+    argv = ["retrain", "--task", "hopper", "--checkpoint", checkpoint, "--steps", "90", "--random-steps", "20",
+            "--out", str(out), *TINY]
     assert cli.main([*argv, *change]) == 2
     error = capsys.readouterr().err
     assert error.startswith(f"sero: error: {out / RESUME_FILE} holds ") and named in error, error

@@ -376,7 +376,7 @@ def test_same_seed_and_actions_give_the_gym_envs_numbers(name: str, variant: str
         qpos, qvel = bridge.step(action)
         assert_same(obs, info, qpos, qvel)
         applied = np.clip(action, env.action_space.low, env.action_space.high)
-        task_reward = task.task_reward(qpos_before, qpos, qvel, applied)
+        task_reward = task.task_reward(qpos_before, qpos, qvel, applied, ood_task=variant == "ood")
         assert task_reward == pytest.approx(info["task_reward"], rel=1e-6, abs=1e-6)
         if variant == "normal":  # the OOD env pays 0 out of distribution
             assert task_reward == pytest.approx(reward, rel=1e-6, abs=1e-6)

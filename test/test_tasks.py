@@ -90,8 +90,10 @@ def test_task_reward_by_hand() -> None:
     action = np.array([1.0, 0.0, -1.0])
     assert hopper.task_reward(before, after, np.zeros(6), action) == pytest.approx(1.0 - 2e-3 + 1.0)
     fallen = after.copy()
-    fallen[1] = 0.5  # no alive bonus out of distribution
+    fallen[1] = 0.5  # no alive bonus out of distribution in the Normal task ...
     assert hopper.task_reward(before, fallen, np.zeros(6), action) == pytest.approx(1.0 - 2e-3)
+    # ... and always in the OOD task, as the study's OOD tasks pay it
+    assert hopper.task_reward(before, fallen, np.zeros(6), action, ood_task=True) == pytest.approx(1.0 - 2e-3 + 1.0)
 
     ant = get_task("ant")
     before = np.array([0, 0, 0.75, 1, 0, 0, 0] + [0] * 8, dtype=float)
@@ -218,3 +220,23 @@ def test_ant_ood_spawn_is_flipped_rest_pose() -> None:
     yawed[3:7] = [np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]
     flipped, _ = task.ood_spawn(np.random.default_rng(1), yawed, init_qvel)
     np.testing.assert_allclose(flipped[3:7], [0, np.cos(np.pi / 4), -np.sin(np.pi / 4), 0], atol=1e-12)
+
+
+@pytest.mark.parametrize("rooty, wrapped", [(0.3, 0.3), (np.pi, np.pi), (-np.pi, -np.pi),
+                                            (2 * np.pi - 0.1, -0.1), (-2 * np.pi + 0.2, 0.2),
+                                            (-2.88 - 1.0, -3.88 + 2 * np.pi)])
+def test_half_cheetah_pitch_is_wrapped_once_in_observation_and_predicate(rooty: float, wrapped: float) -> None:
+    cheetah = get_task("half_cheetah")
+    qpos = np.zeros(9)
+    qpos[2] = rooty
+    obs = cheetah.observation(qpos, np.zeros(9))
+    assert obs[1] == pytest.approx(wrapped, abs=1e-6)  # obs[0] is rootz, obs[1] rooty
+    assert cheetah.is_in_distribution(qpos, np.zeros(9)) == (abs(wrapped) <= np.pi / 2)
+
+
+def test_half_cheetah_turned_over_backwards_counts_as_back_once_upright() -> None:
+    # Turning over the other way from the OOD spawn's -2.88 reaches -2 pi: upright again.
+    cheetah = get_task("half_cheetah")
+    qpos = np.zeros(9)
+    qpos[2] = -2 * np.pi + 0.05
+    assert cheetah.is_in_distribution(qpos, np.zeros(9))

@@ -337,3 +337,10 @@ def test_retraining_d_u_is_pi_orgs_not_the_moving_policys() -> None:
     torch.manual_seed(9)
     assert float(estimator(obs)) == distance(agent.policy_org)
     assert distance(agent.policy) != distance(agent.policy_org)
+
+
+def test_unclamped_distance_tells_how_far_beyond_the_trained_range() -> None:
+    # u = (2, 0): d^u = (4 + 0) / (2 + 0) = 2 before the clamp, 1 after it.
+    variance, sigma_max = torch.tensor([2.0, 0.0]), torch.tensor([1.0, 1.0])
+    assert uncertainty_distance(variance, sigma_max, clamp=False).item() == pytest.approx(2.0)
+    assert uncertainty_distance(variance, sigma_max).item() == 1.0

@@ -66,14 +66,23 @@ class Agent:
         return self.policy.act(torch.as_tensor(obs, dtype=torch.float32), deterministic).numpy()
 
     # -- uncertainty --------------------------------------------------------------------
-    def begin_retraining(self, config: LearnerConfig) -> None:
+    def begin_retraining(self, config: LearnerConfig, keep_learner_state: bool = False) -> None:
         """Start the retraining phase: pi_org becomes a frozen copy of the current policy and
-        the learner switches to ``config`` (a retraining method)."""
+        the learner switches to ``config`` (a retraining method).
+
+        By default only the actor carries over, as in the study (docs/METHOD.md, "How
+        retraining starts"): a new critic and target critic, new optimisers, and log alpha
+        from ``config.initial_alpha`` (alpha = 1). ``keep_learner_state`` keeps the trained
+        critic, target, alpha and Adam state instead (an ablation)."""
         if self.sigma_max is None:
             raise ValueError("the agent has no sigma_max: train it first (sero train) to get one")
         self.policy_org = copy.deepcopy(self.policy).requires_grad_(False)
-        self.learner.policy_org = self.policy_org
-        self.learner.set_config(**config.as_dict())
+        if keep_learner_state:
+            self.learner.policy_org = self.policy_org
+            self.learner.set_config(**config.as_dict())
+            return
+        self.critic = TwinCritic(self.spec.obs_size, self.spec.action_size, self.spec.hidden_size)
+        self.learner = Learner(self.policy, self.critic, config, self.policy_org)
 
     def uncertainty_estimator(self, generator: torch.Generator | None = None) -> UncertaintyEstimator:
         """d^u under pi_org (or the current policy before retraining) and sigma_max; dropout

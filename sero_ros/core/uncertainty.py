@@ -41,11 +41,12 @@ and varies now has an enormous u, which drives d^u to 1 (the equation's limit)."
 
 
 @torch.inference_mode()
-def uncertainty_distance(variance: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
+def uncertainty_distance(variance: torch.Tensor, sigma_max: torch.Tensor, clamp: bool = True) -> torch.Tensor:
     """d^u in [0, 1] of a variance vector (H,) or a batch of them (B, H), variances >= 0.
 
     With u = variance / sigma_max and w_i = u_i / sum_j u_j, d^u = sum_i w_i u_i
-    = sum_i u_i^2 / sum_j u_j; zero variance everywhere gives 0.
+    = sum_i u_i^2 / sum_j u_j; zero variance everywhere gives 0. ``clamp=False`` leaves
+    out the clamp to 1 (how far beyond the trained range a state lies; for diagnostics).
     """
     if variance.shape[-1] != sigma_max.shape[-1]:
         raise ValueError(f"variance has {variance.shape[-1]} elements, sigma_max {sigma_max.shape[-1]}")
@@ -53,7 +54,8 @@ def uncertainty_distance(variance: torch.Tensor, sigma_max: torch.Tensor) -> tor
     # The sum is 0 only when every u_i is, and then so is the numerator: the floor turns
     # that 0/0 into distance 0. clamp_min passes NaN through, so a NaN input stays NaN.
     total = normalised.sum(-1).clamp_min_(_TINY)
-    return (torch.linalg.vecdot(normalised, normalised) / total).clamp_(0.0, 1.0)
+    distance = torch.linalg.vecdot(normalised, normalised) / total
+    return distance.clamp_(0.0, 1.0) if clamp else distance
 
 
 class SigmaMax:
@@ -92,6 +94,6 @@ class UncertaintyEstimator:
         self.generator = generator
         """Where the dropout masks come from; None: torch's global generator."""
 
-    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+    def __call__(self, obs: torch.Tensor, clamp: bool = True) -> torch.Tensor:
         variance = mc_dropout_variance(self.policy_org, obs, self.n_samples, self.generator)
-        return uncertainty_distance(variance, self.sigma_max)
+        return uncertainty_distance(variance, self.sigma_max, clamp)

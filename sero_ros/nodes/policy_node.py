@@ -289,7 +289,7 @@ class PolicyNode(Node):
         declare("checkpoint", "", descriptor(
             STRING, "Trained policy (.safetensors with sigma_max); pi_org of d^u ('': the shipped "
             "checkpoints/<task>.safetensors)", read_only=True))
-        declare("uncertainty_threshold", 0.4, descriptor(
+        declare("uncertainty_threshold", spec.own_criterion_epsilon, descriptor(
             DOUBLE, "epsilon: d^u above it switches to retraining; the own criterion's in-distribution "
             "bound", floating_range=(0.0, 1.0)))
         declare("ood_confirm_states", 3, descriptor(
@@ -621,7 +621,9 @@ class PolicyNode(Node):
         reward when its transition is to be stored (taken and completed in retraining)."""
         pending = self._pending
         self._pending = None
-        task_reward = self._task.task_reward(pending.state.qpos, state.qpos, state.qvel, pending.action)
+        # Retraining is the OOD task: its r^e pays the alive bonus on every step.
+        task_reward = self._task.task_reward(pending.state.qpos, state.qpos, state.qvel, pending.action,
+                                             ood_task=self._mode == RETRAINING_MODE)
         self._episode_steps += 1
         self._episode_return += task_reward if in_distribution else 0.0  # OOD states score 0
         # The OOD task's rule (sim_bridge.envs): leaving the distribution again ends the episode.

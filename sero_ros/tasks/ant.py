@@ -37,6 +37,7 @@ class Ant(Task):
         healthy_reward=1.0,
         aux_coef=1.0,
         upc_coef=0.1,
+        own_criterion_epsilon=0.3,  # the study's SeRO+OC script for Ant; 0.4 for the others
     )
 
     def observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:

@@ -40,11 +40,14 @@ class TaskSpec:
     action_size: int
     ctrl_cost_weight: float
     healthy_reward: float
-    """Alive bonus per step while in-distribution (0 for HalfCheetah)."""
+    """Alive bonus per step (0 for HalfCheetah): in the Normal task while in-distribution, in
+    the OOD task always (``Task.task_reward``)."""
     aux_coef: float
-    """The study's lambda for this task (SERO_METHOD.md)."""
+    """The study's lambda for this task (docs/METHOD.md)."""
     upc_coef: float
-    """The study's c for this task (SERO_METHOD.md)."""
+    """The study's c for this task (docs/METHOD.md)."""
+    own_criterion_epsilon: float = 0.4
+    """The study's epsilon of the own criterion (SeRO+OC): in-distribution while d^u < epsilon."""
 
 
 class Task(ABC):
@@ -71,14 +74,18 @@ class Task(ABC):
         return float(qpos[0])
 
     def task_reward(self, qpos_before: np.ndarray, qpos_after: np.ndarray,
-                    qvel_after: np.ndarray, action: np.ndarray) -> float:
-        """r^e of one control step: forward velocity - control cost (+ alive bonus).
+                    qvel_after: np.ndarray, action: np.ndarray, ood_task: bool = False) -> float:
+        """r^e of one control step: forward velocity - control cost + alive bonus.
 
-        ``action`` is the control actually applied (``Simulation.step`` returns it, clipped).
+        The alive bonus is paid while the state after the step is in-distribution in the
+        Normal task (gymnasium v5), and on every step in the OOD task (``ood_task``), as in
+        the study's OOD tasks. ``action`` is the control actually applied (``Simulation.step``
+        returns it, clipped).
         """
         velocity = (self.forward_position(qpos_after) - self.forward_position(qpos_before)) / self.spec.dt
         ctrl_cost = self.spec.ctrl_cost_weight * float(np.sum(np.square(action)))
-        alive = self.spec.healthy_reward if self.is_in_distribution(qpos_after, qvel_after) else 0.0
+        alive = (self.spec.healthy_reward if ood_task or self.is_in_distribution(qpos_after, qvel_after)
+                 else 0.0)
         return float(velocity - ctrl_cost + alive)
 
     @abstractmethod

@@ -10,6 +10,16 @@ _OOD_QPOS = np.array([0.0, -0.5, -2.879790833, 1.047196667, 0.0, 0.0, 0.0, 0.0, 
 _NOISE = 0.1
 
 
+def wrapped_pitch(rooty: float) -> float:
+    """rooty brought once into [-pi, pi] (2 pi added or taken away), as the study does: a
+    cheetah that turned over backwards and then forwards again is upright again."""
+    if rooty > np.pi:
+        return float(rooty - 2 * np.pi)
+    if rooty < -np.pi:
+        return float(rooty + 2 * np.pi)
+    return float(rooty)
+
+
 class HalfCheetah(Task):
     spec = TaskSpec(
         name="half_cheetah",
@@ -29,11 +39,13 @@ class HalfCheetah(Task):
     )
 
     def observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-        return np.concatenate([qpos[1:], qvel]).astype(np.float32)
+        position = qpos[1:].copy()
+        position[1] = wrapped_pitch(qpos[2])
+        return np.concatenate([position, qvel]).astype(np.float32)
 
     def is_in_distribution(self, qpos: np.ndarray, qvel: np.ndarray) -> bool:
         # rooty is the torso pitch; beyond +-pi/2 the front tip has gone over.
-        return bool(-np.pi / 2 <= qpos[2] <= np.pi / 2)
+        return bool(-np.pi / 2 <= wrapped_pitch(qpos[2]) <= np.pi / 2)
 
     def normal_spawn(self, rng: np.random.Generator, init_qpos: np.ndarray,
                      init_qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
