@@ -25,9 +25,10 @@ from sero_helpers import (ROS_OWN_PARAMETERS, YAML_PARAMETER_TYPE, declared_para
                           readme_parameters, set_parameter, tiny_checkpoint, untrained_checkpoint,
                           wait_diagnostics)
 from sero_ros.core.agent import Agent
+from sero_ros.core.checkpoint import load_checkpoint
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
-from sero_ros.nodes.ros_conversions import LATCHED_QOS, answered_stamp, to_stamp
+from sero_ros.nodes.ros_conversions import LATCHED_QOS, answered_stamp, diagnostic_values, to_stamp
 from sero_ros.tasks import TASK_NAMES, get_task
 from sim_bridge.sim_bridge_node import state_messages
 from sim_bridge.simulation import Simulation
@@ -469,3 +470,33 @@ def test_a_failed_periodic_save_is_a_warning_and_retraining_goes_on(ros_domain, 
     assert "retraining goes on" in output and "learner failed" not in output, output
     assert sorted(tmp_path.iterdir()) == [blocker] and blocker.read_text() == ""
     assert policy.stop(signal.SIGINT, timeout=20.0) == 0
+
+
+def test_retraining_starts_fresh_and_updates_only_after_the_random_steps(ros_domain, launch, checkpoint,
+                                                                         tmp_path) -> None:
+    """The study's start over ROS: only the actor carries over (the saved learner counts its
+    updates and Adam steps from 0, not from the trained checkpoint's), and no update runs
+    before ``random_steps`` transitions are in."""
+    client = ros_domain()
+    trained_updates = Agent.load(checkpoint, TASK.spec.name, TASK.spec.obs_size, TASK.spec.action_size)[1].updates
+    assert trained_updates > 0   # precondition: a kept learner would count on from here
+    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 200)
+    save_path = tmp_path / "online.safetensors"
+    launch("sim_bridge.sim_bridge_node", ros=client, task="half_cheetah", lockstep=True)
+    policy = launch("sero_ros.nodes.policy_node", ros=client, task="half_cheetah", checkpoint=str(checkpoint),
+                    initial_mode="retraining", sync_updates=True, batch_size=32, learning_starts=32,
+                    random_steps=300, in_distribution_exit_s=0.0, save_path=str(save_path),
+                    save_every_updates=0, diagnostics_period_s=0.1, max_episode_steps=100_000)
+    try:
+        learning = wait_diagnostics(diagnostics, POLICY, lambda v, _: int(v["online_updates"]) >= 20,
+                                    timeout=START_TIMEOUT + 30.0)
+    except TimeoutError:
+        raise TimeoutError(policy.output()) from None
+    seen = [values for values in (diagnostic_values(status) for array in diagnostics.messages
+                                  for status in array.status if status.name.startswith(POLICY))]
+    assert all(int(v["online_updates"]) == 0 for v in seen if int(v["transitions"]) < 300), seen
+    assert int(learning["transitions"]) >= 300, learning
+    assert policy.stop(signal.SIGINT, timeout=30.0) == 0
+    header, tensors = load_checkpoint(save_path, "half_cheetah")
+    assert 20 <= header.updates < trained_updates
+    assert int(tensors["optimizer.0.step"].item()) == header.updates   # a new Adam

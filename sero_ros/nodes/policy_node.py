@@ -172,7 +172,9 @@ class PolicyNode(Node):
                                divergence=p("divergence"), uncertainty_threshold=p("uncertainty_threshold"),
                                bf16_matmuls=p("bf16_matmuls"))
         if self._agent.policy_org is None:
-            self._agent.begin_retraining(config)   # pi_org: a frozen copy of the trained policy
+            # pi_org: a frozen copy of the trained policy; the learner starts fresh unless kept
+            # (no learning happens in task mode, so this is the start of the first retraining).
+            self._agent.begin_retraining(config, keep_learner_state=p("keep_learner_state"))
         else:
             self._agent.learner.set_config(**config.as_dict())  # a retrained checkpoint keeps its pi_org
         self._estimator = self._agent.uncertainty_estimator()
@@ -181,8 +183,11 @@ class PolicyNode(Node):
         self._save_on_shutdown: bool = p("save_on_shutdown")
         self._action_low = np.asarray(self._agent.spec.action_low or [-1.0] * spec.action_size)
         self._action_high = np.asarray(self._agent.spec.action_high or [1.0] * spec.action_size)
+        self._random_steps: int = p("random_steps")
+        self._random_actions = np.random.default_rng(p("seed"))
         self._online = OnlineLearner(
-            self._agent, self._replay, learning_starts=p("learning_starts"),
+            # No update while the actions are random (the study's start).
+            self._agent, self._replay, learning_starts=max(p("learning_starts"), self._random_steps),
             updates_per_step=p("updates_per_step"), publish_every=p("publish_every_updates"),
             seed=p("seed"), on_error=self._on_learner_error,
             save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save,
@@ -321,6 +326,14 @@ class PolicyNode(Node):
             INTEGER, "MC-dropout passes per state for d^u (N)", read_only=True, integer_range=(2, 1000)))
         declare("batch_size", 256, descriptor(
             INTEGER, "Minibatch size of an update", read_only=True, integer_range=(1, 65536)))
+        declare("keep_learner_state", False, descriptor(
+            BOOL, "Retrain with the trained critic, target critic, alpha and optimiser state; false: "
+            "only the actor carries over and the rest starts fresh (alpha 1), as in the study",
+            read_only=True))
+        declare("random_steps", 0, descriptor(
+            INTEGER, "Retraining's first transitions (counted in the replay buffer) act uniformly at "
+            "random and no update runs before they are in (the study: 10000 in simulation; on a real "
+            "robot random commands are the user's choice)", read_only=True, integer_range=(0, 10_000_000)))
         declare("learning_starts", 256, descriptor(
             INTEGER, "Transitions in the buffer before updates start", read_only=True,
             integer_range=(1, 10_000_000)))
@@ -683,8 +696,11 @@ class PolicyNode(Node):
              started: float) -> None:
         """Send the command for ``state``; its step waits in ``_pending`` (``distance``: its
         d^u, NaN until known)."""
-        action = self._online.act(obs, deterministic=self._mode == TASK_MODE).astype(np.float64)
-        np.clip(action, self._action_low, self._action_high, out=action)
+        if self._mode == RETRAINING_MODE and len(self._replay) < self._random_steps:
+            action = self._random_actions.uniform(self._action_low, self._action_high)
+        else:
+            action = self._online.act(obs, deterministic=self._mode == TASK_MODE).astype(np.float64)
+            np.clip(action, self._action_low, self._action_high, out=action)
         command = command_msg(action, answers_stamp_ns=state.stamp_ns if state.stamped else None)
         self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
         self._send(command, state, started)
