@@ -125,6 +125,20 @@ def build_parser() -> argparse.ArgumentParser:
                            "retraining off: it turns the flipped robot over by itself")
     demo.add_argument("--out", type=Path, default=None, help="log directory (default runs/demo-<task>-<time>)")
 
+    sweep = commands.add_parser("sweep", help="a grid of train/retrain runs from a YAML SPEC, as Ray tasks "
+                                              "(finished runs skipped, cut-off runs resumed)")
+    sweep.add_argument("spec", type=Path, help="YAML file: 'runs' (task, method, seed, steps, checkpoint, out, "
+                                               "options) and optional 'defaults'")
+    sweep.add_argument("--max-parallel", type=_positive_int, default=os.cpu_count() or 1,
+                       help="runs at once, one CPU each (default: this machine's cores)")
+    sweep.add_argument("--address", default=None,
+                       help="a running Ray cluster (e.g. ray://head:10001 or auto); default: Ray on this machine")
+    sweep.add_argument("--runs-dir", type=Path, default=Path("runs"),
+                       help="where runs without an 'out' write (default runs)")
+    sweep.add_argument("--report-every", type=_positive_float, default=60.0,
+                       help="seconds between progress lines (default 60)")
+    sweep.add_argument("--dry-run", action="store_true", help="check the SPEC and list the runs; start nothing")
+
     bench = commands.add_parser("bench", help="benchmarks")
     bench_kinds = bench.add_subparsers(dest="bench", required=True)
     learner = bench_kinds.add_parser("learner", help="SeRO update rate vs SB3 SAC; d^u latency")
@@ -251,6 +265,26 @@ def main(argv: list[str] | None = None) -> int:
             except DemoError as error:
                 print(f"sero: error: {error}", file=sys.stderr)
                 return 2
+        elif args.command == "sweep":
+            from sero_ros.sweep import SpecError, load_spec, run_sweep
+
+            try:
+                runs = load_spec(args.spec, args.runs_dir)
+            except SpecError as error:
+                print(f"sero: error: {error}", file=sys.stderr)
+                return 2
+            if args.dry_run:
+                for run in runs:
+                    state = "finished" if run.finished else "to run"
+                    after = f" after {', '.join(run.needs)}" if run.needs else ""
+                    print(f"{run.name}: {state}{after}: sero {' '.join(run.argv)}")
+                return 0
+            outcome = run_sweep(runs, args.max_parallel, args.address, args.report_every)
+            for name, result in outcome.items():
+                print(f"{name}: {result}")
+            if any(result.startswith("stopped") for result in outcome.values()):
+                return 130
+            return 0 if all(result.startswith(("finished", "skipped")) for result in outcome.values()) else 1
         elif args.command == "bench" and args.bench == "ros":
             from sero_ros.bench_ros import run_cli
 

@@ -2,11 +2,13 @@
 
 A run directory holds ``progress.csv`` (one row per evaluation), TensorBoard event files,
 ``resume.safetensors`` (everything, replay buffer included, written periodically) and
-``final.safetensors`` (the policy, critic, learner state and sigma_max: small, shippable).
+``final.safetensors`` (the policy, critic, learner state and sigma_max: small, shippable)
+and ``.lock``, which a running process holds so that no second one runs there.
 """
 from __future__ import annotations
 
 import csv
+import fcntl
 import math
 import os
 import signal
@@ -14,6 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import IO
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -157,6 +160,12 @@ def _read_rows(path: Path) -> list[dict]:
         return []
     with path.open(newline="") as file:
         return [row for row in csv.DictReader(file) if row.get("step") and row.get("wall_s")]
+
+
+def last_progress(out_dir: Path) -> dict | None:
+    """The last row of a run directory's progress.csv (None before its first evaluation)."""
+    rows = _read_rows(Path(out_dir) / "progress.csv")
+    return rows[-1] if rows else None
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -327,36 +336,72 @@ def _check_started_from(resume: Path, agent: Agent, checkpoint: Path, task: str)
                               "checkpoint the run was started from")
 
 
+def _claim(out_dir: Path) -> IO[str]:
+    """Hold the run directory until the returned file is closed: two processes on one run
+    would interleave their logs and overwrite each other's resume files."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    lock = (out_dir / ".lock").open("a+")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().strip() or "?"
+        lock.close()
+        raise FileExistsError(f"{out_dir} is in use by another run (process {holder}); wait for it to end, "
+                              "or stop it (Ctrl-C or SIGTERM saves its resume file)") from None
+    lock.truncate(0)
+    lock.write(str(os.getpid()))
+    lock.flush()
+    return lock
+
+
 def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, object]],
-                   started_from: Path | None = None) -> tuple[Agent, ReplayBuffer, int]:
+                   started_from: Path | None = None) -> tuple[Agent, ReplayBuffer, int, IO[str]]:
     """Continue from the run directory's resume file when there is one, else ``build()``.
 
     The resume file must hold the requested run: the task, seed, replay capacity, batch
     size and bf16 setting of ``options``, the phase's own ``requested`` settings (see ``_check_resume``) and,
     for retraining, the trained policy ``started_from``. A new run needs a directory without
-    another run's log. Nothing is written before these checks.
+    another run's log. Nothing of the run is changed before these checks (``.lock``, which
+    holds the directory for this process, aside).
     """
     resume = options.out_dir / RESUME_FILE
     task = get_task(options.task).spec
     replay = ReplayBuffer(task.obs_size, task.action_size, options.replay_capacity)
     if resume.exists():
-        header = read_header(resume)
-        _check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
-                                       "replay capacity": ("--replay", options.replay_capacity),
-                                       "random steps": ("--random-steps", options.random_steps),
-                                       "batch size": ("--batch-size", options.batch_size),
-                                       "bf16 matmuls": ("--bf16", options.bf16_matmuls), **requested})
-        agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
-        if started_from is not None:
-            _check_started_from(resume, agent, started_from, options.task)
-        step = int(header.extra.get("run_step", 0))
-        print(f"resuming {resume} at step {step} ({len(replay)} transitions, {agent.learner.updates} updates)")
-        return agent, replay, step
+        claim = _claim(options.out_dir)
+        try:
+            return (*_resume(options, requested, started_from, replay), claim)
+        except BaseException:
+            claim.close()
+            raise
     progress = options.out_dir / "progress.csv"
     if _read_rows(progress):
         raise FileExistsError(f"{progress} logs a run that has no {RESUME_FILE} to continue from; use a new "
                               "--out, or remove that file to start over there")
-    return build(), replay, 0
+    agent = build()
+    return agent, replay, 0, _claim(options.out_dir)
+
+
+def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], started_from: Path | None,
+            replay: ReplayBuffer) -> tuple[Agent, ReplayBuffer, int]:
+    """The agent, replay buffer and step of the resume file, once it is the run requested."""
+    resume = options.out_dir / RESUME_FILE
+    task = get_task(options.task).spec
+    header = read_header(resume)
+    _check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
+                                   "replay capacity": ("--replay", options.replay_capacity),
+                                   "random steps": ("--random-steps", options.random_steps),
+                                   "batch size": ("--batch-size", options.batch_size),
+                                   "bf16 matmuls": ("--bf16", options.bf16_matmuls), **requested})
+    agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
+    if started_from is not None:
+        _check_started_from(resume, agent, started_from, options.task)
+    step = int(header.extra.get("run_step", 0))
+    print(f"resuming {resume} at step {step} ({len(replay)} transitions, {agent.learner.updates} updates)")
+    return agent, replay, step
+
+
 
 
 def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, mc_samples: int = 30) -> Path:
@@ -368,17 +413,17 @@ def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, m
         return Agent(spec, method_config("sac", 0.0, 0.0, batch_size=options.batch_size,
                                          bf16_matmuls=options.bf16_matmuls))
 
-    agent, replay, start = _resume_or_new(options, build, {
+    agent, replay, start, claim = _resume_or_new(options, build, {
         "method": ("sero train", "sac"), "hidden size": ("--hidden", hidden_size),
         "dropout p": ("--dropout", dropout_p), "MC samples": ("--mc-samples", mc_samples)})
-    agent = _run(agent, "sac", options, "normal", replay, start)
-    agent.training_steps = options.steps
-    # The replay buffer holds every visited state while steps <= capacity (1e6 by default).
-    states = torch.from_numpy(replay.state_dict()["obs"])
-    agent.sigma_max = sigma_max_over(agent.policy, states, agent.spec.mc_samples)
-    final = agent.save(options.out_dir / FINAL_FILE, "sac",
-                       extra={"sigma_max_states": len(states), "seed": options.seed})
-    return final
+    with claim:
+        agent = _run(agent, "sac", options, "normal", replay, start)
+        agent.training_steps = options.steps
+        # The replay buffer holds every visited state while steps <= capacity (1e6 by default).
+        states = torch.from_numpy(replay.state_dict()["obs"])
+        agent.sigma_max = sigma_max_over(agent.policy, states, agent.spec.mc_samples)
+        return agent.save(options.out_dir / FINAL_FILE, "sac",
+                          extra={"sigma_max_states": len(states), "seed": options.seed})
 
 
 def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str = "sampled",
@@ -404,17 +449,18 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
         agent.begin_retraining(config, keep_learner_state)
         return agent
 
-    agent, replay, start = _resume_or_new(options, build, {"method": ("--method", method),
+    agent, replay, start, claim = _resume_or_new(options, build, {"method": ("--method", method),
                                                            "UPC divergence": ("--divergence", divergence),
                                                            "learner start": ("--keep-learner-state",
                                                                              _learner_start(keep_learner_state))},
                                           started_from=checkpoint)
-    agent = _run(agent, method, options, "ood", replay, start,
-                 _observation_distance(agent.uncertainty_estimator(), clamp=False),
-                 extra={"learner_start": _learner_start(keep_learner_state)})
-    return agent.save(options.out_dir / FINAL_FILE, method, extra={"seed": options.seed,
-                                                                   "checkpoint": str(checkpoint),
-                                                                   "learner_start": _learner_start(keep_learner_state)})
+    with claim:
+        agent = _run(agent, method, options, "ood", replay, start,
+                     _observation_distance(agent.uncertainty_estimator(), clamp=False),
+                     extra={"learner_start": _learner_start(keep_learner_state)})
+        return agent.save(options.out_dir / FINAL_FILE, method,
+                          extra={"seed": options.seed, "checkpoint": str(checkpoint),
+                                 "learner_start": _learner_start(keep_learner_state)})
 
 
 def _learner_start(keep_learner_state: bool) -> str:

@@ -264,9 +264,10 @@ def test_missing_checkpoint_exits_2(tmp_path: Path, capsys: pytest.CaptureFixtur
 # -- resuming: only the run that was started ----------------------------------------------------
 
 def _snapshot(directory: Path) -> dict[str, tuple[bytes, int]]:
-    """Every file under ``directory``: its bytes and modification time."""
+    """Every file of the run under ``directory``: its bytes and modification time (.lock,
+    which says which process holds the directory, is no part of the run)."""
     return {str(path.relative_to(directory)): (path.read_bytes(), path.stat().st_mtime_ns)
-            for path in sorted(directory.rglob("*")) if path.is_file()}
+            for path in sorted(directory.rglob("*")) if path.is_file() and path.name != ".lock"}
 
 
 def _copy_run(run: Path, tmp_path: Path) -> Path:
@@ -493,3 +494,25 @@ def test_a_new_run_where_another_run_logged_exits_2_and_leaves_it(trained: Path,
     assert error.startswith(f"sero: error: {out / 'progress.csv'} logs a run that has no {RESUME_FILE}")
     assert "use a new --out" in error
     assert _snapshot(out) == before
+
+
+def test_a_run_directory_in_use_by_another_process_is_refused(trained: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    out = _copy_run(trained, tmp_path)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, sys, time; f = open(sys.argv[1], 'w'); fcntl.flock(f, fcntl.LOCK_EX); "
+        "f.write('4242'); f.flush(); print('held', flush=True); time.sleep(60)"), str(out / ".lock")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = _snapshot(out)
+        result = subprocess.run([sys.executable, "-m", "sero_ros.cli", "train", "--task", "hopper", "--out", str(out),
+                                 *TRAIN_RUN], capture_output=True, text=True, timeout=120)
+        assert result.returncode == 2, result.stderr
+        assert f"{out} is in use by another run (process 4242)" in result.stderr
+        assert _snapshot(out) == before
+    finally:
+        holder.kill()
+        holder.wait()

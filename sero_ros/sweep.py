@@ -1,0 +1,282 @@
+"""``sero sweep SPEC``: a grid of ``sero train`` / ``sero retrain`` runs as Ray tasks.
+
+A SPEC is a YAML file with a list of runs (and optional defaults for all of them):
+
+    defaults: {steps: 200000, options: {save_every: 10000}}
+    runs:
+      - {task: hopper, method: sac, seed: 0, steps: 1000000}            # the training phase
+      - {task: hopper, method: sero, seed: 0,                           # retraining from it
+         checkpoint: runs/hopper-sac-seed0/final.safetensors}
+
+Each run is the CLI command it names (``method: sac`` is ``sero train``, any other method
+``sero retrain --method``) in its own process, inside a Ray task that holds one CPU. Its
+directory is ``out`` (default ``<runs-dir>/<task>-<method>-seed<seed>``): a run whose
+``final.safetensors`` exists is skipped, one that was cut off continues from its resume
+file, and a run whose ``checkpoint`` is another run's final file waits for that run.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from sero_ros.core.learner import RETRAIN_METHODS
+from sero_ros.offline import FINAL_FILE, last_progress
+from sero_ros.tasks import TASK_NAMES
+
+RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
+              "options": dict}
+REQUIRED_FIELDS = ("task", "method", "steps")
+METHODS = ("sac", *RETRAIN_METHODS)
+STOP_TIMEOUT_S = 120.0
+"""How long a stopped run may take to write its resume file before it is killed."""
+POLL_S = 1.0
+"""How often a task looks at its child and at the stop flag."""
+
+
+class SpecError(ValueError):
+    """A SPEC that cannot run; the message names the file, the line and the reason."""
+
+
+@dataclass
+class Run:
+    """One run of a SPEC: the CLI arguments it stands for and where it writes."""
+
+    name: str
+    """Its directory, as the SPEC gives it (or as the default makes it)."""
+    argv: list[str]
+    out: Path
+    steps: int
+    line: int
+    needs: list[str] = field(default_factory=list)
+    """Names of the runs whose final checkpoint this one starts from."""
+
+    @property
+    def finished(self) -> bool:
+        return (self.out / FINAL_FILE).exists()
+
+
+def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
+    """The runs of the SPEC at ``path``, each checked by the CLI's own parser; raises
+    ``SpecError`` naming the line and the reason before anything starts."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as error:
+        raise SpecError(f"{path}: cannot read the SPEC ({error.strerror or error})") from error
+    try:
+        document = yaml.safe_load(text)
+        root = yaml.compose(text)
+    except yaml.YAMLError as error:
+        raise SpecError(f"{path}: not YAML ({error})") from error
+    if not isinstance(document, dict) or not isinstance(document.get("runs"), list) or not document["runs"]:
+        raise SpecError(f"{path}: a SPEC is a mapping with a non-empty list 'runs'")
+    unknown = set(document) - {"defaults", "runs"}
+    if unknown:
+        raise SpecError(f"{path}: unknown top-level key(s) {sorted(unknown)}; a SPEC has 'defaults' and 'runs'")
+    defaults = document.get("defaults") or {}
+    if not isinstance(defaults, dict):
+        raise SpecError(f"{path}: 'defaults' must be a mapping")
+    lines = _run_lines(root)
+    runs = [_run(path, lines[index], defaults, entry, runs_dir) for index, entry in enumerate(document["runs"])]
+    outs: dict[Path, Run] = {}
+    for run in runs:
+        other = outs.setdefault(run.out.resolve(), run)
+        if other is not run:
+            raise SpecError(f"{path}:{run.line}: writes to {run.out} like the run on line {other.line}; "
+                            "give one of them another seed or 'out'")
+    finals = {(run.out / FINAL_FILE).resolve(): run.name for run in runs}
+    for run in runs:
+        if "--checkpoint" in run.argv:
+            checkpoint = Path(run.argv[run.argv.index("--checkpoint") + 1]).resolve()
+            if checkpoint in finals:
+                run.needs.append(finals[checkpoint])
+    return runs
+
+
+def _run_lines(root: yaml.Node) -> list[int]:
+    """1-based line of each entry of the 'runs' list."""
+    for key, value in root.value:
+        if key.value == "runs":
+            return [item.start_mark.line + 1 for item in value.value]
+    return []
+
+
+def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -> Run:
+    where = f"{path}:{line}"
+    if not isinstance(entry, dict):
+        raise SpecError(f"{where}: a run is a mapping of {', '.join(RUN_FIELDS)}")
+    options = {**(defaults.get("options") or {}), **(entry.get("options") or {})}
+    run = {**{k: v for k, v in defaults.items() if k != "options"}, **entry, "options": options}
+    for name, value in run.items():
+        if name not in RUN_FIELDS:
+            raise SpecError(f"{where}: unknown field '{name}' (fields: {', '.join(RUN_FIELDS)})")
+        kind = RUN_FIELDS[name]
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise SpecError(f"{where}: '{name}' must be {kind.__name__}, got {value!r}")
+    for name in REQUIRED_FIELDS:
+        if name not in run:
+            raise SpecError(f"{where}: missing field '{name}'")
+    if run["task"] not in TASK_NAMES:
+        raise SpecError(f"{where}: unknown task {run['task']!r} (tasks: {', '.join(TASK_NAMES)})")
+    if run["method"] not in METHODS:
+        raise SpecError(f"{where}: unknown method {run['method']!r} (methods: {', '.join(METHODS)})")
+    training = run["method"] == "sac"
+    if training and "checkpoint" in run:
+        raise SpecError(f"{where}: 'checkpoint' is for retraining runs; method sac trains from scratch")
+    seed = run.get("seed", 0)
+    out = Path(run["out"]) if "out" in run else runs_dir / f"{run['task']}-{run['method']}-seed{seed}"
+    argv = ["train" if training else "retrain", "--task", run["task"], "--seed", str(seed),
+            "--steps", str(run["steps"]), "--out", str(out), "--threads", "1", "--no-progress"]
+    if not training:
+        argv += ["--method", run["method"]]
+        if "checkpoint" in run:
+            argv += ["--checkpoint", run["checkpoint"]]
+    for option, value in options.items():
+        flag = "--" + str(option).replace("_", "-")
+        if value is True:
+            argv.append(flag)
+        elif value is not False:
+            argv += [flag, str(value)]
+    _check_arguments(where, argv)
+    return Run(name=str(out), argv=argv, out=out, steps=run["steps"], line=line)
+
+
+def _check_arguments(where: str, argv: list[str]) -> None:
+    """Refuse what ``sero train`` / ``sero retrain`` itself would refuse, with its reason."""
+    from sero_ros.cli import build_parser
+
+    errors = io.StringIO()
+    with contextlib.redirect_stderr(errors), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            build_parser().parse_args(argv)
+        except SystemExit:
+            reason = errors.getvalue().strip().splitlines()[-1]
+            raise SpecError(f"{where}: {reason.split('error: ', 1)[-1]}") from None
+
+
+class StopFlag:
+    """Set by the driver on Ctrl-C, polled by every running task (a Ray actor: it reaches
+    tasks on other machines of a cluster too)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def set(self) -> None:
+        self.requested = True
+
+    def get(self) -> bool:
+        return self.requested
+
+
+def _default_stop_signals() -> None:
+    """In the child before exec: Ray's workers block or ignore SIGINT, and a child inherits
+    that; the run must see it to stop with its resume file."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _run_command(argv: list[str], log: str, cwd: str, stop_flag) -> int:
+    """Body of a run's Ray task: the CLI in a child process, in the sweep's working directory
+    (relative paths of the SPEC mean the same there). When the stop flag is set the child
+    gets SIGINT: it finishes its step, writes its resume file and exits 130."""
+    import ray
+
+    log_path = Path(cwd) / log
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with log_path.open("a", encoding="utf-8") as output:
+        child = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", *argv], stdout=output,
+                                 stderr=subprocess.STDOUT, cwd=cwd, start_new_session=True,
+                                 preexec_fn=_default_stop_signals)
+        try:
+            while child.poll() is None:
+                time.sleep(POLL_S)
+                if ray.get(stop_flag.get.remote()):
+                    break
+        except KeyboardInterrupt:
+            pass
+        if child.returncode is None:
+            child.send_signal(signal.SIGINT)
+            try:
+                child.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+        return child.returncode
+
+
+def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
+              report_every_s: float = 60.0, say=print) -> dict[str, str]:
+    """Run ``runs`` on Ray, at most ``max_parallel`` at once; returns each run's outcome
+    (finished, skipped, failed (exit N), stopped, not started). Ctrl-C stops the running
+    ones with their resume files written, and returns."""
+    import ray
+
+    outcome = {run.name: "skipped (finished before)" for run in runs if run.finished}
+    for name in outcome:
+        say(f"sweep: {name}: skipped, {FINAL_FILE} exists")
+    waiting = [run for run in runs if run.name not in outcome]
+    if not waiting:
+        return outcome
+    ray.init(address=address, num_cpus=None if address else max_parallel, include_dashboard=False,
+             log_to_driver=False, configure_logging=False)
+    task = ray.remote(num_cpus=1, max_retries=0)(_run_command)
+    stop_flag = ray.remote(num_cpus=0)(StopFlag).remote()
+    running: dict[object, Run] = {}
+    last_report = time.monotonic()
+    try:
+        while waiting or running:
+            for run in [r for r in waiting if all(outcome.get(n, "").startswith(("finished", "skipped"))
+                                                   for n in r.needs)]:
+                if len(running) >= max_parallel:
+                    break
+                waiting.remove(run)
+                say(f"sweep: {run.name}: started (sero {' '.join(run.argv)})")
+                running[task.remote(run.argv, str(run.out / "sweep.log"), os.getcwd(), stop_flag)] = run
+            blocked = [r for r in waiting if any(outcome.get(n, "").startswith("failed") for n in r.needs)]
+            for run in blocked:
+                waiting.remove(run)
+                outcome[run.name] = "not started (a run it starts from failed)"
+            if not running:
+                break
+            done, _ = ray.wait(list(running), num_returns=1, timeout=5.0)
+            for ref in done:
+                run = running.pop(ref)
+                code = ray.get(ref)
+                outcome[run.name] = "finished" if code == 0 and run.finished else f"failed (exit {code})"
+                say(f"sweep: {run.name}: {outcome[run.name]}; log {run.out / 'sweep.log'}")
+            if time.monotonic() - last_report >= report_every_s:
+                last_report = time.monotonic()
+                for run in running.values():
+                    say(f"sweep: {run.name}: {_progress_line(run)}")
+    except KeyboardInterrupt:
+        say(f"sweep: stopping {len(running)} run(s); each writes its resume file (up to {STOP_TIMEOUT_S:.0f} s)")
+        ray.get(stop_flag.set.remote())
+        for ref, run in running.items():
+            try:
+                code = ray.get(ref, timeout=STOP_TIMEOUT_S + 10 * POLL_S)
+            except Exception as error:  # noqa: BLE001 - report each run, whatever became of it
+                code = f"no exit code: {type(error).__name__}"
+            outcome[run.name] = (f"stopped at {_progress_line(run)} (exit {code}); the same command "
+                                 "continues it")
+            say(f"sweep: {run.name}: {outcome[run.name]}")
+    finally:
+        for run in waiting:
+            outcome.setdefault(run.name, "not started")
+        ray.shutdown()
+    return outcome
+
+
+def _progress_line(run: Run) -> str:
+    row = last_progress(run.out)
+    if row is None:
+        return f"step 0 of {run.steps}"
+    return f"step {row['step']} of {run.steps}, last evaluation {float(row['eval_return_mean']):.1f}"

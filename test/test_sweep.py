@@ -1,0 +1,88 @@
+"""sero sweep: SPEC checks (no Ray), and a tiny grid through Ray with skip-on-rerun."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from sero_ros import cli
+from sero_ros.offline import FINAL_FILE
+from sero_ros.sweep import SpecError, load_spec
+
+TINY_OPTIONS = "{eval_every: 100, eval_episodes: 1, batch_size: 32, replay: 2000, random_steps: 50, save_every: 100}"
+
+
+def _spec(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "spec.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_a_spec_becomes_cli_runs_with_defaults_and_dependencies(tmp_path: Path) -> None:
+    spec = _spec(tmp_path, f"""\
+defaults:
+  steps: 200
+  options: {TINY_OPTIONS}
+runs:
+  - {{task: hopper, method: sac, options: {{hidden: 32}}}}
+  - {{task: hopper, method: sero, seed: 2, steps: 100, checkpoint: {tmp_path}/runs/hopper-sac-seed0/final.safetensors,
+     options: {{keep_learner_state: true}}}}
+""")
+    train, retrain = load_spec(spec, tmp_path / "runs")
+    assert train.name == str(tmp_path / "runs" / "hopper-sac-seed0") and train.out == tmp_path / "runs" / "hopper-sac-seed0"
+    assert train.argv[:7] == ["train", "--task", "hopper", "--seed", "0", "--steps", "200"]
+    assert "--hidden" in train.argv and "--eval-every" in train.argv and train.needs == []
+    assert retrain.argv[0] == "retrain" and retrain.argv[retrain.argv.index("--method") + 1] == "sero"
+    assert "--keep-learner-state" in retrain.argv and "--hidden" not in retrain.argv
+    assert retrain.needs == [train.name] and retrain.steps == 100
+
+
+@pytest.mark.parametrize("run, reason", [
+    ("{task: hoper, method: sac, steps: 10}", r"spec.yaml:3: unknown task 'hoper'"),
+    ("{task: hopper, method: sero-x, steps: 10}", r"spec.yaml:3: unknown method 'sero-x'"),
+    ("{task: hopper, method: sac}", r"spec.yaml:3: missing field 'steps'"),
+    ("{task: hopper, method: sac, steps: ten}", r"spec.yaml:3: 'steps' must be int, got 'ten'"),
+    ("{task: hopper, method: sac, steps: 10, sed: 1}", r"spec.yaml:3: unknown field 'sed'"),
+    ("{task: hopper, method: sac, steps: 10, options: {hiden: 3}}", r"spec.yaml:3: unrecognized arguments: --hiden 3"),
+    ("{task: hopper, method: sac, steps: 10, options: {dropout: 2}}", r"spec.yaml:3: argument --dropout: must be in"),
+    ("{task: hopper, method: sac, steps: 10, checkpoint: x}", r"spec.yaml:3: 'checkpoint' is for retraining runs"),
+    ("{task: hopper, method: sac, steps: 20}", r"spec.yaml:3: writes to runs/hopper-sac-seed0 like the run on line 2"),
+])
+def test_a_bad_run_is_refused_with_its_line_and_reason(tmp_path: Path, run: str, reason: str) -> None:
+    spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sac, steps: 10}}\n  - {run}\n")
+    with pytest.raises(SpecError, match=reason):
+        load_spec(spec)
+
+
+def test_the_cli_refuses_a_bad_spec_before_starting_anything(tmp_path: Path, capsys) -> None:
+    spec = _spec(tmp_path, "runs:\n  - {task: hopper, method: sac, steps: 10, seed: -1}\n")
+    assert cli.main(["sweep", str(spec), "--runs-dir", str(tmp_path / "runs")]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("sero: error: ") and "spec.yaml:2: argument --seed: must be in" in error, error
+    assert not (tmp_path / "runs").exists()
+    assert cli.main(["sweep", str(tmp_path / "missing.yaml")]) == 2
+    assert "cannot read the SPEC" in capsys.readouterr().err
+
+
+def test_a_tiny_grid_runs_through_ray_and_a_rerun_skips_it(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)   # relative paths of the SPEC are the sweep's working directory's
+    _spec(tmp_path, f"""\
+defaults:
+  options: {TINY_OPTIONS}
+runs:
+  - {{task: hopper, method: sac, steps: 200, options: {{hidden: 32, mc_samples: 5}}}}
+  - {{task: hopper, method: sero, steps: 100, checkpoint: runs/hopper-sac-seed0/final.safetensors}}
+""")
+    assert cli.main(["sweep", "spec.yaml", "--max-parallel", "2"]) == 0
+    output = capsys.readouterr().out
+    for name in ("hopper-sac-seed0", "hopper-sero-seed0"):
+        run = tmp_path / "runs" / name
+        assert (run / FINAL_FILE).exists() and (run / "progress.csv").exists(), output
+        assert f"{name}: finished" in output
+    # the retraining run started from the training run's final checkpoint, after it
+    assert output.index("hopper-sac-seed0: finished") < output.index("hopper-sero-seed0: started")
+    stamp = (tmp_path / "runs" / "hopper-sero-seed0" / FINAL_FILE).stat().st_mtime_ns
+    assert cli.main(["sweep", "spec.yaml"]) == 0
+    output = capsys.readouterr().out
+    assert output.count("skipped") >= 2 and "started" not in output, output
+    assert (tmp_path / "runs" / "hopper-sero-seed0" / FINAL_FILE).stat().st_mtime_ns == stamp
