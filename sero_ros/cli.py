@@ -137,6 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="where runs without an 'out' write (default runs)")
     sweep.add_argument("--report-every", type=_positive_float, default=60.0,
                        help="seconds between progress lines (default 60)")
+    sweep.add_argument("--nice", type=_in_range(int, lambda v: 0 <= v <= 19, "in [0, 19]"), default=0,
+                       help="scheduling priority of the runs below this shell's (Linux nice, 0-19; default 0)")
     sweep.add_argument("--dry-run", action="store_true", help="check the SPEC and list the runs; start nothing")
 
     bench = commands.add_parser("bench", help="benchmarks")
@@ -279,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
                     after = f" after {', '.join(run.needs)}" if run.needs else ""
                     print(f"{run.name}: {state}{after}: sero {' '.join(run.argv)}")
                 return 0
-            outcome = run_sweep(runs, args.max_parallel, args.address, args.report_every)
+            outcome = run_sweep(runs, args.max_parallel, args.address, args.report_every, args.nice)
             for name, result in outcome.items():
                 print(f"{name}: {result}")
             if any(result.startswith("stopped") for result in outcome.values()):

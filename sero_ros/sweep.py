@@ -176,15 +176,16 @@ class StopFlag:
         return self.requested
 
 
-def _default_stop_signals() -> None:
+def _child_setup(nice: int) -> None:
     """In the child before exec: Ray's workers block or ignore SIGINT, and a child inherits
-    that; the run must see it to stop with its resume file."""
+    that; the run must see it to stop with its resume file. ``nice`` lowers its priority."""
     signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    os.nice(nice)
 
 
-def _run_command(argv: list[str], log: str, cwd: str, stop_flag) -> int:
+def _run_command(argv: list[str], log: str, cwd: str, stop_flag, nice: int = 0) -> int:
     """Body of a run's Ray task: the CLI in a child process, in the sweep's working directory
     (relative paths of the SPEC mean the same there). When the stop flag is set the child
     gets SIGINT: it finishes its step, writes its resume file and exits 130."""
@@ -195,7 +196,7 @@ def _run_command(argv: list[str], log: str, cwd: str, stop_flag) -> int:
     with log_path.open("a", encoding="utf-8") as output:
         child = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", *argv], stdout=output,
                                  stderr=subprocess.STDOUT, cwd=cwd, start_new_session=True,
-                                 preexec_fn=_default_stop_signals)
+                                 preexec_fn=lambda: _child_setup(nice))
         try:
             while child.poll() is None:
                 time.sleep(POLL_S)
@@ -214,7 +215,7 @@ def _run_command(argv: list[str], log: str, cwd: str, stop_flag) -> int:
 
 
 def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
-              report_every_s: float = 60.0, say=print) -> dict[str, str]:
+              report_every_s: float = 60.0, nice: int = 0, say=print) -> dict[str, str]:
     """Run ``runs`` on Ray, at most ``max_parallel`` at once; returns each run's outcome
     (finished, skipped, failed (exit N), stopped, not started). Ctrl-C stops the running
     ones with their resume files written, and returns."""
@@ -240,7 +241,7 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
                     break
                 waiting.remove(run)
                 say(f"sweep: {run.name}: started (sero {' '.join(run.argv)})")
-                running[task.remote(run.argv, str(run.out / "sweep.log"), os.getcwd(), stop_flag)] = run
+                running[task.remote(run.argv, str(run.out / "sweep.log"), os.getcwd(), stop_flag, nice)] = run
             blocked = [r for r in waiting if any(outcome.get(n, "").startswith("failed") for n in r.needs)]
             for run in blocked:
                 waiting.remove(run)
