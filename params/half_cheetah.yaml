@@ -1,13 +1,16 @@
 # ROS 2 parameters of the sero_ros stack for HalfCheetah (half_cheetah).
 #   ros2 run sero_ros policy_node --ros-args --params-file params/half_cheetah.yaml
 # One section per node (keys are node names). lambda (aux_coef) and c (upc_coef) are the
-# study's values for this robot (SERO_METHOD.md). The checkpoint is left to the command
+# study's values for this robot (docs/METHOD.md). The checkpoint is left to the command
 # line ('-p checkpoint:=...'); empty means the shipped checkpoints/half_cheetah.safetensors.
 policy_node:
   ros__parameters:
     task: half_cheetah
-    uncertainty_threshold: 0.4      # epsilon: d^u above it -> retraining (run-time)
-    ood_confirm_states: 3           # states in a row above epsilon before the automatic switch
+    uncertainty_threshold: 0.4      # decision rule: smoothed d^u above it ... (run-time; sero calibrate)
+    ood_confirm_states: 3           # ... for this many states in a row -> retraining
+    ood_smoothing_states: 1         # d^u averaged over this many states
+    hysteresis: 0.05                # the flag falls below threshold - hysteresis
+    own_criterion_epsilon: 0.4      # the study's epsilon: in-distribution while d^u < it (criterion: own)
     retraining_enabled: true        # switch to retraining by itself (run-time)
     in_distribution_exit_s: 10.0    # back to task after this long in-distribution; 0: never (run-time)
     aux_coef: 3.0                   # lambda (run-time)
@@ -33,7 +36,9 @@ policy_node:
 ood_monitor_node:
   ros__parameters:
     task: half_cheetah
-    uncertainty_threshold: 0.4
+    uncertainty_threshold: 0.4      # the decision rule: the same values as policy_node's
+    ood_confirm_states: 3
+    ood_smoothing_states: 1
     hysteresis: 0.05
     mc_samples: 30
 

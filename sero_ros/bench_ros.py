@@ -350,7 +350,7 @@ def _learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
     return {"checkpoint": checkpoint, "initial_mode": "retraining", "retraining_enabled": True,
             "in_distribution_exit_s": 0.0, "criterion": "own", "divergence": "sampled",
             "aux_coef": float(spec.aux_coef), "upc_coef": float(spec.upc_coef),
-            "uncertainty_threshold": spec.own_criterion_epsilon, "mc_samples": options.mc_samples,
+            "own_criterion_epsilon": spec.own_criterion_epsilon, "mc_samples": options.mc_samples,
             "updates_per_step": float(options.updates_per_step), "batch_size": options.batch_size,
             "replay_capacity": options.replay_capacity, "publish_every_updates": options.publish_every,
             "torch_threads": options.torch_threads, "diagnostics_period_s": 0.2}

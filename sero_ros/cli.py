@@ -92,6 +92,20 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--episodes", type=_positive_int, default=20)
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
+    calibrate = commands.add_parser("calibrate", help="d^u of Normal running and of pushes with the shipped policy; "
+                                                      "chooses the OOD decision rule's settings")
+    calibrate.add_argument("--task", required=True, choices=TASK_NAMES)
+    calibrate.add_argument("--checkpoint", type=Path, default=None,
+                           help="policy (default: the shipped checkpoints/<task>.safetensors)")
+    calibrate.add_argument("--hours", type=_positive_float, default=1.0,
+                           help="sim hours of Normal running to choose on, and as many to measure on (default 1)")
+    calibrate.add_argument("--pushes", type=_positive_int, default=50,
+                           help="pushes into the OOD state to choose on, and as many to measure on (default 50)")
+    calibrate.add_argument("--seed", type=_seed, default=0)
+    calibrate.add_argument("--json", action="store_true", help="print the result as JSON")
+    calibrate.add_argument("--out", type=Path, default=None, help="also write the JSON to this file")
+    calibrate.add_argument("--no-progress", action="store_true")
+
     render = commands.add_parser("render", help="offscreen GIF of one deterministic episode")
     _add_common(render)
     render.add_argument("--checkpoint", type=Path, default=None)
@@ -236,6 +250,29 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"d^u on {name:<7} median {spread['median']:.3f}, p99 {spread['p99']:.3f}, "
                               f"max {spread['max']:.3f}; above {spread['threshold']:g} at "
                               f"{100 * spread['fraction_above_threshold']:.1f}% of {spread['states']} states")
+        elif args.command == "calibrate":
+            from sero_ros.calibrate import calibrate as run_calibration
+
+            torch.set_num_threads(1)
+            say = (lambda text: print(text, file=sys.stderr)) if args.json else print
+            result = run_calibration(args.checkpoint or shipped_checkpoint(args.task), args.task, args.hours,
+                                     args.pushes, args.seed, progress=not args.no_progress, say=say)
+            text = json.dumps(result, indent=2)
+            if args.out:
+                args.out.parent.mkdir(parents=True, exist_ok=True)
+                args.out.write_text(text + "\n")
+            if args.json:
+                print(text)
+            else:
+                settings = result["settings"]
+                print(f"{args.task}: AUROC {result['auroc']:.4f}; rule threshold {settings['threshold']:g}, "
+                      f"confirm {settings['confirm_states']}, smoothing {settings['smoothing_states']}, "
+                      f"hysteresis {settings['hysteresis']:g}")
+                print(f"  on {result['normal_hours']:.2f} h of Normal running not chosen on: "
+                      f"{result['false_switches']} false switches ({result['false_switches_per_hour']:.2f}/h); "
+                      f"{result['pushes_detected']} of {result['pushes']} pushes detected, delay median "
+                      f"{result['detection_delay_median_s']:.3f} s, max {result['detection_delay_max_s']:.3f} s; "
+                      f"targets {'met' if result['targets_met'] else 'NOT met'}")
         elif args.command == "render":
             from sero_ros.render import render_episode
 

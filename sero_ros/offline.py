@@ -3,7 +3,7 @@
 A run directory holds ``progress.csv`` (one row per evaluation), TensorBoard event files,
 ``resume.safetensors`` (everything, replay buffer included, written periodically) and
 ``final.safetensors`` (the policy, critic, learner state and sigma_max: small, shippable)
-and ``.lock``, which a running process holds so that no second one runs there.
+and ``run.lock``, which a running process holds so that no second one runs there.
 """
 from __future__ import annotations
 
@@ -35,6 +35,7 @@ from sim_bridge.envs import SeROEnv, make_env
 
 RESUME_FILE = "resume.safetensors"
 FINAL_FILE = "final.safetensors"
+LOCK_FILE = "run.lock"
 
 
 @dataclass
@@ -340,7 +341,7 @@ def _claim(out_dir: Path) -> IO[str]:
     """Hold the run directory until the returned file is closed: two processes on one run
     would interleave their logs and overwrite each other's resume files."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    lock = (out_dir / ".lock").open("a+")
+    lock = (out_dir / LOCK_FILE).open("a+")
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -362,7 +363,7 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
     The resume file must hold the requested run: the task, seed, replay capacity, batch
     size and bf16 setting of ``options``, the phase's own ``requested`` settings (see ``_check_resume``) and,
     for retraining, the trained policy ``started_from``. A new run needs a directory without
-    another run's log. Nothing of the run is changed before these checks (``.lock``, which
+    another run's log. Nothing of the run is changed before these checks (``run.lock``, which
     holds the directory for this process, aside).
     """
     resume = options.out_dir / RESUME_FILE

@@ -31,7 +31,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 # The study's Table 1 (average return after 1M training steps of SAC, 100 episodes x 5 seeds),
-# as quoted in /work/shared/SERO_METHOD.md, "What the study reported". (Normal, OOD)
+# as docs/METHOD.md quotes them, "What the study reported". (Normal, OOD)
 STUDY_TABLE1: dict[str, tuple[float, float]] = {
     "half_cheetah": (11896, -635),
     "hopper": (3411, 758),

@@ -39,8 +39,9 @@ def ros(ros_domain: Callable[[], RosClient]) -> RosClient:
 def launch(ros: RosClient) -> Iterator[Callable[..., NodeProcess]]:
     processes: list[NodeProcess] = []
 
-    def start(module: str, ros: RosClient = ros, **params: Any) -> NodeProcess:
-        processes.append(NodeProcess(module, params, ros.domain_id))
+    def start(module: str, ros: RosClient = ros, arguments: tuple[str, ...] = (),
+              ros_arguments: tuple[str, ...] = (), **params: Any) -> NodeProcess:
+        processes.append(NodeProcess(module, params, ros.domain_id, arguments, ros_arguments))
         return processes[-1]
 
     yield start

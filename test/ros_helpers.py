@@ -180,9 +180,12 @@ class NodeProcess:
     appends to it and ``output()`` reads it through a file description of its own.
     """
 
-    def __init__(self, module: str, params: dict[str, Any], domain_id: int) -> None:
+    def __init__(self, module: str, params: dict[str, Any], domain_id: int, arguments: tuple[str, ...] = (),
+                 ros_arguments: tuple[str, ...] = ()) -> None:
+        """``arguments`` go before --ros-args, ``ros_arguments`` (e.g. --params-file F) after it."""
         self.module = module
-        command = [sys.executable, "-m", module, "--ros-args", *parameter_arguments(params)]
+        command = [sys.executable, "-m", module, *arguments, "--ros-args", *parameter_arguments(params),
+                   *ros_arguments]
         descriptor, self._log_path = tempfile.mkstemp(prefix="sero_ros_node_", suffix=".log")
         os.close(descriptor)
         env = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "PYTHONUNBUFFERED": "1"}

@@ -17,10 +17,12 @@ from ros_helpers import Inbox, RosClient
 from sero_ros.nodes.ros_conversions import diagnostic_values
 
 TINY_STEPS = 1500
-"""Training steps of the test checkpoint: 1000 random, 500 learned (about 20 s on 1 CPU).
-Measured on HalfCheetah with batch 64: d^u of Normal states mean 0.01 (max 0.06 over 300
-steps), of the flipped OOD states mean 0.94 (95 % above 0.4): enough contrast for the
-threshold tests, though the policy itself has barely learned to run."""
+TINY_RANDOM_STEPS = 300
+"""Training steps of the test checkpoint: 300 random (no update), 1200 learned (about 20 s on
+1 CPU). Measured on HalfCheetah with batch 64, 300 steps of its deterministic policy: d^u of
+Normal states mean 0.02 (max 0.19), of the flipped OOD states mean 0.92 (93 % above 0.4), of
+a state spinning at 40 rad/s 1.0: enough contrast for the threshold tests, though the
+policy itself has barely learned to run. (1000 random steps of 1500 gave OOD states 0.23.)"""
 
 
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory, task: str = "half_cheetah") -> Path:
@@ -38,7 +40,7 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory, task: str = "half_
             threads = torch.get_num_threads()
             torch.set_num_threads(1)
             try:
-                train(RunOptions(task=task, steps=TINY_STEPS, random_steps=1000, out_dir=root,
+                train(RunOptions(task=task, steps=TINY_STEPS, random_steps=TINY_RANDOM_STEPS, out_dir=root,
                                  eval_every=TINY_STEPS, eval_episodes=1, batch_size=64, progress=False))
             finally:
                 torch.set_num_threads(threads)

@@ -180,8 +180,8 @@ def test_truncated_file(saved: Path, tmp_path: Path) -> None:
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="not found.*nothing.safetensors"):
         Agent.load(tmp_path / "nothing.safetensors", "half_cheetah", OBS, ACT)
-    with pytest.raises(CheckpointError, match="not found"):
-        Agent.load(tmp_path, "half_cheetah", OBS, ACT)   # a directory is not a checkpoint either
+    with pytest.raises(CheckpointError, match="is a directory, not a checkpoint file"):
+        Agent.load(tmp_path, "half_cheetah", OBS, ACT)
 
 
 def _non_safetensors_files(tmp_path: Path) -> dict[str, Path]:

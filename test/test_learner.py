@@ -1,6 +1,6 @@
 """The SAC / SeRO learner: rewards of every method, divergences, UPC weight, critic target, networks.
 
-Expected values follow SERO_METHOD.md:
+Expected values follow docs/METHOD.md:
     r_t = r^e_t if s_t is in-distribution, else -lambda d^u(s_{t+1});  SAC-zero: 0; SAC-env: r^e
     "in-distribution": the task's predicate (explicit) or d^u(s_t) < epsilon (own criterion, SeRO+OC)
     policy loss += c (1 - d^u(s)) D(pi(.|s), pi_org(.|s))

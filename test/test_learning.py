@@ -264,10 +264,10 @@ def test_missing_checkpoint_exits_2(tmp_path: Path, capsys: pytest.CaptureFixtur
 # -- resuming: only the run that was started ----------------------------------------------------
 
 def _snapshot(directory: Path) -> dict[str, tuple[bytes, int]]:
-    """Every file of the run under ``directory``: its bytes and modification time (.lock,
+    """Every file of the run under ``directory``: its bytes and modification time (run.lock,
     which says which process holds the directory, is no part of the run)."""
     return {str(path.relative_to(directory)): (path.read_bytes(), path.stat().st_mtime_ns)
-            for path in sorted(directory.rglob("*")) if path.is_file() and path.name != ".lock"}
+            for path in sorted(directory.rglob("*")) if path.is_file() and path.name != "run.lock"}
 
 
 def _copy_run(run: Path, tmp_path: Path) -> Path:
@@ -503,7 +503,7 @@ def test_a_run_directory_in_use_by_another_process_is_refused(trained: Path, tmp
     out = _copy_run(trained, tmp_path)
     holder = subprocess.Popen([sys.executable, "-c", (
         "import fcntl, sys, time; f = open(sys.argv[1], 'w'); fcntl.flock(f, fcntl.LOCK_EX); "
-        "f.write('4242'); f.flush(); print('held', flush=True); time.sleep(60)"), str(out / ".lock")],
+        "f.write('4242'); f.flush(); print('held', flush=True); time.sleep(60)"), str(out / "run.lock")],
         stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"

@@ -15,8 +15,8 @@ from std_srvs.srv import Trigger
 
 from sero_helpers import (ROS_OWN_PARAMETERS, YAML_PARAMETER_TYPE, declared_parameter_types, get_parameter,
                           readme_parameters, set_parameter, tiny_checkpoint, wait_diagnostics)
+from sero_ros.core.detection import DetectionSettings, OodDetector
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
-from sero_ros.nodes.ood_monitor_node import OodFlag
 from sero_ros.nodes.ros_conversions import STATE_QOS, command_msg, joint_state_msg, to_stamp
 from sero_ros.tasks import TASK_NAMES, get_task
 
@@ -176,7 +176,7 @@ def test_readme_documents_every_declared_parameter(ros, stack) -> None:
 
 
 def test_hysteresis_flag() -> None:
-    flag = OodFlag(threshold=0.4, hysteresis=0.05)
+    flag = OodDetector(DetectionSettings(threshold=0.4, confirm_states=1, hysteresis=0.05))
     sequence = [0.3, 0.41, 0.39, 0.36, 0.349, 0.399, 0.401]
     assert [flag.update(d) for d in sequence] == [False, True, True, True, False, False, True]
 

@@ -221,6 +221,7 @@ def test_parameters_at_run_time(ros, stack) -> None:
     assert values["aux_coef"] == "1.5" and values["upc_coef"] == "0.25"
     rejected = {
         "uncertainty_threshold": 1.5,     # out of range
+        "ood_confirm_states": 0,          # out of range
         "aux_coef": -1.0,                 # out of range
         "upc_coef": "strong",             # wrong type
         "retraining_enabled": 1,          # wrong type
@@ -231,6 +232,7 @@ def test_parameters_at_run_time(ros, stack) -> None:
         result = set_parameter(ros, POLICY, name, value)
         assert not result.successful and result.reason, (name, value)
     assert "own" in set_parameter(ros, POLICY, "criterion", "telepathy").reason
+    assert "hysteresis" in set_parameter(ros, POLICY, "uncertainty_threshold", 0.02).reason   # below it: no rule
     assert get_parameter(ros, POLICY, "uncertainty_threshold") == pytest.approx(0.5)
     assert set_parameter(ros, POLICY, "criterion", "explicit").successful
     assert policy_diagnostics(stack, lambda v: v["criterion"] == "explicit")["method"] == "sero"
@@ -370,12 +372,17 @@ def test_the_automatic_switch_waits_for_ood_confirm_states_in_a_row(ros_domain, 
         assert (max(distances) < 0.2) if low else (min(distances) > 0.9), distances  # precondition
     modes = client.inbox(String, "/sero/mode", LATCHED_QOS)
     commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
+    flags = client.inbox(Bool, "/sero/is_ood", EVERY_STATE_QOS)
     policy = launch("sero_ros.nodes.policy_node", ros=client, task="half_cheetah", checkpoint=str(checkpoint),
                     reset_service="", ood_confirm_states=3, save_on_shutdown=False)
+    # The monitor runs the same rule with the same settings: its flag rises on the same state.
+    monitor = launch("sero_ros.nodes.ood_monitor_node", ros=client, task="half_cheetah",
+                     checkpoint=str(checkpoint), ood_confirm_states=3)
     try:
         modes.wait(lambda msg: msg.data == "task", timeout=START_TIMEOUT)
+        client.spin_until(lambda: "monitoring" in monitor.output(), START_TIMEOUT, "the monitor's start")
     except TimeoutError:
-        raise TimeoutError(policy.output()) from None
+        raise TimeoutError(policy.output() + monitor.output()) from None
     stamps = iter(range(1, 1000))
 
     def answer(state) -> None:
@@ -401,8 +408,10 @@ def test_the_automatic_switch_waits_for_ood_confirm_states_in_a_row(ros_domain, 
     answer(far_ood)
     client.spin_for(0.3)
     assert [msg.data for msg in modes.messages] == ["task"]
+    assert not any(msg.data for msg in flags.messages), "the monitor's flag rose early"
     answer(far_ood)   # the third in a row
     modes.wait(lambda msg: msg.data == "retraining", timeout=5.0)
+    flags.wait(lambda msg: msg.data, timeout=5.0)
 
 
 def test_unstamped_states_are_answered_and_learned_from(ros_domain, launch, checkpoint) -> None:

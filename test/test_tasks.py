@@ -1,4 +1,4 @@
-"""The ROS-free task definitions: numbers from SERO_METHOD.md, checked against the models."""
+"""The ROS-free task definitions: numbers from docs/METHOD.md, checked against the models."""
 from __future__ import annotations
 
 import os

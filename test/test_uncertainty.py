@@ -1,4 +1,4 @@
-"""MC-dropout variance, the uncertainty distance d^u and sigma_max (SERO_METHOD.md, "Uncertainty distance").
+"""MC-dropout variance, the uncertainty distance d^u and sigma_max (docs/METHOD.md, "Uncertainty distance").
 
 d^u = sum_i w_i u_i, u_i = sigma_u_i / sigma_max_i, w_i = u_i / sum_j u_j, clamped to [0, 1].
 """

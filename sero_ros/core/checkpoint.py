@@ -124,6 +124,8 @@ def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> tuple[C
 
 
 def _read_metadata(path: Path) -> dict:
+    if path.is_dir():
+        raise CheckpointError(f"{path} is a directory, not a checkpoint file (a .safetensors file)")
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     with path.open("rb") as f:

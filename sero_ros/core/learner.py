@@ -1,4 +1,4 @@
-"""The SAC / SeRO learner: one update reads top to bottom like SERO_METHOD.md.
+"""The SAC / SeRO learner: one update reads top to bottom like docs/METHOD.md.
 
 Every method of the study is a setting of this one learner (``METHODS``):
 

@@ -1,4 +1,4 @@
-"""Policy and critic networks of SeRO (SERO_METHOD.md, "Networks").
+"""Policy and critic networks of SeRO (docs/METHOD.md, "Networks").
 
 The policy's encoder has dropout that stays active when acting and learning: its
 MC-dropout variance is what the uncertainty distance is built on.

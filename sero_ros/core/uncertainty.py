@@ -1,10 +1,12 @@
-"""MC-dropout uncertainty and the uncertainty distance d^u (SERO_METHOD.md).
+"""MC-dropout uncertainty and the uncertainty distance d^u (docs/METHOD.md).
 
 sigma_u(s) = unbiased variance of the encoder output of pi_org over N dropout passes;
 u = sigma_u / sigma_max element-wise; d^u = sum_i w_i u_i with w_i = u_i / sum_j u_j,
 clamped to [0, 1].
 """
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -93,6 +95,18 @@ class UncertaintyEstimator:
         self.n_samples = n_samples
         self.generator = generator
         """Where the dropout masks come from; None: torch's global generator."""
+        self.nonfinite_distances = 0
+        """States whose d^u came out non-finite and was taken as 1 (``state_distance``)."""
+
+    def state_distance(self, obs: torch.Tensor) -> float:
+        """d^u of one state as a float, for acting on it: a non-finite d^u (which a finite but
+        absurd observation can still give) counts as the worst case, 1, so a glitch never
+        makes the robot look in-distribution; ``nonfinite_distances`` counts them."""
+        distance = float(self(obs))
+        if math.isfinite(distance):
+            return distance
+        self.nonfinite_distances += 1
+        return 1.0
 
     def __call__(self, obs: torch.Tensor, clamp: bool = True) -> torch.Tensor:
         variance = mc_dropout_variance(self.policy_org, obs, self.n_samples, self.generator)

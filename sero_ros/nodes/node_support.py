@@ -4,6 +4,7 @@ statistics (policy_node and ood_monitor_node).
 """
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import signal
@@ -13,9 +14,12 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import rclpy
+import rclpy.utilities
+import yaml
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.exceptions import NameValidationException, ParameterException
@@ -28,6 +32,7 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32
 
+from sero_ros.core.detection import DetectionSettings
 from sero_ros.nodes.ros_conversions import STATE_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.tasks import TaskSpec
 
@@ -57,6 +62,37 @@ def descriptor(type_: int, description: str, *, read_only: bool = False, constra
             FloatingPointRange(from_value=float(floating_range[0]), to_value=float(floating_range[1]))],
         integer_range=[] if integer_range is None else [
             IntegerRange(from_value=int(integer_range[0]), to_value=int(integer_range[1]))])
+
+
+DETECTION_PARAMETERS = {"uncertainty_threshold": "threshold", "ood_confirm_states": "confirm_states",
+                        "ood_smoothing_states": "smoothing_states", "hysteresis": "hysteresis"}
+"""The decision rule's settings (core.detection) as both nodes name their parameters."""
+
+
+def declare_detection_parameters(node: Node) -> DetectionSettings:
+    """Declare the rule's parameters (the same in ood_monitor_node and policy_node, so one
+    params-file section of values fits both) and return the settings they give."""
+    defaults = DetectionSettings()
+    node.declare_parameter("uncertainty_threshold", defaults.threshold, descriptor(
+        DOUBLE, "Decision rule: the OOD flag (and policy_node's automatic switch to retraining) rises when "
+        "the smoothed d^u is above this for ood_confirm_states states in a row", floating_range=(0.0, 1.0)))
+    node.declare_parameter("ood_confirm_states", defaults.confirm_states, descriptor(
+        INTEGER, "Decision rule: states in a row with the smoothed d^u above the threshold before the flag "
+        "rises (d^u of one state is an MC estimate: a spike must not count)", integer_range=(1, 10_000)))
+    node.declare_parameter("ood_smoothing_states", defaults.smoothing_states, descriptor(
+        INTEGER, "Decision rule: d^u is averaged over the last this many states (1: not smoothed)",
+        integer_range=(1, 10_000)))
+    node.declare_parameter("hysteresis", defaults.hysteresis, descriptor(
+        DOUBLE, "Decision rule: the flag falls when the smoothed d^u is below threshold - hysteresis",
+        floating_range=(0.0, 0.5)))
+    return DetectionSettings(**{field: node.get_parameter(name).value for name, field in DETECTION_PARAMETERS.items()})
+
+
+def detection_settings_with(settings: DetectionSettings, parameters) -> DetectionSettings | None:
+    """``settings`` with the decision-rule parameters among ``parameters`` changed; None when
+    none of them is; ValueError when the result is not a valid rule."""
+    changes = {DETECTION_PARAMETERS[p.name]: p.value for p in parameters if p.name in DETECTION_PARAMETERS}
+    return DetectionSettings(**{**settings.as_dict(), **changes}) if changes else None
 
 
 class StartupError(Exception):
@@ -220,7 +256,9 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
     node = None
     failure: str | None = None
     try:
+        _refuse_positional_arguments(args if args is not None else sys.argv)
         node = build()
+        check_parameter_overrides(node, args if args is not None else sys.argv)
         executor = executor_factory()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
@@ -252,6 +290,52 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)
+
+
+STACK_NODE_NAMES = ("policy_node", "ood_monitor_node", "sim_bridge")
+"""The node names of this stack: the sections a params file of ours may have."""
+
+
+def _refuse_positional_arguments(argv: list[str]) -> None:
+    stray = rclpy.utilities.remove_ros_args(argv)[1:]
+    if stray:
+        raise StartupError(f"unexpected arguments {stray}: this node takes none of its own; ROS arguments "
+                           "go after --ros-args (e.g. --ros-args -p name:=value)")
+
+
+def check_parameter_overrides(node: Node, argv: list[str]) -> None:
+    """Refuse a parameter given to ``node`` (by -p or a params file) that it does not
+    declare: rclpy would drop it without a word, and the node would run on the default.
+    Warn of a params-file section that names no node of this stack (rcl ignores it)."""
+    # rclpy keeps the overrides meant for this node here, and has no public accessor for them.
+    given = getattr(node, "_parameter_overrides", {})
+    unknown = sorted(name for name in given if not node.has_parameter(name) and not name.startswith("qos_overrides."))
+    if unknown:
+        declared = [name for name in node._parameters]   # noqa: SLF001 - see above
+        hints = []
+        for name in unknown:
+            close = difflib.get_close_matches(name, declared, n=1)
+            hints.append(f"'{name}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+        raise StartupError(f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(hints)}: "
+                           f"{node.get_name()} declares no such parameter")
+    for path in _params_files(argv):
+        try:
+            sections = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
+        except (OSError, yaml.YAMLError):
+            continue   # rcl has read it already, or failed at init with its own message
+        for section in sections if isinstance(sections, dict) else ():
+            node_name = str(section).rstrip("/").rsplit("/", 1)[-1]
+            if section in ("/**", "**") or node_name in STACK_NODE_NAMES or node_name == node.get_name():
+                continue
+            close = difflib.get_close_matches(node_name, STACK_NODE_NAMES, n=1)
+            node.get_logger().warning(
+                f"{path}: section '{section}' names no node of this stack ({', '.join(STACK_NODE_NAMES)})"
+                + (f"; did you mean '{close[0]}'?" if close else "") + " Its parameters are ignored.")
+
+
+def _params_files(argv: list[str]) -> list[str]:
+    """The files of ``--params-file`` options among ROS arguments."""
+    return [argv[i + 1] for i, arg in enumerate(argv[:-1]) if arg == "--params-file"]
 
 
 def _one_line(error: Exception) -> str:

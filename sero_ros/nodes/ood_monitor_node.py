@@ -5,16 +5,17 @@ and sigma_max), rebuilds the policy's observation from /joint_states (+ /odom fo
 floating base) with the task definition and publishes, for every state received:
 
 - /sero/uncertainty_distance (std_msgs/Float32): d^u in [0, 1] (N MC-dropout passes);
-- /sero/is_ood (std_msgs/Bool): d^u above ``uncertainty_threshold``, with hysteresis: the
-  flag rises when d^u > threshold and falls only when d^u < threshold - hysteresis.
+- /sero/is_ood (std_msgs/Bool): the decision rule's flag (core.detection, the same rule as
+  policy_node's automatic switch): d^u smoothed over ``ood_smoothing_states``, above
+  ``uncertainty_threshold`` for ``ood_confirm_states`` states in a row to rise, below
+  threshold - ``hysteresis`` to fall.
 
 A state that cannot be used (missing joints, wrong lengths, NaN/inf) gets no d^u: it is
 counted, named in a throttled warning and reported as ERROR on /diagnostics.
 No valid state for ``stale_timeout_s`` (the robot or the simulator is gone): logged once,
 reported as WARN on /diagnostics (``stale``, ``state_age_s``) until states return; nothing
 is published meanwhile, since there is nothing to measure.
-Parameters ``uncertainty_threshold``, ``hysteresis`` and ``mc_samples`` can be changed at
-run time (``ros2 param set``).
+The rule's parameters and ``mc_samples`` can be changed at run time (``ros2 param set``).
 """
 from __future__ import annotations
 
@@ -32,8 +33,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32
 
 from sero_ros.core.agent import Agent
+from sero_ros.core.detection import OodDetector
 from sero_ros.nodes.node_support import (BOOL, DOUBLE, EVERY_STATE_QOS, INTEGER, STRING, RobotState,
-                                         StartupError, StateAssembler, descriptor, run_node)
+                                         StartupError, StateAssembler, declare_detection_parameters,
+                                         descriptor, detection_settings_with, run_node)
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
                                             diagnostic_status)
@@ -42,22 +45,6 @@ from sero_ros.tasks import TASK_NAMES, get_task
 
 NODE_NAME = "ood_monitor_node"
 _WARN_THROTTLE_S = 2.0
-
-
-class OodFlag:
-    """Threshold with hysteresis: rises above ``threshold``, falls below ``threshold - hysteresis``."""
-
-    def __init__(self, threshold: float, hysteresis: float):
-        self.threshold = threshold
-        self.hysteresis = hysteresis
-        self.value = False
-
-    def update(self, distance: float) -> bool:
-        if self.value:
-            self.value = not distance < self.threshold - self.hysteresis
-        else:
-            self.value = distance > self.threshold
-        return self.value
 
 
 class OodMonitorNode(Node):
@@ -70,11 +57,7 @@ class OodMonitorNode(Node):
         self.declare_parameter("checkpoint", "", descriptor(
             STRING, "Trained policy (.safetensors with sigma_max): pi_org of d^u ('': the shipped "
             "checkpoints/<task>.safetensors)", read_only=True))
-        self.declare_parameter("uncertainty_threshold", 0.4, descriptor(
-            DOUBLE, "epsilon: /sero/is_ood rises when d^u exceeds it", floating_range=(0.0, 1.0)))
-        self.declare_parameter("hysteresis", 0.05, descriptor(
-            DOUBLE, "/sero/is_ood falls only when d^u < threshold - hysteresis",
-            floating_range=(0.0, 0.5)))
+        settings = declare_detection_parameters(self)
         self.declare_parameter("mc_samples", 30, descriptor(
             INTEGER, "MC-dropout passes per state (N)", integer_range=(2, 1000)))
         self.declare_parameter("diagnostics_period_s", 1.0, descriptor(
@@ -98,7 +81,7 @@ class OodMonitorNode(Node):
             raise StartupError(f"{checkpoint}: has no sigma_max (train it with `sero train` to get one)")
         self._estimator = agent.uncertainty_estimator()
         self._estimator.n_samples = value("mc_samples")
-        self._flag = OodFlag(value("uncertainty_threshold"), value("hysteresis"))
+        self._flag = OodDetector(settings)
         self._assembler = StateAssembler(spec)
 
         self._states = self._published = self._bad = 0
@@ -122,7 +105,7 @@ class OodMonitorNode(Node):
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f"monitoring {spec.name} with {checkpoint} ({header.method}, {header.training_steps} training "
-            f"steps), N={self._estimator.n_samples}, threshold {self._flag.threshold}")
+            f"steps), N={self._estimator.n_samples}, rule {self._flag.settings}")
 
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
@@ -133,12 +116,14 @@ class OodMonitorNode(Node):
         # Called for the startup values too: apply only once the node is built.
         if not hasattr(self, "_flag"):
             return SetParametersResult(successful=True)
+        try:
+            settings = detection_settings_with(self._flag.settings, parameters)
+        except ValueError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        if settings is not None:
+            self._flag.configure(settings)
         for parameter in parameters:
-            if parameter.name == "uncertainty_threshold":
-                self._flag.threshold = parameter.value
-            elif parameter.name == "hysteresis":
-                self._flag.hysteresis = parameter.value
-            elif parameter.name == "mc_samples":
+            if parameter.name == "mc_samples":
                 self._estimator.n_samples = parameter.value
         return SetParametersResult(successful=True)
 
@@ -171,11 +156,16 @@ class OodMonitorNode(Node):
         if self._stale:
             self._stale = False
             self.get_logger().info("states are back")
-        obs = self._task.observation(state.qpos, state.qvel)
-        if obs.shape != (self._task.spec.obs_size,) or not bool(torch.isfinite(torch.as_tensor(obs)).all()):
-            self._reject(f"observation of shape {obs.shape} is not {self._task.spec.obs_size} finite values")
+        try:
+            obs = self._task.checked_observation(state.qpos, state.qvel)
+        except ValueError as error:
+            self._reject(str(error))
             return
-        distance = float(self._estimator(torch.as_tensor(obs)))
+        nonfinite = self._estimator.nonfinite_distances
+        distance = self._estimator.state_distance(torch.as_tensor(obs))
+        if self._estimator.nonfinite_distances > nonfinite:
+            self.get_logger().error("d^u came out non-finite: taken as 1, the worst case",
+                                    throttle_duration_sec=_WARN_THROTTLE_S)
         self._last_distance = distance
         self._max_distance = max(self._max_distance, distance)
         self._distance_pub.publish(Float32(data=distance))
@@ -200,7 +190,7 @@ class OodMonitorNode(Node):
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_error}"
         elif self._stale:
             level, message = DiagnosticStatus.WARN, f"no valid state for {age:.1f} s"
-        elif self._flag.value:
+        elif self._flag.is_ood:
             level, message = DiagnosticStatus.WARN, "robot is out of distribution"
         else:
             level, message = DiagnosticStatus.OK, "in distribution" if self._published else "waiting for states"
@@ -208,10 +198,12 @@ class OodMonitorNode(Node):
             f"{self.get_name()}: uncertainty", {
                 "task": self._task.spec.name, "states": self._states, "published": self._published,
                 "rate_hz": round(rate, 3), "uncertainty_distance": round(self._last_distance, 6),
-                "max_uncertainty_distance": round(self._max_distance, 6), "is_ood": self._flag.value,
-                "ood_states": self._ood_count, "threshold": self._flag.threshold,
-                "hysteresis": self._flag.hysteresis, "mc_samples": self._estimator.n_samples,
-                "bad_states": self._bad, "last_error": self._last_error, "stale": self._stale,
+                "max_uncertainty_distance": round(self._max_distance, 6), "is_ood": self._flag.is_ood,
+                "ood_states": self._ood_count, "threshold": self._flag.settings.threshold,
+                "hysteresis": self._flag.settings.hysteresis, "confirm_states": self._flag.settings.confirm_states,
+                "smoothing_states": self._flag.settings.smoothing_states, "mc_samples": self._estimator.n_samples,
+                "bad_states": self._bad, "nonfinite_distances": self._estimator.nonfinite_distances,
+                "last_error": self._last_error, "stale": self._stale,
                 "state_age_s": "never" if age is None else round(age, 3)},
             level=level, message=message, hardware_id=self._task.spec.name)
         self._diagnostics_pub.publish(diagnostic_array([status], self.get_clock().now().to_msg()))

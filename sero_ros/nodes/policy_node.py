@@ -38,14 +38,16 @@ leaves is removed at the next start. After a learner failure nothing is saved (t
 keeps the last good state). A save that fails (disk full, no permission) leaves the file as
 it was; a failed periodic save is a warning in the log and on /diagnostics (WARN,
 ``last_warning``, ``save_failures``), and retraining goes on.
-Switches: to ``retraining`` when d^u > ``uncertainty_threshold`` for ``ood_confirm_states``
-states in a row (and ``retraining_enabled``)
+Switches: to ``retraining`` when the decision rule on d^u (core.detection, the rule of
+ood_monitor_node's /sero/is_ood: ``uncertainty_threshold``, ``ood_confirm_states``,
+``ood_smoothing_states``, ``hysteresis``) raises its flag (and ``retraining_enabled``)
 or on /sero/set_retraining true; to ``task`` on /sero/set_retraining false, after
 ``in_distribution_exit_s`` seconds (robot time: state stamps) continuously in-distribution
 by the configured criterion, or when the learner fails (last good weights are kept). After
 a switch to ``task`` by the service or a learner failure, the automatic switch re-arms only
 once d^u has been below the threshold for 10 states in a row, so the next OOD state does not
-undo it.
+undo it. The own criterion (``criterion: own``) is d^u < ``own_criterion_epsilon``, the study's
+epsilon, apart from the rule's threshold.
 
 Episodes (``reset_service`` non-empty: a simulator). In ``retraining`` the study's OOD-task
 rules: an episode ends when the robot, having been in-distribution in it, leaves again
@@ -101,12 +103,15 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from sero_ros.core.agent import Agent
+from sero_ros.core.detection import OodDetector
 from sero_ros.core.checkpoint import remove_stale_temporaries
 from sero_ros.core.learner import CRITERIA, DIVERGENCES, method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, LatencyStats, RobotState,
-                                         StartupError, StateAssembler, TopicWatch, descriptor, run_node)
+                                         StartupError, StateAssembler, TopicWatch,
+                                         declare_detection_parameters, descriptor, detection_settings_with,
+                                         run_node)
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
                                             LATCHED_QOS, MODE_TOPIC, ODOM_TOPIC, RESET_SERVICE,
                                             SAVE_SERVICE, SET_RETRAINING_SERVICE, STATE_QOS,
@@ -169,7 +174,7 @@ class PolicyNode(Node):
         self._agent, source = self._load_agent(p)
         self._method = "sero-oc" if p("criterion") == "own" else "sero"
         config = method_config(self._method, p("aux_coef"), p("upc_coef"), batch_size=p("batch_size"),
-                               divergence=p("divergence"), uncertainty_threshold=p("uncertainty_threshold"),
+                               divergence=p("divergence"), uncertainty_threshold=p("own_criterion_epsilon"),
                                bf16_matmuls=p("bf16_matmuls"))
         if self._agent.policy_org is None:
             # pi_org: a frozen copy of the trained policy; the learner starts fresh unless kept
@@ -196,7 +201,7 @@ class PolicyNode(Node):
             nice=0 if p("sync_updates") else p("learner_nice"))
 
         # Settings read on the control path (kept as attributes: get_parameter is slow).
-        self._threshold: float = p("uncertainty_threshold")
+        self._epsilon: float = p("own_criterion_epsilon")
         self._auto_retraining: bool = p("retraining_enabled")
         self._exit_s: float = p("in_distribution_exit_s")
         self._criterion: str = p("criterion")
@@ -209,6 +214,7 @@ class PolicyNode(Node):
         self._mode = TASK_MODE
         self._assembler = StateAssembler(spec)
         self._last_state: RobotState | None = None
+        self._last_sequence: int | None = None
         self._answered: RobotState | None = None
         self._answered_at = 0.0
         self._last_command: Float64MultiArray | None = None
@@ -229,11 +235,11 @@ class PolicyNode(Node):
         self._learner_failure: str | None = None
         self._auto_armed = True
         self._below_count = 0
-        self._above_count = 0
-        self._confirm_states: int = p("ood_confirm_states")
+        self._detector = OodDetector(self._detection)
         self._counts = dict(states=0, bad_states=0, commands=0, resent=0, transitions=0, episodes=0,
                             terminations=0, truncations=0, resets=0, switches=0, store_errors=0,
-                            held_states=0, unstamped_states=0, save_failures=0)
+                            held_states=0, unstamped_states=0, save_failures=0, stamps_back=0,
+                            dropped_states=0)
         self._last_episode_return = float("nan")
         self._last_bad = ""
         self._last_bad_wall = 0.0
@@ -279,7 +285,7 @@ class PolicyNode(Node):
         gc.freeze()
         self.get_logger().info(
             f"{spec.name}: policy from {source}, method {self._method} (lambda {p('aux_coef')}, "
-            f"c {p('upc_coef')}), threshold {self._threshold}, N={self._estimator.n_samples}, "
+            f"c {p('upc_coef')}), rule {self._detection}, epsilon {self._epsilon}, N={self._estimator.n_samples}, "
             f"{'episodic via ' + p('reset_service') if self._episodic else 'non-episodic'}; "
             f"checkpoints go to {self._save_path}")
 
@@ -294,13 +300,10 @@ class PolicyNode(Node):
         declare("checkpoint", "", descriptor(
             STRING, "Trained policy (.safetensors with sigma_max); pi_org of d^u ('': the shipped "
             "checkpoints/<task>.safetensors)", read_only=True))
-        declare("uncertainty_threshold", spec.own_criterion_epsilon, descriptor(
-            DOUBLE, "epsilon: d^u above it switches to retraining; the own criterion's in-distribution "
-            "bound", floating_range=(0.0, 1.0)))
-        declare("ood_confirm_states", 3, descriptor(
-            INTEGER, "Consecutive states with d^u above the threshold before the automatic switch "
-            "(d^u of one state is an MC estimate: a single spike must not start retraining)",
-            read_only=True, integer_range=(1, 1000)))
+        self._detection = declare_detection_parameters(self)
+        declare("own_criterion_epsilon", spec.own_criterion_epsilon, descriptor(
+            DOUBLE, "epsilon of the own criterion (criterion: own): in-distribution while d^u < epsilon, in "
+            "the reward and for leaving retraining (the study: 0.4, 0.3 for Ant)", floating_range=(0.0, 1.0)))
         declare("retraining_enabled", True, descriptor(
             BOOL, "Switch to retraining by itself when d^u exceeds the threshold"))
         declare("in_distribution_exit_s", 10.0, descriptor(
@@ -417,6 +420,10 @@ class PolicyNode(Node):
                 return SetParametersResult(successful=False, reason=(
                     f"{parameter.name} must be one of {', '.join(allowed)}, got {parameter.value!r}"))
         if self._ready:
+            try:
+                detection_settings_with(self._detector.settings, parameters)
+            except ValueError as error:
+                return SetParametersResult(successful=False, reason=str(error))
             changes = self._learner_changes(parameters)
             if changes:
                 try:
@@ -429,8 +436,10 @@ class PolicyNode(Node):
     def _learner_changes(parameters: list[Parameter]) -> dict:
         changes = {}
         for parameter in parameters:
-            if parameter.name in ("aux_coef", "upc_coef", "uncertainty_threshold", "criterion"):
+            if parameter.name in ("aux_coef", "upc_coef", "criterion"):
                 changes[parameter.name] = parameter.value
+            elif parameter.name == "own_criterion_epsilon":
+                changes["uncertainty_threshold"] = parameter.value   # the learner's name for epsilon
         return changes
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
@@ -438,8 +447,8 @@ class PolicyNode(Node):
             return
         changes = self._learner_changes(parameters)
         for parameter in parameters:
-            if parameter.name == "uncertainty_threshold":
-                self._threshold = parameter.value
+            if parameter.name == "own_criterion_epsilon":
+                self._epsilon = parameter.value
             elif parameter.name == "retraining_enabled":
                 self._auto_retraining = parameter.value
             elif parameter.name == "in_distribution_exit_s":
@@ -451,13 +460,16 @@ class PolicyNode(Node):
                 self._online.updates_per_step = parameter.value
         if changes:
             self._online.set_config(**changes)
+        detection = detection_settings_with(self._detector.settings, parameters)
+        if detection is not None:
+            self._detector.configure(detection)
         self.get_logger().info("parameters set: " + ", ".join(f"{q.name}={q.value}" for q in parameters))
 
     # --- modes -------------------------------------------------------------------------
     def _set_mode(self, mode: str, reason: str) -> None:
         if mode == self._mode:
             return
-        self._above_count = 0
+        self._detector.reset()
         previous, self._mode = self._mode, mode
         self._pending = None          # the action in flight belongs to the other mode
         self._in_since_ns = None
@@ -498,13 +510,21 @@ class PolicyNode(Node):
     def _disarm(self, why: str) -> None:
         """No automatic switch to retraining until d^u has been below the threshold again: an
         operator's 'task' (or a learner failure) is not undone by the very next OOD state."""
-        if self._auto_armed and self._uncertainty > self._threshold:
-            self.get_logger().info(f"{why}: automatic retraining resumes once d^u < {self._threshold:g}")
+        threshold = self._detector.settings.threshold
+        if self._auto_armed and self._uncertainty > threshold:
+            self.get_logger().info(f"{why}: automatic retraining resumes once d^u < {threshold:g}")
         self._auto_armed = False
         self._below_count = 0
 
     # --- state input -------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState, info: dict) -> None:
+        # States the subscription's queue dropped (the node was behind), from the gaps in the
+        # publisher's sequence numbers; a number that goes back is a new publisher.
+        sequence = info.get("publication_sequence_number")
+        if sequence is not None:
+            if self._last_sequence is not None and sequence > self._last_sequence + 1:
+                self._counts["dropped_states"] += sequence - self._last_sequence - 1
+            self._last_sequence = sequence
         self._take(lambda: self._assembler.on_joint_state(msg, info.get("received_timestamp", 0)))
 
     def _on_odom(self, msg: Odometry) -> None:
@@ -564,17 +584,26 @@ class PolicyNode(Node):
             # on sooner than a callback would; at most core.online.HOLD_LIMIT_S.
             self._counts["held_states"] += 1
             self._online.wait_until_caught_up()
+        try:
+            obs = self._task.checked_observation(state.qpos, state.qvel)
+        except ValueError as error:
+            self._pending = None   # no transition across a state that was never taken
+            self._reject(str(error))
+            return
         # Same stamp, other numbers: the robot was moved without time passing, so the previous
         # state and this one are no transition. (sim_bridge gives a reset or push state a stamp
         # of its own; a command still in flight for the old state is then ignored there, being
-        # tagged with the old stamp, and this state is answered like any other.)
-        jump = last is not None and state.stamp_ns == last.stamp_ns
+        # tagged with the old stamp, and this state is answered like any other.) A stamp that
+        # goes back is a clock reset or a replayed bag: no transition either, and the timers
+        # start again from the new stamp.
+        jump = last is not None and state.stamp_ns <= last.stamp_ns
+        if last is not None and state.stamp_ns < last.stamp_ns:
+            self._counts["stamps_back"] += 1
+            self._in_since_ns = None
+            self._warn(f"state stamp went back {(last.stamp_ns - state.stamp_ns) * 1e-9:.3f} s (a clock reset "
+                       "or a replayed bag?): taken as a jump, no transition across it, timers restarted")
         self._last_state = state
 
-        obs = self._task.observation(state.qpos, state.qvel)
-        if not np.all(np.isfinite(obs)):
-            self._reject("observation has non-finite values")
-            return
         in_distribution = self._task.is_in_distribution(state.qpos, state.qvel)
         self._check_learner()
 
@@ -617,7 +646,11 @@ class PolicyNode(Node):
             self._pending = acted   # the retraining episode starts here, with a task-mode step
 
     def _distance(self, obs: np.ndarray) -> float:
-        distance = float(self._estimator(torch.as_tensor(obs)))
+        nonfinite = self._estimator.nonfinite_distances
+        distance = self._estimator.state_distance(torch.as_tensor(obs))
+        if self._estimator.nonfinite_distances > nonfinite:
+            self._last_warning = "d^u came out non-finite: taken as 1, the worst case"
+            self.get_logger().error(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
         self._uncertainty = distance
         return distance
 
@@ -665,23 +698,24 @@ class PolicyNode(Node):
     def _update_mode(self, state: RobotState, in_distribution: bool, distance: float) -> bool:
         """Automatic switches; True when a retraining episode starts at this state."""
         if self._mode == TASK_MODE:
-            if distance < self._threshold:
+            threshold = self._detector.settings.threshold
+            if distance < threshold:
                 self._below_count += 1
                 if self._below_count >= _REARM_STATES:
                     self._auto_armed = True
             else:
                 self._below_count = 0
-            self._above_count = self._above_count + 1 if distance > self._threshold else 0
-            if self._above_count >= self._confirm_states and self._auto_armed:
+            if self._detector.update(distance) and self._auto_armed:
+                why = (f"d^u {distance:.3f} (smoothed {self._detector.smoothed:.3f}) above {threshold:g} for "
+                       f"{self._detector.settings.confirm_states} states")
                 if self._auto_retraining:
-                    self._set_mode(RETRAINING_MODE, f"d^u {distance:.3f} > threshold {self._threshold:g}")
+                    self._set_mode(RETRAINING_MODE, why)
                     self._start_episode(in_distribution)  # the retraining episode starts here
                     return True
-                self.get_logger().warning(
-                    f"d^u {distance:.3f} > threshold {self._threshold:g}, retraining_enabled is false",
-                    throttle_duration_sec=_WARN_THROTTLE_S)
+                self.get_logger().warning(f"{why}, retraining_enabled is false",
+                                          throttle_duration_sec=_WARN_THROTTLE_S)
             return False
-        inside = distance < self._threshold if self._criterion == "own" else in_distribution
+        inside = distance < self._epsilon if self._criterion == "own" else in_distribution
         if not inside:
             self._in_since_ns = None
             return False
@@ -890,7 +924,10 @@ class PolicyNode(Node):
             "buffer_size": stats.buffer_size, "alpha": round(stats.alpha, 6),
             "policy_version": stats.policy_version,
             **{k: round(v, 6) for k, v in stats.losses.items()},
-            "uncertainty_distance": round(self._uncertainty, 6), "threshold": self._threshold,
+            "uncertainty_distance": round(self._uncertainty, 6), "threshold": self._detector.settings.threshold,
+            "confirm_states": self._detector.settings.confirm_states,
+            "smoothing_states": self._detector.settings.smoothing_states, "epsilon": self._epsilon,
+            "nonfinite_distances": self._estimator.nonfinite_distances,
             "retraining_enabled": self._auto_retraining, "auto_armed": self._auto_armed,
             "criterion": self._criterion,
             "aux_coef": self._agent.learner.config.aux_coef, "upc_coef": self._agent.learner.config.upc_coef,

@@ -48,6 +48,10 @@ class TaskSpec:
     """The study's c for this task (docs/METHOD.md)."""
     own_criterion_epsilon: float = 0.4
     """The study's epsilon of the own criterion (SeRO+OC): in-distribution while d^u < epsilon."""
+    state_bound: float = 1e6
+    """Largest magnitude of a qpos or qvel value taken as a reading of the robot. A larger one
+    is a sensor glitch, not physics; and from about 1e17 on, though finite, it overflows the
+    float32 products of the networks, so d^u would come out NaN (``Task.checked_observation``)."""
 
 
 class Task(ABC):
@@ -61,6 +65,18 @@ class Task(ABC):
     @abstractmethod
     def observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
         """The policy's observation (float32, length ``spec.obs_size``)."""
+
+    def checked_observation(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        """``observation`` of a state read from a robot, refused (ValueError naming the values)
+        when a value is not finite or beyond ``spec.state_bound``: what the nodes act on."""
+        for name, values in (("qpos", np.asarray(qpos, dtype=np.float64)),
+                             ("qvel", np.asarray(qvel, dtype=np.float64))):
+            bad = np.flatnonzero(~(np.abs(values) <= self.spec.state_bound))   # NaN fails too
+            if bad.size:
+                shown = ", ".join(f"{name}[{i}]={values[i]:g}" for i in bad[:4])
+                raise ValueError(f"state values beyond the bound {self.spec.state_bound:g} or not finite: {shown}"
+                                 + (f" and {bad.size - 4} more" if bad.size > 4 else ""))
+        return self.observation(qpos, qvel)
 
     @abstractmethod
     def is_in_distribution(self, qpos: np.ndarray, qvel: np.ndarray) -> bool:

@@ -1,0 +1,231 @@
+"""``sero calibrate``: measure d^u on a robot's shipped policy and choose the decision rule.
+
+Records the per-state d^u of Normal episodes (hours of simulated running, the standard
+spawn noise) and of pushes into the OOD spawn state in the middle of Normal episodes (what
+/sim/push_ood does), with the policy acting deterministically as in task mode. The rule's
+settings are chosen on one recording and measured on another (other seeds), so the
+reported false switches are not the ones the choice was made on.
+"""
+from __future__ import annotations
+
+import itertools
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from sero_ros.core.agent import Agent
+from sero_ros.core.detection import DetectionSettings
+from sero_ros.tasks import get_task
+from sim_bridge.envs import make_env, spawn
+
+PUSH_WINDOW_S = 2.0
+"""How long after a push the rule has to fire for the push to count as detected."""
+PUSH_AFTER_S = (1.0, 5.0)
+"""A push comes after this much Normal running (uniform), so the robot is in its stride."""
+DELAY_TARGET_S = 0.25
+"""Median detection delay the issue asks for (sim seconds)."""
+GRID = dict(threshold=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
+            confirm_states=(1, 2, 3, 4, 6, 8, 12, 16),
+            smoothing_states=(1, 2, 4, 8))
+HYSTERESIS = 0.05
+
+
+@dataclass
+class Recording:
+    """d^u along the episodes of one recording."""
+
+    dt: float
+    normal: list[np.ndarray] = field(default_factory=list)
+    """d^u of every in-distribution state of each Normal episode, in order."""
+    pushes: list[tuple[np.ndarray, int]] = field(default_factory=list)
+    """d^u of a push episode's states, and the index of the first state after the push."""
+    ood: list[float] = field(default_factory=list)
+    """d^u of the out-of-distribution states after the pushes."""
+
+    @property
+    def normal_hours(self) -> float:
+        return sum(len(episode) for episode in self.normal) * self.dt / 3600.0
+
+
+def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
+           progress: bool = True) -> Recording:
+    """Normal running for ``hours`` of sim time and ``pushes`` pushes, from episodes seeded
+    ``seed``, ``seed + 1``, ...; d^u with its own dropout generator, seeded likewise."""
+    task = get_task(task_name)
+    estimator = agent.uncertainty_estimator(torch.Generator().manual_seed(seed))
+    distance: Callable[[np.ndarray], float] = lambda obs: estimator.state_distance(torch.as_tensor(obs))  # noqa: E731
+    torch.manual_seed(seed)   # the policy's dropout when acting
+    env = make_env(task_name, "normal")
+    recording = Recording(dt=task.spec.dt)
+    rng = np.random.default_rng(seed)
+    target_steps = int(hours * 3600.0 / task.spec.dt)
+    bar = tqdm(total=target_steps + pushes, disable=not progress, desc=f"calibrate {task_name}", unit="state",
+               mininterval=1.0 if sys.stderr.isatty() else 30.0, file=sys.stderr)
+    episode_seed = seed
+    steps = 0
+    while steps < target_steps:
+        obs, _ = env.reset(seed=episode_seed)
+        episode_seed += 1
+        distances = [distance(obs)]
+        done = False
+        while not done and steps + len(distances) < target_steps:
+            obs, _, terminated, truncated, info = env.step(agent.act(obs, deterministic=True))
+            done = terminated or truncated
+            if info["in_distribution"]:
+                distances.append(distance(obs))
+        recording.normal.append(np.asarray(distances))
+        steps += len(distances)
+        bar.update(len(distances))
+    push_steps = (int(PUSH_AFTER_S[0] / task.spec.dt), int(PUSH_AFTER_S[1] / task.spec.dt))
+    window = int(round(PUSH_WINDOW_S / task.spec.dt))
+    for _ in range(pushes):
+        obs, _ = env.reset(seed=episode_seed)
+        episode_seed += 1
+        distances = [distance(obs)]
+        for _ in range(int(rng.integers(*push_steps))):
+            obs, _, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
+            if terminated or truncated:
+                break
+            distances.append(distance(obs))
+        pushed_at = len(distances)
+        spawn(env.task, env.sim, "ood", rng)
+        obs = env.task.observation(env.sim.qpos, env.sim.qvel)
+        for _ in range(window):
+            value = distance(obs)
+            distances.append(value)
+            if not env.task.is_in_distribution(env.sim.qpos, env.sim.qvel):
+                recording.ood.append(value)
+            obs, *_ = env.step(agent.act(obs, deterministic=True))
+        recording.pushes.append((np.asarray(distances), pushed_at))
+        bar.update(1)
+    bar.close()
+    return recording
+
+
+def auroc(negatives: np.ndarray, positives: np.ndarray) -> float:
+    """Area under the ROC curve of a score telling positives (OOD) from negatives (Normal):
+    the chance that a random positive scores above a random negative, ties counting half."""
+    negatives, positives = np.asarray(negatives, float), np.asarray(positives, float)
+    if not len(negatives) or not len(positives):
+        return float("nan")
+    scores = np.concatenate([negatives, positives])
+    order = scores.argsort(kind="mergesort")
+    ranks = np.empty(len(scores))
+    sorted_scores = scores[order]
+    # average ranks over ties
+    starts = np.flatnonzero(np.r_[True, sorted_scores[1:] != sorted_scores[:-1]])
+    ends = np.r_[starts[1:], len(scores)]
+    for start, end in zip(starts, ends):
+        ranks[order[start:end]] = (start + end + 1) / 2.0
+    positive_ranks = ranks[len(negatives):].sum()
+    return float((positive_ranks - len(positives) * (len(positives) + 1) / 2) / (len(positives) * len(negatives)))
+
+
+def flag_intervals(settings: DetectionSettings, distances: np.ndarray) -> list[tuple[int, int]]:
+    """(rise, fall) of each time the rule's flag is up, for a fresh detector: the flag rises
+    at state ``rise`` and is down again from state ``fall`` on (the length when it stays up).
+    What ``OodDetector`` gives state by state (tested against it), fast enough for hours of
+    states and a grid of settings."""
+    distances = np.asarray(distances, dtype=np.float64)
+    window = settings.smoothing_states
+    sums = np.cumsum(distances)
+    smoothed = sums.copy()
+    smoothed[window:] -= sums[:-window]
+    smoothed /= np.minimum(np.arange(1, len(distances) + 1), window)
+    above = smoothed > settings.threshold
+    low = smoothed < settings.threshold - settings.hysteresis
+    edges = np.flatnonzero(np.diff(np.r_[0, above.astype(np.int8), 0]))
+    intervals: list[tuple[int, int]] = []
+    for start, end in zip(edges[::2], edges[1::2]):
+        if intervals and start < intervals[-1][1]:
+            start = intervals[-1][1]   # only the part of this run after the flag fell counts
+        if end - start < settings.confirm_states:
+            continue
+        rise = int(start + settings.confirm_states - 1)
+        falls = np.flatnonzero(low[rise + 1:])
+        intervals.append((rise, int(rise + 1 + falls[0]) if falls.size else len(distances)))
+    return intervals
+
+
+def measure(settings: DetectionSettings, recording: Recording) -> dict:
+    """What the rule with ``settings`` does on ``recording``: false switches (rises of the
+    flag during Normal running, before a push included) and, per push, whether and how
+    soon it fired after it (a flag already up at the push counts as missed)."""
+    false_switches = sum(len(flag_intervals(settings, episode)) for episode in recording.normal)
+    delays, missed = [], 0
+    for distances, pushed_at in recording.pushes:
+        intervals = flag_intervals(settings, distances)
+        before = [(rise, fall) for rise, fall in intervals if rise < pushed_at]
+        false_switches += len(before)
+        up_at_push = any(fall > pushed_at for _, fall in before)
+        after = [rise for rise, _ in intervals if rise >= pushed_at]
+        if after and not up_at_push:
+            delays.append((after[0] - pushed_at) * recording.dt)
+        else:
+            missed += 1
+    hours = recording.normal_hours
+    return {"false_switches": false_switches,
+            "false_switches_per_hour": false_switches / hours if hours else float("nan"),
+            "pushes": len(recording.pushes), "pushes_detected": len(delays), "missed": missed,
+            "detection_delay_median_s": float(np.median(delays)) if delays else float("nan"),
+            "detection_delay_max_s": float(np.max(delays)) if delays else float("nan")}
+
+
+def choose(recording: Recording) -> tuple[DetectionSettings, dict]:
+    """Settings of ``GRID`` for ``recording``. Among those with no false switch, every push
+    detected and a median delay within ``DELAY_TARGET_S``: the highest threshold, then the
+    most evidence (states confirmed and smoothed over), which hold best against a rarer
+    spike than the recording had. Failing that: the fewest false switches, then missed
+    pushes, then the shortest delay."""
+    results = []
+    for threshold, confirm, smoothing in itertools.product(*GRID.values()):
+        settings = DetectionSettings(threshold, confirm, smoothing, min(HYSTERESIS, threshold))
+        results.append((settings, measure(settings, recording)))
+    feasible = [(s, r) for s, r in results if r["false_switches"] == 0 and r["missed"] == 0
+                and r["detection_delay_median_s"] <= DELAY_TARGET_S]
+    if feasible:
+        return max(feasible, key=lambda sr: (sr[0].threshold, sr[0].confirm_states + sr[0].smoothing_states,
+                                             -sr[1]["detection_delay_median_s"]))
+    return min(results, key=lambda sr: (sr[1]["false_switches"], sr[1]["missed"],
+                                        sr[1]["detection_delay_median_s"], -sr[0].threshold))
+
+
+def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
+              progress: bool = True, say=print) -> dict:
+    """Choose the rule on one recording (seed ``seed``) and measure it on another (seed
+    ``seed + 100000``); the JSON of ``sero calibrate --json``."""
+    task = get_task(task_name)
+    agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size)
+    if agent.sigma_max is None:
+        raise ValueError(f"{checkpoint}: has no sigma_max (train it with `sero train`)")
+    say(f"calibrate {task_name}: choosing on {hours:g} h of Normal running and {pushes} pushes (seed {seed})")
+    selection = record(agent, task_name, hours, pushes, seed, progress)
+    settings, chosen_on = choose(selection)
+    say(f"calibrate {task_name}: chose {settings}; measuring on {hours:g} h more (seed {seed + 100_000})")
+    held_out = record(agent, task_name, hours, pushes, seed + 100_000, progress)
+    result = measure(settings, held_out)
+    normal = np.concatenate(held_out.normal)
+    met = (result["false_switches"] == 0 and result["missed"] == 0
+           and result["detection_delay_median_s"] <= DELAY_TARGET_S)
+    return {
+        "task": task_name, "checkpoint": checkpoint.name, "training_steps": header.training_steps,
+        "auroc": auroc(normal, np.asarray(held_out.ood)),
+        "false_switches_per_hour": result["false_switches_per_hour"],
+        "false_switches": result["false_switches"], "normal_hours": held_out.normal_hours,
+        "pushes": result["pushes"], "pushes_detected": result["pushes_detected"],
+        "detection_delay_median_s": result["detection_delay_median_s"],
+        "detection_delay_max_s": result["detection_delay_max_s"],
+        "settings": settings.as_dict(), "targets_met": bool(met),
+        "normal_distance": {"median": float(np.median(normal)), "p99": float(np.percentile(normal, 99)),
+                            "p9999": float(np.percentile(normal, 99.99)), "max": float(normal.max())},
+        "ood_distance": {"median": float(np.median(held_out.ood)) if held_out.ood else float("nan"),
+                         "share_above_threshold": float(np.mean(np.asarray(held_out.ood) > settings.threshold))
+                         if held_out.ood else float("nan")},
+        "selection": {"normal_hours": selection.normal_hours, "seed": seed, **chosen_on},
+        "seed": seed + 100_000,
+    }

@@ -1,0 +1,80 @@
+"""The decision rule on d^u (core.detection) with hand-made sequences, and the calibration
+tool's fast form of it against the state-by-state one."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sero_ros.calibrate import Recording, auroc, flag_intervals, measure
+from sero_ros.core.detection import DetectionSettings, OodDetector, run_rule
+
+RULE = DetectionSettings(threshold=0.5, confirm_states=3, smoothing_states=1, hysteresis=0.1)
+
+
+def test_a_single_spike_never_raises_the_flag() -> None:
+    assert not any(run_rule(RULE, [0.1, 0.1, 0.99, 0.1, 0.1, 0.99, 0.99, 0.1, 0.1]))
+
+
+def test_sustained_ood_raises_the_flag_on_the_confirming_state() -> None:
+    flags = run_rule(RULE, [0.1, 0.9, 0.9, 0.9, 0.9])
+    assert flags == [False, False, False, True, True]   # the third state in a row above 0.5
+
+
+def test_the_flag_falls_only_below_threshold_minus_hysteresis() -> None:
+    flags = run_rule(RULE, [0.9, 0.9, 0.9, 0.45, 0.41, 0.39, 0.45])
+    assert flags == [False, False, True, True, True, False, False]
+
+
+def test_smoothing_averages_the_last_states() -> None:
+    smooth = DetectionSettings(threshold=0.5, confirm_states=1, smoothing_states=2, hysteresis=0.0)
+    # means: 0.1, 0.5 (not above), 0.55 -> up
+    assert run_rule(smooth, [0.1, 0.9, 0.2]) == [False, False, True]
+    detector = OodDetector(smooth)
+    detector.update(0.9)
+    assert detector.smoothed == pytest.approx(0.9)
+
+
+def test_reset_and_configure_start_over() -> None:
+    detector = OodDetector(DetectionSettings(threshold=0.5, confirm_states=1))
+    assert detector.update(0.9)
+    detector.reset()
+    assert not detector.is_ood
+    detector.configure(DetectionSettings(threshold=0.95, confirm_states=1))
+    assert not detector.update(0.9)
+
+
+@pytest.mark.parametrize("bad", [dict(threshold=1.5), dict(confirm_states=0), dict(smoothing_states=0),
+                                 dict(threshold=0.3, hysteresis=0.4)])
+def test_settings_out_of_range_are_refused(bad: dict) -> None:
+    with pytest.raises(ValueError):
+        DetectionSettings(**bad)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_the_fast_form_agrees_with_the_detector_state_by_state(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    settings = DetectionSettings(threshold=float(rng.choice([0.3, 0.5, 0.7])), confirm_states=int(rng.integers(1, 5)),
+                                 smoothing_states=int(rng.integers(1, 5)), hysteresis=0.05)
+    distances = np.clip(rng.normal(0.4, 0.25, 400) + (rng.random(400) < 0.05) * 0.6, 0, 1)
+    flags = run_rule(settings, distances)
+    expected = [False] * len(flags)
+    for rise, fall in flag_intervals(settings, distances):
+        expected[rise:fall] = [True] * (fall - rise)
+    assert flags == expected
+
+
+def test_measure_counts_false_switches_detections_and_delays() -> None:
+    recording = Recording(dt=0.05)
+    recording.normal = [np.array([0.1, 0.9, 0.9, 0.9, 0.1, 0.1]), np.array([0.1] * 10)]   # one false switch
+    recording.pushes = [(np.array([0.1, 0.1, 0.9, 0.9, 0.9, 0.9]), 2),      # fires 2 states after the push
+                        (np.array([0.1, 0.1, 0.9, 0.2, 0.2, 0.2]), 2)]      # never confirmed: missed
+    result = measure(RULE, recording)
+    assert result["false_switches"] == 1 and result["pushes_detected"] == 1
+    assert result["missed"] == 1 and result["detection_delay_median_s"] == pytest.approx(0.1)
+
+
+def test_auroc_by_hand() -> None:
+    assert auroc(np.array([0.1, 0.2]), np.array([0.8, 0.9])) == 1.0
+    assert auroc(np.array([0.9, 0.8]), np.array([0.1, 0.2])) == 0.0
+    # positives 0.5 vs negatives (0.5, 0.1): pairs 0.5 ~ 0.5 tie (1/2) and 0.5 > 0.1 (1): 0.75
+    assert auroc(np.array([0.5, 0.1]), np.array([0.5])) == pytest.approx(0.75)
