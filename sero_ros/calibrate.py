@@ -29,9 +29,9 @@ PUSH_AFTER_S = (1.0, 5.0)
 """A push comes after this much Normal running (uniform), so the robot is in its stride."""
 DELAY_TARGET_S = 0.25
 """Median detection delay the issue asks for (sim seconds)."""
-GRID = dict(threshold=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
+GRID = dict(threshold=(0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
             confirm_states=(1, 2, 3, 4, 6, 8, 12, 16),
-            smoothing_states=(1, 2, 4, 8))
+            smoothing_states=(1, 2, 4, 8, 16))
 HYSTERESIS = 0.05
 
 

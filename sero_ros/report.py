@@ -49,12 +49,15 @@ REACH_FRACTION = 0.9
 trained policy's Normal-task return."""
 
 BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "retraining-figures",
-          "retrained-table")
+          "retrained-table", "detection-table")
 REQUIRED_COLUMNS = ("step", "eval_return_mean")
 
 _TRAIN_NAME = re.compile(r"train_(?P<task>[a-z0-9_]+?)_seed(?P<seed>\d+)\.csv")
 _RETRAIN_NAME = re.compile(r"retrain_(?P<task>[a-z0-9_]+?)_(?P<method>[a-z0-9-]+)_seed(?P<seed>\d+)\.csv")
 _EVAL_NAME = re.compile(r"eval_(?P<task>[a-z0-9_]+?)(?P<retrained>_retrained)?\.json")
+_CALIBRATE_NAME = re.compile(r"calibrate_(?P<task>[a-z0-9_]+)\.json")
+CALIBRATE_KEYS = ("auroc", "false_switches_per_hour", "normal_hours", "pushes", "pushes_detected",
+                  "detection_delay_median_s", "detection_delay_max_s", "settings")
 _RUN_DIR = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<method>[a-z0-9-]+)-seed(?P<seed>\d+)")
 _MARKER = re.compile(r"<!-- (/?)report:([a-z0-9-]+) -->")
 
@@ -107,6 +110,8 @@ class Results:
     evals: dict[str, EvalResult] = field(default_factory=dict)
     retrained_evals: dict[str, EvalResult] = field(default_factory=dict)
     """``sero eval`` of the shipped retrained policies (eval_<task>_retrained.json)."""
+    calibrations: dict[str, dict] = field(default_factory=dict)
+    """``sero calibrate --json`` per robot (calibrate_<task>.json)."""
 
     def tasks(self) -> list[str]:
         return _task_order(set(self.train) | set(self.retrain) | set(self.evals))
@@ -203,6 +208,18 @@ def read_eval(path: Path) -> EvalResult:
                       method if isinstance(method, str) else "", uncertainty)
 
 
+def read_calibration(path: Path) -> dict:
+    """The JSON of ``sero calibrate``, with the keys the detection table reads."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise ReportError(f"{path}: not a calibration JSON ({error})") from error
+    missing = [key for key in CALIBRATE_KEYS if key not in data]
+    if missing:
+        raise ReportError(f"{path}: lacks {', '.join(missing)}")
+    return data
+
+
 def load_results(directory: Path) -> Results:
     """Every file of ``directory`` that follows the naming scheme (others are ignored)."""
     directory = Path(directory)
@@ -218,9 +235,12 @@ def load_results(directory: Path) -> Results:
             results.train.setdefault(match["task"], {})[int(match["seed"])] = read_curve(path)
         elif match := _EVAL_NAME.fullmatch(name):
             (results.retrained_evals if match["retrained"] else results.evals)[match["task"]] = read_eval(path)
-        elif name.startswith(("train_", "retrain_", "eval_")):
+        elif match := _CALIBRATE_NAME.fullmatch(name):
+            results.calibrations[match["task"]] = read_calibration(path)
+        elif name.startswith(("train_", "retrain_", "eval_", "calibrate_")):
             raise ReportError(f"{path}: name does not follow the scheme train_<task>_seed<s>.csv, "
-                              "retrain_<task>_<method>_seed<s>.csv or eval_<task>[_retrained].json")
+                              "retrain_<task>_<method>_seed<s>.csv, eval_<task>[_retrained].json or "
+                              "calibrate_<task>.json")
     if not (results.train or results.retrain or results.evals):
         raise ReportError(f"results directory {directory} holds no train_*.csv, retrain_*.csv or eval_*.json")
     return results
@@ -397,6 +417,29 @@ def table1(results: Results) -> str:
                      mean_std(result.ood_raw)] + study_cells + [uncertainty])
     return _table(["robot", "training steps", "Normal", "OOD", "OOD, raw r^e",
                    "study (1M steps): Normal", "study: OOD, raw r^e", "d^u median (p99): Normal / OOD"], rows)
+
+
+def detection_table(results: Results) -> str:
+    """``sero calibrate`` per robot: how well d^u tells the states apart, and what the chosen
+    rule did on Normal running and pushes it was not chosen on."""
+    rows = []
+    for task in _task_order(set(results.calibrations) | set(STUDY_TABLE1)):
+        result = results.calibrations.get(task)
+        if result is None:
+            rows.append([_title(task), "not calibrated yet"] + [""] * 6)
+            continue
+        rule = result["settings"]
+        steps = result.get("training_steps")
+        rows.append([
+            _title(task), kilo(steps) if isinstance(steps, int) else "?", f"{result['auroc']:.4f}",
+            f"{rule['threshold']:g} / {rule['confirm_states']} / {rule['smoothing_states']} / {rule['hysteresis']:g}",
+            f"{result['false_switches_per_hour']:.2f} in {result['normal_hours']:.2f} h",
+            f"{result['pushes_detected']} of {result['pushes']}",
+            f"{_num(result['detection_delay_median_s'], 3)} / {_num(result['detection_delay_max_s'], 3)}",
+            "yes" if result.get("targets_met") else "no"])
+    return _table(["robot", "policy steps", "AUROC (per state)", "rule: threshold / confirm / smoothing / hysteresis",
+                   "false switches per hour (Normal running)", "pushes detected", "delay median / max (s)",
+                   "targets met"], rows)
 
 
 def retrained_table(results: Results) -> str:
@@ -633,6 +676,7 @@ def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> lis
         "retraining-table": retraining_table(results),
         "retraining-figures": _figure_block("retraining", drawn["retraining"], results, media_link),
         "retrained-table": retrained_table(results),
+        "detection-table": detection_table(results),
     }
     new_text, missing = rewrite_blocks(text, blocks, str(doc))
     changed = _write_if_changed(doc, new_text.encode())

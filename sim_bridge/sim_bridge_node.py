@@ -198,9 +198,11 @@ class SimBridgeNode(Node):
     def _on_push_ood(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         spawn(self._task, self._sim, "ood", self._push_rng)
         self._pushes += 1
+        self._after_jump(f"pushed {self._task.spec.name} into its OOD spawn state")
         response.success = True
-        response.message = f"pushed {self._task.spec.name} into its OOD spawn state ({self._distribution()})"
-        self._after_jump(response.message)
+        # The pushed state's stamp, so that a client can time what follows in sim time.
+        response.message = (f"pushed {self._task.spec.name} into its OOD spawn state ({self._distribution()}) "
+                            f"at sim time {self._sim.time:.3f} s")
         return response
 
     def _distribution(self) -> str:

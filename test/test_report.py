@@ -273,3 +273,18 @@ def test_the_committed_results_page_is_what_the_committed_data_gives(tmp_path: P
     assert [p.name for p in rebuilt] == sorted(p.name for p in (committed / "media").glob("*.csv"))
     for plotted in rebuilt:
         assert plotted.read_text() == (committed / "media" / plotted.name).read_text(), plotted.name
+
+
+def test_detection_table_from_calibrate_json(docs: Path) -> None:
+    calibration = {"task": "hopper", "training_steps": 300000, "auroc": 0.99876, "false_switches_per_hour": 0.0,
+                   "normal_hours": 1.0, "pushes": 50, "pushes_detected": 49, "detection_delay_median_s": 0.048,
+                   "detection_delay_max_s": 0.4, "targets_met": False,
+                   "settings": {"threshold": 0.9, "confirm_states": 4, "smoothing_states": 2, "hysteresis": 0.05}}
+    (docs / "results" / "calibrate_hopper.json").write_text(json.dumps(calibration))
+    table = report.detection_table(report.load_results(docs / "results"))
+    assert "| Hopper | 300k | 0.9988 | 0.9 / 4 / 2 / 0.05 | 0.00 in 1.00 h | 49 of 50 | 0.048 / 0.400 | no |" in table
+    assert "| Ant | not calibrated yet |" in table
+    del calibration["auroc"]
+    (docs / "results" / "calibrate_hopper.json").write_text(json.dumps(calibration))
+    with pytest.raises(report.ReportError, match="calibrate_hopper.json: lacks auroc"):
+        report.load_results(docs / "results")

@@ -271,7 +271,8 @@ def test_push_ood_puts_the_robot_out_of_distribution(name: str, request: pytest.
         qpos, qvel = bridge.step([0.0] * bridge.spec.action_size)
     assert bridge.task.is_in_distribution(qpos, qvel)
     response = bridge.trigger(PUSH_OOD_SERVICE)
-    assert response.message == f"pushed {bridge.spec.name} into its OOD spawn state (out of distribution)"
+    assert response.message.startswith(f"pushed {bridge.spec.name} into its OOD spawn state (out of distribution) "
+                                       "at sim time ")
     qpos, qvel = bridge.state()
     assert not bridge.task.is_in_distribution(qpos, qvel)
     if name == "ant":

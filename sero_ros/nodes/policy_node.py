@@ -707,7 +707,8 @@ class PolicyNode(Node):
                 self._below_count = 0
             if self._detector.update(distance) and self._auto_armed:
                 why = (f"d^u {distance:.3f} (smoothed {self._detector.smoothed:.3f}) above {threshold:g} for "
-                       f"{self._detector.settings.confirm_states} states")
+                       f"{self._detector.settings.confirm_states} states, at the state stamped "
+                       f"{state.stamp_ns * 1e-9:.3f} s")
                 if self._auto_retraining:
                     self._set_mode(RETRAINING_MODE, why)
                     self._start_episode(in_distribution)  # the retraining episode starts here
