@@ -227,5 +227,7 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
                          "share_above_threshold": float(np.mean(np.asarray(held_out.ood) > settings.threshold))
                          if held_out.ood else float("nan")},
         "selection": {"normal_hours": selection.normal_hours, "seed": seed, **chosen_on},
+        # What the former default rule (0.4, 3 states in a row, no smoothing) does on the same states.
+        "former_default": {"settings": DetectionSettings().as_dict(), **measure(DetectionSettings(), held_out)},
         "seed": seed + 100_000,
     }

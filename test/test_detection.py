@@ -78,3 +78,23 @@ def test_auroc_by_hand() -> None:
     assert auroc(np.array([0.9, 0.8]), np.array([0.1, 0.2])) == 0.0
     # positives 0.5 vs negatives (0.5, 0.1): pairs 0.5 ~ 0.5 tie (1/2) and 0.5 > 0.1 (1): 0.75
     assert auroc(np.array([0.5, 0.1]), np.array([0.5])) == pytest.approx(0.75)
+
+
+def test_sero_calibrate_reports_the_issue_keys_measured_apart_from_the_choice(tmp_path, capsys) -> None:
+    import json
+
+    from sero_ros import cli
+    from sero_ros.resources import shipped_checkpoint
+
+    out = tmp_path / "calibrate.json"
+    assert cli.main(["calibrate", "--task", "half_cheetah", "--checkpoint", str(shipped_checkpoint("half_cheetah")),
+                     "--hours", "0.005", "--pushes", "3", "--json", "--out", str(out), "--no-progress"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text()) == result
+    for key in ("auroc", "false_switches_per_hour", "normal_hours", "pushes", "pushes_detected",
+                "detection_delay_median_s", "detection_delay_max_s", "settings"):
+        assert key in result, key
+    assert result["pushes"] == 3 and result["normal_hours"] >= 0.005
+    assert result["seed"] != result["selection"]["seed"]   # measured on other episodes than chosen on
+    DetectionSettings(**result["settings"])                 # a valid rule
+    assert 0.0 <= result["auroc"] <= 1.0
