@@ -24,8 +24,8 @@ policy_node:
     sync_updates: true              # lock-step sim: a new state waits until the learner caught up; false on a real robot
     publish_every_updates: 10
     replay_capacity: 1000000
-    reset_service: /sim/reset       # '' on a real robot: non-episodic
-    sim_node: /sim_bridge           # its 'spawn' is set before each reset (ood in retraining)
+    reset_service: sim/reset        # relative: in the node's namespace; '' on a real robot: non-episodic
+    sim_node: sim_bridge            # its 'spawn' is set before each reset (ood in retraining)
     max_episode_steps: 1000
     stale_timeout_s: 2.0
     save_replay: true

@@ -70,6 +70,7 @@ from sero_ros.bench_ros import (POLICY_STATUS, SIM_STATUS, BenchError, BenchRosO
                                 _environment, _Graph, _learner_params, _percentiles, _quiet_domain, _round,
                                 _Stack, _use_discovery_profile, _wait_for_learning, control_periods, print_result,
                                 timed_window)
+from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.resources import STACK_NODES
 from sero_ros.tasks import get_task
 
@@ -269,7 +270,7 @@ def _soak(options: SoakOptions, checkpoint: Path, env: dict, graph: _Graph, log_
         policy={**_learner_params(options.as_bench_options(), checkpoint),
                 "learning_starts": options.learning_starts,
                 "sync_updates": False,    # real time: the learner never holds a command
-                "seed": options.seed + 1, "reset_service": "/sim/reset", "sim_node": "/sim_bridge",
+                "seed": options.seed + 1, "reset_service": RESET_SERVICE, "sim_node": SIM_NODE,
                 **episode, "save_path": log_dir / "soak_policy.safetensors", "resume": False,
                 "save_on_shutdown": False, "save_every_updates": 0, "diagnostics_period_s": DIAGNOSTICS_S})
     window_s = options.minutes * 60.0

@@ -45,6 +45,7 @@ def test_install_layout(workspace: Path) -> None:
     assert (prefix / "share" / "sero_ros" / "package.xml").is_file()
     for robot in ("half_cheetah", "hopper", "walker2d", "ant"):
         assert (prefix / "share" / "sero_ros" / "params" / f"{robot}.yaml").is_file()
+    assert (prefix / "share" / "sero_ros" / "launch" / "sero.launch.py").is_file()   # for `ros2 launch sero_ros`
 
 
 def test_installed_executable_runs_like_ros2_run(workspace: Path, ros) -> None:

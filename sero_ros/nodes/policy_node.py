@@ -114,7 +114,7 @@ from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, LatencyS
                                          run_node)
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
                                             LATCHED_QOS, MODE_TOPIC, ODOM_TOPIC, RESET_SERVICE,
-                                            SAVE_SERVICE, SET_RETRAINING_SERVICE, STATE_QOS,
+                                            SAVE_SERVICE, SET_RETRAINING_SERVICE, SIM_NODE, STATE_QOS,
                                             UNCERTAINTY_TOPIC, command_msg, diagnostic_array,
                                             diagnostic_status)
 from sero_ros.resources import shipped_checkpoint
@@ -355,7 +355,7 @@ class PolicyNode(Node):
         declare("reset_service", RESET_SERVICE, descriptor(
             STRING, "Trigger service that resets the simulator at an episode's end; '' for a real "
             "robot (non-episodic)", read_only=True))
-        declare("sim_node", "/sim_bridge", descriptor(
+        declare("sim_node", SIM_NODE, descriptor(
             STRING, "Simulator node whose 'spawn' parameter is set before each reset (ood in "
             "retraining, normal in task mode); '' leaves it alone", read_only=True))
         declare("max_episode_steps", EPISODE_STEPS, descriptor(

@@ -23,19 +23,25 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from sero_ros.tasks import TaskSpec
 
-# --- names of the graph (DESIGN.md) ----------------------------------------------------
-JOINT_STATES_TOPIC = "/joint_states"
-ODOM_TOPIC = "/odom"
-CLOCK_TOPIC = "/clock"
-COMMAND_TOPIC = "/effort_controller/commands"
+# --- names of the graph (docs/DESIGN.md) -----------------------------------------------
+# Relative: each resolves in the node's namespace, so `--ros-args -r __ns:=/robot1` (or the
+# launch file's `namespace`) runs a whole stack per robot; at the root namespace they are
+# the documented /joint_states, /sero/mode, ... /diagnostics stays absolute, as ROS's
+# diagnostics tools expect it (each status names its node).
+JOINT_STATES_TOPIC = "joint_states"
+ODOM_TOPIC = "odom"
+CLOCK_TOPIC = "clock"
+COMMAND_TOPIC = "effort_controller/commands"
 DIAGNOSTICS_TOPIC = "/diagnostics"
-RESET_SERVICE = "/sim/reset"
-PUSH_OOD_SERVICE = "/sim/push_ood"
-UNCERTAINTY_TOPIC = "/sero/uncertainty_distance"
-IS_OOD_TOPIC = "/sero/is_ood"
-MODE_TOPIC = "/sero/mode"
-SET_RETRAINING_SERVICE = "/sero/set_retraining"
-SAVE_SERVICE = "/sero/save_checkpoint"
+RESET_SERVICE = "sim/reset"
+PUSH_OOD_SERVICE = "sim/push_ood"
+UNCERTAINTY_TOPIC = "sero/uncertainty_distance"
+IS_OOD_TOPIC = "sero/is_ood"
+MODE_TOPIC = "sero/mode"
+SET_RETRAINING_SERVICE = "sero/set_retraining"
+SAVE_SERVICE = "sero/save_checkpoint"
+SIM_NODE = "sim_bridge"
+"""sim_bridge_node's node name: policy_node sets its ``spawn`` parameter before a reset."""
 ODOM_FRAME = "odom"
 """Frame of /odom's pose (header.frame_id)."""
 BASE_FRAME = "torso"

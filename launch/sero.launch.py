@@ -1,0 +1,41 @@
+"""The sero_ros stack for one robot: sim_bridge_node, ood_monitor_node and policy_node with
+the installed params/<robot>.yaml.
+
+    ros2 launch sero_ros sero.launch.py robot:=hopper
+    ros2 launch sero_ros sero.launch.py namespace:=robot1 lockstep:=false
+"""
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
+from launch_ros.substitutions import FindPackageShare
+
+
+def generate_launch_description() -> LaunchDescription:
+    robot = LaunchConfiguration("robot")
+    namespace = LaunchConfiguration("namespace")
+    lockstep = ParameterValue(LaunchConfiguration("lockstep"), value_type=bool)
+    params = PathJoinSubstitution([FindPackageShare("sero_ros"), "params", [robot, ".yaml"]])
+    checkpoint = {"checkpoint": LaunchConfiguration("checkpoint")}
+    return LaunchDescription([
+        DeclareLaunchArgument("robot", default_value="half_cheetah",
+                              description="the task: half_cheetah, hopper, walker2d or ant"),
+        DeclareLaunchArgument("checkpoint", default_value="",
+                              description="trained policy ('': the shipped one for the robot)"),
+        DeclareLaunchArgument("namespace", default_value="", description="namespace of the whole stack"),
+        DeclareLaunchArgument("lockstep", default_value="true",
+                              description="true: the simulator steps when a command comes (as fast as the "
+                                          "policy allows); false: at the robot's real rate"),
+        DeclareLaunchArgument("retraining_enabled", default_value="true",
+                              description="policy_node switches to retraining by itself"),
+        Node(package="sero_ros", executable="sim_bridge_node", namespace=namespace,
+             parameters=[params, {"lockstep": lockstep}]),
+        Node(package="sero_ros", executable="ood_monitor_node", namespace=namespace,
+             parameters=[params, checkpoint]),
+        Node(package="sero_ros", executable="policy_node", namespace=namespace,
+             parameters=[params, checkpoint, {
+                 # the learner sets the pace only where the simulator waits for it
+                 "sync_updates": lockstep,
+                 "retraining_enabled": ParameterValue(LaunchConfiguration("retraining_enabled"), value_type=bool)}]),
+    ])

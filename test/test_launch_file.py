@@ -1,0 +1,48 @@
+"""launch/sero.launch.py without the launch packages (not on PyPI): read as source, it names
+only executables this package installs and params files that exist for every robot, and
+declares the documented arguments. (colcon installs it: test_colcon_install.)"""
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+from sero_ros.tasks import TASK_NAMES
+
+ROOT = Path(__file__).resolve().parent.parent
+LAUNCH = ROOT / "launch" / "sero.launch.py"
+
+
+def _calls(tree: ast.AST, name: str) -> list[ast.Call]:
+    return [node for node in ast.walk(tree) if isinstance(node, ast.Call)
+            and getattr(node.func, "id", getattr(node.func, "attr", None)) == name]
+
+
+def _keyword(call: ast.Call, name: str):
+    return next((ast.literal_eval(k.value) for k in call.keywords if k.arg == name), None)
+
+
+def test_the_launch_file_starts_the_three_installed_executables() -> None:
+    tree = ast.parse(LAUNCH.read_text())
+    scripts = set(re.findall(r'"(\w+) = [\w.]+:main"', (ROOT / "setup.py").read_text()))
+    nodes = _calls(tree, "Node")
+    assert {_keyword(node, "executable") for node in nodes} == {"sim_bridge_node", "ood_monitor_node", "policy_node"}
+    assert {_keyword(node, "package") for node in nodes} == {"sero_ros"}
+    assert {_keyword(node, "executable") for node in nodes} <= scripts
+
+
+def test_the_launch_file_declares_the_documented_arguments() -> None:
+    tree = ast.parse(LAUNCH.read_text())
+    arguments = {ast.literal_eval(call.args[0]): _keyword(call, "default_value")
+                 for call in _calls(tree, "DeclareLaunchArgument")}
+    assert arguments == {"robot": "half_cheetah", "checkpoint": "", "namespace": "", "lockstep": "true",
+                         "retraining_enabled": "true"}
+    assert arguments["robot"] in TASK_NAMES
+
+
+def test_the_params_file_it_joins_exists_for_every_robot() -> None:
+    source = LAUNCH.read_text()
+    assert 'PathJoinSubstitution([FindPackageShare("sero_ros"), "params", [robot, ".yaml"]])' in source
+    for task in TASK_NAMES:
+        assert (ROOT / "params" / f"{task}.yaml").is_file()
+    assert 'glob("launch/*.launch.py")' in (ROOT / "setup.py").read_text()   # installed to share/sero_ros/launch
