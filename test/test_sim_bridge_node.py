@@ -125,11 +125,13 @@ def ant(ros_domain: Callable[[], RosClient], launch: Callable[..., NodeProcess])
 
 
 def test_topics_services_and_qos(cheetah: Bridge, ant: Bridge) -> None:
-    expected = {JOINT_STATES_TOPIC: "sensor_msgs/msg/JointState", CLOCK_TOPIC: "rosgraph_msgs/msg/Clock",
+    # The graph lists absolute names; the node's own are relative, so at the root namespace:
+    root = lambda name: name if name.startswith("/") else f"/{name}"  # noqa: E731
+    expected = {root(JOINT_STATES_TOPIC): "sensor_msgs/msg/JointState", root(CLOCK_TOPIC): "rosgraph_msgs/msg/Clock",
                 DIAGNOSTICS_TOPIC: "diagnostic_msgs/msg/DiagnosticArray",
-                COMMAND_TOPIC: "std_msgs/msg/Float64MultiArray"}
+                root(COMMAND_TOPIC): "std_msgs/msg/Float64MultiArray"}
     for bridge, odom in ((cheetah, False), (ant, True)):
-        want = {**expected, ODOM_TOPIC: "nav_msgs/msg/Odometry"} if odom else expected
+        want = {**expected, root(ODOM_TOPIC): "nav_msgs/msg/Odometry"} if odom else expected
 
         node = bridge.ros.node
 
@@ -138,13 +140,13 @@ def test_topics_services_and_qos(cheetah: Bridge, ant: Bridge) -> None:
             topics = bridge.ros.topic_types()
             services = dict(node.get_service_names_and_types())
             return (all(topics.get(name) == [type_] for name, type_ in want.items())
-                    and RESET_SERVICE in services and PUSH_OOD_SERVICE in services
+                    and root(RESET_SERVICE) in services and root(PUSH_OOD_SERVICE) in services
                     and any(i.node_name == "sim_bridge" for i in node.get_subscriptions_info_by_topic(COMMAND_TOPIC)))
 
         bridge.ros.spin_until(graph_complete, 20.0, f"topics {want}, the services and the command subscription")
         assert node.count_publishers(ODOM_TOPIC) == int(odom)
         services = dict(node.get_service_names_and_types())
-        assert services[RESET_SERVICE] == services[PUSH_OOD_SERVICE] == ["std_srvs/srv/Trigger"]
+        assert services[root(RESET_SERVICE)] == services[root(PUSH_OOD_SERVICE)] == ["std_srvs/srv/Trigger"]
         assert [i.qos_profile.reliability for i in node.get_publishers_info_by_topic(JOINT_STATES_TOPIC)] == [
             ReliabilityPolicy.RELIABLE]
         assert [i.qos_profile.reliability for i in node.get_subscriptions_info_by_topic(COMMAND_TOPIC)
