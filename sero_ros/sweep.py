@@ -11,8 +11,9 @@ A SPEC is a YAML file with a list of runs (and optional defaults for all of them
 Each run is the CLI command it names (``method: sac`` is ``sero train``, any other method
 ``sero retrain --method``) in its own process, inside a Ray task that holds one CPU. Its
 directory is ``out`` (default ``<runs-dir>/<task>-<method>-seed<seed>``): a run whose
-``final.safetensors`` exists is skipped, one that was cut off continues from its resume
-file, and a run whose ``checkpoint`` is another run's final file waits for that run.
+``final.safetensors`` exists and whose log reached its ``steps`` is skipped, one that was cut
+off (or is asked for more steps) continues from its resume file, and a run whose
+``checkpoint`` is another run's final file waits for that run.
 """
 from __future__ import annotations
 
@@ -61,7 +62,10 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        return (self.out / FINAL_FILE).exists()
+        """Its final checkpoint is there and its log reached ``steps`` (a SPEC that asks a
+        finished run for more steps continues it from its resume file)."""
+        row = last_progress(self.out)
+        return (self.out / FINAL_FILE).exists() and row is not None and int(row["step"]) >= self.steps
 
 
 def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:

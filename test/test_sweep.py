@@ -86,3 +86,14 @@ runs:
     output = capsys.readouterr().out
     assert output.count("skipped") >= 2 and "started" not in output, output
     assert (tmp_path / "runs" / "hopper-sero-seed0" / FINAL_FILE).stat().st_mtime_ns == stamp
+
+
+def test_a_finished_run_asked_for_more_steps_is_not_finished(tmp_path: Path) -> None:
+    from sero_ros.sweep import Run
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / FINAL_FILE).write_bytes(b"")
+    (out / "progress.csv").write_text("step,eval_return_mean,wall_s\n100,1.0,2.0\n")
+    assert Run("r", [], out, steps=100, line=1).finished
+    assert not Run("r", [], out, steps=200, line=1).finished
