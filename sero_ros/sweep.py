@@ -222,7 +222,7 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
               report_every_s: float = 60.0, nice: int = 0, say=print) -> dict[str, str]:
     """Run ``runs`` on Ray, at most ``max_parallel`` at once; returns each run's outcome
     (finished, skipped, failed (exit N), stopped, not started). Ctrl-C stops the running
-    ones with their resume files written, and returns."""
+    ones with their resume files written (SIGTERM too), and returns."""
     import ray
 
     outcome = {run.name: "skipped (finished before)" for run in runs if run.finished}
@@ -235,6 +235,8 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
              log_to_driver=False, configure_logging=False)
     task = ray.remote(num_cpus=1, max_retries=0)(_run_command)
     stop_flag = ray.remote(num_cpus=0)(StopFlag).remote()
+    # SIGTERM (a `kill`, a job scheduler) stops the sweep as Ctrl-C does: resume files written.
+    previous_term = signal.signal(signal.SIGTERM, signal.default_int_handler)
     running: dict[object, Run] = {}
     last_report = time.monotonic()
     try:
@@ -274,6 +276,7 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
                                  "continues it")
             say(f"sweep: {run.name}: {outcome[run.name]}")
     finally:
+        signal.signal(signal.SIGTERM, previous_term)
         for run in waiting:
             outcome.setdefault(run.name, "not started")
         ray.shutdown()
