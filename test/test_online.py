@@ -168,9 +168,13 @@ def test_learner_exception_stops_learning_and_keeps_the_last_good_weights() -> N
         assert torch.equal(weights(online.agent.policy), good_weights)
         assert all(bool(torch.isfinite(p).all()) for p in online.agent.critic.parameters())
         assert math.isfinite(online.agent.learner.alpha)
+        # The updates owed for the transitions added while failed may still be under way:
+        # count from a caught-up learner, and ask for at least three more (not an exact count,
+        # which a loaded machine's timing decides).
+        wait_for(lambda: not online.behind())
         updates = online.stats().online_updates
         add(online, 3, rng)
-        wait_for(lambda: online.stats().online_updates == updates + 3)
+        wait_for(lambda: online.stats().online_updates >= updates + 3)
         assert online.error is None
     finally:
         online.stop()
