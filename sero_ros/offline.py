@@ -490,7 +490,7 @@ def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: i
     # draws dropout from torch's global one) are the same with or without it.
     estimator = (agent.uncertainty_estimator(torch.Generator().manual_seed(seed))
                  if agent.sigma_max is not None else None)
-    threshold = LearnerConfig().uncertainty_threshold
+    threshold = task.spec.own_criterion_epsilon   # the share a SeRO+OC run would call OOD
     result = {"checkpoint": _shown_path(checkpoint), "task": task_name, "episodes": episodes,
               "training_steps": header.training_steps, "method": header.method}
     for variant in ("normal", "ood"):
