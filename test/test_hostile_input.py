@@ -73,7 +73,15 @@ def test_a_huge_finite_joint_value_is_refused_by_both_nodes_and_never_seen_as_in
     states = StatePublisher(client, commands)
     try:
         states.answer(1.0)
-        distances.wait(timeout=START_TIMEOUT)
+        # The monitor may have matched the publisher after the policy: the same state again
+        # (a republication to the policy) until it has its d^u too.
+        for _ in range(int(START_TIMEOUT / 0.5)):
+            if distances.messages:
+                break
+            client.publish(JointState, "/joint_states", states.message(1.0))
+            client.spin_for(0.5)
+        else:
+            raise TimeoutError("no d^u from the monitor")
     except TimeoutError:
         raise TimeoutError(f"{policy.output()}\n{monitor.output()}") from None
     client.spin_for(0.5)   # the monitor's answers to the repeated first state
@@ -87,7 +95,8 @@ def test_a_huge_finite_joint_value_is_refused_by_both_nodes_and_never_seen_as_in
     values = wait_diagnostics(diagnostics, "policy_node", lambda v, _: int(v["bad_states"]) >= 3,
                               after=0, timeout=10.0)
     assert "beyond the bound 1e+06" in values["last_bad_state"] and values["_level"] == "2", values
-    assert values["nonfinite_distances"] == "0" and int(values["commands"]) == answered, values
+    assert values["nonfinite_distances"] == "0", values
+    assert int(values["commands"]) + int(values["resent"]) == answered, values   # none for the glitches
     watched = wait_diagnostics(diagnostics, "ood_monitor_node", lambda v, _: int(v["bad_states"]) >= 3,
                                after=0, timeout=10.0)
     assert "beyond the bound" in watched["last_error"] and watched["_level"] == "2", watched
