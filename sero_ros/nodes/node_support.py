@@ -283,7 +283,11 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
                 pass
         rclpy.try_shutdown()
     if failure is not None:
-        sys.exit(failure)
+        # As below: nothing is left to save, and the interpreter's teardown of torch and the
+        # ROS libraries is slow on a busy machine (once seen to outlast a test's 60 s).
+        print(failure, file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(1)
     # Stopped by a signal, everything saved and closed: skip the interpreter's teardown.
     # Unloading torch and the ROS libraries takes 1-2 s more on a busy 2-core machine
     # (measured: 0.8 s for torch alone), which would stretch a clean stop past 2 s.
