@@ -30,6 +30,7 @@ def _in_range(kind: type, check: Callable[[float], bool], rule: str) -> Callable
 _positive_int = _in_range(int, lambda v: v >= 1, ">= 1")
 _non_negative_int = _in_range(int, lambda v: v >= 0, ">= 0")
 _seed = _in_range(int, lambda v: 0 <= v < 2 ** 32, "in [0, 2^32)")
+_node_seed = _in_range(int, lambda v: 0 <= v < 2 ** 31, "in [0, 2^31)")
 _mc_samples = _in_range(int, lambda v: v >= 2, ">= 2 (a variance needs two samples)")
 _domain_id = _in_range(int, lambda v: 0 <= v <= MAX_ROS_DOMAIN_ID, f"a ROS domain id in [0, {MAX_ROS_DOMAIN_ID}]")
 _positive_float = _in_range(float, lambda v: v > 0, "> 0")
@@ -137,7 +138,24 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--recovered", action="store_true",
                       help="the shipped retrained policy (checkpoints/<task>_retrained.safetensors) with "
                            "retraining off: it turns the flipped robot over by itself")
-    demo.add_argument("--out", type=Path, default=None, help="log directory (default runs/demo-<task>-<time>)")
+    demo.add_argument("--out", type=Path, default=None,
+                      help="log directory (default runs/demo-<task>-<time>, runs/recovery-<task>-<time>)")
+    recovery = demo.add_argument_group(
+        "until recovered", "--until-recovered: Normal episode, flip, and on until the policy has retrained "
+                           "online, gone back to task mode by itself and scored 90 %% of the Normal return "
+                           "on a whole task-mode episode")
+    recovery.add_argument("--until-recovered", action="store_true")
+    recovery.add_argument("--max-steps", type=_positive_int, default=1_000_000,
+                          help="control steps after the flip before it gives up (default 1000000)")
+    recovery.add_argument("--random-steps", type=_non_negative_int, default=10_000,
+                          help="retraining's random-action warm-up, no update before it ends (default 10000, "
+                               "the study's start)")
+    recovery.add_argument("--updates-per-step", type=_positive_float, default=1.0,
+                          help="learner updates per stored transition (default 1, the study's)")
+    recovery.add_argument("--real-time", action="store_true",
+                          help="the simulator at the robot's rate (lockstep false) instead of lock-step")
+    recovery.add_argument("--seed", type=_node_seed, default=0, help="seed of the nodes (spawn noise, learner)")
+    recovery.add_argument("--json", action="store_true", help="print the summary as JSON (the last line)")
 
     sweep = commands.add_parser("sweep", help="a grid of train/retrain runs from a YAML SPEC, as Ray tasks "
                                               "(finished runs skipped, cut-off runs resumed)")
@@ -295,12 +313,19 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.recovered and args.checkpoint is not None:
                 parser.error("--recovered runs the shipped retrained checkpoint: leave out --checkpoint")
+            short_only = [flag for flag, given in (("--recovered", args.recovered), ("--no-push", args.no_push),
+                                                   ("--no-retraining", args.no_retraining)) if given]
+            if args.until_recovered and short_only:
+                parser.error(f"--until-recovered flips the robot and retrains: {short_only[0]} does not go with it")
             checkpoint = shipped_checkpoint(args.task, retrained=True) if args.recovered else args.checkpoint
             try:
                 return run_demo(DemoOptions(task=args.task, checkpoint=checkpoint, duration_s=args.duration,
                                             push_after_s=None if args.no_push else args.push_after,
                                             retraining=not (args.no_retraining or args.recovered),
-                                            out_dir=args.out))
+                                            out_dir=args.out, until_recovered=args.until_recovered,
+                                            max_steps=args.max_steps, random_steps=args.random_steps,
+                                            updates_per_step=args.updates_per_step, real_time=args.real_time,
+                                            seed=args.seed, json=args.json))
             except DemoError as error:
                 print(f"sero: error: {error}", file=sys.stderr)
                 return 2

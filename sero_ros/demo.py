@@ -1,28 +1,47 @@
 """``sero demo``: the whole stack on the shipped defaults, as three ROS processes.
 
 sim_bridge_node serves the robot, ood_monitor_node publishes d^u, policy_node controls it.
-After a few seconds of running the task, the demo calls /sim/push_ood (the robot is
-flipped); the policy notices the rise of d^u by itself and starts retraining online. A
-status line shows mode, d^u, episode return and updates/s until the duration is over;
-then every node is stopped with SIGINT (the policy saves its checkpoint) and the demo says
-where the logs and the checkpoint are.
+The short demo (the default) runs the task a few seconds, flips the robot (/sim/push_ood)
+and shows the policy noticing it and retraining, for ``duration_s``. ``--until-recovered``
+is the long one: it measures the robot's Normal return on a first whole episode, flips it,
+and runs until the policy has switched to retraining by itself, got the robot up, gone back
+to task mode by itself and scored at least 90 % of that return on a whole task-mode episode
+(or ``max_steps`` after the flip). Its run directory then holds the node's per-episode CSV,
+a PNG of it, the retrained checkpoint, a GIF of the moment the robot got up and
+``summary.json``. Either way every node is stopped with SIGINT at the end (the policy saves
+what it learned) and the demo says where everything is.
 """
 from __future__ import annotations
 
+import json
+import math
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
+from sero_ros.core.episode_log import EpisodeRecord, read_episode_log
 from sero_ros.resources import (MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, parameter_arguments, params_file,
                                 shipped_checkpoint)
+from sero_ros.tasks import EPISODE_STEPS, get_task
 
 STOP_TIMEOUT_S = 10.0
 STARTUP_TIMEOUT_S = 60.0
+RECOVERED_SHARE = 0.9
+"""Recovered: a whole task-mode episode scores at least this share of the Normal return (the
+offline runs' criterion, report.REACH_FRACTION)."""
+GIF_BEFORE_S, GIF_AFTER_S = 3.0, 4.0
+"""The recovery GIF: robot time before and after the first in-distribution state of the
+episode that went back to task mode."""
+GIF_FRAME_S = 0.05
+KEEP_STATES_S = 60.0
+"""``until_recovered`` keeps this much robot time of states, to render the robot getting up."""
 
 
 class DemoError(Exception):
@@ -40,21 +59,38 @@ class DemoOptions:
     """False: the policy only acts (e.g. to watch a retrained checkpoint run)."""
     out_dir: Path | None = None
     domain_id: int | None = None
+    until_recovered: bool = False
+    max_steps: int = 1_000_000
+    """``until_recovered``: control steps after the flip before it gives up."""
+    random_steps: int = 10_000
+    """``until_recovered``: retraining's random-action warm-up (the study's start in simulation)."""
+    updates_per_step: float = 1.0
+    real_time: bool = False
+    """``until_recovered``: the simulator at the robot's rate (``lockstep: false``) instead of lock-step."""
+    seed: int = 0
+    json: bool = False
+    """``until_recovered``: print the summary as JSON (the last line of the output)."""
 
 
 class _Status:
-    """The demo's view of the graph: latest mode, d^u and the policy's diagnostics."""
+    """The demo's view of the graph: latest mode, d^u, the policy's diagnostics and (to
+    render the recovery) the robot's recent states."""
 
-    def __init__(self, domain_id: int):
+    def __init__(self, domain_id: int, task_name: str, keep_s: float = 0.0):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
+        from sensor_msgs.msg import JointState
         from std_msgs.msg import Float32, String
+        from std_srvs.srv import Trigger
 
-        from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, LATCHED_QOS, MODE_TOPIC, PUSH_OOD_SERVICE,
-                                                     STATE_QOS, UNCERTAINTY_TOPIC)
+        from sero_ros.nodes.node_support import StateAssembler
+        from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
+                                                     MODE_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE, STATE_QOS,
+                                                     UNCERTAINTY_TOPIC)
 
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
@@ -68,13 +104,23 @@ class _Status:
         self.node.create_subscription(String, MODE_TOPIC, self._on_mode, LATCHED_QOS)
         self.node.create_subscription(Float32, UNCERTAINTY_TOPIC, self._on_distance, STATE_QOS)
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, 10)
-        from std_srvs.srv import Trigger
-
         self.push_client = self.node.create_client(Trigger, PUSH_OOD_SERVICE)
+        # (stamp s, qpos, qvel) of the last keep_s of robot time; snapshot at each switch to task.
+        self.keep_s = keep_s
+        self.recent: deque[tuple[float, object, object]] = deque()
+        self.recent_at_task_switch: list[tuple[float, object, object]] = []
+        if keep_s > 0:
+            spec = get_task(task_name).spec
+            self._assembler = StateAssembler(spec)
+            self.node.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS)
+            if spec.floating_base:
+                self.node.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS)
 
     def _on_mode(self, msg) -> None:
         if msg.data != self.mode:
             self.switches.append((time.monotonic(), msg.data))
+            if msg.data == "task" and self.mode == "retraining":
+                self.recent_at_task_switch = list(self.recent)
         self.mode = msg.data
 
     def _on_distance(self, msg) -> None:
@@ -84,6 +130,28 @@ class _Status:
         for status in msg.status:
             if "policy" in status.name:
                 self.policy = {kv.key: kv.value for kv in status.values}
+
+    def _keep(self, state) -> None:
+        if state is None:
+            return
+        stamp_s = state.stamp_ns * 1e-9
+        if self.recent and stamp_s <= self.recent[-1][0]:
+            return   # a republication
+        self.recent.append((stamp_s, state.qpos, state.qvel))
+        while self.recent and self.recent[0][0] < stamp_s - self.keep_s:
+            self.recent.popleft()
+
+    def _on_joint_state(self, msg) -> None:
+        try:
+            self._keep(self._assembler.on_joint_state(msg))
+        except ValueError:
+            pass   # the policy reports malformed states; the GIF just misses one
+
+    def _on_odom(self, msg) -> None:
+        try:
+            self._keep(self._assembler.on_odom(msg))
+        except ValueError:
+            pass
 
     def spin_for(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds
@@ -148,6 +216,192 @@ def _domain_id(options: DemoOptions) -> int:
     return int(text)
 
 
+# --- recovery, measured from the policy's episode log ------------------------------------
+@dataclass
+class Push:
+    stamp_s: float
+    """Stamp of the pushed state (robot time)."""
+    wall_time: float
+
+
+def parse_push_reply(message: str) -> float:
+    """The pushed state's stamp from /sim/push_ood's reply ("... at sim time X s")."""
+    found = re.search(r"at sim time ([0-9.]+) s", message)
+    if found is None:
+        raise DemoError(f"/sim/push_ood did not push: {message}")
+    return float(found.group(1))
+
+
+@dataclass
+class Recovery:
+    """What the episodes after a push show. Steps count control steps after the pushed state;
+    wall seconds count from the push's reply. None: not (yet) reached."""
+    normal_return: float
+    recovered: bool = False
+    steps_to_detect: int | None = None
+    steps_to_in_distribution: int | None = None
+    steps_to_task: int | None = None
+    wall_s_to_detect: float | None = None
+    wall_s_to_in_distribution: float | None = None
+    wall_s_to_task: float | None = None
+    final_task_return: float | None = None
+    """The return of the last whole task-mode episode after a switch back to task."""
+    push_total_steps: int | None = None
+    """The policy's ``total_steps`` at the pushed state."""
+    steps_since_push: int = 0
+    switches_to_retraining: int = 0
+    getting_up: EpisodeRecord | None = field(default=None, repr=False)
+    """The retraining episode whose robot got up and went back to task mode (for the GIF)."""
+
+
+def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal_return: float,
+                     episode_steps: int = EPISODE_STEPS) -> Recovery:
+    """Recovery milestones from the episode log (``core.episode_log``) of a run pushed at ``push``.
+
+    Every step and every reset or push advances the simulator's clock by one ``dt``, so within
+    the pushed episode the steps after the push are (stamp - push stamp) / dt; later ones are
+    counted by the log's ``total_steps``. Recovered: after a switch back to task, a whole
+    task-mode episode that ran its full length and scored at least ``RECOVERED_SHARE`` of
+    ``normal_return``. The milestones are those of the last detection and switch back before
+    it (a robot that falls again and gets up again counts from the push all the same).
+    """
+    result = Recovery(normal_return=normal_return)
+    after = [r for r in records if r.stamp_s >= push.stamp_s - dt / 2]
+    if not after:
+        return result
+    pushed = after[0]
+    push_total = result.push_total_steps = pushed.total_steps - round((pushed.stamp_s - push.stamp_s) / dt)
+    since = lambda total: total - push_total  # noqa: E731
+    result.steps_since_push = since(after[-1].total_steps)
+    back_in_task = False
+    for record in after:
+        if record.end == "switched":
+            result.switches_to_retraining += 1
+            result.steps_to_detect = since(record.total_steps)
+            result.wall_s_to_detect = record.wall_time - push.wall_time
+            result.steps_to_in_distribution = result.wall_s_to_in_distribution = None
+            result.steps_to_task = result.wall_s_to_task = None
+            back_in_task = False
+            continue
+        if result.steps_to_detect is None:
+            continue   # not detected (yet)
+        first_in = record.first_in_distribution_total_steps
+        if result.steps_to_in_distribution is None and first_in is not None and record.start_mode == "retraining":
+            result.steps_to_in_distribution = since(first_in)
+            result.wall_s_to_in_distribution = record.first_in_distribution_wall_time - push.wall_time
+        if record.switch_to_task_step >= 0:
+            result.steps_to_task = since(record.total_steps - record.steps + record.switch_to_task_step)
+            result.wall_s_to_task = record.switch_to_task_wall_time - push.wall_time
+            result.getting_up = record
+            back_in_task = True
+        elif back_in_task and record.whole_task_mode and record.steps >= episode_steps:
+            result.final_task_return = record.episode_return
+            if record.episode_return >= RECOVERED_SHARE * normal_return:
+                result.recovered = True
+                break
+    return result
+
+
+def summary_dict(recovery: Recovery, task: str, wall_s: float, settings: dict) -> dict:
+    keys = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "final_task_return",
+            "normal_return", "wall_s_to_detect", "wall_s_to_in_distribution", "wall_s_to_task",
+            "steps_since_push", "switches_to_retraining")
+    summary = {"task": task, **{key: getattr(recovery, key) for key in keys}, "wall_s": round(wall_s, 1)}
+    for key, value in summary.items():
+        if isinstance(value, float):
+            summary[key] = round(value, 3)
+    return {**summary, "settings": settings}
+
+
+def summary_lines(summary: dict) -> list[str]:
+    def at(what: str, key: str) -> str:
+        steps, wall = summary[f"steps_to_{key}"], summary[f"wall_s_to_{key}"]
+        return f"  {what:<32} " + ("not reached" if steps is None else f"{steps:>8} steps, {wall:8.1f} s")
+    final = summary["final_task_return"]
+    return [
+        f"sero demo: {'RECOVERED' if summary['recovered'] else 'not recovered'} "
+        f"({summary['steps_since_push']} steps after the flip, {summary['wall_s']:.0f} s in all)",
+        at("detected (switch to retraining)", "detect"),
+        at("first in-distribution state", "in_distribution"),
+        at("back in task mode by itself", "task"),
+        f"  {'last whole task-mode episode':<32} "
+        + ("none" if final is None else f"return {final:.1f} of the Normal {summary['normal_return']:.1f} "
+                                        f"({final / summary['normal_return']:.0%})"),
+    ]
+
+
+def plot_episodes(records: list[EpisodeRecord], recovery: Recovery, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(7.6, 3.4), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot()
+    for mode, colour in (("task", "tab:blue"), ("retraining", "tab:orange")):
+        chosen = [r for r in records if r.start_mode == mode]
+        axes.plot([r.total_steps for r in chosen], [r.episode_return for r in chosen], "o", ms=3,
+                  color=colour, label=f"episode started in {mode} mode")
+    axes.axhline(RECOVERED_SHARE * recovery.normal_return, color="grey", ls="--", lw=1,
+                 label=f"{RECOVERED_SHARE:.0%} of the Normal return")
+    push_total = recovery.push_total_steps
+    if push_total is not None:
+        axes.axvline(push_total, color="tab:red", lw=1, label="flip")
+        if recovery.steps_to_task is not None:
+            axes.axvline(push_total + recovery.steps_to_task, color="tab:green", lw=1, label="back in task mode")
+    axes.set_xlabel("control steps")
+    axes.set_ylabel("episode return (r^e, OOD states 0)")
+    axes.legend(fontsize=7, loc="best")
+    figure.savefig(out, dpi=110)
+
+
+def render_states(task_name: str, states: list[tuple[float, object, object]], out: Path) -> int:
+    """A GIF of recorded robot states (qpos, qvel) set into the task's MuJoCo model, one frame
+    per ``GIF_FRAME_S`` of robot time; returns the frame count."""
+    import imageio.v2 as imageio
+    import numpy as np
+
+    from sim_bridge.simulation import Simulation
+
+    sim = Simulation(get_task(task_name).spec)
+    frames, next_s = [], -math.inf
+    for stamp_s, qpos, qvel in states:
+        if stamp_s + 1e-9 < next_s:
+            continue
+        sim.reset(np.asarray(qpos), np.asarray(qvel))
+        frames.append(np.asarray(sim.render()))
+        next_s = stamp_s + GIF_FRAME_S
+    sim.close()
+    if frames:
+        imageio.mimsave(out, frames, duration=GIF_FRAME_S, loop=0)
+    return len(frames)
+
+
+def _getting_up_states(status: _Status, record: EpisodeRecord, dt: float) -> list[tuple[float, object, object]]:
+    """The states recorded around the first in-distribution state of ``record`` (else the last
+    ones before the switch back to task)."""
+    kept = status.recent_at_task_switch
+    start_s = record.stamp_s - record.steps * dt   # no reset inside an episode: one dt a step
+    up_s = start_s + record.first_in_distribution_step * dt
+    around = [s for s in kept if max(start_s, up_s - GIF_BEFORE_S) - dt / 2 <= s[0] <= up_s + GIF_AFTER_S]
+    if around or not kept:
+        return around
+    return [s for s in kept if s[0] >= kept[-1][0] - GIF_BEFORE_S - GIF_AFTER_S]
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+# --- the demo ----------------------------------------------------------------------------
 def run_demo(options: DemoOptions) -> int:
     checkpoint = (options.checkpoint or shipped_checkpoint(options.task)).resolve()
     header = read_header(checkpoint)  # fails early, with the reason, on a bad checkpoint
@@ -155,69 +409,230 @@ def run_demo(options: DemoOptions) -> int:
     if not params.is_file():
         raise FileNotFoundError(f"parameter file not found: {params}")
     domain_id = _domain_id(options)
-    out_dir = (options.out_dir or Path("runs") / f"demo-{options.task}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+    name = "recovery" if options.until_recovered else "demo"
+    out_dir = (options.out_dir or Path("runs") / f"{name}-{options.task}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
     saved_policy = out_dir / "policy.safetensors"
-    print(f"sero demo: {options.task}, checkpoint {checkpoint} ({header.training_steps} training steps), "
-          f"ROS_DOMAIN_ID={domain_id}, logs in {out_dir}")
+    say = _say_to(sys.stderr if options.json else sys.stdout)
+    say(f"sero demo: {options.task}, checkpoint {checkpoint} ({header.training_steps} training steps), "
+        f"ROS_DOMAIN_ID={domain_id}, logs in {out_dir}")
+    policy = {"checkpoint": checkpoint, "save_path": saved_policy, "retraining_enabled": options.retraining}
+    sim = {"spawn": "normal", "lockstep": True}
+    if options.until_recovered:
+        if (out_dir / "episodes.csv").exists():
+            raise DemoError(f"{out_dir} already holds a run (episodes.csv); choose another --out")
+        policy.update(episode_log=out_dir / "episodes.csv", random_steps=options.random_steps,
+                      updates_per_step=options.updates_per_step, seed=options.seed,
+                      sync_updates=not options.real_time)
+        sim.update(lockstep=not options.real_time, seed=options.seed)
     common = ["--params-file", str(params)]
-    parameters = {
-        "sim_bridge": {"spawn": "normal", "lockstep": True},
-        "ood_monitor_node": {"checkpoint": checkpoint},
-        "policy_node": {"checkpoint": checkpoint, "save_path": saved_policy,
-                        "retraining_enabled": options.retraining},
-    }
-    arguments = {name: common + parameter_arguments({"task": options.task, **values})
-                 for name, values in parameters.items()}
-    status = _Status(domain_id)
+    parameters = {"sim_bridge": sim, "ood_monitor_node": {"checkpoint": checkpoint}, "policy_node": policy}
+    arguments = {node: common + parameter_arguments({"task": options.task, **values})
+                 for node, values in parameters.items()}
+    status = _Status(domain_id, options.task, keep_s=KEEP_STATES_S if options.until_recovered else 0.0)
     processes: dict[str, subprocess.Popen] = {}
-    interactive = sys.stdout.isatty()
     started = time.monotonic()
+    previous_sigterm = signal.signal(signal.SIGTERM, _interrupt)   # stop the nodes as on Ctrl-C
     try:
-        for name, module in NODES:
-            processes[name] = _start(name, module, arguments[name], env, out_dir)
+        for node, module in NODES:
+            processes[node] = _start(node, module, arguments[node], env, out_dir)
         # The clock starts once the policy is up (loading torch and the checkpoint takes a while).
         while status.mode == "?" and time.monotonic() - started < STARTUP_TIMEOUT_S:
             status.spin_for(0.25)
             if any(process.poll() is not None for process in processes.values()):
                 break
         if status.mode == "?":
-            print(f"sero demo: the policy did not come up within {STARTUP_TIMEOUT_S:.0f} s; "
-                  f"see {out_dir}/policy_node.log")
-        print(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
-        started = time.monotonic()
-        pushed = options.push_after_s is None
-        last_print = 0.0
+            say(f"sero demo: the policy did not come up within {STARTUP_TIMEOUT_S:.0f} s; "
+                f"see {out_dir}/policy_node.log")
+        say(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
+    except KeyboardInterrupt:
+        say("\nsero demo: interrupted while starting; stopping the nodes")
+        _stop_and_report(processes, say)
+        return 130
+    try:
+        if options.until_recovered:
+            return _until_recovered(options, status, processes, out_dir, say, checkpoint)
+        return _short_demo(options, status, processes, out_dir, say, saved_policy)
+    finally:
+        signal.signal(signal.SIGTERM, previous_sigterm)
+        if processes:
+            _stop(processes)
+        status.close()
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def _say_to(stream):
+    def say(text: str = "", end: str = "\n") -> None:
+        print(text, end=end, file=stream, flush=True)
+    return say
+
+
+def _crashed(processes: dict[str, subprocess.Popen]) -> list[str]:
+    return [name for name, process in processes.items() if process.poll() is not None]
+
+
+def _stop_and_report(processes: dict[str, subprocess.Popen], say) -> dict[str, int]:
+    codes = _stop(processes)
+    processes.clear()   # stopped: run_demo's cleanup has nothing left to do
+    failed = {name: code for name, code in codes.items() if code != 0}
+    say(f"sero demo: nodes stopped ({'all cleanly' if not failed else f'exit codes {failed}'})")
+    return failed
+
+
+def _short_demo(options: DemoOptions, status: _Status, processes, out_dir: Path, say, saved_policy: Path) -> int:
+    interactive = sys.stdout.isatty()
+    started = time.monotonic()
+    pushed = options.push_after_s is None
+    last_print = 0.0
+    try:
         while (elapsed := time.monotonic() - started) < options.duration_s:
             status.spin_for(0.25)
-            crashed = [name for name, process in processes.items() if process.poll() is not None]
-            if crashed:
-                print(f"\nsero demo: {', '.join(crashed)} stopped unexpectedly; see {out_dir}/<node>.log")
+            if crashed := _crashed(processes):
+                say(f"\nsero demo: {', '.join(crashed)} stopped unexpectedly; see {out_dir}/<node>.log")
                 return 1
             if not pushed and elapsed >= options.push_after_s:
-                print(("\n" if interactive else "") + f"sero demo: flipping the robot: {status.push_ood()}")
+                say(("\n" if interactive else "") + f"sero demo: flipping the robot: {status.push_ood()}")
                 pushed = True
             if interactive:
-                print("\r" + status.line(elapsed), end="", flush=True)
+                say("\r" + status.line(elapsed), end="")
             elif elapsed - last_print >= 5.0:
-                print(status.line(elapsed), flush=True)
+                say(status.line(elapsed))
                 last_print = elapsed
-        print()
+        say()
     except KeyboardInterrupt:
-        print("\nsero demo: interrupted, stopping the nodes")
-    finally:
-        codes = _stop(processes)
-        status.close()
+        say("\nsero demo: interrupted, stopping the nodes")
+    failed = _stop_and_report(processes, say)
     for when, mode in status.switches:
-        print(f"  mode -> {mode} at t={when - started:.1f}s")
+        say(f"  mode -> {mode} at t={when - started:.1f}s")
     if status.mode == "retraining":
         # Recovery by retraining takes far longer than the default run (docs/RESULTS.md).
-        print(f"sero demo: still retraining after {status.policy.get('buffer_size', '?')} stored transitions; "
-              "give it longer with --duration, or watch the shipped retrained policy get up with --recovered "
-              "(make demo DEMO_ARGS=--recovered)")
-    failed = {name: code for name, code in codes.items() if code != 0}
-    print(f"sero demo: nodes stopped ({'all cleanly' if not failed else f'exit codes {failed}'}); "
-          f"logs: {out_dir}; policy checkpoint: "
-          f"{saved_policy if saved_policy.exists() else 'none' if not options.retraining else 'not written (see policy_node.log)'}")
+        say(f"sero demo: still retraining after {status.policy.get('buffer_size', '?')} stored transitions; "
+            "watch it to the end with --until-recovered, or watch the shipped retrained policy get up "
+            "with --recovered (make demo DEMO_ARGS=--recovered)")
+    written = saved_policy if saved_policy.exists() else (
+        "none" if not options.retraining else "not written (see policy_node.log)")
+    say(f"sero demo: logs: {out_dir}; policy checkpoint: {written}")
     return 0 if not failed else 1
+
+
+def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: Path, say,
+                     checkpoint: Path) -> int:
+    spec = get_task(options.task).spec
+    log_path = out_dir / "episodes.csv"
+    started = time.monotonic()
+    interactive = sys.stdout.isatty() and not options.json
+    settings = {"checkpoint": _relative(checkpoint), "random_steps": options.random_steps,
+                "updates_per_step": options.updates_per_step, "seed": options.seed,
+                "lockstep": not options.real_time, "max_steps": options.max_steps, "cpu": _cpu_model()}
+    push: Push | None = None
+    recovery: Recovery | None = None
+    records: list[EpisodeRecord] = []
+    outcome = "interrupted"
+    last_print = 0.0
+    try:
+        # 1. The Normal return: the first whole episode, the trained policy in task mode.
+        say("sero demo: a first Normal episode gives the return to recover ...")
+        while not records:
+            status.spin_for(0.05)
+            if crashed := _crashed(processes):
+                raise _Crash(crashed)
+            records = read_episode_log(log_path)
+        first = records[0]
+        if not (first.whole_task_mode and first.end == "truncated"):
+            raise DemoError(f"the policy left task mode before the robot was flipped (episode 1 ended "
+                            f"{first.end} after {first.steps} steps): the decision rule fired on normal "
+                            f"running; see {out_dir}/policy_node.log")
+        normal_return = first.episode_return
+        # Flip once the next episode runs: a flip during the reset would be undone by it.
+        while not status.recent or status.recent[-1][0] < first.stamp_s + 1.5 * spec.dt:
+            status.spin_for(0.05)
+            if crashed := _crashed(processes):
+                raise _Crash(crashed)
+        say(f"sero demo: Normal return {normal_return:.1f}; flipping the robot")
+        # 2. The flip, at the start of the second episode.
+        reply = status.push_ood()
+        push = Push(parse_push_reply(reply), time.time())
+        say(f"sero demo: {reply}")
+        # 3. Until recovered, or max_steps after the flip.
+        while True:
+            status.spin_for(0.25)
+            if crashed := _crashed(processes):
+                raise _Crash(crashed)
+            records = read_episode_log(log_path)
+            recovery = measure_recovery(records, push, spec.dt, normal_return)
+            if recovery.recovered:
+                outcome = "recovered"
+                break
+            if recovery.steps_since_push >= options.max_steps:
+                outcome = f"max steps ({options.max_steps}) reached"
+                break
+            elapsed = time.monotonic() - started
+            line = _recovery_line(elapsed, status, recovery, records)
+            if interactive:
+                say("\r" + line, end="")
+            elif elapsed - last_print >= 10.0:
+                say(line)
+                last_print = elapsed
+    except KeyboardInterrupt:
+        say("\nsero demo: interrupted, stopping the nodes (the policy saves what it learned)")
+    except _Crash as crash:
+        say(f"\nsero demo: {', '.join(crash.names)} stopped unexpectedly; see {out_dir}/<node>.log")
+        outcome = "crashed"
+    if interactive:
+        say()
+    wall_s = time.monotonic() - started
+    failed = _stop_and_report(processes, say)
+    records = read_episode_log(log_path)
+    if push is None:
+        say(f"sero demo: stopped before the flip ({outcome}); logs: {out_dir}")
+        return 1
+    recovery = measure_recovery(records, push, spec.dt, records[0].episode_return)
+    summary = summary_dict(recovery, options.task, wall_s, settings)
+    summary["outcome"] = outcome
+    saved = out_dir / "policy.safetensors"
+    # Nothing learned (no update yet): the policy is still the one the demo started from.
+    summary["checkpoint"] = _relative(saved if saved.exists() else checkpoint)
+    plot_episodes(records, recovery, out_dir / "episodes.png")
+    if recovery.getting_up is not None:
+        frames = render_states(options.task, _getting_up_states(status, recovery.getting_up, spec.dt),
+                               out_dir / "recovery.gif")
+        summary["gif_frames"] = frames
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    for line in summary_lines(summary):
+        say(line)
+    say(f"sero demo: {outcome}; in {out_dir}: episodes.csv, episodes.png, summary.json"
+        + (", recovery.gif" if "gif_frames" in summary else "") + f"; policy: {summary['checkpoint']}")
+    if options.json:
+        print(json.dumps(summary), flush=True)
+    if outcome == "crashed" or failed:
+        return 1
+    return 0 if recovery.recovered or outcome == "interrupted" else 3
+
+
+class _Crash(Exception):
+    def __init__(self, names: list[str]):
+        super().__init__(", ".join(names))
+        self.names = names
+
+
+def _recovery_line(elapsed: float, status: _Status, recovery: Recovery, records: list[EpisodeRecord]) -> str:
+    p = status.policy
+    last = records[-1].episode_return if records else math.nan
+    reached = ("back in task" if recovery.steps_to_task is not None else
+               "got up" if recovery.steps_to_in_distribution is not None else
+               "detected" if recovery.steps_to_detect is not None else "pushed")
+    return (f"t={elapsed:6.0f}s  steps after flip={recovery.steps_since_push:>8}  mode={status.mode:<10} "
+            f"d^u={status.uncertainty:5.3f}  last episode return={last:8.1f}  "
+            f"updates/s={float(p.get('updates_per_s', 'nan')):6.1f}  ({reached})")
+
+
+def _relative(path: Path) -> str:
+    """``path`` relative to the working directory when inside it (results carry no machine's paths)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)

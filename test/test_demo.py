@@ -2,12 +2,18 @@
 the flipped robot switches the policy to retraining by itself, and everything stops cleanly."""
 from __future__ import annotations
 
+import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+from sero_ros.core.agent import Agent
+from sero_ros.core.episode_log import read_episode_log
 from sero_ros.resources import shipped_checkpoint
+from sero_ros.tasks import get_task
 
 
 def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, ros) -> None:
@@ -46,3 +52,62 @@ def test_recovered_demo_turns_the_flipped_robot_over_without_learning(tmp_path: 
     log = (tmp_path / "policy_node.log").read_text()
     returns = [float(line.rsplit("return ", 1)[1]) for line in log.splitlines() if "episode 1 (task)" in line]
     assert returns and returns[0] > 3000.0, log[-2000:]
+
+
+def _demo(arguments: list[str], tmp_path: Path, ros, **kwargs) -> subprocess.Popen:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(ros.domain_id))
+    return subprocess.Popen([sys.executable, "-m", "sero_ros.cli", "demo", "--until-recovered", "--out",
+                             str(tmp_path), *arguments], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **kwargs)
+
+
+def test_until_recovered_the_whole_cycle_by_itself(tmp_path: Path, ros) -> None:
+    """The cycle over ROS with nobody's help: a Normal episode, the flip, the policy's own
+    switch to retraining (the calibrated rule), the robot up again, the switch back to task
+    by the own criterion, and a whole task-mode episode at 90 % of the Normal return. At a cost
+    CI affords: pi is the shipped retrained policy, which turns the flipped robot over within a
+    few seconds; everything else is the shipped params."""
+    demo = _demo(["--checkpoint", str(shipped_checkpoint("half_cheetah", retrained=True)), "--random-steps", "0",
+                  "--max-steps", "20000", "--json"], tmp_path, ros)
+    output, _ = demo.communicate(timeout=240)
+    assert demo.returncode == 0, output
+    summary = json.loads(output.strip().splitlines()[-1])
+    assert summary["recovered"] is True and summary["outcome"] == "recovered", summary
+    assert 0 < summary["steps_to_detect"] <= 20   # the calibrated rule: 3 states, smoothed over 4
+    assert summary["steps_to_detect"] < summary["steps_to_in_distribution"] < summary["steps_to_task"]
+    assert summary["final_task_return"] >= 0.9 * summary["normal_return"] > 0
+    assert summary["switches_to_retraining"] == 1 and summary["settings"]["random_steps"] == 0
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+    log = (tmp_path / "policy_node.log").read_text()
+    assert "task -> retraining (d^u" in log and "-> task (in-distribution (own criterion)" in log, log
+    rows = read_episode_log(tmp_path / "episodes.csv")
+    assert [(r.start_mode, r.end) for r in rows[:2]] == [("task", "truncated"), ("task", "switched")]
+    assert rows[-1].whole_task_mode and rows[-1].steps == 1000
+    assert (tmp_path / "episodes.png").stat().st_size > 0
+    assert summary["gif_frames"] > 20 and (tmp_path / "recovery.gif").stat().st_size > 0
+    assert "Traceback" not in output
+
+
+def test_until_recovered_stopped_with_ctrl_c_leaves_a_checkpoint_and_a_summary(tmp_path: Path, ros) -> None:
+    """The trained (not retrained) policy retrains from the flip on; SIGINT once the learner has
+    updated: the nodes stop, the policy's save loads, and the summary says what was reached."""
+    demo = _demo(["--random-steps", "0"], tmp_path, ros)
+    log = tmp_path / "policy_node.log"
+    deadline = time.monotonic() + 180
+    while "task -> retraining" not in (log.read_text() if log.exists() else ""):
+        assert demo.poll() is None and time.monotonic() < deadline, demo.communicate()[0]
+        time.sleep(0.5)
+    time.sleep(8.0)   # 256 transitions, then updates
+    demo.send_signal(signal.SIGINT)
+    output, _ = demo.communicate(timeout=60)
+    assert demo.returncode == 0, output
+    assert "interrupted" in output and "not recovered" in output and "nodes stopped (all cleanly)" in output, output
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["outcome"] == "interrupted" and summary["recovered"] is False
+    assert summary["steps_to_detect"] is not None
+    saved = tmp_path / "policy.safetensors"
+    assert summary["checkpoint"] == str(saved)
+    spec = get_task("half_cheetah").spec
+    agent, header = Agent.load(saved, "half_cheetah", spec.obs_size, spec.action_size)
+    assert header.updates > 0 and agent.policy_org is not None
+    assert "Traceback" not in output

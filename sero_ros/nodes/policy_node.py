@@ -104,6 +104,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
+from sero_ros.core.episode_log import EpisodeLog, EpisodeRecord
 from sero_ros.core.checkpoint import remove_stale_temporaries
 from sero_ros.core.learner import CRITERIA, DIVERGENCES, method_config
 from sero_ros.core.online import OnlineLearner
@@ -223,6 +224,15 @@ class PolicyNode(Node):
         self._episode_steps = 0
         self._episode_return = 0.0
         self._been_in_distribution = False
+        self._episode_start_mode = TASK_MODE
+        self._first_in_distribution: tuple[int, float] | None = None   # (step, unix time)
+        self._switch_to_task: tuple[int, float] | None = None   # (step, unix time)
+        self._episode_index = 0
+        self._total_steps = 0
+        try:
+            self._episode_log = EpisodeLog(Path(p("episode_log"))) if p("episode_log") else None
+        except (OSError, ValueError) as error:
+            raise StartupError(f"episode_log: {error}") from error
         self._in_since_ns: int | None = None
         self._awaiting_reset = False
         self._terminal: RobotState | None = None
@@ -369,6 +379,9 @@ class PolicyNode(Node):
         declare("save_path", "", descriptor(
             STRING, "Where /sero/save_checkpoint writes ('': $ROS_HOME/sero/<task>_retrained.safetensors)",
             read_only=True))
+        declare("episode_log", "", descriptor(
+            STRING, "CSV file that gets one row per episode (mode, steps, return, first in-distribution "
+            "state, switch to task; core.episode_log), appended to; '': none", read_only=True))
         declare("save_replay", True, descriptor(
             BOOL, "Include the replay buffer in saved checkpoints", read_only=True))
         declare("save_on_shutdown", True, descriptor(
@@ -470,6 +483,11 @@ class PolicyNode(Node):
         if mode == self._mode:
             return
         self._detector.reset()
+        in_episode = not self._new_episode and not self._awaiting_reset
+        if in_episode and mode == RETRAINING_MODE:
+            self._log_episode("switched")   # the task-mode episode ends; a retraining one starts
+        elif in_episode and self._switch_to_task is None:
+            self._switch_to_task = (self._episode_steps, time.time())
         previous, self._mode = self._mode, mode
         self._pending = None          # the action in flight belongs to the other mode
         self._in_since_ns = None
@@ -660,6 +678,9 @@ class PolicyNode(Node):
         self._episode_steps = 0
         self._episode_return = 0.0
         self._been_in_distribution = in_distribution
+        self._episode_start_mode = self._mode
+        self._first_in_distribution = (0, time.time()) if in_distribution else None
+        self._switch_to_task = None
 
     def _complete_step(self, state: RobotState, in_distribution: bool
                        ) -> tuple[bool, bool, tuple[_Pending, float] | None]:
@@ -671,7 +692,10 @@ class PolicyNode(Node):
         task_reward = self._task.task_reward(pending.state.qpos, state.qpos, state.qvel, pending.action,
                                              ood_task=self._mode == RETRAINING_MODE)
         self._episode_steps += 1
+        self._total_steps += 1
         self._episode_return += task_reward if in_distribution else 0.0  # OOD states score 0
+        if in_distribution and self._first_in_distribution is None:
+            self._first_in_distribution = (self._episode_steps, time.time())
         # The OOD task's rule (sim_bridge.envs): leaving the distribution again ends the episode.
         terminated = (self._episodic and self._mode == RETRAINING_MODE
                       and self._been_in_distribution and not in_distribution)
@@ -756,6 +780,7 @@ class PolicyNode(Node):
         self._counts["episodes"] += 1
         self._counts["terminations" if terminated else "truncations"] += 1
         self._last_episode_return = self._episode_return
+        self._log_episode("terminated" if terminated else "truncated")
         self.get_logger().info(
             f"episode {self._counts['episodes']} ({self._mode}) "
             f"{'terminated' if terminated else 'truncated'} after {self._episode_steps} steps, "
@@ -766,6 +791,24 @@ class PolicyNode(Node):
         self._buffered = None
         self._new_episode = True
         self._request_reset()
+
+    def _log_episode(self, end: str) -> None:
+        self._episode_index += 1
+        if self._episode_log is None:
+            return
+        first_step, first_wall = self._first_in_distribution or (-1, math.nan)
+        switch_step, switch_wall = self._switch_to_task or (-1, math.nan)
+        record = EpisodeRecord(
+            episode=self._episode_index, start_mode=self._episode_start_mode, end_mode=self._mode, end=end,
+            steps=self._episode_steps, episode_return=self._episode_return, total_steps=self._total_steps,
+            stamp_s=self._last_state.stamp_ns * 1e-9 if self._last_state else math.nan, wall_time=time.time(),
+            first_in_distribution_step=first_step, first_in_distribution_wall_time=first_wall,
+            switch_to_task_step=switch_step, switch_to_task_wall_time=switch_wall,
+            updates=self._agent.learner.updates)
+        try:
+            self._episode_log.append(record)
+        except OSError as error:
+            self._warn(f"episode_log: row not written: {error!r}")
 
     def _request_reset(self) -> None:
         spawn = "ood" if self._mode == RETRAINING_MODE else "normal"
@@ -904,6 +947,8 @@ class PolicyNode(Node):
         """Stop the learner and save what it learned (called by main on shutdown)."""
         self._monitor.close()
         self._online.stop()
+        if self._episode_log is not None:
+            self._episode_log.close()
         if self._save_thread is not None:
             self._save_thread.join(10.0)
         if self._save_on_shutdown and self._agent.learner.updates != self._saved_updates:

@@ -1,0 +1,106 @@
+"""One CSV row per episode of the online loop (policy_node's ``episode_log``).
+
+Written by the node as each episode ends, read by ``sero demo --until-recovered`` and by
+anyone watching a robot recover (``tail -f``). The columns are ``EpisodeRecord``'s fields.
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import IO
+
+ENDS = ("terminated", "truncated", "switched")
+"""How an episode ended: the task's termination, the time limit, or a switch to retraining
+(the task-mode episode is cut there and a retraining episode starts at that state)."""
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    episode: int
+    """1, 2, ... in the order episodes ended (a cut task-mode episode included)."""
+    start_mode: str
+    end_mode: str
+    end: str
+    steps: int
+    episode_return: float
+    """The task reward r^e summed over in-distribution states (OOD states score 0)."""
+    total_steps: int
+    """Control steps of this node so far, this episode's included."""
+    stamp_s: float
+    """Stamp (robot time) of the episode's last state."""
+    wall_time: float
+    """Unix time when the episode ended."""
+    first_in_distribution_step: int
+    """Step of the episode's first in-distribution state (0: it started there); -1: none."""
+    first_in_distribution_wall_time: float
+    """Unix time of that state (NaN: none)."""
+    switch_to_task_step: int
+    """Step at which this episode went from retraining to task mode; -1: it did not."""
+    switch_to_task_wall_time: float
+    """Unix time of that switch (NaN: none)."""
+    updates: int
+    """The learner's updates so far."""
+
+    @property
+    def first_in_distribution_total_steps(self) -> int | None:
+        """``total_steps`` at the episode's first in-distribution state (None: none)."""
+        if self.first_in_distribution_step < 0:
+            return None
+        return self.total_steps - self.steps + self.first_in_distribution_step
+
+    @property
+    def whole_task_mode(self) -> bool:
+        """Controlled in task mode from its first step to its last."""
+        return self.start_mode == self.end_mode == "task" and self.switch_to_task_step < 0
+
+
+FIELDS = tuple(field.name for field in fields(EpisodeRecord))
+_CASTS = {field.name: {"int": int, "float": float, "str": str}[field.type] for field in fields(EpisodeRecord)}
+
+
+class EpisodeLog:
+    """Appends records to a CSV file; an existing file must have our header."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        existing = self.path.exists() and self.path.stat().st_size > 0
+        if existing:
+            with self.path.open(newline="") as file:
+                header = next(csv.reader(file), [])
+            if tuple(header) != FIELDS:
+                raise ValueError(f"{self.path} exists and is not an episode log (its header is "
+                                 f"{','.join(header)[:120]!r}); remove it or choose another path")
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: IO[str] = self.path.open("a", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=FIELDS)
+        if not existing:
+            self._writer.writeheader()
+            self._file.flush()
+
+    def append(self, record: EpisodeRecord) -> None:
+        # 4 decimals: a stamp to 0.1 ms, a return to 1e-4.
+        self._writer.writerow({name: round(value, 4) if isinstance(value, float) else value
+                               for name, value in asdict(record).items()})
+        self._file.flush()   # a reader (or a crash) sees every finished episode
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def read_episode_log(path: Path) -> list[EpisodeRecord]:
+    """The records of ``path`` ([] when it does not exist); a cut-off last line is left out."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    records = []
+    with path.open(newline="") as file:
+        for row in csv.DictReader(file):
+            if None in row.values() or None in row:   # a line still being written
+                continue
+            try:
+                records.append(EpisodeRecord(**{name: _CASTS[name](row[name]) for name in FIELDS}))
+            except (KeyError, ValueError):
+                continue
+    return records

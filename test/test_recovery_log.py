@@ -1,0 +1,120 @@
+"""The per-episode log (core.episode_log) and the recovery milestones `sero demo
+--until-recovered` reads from it (demo.measure_recovery), on hand-made episodes."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from sero_ros.core.episode_log import FIELDS, EpisodeLog, EpisodeRecord, read_episode_log
+from sero_ros.demo import DemoError, Push, measure_recovery, parse_push_reply
+
+DT = 0.05
+NAN = math.nan
+
+
+def record(episode: int, start_mode: str, end_mode: str, end: str, steps: int, episode_return: float,
+           total_steps: int, stamp_s: float, first_in: int = -1, switch_to_task: int = -1,
+           wall_time: float = 0.0) -> EpisodeRecord:
+    return EpisodeRecord(episode=episode, start_mode=start_mode, end_mode=end_mode, end=end, steps=steps,
+                         episode_return=episode_return, total_steps=total_steps, stamp_s=stamp_s,
+                         wall_time=wall_time, first_in_distribution_step=first_in,
+                         first_in_distribution_wall_time=wall_time if first_in >= 0 else NAN,
+                         switch_to_task_step=switch_to_task,
+                         switch_to_task_wall_time=wall_time if switch_to_task >= 0 else NAN, updates=0)
+
+
+def test_the_log_appends_rows_reads_them_back_and_refuses_a_foreign_file(tmp_path: Path) -> None:
+    path = tmp_path / "logs" / "episodes.csv"
+    first = record(1, "task", "task", "truncated", 1000, 8990.12345678, 1000, 50.05, first_in=0)
+    log = EpisodeLog(path)
+    log.append(first)
+    log.close()
+    again = EpisodeLog(path)   # a second run appends under the same header
+    again.append(replace(first, episode=2, first_in_distribution_step=-1, first_in_distribution_wall_time=NAN))
+    again.close()
+    text = path.read_text()
+    assert text.splitlines()[0] == ",".join(FIELDS) and text.count("episode,") == 1
+    rows = read_episode_log(path)
+    assert [r.episode for r in rows] == [1, 2]
+    assert rows[0].episode_return == pytest.approx(8990.1235) and rows[0].first_in_distribution_step == 0
+    assert math.isnan(rows[1].first_in_distribution_wall_time)
+    with path.open("a") as file:   # a row cut off by a crash mid-write
+        file.write("3,retraining,retr")
+    assert [r.episode for r in read_episode_log(path)] == [1, 2]
+    other = tmp_path / "progress.csv"
+    other.write_text("step,eval_return_mean\n1,2\n")
+    with pytest.raises(ValueError, match="not an episode log"):
+        EpisodeLog(other)
+    assert other.read_text() == "step,eval_return_mean\n1,2\n"   # left as it was
+    assert read_episode_log(tmp_path / "missing.csv") == []
+
+
+def test_first_in_distribution_total_steps_and_whole_task_mode() -> None:
+    got_up = record(3, "retraining", "task", "truncated", 1000, 9000.0, 2012, 100.75, first_in=8, switch_to_task=212)
+    assert got_up.first_in_distribution_total_steps == 2012 - 1000 + 8
+    assert not got_up.whole_task_mode
+    assert record(4, "task", "task", "truncated", 1000, 9000.0, 3012, 150.8, first_in=0).whole_task_mode
+    assert record(5, "task", "task", "truncated", 10, 0.0, 3022, 151.3).first_in_distribution_total_steps is None
+
+
+# A run: episode 1 Normal (1000 steps, ends at stamp 50.05); its reset state is stamped 50.10;
+# the flip comes 7 steps into episode 2 (stamp 50.45) and is detected 5 steps later (50.70).
+NORMAL = record(1, "task", "task", "truncated", 1000, 9000.0, 1000, 50.05, first_in=0, wall_time=10.0)
+PUSH = Push(stamp_s=50.45, wall_time=11.0)
+PUSHED = record(2, "task", "task", "switched", 12, 1.0, 1012, 50.70, first_in=0, wall_time=11.5)
+
+
+def test_milestones_count_control_steps_from_the_flip() -> None:
+    runs = [NORMAL, PUSHED,
+            # retraining from the detection on: up at step 300 of its second episode ...
+            record(3, "retraining", "retraining", "truncated", 1000, 0.0, 2012, 100.75, wall_time=20.0),
+            record(4, "retraining", "task", "truncated", 1000, 5000.0, 3012, 150.85, first_in=300,
+                   switch_to_task=500, wall_time=30.0),
+            # ... and a whole task-mode episode at 95 % of the Normal return.
+            record(5, "task", "task", "truncated", 1000, 8550.0, 4012, 200.95, first_in=0, wall_time=40.0)]
+    result = measure_recovery(runs, PUSH, DT, normal_return=9000.0)
+    assert result.push_total_steps == 1007
+    assert result.steps_to_detect == 5
+    assert result.steps_to_in_distribution == 2012 + 300 - 1007
+    assert result.steps_to_task == 2012 + 500 - 1007
+    assert result.recovered and result.final_task_return == 8550.0
+    assert result.wall_s_to_detect == pytest.approx(0.5) and result.wall_s_to_task == pytest.approx(19.0)
+    assert result.steps_since_push == 4012 - 1007 and result.switches_to_retraining == 1
+    assert result.getting_up is runs[3]
+
+
+def test_not_recovered_below_ninety_percent_nor_before_back_in_task_nor_on_a_cut_episode() -> None:
+    up = record(3, "retraining", "task", "truncated", 1000, 5000.0, 2012, 100.75, first_in=100, switch_to_task=400)
+    low = record(4, "task", "task", "truncated", 1000, 0.89 * 9000.0, 3012, 150.8, first_in=0)
+    result = measure_recovery([NORMAL, PUSHED, up, low], PUSH, DT, 9000.0)
+    assert not result.recovered and result.final_task_return == pytest.approx(0.89 * 9000.0)
+    assert result.steps_to_task == 2012 - 1000 + 400 - 1007
+    # A task-mode episode in the pushed one's place that was never detected: nothing reached.
+    undetected = replace(PUSHED, end="truncated", steps=1000, total_steps=2000, stamp_s=100.05)
+    missed = measure_recovery([NORMAL, undetected, replace(low, total_steps=3000, stamp_s=150.1)], PUSH, DT, 9000.0)
+    assert missed.steps_to_detect is None and not missed.recovered and missed.final_task_return is None
+    assert missed.steps_since_push == 3000 - (2000 - 992)
+    # Nothing after the flip yet.
+    assert measure_recovery([NORMAL], PUSH, DT, 9000.0).steps_since_push == 0
+
+
+def test_a_relapse_counts_from_the_last_detection() -> None:
+    up = record(3, "retraining", "task", "switched", 600, 3000.0, 1612, 80.75, first_in=100, switch_to_task=400)
+    again = record(4, "retraining", "task", "truncated", 1000, 6000.0, 2612, 130.8, first_in=50, switch_to_task=300)
+    whole = record(5, "task", "task", "truncated", 1000, 9100.0, 3612, 180.85, first_in=0)
+    result = measure_recovery([NORMAL, PUSHED, up, again, whole], PUSH, DT, 9000.0)
+    assert result.switches_to_retraining == 2
+    assert result.steps_to_detect == 1612 - 1007
+    assert result.steps_to_in_distribution == 1612 + 50 - 1007
+    assert result.steps_to_task == 1612 + 300 - 1007
+    assert result.recovered
+
+
+def test_the_push_reply_gives_its_stamp_or_a_clear_error() -> None:
+    assert parse_push_reply("pushed hopper into its OOD spawn state (out of distribution) at sim time 12.344 s") \
+        == pytest.approx(12.344)
+    with pytest.raises(DemoError, match="did not push: /sim/push_ood is not available"):
+        parse_push_reply("/sim/push_ood is not available")
