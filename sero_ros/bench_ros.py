@@ -537,7 +537,7 @@ def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: i
     latencies: list[float] = []
     tolerance = max(dt_ns // 1000, 1000)
     for k in range(len(states) - 1):
-        (start, stamp), (end, next_stamp) = states[k], states[k + 1]
+        (start, stamp), (_, next_stamp) = states[k], states[k + 1]
         gap = next_stamp - stamp
         if abs(gap - dt_ns) > tolerance:
             if gap > dt_ns:

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
-from sero_ros.core.episode_log import EpisodeRecord, read_episode_log
+from sero_ros.runtime.episode_log import EpisodeRecord, read_episode_log
 from sero_ros.resources import (MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, parameter_arguments, params_file,
                                 shipped_checkpoint)
 from sero_ros.tasks import EPISODE_STEPS, get_task
@@ -256,7 +256,7 @@ class Recovery:
 
 def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal_return: float,
                      episode_steps: int = EPISODE_STEPS) -> Recovery:
-    """Recovery milestones from the episode log (``core.episode_log``) of a run pushed at ``push``.
+    """Recovery milestones from the episode log (``runtime.episode_log``) of a run pushed at ``push``.
 
     Every step and every reset or push advances the simulator's clock by one ``dt``, so within
     the pushed episode the steps after the push are (stamp - push stamp) / dt; later ones are
@@ -525,9 +525,12 @@ def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: 
     log_path = out_dir / "episodes.csv"
     started = time.monotonic()
     interactive = sys.stdout.isatty() and not options.json
-    settings = {"checkpoint": _relative(checkpoint), "random_steps": options.random_steps,
+    settings = {"checkpoint": _relative(checkpoint), "training_steps": read_header(checkpoint).training_steps,
+                "random_steps": options.random_steps,
                 "updates_per_step": options.updates_per_step, "seed": options.seed,
                 "lockstep": not options.real_time, "max_steps": options.max_steps, "cpu": _cpu_model()}
+    if options.real_time:
+        settings["rate_hz"] = round(1.0 / spec.dt, 3)
     push: Push | None = None
     recovery: Recovery | None = None
     records: list[EpisodeRecord] = []

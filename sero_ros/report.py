@@ -49,7 +49,7 @@ REACH_FRACTION = 0.9
 trained policy's Normal-task return."""
 
 BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "retraining-figures",
-          "retrained-table", "detection-table")
+          "retrained-table", "detection-table", "online-recovery-table")
 REQUIRED_COLUMNS = ("step", "eval_return_mean")
 
 _TRAIN_NAME = re.compile(r"train_(?P<task>[a-z0-9_]+?)_seed(?P<seed>\d+)\.csv")
@@ -58,6 +58,9 @@ _EVAL_NAME = re.compile(r"eval_(?P<task>[a-z0-9_]+?)(?P<retrained>_retrained)?\.
 _CALIBRATE_NAME = re.compile(r"calibrate_(?P<task>[a-z0-9_]+)\.json")
 CALIBRATE_KEYS = ("auroc", "false_switches_per_hour", "normal_hours", "pushes", "pushes_detected",
                   "detection_delay_median_s", "detection_delay_max_s", "settings")
+_ONLINE_NAME = re.compile(r"online_recovery_(?P<task>half_cheetah|hopper|walker2d|ant)(?:_(?P<variant>[a-z0-9_]+))?\.json")
+ONLINE_KEYS = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "wall_s",
+               "final_task_return", "normal_return", "settings")
 _RUN_DIR = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<method>[a-z0-9-]+)-seed(?P<seed>\d+)")
 _MARKER = re.compile(r"<!-- (/?)report:([a-z0-9-]+) -->")
 
@@ -112,6 +115,8 @@ class Results:
     """``sero eval`` of the shipped retrained policies (eval_<task>_retrained.json)."""
     calibrations: dict[str, dict] = field(default_factory=dict)
     """``sero calibrate --json`` per robot (calibrate_<task>.json)."""
+    online: list[tuple[str, dict]] = field(default_factory=list)
+    """``sero demo --until-recovered --json`` summaries (online_recovery_<task>[_<variant>].json)."""
 
     def tasks(self) -> list[str]:
         return _task_order(set(self.train) | set(self.retrain) | set(self.evals))
@@ -220,6 +225,18 @@ def read_calibration(path: Path) -> dict:
     return data
 
 
+def read_online_recovery(path: Path) -> dict:
+    """The summary of ``sero demo --until-recovered``, with the keys the online table reads."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise ReportError(f"{path}: not an online recovery JSON ({error})") from error
+    missing = [key for key in ONLINE_KEYS if key not in data]
+    if missing:
+        raise ReportError(f"{path}: lacks {', '.join(missing)}")
+    return data
+
+
 def load_results(directory: Path) -> Results:
     """Every file of ``directory`` that follows the naming scheme (others are ignored)."""
     directory = Path(directory)
@@ -237,10 +254,12 @@ def load_results(directory: Path) -> Results:
             (results.retrained_evals if match["retrained"] else results.evals)[match["task"]] = read_eval(path)
         elif match := _CALIBRATE_NAME.fullmatch(name):
             results.calibrations[match["task"]] = read_calibration(path)
-        elif name.startswith(("train_", "retrain_", "eval_", "calibrate_")):
+        elif match := _ONLINE_NAME.fullmatch(name):
+            results.online.append((match["task"], read_online_recovery(path)))
+        elif name.startswith(("train_", "retrain_", "eval_", "calibrate_", "online_recovery_")):
             raise ReportError(f"{path}: name does not follow the scheme train_<task>_seed<s>.csv, "
-                              "retrain_<task>_<method>_seed<s>.csv, eval_<task>[_retrained].json or "
-                              "calibrate_<task>.json")
+                              "retrain_<task>_<method>_seed<s>.csv, eval_<task>[_retrained].json, "
+                              "calibrate_<task>.json or online_recovery_<task>[_<variant>].json")
     if not (results.train or results.retrain or results.evals):
         raise ReportError(f"results directory {directory} holds no train_*.csv, retrain_*.csv or eval_*.json")
     return results
@@ -440,6 +459,47 @@ def detection_table(results: Results) -> str:
     return _table(["robot", "policy steps", "AUROC (per state)", "rule: threshold / confirm / smoothing / hysteresis",
                    "false switches per hour (Normal running)", "pushes detected", "delay median / max (s)",
                    "targets met"], rows)
+
+
+def online_recovery_table(results: Results) -> str:
+    """``sero demo --until-recovered`` per robot and loop, beside the offline run of the same
+    settings and seed (``offline_run``: a progress CSV in the results directory)."""
+    known = list(STUDY_TABLE1)
+
+    def order(item: tuple[str, dict]) -> tuple:
+        task, settings = item[0], item[1]["settings"]
+        return (known.index(task) if task in known else len(known), settings.get("lockstep") is False,
+                settings.get("updates_per_step", 1))
+
+    rows = []
+    for task, summary in sorted(results.online, key=order):
+        settings = summary["settings"]
+        loop = "lock-step" if settings.get("lockstep", True) else f"real time, {settings.get('rate_hz', '?')} Hz"
+        steps = lambda key: "not reached" if summary[key] is None else f"{summary[key]:,}"  # noqa: E731
+        final = summary["final_task_return"]
+        offline = "none"
+        if summary.get("offline_run"):
+            path = results.directory / summary["offline_run"]
+            if not path.is_file():
+                raise ReportError(f"online recovery of {task}: offline run {path} does not exist")
+            curve = read_curve(path)
+            reference = reference_return(results, task)
+            reached = first_reach(curve, REACH_FRACTION * reference[0]) if reference else None
+            offline = (f"{reached:,}" if reached is not None else
+                       f"not within {curve.last_step:,} (best {max(curve.returns):.0f})")
+        rows.append([
+            _title(task), f"{loop}, {settings.get('updates_per_step', 1):g} update/step",
+            kilo(settings["training_steps"]) if isinstance(settings.get("training_steps"), int) else "?",
+            f"{settings.get('random_steps', '?'):,}" if isinstance(settings.get("random_steps"), int) else "?",
+            "yes" if summary["recovered"] else "no", steps("steps_to_detect"), steps("steps_to_in_distribution"),
+            steps("steps_to_task"),
+            "none" if final is None else f"{final:.0f} of {summary['normal_return']:.0f}",
+            f"{summary['wall_s'] / 60:.0f} min", offline])
+    if not rows:
+        return "No online recovery measured yet."
+    return _table(["robot", "loop", "policy steps", "random steps", "recovered", "steps to detection",
+                   "to first in-distribution state", "to task mode by itself", "whole task-mode episode",
+                   "wall time", f"offline, same settings and seed: first evaluation at {REACH_FRACTION:.0%}"], rows)
 
 
 def retrained_table(results: Results) -> str:
@@ -677,6 +737,7 @@ def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> lis
         "retraining-figures": _figure_block("retraining", drawn["retraining"], results, media_link),
         "retrained-table": retrained_table(results),
         "detection-table": detection_table(results),
+        "online-recovery-table": online_recovery_table(results),
     }
     new_text, missing = rewrite_blocks(text, blocks, str(doc))
     changed = _write_if_changed(doc, new_text.encode())

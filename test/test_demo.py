@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from sero_ros.core.agent import Agent
-from sero_ros.core.episode_log import read_episode_log
+from sero_ros.runtime.episode_log import read_episode_log
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import get_task
 

@@ -7,7 +7,6 @@ Expected values follow docs/METHOD.md:
 """
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np

@@ -11,7 +11,8 @@ import pytest
 from rclpy.node import Node
 from std_msgs.msg import Float32
 
-from sero_ros.nodes.node_support import LatencyStats, RobotState, StateAssembler, TopicWatch
+from sero_ros.nodes.node_support import LatencyStats, StateAssembler, TopicWatch
+from sero_ros.runtime.recovery import RobotState
 from sero_ros.nodes.ros_conversions import joint_state_msg, odometry_msg, to_stamp
 from sero_ros.tasks import get_task
 from sim_bridge.simulation import Simulation

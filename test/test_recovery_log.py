@@ -1,4 +1,4 @@
-"""The per-episode log (core.episode_log) and the recovery milestones `sero demo
+"""The per-episode log (runtime.episode_log) and the recovery milestones `sero demo
 --until-recovered` reads from it (demo.measure_recovery), on hand-made episodes."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from sero_ros.core.episode_log import FIELDS, EpisodeLog, EpisodeRecord, read_episode_log
+from sero_ros.runtime.episode_log import FIELDS, EpisodeLog, EpisodeRecord, read_episode_log
 from sero_ros.demo import DemoError, Push, measure_recovery, parse_push_reply
 
 DT = 0.05

@@ -13,7 +13,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +33,7 @@ from std_msgs.msg import Float32
 
 from sero_ros.core.detection import DetectionSettings
 from sero_ros.nodes.ros_conversions import STATE_QOS, stamp_nanoseconds, state_from_msgs
+from sero_ros.runtime.recovery import RobotState
 from sero_ros.tasks import TaskSpec
 
 _RCLError = rclpy_implementation.RCLError
@@ -97,27 +97,6 @@ def detection_settings_with(settings: DetectionSettings, parameters) -> Detectio
 
 class StartupError(Exception):
     """A node cannot start (bad checkpoint, bad parameters): main exits non-zero with it."""
-
-
-@dataclass(frozen=True)
-class RobotState:
-    """One state of the robot in the task's MuJoCo order."""
-
-    qpos: np.ndarray
-    qvel: np.ndarray
-    stamp_ns: int
-    """The message's header stamp; for an unstamped message (``stamped`` false) its receive time."""
-    received_ns: int
-    """Wall-clock (system time) ns when the message arrived; 0 when the middleware does not say."""
-    stamped: bool = True
-    """False: the message's stamp was zero, ROS's "not set" (a driver that does not stamp)."""
-
-    def same_as(self, other: RobotState | None) -> bool:
-        """The same stamp and the same numbers: a republication of ``other``. Never true for
-        unstamped states: each has its own receive time, so a robot standing still (identical
-        numbers) is a new state every time."""
-        return (other is not None and self.stamp_ns == other.stamp_ns
-                and np.array_equal(self.qpos, other.qpos) and np.array_equal(self.qvel, other.qvel))
 
 
 def _robot_state(qpos: np.ndarray, qvel: np.ndarray, stamp_ns: int, received_ns: int) -> RobotState:

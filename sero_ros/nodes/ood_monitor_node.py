@@ -34,13 +34,14 @@ from std_msgs.msg import Bool, Float32
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
-from sero_ros.nodes.node_support import (BOOL, DOUBLE, EVERY_STATE_QOS, INTEGER, STRING, RobotState,
+from sero_ros.nodes.node_support import (BOOL, DOUBLE, EVERY_STATE_QOS, INTEGER, STRING,
                                          StartupError, StateAssembler, declare_detection_parameters,
                                          descriptor, detection_settings_with, run_node)
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
                                             diagnostic_status)
 from sero_ros.resources import shipped_checkpoint
+from sero_ros.runtime.recovery import RobotState
 from sero_ros.tasks import TASK_NAMES, get_task
 
 NODE_NAME = "ood_monitor_node"

@@ -1,89 +1,19 @@
 """policy_node: runs a trained SeRO policy, notices OOD states by itself and retrains online.
 
-For every robot state (/joint_states, + /odom for a floating base) it computes the
-observation and the task's in-distribution predicate, answers with one command on
-/effort_controller/commands (std_msgs/Float64MultiArray, one value per actuator, tagged with
-the stamp of the state it answers: ``ros_conversions.command_msg``), and then computes its
-own d^u of the state (MC dropout of pi_org, the checkpoint's frozen policy, normalised by
-sigma_max): d^u is half the work per state and the command need not wait for it, so a mode
-switch it triggers applies from the next state on. A lock-step sim applies
-it to that state only; it cannot say, though, that a state is the result of a reset or push
-rather than of the last command, so a reset or push from outside during retraining stores
-one transition that spans the jump.
-
-Modes (published on /sero/mode, latched; every switch is logged):
-- ``task``: the deterministic (mean) action of the current policy; nothing is learned.
-- ``retraining``: stochastic actions; every transition (s, a, s', r^e, terminated,
-  in-distribution of s, d^u(s), d^u(s')) is stored with the d^u of exactly those states,
-  and SeRO updates ('sero' with the explicit criterion, 'sero-oc' with the own one) run in
-  a learner thread (``sero_ros.core.online``) that never blocks this node's callbacks.
-  Improved weights reach the acting policy by one reference swap every
-  ``publish_every_updates`` updates. The learner does at most ``updates_per_step`` updates
-  per stored transition and fewer when it cannot keep up; with ``sync_updates: true`` (a
-  lock-step simulation only) a retraining state that arrives while updates are owed for
-  the transitions before it waits until the learner has taken them (the last one may still
-  be running), so the loop runs at the learner's pace with exactly ``updates_per_step``.
-  Its transition is then stored and its command sent at once: the learner never idles,
-  and its update overlaps the simulator's step and the messages' round trip.
-
-Services: /sero/set_retraining (SetBool; the reply's message is the new mode) and
-/sero/save_checkpoint (Trigger: an atomic write of the full learning state, replay buffer
-included, to ``save_path``; the save runs beside control, and a request while a save runs,
-the service's or a periodic one, is refused with that reason). The learning state is also
-saved on shutdown (SIGINT/SIGTERM) when it changed, and every ``save_every_updates``
-updates (default 10 000; 0: never); ``resume: true`` starts from it. Every save writes a
-temporary file, fsyncs and renames it, so a crash at any moment (kill -9 mid-save
-included) leaves the last complete save at ``save_path``; the temporary file such a crash
-leaves is removed at the next start. After a learner failure nothing is saved (the file
-keeps the last good state). A save that fails (disk full, no permission) leaves the file as
-it was; a failed periodic save is a warning in the log and on /diagnostics (WARN,
-``last_warning``, ``save_failures``), and retraining goes on.
-Switches: to ``retraining`` when the decision rule on d^u (core.detection, the rule of
-ood_monitor_node's /sero/is_ood: ``uncertainty_threshold``, ``ood_confirm_states``,
-``ood_smoothing_states``, ``hysteresis``) raises its flag (and ``retraining_enabled``)
-or on /sero/set_retraining true; to ``task`` on /sero/set_retraining false, after
-``in_distribution_exit_s`` seconds (robot time: state stamps) continuously in-distribution
-by the configured criterion, or when the learner fails (last good weights are kept). After
-a switch to ``task`` by the service or a learner failure, the automatic switch re-arms only
-once d^u has been below the threshold for 10 states in a row, so the next OOD state does not
-undo it. The own criterion (``criterion: own``) is d^u < ``own_criterion_epsilon``, the study's
-epsilon, apart from the rule's threshold.
-
-Episodes (``reset_service`` non-empty: a simulator). In ``retraining`` the study's OOD-task
-rules: an episode ends when the robot, having been in-distribution in it, leaves again
-(a termination: no bootstrap) or after ``max_episode_steps`` (a truncation). In ``task``
-mode only the time limit ends an episode: a robot that leaves the distribution is not reset
-away, since noticing that and recovering is this node's job. At an episode's end the node
-sets the simulator's ``spawn`` parameter through its parameter service (``sim_node``:
-``ood`` in retraining, ``normal`` in task mode), calls the reset service asynchronously and
-ignores states until the reset's new state arrives. With ``reset_service: ''`` (a real
-robot) it runs non-episodically: nothing terminates.
-
-Input faults: a malformed state (missing joints, wrong lengths, NaN/inf) is rejected with a
-throttled warning and an ERROR on /diagnostics; no command is sent for it (the actuators
-hold the last command) and nothing is stored. No valid state for ``stale_timeout_s``: one
-zero command is sent, the transition in progress is dropped and learning pauses by itself
-(no new transitions, no update credit) until states return. The node never needs the
-ood_monitor_node: /sero/uncertainty_distance is only watched (by a side node,
-``<name>_watch``: ``node_support.TopicWatch``) and reported on /diagnostics.
-
-Stamps: a state's header stamp tells a republication (same stamp, same numbers: answered
-once) from a new state, and a stamp repeated with other numbers marks a jump (no
-transition). A driver that does not stamp (stamp 0, ROS's "not set") gets every state
-taken as new, stamped with its receive time (which then also times
-``in_distribution_exit_s``); its commands go out untagged (they name no state), and the
-first such state is logged as a warning (``last_warning``, ``unstamped_states`` on
-/diagnostics). A robot standing still is then answered and, in retraining, learned from.
+A ROS shell around ``sero_ros.runtime.recovery.RecoveryLoop`` (the modes, the decision
+rule's switch, the episode rules, the transitions and the learner calls): the state
+subscriptions, the command publisher, /sero/mode, /sero/set_retraining, /sero/save_checkpoint,
+the simulator's reset handshake, staleness and /diagnostics. How it behaves in detail:
+docs/DESIGN.md, "policy_node"; its parameters: the README.
 """
 from __future__ import annotations
 
 import gc
-import math
 import os
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -104,12 +34,11 @@ from std_srvs.srv import SetBool, Trigger
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
-from sero_ros.core.episode_log import EpisodeLog, EpisodeRecord
 from sero_ros.core.checkpoint import remove_stale_temporaries
 from sero_ros.core.learner import CRITERIA, DIVERGENCES, method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
-from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, LatencyStats, RobotState,
+from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, LatencyStats,
                                          StartupError, StateAssembler, TopicWatch,
                                          declare_detection_parameters, descriptor, detection_settings_with,
                                          run_node)
@@ -119,14 +48,13 @@ from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JO
                                             UNCERTAINTY_TOPIC, command_msg, diagnostic_array,
                                             diagnostic_status)
 from sero_ros.resources import shipped_checkpoint
+from sero_ros.runtime.episode_log import EpisodeLog
+from sero_ros.runtime.recovery import (MODES, RETRAINING_MODE, TASK_MODE, LoopSettings, RecoveryLoop,
+                                       RobotState)
 from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, get_task
 
 NODE_NAME = "policy_node"
-TASK_MODE, RETRAINING_MODE = "task", "retraining"
-MODES = (TASK_MODE, RETRAINING_MODE)
 _WARN_THROTTLE_S = 2.0
-_REARM_STATES = 10
-"""Consecutive states with d^u below the threshold that re-arm the automatic switch."""
 SAVE_EVERY_UPDATES = 10_000
 """Default of ``save_every_updates``. Measured on this project's 2-core machine: one update
 (batch 256) 15-17 ms, one save with a full 1e6 buffer 0.5-1.5 s (HalfCheetah, 183 MB) and
@@ -135,18 +63,6 @@ the learner's time, and a crash loses at most those minutes."""
 _RESEND_AFTER_S = 0.2
 """A republished state we already answered gets its command again only if that command went
 out this long ago (it was lost); a republication crossing a fresh command is left alone."""
-
-
-@dataclass
-class _Pending:
-    """The state acted on last, waiting for its successor to become a transition."""
-
-    state: RobotState
-    obs: np.ndarray
-    action: np.ndarray
-    in_distribution: bool
-    uncertainty: float
-    mode: str
 
 
 def default_save_path(task: str) -> Path:
@@ -187,53 +103,42 @@ class PolicyNode(Node):
         self._initial_updates = self._saved_updates = self._agent.learner.updates
         self._save_replay: bool = p("save_replay")
         self._save_on_shutdown: bool = p("save_on_shutdown")
-        self._action_low = np.asarray(self._agent.spec.action_low or [-1.0] * spec.action_size)
-        self._action_high = np.asarray(self._agent.spec.action_high or [1.0] * spec.action_size)
-        self._random_steps: int = p("random_steps")
-        self._random_actions = np.random.default_rng(p("seed"))
+        action_low = np.asarray(self._agent.spec.action_low or [-1.0] * spec.action_size)
+        action_high = np.asarray(self._agent.spec.action_high or [1.0] * spec.action_size)
+        random_steps: int = p("random_steps")
         self._online = OnlineLearner(
             # No update while the actions are random (the study's start).
-            self._agent, self._replay, learning_starts=max(p("learning_starts"), self._random_steps),
+            self._agent, self._replay, learning_starts=max(p("learning_starts"), random_steps),
             updates_per_step=p("updates_per_step"), publish_every=p("publish_every_updates"),
             seed=p("seed"), on_error=self._on_learner_error,
             save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save,
             on_save_error=self._on_periodic_save_error,
             # In sync the learner is the loop's critical path and latency does not matter.
             nice=0 if p("sync_updates") else p("learner_nice"))
-
-        # Settings read on the control path (kept as attributes: get_parameter is slow).
-        self._epsilon: float = p("own_criterion_epsilon")
-        self._auto_retraining: bool = p("retraining_enabled")
-        self._exit_s: float = p("in_distribution_exit_s")
-        self._criterion: str = p("criterion")
         self._episodic = bool(p("reset_service"))
-        self._max_steps: int = p("max_episode_steps")
-        self._stale_timeout_s: float = p("stale_timeout_s")
-        self._reset_timeout_s: float = p("reset_timeout_s")
-
-        # Control state (touched only by this node's single executor thread).
-        self._mode = TASK_MODE
-        self._assembler = StateAssembler(spec)
-        self._last_state: RobotState | None = None
-        self._last_sequence: int | None = None
-        self._answered: RobotState | None = None
-        self._answered_at = 0.0
-        self._last_command: Float64MultiArray | None = None
-        self._pending: _Pending | None = None
-        self._new_episode = True
-        self._episode_steps = 0
-        self._episode_return = 0.0
-        self._been_in_distribution = False
-        self._episode_start_mode = TASK_MODE
-        self._first_in_distribution: tuple[int, float] | None = None   # (step, unix time)
-        self._switch_to_task: tuple[int, float] | None = None   # (step, unix time)
-        self._episode_index = 0
-        self._total_steps = 0
         try:
             self._episode_log = EpisodeLog(Path(p("episode_log"))) if p("episode_log") else None
         except (OSError, ValueError) as error:
             raise StartupError(f"episode_log: {error}") from error
-        self._in_since_ns: int | None = None
+        settings = LoopSettings(
+            own_criterion_epsilon=p("own_criterion_epsilon"), criterion=p("criterion"),
+            retraining_enabled=p("retraining_enabled"), in_distribution_exit_s=p("in_distribution_exit_s"),
+            episodic=self._episodic, max_episode_steps=p("max_episode_steps"), random_steps=random_steps,
+            sync_updates=p("sync_updates"))
+        self._last_warning = ""
+        self._loop = RecoveryLoop(self._task, self._online, self._estimator, OodDetector(self._detection),
+                                  settings, action_low=action_low, action_high=action_high, seed=p("seed"),
+                                  episode_log=self._episode_log, on_switch=self._on_switch,
+                                  info=self.get_logger().info, warn=self._warn)
+        self._stale_timeout_s: float = p("stale_timeout_s")
+        self._reset_timeout_s: float = p("reset_timeout_s")
+
+        # ROS-side state (touched only by this node's single executor thread).
+        self._assembler = StateAssembler(spec)
+        self._last_sequence: int | None = None
+        self._answered: RobotState | None = None
+        self._answered_at = 0.0
+        self._last_command: Float64MultiArray | None = None
         self._awaiting_reset = False
         self._terminal: RobotState | None = None
         self._buffered: RobotState | None = None
@@ -241,25 +146,15 @@ class PolicyNode(Node):
         self._reset_sent_at = 0.0
         self._last_valid_wall = time.monotonic()
         self._stale = False
-        self._uncertainty = float("nan")
-        self._learner_failure: str | None = None
-        self._auto_armed = True
-        self._below_count = 0
-        self._detector = OodDetector(self._detection)
-        self._counts = dict(states=0, bad_states=0, commands=0, resent=0, transitions=0, episodes=0,
-                            terminations=0, truncations=0, resets=0, switches=0, store_errors=0,
-                            held_states=0, unstamped_states=0, save_failures=0, stamps_back=0,
-                            dropped_states=0)
-        self._last_episode_return = float("nan")
+        self._counts = dict(states=0, bad_states=0, commands=0, resent=0, resets=0, unstamped_states=0,
+                            save_failures=0, dropped_states=0)
         self._last_bad = ""
         self._last_bad_wall = 0.0
-        self._last_warning = ""
         self._latency = LatencyStats()
         self._compute = LatencyStats()
         self._save_thread: threading.Thread | None = None
         self._last_save = ""
         self._save_failure: str | None = None   # why the last save failed; None after a good one
-        self._sync_updates: bool = p("sync_updates")
 
         self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
         self._mode_pub = self.create_publisher(String, MODE_TOPIC, LATCHED_QOS)
@@ -287,7 +182,7 @@ class PolicyNode(Node):
         self._online.start()
         self._publish_mode()
         if p("initial_mode") == RETRAINING_MODE:
-            self._set_mode(RETRAINING_MODE, "initial_mode parameter")
+            self._loop.set_mode(RETRAINING_MODE, "initial_mode parameter")
         self._ready = True
         # Everything built so far (torch, the networks, the node) lives as long as the process:
         # out of the collector's sight, a full collection no longer walks it (milliseconds
@@ -295,7 +190,8 @@ class PolicyNode(Node):
         gc.freeze()
         self.get_logger().info(
             f"{spec.name}: policy from {source}, method {self._method} (lambda {p('aux_coef')}, "
-            f"c {p('upc_coef')}), rule {self._detection}, epsilon {self._epsilon}, N={self._estimator.n_samples}, "
+            f"c {p('upc_coef')}), rule {self._detection}, epsilon {settings.own_criterion_epsilon}, "
+            f"N={self._estimator.n_samples}, "
             f"{'episodic via ' + p('reset_service') if self._episodic else 'non-episodic'}; "
             f"checkpoints go to {self._save_path}")
 
@@ -381,7 +277,7 @@ class PolicyNode(Node):
             read_only=True))
         declare("episode_log", "", descriptor(
             STRING, "CSV file that gets one row per episode (mode, steps, return, first in-distribution "
-            "state, switch to task; core.episode_log), appended to; '': none", read_only=True))
+            "state, switch to task; runtime.episode_log), appended to; '': none", read_only=True))
         declare("save_replay", True, descriptor(
             BOOL, "Include the replay buffer in saved checkpoints", read_only=True))
         declare("save_on_shutdown", True, descriptor(
@@ -434,7 +330,7 @@ class PolicyNode(Node):
                     f"{parameter.name} must be one of {', '.join(allowed)}, got {parameter.value!r}"))
         if self._ready:
             try:
-                detection_settings_with(self._detector.settings, parameters)
+                detection_settings_with(self._loop.detector.settings, parameters)
             except ValueError as error:
                 return SetParametersResult(successful=False, reason=str(error))
             changes = self._learner_changes(parameters)
@@ -459,80 +355,43 @@ class PolicyNode(Node):
         if not self._ready:
             return
         changes = self._learner_changes(parameters)
+        settings = self._loop.settings
         for parameter in parameters:
-            if parameter.name == "own_criterion_epsilon":
-                self._epsilon = parameter.value
-            elif parameter.name == "retraining_enabled":
-                self._auto_retraining = parameter.value
-            elif parameter.name == "in_distribution_exit_s":
-                self._exit_s = parameter.value
-            elif parameter.name == "criterion":
-                self._criterion = parameter.value
+            if parameter.name in ("own_criterion_epsilon", "retraining_enabled", "in_distribution_exit_s",
+                                  "criterion"):
+                setattr(settings, parameter.name, parameter.value)
+            if parameter.name == "criterion":
                 self._method = "sero-oc" if parameter.value == "own" else "sero"
             elif parameter.name == "updates_per_step":
                 self._online.updates_per_step = parameter.value
         if changes:
             self._online.set_config(**changes)
-        detection = detection_settings_with(self._detector.settings, parameters)
+        detection = detection_settings_with(self._loop.detector.settings, parameters)
         if detection is not None:
-            self._detector.configure(detection)
+            self._loop.detector.configure(detection)
         self.get_logger().info("parameters set: " + ", ".join(f"{q.name}={q.value}" for q in parameters))
 
     # --- modes -------------------------------------------------------------------------
-    def _set_mode(self, mode: str, reason: str) -> None:
-        if mode == self._mode:
-            return
-        self._detector.reset()
-        in_episode = not self._new_episode and not self._awaiting_reset
-        if in_episode and mode == RETRAINING_MODE:
-            self._log_episode("switched")   # the task-mode episode ends; a retraining one starts
-        elif in_episode and self._switch_to_task is None:
-            self._switch_to_task = (self._episode_steps, time.time())
-        previous, self._mode = self._mode, mode
-        self._pending = None          # the action in flight belongs to the other mode
-        self._in_since_ns = None
-        self._counts["switches"] += 1
-        if mode == RETRAINING_MODE:
-            self._learner_failure = None
-            self._auto_armed = True
-            self._online.set_enabled(True)
-            self._new_episode = True  # a retraining episode starts at the next state
-        else:
-            self._online.set_enabled(False)
-            self._online.publish_now()   # act with the latest learned weights
+    def _on_switch(self, previous: str, mode: str, reason: str) -> None:
         self._publish_mode()
         self.get_logger().info(f"mode: {previous} -> {mode} ({reason})")
 
     def _publish_mode(self) -> None:
-        self._mode_pub.publish(String(data=self._mode))
+        self._mode_pub.publish(String(data=self._loop.mode))
 
     def _on_set_retraining(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
         mode = RETRAINING_MODE if request.data else TASK_MODE
-        self._set_mode(mode, f"{SET_RETRAINING_SERVICE} {str(request.data).lower()}")
+        self._loop.set_mode(mode, f"{SET_RETRAINING_SERVICE} {str(request.data).lower()}")
         if mode == TASK_MODE:
-            self._disarm("asked for task mode")
+            self._loop.disarm("asked for task mode")
         response.success = True
-        response.message = self._mode
+        response.message = self._loop.mode
         return response
 
     def _on_learner_error(self, detail: str) -> None:
         # Learner thread: only log and flag; the control thread switches the mode.
-        self._learner_failure = detail
+        self._loop.learner_failure = detail
         self.get_logger().error(f"learner failed, retraining stops, last good weights kept: {detail}")
-
-    def _check_learner(self) -> None:
-        if self._learner_failure is not None and self._mode == RETRAINING_MODE:
-            self._set_mode(TASK_MODE, f"learner error: {self._learner_failure}")
-            self._disarm("the learner failed")
-
-    def _disarm(self, why: str) -> None:
-        """No automatic switch to retraining until d^u has been below the threshold again: an
-        operator's 'task' (or a learner failure) is not undone by the very next OOD state."""
-        threshold = self._detector.settings.threshold
-        if self._auto_armed and self._uncertainty > threshold:
-            self.get_logger().info(f"{why}: automatic retraining resumes once d^u < {threshold:g}")
-        self._auto_armed = False
-        self._below_count = 0
 
     # --- state input -------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState, info: dict) -> None:
@@ -568,6 +427,8 @@ class PolicyNode(Node):
                 self._warn("states arrive unstamped (header stamp 0): each is taken as a new state, "
                            "stamped with its receive time, and answered with an untagged command")
         self._process(state, started)
+        # Input is stale when none comes, not while this node held a state for the learner.
+        self._last_valid_wall = time.monotonic()
 
     def _process(self, state: RobotState, started: float) -> None:
         try:
@@ -584,7 +445,7 @@ class PolicyNode(Node):
                                   throttle_duration_sec=_WARN_THROTTLE_S)
 
     def _on_state(self, state: RobotState, started: float) -> None:
-        last = self._last_state
+        last = self._loop.last_state
         if state.same_as(last):
             # A republication (lockstep sim waiting for a command): resend a lost answer.
             if self._answered is last and time.monotonic() - self._answered_at > _RESEND_AFTER_S:
@@ -596,173 +457,18 @@ class PolicyNode(Node):
             if not state.same_as(self._terminal):
                 self._buffered = state  # the reset's state, or one racing it: used once the reset answers
             return
-        if self._sync_updates and self._mode == RETRAINING_MODE and self._online.behind():
-            # Lock-step sim: the sim waits for this state's command, so this state waits until
-            # the learner has taken the updates owed. Blocking here (the GIL is released) goes
-            # on sooner than a callback would; at most core.online.HOLD_LIMIT_S.
-            self._counts["held_states"] += 1
-            self._online.wait_until_caught_up()
-        try:
-            obs = self._task.checked_observation(state.qpos, state.qvel)
-        except ValueError as error:
-            self._pending = None   # no transition across a state that was never taken
-            self._reject(str(error))
-            return
-        # Same stamp, other numbers: the robot was moved without time passing, so the previous
-        # state and this one are no transition. (sim_bridge gives a reset or push state a stamp
-        # of its own; a command still in flight for the old state is then ignored there, being
-        # tagged with the old stamp, and this state is answered like any other.) A stamp that
-        # goes back is a clock reset or a replayed bag: no transition either, and the timers
-        # start again from the new stamp.
-        jump = last is not None and state.stamp_ns <= last.stamp_ns
-        if last is not None and state.stamp_ns < last.stamp_ns:
-            self._counts["stamps_back"] += 1
-            self._in_since_ns = None
-            self._warn(f"state stamp went back {(last.stamp_ns - state.stamp_ns) * 1e-9:.3f} s (a clock reset "
-                       "or a replayed bag?): taken as a jump, no transition across it, timers restarted")
-        self._last_state = state
-
-        in_distribution = self._task.is_in_distribution(state.qpos, state.qvel)
-        self._check_learner()
-
-        terminated = truncated = False
-        step = None   # the step that ended in this state, when it is to be stored
-        if self._new_episode:
-            self._start_episode(in_distribution)
-        elif jump:
-            self._pending = None   # s -> this state is no physical transition
-        elif self._pending is not None:
-            terminated, truncated, step = self._complete_step(state, in_distribution)
-
-        if self._episodic and (terminated or truncated):
-            # No command for an episode's last state, so d^u has no deadline here.
-            distance = self._distance(obs)
-            if self._update_mode(state, in_distribution, distance):
-                # A retraining episode begins at this state instead: answered like any other.
-                self._act(state, obs, in_distribution, distance, started)
-            else:
-                self._end_episode(state, terminated)
-            self._store(step, obs, terminated, distance)
-            return
-        if self._sync_updates:
-            # Lock-step: the sim waits for the command, the learner for this transition, and
-            # the learner sets the pace. So the transition goes first.
-            distance = self._distance(obs)
-            self._store(step, obs, terminated, distance)
-            self._act(state, obs, in_distribution, distance, started)
-        else:
-            # Real time: the command goes out first; this state's d^u, which takes about as
-            # long as everything else, follows. The learner's update of the transition then
-            # overlaps the wait for the next state.
-            self._act(state, obs, in_distribution, math.nan, started)
-            distance = self._pending.uncertainty = self._distance(obs)
-            self._store(step, obs, terminated, distance)
-        # The command went out in the mode the states before chose: a switch this d^u
-        # triggers applies from the next state (after ood_confirm_states anyway).
-        acted = self._pending
-        if self._update_mode(state, in_distribution, distance):
-            self._pending = acted   # the retraining episode starts here, with a task-mode step
-
-    def _distance(self, obs: np.ndarray) -> float:
-        nonfinite = self._estimator.nonfinite_distances
-        distance = self._estimator.state_distance(torch.as_tensor(obs))
-        if self._estimator.nonfinite_distances > nonfinite:
-            self._last_warning = "d^u came out non-finite: taken as 1, the worst case"
-            self.get_logger().error(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
-        self._uncertainty = distance
-        return distance
-
-    def _start_episode(self, in_distribution: bool) -> None:
-        self._new_episode = False
-        self._pending = None
-        self._episode_steps = 0
-        self._episode_return = 0.0
-        self._been_in_distribution = in_distribution
-        self._episode_start_mode = self._mode
-        self._first_in_distribution = (0, time.time()) if in_distribution else None
-        self._switch_to_task = None
-
-    def _complete_step(self, state: RobotState, in_distribution: bool
-                       ) -> tuple[bool, bool, tuple[_Pending, float] | None]:
-        """Episode bookkeeping of the step that ended in ``state``; the step and its task
-        reward when its transition is to be stored (taken and completed in retraining)."""
-        pending = self._pending
-        self._pending = None
-        # Retraining is the OOD task: its r^e pays the alive bonus on every step.
-        task_reward = self._task.task_reward(pending.state.qpos, state.qpos, state.qvel, pending.action,
-                                             ood_task=self._mode == RETRAINING_MODE)
-        self._episode_steps += 1
-        self._total_steps += 1
-        self._episode_return += task_reward if in_distribution else 0.0  # OOD states score 0
-        if in_distribution and self._first_in_distribution is None:
-            self._first_in_distribution = (self._episode_steps, time.time())
-        # The OOD task's rule (sim_bridge.envs): leaving the distribution again ends the episode.
-        terminated = (self._episodic and self._mode == RETRAINING_MODE
-                      and self._been_in_distribution and not in_distribution)
-        self._been_in_distribution |= in_distribution
-        truncated = self._episodic and not terminated and self._episode_steps >= self._max_steps
-        stored = pending.mode == RETRAINING_MODE and self._mode == RETRAINING_MODE
-        return terminated, truncated, (pending, task_reward) if stored else None
-
-    def _store(self, step: tuple[_Pending, float] | None, next_obs: np.ndarray, terminated: bool,
-               next_distance: float) -> None:
-        """Store the transition of ``step`` ending in ``next_obs`` (nothing for None)."""
-        if step is None:
-            return
-        pending, task_reward = step
-        try:
-            self._online.add_transition(pending.obs, pending.action, next_obs, task_reward, terminated,
-                                        pending.in_distribution, pending.uncertainty, next_distance)
-            self._counts["transitions"] += 1
-        except ValueError as error:
-            self._counts["store_errors"] += 1
-            self._last_warning = f"transition not stored: {error}"
-            self.get_logger().warning(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
-
-    def _update_mode(self, state: RobotState, in_distribution: bool, distance: float) -> bool:
-        """Automatic switches; True when a retraining episode starts at this state."""
-        if self._mode == TASK_MODE:
-            threshold = self._detector.settings.threshold
-            if distance < threshold:
-                self._below_count += 1
-                if self._below_count >= _REARM_STATES:
-                    self._auto_armed = True
-            else:
-                self._below_count = 0
-            if self._detector.update(distance) and self._auto_armed:
-                why = (f"d^u {distance:.3f} (smoothed {self._detector.smoothed:.3f}) above {threshold:g} for "
-                       f"{self._detector.settings.confirm_states} states, at the state stamped "
-                       f"{state.stamp_ns * 1e-9:.3f} s")
-                if self._auto_retraining:
-                    self._set_mode(RETRAINING_MODE, why)
-                    self._start_episode(in_distribution)  # the retraining episode starts here
-                    return True
-                self.get_logger().warning(f"{why}, retraining_enabled is false",
-                                          throttle_duration_sec=_WARN_THROTTLE_S)
-            return False
-        inside = distance < self._epsilon if self._criterion == "own" else in_distribution
-        if not inside:
-            self._in_since_ns = None
-            return False
-        if self._in_since_ns is None:
-            self._in_since_ns = state.stamp_ns
-        elif self._exit_s > 0 and (state.stamp_ns - self._in_since_ns) * 1e-9 >= self._exit_s:
-            self._set_mode(TASK_MODE, f"in-distribution ({self._criterion} criterion) for "
-                                      f"{(state.stamp_ns - self._in_since_ns) * 1e-9:.1f} s")
-        return False
-
-    def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, distance: float,
-             started: float) -> None:
-        """Send the command for ``state``; its step waits in ``_pending`` (``distance``: its
-        d^u, NaN until known)."""
-        if self._mode == RETRAINING_MODE and len(self._replay) < self._random_steps:
-            action = self._random_actions.uniform(self._action_low, self._action_high)
-        else:
-            action = self._online.act(obs, deterministic=self._mode == TASK_MODE).astype(np.float64)
-            np.clip(action, self._action_low, self._action_high, out=action)
-        command = command_msg(action, answers_stamp_ns=state.stamp_ns if state.stamped else None)
-        self._pending = _Pending(state, obs, action, in_distribution, distance, self._mode)
-        self._send(command, state, started)
+        # (sim_bridge gives a reset or push state a stamp of its own; a command still in flight
+        # for the old state is then ignored there, being tagged with the old stamp.)
+        answers = state.stamp_ns if state.stamped else None
+        result = self._loop.step(state, lambda action: self._send(command_msg(action, answers_stamp_ns=answers),
+                                                                  state, started))
+        if result.rejected is not None:
+            self._reject(result.rejected)
+        elif result.episode_over:
+            self._awaiting_reset = True
+            self._terminal = state
+            self._buffered = None
+            self._request_reset()
 
     def _send(self, command: Float64MultiArray, state: RobotState, started: float) -> None:
         self._command_pub.publish(command)
@@ -775,43 +481,9 @@ class PolicyNode(Node):
         if state.received_ns:
             self._latency.add((done_ns - state.received_ns) * 1e-6)
 
-    # --- episodes and resets -------------------------------------------------------------
-    def _end_episode(self, state: RobotState, terminated: bool) -> None:
-        self._counts["episodes"] += 1
-        self._counts["terminations" if terminated else "truncations"] += 1
-        self._last_episode_return = self._episode_return
-        self._log_episode("terminated" if terminated else "truncated")
-        self.get_logger().info(
-            f"episode {self._counts['episodes']} ({self._mode}) "
-            f"{'terminated' if terminated else 'truncated'} after {self._episode_steps} steps, "
-            f"return {self._episode_return:.1f}")
-        self._pending = None
-        self._awaiting_reset = True
-        self._terminal = state
-        self._buffered = None
-        self._new_episode = True
-        self._request_reset()
-
-    def _log_episode(self, end: str) -> None:
-        self._episode_index += 1
-        if self._episode_log is None:
-            return
-        first_step, first_wall = self._first_in_distribution or (-1, math.nan)
-        switch_step, switch_wall = self._switch_to_task or (-1, math.nan)
-        record = EpisodeRecord(
-            episode=self._episode_index, start_mode=self._episode_start_mode, end_mode=self._mode, end=end,
-            steps=self._episode_steps, episode_return=self._episode_return, total_steps=self._total_steps,
-            stamp_s=self._last_state.stamp_ns * 1e-9 if self._last_state else math.nan, wall_time=time.time(),
-            first_in_distribution_step=first_step, first_in_distribution_wall_time=first_wall,
-            switch_to_task_step=switch_step, switch_to_task_wall_time=switch_wall,
-            updates=self._agent.learner.updates)
-        try:
-            self._episode_log.append(record)
-        except OSError as error:
-            self._warn(f"episode_log: row not written: {error!r}")
-
+    # --- resets ------------------------------------------------------------------------
     def _request_reset(self) -> None:
-        spawn = "ood" if self._mode == RETRAINING_MODE else "normal"
+        spawn = "ood" if self._loop.mode == RETRAINING_MODE else "normal"
         self._reset_sent_at = time.monotonic()
         # Set every time: someone else may have changed the simulator's spawn meanwhile.
         if self._spawn_client is not None:
@@ -873,7 +545,7 @@ class PolicyNode(Node):
 
     def _housekeeping(self) -> None:
         now = time.monotonic()
-        self._check_learner()
+        self._loop.check_learner()
         if self._awaiting_reset and now - self._reset_sent_at > (
                 self._reset_timeout_s if self._reset_future is not None else 0.5):
             if self._reset_future is not None:
@@ -883,9 +555,8 @@ class PolicyNode(Node):
             self._request_reset()
         if not self._stale and now - self._last_valid_wall > self._stale_timeout_s:
             self._stale = True
-            self._pending = None
-            self._new_episode = True
-            self._last_state = self._answered = None
+            self._loop.drop_episode()
+            self._answered = None
             if self._last_command is not None:
                 # The actuators would hold the last command with no feedback: release them.
                 self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))
@@ -921,7 +592,7 @@ class PolicyNode(Node):
         return response
 
     def _save(self, why: str) -> Path:
-        extra = {"online": True, "mode": self._mode, "episodes": self._counts["episodes"],
+        extra = {"online": True, "mode": self._loop.mode, "episodes": self._loop.counts["episodes"],
                  "saved_because": why}
         try:
             # On shutdown the executor and the learner have stopped: nothing adds transitions.
@@ -963,25 +634,26 @@ class PolicyNode(Node):
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()
         stats = self._online.stats()
+        loop, detection = self._loop, self._loop.detector.settings
         values: dict[str, object] = {
-            "mode": self._mode, "task": self._task.spec.name, "method": self._method,
+            "mode": loop.mode, "task": self._task.spec.name, "method": self._method,
             "updates": stats.updates, "online_updates": stats.online_updates,
             "updates_per_s": round(stats.updates_per_s, 3), "update_to_data": round(stats.update_to_data, 4),
             "buffer_size": stats.buffer_size, "alpha": round(stats.alpha, 6),
             "policy_version": stats.policy_version,
             **{k: round(v, 6) for k, v in stats.losses.items()},
-            "uncertainty_distance": round(self._uncertainty, 6), "threshold": self._detector.settings.threshold,
-            "confirm_states": self._detector.settings.confirm_states,
-            "smoothing_states": self._detector.settings.smoothing_states, "epsilon": self._epsilon,
+            "uncertainty_distance": round(loop.uncertainty, 6), "threshold": detection.threshold,
+            "confirm_states": detection.confirm_states, "smoothing_states": detection.smoothing_states,
+            "epsilon": loop.settings.own_criterion_epsilon,
             "nonfinite_distances": self._estimator.nonfinite_distances,
-            "retraining_enabled": self._auto_retraining, "auto_armed": self._auto_armed,
-            "criterion": self._criterion,
+            "retraining_enabled": loop.settings.retraining_enabled, "auto_armed": loop.auto_armed,
+            "criterion": loop.settings.criterion,
             "aux_coef": self._agent.learner.config.aux_coef, "upc_coef": self._agent.learner.config.upc_coef,
-            "episode_steps": self._episode_steps, "episode_return": round(self._episode_return, 3),
-            "last_episode_return": round(self._last_episode_return, 3),
+            "episode_steps": loop.episode_steps, "episode_return": round(loop.episode_return, 3),
+            "last_episode_return": round(loop.last_episode_return, 3),
             "awaiting_reset": self._awaiting_reset, "stale": self._stale,
             "state_age_s": round(now - self._last_valid_wall, 3),
-            **self._counts,
+            **self._counts, **loop.counts,
             "monitor_uncertainty_distance": round(self._monitor.value, 6),
             "monitor_age_s": round(now - self._monitor.wall, 3) if self._monitor.wall else "never",
             **{f"latency_{k}": v for k, v in self._latency.percentiles().items()},
@@ -995,15 +667,15 @@ class PolicyNode(Node):
         elif self._counts["bad_states"] and now - self._last_bad_wall < 2 * _WARN_THROTTLE_S:
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_bad}"
         elif self._save_failure is not None:
-            level, message = DiagnosticStatus.WARN, f"{self._mode}; {self._save_failure}"
+            level, message = DiagnosticStatus.WARN, f"{loop.mode}; {self._save_failure}"
         elif self._stale:
             level, message = DiagnosticStatus.WARN, f"no valid state for {now - self._last_valid_wall:.1f} s"
         elif self._monitor.wall is not None and now - self._monitor.wall > self._stale_timeout_s:
             level, message = DiagnosticStatus.WARN, (
-                f"{self._mode}; {UNCERTAINTY_TOPIC} silent for {now - self._monitor.wall:.1f} s "
+                f"{loop.mode}; {UNCERTAINTY_TOPIC} silent for {now - self._monitor.wall:.1f} s "
                 f"(the monitor's d^u is stale; this node uses its own)")
         else:
-            level, message = DiagnosticStatus.OK, self._mode
+            level, message = DiagnosticStatus.OK, loop.mode
         status = diagnostic_status(f"{self.get_name()}: control", values, level=level, message=message,
                                    hardware_id=self._task.spec.name)
         self._diagnostics_pub.publish(diagnostic_array([status], self.get_clock().now().to_msg()))

@@ -10,9 +10,10 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import IO
 
-ENDS = ("terminated", "truncated", "switched")
-"""How an episode ended: the task's termination, the time limit, or a switch to retraining
-(the task-mode episode is cut there and a retraining episode starts at that state)."""
+ENDS = ("terminated", "truncated", "switched", "dropped")
+"""How an episode ended: the task's termination, the time limit, a switch to retraining
+(the task-mode episode is cut there and a retraining episode starts at that state), or
+input that went stale (the next state starts a new episode)."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,8 @@ class EpisodeLog:
             self._file.flush()
 
     def append(self, record: EpisodeRecord) -> None:
+        if record.end not in ENDS:
+            raise ValueError(f"episode end {record.end!r} is not one of {', '.join(ENDS)}")
         # 4 decimals: a stamp to 0.1 ms, a return to 1e-4.
         self._writer.writerow({name: round(value, 4) if isinstance(value, float) else value
                                for name, value in asdict(record).items()})

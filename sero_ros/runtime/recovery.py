@@ -1,0 +1,383 @@
+"""The per-state logic of online recovery, ROS-free: a robot state in, a command out.
+
+``RecoveryLoop`` owns the mode machine (task / retraining, the decision rule's switch, the
+exit by the criterion, re-arming), the study's episode rules, the transition assembly with
+the d^u of exactly its states, and the learner calls. policy_node is its ROS shell
+(messages, services, the reset handshake, diagnostics); docs/DESIGN.md, "Modes of the
+policy node", says what the modes do.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from sero_ros.core.detection import OodDetector
+from sero_ros.runtime.episode_log import EpisodeLog, EpisodeRecord
+from sero_ros.core.online import OnlineLearner
+from sero_ros.core.uncertainty import UncertaintyEstimator
+from sero_ros.tasks.base import Task
+
+TASK_MODE, RETRAINING_MODE = "task", "retraining"
+MODES = (TASK_MODE, RETRAINING_MODE)
+REARM_STATES = 10
+"""Consecutive states with d^u below the threshold that re-arm the automatic switch."""
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """One state of the robot in the task's MuJoCo order."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    stamp_ns: int
+    """The message's header stamp; for an unstamped message (``stamped`` false) its receive time."""
+    received_ns: int = 0
+    """Wall-clock (system time) ns when the message arrived; 0 when the middleware does not say."""
+    stamped: bool = True
+    """False: the message's stamp was zero, ROS's "not set" (a driver that does not stamp)."""
+
+    def same_as(self, other: RobotState | None) -> bool:
+        """The same stamp and the same numbers: a republication of ``other``. Never true for
+        unstamped states: each has its own receive time, so a robot standing still (identical
+        numbers) is a new state every time."""
+        return (other is not None and self.stamp_ns == other.stamp_ns
+                and np.array_equal(self.qpos, other.qpos) and np.array_equal(self.qvel, other.qvel))
+
+
+@dataclass
+class LoopSettings:
+    """What the loop decides with; the fields marked run-time may change between states."""
+
+    own_criterion_epsilon: float
+    """Run-time. The own criterion: in-distribution while d^u < epsilon."""
+    criterion: str = "own"
+    """Run-time. ``own`` or ``explicit`` (the task's predicate): when retraining may end."""
+    retraining_enabled: bool = True
+    """Run-time. The decision rule's flag switches to retraining by itself."""
+    in_distribution_exit_s: float = 10.0
+    """Run-time. Back to task after this long (state stamps) in-distribution; 0: never."""
+    episodic: bool = True
+    """A simulator resets episodes; False (a real robot): nothing terminates."""
+    max_episode_steps: int = 1000
+    random_steps: int = 0
+    """Retraining's first transitions (counted in the replay buffer) act uniformly at random."""
+    sync_updates: bool = False
+    """Lock-step simulation: a retraining state waits until the learner took the updates owed."""
+
+
+@dataclass
+class _Pending:
+    """A command sent, waiting for the state it leads to."""
+
+    state: RobotState
+    obs: np.ndarray
+    action: np.ndarray
+    in_distribution: bool
+    uncertainty: float
+    mode: str
+
+
+@dataclass(frozen=True)
+class StepResult:
+    episode_over: bool = False
+    """The episode ended at this state (no command was sent): the caller resets the simulator."""
+    terminated: bool = False
+    rejected: str | None = None
+    """Why the state was refused (no command, nothing stored); None: taken."""
+
+
+def _ignore(message: str) -> None:
+    pass
+
+
+class RecoveryLoop:
+    """The online loop of one robot. ``step`` takes each new state; ``send`` gets its action
+    (as soon as it is known: in real time before this state's d^u is computed)."""
+
+    def __init__(self, task: Task, online: OnlineLearner, estimator: UncertaintyEstimator,
+                 detector: OodDetector, settings: LoopSettings, *, action_low: np.ndarray,
+                 action_high: np.ndarray, seed: int = 0, episode_log: EpisodeLog | None = None,
+                 on_switch: Callable[[str, str, str], None] | None = None,
+                 info: Callable[[str], None] = _ignore, warn: Callable[[str], None] = _ignore):
+        self.task = task
+        self.online = online
+        self.estimator = estimator
+        self.detector = detector
+        self.settings = settings
+        self._action_low, self._action_high = action_low, action_high
+        self._random_actions = np.random.default_rng(seed)
+        self._episode_log = episode_log
+        self._on_switch = on_switch or (lambda previous, mode, reason: None)
+        self._info, self._warn = info, warn
+
+        self.mode = TASK_MODE
+        self.last_state: RobotState | None = None
+        self.uncertainty = math.nan
+        self.auto_armed = True
+        self._below_count = 0
+        self._in_since_ns: int | None = None
+        self.learner_failure: str | None = None
+        self._pending: _Pending | None = None
+        self._new_episode = True
+        self.episode_steps = 0
+        self.episode_return = 0.0
+        self.last_episode_return = math.nan
+        self._been_in_distribution = False
+        self._episode_start_mode = TASK_MODE
+        self._first_in_distribution: tuple[int, float] | None = None   # (step, unix time)
+        self._switch_to_task: tuple[int, float] | None = None          # (step, unix time)
+        self._episode_index = 0
+        self.total_steps = 0
+        self.counts = dict(transitions=0, episodes=0, terminations=0, truncations=0, switches=0,
+                           store_errors=0, held_states=0, stamps_back=0)
+
+    # --- modes ---------------------------------------------------------------------------
+    def set_mode(self, mode: str, reason: str) -> None:
+        if mode == self.mode:
+            return
+        self.detector.reset()
+        if not self._new_episode:
+            if mode == RETRAINING_MODE:
+                self._log_episode("switched")   # the task-mode episode ends; a retraining one starts
+            elif self._switch_to_task is None:
+                self._switch_to_task = (self.episode_steps, time.time())
+        previous, self.mode = self.mode, mode
+        self._pending = None          # the action in flight belongs to the other mode
+        self._in_since_ns = None
+        self.counts["switches"] += 1
+        if mode == RETRAINING_MODE:
+            self.learner_failure = None
+            self.auto_armed = True
+            self.online.set_enabled(True)
+            self._new_episode = True  # a retraining episode starts at the next state
+        else:
+            self.online.set_enabled(False)
+            self.online.publish_now()   # act with the latest learned weights
+        self._on_switch(previous, mode, reason)
+
+    def disarm(self, why: str) -> None:
+        """No automatic switch to retraining until d^u has been below the threshold again: an
+        operator's 'task' (or a learner failure) is not undone by the very next OOD state."""
+        threshold = self.detector.settings.threshold
+        if self.auto_armed and self.uncertainty > threshold:
+            self._info(f"{why}: automatic retraining resumes once d^u < {threshold:g}")
+        self.auto_armed = False
+        self._below_count = 0
+
+    def check_learner(self) -> None:
+        """A failed learner (``learner_failure`` set from its thread) ends retraining here."""
+        if self.learner_failure is not None and self.mode == RETRAINING_MODE:
+            self.set_mode(TASK_MODE, f"learner error: {self.learner_failure}")
+            self.disarm("the learner failed")
+
+    def drop_episode(self) -> None:
+        """The state stream broke off (stale input): no transition across the gap, and the
+        next state starts a new episode."""
+        if not self._new_episode:
+            self._log_episode("dropped")
+        self._pending = None
+        self._new_episode = True
+        self.last_state = None
+
+    # --- states --------------------------------------------------------------------------
+    def step(self, state: RobotState, send: Callable[[np.ndarray], None]) -> StepResult:
+        """Take one new state (not a republication: ``state.same_as(last_state)`` is the
+        caller's to answer)."""
+        last = self.last_state
+        if self.settings.sync_updates and self.mode == RETRAINING_MODE and self.online.behind():
+            # Lock-step sim: the sim waits for this state's command, so this state waits until
+            # the learner has taken the updates owed (the GIL is released meanwhile); at most
+            # core.online.HOLD_LIMIT_S.
+            self.counts["held_states"] += 1
+            self.online.wait_until_caught_up()
+        try:
+            obs = self.task.checked_observation(state.qpos, state.qvel)
+        except ValueError as error:
+            self._pending = None   # no transition across a state that was never taken
+            return StepResult(rejected=str(error))
+        # Same stamp, other numbers: the robot was moved without time passing, so the previous
+        # state and this one are no transition. A stamp that goes back is a clock reset or a
+        # replayed bag: no transition either, and the timers start again from the new stamp.
+        jump = last is not None and state.stamp_ns <= last.stamp_ns
+        if last is not None and state.stamp_ns < last.stamp_ns:
+            self.counts["stamps_back"] += 1
+            self._in_since_ns = None
+            self._warn(f"state stamp went back {(last.stamp_ns - state.stamp_ns) * 1e-9:.3f} s (a clock reset "
+                       "or a replayed bag?): taken as a jump, no transition across it, timers restarted")
+        self.last_state = state
+
+        in_distribution = self.task.is_in_distribution(state.qpos, state.qvel)
+        self.check_learner()
+
+        terminated = truncated = False
+        completed = None   # the step that ended in this state, when it is to be stored
+        if self._new_episode:
+            self._start_episode(in_distribution)
+        elif jump:
+            self._pending = None   # s -> this state is no physical transition
+        elif self._pending is not None:
+            terminated, truncated, completed = self._complete_step(state, in_distribution)
+
+        if self.settings.episodic and (terminated or truncated):
+            # No command for an episode's last state, so d^u has no deadline here.
+            distance = self._distance(obs)
+            episode_over = not self._update_mode(state, in_distribution, distance)
+            if episode_over:
+                self._end_episode(terminated)
+            else:   # a retraining episode begins at this state instead: answered like any other
+                self._act(state, obs, in_distribution, distance, send)
+            self._store(completed, obs, terminated, distance)
+            return StepResult(episode_over=episode_over, terminated=terminated)
+        if self.settings.sync_updates:
+            # Lock-step: the sim waits for the command, the learner for this transition, and
+            # the learner sets the pace. So the transition goes first.
+            distance = self._distance(obs)
+            self._store(completed, obs, terminated, distance)
+            self._act(state, obs, in_distribution, distance, send)
+        else:
+            # Real time: the command goes out first; this state's d^u, which takes about as
+            # long as everything else, follows. The learner's update of the transition then
+            # overlaps the wait for the next state.
+            self._act(state, obs, in_distribution, math.nan, send)
+            distance = self._pending.uncertainty = self._distance(obs)
+            self._store(completed, obs, terminated, distance)
+        # The command went out in the mode the states before chose: a switch this d^u
+        # triggers applies from the next state (after the rule's confirm states anyway).
+        acted = self._pending
+        if self._update_mode(state, in_distribution, distance):
+            self._pending = acted   # the retraining episode starts here, with a task-mode step
+        return StepResult()
+
+    def _distance(self, obs: np.ndarray) -> float:
+        nonfinite = self.estimator.nonfinite_distances
+        distance = self.estimator.state_distance(torch.as_tensor(obs))
+        if self.estimator.nonfinite_distances > nonfinite:
+            self._warn("d^u came out non-finite: taken as 1, the worst case")
+        self.uncertainty = distance
+        return distance
+
+    def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, distance: float,
+             send: Callable[[np.ndarray], None]) -> None:
+        """Send the command for ``state``; its step waits in ``_pending`` (``distance``: its
+        d^u, NaN until known)."""
+        if self.mode == RETRAINING_MODE and len(self.online.replay) < self.settings.random_steps:
+            action = self._random_actions.uniform(self._action_low, self._action_high)
+        else:
+            action = self.online.act(obs, deterministic=self.mode == TASK_MODE).astype(np.float64)
+            np.clip(action, self._action_low, self._action_high, out=action)
+        self._pending = _Pending(state, obs, action, in_distribution, distance, self.mode)
+        send(action)
+
+    def _update_mode(self, state: RobotState, in_distribution: bool, distance: float) -> bool:
+        """Automatic switches; True when a retraining episode starts at this state."""
+        if self.mode == TASK_MODE:
+            threshold = self.detector.settings.threshold
+            if distance < threshold:
+                self._below_count += 1
+                if self._below_count >= REARM_STATES:
+                    self.auto_armed = True
+            else:
+                self._below_count = 0
+            if self.detector.update(distance) and self.auto_armed:
+                why = (f"d^u {distance:.3f} (smoothed {self.detector.smoothed:.3f}) above {threshold:g} for "
+                       f"{self.detector.settings.confirm_states} states, at the state stamped "
+                       f"{state.stamp_ns * 1e-9:.3f} s")
+                if self.settings.retraining_enabled:
+                    self.set_mode(RETRAINING_MODE, why)
+                    self._start_episode(in_distribution)  # the retraining episode starts here
+                    return True
+                self._warn(f"{why}, retraining_enabled is false")
+            return False
+        settings = self.settings
+        inside = distance < settings.own_criterion_epsilon if settings.criterion == "own" else in_distribution
+        if not inside:
+            self._in_since_ns = None
+            return False
+        if self._in_since_ns is None:
+            self._in_since_ns = state.stamp_ns
+        elif settings.in_distribution_exit_s > 0 and (
+                (state.stamp_ns - self._in_since_ns) * 1e-9 >= settings.in_distribution_exit_s):
+            self.set_mode(TASK_MODE, f"in-distribution ({settings.criterion} criterion) for "
+                                     f"{(state.stamp_ns - self._in_since_ns) * 1e-9:.1f} s")
+        return False
+
+    # --- episodes and transitions --------------------------------------------------------
+    def _start_episode(self, in_distribution: bool) -> None:
+        self._new_episode = False
+        self._pending = None
+        self.episode_steps = 0
+        self.episode_return = 0.0
+        self._been_in_distribution = in_distribution
+        self._episode_start_mode = self.mode
+        self._first_in_distribution = (0, time.time()) if in_distribution else None
+        self._switch_to_task = None
+
+    def _complete_step(self, state: RobotState, in_distribution: bool
+                       ) -> tuple[bool, bool, tuple[_Pending, float] | None]:
+        """Episode bookkeeping of the step that ended in ``state``; the step and its task
+        reward when its transition is to be stored (taken and completed in retraining)."""
+        pending, self._pending = self._pending, None
+        # Retraining is the OOD task: its r^e pays the alive bonus on every step.
+        task_reward = self.task.task_reward(pending.state.qpos, state.qpos, state.qvel, pending.action,
+                                            ood_task=self.mode == RETRAINING_MODE)
+        self.episode_steps += 1
+        self.total_steps += 1
+        self.episode_return += task_reward if in_distribution else 0.0  # OOD states score 0
+        if in_distribution and self._first_in_distribution is None:
+            self._first_in_distribution = (self.episode_steps, time.time())
+        # The OOD task's rule (sim_bridge.envs): leaving the distribution again ends the episode.
+        episodic = self.settings.episodic
+        terminated = (episodic and self.mode == RETRAINING_MODE
+                      and self._been_in_distribution and not in_distribution)
+        self._been_in_distribution |= in_distribution
+        truncated = episodic and not terminated and self.episode_steps >= self.settings.max_episode_steps
+        stored = pending.mode == RETRAINING_MODE and self.mode == RETRAINING_MODE
+        return terminated, truncated, (pending, task_reward) if stored else None
+
+    def _store(self, completed: tuple[_Pending, float] | None, next_obs: np.ndarray, terminated: bool,
+               next_distance: float) -> None:
+        """Store the transition of ``completed`` ending in ``next_obs`` (nothing for None)."""
+        if completed is None:
+            return
+        pending, task_reward = completed
+        try:
+            self.online.add_transition(pending.obs, pending.action, next_obs, task_reward, terminated,
+                                       pending.in_distribution, pending.uncertainty, next_distance)
+            self.counts["transitions"] += 1
+        except ValueError as error:
+            self.counts["store_errors"] += 1
+            self._warn(f"transition not stored: {error}")
+
+    def _end_episode(self, terminated: bool) -> None:
+        self.counts["episodes"] += 1
+        self.counts["terminations" if terminated else "truncations"] += 1
+        self.last_episode_return = self.episode_return
+        self._info(f"episode {self.counts['episodes']} ({self.mode}) "
+                   f"{'terminated' if terminated else 'truncated'} after {self.episode_steps} steps, "
+                   f"return {self.episode_return:.1f}")
+        self._log_episode("terminated" if terminated else "truncated")
+        self._pending = None
+        self._new_episode = True
+
+    def _log_episode(self, end: str) -> None:
+        self._episode_index += 1
+        if self._episode_log is None:
+            return
+        first_step, first_wall = self._first_in_distribution or (-1, math.nan)
+        switch_step, switch_wall = self._switch_to_task or (-1, math.nan)
+        stamp_s = self.last_state.stamp_ns * 1e-9 if self.last_state is not None else math.nan
+        record = EpisodeRecord(
+            episode=self._episode_index, start_mode=self._episode_start_mode, end_mode=self.mode, end=end,
+            steps=self.episode_steps, episode_return=self.episode_return, total_steps=self.total_steps,
+            stamp_s=stamp_s, wall_time=time.time(), first_in_distribution_step=first_step,
+            first_in_distribution_wall_time=first_wall, switch_to_task_step=switch_step,
+            switch_to_task_wall_time=switch_wall, updates=self.online.agent.learner.updates)
+        try:
+            self._episode_log.append(record)
+        except OSError as error:
+            self._warn(f"episode_log: row not written: {error!r}")

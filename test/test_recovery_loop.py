@@ -1,0 +1,225 @@
+"""RecoveryLoop (sero_ros.runtime.recovery), the per-state logic policy_node drives, without ROS:
+the mode machine, the study's episode rules and the transitions it stores, on hand-made
+states and d^u sequences. The task and the learner are the real ones; d^u comes from a
+script, so that each case says exactly which states are OOD."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sero_ros.core.agent import Agent, AgentSpec
+from sero_ros.core.detection import DetectionSettings, OodDetector
+from sero_ros.core.learner import method_config
+from sero_ros.core.online import OnlineLearner
+from sero_ros.core.replay import ReplayBuffer
+from sero_ros.runtime.episode_log import EpisodeLog, read_episode_log
+from sero_ros.runtime.recovery import (REARM_STATES, RETRAINING_MODE, TASK_MODE, LoopSettings, RecoveryLoop,
+                                       RobotState)
+from sero_ros.tasks import get_task
+
+TASK = get_task("half_cheetah")
+SPEC = TASK.spec
+DT_NS = 50_000_000
+UPRIGHT = np.zeros(9)
+FLIPPED = np.zeros(9)
+FLIPPED[2] = math.pi   # rooty: on its back, out of distribution
+
+
+class ScriptedDistance:
+    """Stands in for the MC-dropout estimator: the next d^u of a script per call."""
+
+    def __init__(self) -> None:
+        self.script: list[float] = []
+        self.nonfinite_distances = 0
+        self.seen: list[np.ndarray] = []
+
+    def state_distance(self, obs: torch.Tensor) -> float:
+        self.seen.append(obs.numpy().copy())
+        return self.script.pop(0)
+
+
+class Driver:
+    """Feeds states with stamps one dt apart and keeps what the loop sent."""
+
+    def __init__(self, tmp_path=None, detection: DetectionSettings = DetectionSettings(0.5, 3, 1, 0.05),
+                 **settings) -> None:
+        torch.manual_seed(0)
+        agent = Agent(AgentSpec(SPEC.name, SPEC.obs_size, SPEC.action_size, hidden_size=32, mc_samples=4),
+                      method_config("sac", 0.0, 0.0, batch_size=16), sigma_max=torch.ones(32))
+        agent.begin_retraining(method_config("sero-oc", 3.0, 0.5, batch_size=16))
+        self.online = OnlineLearner(agent, ReplayBuffer(SPEC.obs_size, SPEC.action_size, 1000), learning_starts=16)
+        self.distance = ScriptedDistance()
+        self.switches: list[tuple[str, str, str]] = []
+        self.log_path = tmp_path / "episodes.csv" if tmp_path else None
+        self.loop = RecoveryLoop(
+            TASK, self.online, self.distance, OodDetector(detection),
+            LoopSettings(**{"own_criterion_epsilon": 0.4, "in_distribution_exit_s": 0.5, **settings}),
+            action_low=-np.ones(SPEC.action_size), action_high=np.ones(SPEC.action_size), seed=7,
+            episode_log=EpisodeLog(self.log_path) if self.log_path else None,
+            on_switch=lambda *switch: self.switches.append(switch))
+        self.stamp_ns = 0
+        self.sent: list[np.ndarray] = []
+
+    def state(self, qpos: np.ndarray, advance: bool = True) -> RobotState:
+        if advance:
+            self.stamp_ns += DT_NS
+        return RobotState(qpos.copy(), np.zeros(9), self.stamp_ns)
+
+    def feed(self, qpos: np.ndarray, distance: float, advance: bool = True):
+        self.distance.script.append(distance)
+        return self.loop.step(self.state(qpos, advance), self.sent.append)
+
+    def run(self, qpos: np.ndarray, distances: list[float]) -> list:
+        return [self.feed(qpos, d) for d in distances]
+
+
+def test_a_spike_never_switches_and_a_sustained_rise_switches_after_the_confirm_states() -> None:
+    driver = Driver()
+    driver.run(UPRIGHT, [0.1, 0.9, 0.1, 0.9, 0.9, 0.1])   # never three in a row
+    assert driver.loop.mode == TASK_MODE and driver.switches == []
+    driver.run(FLIPPED, [0.9, 0.9])
+    assert driver.loop.mode == TASK_MODE
+    driver.feed(FLIPPED, 0.9)   # the third in a row
+    assert driver.loop.mode == RETRAINING_MODE
+    assert driver.switches[0][:2] == (TASK_MODE, RETRAINING_MODE) and "above 0.5 for 3 states" in driver.switches[0][2]
+    assert len(driver.sent) == 9   # every state was answered, the switching one too
+
+
+def test_retraining_stores_each_transition_with_the_d_u_of_exactly_its_states() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    distances = [0.8, 0.7, 0.6, 0.5]
+    driver.run(FLIPPED, distances)
+    replay = driver.online.replay
+    assert len(replay) == 3 and driver.loop.counts["transitions"] == 3
+    batch = replay.state_dict()
+    assert np.allclose(batch["uncertainty"][:3], distances[:3])
+    assert np.allclose(batch["next_uncertainty"][:3], distances[1:])
+    assert np.allclose(batch["obs"][1], driver.distance.seen[1]) and np.allclose(batch["next_obs"][0], batch["obs"][1])
+    assert np.allclose(batch["action"][:3], np.stack(driver.sent[:3]))
+    assert not batch["in_distribution"][:3].any() and not batch["terminated"][:3].any()
+
+
+def test_back_to_task_after_exit_s_of_robot_time_by_the_criterion() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    # Own criterion: d^u < 0.4. Upright but d^u 0.45 does not count; 0.3 from the 3rd state on.
+    driver.run(UPRIGHT, [0.45, 0.45] + [0.3] * 10)   # exit_s 0.5 s = 10 states of 0.05 s after the first
+    assert driver.loop.mode == RETRAINING_MODE
+    driver.feed(UPRIGHT, 0.3)
+    assert driver.loop.mode == TASK_MODE and "own criterion" in driver.switches[-1][2]
+    # The explicit criterion: the task's predicate, whatever d^u says.
+    explicit = Driver(criterion="explicit")
+    explicit.loop.set_mode(RETRAINING_MODE, "test")
+    explicit.run(UPRIGHT, [0.9] * 11)
+    assert explicit.loop.mode == TASK_MODE
+
+
+def test_the_ood_task_terminates_on_leaving_the_distribution_again_and_task_mode_does_not() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(FLIPPED, [1.0, 1.0])
+    driver.feed(UPRIGHT, 0.5)     # got up ...
+    result = driver.feed(FLIPPED, 1.0)   # ... and fell again
+    assert result.episode_over and result.terminated and len(driver.sent) == 3   # no command for it
+    assert driver.online.replay.state_dict()["terminated"][len(driver.online.replay) - 1]
+    assert driver.loop.counts["terminations"] == 1
+    task = Driver(detection=DetectionSettings(0.99, 3, 1, 0.05))   # the rule never fires here
+    task.feed(UPRIGHT, 0.1)
+    assert not any(r.episode_over for r in task.run(FLIPPED, [0.9] * 5))   # task mode: no termination
+
+
+def test_the_time_limit_truncates_and_the_next_state_starts_a_new_episode() -> None:
+    driver = Driver(max_episode_steps=5)
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    results = driver.run(FLIPPED, [1.0] * 6)
+    assert results[-1].episode_over and not results[-1].terminated
+    assert driver.loop.counts["truncations"] == 1 and driver.loop.last_episode_return == 0.0
+    driver.feed(FLIPPED, 1.0)   # the reset's state: a new episode, nothing across the gap
+    assert driver.loop.episode_steps == 0 and len(driver.online.replay) == 5
+
+
+def test_after_an_operator_task_the_switch_rearms_only_below_the_threshold() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "service")
+    driver.loop.set_mode(TASK_MODE, "service")
+    driver.loop.disarm("asked for task mode")
+    driver.run(FLIPPED, [0.9] * 6)
+    assert driver.loop.mode == TASK_MODE and not driver.loop.auto_armed
+    driver.run(UPRIGHT, [0.1] * (REARM_STATES - 1))
+    assert not driver.loop.auto_armed
+    driver.feed(UPRIGHT, 0.1)
+    assert driver.loop.auto_armed
+    driver.run(FLIPPED, [0.9] * 3)
+    assert driver.loop.mode == RETRAINING_MODE
+
+
+def test_a_jump_and_a_stamp_going_back_store_no_transition() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(FLIPPED, [1.0, 1.0])
+    moved = FLIPPED.copy()
+    moved[0] = 3.0
+    driver.feed(moved, 1.0, advance=False)   # the same stamp, other numbers
+    assert len(driver.online.replay) == 1
+    driver.stamp_ns -= 10 * DT_NS   # the clock went back
+    driver.feed(FLIPPED, 1.0)
+    assert len(driver.online.replay) == 1 and driver.loop.counts["stamps_back"] == 1
+    driver.feed(FLIPPED, 1.0)
+    assert len(driver.online.replay) == 2
+
+
+def test_a_bad_state_is_refused_gets_no_command_and_breaks_the_transition() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.feed(FLIPPED, 1.0)
+    bad = FLIPPED.copy()
+    bad[4] = math.nan
+    result = driver.loop.step(driver.state(bad), driver.sent.append)
+    assert result.rejected is not None and "finite" in result.rejected and len(driver.sent) == 1
+    driver.feed(FLIPPED, 1.0)
+    assert len(driver.online.replay) == 0   # nothing across the refused state
+
+
+def test_random_steps_act_uniformly_from_the_seed_then_the_policy() -> None:
+    driver = Driver(random_steps=3)
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(FLIPPED, [1.0] * 5)
+    expected = np.random.default_rng(7).uniform(-np.ones(SPEC.action_size), np.ones(SPEC.action_size), (4, 6))
+    # Real time (no sync_updates): a command goes out before the transition that ended in its
+    # state is stored, so the state after the 3rd random transition still finds 2 in the buffer.
+    assert np.allclose(np.stack(driver.sent[:4]), expected)
+    assert len(driver.online.replay) == 4
+    assert not np.allclose(driver.sent[4], np.random.default_rng(7).uniform(-1, 1, (5, 6))[4])
+
+
+def test_the_episode_log_records_the_cut_episode_and_the_switch_back(tmp_path) -> None:
+    driver = Driver(tmp_path)
+    driver.run(UPRIGHT, [0.1] * 4)
+    driver.run(FLIPPED, [0.9] * 3)         # detected at the 7th state: the task episode is cut
+    driver.run(FLIPPED, [0.9] * 2)
+    driver.run(UPRIGHT, [0.3] * 12)        # up, and back in task 10 states later
+    assert driver.loop.mode == TASK_MODE
+    driver.loop.settings.max_episode_steps = driver.loop.episode_steps + 1
+    assert driver.feed(UPRIGHT, 0.1).episode_over
+    cut, back = read_episode_log(driver.log_path)
+    assert (cut.start_mode, cut.end_mode, cut.end, cut.steps) == (TASK_MODE, TASK_MODE, "switched", 6)
+    assert cut.first_in_distribution_step == 0 and cut.total_steps == 6
+    assert (back.start_mode, back.end_mode, back.end) == (RETRAINING_MODE, TASK_MODE, "truncated")
+    assert back.first_in_distribution_step == 3 and back.switch_to_task_step == 13
+    assert back.total_steps == 6 + back.steps and back.stamp_s == pytest.approx(driver.stamp_ns * 1e-9)
+
+
+def test_stale_input_drops_the_episode_with_a_row_and_no_transition_across_the_gap(tmp_path) -> None:
+    driver = Driver(tmp_path)
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(FLIPPED, [1.0] * 4)
+    driver.loop.drop_episode()
+    driver.loop.drop_episode()   # nothing in progress: no second row
+    driver.run(FLIPPED, [1.0] * 2)
+    assert len(driver.online.replay) == 3 + 1 and driver.loop.episode_steps == 1
+    (dropped,) = read_episode_log(driver.log_path)
+    assert (dropped.end, dropped.steps, dropped.total_steps) == ("dropped", 3, 3)
