@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, Task, get_task
+from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, OodEpisode, Task, get_task
 from sim_bridge.simulation import Simulation
 
 VARIANTS: tuple[str, ...] = ("normal", "ood")
@@ -64,7 +64,7 @@ class SeROEnv(gym.Env[np.ndarray, np.ndarray]):
         self.action_space = spaces.Box(self.sim.action_low.astype(np.float32),
                                        self.sim.action_high.astype(np.float32), dtype=np.float32)
         self._steps = 0
-        self._been_in_distribution = False
+        self._ood_episode = OodEpisode(been_in_distribution=False)
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -73,7 +73,7 @@ class SeROEnv(gym.Env[np.ndarray, np.ndarray]):
         self._steps = 0
         qpos, qvel = self.sim.qpos, self.sim.qvel
         in_distribution = self.task.is_in_distribution(qpos, qvel)
-        self._been_in_distribution = in_distribution
+        self._ood_episode = OodEpisode(been_in_distribution=in_distribution)
         return self.task.observation(qpos, qvel), self._info(qpos, 0.0, in_distribution)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -86,9 +86,7 @@ class SeROEnv(gym.Env[np.ndarray, np.ndarray]):
         if self.variant == "normal":
             reward, terminated = task_reward, not in_distribution
         else:
-            reward = task_reward if in_distribution else 0.0
-            terminated = self._been_in_distribution and not in_distribution
-            self._been_in_distribution |= in_distribution
+            reward, terminated = self._ood_episode.step(task_reward, in_distribution)
         truncated = self._steps >= EPISODE_STEPS
         return (self.task.observation(qpos, qvel), reward, terminated, truncated,
                 self._info(qpos, task_reward, in_distribution))

@@ -426,6 +426,7 @@ def test_unstamped_states_are_answered_and_learned_from(ros_domain, launch, chec
                     learning_starts=100_000, save_on_shutdown=False, diagnostics_period_s=0.25)
     sim = Simulation(TASK.spec)
     still, _ = state_messages(sim, to_stamp(0.0))
+    client.publisher(JointState, "/joint_states", timeout=START_TIMEOUT)   # the node is up (slow under load)
     for _ in range(int(START_TIMEOUT / 0.5)):    # the first states may go out before matching
         client.publish(JointState, "/joint_states", still)
         try:

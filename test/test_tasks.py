@@ -240,3 +240,13 @@ def test_half_cheetah_turned_over_backwards_counts_as_back_once_upright() -> Non
     qpos = np.zeros(9)
     qpos[2] = -2 * np.pi + 0.05
     assert cheetah.is_in_distribution(qpos, np.zeros(9))
+
+
+def test_ood_episode_scores_in_distribution_states_and_terminates_on_leaving_again() -> None:
+    from sero_ros.tasks import OodEpisode
+
+    episode = OodEpisode(been_in_distribution=False)   # spawned out of distribution
+    assert episode.step(5.0, False) == (0.0, False)     # OOD states score 0, lying is no termination
+    assert episode.step(2.0, True) == (2.0, False)      # up: scored
+    assert episode.step(3.0, False) == (0.0, True)      # down again: the episode ends
+    assert OodEpisode(been_in_distribution=True).step(1.0, False) == (0.0, True)

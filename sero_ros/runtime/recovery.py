@@ -20,7 +20,7 @@ from sero_ros.core.detection import OodDetector
 from sero_ros.runtime.episode_log import EpisodeLog, EpisodeRecord
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.uncertainty import UncertaintyEstimator
-from sero_ros.tasks.base import Task
+from sero_ros.tasks.base import OodEpisode, Task
 
 TASK_MODE, RETRAINING_MODE = "task", "retraining"
 MODES = (TASK_MODE, RETRAINING_MODE)
@@ -127,7 +127,7 @@ class RecoveryLoop:
         self.episode_steps = 0
         self.episode_return = 0.0
         self.last_episode_return = math.nan
-        self._been_in_distribution = False
+        self._ood_episode = OodEpisode(been_in_distribution=False)
         self._episode_start_mode = TASK_MODE
         self._first_in_distribution: tuple[int, float] | None = None   # (step, unix time)
         self._switch_to_task: tuple[int, float] | None = None          # (step, unix time)
@@ -312,7 +312,7 @@ class RecoveryLoop:
         self._pending = None
         self.episode_steps = 0
         self.episode_return = 0.0
-        self._been_in_distribution = in_distribution
+        self._ood_episode = OodEpisode(been_in_distribution=in_distribution)
         self._episode_start_mode = self.mode
         self._first_in_distribution = (0, time.time()) if in_distribution else None
         self._switch_to_task = None
@@ -327,14 +327,14 @@ class RecoveryLoop:
                                             ood_task=self.mode == RETRAINING_MODE)
         self.episode_steps += 1
         self.total_steps += 1
-        self.episode_return += task_reward if in_distribution else 0.0  # OOD states score 0
+        # The OOD task's rules score the episode in both modes; only retraining terminates by them
+        # (in task mode a robot that falls is not reset away: noticing it is the loop's job).
+        score, leaves_again = self._ood_episode.step(task_reward, in_distribution)
+        self.episode_return += score
         if in_distribution and self._first_in_distribution is None:
             self._first_in_distribution = (self.episode_steps, time.time())
-        # The OOD task's rule (sim_bridge.envs): leaving the distribution again ends the episode.
         episodic = self.settings.episodic
-        terminated = (episodic and self.mode == RETRAINING_MODE
-                      and self._been_in_distribution and not in_distribution)
-        self._been_in_distribution |= in_distribution
+        terminated = episodic and self.mode == RETRAINING_MODE and leaves_again
         truncated = episodic and not terminated and self.episode_steps >= self.settings.max_episode_steps
         stored = pending.mode == RETRAINING_MODE and self.mode == RETRAINING_MODE
         return terminated, truncated, (pending, task_reward) if stored else None

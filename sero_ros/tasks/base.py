@@ -17,6 +17,24 @@ EPISODE_STEPS = 1000
 """Time limit of every task's episode (a truncation, not a termination)."""
 
 
+@dataclass
+class OodEpisode:
+    """The study's OOD-task episode rules, for one episode: r^e counts only in-distribution
+    states (OOD states score 0), and a robot that has been in-distribution in the episode and
+    leaves again ends it (a termination). The gymnasium OOD envs and policy_node's retraining
+    (sero_ros.runtime.recovery) both follow them through this class."""
+
+    been_in_distribution: bool
+    """Whether the episode's states so far (its first included) were ever in-distribution."""
+
+    def step(self, task_reward: float, in_distribution: bool) -> tuple[float, bool]:
+        """The reward of a step that ended in a state ``in_distribution`` or not, and
+        whether it terminates the episode."""
+        terminated = self.been_in_distribution and not in_distribution
+        self.been_in_distribution |= in_distribution
+        return (task_reward if in_distribution else 0.0), terminated
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     """Static facts about a robot task."""
