@@ -85,8 +85,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sero_ros.resources import (MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, parameter_arguments, params_file,
-                                shipped_checkpoint)
+from sero_ros.nodes.parameters import POLICY_NODE, by_name, node_arguments
+from sero_ros.resources import MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, params_file, shipped_checkpoint
 from sero_ros.tasks import get_task
 
 SIM_STATUS, POLICY_STATUS = "sim_bridge: simulation", "policy_node: control"
@@ -120,6 +120,9 @@ class BenchError(RuntimeError):
     """The bench could not measure (a node died, nothing moved): the message says why."""
 
 
+_POLICY = by_name(POLICY_NODE)
+
+
 @dataclass
 class BenchRosOptions:
     task: str = "half_cheetah"
@@ -136,11 +139,12 @@ class BenchRosOptions:
     """Phase (a): policy_node holds each new state until its learner has caught up
     (``sync_updates``), so the ROS side does exactly ``updates_per_step``. False: the
     learner runs free and falls behind when it cannot keep up."""
-    batch_size: int = 256
-    learning_starts: int = 256
-    mc_samples: int = 30
+    # policy_node's defaults (its parameter table), but a smaller buffer: a bench runs minutes.
+    batch_size: int = _POLICY["batch_size"].default
+    learning_starts: int = _POLICY["learning_starts"].default
+    mc_samples: int = _POLICY["mc_samples"].default
     replay_capacity: int = 100_000
-    publish_every: int = 10
+    publish_every: int = _POLICY["publish_every_updates"].default
     seed: int = 0
     phases: tuple[str, ...] = ("lockstep", "latency")
     log_dir: Path | None = None
@@ -361,7 +365,7 @@ def _arguments(task: str, sim: dict, monitor: dict, policy: dict) -> dict[str, l
     common = ["--params-file", str(params)] if params.is_file() else []
     result = {}
     for name, values in (("sim_bridge", sim), ("ood_monitor_node", monitor), ("policy_node", policy)):
-        result[name] = common + parameter_arguments({"task": task, **values})
+        result[name] = common + node_arguments(name, {"task": task, **values})
     return result
 
 

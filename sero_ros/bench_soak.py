@@ -70,6 +70,7 @@ from sero_ros.bench_ros import (POLICY_STATUS, SIM_STATUS, BenchError, BenchRosO
                                 _environment, _Graph, _learner_params, _percentiles, _quiet_domain, _round,
                                 _Stack, _use_discovery_profile, _wait_for_learning, control_periods, print_result,
                                 timed_window)
+from sero_ros.nodes.parameters import POLICY_NODE, by_name
 from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.resources import STACK_NODES
 from sero_ros.tasks import get_task
@@ -92,6 +93,9 @@ _KEYS = {
 arrival, so 30 minutes of messages cost little memory."""
 
 
+_POLICY = by_name(POLICY_NODE)
+
+
 @dataclass
 class SoakOptions:
     task: str = "half_cheetah"
@@ -100,10 +104,10 @@ class SoakOptions:
     """Default: the shipped checkpoints/<task>.safetensors (a tiny one is trained if absent)."""
     torch_threads: int = 1
     updates_per_step: float = 1.0
-    batch_size: int = 256
-    learning_starts: int = 256
-    mc_samples: int = 30
-    replay_capacity: int = 1_000_000
+    batch_size: int = _POLICY["batch_size"].default
+    learning_starts: int = _POLICY["learning_starts"].default
+    mc_samples: int = _POLICY["mc_samples"].default
+    replay_capacity: int = _POLICY["replay_capacity"].default
     """As params/*.yaml: a soak should see the buffer grow as a user's node would."""
     max_episode_steps: int | None = None
     """None: the params file's (1000)."""

@@ -27,8 +27,7 @@ from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
 from sero_ros.runtime.episode_log import EpisodeRecord, read_episode_log
-from sero_ros.resources import (MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, parameter_arguments, params_file,
-                                shipped_checkpoint)
+from sero_ros.resources import MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, params_file, shipped_checkpoint
 from sero_ros.tasks import EPISODE_STEPS, get_task
 
 STOP_TIMEOUT_S = 10.0
@@ -403,6 +402,8 @@ def _cpu_model() -> str:
 
 # --- the demo ----------------------------------------------------------------------------
 def run_demo(options: DemoOptions) -> int:
+    from sero_ros.nodes.parameters import node_arguments
+
     checkpoint = (options.checkpoint or shipped_checkpoint(options.task)).resolve()
     header = read_header(checkpoint)  # fails early, with the reason, on a bad checkpoint
     params = params_file(options.task)
@@ -428,7 +429,7 @@ def run_demo(options: DemoOptions) -> int:
         sim.update(lockstep=not options.real_time, seed=options.seed)
     common = ["--params-file", str(params)]
     parameters = {"sim_bridge": sim, "ood_monitor_node": {"checkpoint": checkpoint}, "policy_node": policy}
-    arguments = {node: common + parameter_arguments({"task": options.task, **values})
+    arguments = {node: common + node_arguments(node, {"task": options.task, **values})
                  for node, values in parameters.items()}
     status = _Status(domain_id, options.task, keep_s=KEEP_STATES_S if options.until_recovered else 0.0)
     processes: dict[str, subprocess.Popen] = {}

@@ -17,10 +17,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, OodEpisode, Task, get_task
+from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, VARIANTS, OodEpisode, Task, get_task
 from sim_bridge.simulation import Simulation
 
-VARIANTS: tuple[str, ...] = ("normal", "ood")
 _ID_SUFFIX = {"normal": "Normal", "ood": "OOD"}
 
 

@@ -43,18 +43,20 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from sero_ros.nodes.node_support import BOOL, DOUBLE, INTEGER, STRING, descriptor, run_node
+from sero_ros.nodes.node_support import declare_parameters, run_node
+from sero_ros.nodes.parameters import SIM_BRIDGE, by_name, check_choice
 from sero_ros.nodes.ros_conversions import (CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC,
                                             JOINT_STATES_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE,
                                             RESET_SERVICE, STATE_QOS, diagnostic_array,
                                             diagnostic_status, joint_state_msg, odometry_msg,
                                             answered_stamp, parse_command, stamp_nanoseconds,
                                             to_stamp)
-from sero_ros.tasks import TASK_NAMES, get_task
-from sim_bridge.envs import VARIANTS, spawn
+from sero_ros.tasks import get_task
+from sim_bridge.envs import spawn
 from sim_bridge.simulation import Simulation
 
 NODE_NAME = "sim_bridge_node"
+_PARAMETERS = by_name(SIM_BRIDGE)
 _WARN_THROTTLE_S = 1.0
 
 
@@ -76,30 +78,15 @@ class SimBridgeNode(Node):
         super().__init__("sim_bridge")
         # Registered first so it also checks the values given at startup.
         self.add_on_set_parameters_callback(self._check_parameters)
-        self._task = get_task(self.declare_parameter("task", "half_cheetah", descriptor(
-            STRING, "Robot task to simulate", read_only=True,
-            constraints=f"one of: {', '.join(TASK_NAMES)}")).value)
+        values = declare_parameters(self, SIM_BRIDGE)
+        self._task = get_task(values["task"])
         spec = self._task.spec
-        self.declare_parameter("spawn", "normal", descriptor(
-            STRING, "Initial state used at startup and by /sim/reset",
-            constraints=f"one of: {', '.join(VARIANTS)}"))
-        self._lockstep: bool = self.declare_parameter("lockstep", True, descriptor(
-            BOOL, "true: step once per state when its command arrives; false: step on a wall-clock timer",
-            read_only=True)).value
-        rate_hz: float = self.declare_parameter("rate_hz", 1.0 / spec.dt, descriptor(
-            DOUBLE, "Steps per wall-clock second when lockstep is false (default: real time, 1/dt of "
-            "the task)", read_only=True, floating_range=(0.1, 10_000.0))).value
-        seed: int = self.declare_parameter("seed", 0, descriptor(
-            INTEGER, "Seed of the spawn noise (as env.reset(seed=seed))", read_only=True,
-            integer_range=(0, 2**31 - 1))).value
-        publish_odom: bool = self.declare_parameter("publish_odom", spec.floating_base, descriptor(
-            BOOL, "Publish /odom (default: true for a floating base)", read_only=True)).value
-        republish_period_s: float = self.declare_parameter("republish_period_s", 0.5, descriptor(
-            DOUBLE, "Lockstep: republish the unchanged latest state after this many wall-clock "
-            "seconds without a step (0: never)", read_only=True, floating_range=(0.0, 60.0))).value
-        diagnostics_period_s: float = self.declare_parameter("diagnostics_period_s", 1.0, descriptor(
-            DOUBLE, "Wall-clock seconds between /diagnostics messages", read_only=True,
-            floating_range=(0.05, 60.0))).value
+        self._lockstep: bool = values["lockstep"]
+        rate_hz: float = values["rate_hz"]
+        seed: int = values["seed"]
+        publish_odom: bool = values["publish_odom"]
+        republish_period_s: float = values["republish_period_s"]
+        diagnostics_period_s: float = values["diagnostics_period_s"]
         if publish_odom and not spec.floating_base:
             raise ValueError(f"publish_odom is true but task {spec.name!r} has no floating base")
 
@@ -143,12 +130,10 @@ class SimBridgeNode(Node):
 
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        allowed = {"task": TASK_NAMES, "spawn": VARIANTS}
         for parameter in parameters:
-            if parameter.name in allowed and parameter.value not in allowed[parameter.name]:
-                return SetParametersResult(successful=False, reason=(
-                    f"{parameter.name} must be one of {', '.join(allowed[parameter.name])}, "
-                    f"got {parameter.value!r}"))
+            reason = check_choice(_PARAMETERS, parameter.name, parameter.value)
+            if reason is not None:
+                return SetParametersResult(successful=False, reason=reason)
         return SetParametersResult(successful=True)
 
     # --- commands and stepping ---------------------------------------------------------

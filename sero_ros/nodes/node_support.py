@@ -32,9 +32,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32
 
 from sero_ros.core.detection import DetectionSettings
+from sero_ros.nodes.parameters import DETECTION_FIELDS, ParameterSpec, by_name, check_choice
 from sero_ros.nodes.ros_conversions import STATE_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.runtime.recovery import RobotState
-from sero_ros.tasks import TaskSpec
+from sero_ros.tasks import TaskSpec, get_task
 
 _RCLError = rclpy_implementation.RCLError
 _UnknownROSArgsError = rclpy_implementation.UnknownROSArgsError
@@ -64,34 +65,43 @@ def descriptor(type_: int, description: str, *, read_only: bool = False, constra
             IntegerRange(from_value=int(integer_range[0]), to_value=int(integer_range[1]))])
 
 
-DETECTION_PARAMETERS = {"uncertainty_threshold": "threshold", "ood_confirm_states": "confirm_states",
-                        "ood_smoothing_states": "smoothing_states", "hysteresis": "hysteresis"}
-"""The decision rule's settings (core.detection) as both nodes name their parameters."""
+_PARAMETER_TYPES = {bool: BOOL, int: INTEGER, float: DOUBLE, str: STRING}
 
 
-def declare_detection_parameters(node: Node) -> DetectionSettings:
-    """Declare the rule's parameters (the same in ood_monitor_node and policy_node, so one
-    params-file section of values fits both) and return the settings they give."""
-    defaults = DetectionSettings()
-    node.declare_parameter("uncertainty_threshold", defaults.threshold, descriptor(
-        DOUBLE, "Decision rule: the OOD flag (and policy_node's automatic switch to retraining) rises when "
-        "the smoothed d^u is above this for ood_confirm_states states in a row", floating_range=(0.0, 1.0)))
-    node.declare_parameter("ood_confirm_states", defaults.confirm_states, descriptor(
-        INTEGER, "Decision rule: states in a row with the smoothed d^u above the threshold before the flag "
-        "rises (d^u of one state is an MC estimate: a spike must not count)", integer_range=(1, 10_000)))
-    node.declare_parameter("ood_smoothing_states", defaults.smoothing_states, descriptor(
-        INTEGER, "Decision rule: d^u is averaged over the last this many states (1: not smoothed)",
-        integer_range=(1, 10_000)))
-    node.declare_parameter("hysteresis", defaults.hysteresis, descriptor(
-        DOUBLE, "Decision rule: the flag falls when the smoothed d^u is below threshold - hysteresis",
-        floating_range=(0.0, 0.5)))
-    return DetectionSettings(**{field: node.get_parameter(name).value for name, field in DETECTION_PARAMETERS.items()})
+def declare_parameters(node: Node, parameters: tuple[ParameterSpec, ...]) -> dict[str, object]:
+    """Declare a node's parameters from its table (``nodes.parameters``), with descriptors
+    rclpy enforces (type, range, read-only); returns their values. ``task`` comes first: the
+    others' defaults may depend on the robot."""
+    values: dict[str, object] = {}
+    spec: TaskSpec | None = None
+    for parameter in parameters:
+        if spec is None and parameter.name != "task":
+            raise ValueError(f"{parameter.name}: the parameter table must start with 'task'")
+        default = parameter.default_for(spec) if spec is not None else parameter.default
+        kind = type(default)
+        value_range = parameter.value_range
+        values[parameter.name] = node.declare_parameter(parameter.name, default, descriptor(
+            _PARAMETER_TYPES[kind], parameter.description, read_only=not parameter.run_time,
+            constraints=f"one of: {', '.join(parameter.choices)}" if parameter.choices else "",
+            floating_range=value_range if kind is float else None,
+            integer_range=value_range if kind is int else None)).value
+        if parameter.name == "task":
+            reason = check_choice(by_name(parameters), "task", values["task"])
+            if reason is not None:
+                raise StartupError(reason)
+            spec = get_task(values["task"]).spec
+    return values
+
+
+def detection_settings(values: dict[str, object]) -> DetectionSettings:
+    """The decision rule the declared values give."""
+    return DetectionSettings(**{field: values[name] for name, field in DETECTION_FIELDS.items()})
 
 
 def detection_settings_with(settings: DetectionSettings, parameters) -> DetectionSettings | None:
     """``settings`` with the decision-rule parameters among ``parameters`` changed; None when
     none of them is; ValueError when the result is not a valid rule."""
-    changes = {DETECTION_PARAMETERS[p.name]: p.value for p in parameters if p.name in DETECTION_PARAMETERS}
+    changes = {DETECTION_FIELDS[p.name]: p.value for p in parameters if p.name in DETECTION_FIELDS}
     return DetectionSettings(**{**settings.as_dict(), **changes}) if changes else None
 
 

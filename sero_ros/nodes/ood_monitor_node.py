@@ -34,17 +34,18 @@ from std_msgs.msg import Bool, Float32
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
-from sero_ros.nodes.node_support import (BOOL, DOUBLE, EVERY_STATE_QOS, INTEGER, STRING,
-                                         StartupError, StateAssembler, declare_detection_parameters,
-                                         descriptor, detection_settings_with, run_node)
+from sero_ros.nodes.node_support import (EVERY_STATE_QOS, StartupError, StateAssembler, declare_parameters,
+                                         detection_settings, detection_settings_with, run_node)
+from sero_ros.nodes.parameters import OOD_MONITOR_NODE, by_name, check_choice
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
                                             diagnostic_status)
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.runtime.recovery import RobotState
-from sero_ros.tasks import TASK_NAMES, get_task
+from sero_ros.tasks import get_task
 
 NODE_NAME = "ood_monitor_node"
+_PARAMETERS = by_name(OOD_MONITOR_NODE)
 _WARN_THROTTLE_S = 2.0
 
 
@@ -52,26 +53,9 @@ class OodMonitorNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.add_on_set_parameters_callback(self._check_parameters)
-        self.declare_parameter("task", "half_cheetah", descriptor(
-            STRING, "Robot task (observation layout)", read_only=True,
-            constraints=f"one of: {', '.join(TASK_NAMES)}"))
-        self.declare_parameter("checkpoint", "", descriptor(
-            STRING, "Trained policy (.safetensors with sigma_max): pi_org of d^u ('': the shipped "
-            "checkpoints/<task>.safetensors)", read_only=True))
-        settings = declare_detection_parameters(self)
-        self.declare_parameter("mc_samples", 30, descriptor(
-            INTEGER, "MC-dropout passes per state (N)", integer_range=(2, 1000)))
-        self.declare_parameter("diagnostics_period_s", 1.0, descriptor(
-            DOUBLE, "Wall-clock seconds between /diagnostics messages", read_only=True,
-            floating_range=(0.05, 60.0)))
-        self.declare_parameter("stale_timeout_s", 2.0, descriptor(
-            DOUBLE, "No valid state for this long: the input is reported stale", read_only=True,
-            floating_range=(0.05, 600.0)))
-        self.declare_parameter("torch_threads", 1, descriptor(
-            INTEGER, "CPU threads for torch", read_only=True, integer_range=(1, 64)))
-        self.declare_parameter("publish_is_ood", True, descriptor(
-            BOOL, "Publish /sero/is_ood beside every d^u", read_only=True))
-        value = lambda name: self.get_parameter(name).value  # noqa: E731
+        values = declare_parameters(self, OOD_MONITOR_NODE)
+        settings = detection_settings(values)
+        value = values.__getitem__
 
         torch.set_num_threads(value("torch_threads"))
         self._task = get_task(value("task"))
@@ -111,9 +95,9 @@ class OodMonitorNode(Node):
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         for parameter in parameters:
-            if parameter.name == "task" and parameter.value not in TASK_NAMES:
-                return SetParametersResult(successful=False, reason=(
-                    f"task must be one of {', '.join(TASK_NAMES)}, got {parameter.value!r}"))
+            reason = check_choice(_PARAMETERS, parameter.name, parameter.value)
+            if reason is not None:
+                return SetParametersResult(successful=False, reason=reason)
         # Called for the startup values too: apply only once the node is built.
         if not hasattr(self, "_flag"):
             return SetParametersResult(successful=True)

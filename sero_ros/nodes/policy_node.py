@@ -35,31 +35,26 @@ from std_srvs.srv import SetBool, Trigger
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
 from sero_ros.core.checkpoint import remove_stale_temporaries
-from sero_ros.core.learner import CRITERIA, DIVERGENCES, method_config
+from sero_ros.core.learner import method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
-from sero_ros.nodes.node_support import (BOOL, DOUBLE, INTEGER, STRING, LatencyStats,
-                                         StartupError, StateAssembler, TopicWatch,
-                                         declare_detection_parameters, descriptor, detection_settings_with,
+from sero_ros.nodes.node_support import (LatencyStats, StartupError, StateAssembler, TopicWatch,
+                                         declare_parameters, detection_settings, detection_settings_with,
                                          run_node)
+from sero_ros.nodes.parameters import POLICY_NODE, by_name, check_choice
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
-                                            LATCHED_QOS, MODE_TOPIC, ODOM_TOPIC, RESET_SERVICE,
-                                            SAVE_SERVICE, SET_RETRAINING_SERVICE, SIM_NODE, STATE_QOS,
+                                            LATCHED_QOS, MODE_TOPIC, ODOM_TOPIC,
+                                            SAVE_SERVICE, SET_RETRAINING_SERVICE, STATE_QOS,
                                             UNCERTAINTY_TOPIC, command_msg, diagnostic_array,
                                             diagnostic_status)
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.runtime.episode_log import EpisodeLog
-from sero_ros.runtime.recovery import (MODES, RETRAINING_MODE, TASK_MODE, LoopSettings, RecoveryLoop,
-                                       RobotState)
-from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, get_task
+from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE, LoopSettings, RecoveryLoop, RobotState
+from sero_ros.tasks import get_task
 
 NODE_NAME = "policy_node"
+_PARAMETERS = by_name(POLICY_NODE)
 _WARN_THROTTLE_S = 2.0
-SAVE_EVERY_UPDATES = 10_000
-"""Default of ``save_every_updates``. Measured on this project's 2-core machine: one update
-(batch 256) 15-17 ms, one save with a full 1e6 buffer 0.5-1.5 s (HalfCheetah, 183 MB) and
-0.7-2.2 s (Ant, 272 MB); every 10 000 updates (2.5-3 min of learning) that is about 1 % of
-the learner's time, and a crash loses at most those minutes."""
 _RESEND_AFTER_S = 0.2
 """A republished state we already answered gets its command again only if that command went
 out this long ago (it was lost); a republication crossing a fresh command is left alone."""
@@ -77,8 +72,9 @@ class PolicyNode(Node):
         self._ready = False
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
-        self._declare_parameters()
-        p = lambda name: self.get_parameter(name).value  # noqa: E731
+        values = declare_parameters(self, POLICY_NODE)
+        self._detection = detection_settings(values)
+        p = values.__getitem__
 
         torch.set_num_threads(p("torch_threads"))
         torch.manual_seed(p("seed"))
@@ -196,112 +192,6 @@ class PolicyNode(Node):
             f"checkpoints go to {self._save_path}")
 
     # --- setup -------------------------------------------------------------------------
-    def _declare_parameters(self) -> None:
-        task_name = self.declare_parameter("task", "half_cheetah", descriptor(
-            STRING, "Robot task", read_only=True, constraints=f"one of: {', '.join(TASK_NAMES)}")).value
-        if task_name not in TASK_NAMES:
-            raise StartupError(f"task must be one of {', '.join(TASK_NAMES)}, got {task_name!r}")
-        spec = get_task(task_name).spec
-        declare = self.declare_parameter
-        declare("checkpoint", "", descriptor(
-            STRING, "Trained policy (.safetensors with sigma_max); pi_org of d^u ('': the shipped "
-            "checkpoints/<task>.safetensors)", read_only=True))
-        self._detection = declare_detection_parameters(self)
-        declare("own_criterion_epsilon", spec.own_criterion_epsilon, descriptor(
-            DOUBLE, "epsilon of the own criterion (criterion: own): in-distribution while d^u < epsilon, in "
-            "the reward and for leaving retraining (the study: 0.4, 0.3 for Ant)", floating_range=(0.0, 1.0)))
-        declare("retraining_enabled", True, descriptor(
-            BOOL, "Switch to retraining by itself when d^u exceeds the threshold"))
-        declare("in_distribution_exit_s", 10.0, descriptor(
-            DOUBLE, "Back to task mode after this many seconds (state stamps) continuously "
-            "in-distribution by the criterion; 0: never by itself", floating_range=(0.0, 3600.0)))
-        declare("aux_coef", spec.aux_coef, descriptor(
-            DOUBLE, "lambda: weight of the auxiliary reward -d^u(s') in OOD states",
-            floating_range=(0.0, 100.0)))
-        declare("upc_coef", spec.upc_coef, descriptor(
-            DOUBLE, "c: weight of uncertainty-aware policy consolidation (0: off)",
-            floating_range=(0.0, 100.0)))
-        declare("criterion", "own", descriptor(
-            STRING, "In-distribution criterion of the reward and of leaving retraining: own "
-            "(d^u < threshold, SeRO+OC) or explicit (the task's predicate, SeRO)",
-            constraints=f"one of: {', '.join(CRITERIA)}"))
-        declare("divergence", "sampled", descriptor(
-            STRING, "UPC divergence: sampled (-log pi(a_org|s), the study's code) or kl",
-            read_only=True, constraints=f"one of: {', '.join(DIVERGENCES)}"))
-        declare("bf16_matmuls", False, descriptor(
-            BOOL, "The learner's hidden-layer products in bfloat16 (output layers stay float32)",
-            read_only=True))
-        declare("mc_samples", 30, descriptor(
-            INTEGER, "MC-dropout passes per state for d^u (N)", read_only=True, integer_range=(2, 1000)))
-        declare("batch_size", 256, descriptor(
-            INTEGER, "Minibatch size of an update", read_only=True, integer_range=(1, 65536)))
-        declare("keep_learner_state", False, descriptor(
-            BOOL, "Retrain with the trained critic, target critic, alpha and optimiser state; false: "
-            "only the actor carries over and the rest starts fresh (alpha 1), as in the study",
-            read_only=True))
-        declare("random_steps", 0, descriptor(
-            INTEGER, "Retraining's first transitions (counted in the replay buffer) act uniformly at "
-            "random and no update runs before they are in (the study: 10000 in simulation; on a real "
-            "robot random commands are the user's choice)", read_only=True, integer_range=(0, 10_000_000)))
-        declare("learning_starts", 256, descriptor(
-            INTEGER, "Transitions in the buffer before updates start", read_only=True,
-            integer_range=(1, 10_000_000)))
-        declare("updates_per_step", 1.0, descriptor(
-            DOUBLE, "Updates per stored transition at most (the study: 1); the learner never "
-            "slows the control loop, so it may do fewer", floating_range=(0.01, 64.0)))
-        declare("sync_updates", False, descriptor(
-            BOOL, "Lock-step simulation only: in retraining, hold each new state until the learner has "
-            "done updates_per_step updates per stored transition (the study's retraining phase over "
-            "ROS, at the learner's pace); never on a real robot", read_only=True))
-        declare("publish_every_updates", 10, descriptor(
-            INTEGER, "Updates between two swaps of improved weights into the acting policy",
-            read_only=True, integer_range=(1, 1_000_000)))
-        declare("replay_capacity", 1_000_000, descriptor(
-            INTEGER, "Replay buffer capacity (transitions)", read_only=True, integer_range=(1000, 50_000_000)))
-        declare("reset_service", RESET_SERVICE, descriptor(
-            STRING, "Trigger service that resets the simulator at an episode's end; '' for a real "
-            "robot (non-episodic)", read_only=True))
-        declare("sim_node", SIM_NODE, descriptor(
-            STRING, "Simulator node whose 'spawn' parameter is set before each reset (ood in "
-            "retraining, normal in task mode); '' leaves it alone", read_only=True))
-        declare("max_episode_steps", EPISODE_STEPS, descriptor(
-            INTEGER, "Time limit of an episode (a truncation)", read_only=True, integer_range=(1, 10_000_000)))
-        declare("reset_timeout_s", 5.0, descriptor(
-            DOUBLE, "Retry a reset that got no answer within this time", read_only=True,
-            floating_range=(0.1, 600.0)))
-        declare("stale_timeout_s", 2.0, descriptor(
-            DOUBLE, "No valid state for this long: zero command, transition dropped, learning "
-            "pauses", read_only=True, floating_range=(0.05, 600.0)))
-        declare("save_path", "", descriptor(
-            STRING, "Where /sero/save_checkpoint writes ('': $ROS_HOME/sero/<task>_retrained.safetensors)",
-            read_only=True))
-        declare("episode_log", "", descriptor(
-            STRING, "CSV file that gets one row per episode (mode, steps, return, first in-distribution "
-            "state, switch to task; runtime.episode_log), appended to; '': none", read_only=True))
-        declare("save_replay", True, descriptor(
-            BOOL, "Include the replay buffer in saved checkpoints", read_only=True))
-        declare("save_on_shutdown", True, descriptor(
-            BOOL, "Save on shutdown when learning happened since the last save", read_only=True))
-        declare("save_every_updates", SAVE_EVERY_UPDATES, descriptor(
-            INTEGER, "Also save every this many updates (0: only on request and shutdown); a save "
-            "of a full 1e6-transition buffer takes 0.5-2 s, about 1 % of the learner's time at the default",
-            read_only=True, integer_range=(0, 1_000_000_000)))
-        declare("resume", False, descriptor(
-            BOOL, "Start from save_path (learner state and replay buffer) when it exists", read_only=True))
-        declare("initial_mode", TASK_MODE, descriptor(
-            STRING, "Mode at startup", read_only=True, constraints=f"one of: {', '.join(MODES)}"))
-        declare("seed", 0, descriptor(
-            INTEGER, "Seed of torch and of replay sampling", read_only=True, integer_range=(0, 2**31 - 1)))
-        declare("diagnostics_period_s", 1.0, descriptor(
-            DOUBLE, "Wall-clock seconds between /diagnostics messages", read_only=True,
-            floating_range=(0.05, 60.0)))
-        declare("learner_nice", 10, descriptor(
-            INTEGER, "Scheduling priority of the learner thread below the control thread (Linux "
-            "nice levels; 0: the same; not used with sync_updates)", read_only=True, integer_range=(0, 19)))
-        declare("torch_threads", 1, descriptor(
-            INTEGER, "CPU threads of torch (control and learner threads share them)", read_only=True,
-            integer_range=(1, 64)))
-
     def _load_agent(self, p) -> tuple[Agent, str]:
         spec = self._task.spec
         mc_samples = p("mc_samples")
@@ -321,13 +211,10 @@ class PolicyNode(Node):
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         """Validation beyond the descriptors' types and ranges; changes nothing."""
-        choices = {"task": TASK_NAMES, "criterion": CRITERIA, "divergence": DIVERGENCES,
-                   "initial_mode": MODES}
         for parameter in parameters:
-            allowed = choices.get(parameter.name)
-            if allowed is not None and parameter.value not in allowed:
-                return SetParametersResult(successful=False, reason=(
-                    f"{parameter.name} must be one of {', '.join(allowed)}, got {parameter.value!r}"))
+            reason = check_choice(_PARAMETERS, parameter.name, parameter.value)
+            if reason is not None:
+                return SetParametersResult(successful=False, reason=reason)
         if self._ready:
             try:
                 detection_settings_with(self._loop.detector.settings, parameters)

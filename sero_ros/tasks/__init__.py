@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from sero_ros.tasks.ant import Ant
-from sero_ros.tasks.base import EPISODE_STEPS, OodEpisode, Task, TaskSpec
+from sero_ros.tasks.base import EPISODE_STEPS, VARIANTS, OodEpisode, Task, TaskSpec
 from sero_ros.tasks.half_cheetah import HalfCheetah
 from sero_ros.tasks.hopper import Hopper
 from sero_ros.tasks.walker2d import Walker2d
@@ -22,4 +22,4 @@ def get_task(name: str) -> Task:
 
 
 __all__ = ["EPISODE_STEPS", "TASK_NAMES", "Ant", "HalfCheetah", "Hopper", "OodEpisode", "Task", "TaskSpec",
-           "Walker2d", "get_task"]
+           "VARIANTS", "Walker2d", "get_task"]

@@ -15,6 +15,8 @@ import numpy as np
 
 EPISODE_STEPS = 1000
 """Time limit of every task's episode (a truncation, not a termination)."""
+VARIANTS: tuple[str, ...] = ("normal", "ood")
+"""The two tasks of each robot: the Normal task and the OOD task (their spawns)."""
 
 
 @dataclass

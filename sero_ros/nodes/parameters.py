@@ -1,0 +1,203 @@
+"""The ROS parameters of the three nodes: one typed table each (name, default, range, choices,
+run-time or not, description). The nodes declare their descriptors from it
+(``node_support.declare_parameters``), the README's parameter tables are checked against it
+(test/test_parameters.py), and tools that start nodes check their overrides against it.
+A default that depends on the robot is a function of its TaskSpec."""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from sero_ros.core.detection import DetectionSettings
+from sero_ros.core.learner import CRITERIA, DIVERGENCES
+from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
+from sero_ros.runtime.recovery import MODES, TASK_MODE
+from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, VARIANTS, TaskSpec
+
+Value = bool | int | float | str
+
+SAVE_EVERY_UPDATES = 10_000
+"""Default of ``save_every_updates``. Measured on this project's 2-core machine: one update
+(batch 256) 15-17 ms, one save with a full 1e6 buffer 0.5-1.5 s (HalfCheetah, 183 MB) and
+0.7-2.2 s (Ant, 272 MB); every 10 000 updates (2.5-3 min of learning) that is about 1 % of
+the learner's time, and a crash loses at most those minutes."""
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    name: str
+    default: Value | Callable[[TaskSpec], Value]
+    description: str
+    run_time: bool = False
+    """Changeable with ``ros2 param set`` (else read-only after start)."""
+    value_range: tuple[float, float] | None = None
+    choices: tuple[str, ...] = ()
+
+    def default_for(self, spec: TaskSpec) -> Value:
+        return self.default(spec) if callable(self.default) else self.default
+
+
+def by_name(parameters: tuple[ParameterSpec, ...]) -> dict[str, ParameterSpec]:
+    return {parameter.name: parameter for parameter in parameters}
+
+
+def check_choice(parameters: dict[str, ParameterSpec], name: str, value: object) -> str | None:
+    """Why ``value`` is not allowed for ``name`` (None: it is, or ``name`` has no choices)."""
+    spec = parameters.get(name)
+    if spec is not None and spec.choices and value not in spec.choices:
+        return f"{name} must be one of {', '.join(spec.choices)}, got {value!r}"
+    return None
+
+
+_RULE = DetectionSettings()
+TASK = ParameterSpec("task", "half_cheetah", "Robot task", choices=TASK_NAMES)
+DETECTION = (
+    ParameterSpec("uncertainty_threshold", _RULE.threshold,
+                  "Decision rule: the OOD flag (and policy_node's automatic switch to retraining) rises when "
+                  "the smoothed d^u is above this for ood_confirm_states states in a row",
+                  run_time=True, value_range=(0.0, 1.0)),
+    ParameterSpec("ood_confirm_states", _RULE.confirm_states,
+                  "Decision rule: states in a row with the smoothed d^u above the threshold before the flag "
+                  "rises (d^u of one state is an MC estimate: a spike must not count)",
+                  run_time=True, value_range=(1, 10_000)),
+    ParameterSpec("ood_smoothing_states", _RULE.smoothing_states,
+                  "Decision rule: d^u is averaged over the last this many states (1: not smoothed)",
+                  run_time=True, value_range=(1, 10_000)),
+    ParameterSpec("hysteresis", _RULE.hysteresis,
+                  "Decision rule: the flag falls when the smoothed d^u is below threshold - hysteresis",
+                  run_time=True, value_range=(0.0, 0.5)),
+)
+"""The decision rule's settings (core.detection), the same in both nodes, so that one
+params-file section of values fits both."""
+DETECTION_FIELDS = {"uncertainty_threshold": "threshold", "ood_confirm_states": "confirm_states",
+                    "ood_smoothing_states": "smoothing_states", "hysteresis": "hysteresis"}
+"""Parameter name -> DetectionSettings field."""
+CHECKPOINT = ParameterSpec("checkpoint", "", "Trained policy (.safetensors with sigma_max); pi_org of d^u "
+                                             "('': the shipped checkpoints/<task>.safetensors)")
+DIAGNOSTICS_PERIOD = ParameterSpec("diagnostics_period_s", 1.0, "Wall-clock seconds between /diagnostics messages",
+                                   value_range=(0.05, 60.0))
+TORCH_THREADS = ParameterSpec("torch_threads", 1, "CPU threads of torch", value_range=(1, 64))
+
+POLICY_NODE = (
+    TASK, CHECKPOINT, *DETECTION,
+    ParameterSpec("own_criterion_epsilon", lambda spec: spec.own_criterion_epsilon,
+                  "epsilon of the own criterion (criterion: own): in-distribution while d^u < epsilon, in the "
+                  "reward and for leaving retraining (the study: 0.4, 0.3 for Ant)",
+                  run_time=True, value_range=(0.0, 1.0)),
+    ParameterSpec("retraining_enabled", True, "Switch to retraining by itself when the decision rule says OOD",
+                  run_time=True),
+    ParameterSpec("in_distribution_exit_s", 10.0,
+                  "Back to task mode after this many seconds (state stamps) continuously in-distribution by "
+                  "the criterion; 0: never by itself", run_time=True, value_range=(0.0, 3600.0)),
+    ParameterSpec("aux_coef", lambda spec: spec.aux_coef,
+                  "lambda: weight of the auxiliary reward -d^u(s') in OOD states", run_time=True,
+                  value_range=(0.0, 100.0)),
+    ParameterSpec("upc_coef", lambda spec: spec.upc_coef,
+                  "c: weight of uncertainty-aware policy consolidation (0: off)", run_time=True,
+                  value_range=(0.0, 100.0)),
+    ParameterSpec("criterion", "own",
+                  "In-distribution criterion of the reward and of leaving retraining: own (d^u < epsilon, "
+                  "SeRO+OC) or explicit (the task's predicate, SeRO)", run_time=True, choices=CRITERIA),
+    ParameterSpec("divergence", "sampled",
+                  "UPC divergence: sampled (-log pi(a_org|s), the study's code) or kl", choices=DIVERGENCES),
+    ParameterSpec("bf16_matmuls", False,
+                  "The learner's hidden-layer products in bfloat16 (output layers stay float32)"),
+    ParameterSpec("mc_samples", 30, "MC-dropout passes per state for d^u (N)", value_range=(2, 1000)),
+    ParameterSpec("batch_size", 256, "Minibatch size of an update", value_range=(1, 65536)),
+    ParameterSpec("keep_learner_state", False,
+                  "Retrain with the trained critic, target critic, alpha and optimiser state; false: only the "
+                  "actor carries over and the rest starts fresh (alpha 1), as in the study"),
+    ParameterSpec("random_steps", 0,
+                  "Retraining's first transitions (counted in the replay buffer) act uniformly at random and "
+                  "no update runs before they are in (the study: 10000 in simulation; on a real robot random "
+                  "commands are the user's choice)", value_range=(0, 10_000_000)),
+    ParameterSpec("learning_starts", 256, "Transitions in the buffer before updates start",
+                  value_range=(1, 10_000_000)),
+    ParameterSpec("updates_per_step", 1.0,
+                  "Updates per stored transition at most (the study: 1); the learner never slows the control "
+                  "loop, so it may do fewer", run_time=True, value_range=(0.01, 64.0)),
+    ParameterSpec("sync_updates", False,
+                  "Lock-step simulation only: in retraining, hold each new state until the learner has done "
+                  "updates_per_step updates per stored transition (the study's retraining phase over ROS, at "
+                  "the learner's pace); never on a real robot"),
+    ParameterSpec("publish_every_updates", 10, "Updates between two swaps of improved weights into the acting "
+                                               "policy", value_range=(1, 1_000_000)),
+    ParameterSpec("replay_capacity", 1_000_000, "Replay buffer capacity (transitions)",
+                  value_range=(1000, 50_000_000)),
+    ParameterSpec("reset_service", RESET_SERVICE,
+                  "Trigger service that resets the simulator at an episode's end; '' for a real robot "
+                  "(non-episodic)"),
+    ParameterSpec("sim_node", SIM_NODE,
+                  "Simulator node whose 'spawn' parameter is set before each reset (ood in retraining, normal "
+                  "in task mode); '' leaves it alone"),
+    ParameterSpec("max_episode_steps", EPISODE_STEPS, "Time limit of an episode (a truncation)",
+                  value_range=(1, 10_000_000)),
+    ParameterSpec("reset_timeout_s", 5.0, "Retry a reset that got no answer within this time",
+                  value_range=(0.1, 600.0)),
+    ParameterSpec("stale_timeout_s", 2.0,
+                  "No valid state for this long: zero command, transition dropped, learning pauses",
+                  value_range=(0.05, 600.0)),
+    ParameterSpec("save_path", "",
+                  "Where /sero/save_checkpoint writes ('': $ROS_HOME/sero/<task>_retrained.safetensors)"),
+    ParameterSpec("episode_log", "",
+                  "CSV file that gets one row per episode (mode, steps, return, first in-distribution state, "
+                  "switch to task; runtime.episode_log), appended to; '': none"),
+    ParameterSpec("save_replay", True, "Include the replay buffer in saved checkpoints"),
+    ParameterSpec("save_on_shutdown", True, "Save on shutdown when learning happened since the last save"),
+    ParameterSpec("save_every_updates", SAVE_EVERY_UPDATES,
+                  "Also save every this many updates (0: only on request and shutdown); a save of a full "
+                  "1e6-transition buffer takes 0.5-2 s, about 1 % of the learner's time at the default",
+                  value_range=(0, 1_000_000_000)),
+    ParameterSpec("resume", False, "Start from save_path (learner state and replay buffer) when it exists"),
+    ParameterSpec("initial_mode", TASK_MODE, "Mode at startup", choices=MODES),
+    ParameterSpec("seed", 0, "Seed of torch, of replay sampling and of random actions", value_range=(0, 2**31 - 1)),
+    DIAGNOSTICS_PERIOD,
+    ParameterSpec("learner_nice", 10,
+                  "Scheduling priority of the learner thread below the control thread (Linux nice levels; 0: "
+                  "the same; not used with sync_updates)", value_range=(0, 19)),
+    TORCH_THREADS,
+)
+
+OOD_MONITOR_NODE = (
+    TASK, CHECKPOINT, *DETECTION,
+    ParameterSpec("mc_samples", 30, "MC-dropout passes per state (N)", run_time=True, value_range=(2, 1000)),
+    DIAGNOSTICS_PERIOD,
+    ParameterSpec("stale_timeout_s", 2.0, "No valid state for this long: the input is reported stale",
+                  value_range=(0.05, 600.0)),
+    TORCH_THREADS,
+    ParameterSpec("publish_is_ood", True, "Publish /sero/is_ood beside every d^u"),
+)
+
+SIM_BRIDGE = (
+    ParameterSpec("task", "half_cheetah", "Robot task to simulate", choices=TASK_NAMES),
+    ParameterSpec("spawn", "normal", "Initial state used at startup and by /sim/reset", run_time=True,
+                  choices=VARIANTS),
+    ParameterSpec("lockstep", True,
+                  "true: step once per state when its command arrives; false: step on a wall-clock timer"),
+    ParameterSpec("rate_hz", lambda spec: 1.0 / spec.dt,
+                  "Steps per wall-clock second when lockstep is false (default: real time, 1/dt of the task)",
+                  value_range=(0.1, 10_000.0)),
+    ParameterSpec("seed", 0, "Seed of the spawn noise (as env.reset(seed=seed))", value_range=(0, 2**31 - 1)),
+    ParameterSpec("publish_odom", lambda spec: spec.floating_base,
+                  "Publish /odom (default: true for a floating base)"),
+    ParameterSpec("republish_period_s", 0.5,
+                  "Lockstep: republish the unchanged latest state after this many wall-clock seconds without a "
+                  "step (0: never)", value_range=(0.0, 60.0)),
+    DIAGNOSTICS_PERIOD,
+)
+
+NODE_PARAMETERS: dict[str, tuple[ParameterSpec, ...]] = {
+    "policy_node": POLICY_NODE, "ood_monitor_node": OOD_MONITOR_NODE, "sim_bridge": SIM_BRIDGE}
+"""Each node's table, by node name."""
+
+
+def node_arguments(node: str, values: dict[str, object]) -> list[str]:
+    """``-p name:=value`` overrides of ``node``'s parameters for a tool that starts it (demo,
+    benches); ValueError for a name the node's table lacks, so a tool's typo fails at once."""
+    from sero_ros.resources import parameter_arguments
+
+    table = by_name(NODE_PARAMETERS[node])
+    unknown = sorted(set(values) - set(table))
+    if unknown:
+        raise ValueError(f"{node} has no parameter {', '.join(map(repr, unknown))}")
+    return parameter_arguments(values)
