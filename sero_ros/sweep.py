@@ -187,6 +187,12 @@ def _child_setup(nice: int) -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     os.nice(nice)
+    if nice:
+        # With autogroup scheduling (Linux's default) nice ranks threads only within their session's
+        # group, and the run has a session of its own: its group gets the same nice, so that the run
+        # also yields to the other sessions (a demo, a test suite) of the machine.
+        with contextlib.suppress(OSError):
+            Path("/proc/self/autogroup").write_text(f"{nice}\n")
 
 
 def _run_command(argv: list[str], log: str, cwd: str, stop_flag, nice: int = 0) -> int:

@@ -1,6 +1,8 @@
 """sero sweep: SPEC checks (no Ray), and a tiny grid through Ray with skip-on-rerun."""
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -97,3 +99,19 @@ def test_a_finished_run_asked_for_more_steps_is_not_finished(tmp_path: Path) -> 
     (out / "progress.csv").write_text("step,eval_return_mean,wall_s\n100,1.0,2.0\n")
     assert Run("r", [], out, steps=100, line=1).finished
     assert not Run("r", [], out, steps=200, line=1).finished
+
+
+def test_a_run_yields_by_its_nice_level_and_its_session_group() -> None:
+    """--nice lowers the run's priority, and with autogroup scheduling its session's group too
+    (a run is a session of its own, and nice alone ranks only within a session's group)."""
+    from sero_ros.sweep import _child_setup
+
+    probe = ("import os; print(os.nice(0)); p = '/proc/self/autogroup'; "
+             "print(open(p).read().strip() if os.path.exists(p) else 'none')")
+    child = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, start_new_session=True,
+                           preexec_fn=lambda: _child_setup(7), timeout=60)
+    nice, group = child.stdout.splitlines()
+    assert int(nice) == 7
+    autogroup = Path("/proc/sys/kernel/sched_autogroup_enabled")
+    if autogroup.exists() and autogroup.read_text().strip() == "1":
+        assert group.endswith("nice 7"), group
