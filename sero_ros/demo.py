@@ -6,7 +6,8 @@ and shows the policy noticing it and retraining, for ``duration_s``. ``--until-r
 is the long one: it measures the robot's Normal return on a first whole episode, flips it,
 and runs until the policy has switched to retraining by itself, got the robot up, gone back
 to task mode by itself and scored at least 90 % of that return on a whole task-mode episode
-(or ``max_steps`` after the flip). Its run directory then holds the node's per-episode CSV,
+(or ``max_steps`` after the flip); policy_node's ``task_return_floor``, set to that share,
+sends it back to retraining after a whole task-mode episode below it. Its run directory then holds the node's per-episode CSV,
 a PNG of it, the retrained checkpoint, a GIF of the moment the robot got up and
 ``summary.json``. Either way every node is stopped with SIGINT at the end (the policy saves
 what it learned) and the demo says where everything is.
@@ -20,6 +21,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -45,6 +47,11 @@ KEEP_STATES_S = 60.0
 
 class DemoError(Exception):
     """A demo that cannot start; the message says why."""
+
+
+_STOP = threading.Event()
+"""Set by SIGINT or SIGTERM. The demo's own loops turn it into KeyboardInterrupt between two
+callbacks: raised inside rclpy's C++ code, a KeyboardInterrupt comes out as another error."""
 
 
 @dataclass
@@ -86,7 +93,7 @@ class _Status:
         from std_msgs.msg import Float32, String
         from std_srvs.srv import Trigger
 
-        from sero_ros.nodes.node_support import StateAssembler
+        from sero_ros.nodes.node_support import EVERY_STATE_QOS, StateAssembler
         from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
                                                      MODE_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE, STATE_QOS,
                                                      UNCERTAINTY_TOPIC)
@@ -111,9 +118,10 @@ class _Status:
         if keep_s > 0:
             spec = get_task(task_name).spec
             self._assembler = StateAssembler(spec)
-            self.node.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS)
+            # Deep (200): a demo descheduled for a moment on a busy machine catches up (the GIF's frames).
+            self.node.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, EVERY_STATE_QOS)
             if spec.floating_base:
-                self.node.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS)
+                self.node.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, EVERY_STATE_QOS)
 
     def _on_mode(self, msg) -> None:
         if msg.data != self.mode:
@@ -156,6 +164,29 @@ class _Status:
         deadline = time.monotonic() + seconds
         while time.monotonic() < deadline:
             self.executor.spin_once(timeout_sec=min(0.05, max(0.0, deadline - time.monotonic())))
+            if _STOP.is_set():
+                raise KeyboardInterrupt
+
+    def set_policy_parameter(self, name: str, value: float, timeout_s: float = 10.0) -> str | None:
+        """Set one of policy_node's parameters; None when done, else why not."""
+        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+
+        client = self.node.create_client(SetParameters, "policy_node/set_parameters")
+        try:
+            if not client.wait_for_service(timeout_sec=timeout_s):
+                return f"{client.srv_name} is not available"
+            value_msg = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(value))
+            future = client.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=value_msg)]))
+            deadline = time.monotonic() + timeout_s
+            while not future.done() and time.monotonic() < deadline:
+                self.spin_for(0.05)
+            if not future.done():
+                return f"{client.srv_name} did not answer"
+            result = future.result().results[0]
+            return None if result.successful else result.reason
+        finally:
+            self.node.destroy_client(client)
 
     def push_ood(self, timeout_s: float = 5.0) -> str:
         from std_srvs.srv import Trigger
@@ -165,7 +196,7 @@ class _Status:
         future = self.push_client.call_async(Trigger.Request())
         deadline = time.monotonic() + timeout_s
         while not future.done() and time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.05)
+            self.spin_for(0.05)
         return future.result().message if future.done() else f"{self.push_client.srv_name} did not answer"
 
     def line(self, elapsed: float) -> str:
@@ -434,7 +465,9 @@ def run_demo(options: DemoOptions) -> int:
     status = _Status(domain_id, options.task, keep_s=KEEP_STATES_S if options.until_recovered else 0.0)
     processes: dict[str, subprocess.Popen] = {}
     started = time.monotonic()
-    previous_sigterm = signal.signal(signal.SIGTERM, _interrupt)   # stop the nodes as on Ctrl-C
+    # Ctrl-C and SIGTERM stop the nodes; SIGINT explicitly: a shell starts a background job ignoring it.
+    _STOP.clear()
+    previous = {signum: signal.signal(signum, _interrupt) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         for node, module in NODES:
             processes[node] = _start(node, module, arguments[node], env, out_dir)
@@ -456,14 +489,15 @@ def run_demo(options: DemoOptions) -> int:
             return _until_recovered(options, status, processes, out_dir, say, checkpoint)
         return _short_demo(options, status, processes, out_dir, say, saved_policy)
     finally:
-        signal.signal(signal.SIGTERM, previous_sigterm)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
         if processes:
             _stop(processes)
         status.close()
 
 
 def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+    _STOP.set()
 
 
 def _say_to(stream):
@@ -556,7 +590,14 @@ def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: 
             status.spin_for(0.05)
             if crashed := _crashed(processes):
                 raise _Crash(crashed)
-        say(f"sero demo: Normal return {normal_return:.1f}; flipping the robot")
+        # Upright is not yet back at the task: a whole task-mode episode below 90 % of this
+        # return sends the policy back to retraining (policy_node's task_return_floor).
+        floor = RECOVERED_SHARE * normal_return
+        refused = status.set_policy_parameter("task_return_floor", floor)
+        if refused is not None:
+            raise DemoError(f"could not set policy_node's task_return_floor: {refused}")
+        say(f"sero demo: Normal return {normal_return:.1f} (task_return_floor {floor:.1f}); flipping the robot")
+        settings["task_return_floor"] = round(floor, 3)
         # 2. The flip, at the start of the second episode.
         reply = status.push_ood()
         push = Push(parse_push_reply(reply), time.time())

@@ -223,3 +223,22 @@ def test_stale_input_drops_the_episode_with_a_row_and_no_transition_across_the_g
     assert len(driver.online.replay) == 3 + 1 and driver.loop.episode_steps == 1
     (dropped,) = read_episode_log(driver.log_path)
     assert (dropped.end, dropped.steps, dropped.total_steps) == ("dropped", 3, 3)
+
+
+def test_a_whole_task_mode_episode_below_the_floor_goes_back_to_retraining() -> None:
+    driver = Driver(max_episode_steps=4, task_return_floor=1e6)
+    driver.run(UPRIGHT, [0.1] * 4)
+    result = driver.feed(UPRIGHT, 0.1)   # the time limit: standing still returns far below the floor
+    assert result.episode_over and driver.loop.mode == RETRAINING_MODE
+    assert "below task_return_floor" in driver.switches[-1][2]
+    # Off (0), or an episode that was partly retraining, or retraining disabled: no switch.
+    for settings in ({"task_return_floor": 0.0}, {"task_return_floor": 1e6, "retraining_enabled": False}):
+        other = Driver(max_episode_steps=4, **settings)
+        other.run(UPRIGHT, [0.1] * 5)
+        assert other.loop.mode == TASK_MODE, settings
+    partly = Driver(max_episode_steps=4, task_return_floor=1e6, in_distribution_exit_s=0.05)
+    partly.loop.set_mode(RETRAINING_MODE, "test")
+    partly.run(UPRIGHT, [0.1, 0.1, 0.1])   # back in task mode within the episode
+    assert partly.loop.mode == TASK_MODE
+    partly.run(UPRIGHT, [0.1, 0.1])
+    assert partly.loop.mode == TASK_MODE

@@ -89,6 +89,10 @@ POLICY_NODE = (
     ParameterSpec("in_distribution_exit_s", 10.0,
                   "Back to task mode after this many seconds (state stamps) continuously in-distribution by "
                   "the criterion; 0: never by itself", run_time=True, value_range=(0.0, 3600.0)),
+    ParameterSpec("task_return_floor", 0.0,
+                  "A whole task-mode episode (simulator: episodic) that returns less than this switches back to "
+                  "retraining: in-distribution but not yet doing the task; 0: off", run_time=True,
+                  value_range=(0.0, 1e9)),
     ParameterSpec("aux_coef", lambda spec: spec.aux_coef,
                   "lambda: weight of the auxiliary reward -d^u(s') in OOD states", run_time=True,
                   value_range=(0.0, 100.0)),

@@ -61,6 +61,9 @@ class LoopSettings:
     """Run-time. The decision rule's flag switches to retraining by itself."""
     in_distribution_exit_s: float = 10.0
     """Run-time. Back to task after this long (state stamps) in-distribution; 0: never."""
+    task_return_floor: float = 0.0
+    """Run-time. A whole task-mode episode of full length that returns less goes back to
+    retraining (in-distribution is not yet doing the task); 0: off."""
     episodic: bool = True
     """A simulator resets episodes; False (a real robot): nothing terminates."""
     max_episode_steps: int = 1000
@@ -363,6 +366,12 @@ class RecoveryLoop:
         self._log_episode("terminated" if terminated else "truncated")
         self._pending = None
         self._new_episode = True
+        floor = self.settings.task_return_floor
+        whole = self._episode_start_mode == TASK_MODE and self.mode == TASK_MODE and self._switch_to_task is None
+        if (floor > 0 and whole and not terminated and self.episode_steps >= self.settings.max_episode_steps
+                and self.episode_return < floor and self.settings.retraining_enabled and self.auto_armed):
+            self.set_mode(RETRAINING_MODE, f"a whole task-mode episode returned {self.episode_return:.1f}, below "
+                                           f"task_return_floor {floor:g}")
 
     def _log_episode(self, end: str) -> None:
         self._episode_index += 1
