@@ -371,22 +371,24 @@ def _arguments(task: str, sim: dict, monitor: dict, policy: dict) -> dict[str, l
 
 # --- the in-process loop -----------------------------------------------------------------------
 class _InProcessLoop:
-    """policy_node's work per step without ROS: gym env (OOD variant), the same Agent and
-    OnlineLearner with its learner thread, held like policy_node with ``sync_updates``."""
+    """policy_node's work per state without ROS: the same RecoveryLoop (runtime.recovery) in
+    retraining with ``sync_updates``, its Agent and OnlineLearner with the learner thread, and
+    the simulator (sim_bridge.simulation) stepped in this process on each command."""
 
     def __init__(self, options: BenchRosOptions, checkpoint: Path):
         import torch
 
         from sero_ros.core.agent import Agent
+        from sero_ros.core.detection import OodDetector
         from sero_ros.core.learner import method_config
         from sero_ros.core.online import OnlineLearner
         from sero_ros.core.replay import ReplayBuffer
-        from sim_bridge.envs import make_env
+        from sero_ros.runtime.recovery import RETRAINING_MODE, LoopSettings, RecoveryLoop
+        from sim_bridge.simulation import Simulation
 
         torch.manual_seed(options.seed)
-        self._torch = torch
-        task = get_task(options.task)
-        spec = task.spec
+        self.task = get_task(options.task)
+        spec = self.task.spec
         self.replay = ReplayBuffer(spec.obs_size, spec.action_size, options.replay_capacity)
         agent, _ = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
                               mc_samples=options.mc_samples)
@@ -397,37 +399,40 @@ class _InProcessLoop:
             agent.begin_retraining(config)
         else:
             agent.learner.set_config(**config.as_dict())
-        self.agent = agent
-        self.estimator = agent.uncertainty_estimator()
         # As policy_node with sync_updates: its learner thread at the same priority, and a
         # new state waits until the learner has taken the updates owed before it.
         self.online = OnlineLearner(agent, self.replay, learning_starts=options.learning_starts,
                                     publish_every=options.publish_every, seed=options.seed, nice=0)
-        self.online.set_enabled(True)
+        self.sim = Simulation(spec)
+        self.loop = RecoveryLoop(
+            self.task, self.online, agent.uncertainty_estimator(), OodDetector(),
+            LoopSettings(own_criterion_epsilon=spec.own_criterion_epsilon, in_distribution_exit_s=0.0,
+                         sync_updates=True),
+            action_low=self.sim.action_low, action_high=self.sim.action_high, seed=options.seed)
+        self.loop.set_mode(RETRAINING_MODE, "bench")
         self.online.start()
-        self.env = make_env(options.task, "ood")
-        self.low, self.high = self.env.action_space.low, self.env.action_space.high
-        self.obs, info = self.env.reset(seed=options.seed)
-        self.in_distribution = info["in_distribution"]
-        self.distance = self._distance(self.obs)
+        self._spawn_rng = np.random.default_rng(options.seed)
+        self._spawn()
+        self._commands: list[np.ndarray] = []
 
-    def _distance(self, obs: np.ndarray) -> float:
-        return float(self.estimator(self._torch.as_tensor(obs)))
+    def _spawn(self) -> None:
+        from sim_bridge.envs import spawn
+
+        spawn(self.task, self.sim, "ood", self._spawn_rng)
 
     def _step(self) -> None:
-        """policy_node's control work for one state: wait for the learner, act, step, d^u of
-        the new state, store (the learner's update of it overlaps the next step)."""
-        self.online.wait_until_caught_up()
-        action = self.online.act(self.obs, deterministic=False).astype(np.float64)
-        np.clip(action, self.low, self.high, out=action)
-        next_obs, _, terminated, truncated, info = self.env.step(action)
-        next_distance = self._distance(next_obs)
-        self.online.add_transition(self.obs, action, next_obs, info["task_reward"], terminated,
-                                   self.in_distribution, self.distance, next_distance)
-        if terminated or truncated:
-            next_obs, info = self.env.reset()
-            next_distance = self._distance(next_obs)
-        self.obs, self.in_distribution, self.distance = next_obs, info["in_distribution"], next_distance
+        """One state through the loop (its d^u, its transition, held for the learner as the node
+        is), then the simulator's step on the command, or the reset that ends an episode."""
+        from sero_ros.runtime.recovery import RobotState
+
+        # Sim time runs on through a reset: the reset's state has the stamp of the episode's last
+        # one, which the loop takes as a jump (no transition), as it must.
+        state = RobotState(self.sim.qpos, self.sim.qvel, round(self.sim.time * 1e9))
+        self._commands.clear()
+        if self.loop.step(state, self._commands.append).episode_over:
+            self._spawn()
+        else:
+            self.sim.step(self._commands[0])
 
     def warm_up(self, seconds: float, updates_per_step: float, timeout_s: float) -> None:
         """Fill the buffer to ``learning_starts`` (no updates, as the node's first states),
@@ -445,7 +450,7 @@ class _InProcessLoop:
         matched); the round ends once the learner has taken the updates owed (the one in
         flight counts in the next round)."""
         self.online.updates_per_step = updates_per_step
-        before = self.online.stats()
+        before, transitions = self.online.stats(), self.loop.counts["transitions"]
         cpu, started = time.process_time(), time.perf_counter()
         steps = 0
         while time.perf_counter() - started < seconds:
@@ -455,7 +460,7 @@ class _InProcessLoop:
         after = self.online.stats()
         return {"seconds": time.perf_counter() - started, "cpu_s": time.process_time() - cpu,
                 "steps": steps, "updates": after.online_updates - before.online_updates,
-                "transitions": steps}
+                "transitions": self.loop.counts["transitions"] - transitions}
 
     def close(self) -> None:
         self.online.stop()

@@ -64,8 +64,12 @@ def test_both_sides_learned_like_for_like(result: dict) -> None:
     # between two /diagnostics messages may catch an update of the step before)
     assert result["sync_updates"] is True and result["updates_per_step_setting"] == 1.0
     assert result["ros_updates_per_step"] == pytest.approx(1.0, abs=0.1)
-    # matched (the default): the in-process loop does what the ROS learner achieved
-    assert result["inprocess_updates_per_step"] == pytest.approx(result["ros_updates_per_step"], abs=0.02)
+    # matched (the default): the in-process loop does what the ROS learner achieved, up to the
+    # update still in flight when a round ends, one per round either side
+    rounds = len(result["ratio_per_round"])
+    edge = 2 * rounds / result["inprocess_steps"]
+    assert result["inprocess_updates_per_step"] == pytest.approx(result["ros_updates_per_step"],
+                                                                 abs=max(0.02, edge))
     assert result["updates_per_step_matched"] is True
 
 
