@@ -50,8 +50,9 @@ def main() -> None:
             shutil.copyfile(run, str(STARTS["fresh (the study's)"]).format(method=method))
     normal = json.loads((RESULTS / "eval_hopper.json").read_text())["normal"]["mean"]
     figure, axes = plt.subplots(2, 2, figsize=(11, 7))
-    table = ["| method | start | steps so far | first eval > 10 % of Normal | best return | last return | "
-             "alpha at 50k / last | critic loss median, 20-60k | Q at the spawn, last |", "|---|---|---|---|---|---|---|---|---|"]
+    table = ["| method | start | steps so far | first eval > 10 % of Normal | first eval >= 90 % of Normal | "
+             "best return | last return | alpha at 50k / last | critic loss median, 20-60k | Q at the spawn, last |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for method, style in zip(METHODS, ("-", "--")):
         for (start, pattern), color in zip(STARTS.items(), ("tab:blue", "tab:red")):
             path = Path(str(pattern).format(method=method))
@@ -66,10 +67,12 @@ def main() -> None:
                 if any(v == v for v in values):
                     ax.plot(steps, values, style, color=color, label=label)
             first = next((s for s, r in zip(steps, returns) if r > 0.1 * normal), None)
+            reach = next((s for s, r in zip(steps, returns) if r >= 0.9 * normal), None)
             alpha_50k = next((number(r, "alpha") for r in data if int(r["step"]) == 50_000), float("nan"))
             losses = sorted(number(r, "critic_loss") for r in data if 20_000 <= int(r["step"]) <= 60_000)
             median_loss = losses[len(losses) // 2] if losses else float("nan")
             table.append(f"| {method} | {start} | {steps[-1] // 1000}k | {f'{first // 1000}k' if first else 'none'} | "
+                         f"{f'{reach // 1000}k' if reach else 'none'} | "
                          f"{max(returns):.0f} | {returns[-1]:.0f} | {alpha_50k:.3f} / {number(data[-1], 'alpha'):.3f} | "
                          f"{median_loss:.3g} | {number(data[-1], 'q_at_spawn'):.1f} |")
     for ax, title in zip(axes.flat, ("evaluation return (OOD states score 0)", "alpha", "critic loss", "Q at the OOD spawn")):
