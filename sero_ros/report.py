@@ -213,28 +213,26 @@ def read_eval(path: Path) -> EvalResult:
                       method if isinstance(method, str) else "", uncertainty)
 
 
-def read_calibration(path: Path) -> dict:
-    """The JSON of ``sero calibrate``, with the keys the detection table reads."""
+def read_json_with(path: Path, what: str, keys: tuple[str, ...]) -> dict:
+    """A results JSON that must hold ``keys`` (``what`` names its kind in the error)."""
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as error:
-        raise ReportError(f"{path}: not a calibration JSON ({error})") from error
-    missing = [key for key in CALIBRATE_KEYS if key not in data]
+        raise ReportError(f"{path}: not {what} ({error})") from error
+    missing = [key for key in keys if key not in data]
     if missing:
         raise ReportError(f"{path}: lacks {', '.join(missing)}")
     return data
+
+
+def read_calibration(path: Path) -> dict:
+    """The JSON of ``sero calibrate``, with the keys the detection table reads."""
+    return read_json_with(path, "a calibration JSON", CALIBRATE_KEYS)
 
 
 def read_online_recovery(path: Path) -> dict:
     """The summary of ``sero demo --until-recovered``, with the keys the online table reads."""
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        raise ReportError(f"{path}: not an online recovery JSON ({error})") from error
-    missing = [key for key in ONLINE_KEYS if key not in data]
-    if missing:
-        raise ReportError(f"{path}: lacks {', '.join(missing)}")
-    return data
+    return read_json_with(path, "an online recovery JSON", ONLINE_KEYS)
 
 
 def load_results(directory: Path) -> Results:
