@@ -280,6 +280,11 @@ class Recovery:
     """The policy's ``total_steps`` at the pushed state."""
     steps_since_push: int = 0
     switches_to_retraining: int = 0
+    retraining_steps: int = 0
+    """Control steps in retraining mode (every transition the learner could learn from)."""
+    updates: int = 0
+    """The learner's updates at the last episode (its learning rate per step: updates /
+    retraining_steps; ``updates_per_step`` is at most that setting)."""
     getting_up: EpisodeRecord | None = field(default=None, repr=False)
     """The retraining episode whose robot got up and went back to task mode (for the GIF)."""
 
@@ -303,6 +308,9 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
     push_total = result.push_total_steps = pushed.total_steps - round((pushed.stamp_s - push.stamp_s) / dt)
     since = lambda total: total - push_total  # noqa: E731
     result.steps_since_push = since(after[-1].total_steps)
+    result.updates = after[-1].updates
+    result.retraining_steps = sum(r.switch_to_task_step if r.switch_to_task_step >= 0 else r.steps
+                                  for r in after if r.start_mode == "retraining")
     back_in_task = False
     for record in after:
         if record.end == "switched":
@@ -335,7 +343,7 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
 def summary_dict(recovery: Recovery, task: str, wall_s: float, settings: dict) -> dict:
     keys = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "final_task_return",
             "normal_return", "wall_s_to_detect", "wall_s_to_in_distribution", "wall_s_to_task",
-            "steps_since_push", "switches_to_retraining")
+            "steps_since_push", "switches_to_retraining", "retraining_steps", "updates")
     summary = {"task": task, **{key: getattr(recovery, key) for key in keys}, "wall_s": round(wall_s, 1)}
     for key, value in summary.items():
         if isinstance(value, float):

@@ -84,6 +84,7 @@ def test_milestones_count_control_steps_from_the_flip() -> None:
     assert result.wall_s_to_detect == pytest.approx(0.5) and result.wall_s_to_task == pytest.approx(19.0)
     assert result.steps_since_push == 4012 - 1007 and result.switches_to_retraining == 1
     assert result.getting_up is runs[3]
+    assert result.retraining_steps == 1000 + 500   # episode 3 whole, episode 4 until its switch
 
 
 def test_not_recovered_below_ninety_percent_nor_before_back_in_task_nor_on_a_cut_episode() -> None:
