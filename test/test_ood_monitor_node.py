@@ -204,3 +204,47 @@ def test_bad_checkpoints_exit_nonzero_with_the_reason(launch, checkpoint, tmp_pa
         assert code != 0, f"{name}: exit code {code}\n{output}"
         assert cases[name][1] in output, f"{name}: the reason is not named:\n{output}"
         assert "Traceback" not in output, output
+
+
+def test_a_managed_monitor_publishes_only_while_active(ros_domain, launch, checkpoint) -> None:
+    """autostart false: the node waits unconfigured; the standard lifecycle services (as
+    `ros2 lifecycle set` calls them) configure, activate, deactivate and clean it up, and it
+    answers states only while active."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    client = ros_domain()
+    monitor = launch("sero_ros.nodes.ood_monitor_node", ros=client, task="half_cheetah",
+                     checkpoint=str(checkpoint), autostart=False)
+    distances = client.inbox(Float32, "/sero/uncertainty_distance", EVERY_STATE_QOS)
+    state = lambda: client.call(GetState, f"/{MONITOR}/get_state", timeout=START_TIMEOUT).current_state.label  # noqa: E731
+
+    def change(transition: int) -> None:
+        assert client.call(ChangeState, f"/{MONITOR}/change_state",
+                           ChangeState.Request(transition=Transition(id=transition))).success, monitor.output()
+
+    names = list(SPEC.joint_names)
+    stamp = iter(range(1, 10_000))
+
+    def published_after_a_state() -> bool:
+        before = len(distances)
+        client.publish(JointState, "/joint_states", joint_state_msg(names, np.zeros(9), np.zeros(9), None,
+                                                                    to_stamp(float(next(stamp)))))
+        try:
+            distances.wait(after=before, timeout=2.0)
+            return True
+        except TimeoutError:
+            return False
+
+    assert state() == "unconfigured"
+    change(Transition.TRANSITION_CONFIGURE)
+    assert state() == "inactive" and not published_after_a_state()
+    change(Transition.TRANSITION_ACTIVATE)
+    assert state() == "active" and published_after_a_state()
+    change(Transition.TRANSITION_DEACTIVATE)
+    assert state() == "inactive" and not published_after_a_state()
+    change(Transition.TRANSITION_CLEANUP)
+    assert state() == "unconfigured"
+    change(Transition.TRANSITION_CONFIGURE)   # and again, from scratch
+    change(Transition.TRANSITION_ACTIVATE)
+    assert published_after_a_state()

@@ -109,6 +109,32 @@ class StartupError(Exception):
     """A node cannot start (bad checkpoint, bad parameters): main exits non-zero with it."""
 
 
+def destroy_entities(node: Node, entities: list) -> None:
+    """Destroy what a managed node made in ``on_configure`` (publishers, subscriptions,
+    services, clients, timers), for ``on_cleanup``."""
+    from rclpy.client import Client
+    from rclpy.publisher import Publisher
+    from rclpy.service import Service
+    from rclpy.subscription import Subscription
+    from rclpy.timer import Timer
+
+    destroy = {Publisher: node.destroy_publisher, Subscription: node.destroy_subscription,
+               Service: node.destroy_service, Client: node.destroy_client, Timer: node.destroy_timer}
+    for entity in entities:
+        next(fn for kind, fn in destroy.items() if isinstance(entity, kind))(entity)
+    entities.clear()
+
+
+def configure_and_activate(node, configure_error: Callable[[], str | None]) -> None:
+    """``autostart`` of a managed node: configure, then activate; StartupError with the reason
+    ``configure_error()`` gives when configuring failed (main exits 1 with it, as before)."""
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+        raise StartupError(configure_error() or "configuring failed")
+    node.trigger_activate()
+
+
 def _robot_state(qpos: np.ndarray, qvel: np.ndarray, stamp_ns: int, received_ns: int) -> RobotState:
     if stamp_ns == 0:   # not stamped: the receive time stands in (the local clock when unknown)
         return RobotState(qpos, qvel, received_ns or time.time_ns(), received_ns, stamped=False)

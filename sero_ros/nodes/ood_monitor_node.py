@@ -27,15 +27,16 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.experimental import EventsExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
-from sero_ros.nodes.node_support import (EVERY_STATE_QOS, StartupError, StateAssembler, declare_parameters,
-                                         detection_settings, detection_settings_with, run_node)
+from sero_ros.nodes.node_support import (EVERY_STATE_QOS, StartupError, StateAssembler, configure_and_activate,
+                                         declare_parameters, destroy_entities, detection_settings, detection_settings_with,
+                                         run_node)
 from sero_ros.nodes.parameters import OOD_MONITOR_NODE, by_name, check_choice
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
@@ -49,14 +50,44 @@ _PARAMETERS = by_name(OOD_MONITOR_NODE)
 _WARN_THROTTLE_S = 2.0
 
 
-class OodMonitorNode(Node):
+class OodMonitorNode(LifecycleNode):
+    """A managed node: configure loads and checks the checkpoint, activate starts publishing
+    d^u, deactivate stops it, cleanup lets the checkpoint go (``autostart``: all at start)."""
+
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
         self.add_on_set_parameters_callback(self._check_parameters)
-        values = declare_parameters(self, OOD_MONITOR_NODE)
-        settings = detection_settings(values)
-        value = values.__getitem__
+        self._values = declare_parameters(self, OOD_MONITOR_NODE)
+        self._active = False
+        self._configure_error: str | None = None
+        if self._values["autostart"]:
+            configure_and_activate(self, lambda: self._configure_error)
 
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        try:
+            self._configure()
+        except (StartupError, ValueError, OSError) as error:   # ValueError: a bad checkpoint
+            self._configure_error = str(error)
+            self.get_logger().error(f"configure failed: {error}")
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        self._active = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self._active = False
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        destroy_entities(self, self._entities)
+        del self._flag, self._estimator
+        return TransitionCallbackReturn.SUCCESS
+
+    def _configure(self) -> None:
+        settings = detection_settings(self._values)
+        value = self._values.__getitem__
         torch.set_num_threads(value("torch_threads"))
         self._task = get_task(value("task"))
         spec = self._task.spec
@@ -83,11 +114,13 @@ class OodMonitorNode(Node):
         self._distance_pub = self.create_publisher(Float32, UNCERTAINTY_TOPIC, EVERY_STATE_QOS)
         self._ood_pub = self.create_publisher(Bool, IS_OOD_TOPIC, EVERY_STATE_QOS) if value("publish_is_ood") else None
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-        self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, EVERY_STATE_QOS)
+        self._entities = [self._distance_pub, self._diagnostics_pub, *([self._ood_pub] if self._ood_pub else []),
+                          self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state,
+                                                   EVERY_STATE_QOS),
+                          self.create_timer(value("diagnostics_period_s"), self._publish_diagnostics,
+                                            clock=Clock(clock_type=ClockType.STEADY_TIME))]
         if spec.floating_base:
-            self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, EVERY_STATE_QOS)
-        self.create_timer(value("diagnostics_period_s"), self._publish_diagnostics,
-                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+            self._entities.append(self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, EVERY_STATE_QOS))
         self.get_logger().info(
             f"monitoring {spec.name} with {checkpoint} ({header.method}, {header.training_steps} training "
             f"steps), N={self._estimator.n_samples}, rule {self._flag.settings}")
@@ -114,10 +147,12 @@ class OodMonitorNode(Node):
 
     # --- states ------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
-        self._take(lambda: self._assembler.on_joint_state(msg))
+        if self._active:
+            self._take(lambda: self._assembler.on_joint_state(msg))
 
     def _on_odom(self, msg: Odometry) -> None:
-        self._take(lambda: self._assembler.on_odom(msg))
+        if self._active:
+            self._take(lambda: self._assembler.on_odom(msg))
 
     def _take(self, assemble) -> None:
         try:

@@ -77,6 +77,8 @@ CHECKPOINT = ParameterSpec("checkpoint", "", "Trained policy (.safetensors with 
 DIAGNOSTICS_PERIOD = ParameterSpec("diagnostics_period_s", 1.0, "Wall-clock seconds between /diagnostics messages",
                                    value_range=(0.05, 60.0))
 TORCH_THREADS = ParameterSpec("torch_threads", 1, "CPU threads of torch", value_range=(1, 64))
+AUTOSTART = ParameterSpec("autostart", True, "Managed (lifecycle) node: configure and activate itself at start; "
+                                             "false: wait in 'unconfigured' for the lifecycle services")
 
 POLICY_NODE = (
     TASK, CHECKPOINT, *DETECTION,
@@ -155,7 +157,7 @@ POLICY_NODE = (
     ParameterSpec("resume", False, "Start from save_path (learner state and replay buffer) when it exists"),
     ParameterSpec("initial_mode", TASK_MODE, "Mode at startup", choices=MODES),
     ParameterSpec("seed", 0, "Seed of torch, of replay sampling and of random actions", value_range=(0, 2**31 - 1)),
-    DIAGNOSTICS_PERIOD,
+    DIAGNOSTICS_PERIOD, AUTOSTART,
     ParameterSpec("learner_nice", 10,
                   "Scheduling priority of the learner thread below the control thread (Linux nice levels; 0: "
                   "the same; not used with sync_updates)", value_range=(0, 19)),
@@ -170,6 +172,7 @@ OOD_MONITOR_NODE = (
                   value_range=(0.05, 600.0)),
     TORCH_THREADS,
     ParameterSpec("publish_is_ood", True, "Publish /sero/is_ood beside every d^u"),
+    AUTOSTART,
 )
 
 SIM_BRIDGE = (
