@@ -510,3 +510,57 @@ def test_retraining_starts_fresh_and_updates_only_after_the_random_steps(ros_dom
     header, tensors = load_checkpoint(save_path, "half_cheetah")
     assert 20 <= header.updates < trained_updates
     assert int(tensors["optimizer.0.step"].item()) == header.updates   # a new Adam
+
+
+def test_a_managed_policy_controls_only_while_active(ros_domain, launch, checkpoint, tmp_path) -> None:
+    """autostart false: unconfigured until the lifecycle services say; configure loads the
+    checkpoint (no command yet), activate starts control, deactivate sends one zero command
+    and answers no more, cleanup saves what was learned; configure and activate again work."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    client = ros_domain()
+    save = tmp_path / "managed.safetensors"
+    policy = launch("sero_ros.nodes.policy_node", ros=client, task="half_cheetah", checkpoint=str(checkpoint),
+                    reset_service="", autostart=False, initial_mode="retraining", learning_starts=16,
+                    batch_size=16, save_path=str(save), in_distribution_exit_s=0.0)
+    commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
+    state = lambda: client.call(GetState, "/policy_node/get_state", timeout=START_TIMEOUT).current_state.label  # noqa: E731
+
+    def change(transition: int) -> None:
+        assert client.call(ChangeState, "/policy_node/change_state",
+                           ChangeState.Request(transition=Transition(id=transition)), timeout=30.0).success, \
+            policy.output()
+
+    sim = Simulation(TASK.spec)
+    stamps = iter(range(1, 100_000))
+
+    def answered() -> bool:
+        stamp = to_stamp(next(stamps) * 0.05)
+        msg, _ = state_messages(sim, stamp)
+        client.publish(JointState, "/joint_states", msg)
+        try:
+            commands.wait(lambda m: answered_stamp(m) == stamp.sec * 10**9 + stamp.nanosec, timeout=2.0, after=0)
+            return True
+        except TimeoutError:
+            return False
+
+    assert state() == "unconfigured"
+    change(Transition.TRANSITION_CONFIGURE)
+    assert state() == "inactive" and not answered()
+    change(Transition.TRANSITION_ACTIVATE)
+    assert state() == "active" and answered()
+    for _ in range(40):   # transitions to learn from (16 before updates start)
+        answered()
+    before = len(commands)
+    change(Transition.TRANSITION_DEACTIVATE)
+    commands.wait(after=before, timeout=5.0)
+    assert np.all(np.asarray(commands.messages[before].data) == 0.0)   # one zero command
+    assert not answered()
+    change(Transition.TRANSITION_CLEANUP)
+    assert state() == "unconfigured"
+    client.spin_until(lambda: "saved" in policy.output() or save.exists(), 10.0, "the save at cleanup")
+    assert load_checkpoint(save)[0].updates > 0
+    change(Transition.TRANSITION_CONFIGURE)
+    change(Transition.TRANSITION_ACTIVATE)
+    assert answered()

@@ -113,13 +113,15 @@ def destroy_entities(node: Node, entities: list) -> None:
     """Destroy what a managed node made in ``on_configure`` (publishers, subscriptions,
     services, clients, timers), for ``on_cleanup``."""
     from rclpy.client import Client
+    from rclpy.guard_condition import GuardCondition
     from rclpy.publisher import Publisher
     from rclpy.service import Service
     from rclpy.subscription import Subscription
     from rclpy.timer import Timer
 
     destroy = {Publisher: node.destroy_publisher, Subscription: node.destroy_subscription,
-               Service: node.destroy_service, Client: node.destroy_client, Timer: node.destroy_timer}
+               Service: node.destroy_service, Client: node.destroy_client, Timer: node.destroy_timer,
+               GuardCondition: node.destroy_guard_condition}
     for entity in entities:
         next(fn for kind, fn in destroy.items() if isinstance(entity, kind))(entity)
     entities.clear()
@@ -263,7 +265,7 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except _RCLError as error:   # e.g. a malformed -p override
-        sys.exit(f"{name}: {_one_line(error)}")
+        sys.exit(f"{name}: {one_line(error)}")
     except _UnknownROSArgsError as error:   # e.g. an unquoted space in a -p value
         sys.exit(f"{name}: unknown ROS arguments {error}")
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -283,7 +285,7 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
     except (StartupError, ParameterException, NameValidationException, ValueError) as error:
         # ValueError includes core.checkpoint.CheckpointError (a bad checkpoint); not named
         # here, so that sim_bridge_node, which has none, does not import torch for it.
-        failure = f"{name}: {_one_line(error)}"
+        failure = f"{name}: {one_line(error)}"
     finally:
         if node is not None:
             close = getattr(node, "close", None)
@@ -357,7 +359,7 @@ def _params_files(argv: list[str]) -> list[str]:
     return [argv[i + 1] for i, arg in enumerate(argv[:-1]) if arg == "--params-file"]
 
 
-def _one_line(error: Exception) -> str:
+def one_line(error: Exception) -> str:
     """The error's message on one line: rclpy's name errors put the name on a line of its
     own, with a line holding only a caret under the bad character."""
     lines = (line.strip() for line in str(error).splitlines())

@@ -36,7 +36,7 @@ from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
 from sero_ros.nodes.node_support import (EVERY_STATE_QOS, StartupError, StateAssembler, configure_and_activate,
                                          declare_parameters, destroy_entities, detection_settings, detection_settings_with,
-                                         run_node)
+                                         one_line, run_node)
 from sero_ros.nodes.parameters import OOD_MONITOR_NODE, by_name, check_choice
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
@@ -66,9 +66,10 @@ class OodMonitorNode(LifecycleNode):
     def on_configure(self, state) -> TransitionCallbackReturn:
         try:
             self._configure()
-        except (StartupError, ValueError, OSError) as error:   # ValueError: a bad checkpoint
-            self._configure_error = str(error)
-            self.get_logger().error(f"configure failed: {error}")
+        except Exception as error:  # noqa: BLE001 - any failure is a refused configure, with its reason
+            self._configure_error = one_line(error)
+            if not self._values["autostart"]:   # with autostart the process ends with it, on one line
+                self.get_logger().error(f"configure failed: {self._configure_error}")
             return TransitionCallbackReturn.FAILURE
         return TransitionCallbackReturn.SUCCESS
 

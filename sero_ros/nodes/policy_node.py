@@ -25,7 +25,7 @@ from rcl_interfaces.msg import ParameterType, ParameterValue, SetParametersResul
 from rcl_interfaces.srv import SetParameters
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
@@ -39,8 +39,8 @@ from sero_ros.core.learner import method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import (LatencyStats, StartupError, StateAssembler, TopicWatch,
-                                         declare_parameters, detection_settings, detection_settings_with,
-                                         run_node)
+                                         configure_and_activate, declare_parameters, destroy_entities,
+                                         detection_settings, detection_settings_with, one_line, run_node)
 from sero_ros.nodes.parameters import POLICY_NODE, by_name, check_choice
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
                                             LATCHED_QOS, MODE_TOPIC, ODOM_TOPIC,
@@ -66,13 +66,64 @@ def default_save_path(task: str) -> Path:
     return Path(ros_home) / "sero" / f"{task}_retrained.safetensors"
 
 
-class PolicyNode(Node):
+class PolicyNode(LifecycleNode):
+    """A managed node: configure loads and checks the checkpoint and builds the loop, activate
+    starts control and the learner, deactivate sends one zero command and pauses learning,
+    cleanup saves what was learned (``autostart``: configure and activate at start)."""
+
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
-        self._ready = False
+        self._ready = self._active = self._learner_started = False
+        self._configure_error: str | None = None
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
-        values = declare_parameters(self, POLICY_NODE)
+        self._values = declare_parameters(self, POLICY_NODE)
+        if self._values["autostart"]:
+            configure_and_activate(self, lambda: self._configure_error)
+
+    # --- lifecycle ---------------------------------------------------------------------
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        try:
+            self._configure()
+        except Exception as error:  # noqa: BLE001 - any failure is a refused configure, with its reason
+            self._configure_error = one_line(error)
+            if not self._values["autostart"]:   # with autostart the process ends with it, on one line
+                self.get_logger().error(f"configure failed: {self._configure_error}")
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        self._last_valid_wall = time.monotonic()
+        if not self._learner_started:
+            self._online.start()
+            self._learner_started = True
+        self._online.set_enabled(self._loop.mode == RETRAINING_MODE)
+        self._active = True
+        self.get_logger().info(f"active ({self._loop.mode})")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self._active = False
+        if self._last_command is not None:
+            self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))   # release the actuators
+            self._last_command = None
+        self._online.set_enabled(False)   # learning pauses; the transition in progress is dropped
+        self._loop.drop_episode()
+        self._answered = None
+        self.get_logger().info("inactive: one zero command sent, learning paused")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self.close()
+        destroy_entities(self, self._entities)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self.close()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _configure(self) -> None:
+        values = self._values
         self._detection = detection_settings(values)
         p = values.__getitem__
 
@@ -156,27 +207,28 @@ class PolicyNode(Node):
         self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
         self._mode_pub = self.create_publisher(String, MODE_TOPIC, LATCHED_QOS)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-        self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS)
+        entities = self._entities = [self._command_pub, self._mode_pub, self._diagnostics_pub]
+        entities.append(self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS))
         if spec.floating_base:
-            self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS)
+            entities.append(self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS))
         self._monitor = TopicWatch(self, UNCERTAINTY_TOPIC)
-        self.create_service(SetBool, SET_RETRAINING_SERVICE, self._on_set_retraining)
+        entities.append(self.create_service(SetBool, SET_RETRAINING_SERVICE, self._on_set_retraining))
         # The save service awaits its worker thread: its own callback group keeps the default
         # one (states, timers, the other services) free meanwhile, and the guard condition
         # the worker triggers wakes the executor to finish the reply. Reentrant, so that a
         # second request is answered (refused) while the first save runs, not queued.
         save_group = ReentrantCallbackGroup()
-        self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=save_group)
+        entities.append(self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=save_group))
         self._reset_client = self.create_client(Trigger, p("reset_service")) if self._episodic else None
         sim_node = p("sim_node").rstrip("/")
         self._spawn_client = (self.create_client(SetParameters, f"{sim_node}/set_parameters")
                               if self._episodic and sim_node else None)
+        entities += [client for client in (self._reset_client, self._spawn_client) if client is not None]
         self._wake = self.create_guard_condition(lambda: None, callback_group=save_group)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall)
-        self.create_timer(0.1, self._housekeeping, clock=wall)
-
-        self._online.start()
+        entities += [self._wake, self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall),
+                     self.create_timer(0.1, self._housekeeping, clock=wall)]
+        self._learner_started = False
         self._publish_mode()
         if p("initial_mode") == RETRAINING_MODE:
             self._loop.set_mode(RETRAINING_MODE, "initial_mode parameter")
@@ -296,6 +348,8 @@ class PolicyNode(Node):
         self._take(lambda: self._assembler.on_odom(msg))
 
     def _take(self, assemble) -> None:
+        if not self._active:
+            return   # configured but inactive: no command, nothing learned
         started = time.perf_counter()
         try:
             state = assemble()
@@ -432,6 +486,8 @@ class PolicyNode(Node):
         self.get_logger().warning(message, throttle_duration_sec=_WARN_THROTTLE_S)
 
     def _housekeeping(self) -> None:
+        if not self._active:
+            return
         now = time.monotonic()
         self._loop.check_learner()
         if self._awaiting_reset and now - self._reset_sent_at > (
@@ -503,7 +559,11 @@ class PolicyNode(Node):
         self._warn(f"periodic save to {self._save_path} failed, retraining goes on: {detail}")
 
     def close(self) -> None:
-        """Stop the learner and save what it learned (called by main on shutdown)."""
+        """Stop the learner and save what it learned (cleanup, shutdown, and main at exit);
+        nothing when not configured."""
+        if not self._ready:
+            return
+        self._ready = self._active = False
         self._monitor.close()
         self._online.stop()
         if self._episode_log is not None:
