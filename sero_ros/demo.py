@@ -188,7 +188,7 @@ class _Status:
         finally:
             self.node.destroy_client(client)
 
-    def push_ood(self, timeout_s: float = 5.0) -> str:
+    def push_ood(self, timeout_s: float = 30.0) -> str:
         from std_srvs.srv import Trigger
 
         if not self.push_client.wait_for_service(timeout_sec=timeout_s):

@@ -141,9 +141,10 @@ class RosClient:
         return Inbox(self, msg_type, topic, qos)
 
     def publisher(self, msg_type: type, topic: str, qos: QoSProfile | int = STATE_QOS,
-                  timeout: float = 10.0) -> Publisher:
+                  timeout: float = 60.0) -> Publisher:
         """The client's publisher on ``topic`` (made once), after a subscriber has matched it:
-        a message published earlier would reach no one."""
+        a message published earlier would reach no one. ``timeout`` allows for a node that is
+        still starting (torch, the checkpoint: tens of seconds on a busy machine)."""
         publisher = self._publishers.get(topic)
         if publisher is None:
             publisher = self._publishers[topic] = self.node.create_publisher(msg_type, topic, qos)
