@@ -152,6 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
                                "the study's start)")
     recovery.add_argument("--updates-per-step", type=_positive_float, default=1.0,
                           help="learner updates per stored transition (default 1, the study's)")
+    recovery.add_argument("--min-retraining-steps", type=_non_negative_int, default=0,
+                          help="retraining lasts at least this many steps before going back to task mode "
+                               "(policy_node's min_retraining_steps; default 0)")
     recovery.add_argument("--real-time", action="store_true",
                           help="the simulator at the robot's rate (lockstep false) instead of lock-step")
     recovery.add_argument("--seed", type=_node_seed, default=0, help="seed of the nodes (spawn noise, learner)")
@@ -325,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
                                             out_dir=args.out, until_recovered=args.until_recovered,
                                             max_steps=args.max_steps, random_steps=args.random_steps,
                                             updates_per_step=args.updates_per_step, real_time=args.real_time,
+                                            min_retraining_steps=args.min_retraining_steps,
                                             seed=args.seed, json=args.json))
             except DemoError as error:
                 print(f"sero: error: {error}", file=sys.stderr)

@@ -71,6 +71,8 @@ class DemoOptions:
     random_steps: int = 10_000
     """``until_recovered``: retraining's random-action warm-up (the study's start in simulation)."""
     updates_per_step: float = 1.0
+    min_retraining_steps: int = 0
+    """``until_recovered``: policy_node's ``min_retraining_steps`` (retraining lasts at least this long)."""
     real_time: bool = False
     """``until_recovered``: the simulator at the robot's rate (``lockstep: false``) instead of lock-step."""
     seed: int = 0
@@ -464,6 +466,7 @@ def run_demo(options: DemoOptions) -> int:
             raise DemoError(f"{out_dir} already holds a run (episodes.csv); choose another --out")
         policy.update(episode_log=out_dir / "episodes.csv", random_steps=options.random_steps,
                       updates_per_step=options.updates_per_step, seed=options.seed,
+                      min_retraining_steps=options.min_retraining_steps,
                       sync_updates=not options.real_time)
         sim.update(lockstep=not options.real_time, seed=options.seed)
     common = ["--params-file", str(params)]
@@ -569,7 +572,7 @@ def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: 
     started = time.monotonic()
     interactive = sys.stdout.isatty() and not options.json
     settings = {"checkpoint": _relative(checkpoint), "training_steps": read_header(checkpoint).training_steps,
-                "random_steps": options.random_steps,
+                "random_steps": options.random_steps, "min_retraining_steps": options.min_retraining_steps,
                 "updates_per_step": options.updates_per_step, "seed": options.seed,
                 "lockstep": not options.real_time, "max_steps": options.max_steps, "cpu": _cpu_model()}
     if options.real_time:

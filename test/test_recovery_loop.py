@@ -242,3 +242,12 @@ def test_a_whole_task_mode_episode_below_the_floor_goes_back_to_retraining() -> 
     assert partly.loop.mode == TASK_MODE
     partly.run(UPRIGHT, [0.1, 0.1])
     assert partly.loop.mode == TASK_MODE
+
+
+def test_back_to_task_waits_for_the_minimum_retraining_steps() -> None:
+    driver = Driver(min_retraining_steps=20)
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(UPRIGHT, [0.1] * 20)   # in-distribution for 0.95 s, but only 19 steps retrained
+    assert driver.loop.mode == RETRAINING_MODE
+    driver.feed(UPRIGHT, 0.1)          # the 20th step
+    assert driver.loop.mode == TASK_MODE

@@ -91,6 +91,10 @@ POLICY_NODE = (
     ParameterSpec("in_distribution_exit_s", 10.0,
                   "Back to task mode after this many seconds (state stamps) continuously in-distribution by "
                   "the criterion; 0: never by itself", run_time=True, value_range=(0.0, 3600.0)),
+    ParameterSpec("min_retraining_steps", 0,
+                  "Back to task mode only after at least this many steps since the switch to retraining (time "
+                  "to learn: getting up comes sooner than the task); 0: any time", run_time=True,
+                  value_range=(0, 100_000_000)),
     ParameterSpec("task_return_floor", 0.0,
                   "A whole task-mode episode (simulator: episodic) that returns less than this switches back to "
                   "retraining: in-distribution but not yet doing the task; 0: off", run_time=True,

@@ -170,7 +170,7 @@ class PolicyNode(LifecycleNode):
         settings = LoopSettings(
             own_criterion_epsilon=p("own_criterion_epsilon"), criterion=p("criterion"),
             retraining_enabled=p("retraining_enabled"), in_distribution_exit_s=p("in_distribution_exit_s"),
-            task_return_floor=p("task_return_floor"),
+            task_return_floor=p("task_return_floor"), min_retraining_steps=p("min_retraining_steps"),
             episodic=self._episodic, max_episode_steps=p("max_episode_steps"), random_steps=random_steps,
             sync_updates=p("sync_updates"))
         self._last_warning = ""
@@ -298,7 +298,7 @@ class PolicyNode(LifecycleNode):
         settings = self._loop.settings
         for parameter in parameters:
             if parameter.name in ("own_criterion_epsilon", "retraining_enabled", "in_distribution_exit_s",
-                                  "task_return_floor", "criterion"):
+                                  "task_return_floor", "min_retraining_steps", "criterion"):
                 setattr(settings, parameter.name, parameter.value)
             if parameter.name == "criterion":
                 self._method = "sero-oc" if parameter.value == "own" else "sero"

@@ -61,6 +61,9 @@ class LoopSettings:
     """Run-time. The decision rule's flag switches to retraining by itself."""
     in_distribution_exit_s: float = 10.0
     """Run-time. Back to task after this long (state stamps) in-distribution; 0: never."""
+    min_retraining_steps: int = 0
+    """Run-time. Back to task only after at least this many steps since the switch to
+    retraining (time to learn: getting up is quicker than relearning the task); 0: any time."""
     task_return_floor: float = 0.0
     """Run-time. A whole task-mode episode of full length that returns less goes back to
     retraining (in-distribution is not yet doing the task); 0: off."""
@@ -136,6 +139,7 @@ class RecoveryLoop:
         self._switch_to_task: tuple[int, float] | None = None          # (step, unix time)
         self._episode_index = 0
         self.total_steps = 0
+        self._retraining_steps = 0   # since the last switch to retraining
         self.counts = dict(transitions=0, episodes=0, terminations=0, truncations=0, switches=0,
                            store_errors=0, held_states=0, stamps_back=0)
 
@@ -154,6 +158,7 @@ class RecoveryLoop:
         self._in_since_ns = None
         self.counts["switches"] += 1
         if mode == RETRAINING_MODE:
+            self._retraining_steps = 0
             self.learner_failure = None
             self.auto_armed = True
             self.online.set_enabled(True)
@@ -303,7 +308,7 @@ class RecoveryLoop:
             return False
         if self._in_since_ns is None:
             self._in_since_ns = state.stamp_ns
-        elif settings.in_distribution_exit_s > 0 and (
+        elif settings.in_distribution_exit_s > 0 and self._retraining_steps >= settings.min_retraining_steps and (
                 (state.stamp_ns - self._in_since_ns) * 1e-9 >= settings.in_distribution_exit_s):
             self.set_mode(TASK_MODE, f"in-distribution ({settings.criterion} criterion) for "
                                      f"{(state.stamp_ns - self._in_since_ns) * 1e-9:.1f} s")
@@ -330,6 +335,7 @@ class RecoveryLoop:
                                             ood_task=self.mode == RETRAINING_MODE)
         self.episode_steps += 1
         self.total_steps += 1
+        self._retraining_steps += self.mode == RETRAINING_MODE
         # The OOD task's rules score the episode in both modes; only retraining terminates by them
         # (in task mode a robot that falls is not reset away: noticing it is the loop's job).
         score, leaves_again = self._ood_episode.step(task_reward, in_distribution)
