@@ -278,6 +278,8 @@ class Recovery:
     wall_s_to_task: float | None = None
     final_task_return: float | None = None
     """The return of the last whole task-mode episode after a switch back to task."""
+    steps_to_recovered: int | None = None
+    """The end of the whole task-mode episode that recovered."""
     push_total_steps: int | None = None
     """The policy's ``total_steps`` at the pushed state."""
     steps_since_push: int = 0
@@ -288,7 +290,7 @@ class Recovery:
     """The learner's updates at the last episode (its learning rate per step: updates /
     retraining_steps; ``updates_per_step`` is at most that setting)."""
     getting_up: EpisodeRecord | None = field(default=None, repr=False)
-    """The retraining episode whose robot got up and went back to task mode (for the GIF)."""
+    """The last retraining episode whose robot got up and went back to task mode (for the GIF)."""
 
 
 def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal_return: float,
@@ -297,10 +299,10 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
 
     Every step and every reset or push advances the simulator's clock by one ``dt``, so within
     the pushed episode the steps after the push are (stamp - push stamp) / dt; later ones are
-    counted by the log's ``total_steps``. Recovered: after a switch back to task, a whole
-    task-mode episode that ran its full length and scored at least ``RECOVERED_SHARE`` of
-    ``normal_return``. The milestones are those of the last detection and switch back before
-    it (a robot that falls again and gets up again counts from the push all the same).
+    counted by the log's ``total_steps``. The milestones are the first after the push: the
+    switch to retraining, the first in-distribution state of a retraining episode, the switch
+    back to task mode. Recovered: after a switch back, a whole task-mode episode of full length
+    at ``RECOVERED_SHARE`` of ``normal_return`` or more (``steps_to_recovered``: its end).
     """
     result = Recovery(normal_return=normal_return)
     after = [r for r in records if r.stamp_s >= push.stamp_s - dt / 2]
@@ -315,35 +317,35 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
                                   for r in after if r.start_mode == "retraining")
     back_in_task = False
     for record in after:
+        if record.start_mode == "retraining" and result.steps_to_in_distribution is None:
+            first_in = record.first_in_distribution_total_steps
+            if first_in is not None:
+                result.steps_to_in_distribution = since(first_in)
+                result.wall_s_to_in_distribution = record.first_in_distribution_wall_time - push.wall_time
+        if record.switch_to_task_step >= 0:
+            back_in_task = True
+            result.getting_up = record
+            if result.steps_to_task is None:
+                result.steps_to_task = since(record.total_steps - record.steps + record.switch_to_task_step)
+                result.wall_s_to_task = record.switch_to_task_wall_time - push.wall_time
         if record.end == "switched":
             result.switches_to_retraining += 1
-            result.steps_to_detect = since(record.total_steps)
-            result.wall_s_to_detect = record.wall_time - push.wall_time
-            result.steps_to_in_distribution = result.wall_s_to_in_distribution = None
-            result.steps_to_task = result.wall_s_to_task = None
+            if result.steps_to_detect is None:
+                result.steps_to_detect = since(record.total_steps)
+                result.wall_s_to_detect = record.wall_time - push.wall_time
             back_in_task = False
-            continue
-        if result.steps_to_detect is None:
-            continue   # not detected (yet)
-        first_in = record.first_in_distribution_total_steps
-        if result.steps_to_in_distribution is None and first_in is not None and record.start_mode == "retraining":
-            result.steps_to_in_distribution = since(first_in)
-            result.wall_s_to_in_distribution = record.first_in_distribution_wall_time - push.wall_time
-        if record.switch_to_task_step >= 0:
-            result.steps_to_task = since(record.total_steps - record.steps + record.switch_to_task_step)
-            result.wall_s_to_task = record.switch_to_task_wall_time - push.wall_time
-            result.getting_up = record
-            back_in_task = True
         elif back_in_task and record.whole_task_mode and record.steps >= episode_steps:
             result.final_task_return = record.episode_return
             if record.episode_return >= RECOVERED_SHARE * normal_return:
                 result.recovered = True
+                result.steps_to_recovered = since(record.total_steps)
                 break
     return result
 
 
 def summary_dict(recovery: Recovery, task: str, wall_s: float, settings: dict) -> dict:
-    keys = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "final_task_return",
+    keys = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "steps_to_recovered",
+            "final_task_return",
             "normal_return", "wall_s_to_detect", "wall_s_to_in_distribution", "wall_s_to_task",
             "steps_since_push", "switches_to_retraining", "retraining_steps", "updates")
     summary = {"task": task, **{key: getattr(recovery, key) for key in keys}, "wall_s": round(wall_s, 1)}
@@ -364,6 +366,8 @@ def summary_lines(summary: dict) -> list[str]:
         at("detected (switch to retraining)", "detect"),
         at("first in-distribution state", "in_distribution"),
         at("back in task mode by itself", "task"),
+        f"  {'recovered (90 % episode ends)':<32} " + (
+            "not reached" if summary["steps_to_recovered"] is None else f"{summary['steps_to_recovered']:>8} steps"),
         f"  {'last whole task-mode episode':<32} "
         + ("none" if final is None else f"return {final:.1f} of the Normal {summary['normal_return']:.1f} "
                                         f"({final / summary['normal_return']:.0%})"),
@@ -610,8 +614,9 @@ def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: 
         say(f"sero demo: Normal return {normal_return:.1f} (task_return_floor {floor:.1f}); flipping the robot")
         settings["task_return_floor"] = round(floor, 3)
         # 2. The flip, at the start of the second episode.
+        asked = time.time()   # the flip comes between the request and its reply
         reply = status.push_ood()
-        push = Push(parse_push_reply(reply), time.time())
+        push = Push(parse_push_reply(reply), asked)
         say(f"sero demo: {reply}")
         # 3. Until recovered, or max_steps after the flip.
         while True:
@@ -648,7 +653,7 @@ def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: 
         return 1
     recovery = measure_recovery(records, push, spec.dt, records[0].episode_return)
     summary = summary_dict(recovery, options.task, wall_s, settings)
-    summary["outcome"] = outcome
+    summary.update(outcome=outcome, push_stamp_s=push.stamp_s, push_wall_time=round(push.wall_time, 3))
     saved = out_dir / "policy.safetensors"
     # Nothing learned (no update yet): the policy is still the one the demo started from.
     summary["checkpoint"] = _relative(saved if saved.exists() else checkpoint)

@@ -80,7 +80,7 @@ def test_milestones_count_control_steps_from_the_flip() -> None:
     assert result.steps_to_detect == 5
     assert result.steps_to_in_distribution == 2012 + 300 - 1007
     assert result.steps_to_task == 2012 + 500 - 1007
-    assert result.recovered and result.final_task_return == 8550.0
+    assert result.recovered and result.final_task_return == 8550.0 and result.steps_to_recovered == 4012 - 1007
     assert result.wall_s_to_detect == pytest.approx(0.5) and result.wall_s_to_task == pytest.approx(19.0)
     assert result.steps_since_push == 4012 - 1007 and result.switches_to_retraining == 1
     assert result.getting_up is runs[3]
@@ -102,16 +102,16 @@ def test_not_recovered_below_ninety_percent_nor_before_back_in_task_nor_on_a_cut
     assert measure_recovery([NORMAL], PUSH, DT, 9000.0).steps_since_push == 0
 
 
-def test_a_relapse_counts_from_the_last_detection() -> None:
+def test_after_a_relapse_the_milestones_stay_the_first_and_recovery_is_the_later_episode() -> None:
     up = record(3, "retraining", "task", "switched", 600, 3000.0, 1612, 80.75, first_in=100, switch_to_task=400)
     again = record(4, "retraining", "task", "truncated", 1000, 6000.0, 2612, 130.8, first_in=50, switch_to_task=300)
     whole = record(5, "task", "task", "truncated", 1000, 9100.0, 3612, 180.85, first_in=0)
     result = measure_recovery([NORMAL, PUSHED, up, again, whole], PUSH, DT, 9000.0)
-    assert result.switches_to_retraining == 2
-    assert result.steps_to_detect == 1612 - 1007
-    assert result.steps_to_in_distribution == 1612 + 50 - 1007
-    assert result.steps_to_task == 1612 + 300 - 1007
-    assert result.recovered
+    assert result.switches_to_retraining == 2   # the flip's, and the fall after the first switch back
+    assert result.steps_to_detect == 5
+    assert result.steps_to_in_distribution == 1612 - 600 + 100 - 1007
+    assert result.steps_to_task == 1612 - 600 + 400 - 1007
+    assert result.recovered and result.steps_to_recovered == 3612 - 1007 and result.getting_up is again
 
 
 def test_the_push_reply_gives_its_stamp_or_a_clear_error() -> None:

@@ -1,0 +1,61 @@
+"""The committed record of one `sero demo --until-recovered` run: its summary, measured again
+from the run's episodes.csv with the current `sero_ros.demo.measure_recovery` (so runs of
+older code report the same milestones), beside the offline run of the same settings.
+
+    .venv/bin/python experiments/online_recovery_result.py RUN_DIR OUT_JSON [--offline PROGRESS_CSV]
+
+Writes OUT_JSON (docs/results/online_recovery_<robot>[_<variant>].json), copies the episode
+log next to it (docs/results/online/<name>_episodes.csv) and, with --offline, the offline
+run's progress CSV (docs/results/online/<name>_offline.csv), which `sero report` reads.
+An older summary lacks the flip's stamp and wall time: the stamp comes from the demo's log
+line ("... at sim time X s"), the wall time from the detection it timed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+from pathlib import Path
+
+from sero_ros.demo import Push, measure_recovery, summary_dict
+from sero_ros.runtime.episode_log import read_episode_log
+from sero_ros.tasks import get_task
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--offline", type=Path, default=None)
+    args = parser.parse_args()
+    old = json.loads((args.run / "summary.json").read_text())
+    records = read_episode_log(args.run / "episodes.csv")
+    dt = get_task(old["task"]).spec.dt
+    stamp = old.get("push_stamp_s")
+    if stamp is None:
+        log = Path(f"{args.run}.log").read_text()
+        stamp = float(re.search(r"at sim time ([0-9.]+) s", log).group(1))
+    wall = old.get("push_wall_time")
+    if wall is None:   # the detection the old summary timed: its row's wall time minus its seconds
+        seconds = measure_recovery(records, Push(stamp, 0.0), dt, old["normal_return"])
+        detected = next(r for r in records if r.end == "switched" and r.stamp_s >= stamp
+                        and r.total_steps - seconds.push_total_steps == old["steps_to_detect"])
+        wall = detected.wall_time - old["wall_s_to_detect"]
+    recovery = measure_recovery(records, Push(stamp, wall), dt, old["normal_return"])
+    summary = summary_dict(recovery, old["task"], old["wall_s"], old["settings"])
+    summary.update(outcome=old["outcome"], push_stamp_s=stamp, push_wall_time=round(wall, 3),
+                   checkpoint=old["checkpoint"])
+    results = args.out.parent
+    (results / "online").mkdir(parents=True, exist_ok=True)
+    name = args.out.stem
+    shutil.copyfile(args.run / "episodes.csv", results / "online" / f"{name}_episodes.csv")
+    if args.offline is not None:
+        shutil.copyfile(args.offline, results / "online" / f"{name}_offline.csv")
+        summary["offline_run"] = f"online/{name}_offline.csv"
+    args.out.write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
