@@ -6,7 +6,8 @@ older code report the same milestones), beside the offline run of the same setti
 
 Writes OUT_JSON (docs/results/online_recovery_<robot>[_<variant>].json), copies the episode
 log next to it (docs/results/online/<name>_episodes.csv) and, with --offline, the offline
-run's progress CSV (docs/results/online/<name>_offline.csv), which `sero report` reads.
+run's progress CSV (docs/results/online/<name>_offline.csv), which `sero report` reads; draws
+docs/media/<name>_episodes.png (returns per episode, the flip, the first switch back to task).
 An older summary lacks the flip's stamp and wall time: the stamp comes from the demo's log
 line ("... at sim time X s"), the wall time from the detection it timed.
 """
@@ -18,7 +19,7 @@ import re
 import shutil
 from pathlib import Path
 
-from sero_ros.demo import Push, measure_recovery, summary_dict
+from sero_ros.demo import Push, measure_recovery, plot_episodes, summary_dict
 from sero_ros.runtime.episode_log import read_episode_log
 from sero_ros.tasks import get_task
 
@@ -54,6 +55,7 @@ def main() -> None:
         shutil.copyfile(args.offline, results / "online" / f"{name}_offline.csv")
         summary["offline_run"] = f"online/{name}_offline.csv"
     args.out.write_text(json.dumps(summary, indent=2) + "\n")
+    plot_episodes(records, recovery, results.parent / "media" / f"{name}_episodes.png")
     print(json.dumps(summary))
 
 
