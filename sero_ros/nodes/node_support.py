@@ -127,6 +127,20 @@ def destroy_entities(node: Node, entities: list) -> None:
     entities.clear()
 
 
+def configure_or_refuse(node: Node, configure: Callable[[], None], autostart: bool) -> str | None:
+    """A managed node's ``on_configure``: run ``configure``; None when it worked, else the
+    reason on one line (logged when configured through the service; with autostart the
+    process ends with it, on one line, so it is not logged twice)."""
+    try:
+        configure()
+    except Exception as error:  # noqa: BLE001 - any failure is a refused configure, with its reason
+        reason = one_line(error)
+        if not autostart:
+            node.get_logger().error(f"configure failed: {reason}")
+        return reason
+    return None
+
+
 def configure_and_activate(node, configure_error: Callable[[], str | None]) -> None:
     """``autostart`` of a managed node: configure, then activate; StartupError with the reason
     ``configure_error()`` gives when configuring failed (main exits 1 with it, as before)."""

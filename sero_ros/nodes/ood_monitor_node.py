@@ -35,8 +35,8 @@ from std_msgs.msg import Bool, Float32
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
 from sero_ros.nodes.node_support import (EVERY_STATE_QOS, StartupError, StateAssembler, configure_and_activate,
-                                         declare_parameters, destroy_entities, detection_settings, detection_settings_with,
-                                         one_line, run_node)
+                                         configure_or_refuse, declare_parameters, destroy_entities,
+                                         detection_settings, detection_settings_with, run_node)
 from sero_ros.nodes.parameters import OOD_MONITOR_NODE, by_name, check_choice
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
@@ -64,14 +64,8 @@ class OodMonitorNode(LifecycleNode):
             configure_and_activate(self, lambda: self._configure_error)
 
     def on_configure(self, state) -> TransitionCallbackReturn:
-        try:
-            self._configure()
-        except Exception as error:  # noqa: BLE001 - any failure is a refused configure, with its reason
-            self._configure_error = one_line(error)
-            if not self._values["autostart"]:   # with autostart the process ends with it, on one line
-                self.get_logger().error(f"configure failed: {self._configure_error}")
-            return TransitionCallbackReturn.FAILURE
-        return TransitionCallbackReturn.SUCCESS
+        self._configure_error = configure_or_refuse(self, self._configure, self._values["autostart"])
+        return TransitionCallbackReturn.SUCCESS if self._configure_error is None else TransitionCallbackReturn.FAILURE
 
     def on_activate(self, state) -> TransitionCallbackReturn:
         self._active = True

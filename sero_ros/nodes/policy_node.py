@@ -39,8 +39,8 @@ from sero_ros.core.learner import method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import (LatencyStats, StartupError, StateAssembler, TopicWatch,
-                                         configure_and_activate, declare_parameters, destroy_entities,
-                                         detection_settings, detection_settings_with, one_line, run_node)
+                                         configure_and_activate, configure_or_refuse, declare_parameters, destroy_entities,
+                                         detection_settings, detection_settings_with, run_node)
 from sero_ros.nodes.parameters import POLICY_NODE, by_name, check_choice
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
                                             LATCHED_QOS, MODE_TOPIC, ODOM_TOPIC,
@@ -83,14 +83,8 @@ class PolicyNode(LifecycleNode):
 
     # --- lifecycle ---------------------------------------------------------------------
     def on_configure(self, state) -> TransitionCallbackReturn:
-        try:
-            self._configure()
-        except Exception as error:  # noqa: BLE001 - any failure is a refused configure, with its reason
-            self._configure_error = one_line(error)
-            if not self._values["autostart"]:   # with autostart the process ends with it, on one line
-                self.get_logger().error(f"configure failed: {self._configure_error}")
-            return TransitionCallbackReturn.FAILURE
-        return TransitionCallbackReturn.SUCCESS
+        self._configure_error = configure_or_refuse(self, self._configure, self._values["autostart"])
+        return TransitionCallbackReturn.SUCCESS if self._configure_error is None else TransitionCallbackReturn.FAILURE
 
     def on_activate(self, state) -> TransitionCallbackReturn:
         self._last_valid_wall = time.monotonic()
