@@ -3,8 +3,8 @@
 ``RecoveryLoop`` owns the mode machine (task / retraining, the decision rule's switch, the
 exit by the criterion, re-arming), the study's episode rules, the transition assembly with
 the d^u of exactly its states, and the learner calls. policy_node is its ROS shell
-(messages, services, the reset handshake, diagnostics); docs/DESIGN.md, "Modes of the
-policy node", says what the modes do.
+(messages, services, the reset handshake, diagnostics); docs/DESIGN.md, "policy_node",
+says what the modes do.
 """
 from __future__ import annotations
 
