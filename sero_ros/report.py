@@ -473,6 +473,8 @@ def online_recovery_table(results: Results) -> str:
     for task, summary in sorted(results.online, key=order):
         settings = summary["settings"]
         loop = "lock-step" if settings.get("lockstep", True) else f"real time, {settings.get('rate_hz', '?')} Hz"
+        if settings.get("min_retraining_steps"):
+            loop += f", retraining >= {settings['min_retraining_steps']:,} steps"
         steps = lambda key: "not reached" if summary[key] is None else f"{summary[key]:,}"  # noqa: E731
         final = summary["final_task_return"]
         offline = "none"
