@@ -1,5 +1,5 @@
 """The committed record of one `sero demo --until-recovered` run: its summary, measured again
-from the run's episodes.csv with the current `sero_ros.demo.measure_recovery` (so runs of
+from the run's episodes.csv with the current `sero_ros.tools.demo.measure_recovery` (so runs of
 older code report the same milestones), beside the offline run of the same settings.
 
     .venv/bin/python experiments/online_recovery_result.py RUN_DIR OUT_JSON [--offline PROGRESS_CSV]
@@ -19,7 +19,7 @@ import re
 import shutil
 from pathlib import Path
 
-from sero_ros.demo import Push, measure_recovery, plot_episodes, summary_dict
+from sero_ros.tools.demo import Push, measure_recovery, plot_episodes, summary_dict
 from sero_ros.runtime.episode_log import read_episode_log
 from sero_ros.tasks import get_task
 

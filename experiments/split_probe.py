@@ -21,7 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-from sero_ros.bench import _filled_replay, _sb3_sac
+from sero_ros.tools.bench_learner import _filled_replay, _sb3_sac
 from sero_ros.core.learner import Learner, method_config, training_reward, upc_divergence
 from sero_ros.core.networks import GaussianPolicy, TwinCritic
 from sero_ros.core.replay import Batch

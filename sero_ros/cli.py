@@ -272,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
                               f"max {spread['max']:.3f}; above {spread['threshold']:g} at "
                               f"{100 * spread['fraction_above_threshold']:.1f}% of {spread['states']} states")
         elif args.command == "calibrate":
-            from sero_ros.calibrate import calibrate as run_calibration
+            from sero_ros.tools.calibrate import calibrate as run_calibration
 
             torch.set_num_threads(1)
             say = (lambda text: print(text, file=sys.stderr)) if args.json else print
@@ -295,14 +295,14 @@ def main(argv: list[str] | None = None) -> int:
                       f"{result['detection_delay_median_s']:.3f} s, max {result['detection_delay_max_s']:.3f} s; "
                       f"targets {'met' if result['targets_met'] else 'NOT met'}")
         elif args.command == "render":
-            from sero_ros.render import render_episode
+            from sero_ros.tools.render import render_episode
 
             result = render_episode(args.checkpoint or shipped_checkpoint(args.task), args.task, args.variant,
                                     args.out, args.steps, args.every, seed=args.seed)
             print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "
                   f"in-distribution at the end: {result['in_distribution_at_end']}")
         elif args.command == "report":
-            from sero_ros.report import ReportError, build_report, collect
+            from sero_ros.tools.report import ReportError, build_report, collect
 
             try:
                 notes = collect(args.collect, args.results) if args.collect else []
@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             print("\n".join(notes))
         elif args.command == "demo":
-            from sero_ros.demo import DemoError, DemoOptions, run_demo
+            from sero_ros.tools.demo import DemoError, DemoOptions, run_demo
 
             if args.recovered and args.checkpoint is not None:
                 parser.error("--recovered runs the shipped retrained checkpoint: leave out --checkpoint")
@@ -354,15 +354,15 @@ def main(argv: list[str] | None = None) -> int:
                 return 130
             return 0 if all(result.startswith(("finished", "skipped")) for result in outcome.values()) else 1
         elif args.command == "bench" and args.bench == "ros":
-            from sero_ros.bench_ros import run_cli
+            from sero_ros.tools.bench_ros import run_cli
 
             return run_cli(args)
         elif args.command == "bench" and args.bench == "soak":
-            from sero_ros.bench_soak import run_cli as run_soak
+            from sero_ros.tools.bench_soak import run_cli as run_soak
 
             return run_soak(args)
         elif args.command == "bench" and args.bench == "learner":
-            from sero_ros.bench import bench_learner
+            from sero_ros.tools.bench_learner import bench_learner
 
             result = bench_learner(args.task, args.rounds, args.updates)
             if args.json:

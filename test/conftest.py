@@ -14,7 +14,9 @@ from typing import Any
 
 import pytest
 
-from ros_helpers import NodeProcess, RosClient, free_domain_client
+from ros_helpers import RosClient, free_domain_client
+from sero_ros.resources import parameter_arguments
+from sero_ros.tools.processes import NodeProcess
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +43,8 @@ def launch(ros: RosClient) -> Iterator[Callable[..., NodeProcess]]:
 
     def start(module: str, ros: RosClient = ros, arguments: tuple[str, ...] = (),
               ros_arguments: tuple[str, ...] = (), **params: Any) -> NodeProcess:
-        processes.append(NodeProcess(module, params, ros.domain_id, arguments, ros_arguments))
+        processes.append(NodeProcess(module, [*parameter_arguments(params), *ros_arguments], ros.domain_id,
+                                     arguments=arguments))
         return processes[-1]
 
     yield start

@@ -13,52 +13,28 @@ do not hear each other. The fixtures in ``conftest.py`` wire these together::
 """
 from __future__ import annotations
 
-import atexit
 import itertools
 import os
-import signal
-import subprocess
-import sys
 import tempfile
-import time
 import zlib
+from pathlib import Path
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile
-from rclpy.signals import SignalHandlerOptions
 
 from sero_ros.nodes.ros_conversions import STATE_QOS
-from sero_ros.resources import parameter_arguments
+from sero_ros.resources import MAX_ROS_DOMAIN_ID
+from sero_ros.tools.graph import GraphProbe
+from sero_ros.tools.processes import use_fast_discovery
 
 Message = TypeVar("Message")
 
-# Fast DDS announces a new participant a few times at startup and then every 3 s; on this
-# machine the startup announcements are often missed, so a node started by a test was
-# discovered up to 3 s late. Tests announce every 0.2 s instead: this process and the nodes
-# it starts (they inherit the environment) load this default profile.
-_FAST_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <participant profile_name="sero_ros_tests" is_default_profile="true">
-    <rtps><builtin><discovery_config>
-      <leaseAnnouncement><sec>0</sec><nanosec>200000000</nanosec></leaseAnnouncement>
-    </discovery_config></builtin></rtps>
-  </participant>
-</profiles>
-"""
-if "FASTRTPS_DEFAULT_PROFILES_FILE" not in os.environ:
-    _profile = tempfile.NamedTemporaryFile("w", prefix="sero_ros_fastdds_", suffix=".xml", delete=False)
-    _profile.write(_FAST_DISCOVERY_PROFILE)
-    _profile.close()
-    atexit.register(os.unlink, _profile.name)
-    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = _profile.name
+# This process and the nodes it starts announce themselves every 0.2 s (the tools' profile):
+# with Fast DDS's default, a node started by a test was often discovered up to 3 s late.
+use_fast_discovery(Path(tempfile.mkdtemp(prefix="sero_ros_tests_")))
 
-_MAX_DOMAIN_ID = 232  # the highest id Fast DDS's default port mapping allows
 _next_domain = itertools.count(zlib.crc32(str(os.getpid()).encode()))
 
 
@@ -68,10 +44,10 @@ def free_domain_client(name: str = "test_client", probe_s: float = 0.2, attempts
     id on which other nodes are already heard within ``probe_s`` (someone else's tests on
     this machine) is skipped."""
     for _ in range(attempts):
-        domain_id = 1 + next(_next_domain) % _MAX_DOMAIN_ID
+        domain_id = 1 + next(_next_domain) % MAX_ROS_DOMAIN_ID
         client = RosClient(domain_id, f"{name}_{domain_id}")  # rosout wants one name per node
         client.spin_for(probe_s)
-        if len(client.node.get_node_names()) <= 1:
+        if not client.others_heard():
             return client
         client.close()
     raise RuntimeError(f"no quiet ROS domain found in {attempts} tries")
@@ -110,32 +86,12 @@ class Inbox(Generic[Message]):
         return found[0]
 
 
-class RosClient:
-    """The test's side of the graph: its own rclpy context, node and executor on one domain."""
+class RosClient(GraphProbe):
+    """The test's side of the graph (``GraphProbe``): inboxes and publishers on top."""
 
     def __init__(self, domain_id: int, name: str = "test_client") -> None:
-        self.domain_id = domain_id
-        self.context = Context()
-        # No signal handlers: Ctrl-C must still stop pytest.
-        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = Node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        super().__init__(domain_id, name)
         self._publishers: dict[str, Publisher] = {}
-
-    def spin_until(self, condition: Callable[[], bool], timeout: float, what: str) -> None:
-        """Process callbacks until ``condition()`` is true; TimeoutError naming ``what``."""
-        deadline = time.monotonic() + timeout
-        while not condition():
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"no {what} within {timeout} s")
-            self.executor.spin_once(timeout_sec=0.02)
-
-    def spin_for(self, seconds: float) -> None:
-        """Process callbacks for ``seconds`` (to show that something does not happen)."""
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.02)
 
     def inbox(self, msg_type: type[Message], topic: str, qos: QoSProfile | int = STATE_QOS) -> Inbox[Message]:
         return Inbox(self, msg_type, topic, qos)
@@ -154,81 +110,5 @@ class RosClient:
     def publish(self, msg_type: type, topic: str, msg: Any, qos: QoSProfile | int = STATE_QOS) -> None:
         self.publisher(msg_type, topic, qos).publish(msg)
 
-    def call(self, srv_type: type, name: str, request: Any = None, timeout: float = 10.0) -> Any:
-        """Call a service and return its response; TimeoutError if it is absent or silent."""
-        client = self.node.create_client(srv_type, name)
-        try:
-            self.spin_until(client.service_is_ready, timeout, f"service {name}")
-            future = client.call_async(srv_type.Request() if request is None else request)
-            self.spin_until(future.done, timeout, f"response from {name}")
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
-
     def topic_types(self) -> dict[str, list[str]]:
         return dict(self.node.get_topic_names_and_types())
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
-
-
-class NodeProcess:
-    """A node run as its own process, like ``ros2 run``: ``python -m <module> --ros-args -p ...``.
-
-    stdout and stderr go to a log file (a pipe could fill up and block the node); the node
-    appends to it and ``output()`` reads it through a file description of its own.
-    """
-
-    def __init__(self, module: str, params: dict[str, Any], domain_id: int, arguments: tuple[str, ...] = (),
-                 ros_arguments: tuple[str, ...] = ()) -> None:
-        """``arguments`` go before --ros-args, ``ros_arguments`` (e.g. --params-file F) after it."""
-        self.module = module
-        command = [sys.executable, "-m", module, *arguments, "--ros-args", *parameter_arguments(params),
-                   *ros_arguments]
-        descriptor, self._log_path = tempfile.mkstemp(prefix="sero_ros_node_", suffix=".log")
-        os.close(descriptor)
-        env = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "PYTHONUNBUFFERED": "1"}
-        with open(self._log_path, "ab") as log:
-            self.process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
-
-    @property
-    def pid(self) -> int:
-        return self.process.pid
-
-    def running(self) -> bool:
-        return self.process.poll() is None
-
-    def output(self) -> str:
-        with open(self._log_path, encoding="utf-8", errors="replace") as log:
-            return log.read()
-
-    def interrupt(self, sig: int = signal.SIGINT) -> None:
-        """Send ``sig`` (if still running) without waiting."""
-        if self.running():
-            self.process.send_signal(sig)
-
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 5.0) -> int:
-        """Send ``sig`` and return the exit code; kills it and raises TimeoutError if it hangs."""
-        self.interrupt(sig)
-        try:
-            return self.process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait()
-            raise TimeoutError(f"{self.module} did not exit within {timeout} s of "
-                               f"{signal.Signals(sig).name}:\n{self.output()}") from None
-
-    def wait(self, timeout: float) -> int:
-        """Exit code of a node that ends by itself (e.g. on bad parameters)."""
-        return self.process.wait(timeout)
-
-    def close(self) -> None:
-        """Stop the node if still running (SIGINT, then SIGKILL) and drop its log."""
-        if self.running():
-            try:
-                self.stop(signal.SIGINT, timeout=3.0)
-            except TimeoutError:
-                pass
-        os.unlink(self._log_path)

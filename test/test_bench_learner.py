@@ -9,7 +9,7 @@ import statistics
 import pytest
 import torch
 
-from sero_ros.bench import _reference_distance, bench_learner
+from sero_ros.tools.bench_learner import _reference_distance, bench_learner
 from sero_ros.core.networks import GaussianPolicy
 from sero_ros.core.uncertainty import UncertaintyEstimator
 
@@ -21,9 +21,10 @@ def test_bench_learner_reports_both_sides_and_their_ratios() -> None:
     for key in ("updates_per_s", "bf16_updates_per_s", "baseline_updates_per_s", "uncertainty_us_per_state",
                 "reference_uncertainty_us_per_state"):
         assert result[key] > 0, key
-    assert result["ratio"] == pytest.approx(result["updates_per_s"] / result["baseline_updates_per_s"], abs=2e-3)
+    # Up to the rounding of the reported rates (to 0.01: a few updates/s on a loaded machine).
+    assert result["ratio"] == pytest.approx(result["updates_per_s"] / result["baseline_updates_per_s"], rel=0.02)
     assert result["bf16_ratio"] == pytest.approx(result["bf16_updates_per_s"] / result["baseline_updates_per_s"],
-                                                 abs=2e-3)
+                                                 rel=0.02)
     assert result["uncertainty_speedup"] == pytest.approx(
         result["reference_uncertainty_us_per_state"] / result["uncertainty_us_per_state"], rel=0.02)
     assert result["mc_samples"] == 30

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-import sero_ros.bench_ros as bench_ros_module
-from sero_ros.bench_ros import BenchRosOptions, bench_ros, control_periods
+import sero_ros.tools.bench_ros as bench_ros_module
+from sero_ros.tools.bench_ros import BenchRosOptions, bench_ros, control_periods
 from sero_ros.cli import build_parser
 from sero_ros.offline import RunOptions, train
 
@@ -135,7 +135,7 @@ def test_without_a_shipped_checkpoint_a_tiny_one_is_trained(tmp_path: Path, monk
     threads = torch.get_num_threads()
     torch.set_num_threads(1)   # as bench_ros does before it trains
     try:
-        path, source = bench_ros_module._checkpoint(BenchRosOptions(), tmp_path, lambda message: None)
+        path, source = bench_ros_module.bench_checkpoint(BenchRosOptions(), tmp_path, lambda message: None)
     finally:
         torch.set_num_threads(threads)
     assert path.is_file() and path.is_relative_to(tmp_path)

@@ -7,9 +7,9 @@ import os
 
 import pytest
 
-import sero_ros.bench_soak as soak_module
-from sero_ros.bench_ros import POLICY_STATUS, SIM_STATUS
-from sero_ros.bench_soak import SoakOptions, bench_soak, resident_mb
+import sero_ros.tools.bench_soak as soak_module
+from sero_ros.tools.bench_ros import POLICY_STATUS, SIM_STATUS
+from sero_ros.tools.bench_soak import SoakOptions, bench_soak, resident_mb
 from sero_ros.cli import build_parser
 
 NODES = {"sim_bridge", "ood_monitor_node", "policy_node"}

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from sero_ros import cli
-from sero_ros.demo import DemoError, DemoOptions, _domain_id
+from sero_ros.tools.demo import DemoError, DemoOptions, _domain_id
 
 
 @pytest.mark.parametrize("argv, option", [

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sero_ros.calibrate import Recording, auroc, flag_intervals, measure
+from sero_ros.tools.calibrate import Recording, auroc, flag_intervals, measure
 from sero_ros.core.detection import DetectionSettings, OodDetector, run_rule
 
 RULE = DetectionSettings(threshold=0.5, confirm_states=3, smoothing_states=1, hysteresis=0.1)

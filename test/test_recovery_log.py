@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from sero_ros.runtime.episode_log import FIELDS, EpisodeLog, EpisodeRecord, read_episode_log
-from sero_ros.demo import DemoError, Push, measure_recovery, parse_push_reply
+from sero_ros.tools.demo import DemoError, Push, measure_recovery, parse_push_reply
 
 DT = 0.05
 NAN = math.nan

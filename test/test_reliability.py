@@ -33,7 +33,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from ros_helpers import Inbox, NodeProcess, RosClient
+from ros_helpers import Inbox, RosClient
 from sero_helpers import tiny_checkpoint, wait_diagnostics
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import read_header, stale_temporaries
@@ -42,6 +42,7 @@ from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
 from sero_ros.nodes.ros_conversions import joint_state_msg, to_stamp
 from sero_ros.tasks import get_task
+from sero_ros.tools.processes import NodeProcess
 
 POLICY, MONITOR, SIM = "policy_node", "ood_monitor_node", "sim_bridge"
 MODULES = {POLICY: "sero_ros.nodes.policy_node", MONITOR: "sero_ros.nodes.ood_monitor_node",

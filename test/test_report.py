@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from sero_ros import report
-from sero_ros.report import ReportError
+from sero_ros.tools import report
+from sero_ros.tools.report import ReportError
 
 HEADER = ("step,eval_return_mean,eval_return_std,episodes,updates,alpha,critic_loss,policy_loss,"
           "steps_per_s,wall_s\n")

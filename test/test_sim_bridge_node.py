@@ -24,12 +24,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from ros_helpers import NodeProcess, RosClient
+from ros_helpers import RosClient
 from sero_helpers import ROS_OWN_PARAMETERS, declared_parameter_types, readme_parameters
 from sero_ros.nodes.ros_conversions import (CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC,
                                             JOINT_STATES_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE, RESET_SERVICE,
                                             command_msg, diagnostic_values, stamp_nanoseconds, state_from_msgs)
 from sero_ros.tasks import get_task
+from sero_ros.tools.processes import NodeProcess
 from sim_bridge.envs import SeROEnv
 from sim_bridge.simulation import Simulation
 

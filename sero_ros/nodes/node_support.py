@@ -1,6 +1,6 @@
 """Pieces shared by the nodes: parameter descriptors and the ``main`` boilerplate (also
-sim_bridge_node's), rebuilding the robot state from /joint_states (+ /odom) and latency
-statistics (policy_node and ood_monitor_node).
+sim_bridge_node's), rebuilding the robot state from /joint_states (+ /odom), latency
+statistics (policy_node and ood_monitor_node) and policy_node's reset handshake.
 """
 from __future__ import annotations
 
@@ -31,8 +31,7 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32
 
-from sero_ros.core.detection import DetectionSettings
-from sero_ros.nodes.parameters import DETECTION_FIELDS, ParameterSpec, by_name, check_choice
+from sero_ros.nodes.parameters import ParameterSpec, by_name, check_choice
 from sero_ros.nodes.ros_conversions import STATE_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.runtime.recovery import RobotState
 from sero_ros.tasks import TaskSpec, get_task
@@ -91,18 +90,6 @@ def declare_parameters(node: Node, parameters: tuple[ParameterSpec, ...]) -> dic
                 raise StartupError(reason)
             spec = get_task(values["task"]).spec
     return values
-
-
-def detection_settings(values: dict[str, object]) -> DetectionSettings:
-    """The decision rule the declared values give."""
-    return DetectionSettings(**{field: values[name] for name, field in DETECTION_FIELDS.items()})
-
-
-def detection_settings_with(settings: DetectionSettings, parameters) -> DetectionSettings | None:
-    """``settings`` with the decision-rule parameters among ``parameters`` changed; None when
-    none of them is; ValueError when the result is not a valid rule."""
-    changes = {DETECTION_FIELDS[p.name]: p.value for p in parameters if p.name in DETECTION_FIELDS}
-    return DetectionSettings(**{**settings.as_dict(), **changes}) if changes else None
 
 
 class StartupError(Exception):
@@ -199,6 +186,100 @@ class StateAssembler:
             qpos, qvel = state_from_msgs(self.spec, joint_state, msg)
             return _robot_state(qpos, qvel, stamp, received_ns)
         return None
+
+
+class ResetHandshake:
+    """policy_node's side of an episode reset: set the simulator's ``spawn`` parameter (where
+    the next episode starts), then call its reset service; retried while either goes
+    unanswered for ``timeout_s``, is refused or is not there. ``on_done`` runs once the reset
+    has answered; ``awaiting`` is true in between."""
+
+    def __init__(self, node: Node, reset_service: str, sim_node: str, timeout_s: float,
+                 spawn: Callable[[], str], on_done: Callable[[], None], warn: Callable[[str], None]):
+        from rcl_interfaces.srv import SetParameters
+        from std_srvs.srv import Trigger
+
+        self._reset_client = node.create_client(Trigger, reset_service)
+        sim_node = sim_node.rstrip("/")
+        self._spawn_client = node.create_client(SetParameters, f"{sim_node}/set_parameters") if sim_node else None
+        self.entities = [client for client in (self._reset_client, self._spawn_client) if client is not None]
+        self._timeout_s, self._spawn, self._on_done, self._warn = timeout_s, spawn, on_done, warn
+        self.awaiting = False
+        self.resets = 0
+        self._future = None
+        self._sent_at = 0.0
+
+    def start(self) -> None:
+        self.awaiting = True
+        self._request()
+
+    def retry_if_due(self) -> None:
+        """Retry an unanswered request after ``timeout_s``, a failed one after 0.5 s (timer)."""
+        if not self.awaiting:
+            return
+        if time.monotonic() - self._sent_at > (self._timeout_s if self._future is not None else 0.5):
+            if self._future is not None:
+                self._warn(f"no answer to the reset within {self._timeout_s} s; retrying")
+                self._future.cancel()
+                self._future = None
+            self._request()
+
+    def _request(self) -> None:
+        from rcl_interfaces.msg import Parameter, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+
+        self._sent_at = time.monotonic()
+        if self._spawn_client is None:
+            self._call_reset()
+            return
+        # Set every time: someone else may have changed the simulator's spawn meanwhile.
+        spawn = self._spawn()
+        if not self._spawn_client.service_is_ready():
+            self._warn(f"{self._spawn_client.srv_name} is not available: resetting with the simulator's own spawn")
+            self._call_reset()
+            return
+        value = ParameterValue(type=STRING, string_value=spawn)
+        future = self._spawn_client.call_async(SetParameters.Request(parameters=[Parameter(name="spawn", value=value)]))
+        self._future = future
+        future.add_done_callback(lambda done: self._on_spawn_set(done, spawn))
+
+    def _on_spawn_set(self, future, spawn: str) -> None:
+        if future is not self._future or not self.awaiting:
+            return   # an answer to a request given up on
+        try:
+            result = future.result().results[0]
+            if not result.successful:
+                self._warn(f"the simulator refused spawn={spawn}: {result.reason}")
+        except Exception as error:  # noqa: BLE001
+            self._warn(f"setting the simulator's spawn failed: {error!r}")
+        self._call_reset()
+
+    def _call_reset(self) -> None:
+        from std_srvs.srv import Trigger
+
+        self._sent_at = time.monotonic()
+        if not self._reset_client.service_is_ready():
+            self._future = None
+            self._warn(f"reset service {self._reset_client.srv_name} is not available; retrying")
+            return
+        self._future = self._reset_client.call_async(Trigger.Request())
+        self._future.add_done_callback(self._on_reset_answer)
+
+    def _on_reset_answer(self, future) -> None:
+        if future is not self._future or not self.awaiting:
+            return
+        self._future = None
+        try:
+            response = future.result()
+        except Exception as error:  # noqa: BLE001
+            self._warn(f"reset failed: {error!r}; retrying")
+            return
+        if not response.success:
+            self._warn(f"reset refused: {response.message}; retrying")
+            return
+        self.resets += 1
+        self.awaiting = False
+        self._on_done()
 
 
 class LatencyStats:

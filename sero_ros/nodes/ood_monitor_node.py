@@ -36,8 +36,9 @@ from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
 from sero_ros.nodes.node_support import (EVERY_STATE_QOS, StartupError, StateAssembler, configure_and_activate,
                                          configure_or_refuse, declare_parameters, destroy_entities,
-                                         detection_settings, detection_settings_with, run_node)
-from sero_ros.nodes.parameters import OOD_MONITOR_NODE, by_name, check_choice
+                                         run_node)
+from sero_ros.nodes.parameters import (OOD_MONITOR_NODE, by_name, check_choice, detection_settings,
+                                       detection_settings_with)
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
                                             diagnostic_status)

@@ -212,3 +212,20 @@ def node_arguments(node: str, values: dict[str, object]) -> list[str]:
     if unknown:
         raise ValueError(f"{node} has no parameter {', '.join(map(repr, unknown))}")
     return parameter_arguments(values)
+
+
+def defaults(parameters: tuple[ParameterSpec, ...], spec: TaskSpec) -> dict[str, Value]:
+    """Every parameter's default for the robot of ``spec`` (what a node with no overrides has)."""
+    return {parameter.name: parameter.default_for(spec) for parameter in parameters}
+
+
+def detection_settings(values: dict[str, object]) -> DetectionSettings:
+    """The decision rule the declared values give."""
+    return DetectionSettings(**{field: values[name] for name, field in DETECTION_FIELDS.items()})
+
+
+def detection_settings_with(settings: DetectionSettings, parameters) -> DetectionSettings | None:
+    """``settings`` with the decision-rule parameters among ``parameters`` changed; None when
+    none of them is; ValueError when the result is not a valid rule."""
+    changes = {DETECTION_FIELDS[p.name]: p.value for p in parameters if p.name in DETECTION_FIELDS}
+    return DetectionSettings(**{**settings.as_dict(), **changes}) if changes else None

@@ -11,18 +11,13 @@ from __future__ import annotations
 import gc
 import os
 import sys
-import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import Parameter as ParameterMsg
-from rcl_interfaces.msg import ParameterType, ParameterValue, SetParametersResult
-from rcl_interfaces.srv import SetParameters
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
@@ -32,24 +27,20 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from sero_ros.core.agent import Agent
-from sero_ros.core.detection import OodDetector
 from sero_ros.core.checkpoint import remove_stale_temporaries
-from sero_ros.core.learner import method_config
-from sero_ros.core.online import OnlineLearner
-from sero_ros.core.replay import ReplayBuffer
-from sero_ros.nodes.node_support import (LatencyStats, StartupError, StateAssembler, TopicWatch,
-                                         configure_and_activate, configure_or_refuse, declare_parameters, destroy_entities,
-                                         detection_settings, detection_settings_with, run_node)
-from sero_ros.nodes.parameters import POLICY_NODE, by_name, check_choice
-from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC,
-                                            LATCHED_QOS, MODE_TOPIC, ODOM_TOPIC,
-                                            SAVE_SERVICE, SET_RETRAINING_SERVICE, STATE_QOS,
-                                            UNCERTAINTY_TOPIC, command_msg, diagnostic_array,
+from sero_ros.nodes.node_support import (LatencyStats, ResetHandshake, StartupError, StateAssembler, TopicWatch,
+                                         configure_and_activate, configure_or_refuse, declare_parameters,
+                                         destroy_entities, run_node)
+from sero_ros.nodes.parameters import (POLICY_NODE, by_name, check_choice, detection_settings,
+                                       detection_settings_with)
+from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
+                                            MODE_TOPIC, ODOM_TOPIC, SAVE_SERVICE, SET_RETRAINING_SERVICE,
+                                            STATE_QOS, UNCERTAINTY_TOPIC, command_msg, diagnostic_array,
                                             diagnostic_status)
-from sero_ros.resources import shipped_checkpoint
+from sero_ros.runtime.assembly import build_recovery
 from sero_ros.runtime.episode_log import EpisodeLog
-from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE, LoopSettings, RecoveryLoop, RobotState
+from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE, RobotState, method_name
+from sero_ros.runtime.saves import CheckpointSaves
 from sero_ros.tasks import get_task
 
 NODE_NAME = "policy_node"
@@ -118,62 +109,32 @@ class PolicyNode(LifecycleNode):
 
     def _configure(self) -> None:
         values = self._values
-        self._detection = detection_settings(values)
         p = values.__getitem__
-
-        torch.set_num_threads(p("torch_threads"))
-        torch.manual_seed(p("seed"))
+        self._detection = detection_settings(values)
         self._task = get_task(p("task"))
         spec = self._task.spec
         self._save_path = Path(p("save_path")) if p("save_path") else default_save_path(spec.name)
         for stale in remove_stale_temporaries(self._save_path):   # a save cut off by a crash
             self.get_logger().warning(f"removed {stale}: a save that did not finish (the process died)")
-        self._replay = ReplayBuffer(spec.obs_size, spec.action_size, p("replay_capacity"))
-        self._agent, source = self._load_agent(p)
-        self._method = "sero-oc" if p("criterion") == "own" else "sero"
-        config = method_config(self._method, p("aux_coef"), p("upc_coef"), batch_size=p("batch_size"),
-                               divergence=p("divergence"), uncertainty_threshold=p("own_criterion_epsilon"),
-                               bf16_matmuls=p("bf16_matmuls"))
-        if self._agent.policy_org is None:
-            # pi_org: a frozen copy of the trained policy; the learner starts fresh unless kept
-            # (no learning happens in task mode, so this is the start of the first retraining).
-            self._agent.begin_retraining(config, keep_learner_state=p("keep_learner_state"))
-        else:
-            self._agent.learner.set_config(**config.as_dict())  # a retrained checkpoint keeps its pi_org
-        self._estimator = self._agent.uncertainty_estimator()
-        self._initial_updates = self._saved_updates = self._agent.learner.updates
-        self._save_replay: bool = p("save_replay")
-        self._save_on_shutdown: bool = p("save_on_shutdown")
-        action_low = np.asarray(self._agent.spec.action_low or [-1.0] * spec.action_size)
-        action_high = np.asarray(self._agent.spec.action_high or [1.0] * spec.action_size)
-        random_steps: int = p("random_steps")
-        self._online = OnlineLearner(
-            # No update while the actions are random (the study's start).
-            self._agent, self._replay, learning_starts=max(p("learning_starts"), random_steps),
-            updates_per_step=p("updates_per_step"), publish_every=p("publish_every_updates"),
-            seed=p("seed"), on_error=self._on_learner_error,
-            save_every_updates=p("save_every_updates"), periodic_save=self._periodic_save,
-            on_save_error=self._on_periodic_save_error,
-            # In sync the learner is the loop's critical path and latency does not matter.
-            nice=0 if p("sync_updates") else p("learner_nice"))
         self._episodic = bool(p("reset_service"))
         try:
             self._episode_log = EpisodeLog(Path(p("episode_log"))) if p("episode_log") else None
         except (OSError, ValueError) as error:
             raise StartupError(f"episode_log: {error}") from error
-        settings = LoopSettings(
-            own_criterion_epsilon=p("own_criterion_epsilon"), criterion=p("criterion"),
-            retraining_enabled=p("retraining_enabled"), in_distribution_exit_s=p("in_distribution_exit_s"),
-            task_return_floor=p("task_return_floor"), min_retraining_steps=p("min_retraining_steps"),
-            episodic=self._episodic, max_episode_steps=p("max_episode_steps"), random_steps=random_steps,
-            sync_updates=p("sync_updates"))
+        self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
+        self._mode_pub = self.create_publisher(String, MODE_TOPIC, LATCHED_QOS)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self._last_warning = ""
-        self._loop = RecoveryLoop(self._task, self._online, self._estimator, OodDetector(self._detection),
-                                  settings, action_low=action_low, action_high=action_high, seed=p("seed"),
+        self._mode_pub.publish(String(data=TASK_MODE))
+        recovery = build_recovery(values, self._detection, save_path=self._save_path, episodic=self._episodic,
                                   episode_log=self._episode_log, on_switch=self._on_switch,
+                                  on_learner_error=self._on_learner_error, periodic_save=lambda: self._saves.save("periodic"),
+                                  on_save_error=self._on_periodic_save_error,
                                   info=self.get_logger().info, warn=self._warn)
+        self._agent, self._online, self._loop = recovery.agent, recovery.online, recovery.loop
+        self._saves = CheckpointSaves(self._loop, self._save_path, p("save_replay"))
+        self._save_on_shutdown: bool = p("save_on_shutdown")
         self._stale_timeout_s: float = p("stale_timeout_s")
-        self._reset_timeout_s: float = p("reset_timeout_s")
 
         # ROS-side state (touched only by this node's single executor thread).
         self._assembler = StateAssembler(spec)
@@ -181,26 +142,15 @@ class PolicyNode(LifecycleNode):
         self._answered: RobotState | None = None
         self._answered_at = 0.0
         self._last_command: Float64MultiArray | None = None
-        self._awaiting_reset = False
-        self._terminal: RobotState | None = None
-        self._buffered: RobotState | None = None
-        self._reset_future: Future | None = None
-        self._reset_sent_at = 0.0
         self._last_valid_wall = time.monotonic()
         self._stale = False
-        self._counts = dict(states=0, bad_states=0, commands=0, resent=0, resets=0, unstamped_states=0,
+        self._counts = dict(states=0, bad_states=0, commands=0, resent=0, unstamped_states=0,
                             save_failures=0, dropped_states=0)
         self._last_bad = ""
         self._last_bad_wall = 0.0
         self._latency = LatencyStats()
         self._compute = LatencyStats()
-        self._save_thread: threading.Thread | None = None
-        self._last_save = ""
-        self._save_failure: str | None = None   # why the last save failed; None after a good one
 
-        self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
-        self._mode_pub = self.create_publisher(String, MODE_TOPIC, LATCHED_QOS)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         entities = self._entities = [self._command_pub, self._mode_pub, self._diagnostics_pub]
         entities.append(self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS))
         if spec.floating_base:
@@ -213,47 +163,29 @@ class PolicyNode(LifecycleNode):
         # second request is answered (refused) while the first save runs, not queued.
         save_group = ReentrantCallbackGroup()
         entities.append(self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=save_group))
-        self._reset_client = self.create_client(Trigger, p("reset_service")) if self._episodic else None
-        sim_node = p("sim_node").rstrip("/")
-        self._spawn_client = (self.create_client(SetParameters, f"{sim_node}/set_parameters")
-                              if self._episodic and sim_node else None)
-        entities += [client for client in (self._reset_client, self._spawn_client) if client is not None]
+        self._terminal: RobotState | None = None   # the state that ended the episode
+        self._buffered: RobotState | None = None   # the state that came during the reset
+        spawn = lambda: "ood" if self._loop.mode == RETRAINING_MODE else "normal"  # noqa: E731
+        self._reset = (ResetHandshake(self, p("reset_service"), p("sim_node"), p("reset_timeout_s"), spawn,
+                                      on_done=self._on_reset_done, warn=self._warn) if self._episodic else None)
+        if self._reset is not None:
+            entities += self._reset.entities
         self._wake = self.create_guard_condition(lambda: None, callback_group=save_group)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         entities += [self._wake, self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall),
                      self.create_timer(0.1, self._housekeeping, clock=wall)]
         self._learner_started = False
-        self._publish_mode()
-        if p("initial_mode") == RETRAINING_MODE:
-            self._loop.set_mode(RETRAINING_MODE, "initial_mode parameter")
         self._ready = True
         # Everything built so far (torch, the networks, the node) lives as long as the process:
         # out of the collector's sight, a full collection no longer walks it (milliseconds
         # with the GIL held, in whichever thread it strikes).
         gc.freeze()
         self.get_logger().info(
-            f"{spec.name}: policy from {source}, method {self._method} (lambda {p('aux_coef')}, "
-            f"c {p('upc_coef')}), rule {self._detection}, epsilon {settings.own_criterion_epsilon}, "
-            f"N={self._estimator.n_samples}, "
+            f"{spec.name}: policy from {recovery.source}, method {method_name(p('criterion'))} (lambda {p('aux_coef')}, "
+            f"c {p('upc_coef')}), rule {self._detection}, epsilon {p('own_criterion_epsilon')}, "
+            f"N={self._loop.estimator.n_samples}, "
             f"{'episodic via ' + p('reset_service') if self._episodic else 'non-episodic'}; "
             f"checkpoints go to {self._save_path}")
-
-    # --- setup -------------------------------------------------------------------------
-    def _load_agent(self, p) -> tuple[Agent, str]:
-        spec = self._task.spec
-        mc_samples = p("mc_samples")
-        if p("resume") and self._save_path.exists():
-            agent, header = Agent.load(self._save_path, spec.name, spec.obs_size, spec.action_size,
-                                       replay=self._replay, mc_samples=mc_samples)
-            source = f"{self._save_path} (resumed: {header.updates} updates, {len(self._replay)} transitions)"
-        else:
-            checkpoint = p("checkpoint") or str(shipped_checkpoint(spec.name))
-            agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
-                                       mc_samples=mc_samples)
-            source = f"{checkpoint} ({header.method}, {header.training_steps} training steps)"
-        if agent.sigma_max is None:
-            raise StartupError(f"{source}: the checkpoint has no sigma_max (train it with `sero train`)")
-        return agent, source
 
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
@@ -265,41 +197,15 @@ class PolicyNode(LifecycleNode):
         if self._ready:
             try:
                 detection_settings_with(self._loop.detector.settings, parameters)
-            except ValueError as error:
+                self._loop.check_changes({q.name: q.value for q in parameters})
+            except (TypeError, ValueError) as error:
                 return SetParametersResult(successful=False, reason=str(error))
-            changes = self._learner_changes(parameters)
-            if changes:
-                try:
-                    replace(self._agent.learner.config, **changes)
-                except (TypeError, ValueError) as error:
-                    return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
-
-    @staticmethod
-    def _learner_changes(parameters: list[Parameter]) -> dict:
-        changes = {}
-        for parameter in parameters:
-            if parameter.name in ("aux_coef", "upc_coef", "criterion"):
-                changes[parameter.name] = parameter.value
-            elif parameter.name == "own_criterion_epsilon":
-                changes["uncertainty_threshold"] = parameter.value   # the learner's name for epsilon
-        return changes
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         if not self._ready:
             return
-        changes = self._learner_changes(parameters)
-        settings = self._loop.settings
-        for parameter in parameters:
-            if parameter.name in ("own_criterion_epsilon", "retraining_enabled", "in_distribution_exit_s",
-                                  "task_return_floor", "min_retraining_steps", "criterion"):
-                setattr(settings, parameter.name, parameter.value)
-            if parameter.name == "criterion":
-                self._method = "sero-oc" if parameter.value == "own" else "sero"
-            elif parameter.name == "updates_per_step":
-                self._online.updates_per_step = parameter.value
-        if changes:
-            self._online.set_config(**changes)
+        self._loop.apply_changes({q.name: q.value for q in parameters})
         detection = detection_settings_with(self._loop.detector.settings, parameters)
         if detection is not None:
             self._loop.detector.configure(detection)
@@ -307,11 +213,8 @@ class PolicyNode(LifecycleNode):
 
     # --- modes -------------------------------------------------------------------------
     def _on_switch(self, previous: str, mode: str, reason: str) -> None:
-        self._publish_mode()
+        self._mode_pub.publish(String(data=mode))
         self.get_logger().info(f"mode: {previous} -> {mode} ({reason})")
-
-    def _publish_mode(self) -> None:
-        self._mode_pub.publish(String(data=self._loop.mode))
 
     def _on_set_retraining(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
         mode = RETRAINING_MODE if request.data else TASK_MODE
@@ -389,7 +292,7 @@ class PolicyNode(LifecycleNode):
                 self._answered_at = time.monotonic()
                 self._counts["resent"] += 1
             return
-        if self._awaiting_reset:
+        if self._reset is not None and self._reset.awaiting:
             if not state.same_as(self._terminal):
                 self._buffered = state  # the reset's state, or one racing it: used once the reset answers
             return
@@ -401,10 +304,8 @@ class PolicyNode(LifecycleNode):
         if result.rejected is not None:
             self._reject(result.rejected)
         elif result.episode_over:
-            self._awaiting_reset = True
-            self._terminal = state
-            self._buffered = None
-            self._request_reset()
+            self._terminal, self._buffered = state, None
+            self._reset.start()
 
     def _send(self, command: Float64MultiArray, state: RobotState, started: float) -> None:
         self._command_pub.publish(command)
@@ -417,60 +318,7 @@ class PolicyNode(LifecycleNode):
         if state.received_ns:
             self._latency.add((done_ns - state.received_ns) * 1e-6)
 
-    # --- resets ------------------------------------------------------------------------
-    def _request_reset(self) -> None:
-        spawn = "ood" if self._loop.mode == RETRAINING_MODE else "normal"
-        self._reset_sent_at = time.monotonic()
-        # Set every time: someone else may have changed the simulator's spawn meanwhile.
-        if self._spawn_client is not None:
-            if not self._spawn_client.service_is_ready():
-                self._warn(f"{self._spawn_client.srv_name} is not available: resetting with the "
-                           f"simulator's own spawn")
-                self._call_reset()
-                return
-            value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=spawn)
-            request = SetParameters.Request(parameters=[ParameterMsg(name="spawn", value=value)])
-            future = self._spawn_client.call_async(request)
-            self._reset_future = future
-            future.add_done_callback(lambda f, spawn=spawn: self._on_spawn_set(f, spawn))
-            return
-        self._call_reset()
-
-    def _on_spawn_set(self, future: Future, spawn: str) -> None:
-        if future is not self._reset_future or not self._awaiting_reset:
-            return
-        try:
-            result = future.result().results[0]
-            if not result.successful:
-                self._warn(f"the simulator refused spawn={spawn}: {result.reason}")
-        except Exception as error:  # noqa: BLE001
-            self._warn(f"setting the simulator's spawn failed: {error!r}")
-        self._call_reset()
-
-    def _call_reset(self) -> None:
-        self._reset_sent_at = time.monotonic()
-        if not self._reset_client.service_is_ready():
-            self._reset_future = None
-            self._warn(f"reset service {self._reset_client.srv_name} is not available; retrying")
-            return
-        future = self._reset_client.call_async(Trigger.Request())
-        self._reset_future = future
-        future.add_done_callback(self._on_reset_done)
-
-    def _on_reset_done(self, future: Future) -> None:
-        if future is not self._reset_future or not self._awaiting_reset:
-            return
-        self._reset_future = None
-        try:
-            response = future.result()
-        except Exception as error:  # noqa: BLE001
-            self._warn(f"reset failed: {error!r}; retrying")
-            return
-        if not response.success:
-            self._warn(f"reset refused: {response.message}; retrying")
-            return
-        self._counts["resets"] += 1
-        self._awaiting_reset = False
+    def _on_reset_done(self) -> None:
         buffered, self._buffered = self._buffered, None
         if buffered is not None:   # counted and checked when it came
             self._process(buffered, time.perf_counter())
@@ -484,13 +332,8 @@ class PolicyNode(LifecycleNode):
             return
         now = time.monotonic()
         self._loop.check_learner()
-        if self._awaiting_reset and now - self._reset_sent_at > (
-                self._reset_timeout_s if self._reset_future is not None else 0.5):
-            if self._reset_future is not None:
-                self._warn(f"no answer to the reset within {self._reset_timeout_s} s; retrying")
-                self._reset_future.cancel()
-                self._reset_future = None
-            self._request_reset()
+        if self._reset is not None:
+            self._reset.retry_if_due()
         if not self._stale and now - self._last_valid_wall > self._stale_timeout_s:
             self._stale = True
             self._loop.drop_episode()
@@ -504,48 +347,25 @@ class PolicyNode(LifecycleNode):
 
     # --- checkpoints -------------------------------------------------------------------
     async def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        if self._save_thread is not None or self._online.saving:
-            response.success = False
-            response.message = "a save is already running; try again when it has finished"
-            return response
         done = Future()
 
-        def work() -> None:
-            try:
-                done.set_result(self._save("service"))
-            except Exception as error:  # noqa: BLE001 - reported in the response
+        def finished(path: Path | None, error: Exception | None) -> None:   # in the save's thread
+            if error is None:
+                done.set_result(path)
+            else:
                 done.set_exception(error)
             self._wake.trigger()
 
-        self._save_thread = threading.Thread(target=work, name="sero-save", daemon=True)
-        self._save_thread.start()
+        if not self._saves.in_background("service", finished):
+            response.success = False
+            response.message = "a save is already running; try again when it has finished"
+            return response
         try:
-            path = await done
-            response.success, response.message = True, f"saved {path}"
+            response.success, response.message = True, f"saved {await done}"
         except Exception as error:  # noqa: BLE001
             response.success, response.message = False, f"save failed: {error}"
-        finally:
-            self._save_thread = None
         self.get_logger().info(response.message)
         return response
-
-    def _save(self, why: str) -> Path:
-        extra = {"online": True, "mode": self._loop.mode, "episodes": self._loop.counts["episodes"],
-                 "saved_because": why}
-        try:
-            # On shutdown the executor and the learner have stopped: nothing adds transitions.
-            path = self._online.save(self._save_path, self._method, extra, self._save_replay,
-                                     quiescent=why == "shutdown")
-        except Exception as error:
-            self._save_failure = f"{why} save failed: {error}"
-            raise
-        self._save_failure = None
-        self._saved_updates = self._agent.learner.updates
-        self._last_save = f"{path} at {self._agent.learner.updates} updates ({why})"
-        return path
-
-    def _periodic_save(self) -> None:
-        self._save("periodic")
 
     def _on_periodic_save_error(self, detail: str) -> None:
         # Learner thread: retraining goes on; the file keeps the last complete save (atomic).
@@ -562,54 +382,37 @@ class PolicyNode(LifecycleNode):
         self._online.stop()
         if self._episode_log is not None:
             self._episode_log.close()
-        if self._save_thread is not None:
-            self._save_thread.join(10.0)
-        if self._save_on_shutdown and self._agent.learner.updates != self._saved_updates:
+        self._saves.join(10.0)
+        if self._save_on_shutdown and self._saves.unsaved():
             if self._online.error is not None:
                 print(f"{NODE_NAME}: not saved on shutdown: the learner failed ({self._online.error}); "
                       f"{self._save_path} keeps the last good state", flush=True)
                 return
-            path = self._save("shutdown")
+            path = self._saves.save("shutdown")
             print(f"{NODE_NAME}: saved {path}", flush=True)
 
     # --- diagnostics -------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()
-        stats = self._online.stats()
-        loop, detection = self._loop, self._loop.detector.settings
-        values: dict[str, object] = {
-            "mode": loop.mode, "task": self._task.spec.name, "method": self._method,
-            "updates": stats.updates, "online_updates": stats.online_updates,
-            "updates_per_s": round(stats.updates_per_s, 3), "update_to_data": round(stats.update_to_data, 4),
-            "buffer_size": stats.buffer_size, "alpha": round(stats.alpha, 6),
-            "policy_version": stats.policy_version,
-            **{k: round(v, 6) for k, v in stats.losses.items()},
-            "uncertainty_distance": round(loop.uncertainty, 6), "threshold": detection.threshold,
-            "confirm_states": detection.confirm_states, "smoothing_states": detection.smoothing_states,
-            "epsilon": loop.settings.own_criterion_epsilon,
-            "nonfinite_distances": self._estimator.nonfinite_distances,
-            "retraining_enabled": loop.settings.retraining_enabled, "auto_armed": loop.auto_armed,
-            "criterion": loop.settings.criterion,
-            "aux_coef": self._agent.learner.config.aux_coef, "upc_coef": self._agent.learner.config.upc_coef,
-            "episode_steps": loop.episode_steps, "episode_return": round(loop.episode_return, 3),
-            "last_episode_return": round(loop.last_episode_return, 3),
-            "awaiting_reset": self._awaiting_reset, "stale": self._stale,
-            "state_age_s": round(now - self._last_valid_wall, 3),
-            **self._counts, **loop.counts,
+        loop = self._loop
+        values = {
+            **loop.status(), **self._counts,
+            "awaiting_reset": self._reset is not None and self._reset.awaiting,
+            "resets": self._reset.resets if self._reset is not None else 0,
+            "stale": self._stale, "state_age_s": round(now - self._last_valid_wall, 3),
             "monitor_uncertainty_distance": round(self._monitor.value, 6),
             "monitor_age_s": round(now - self._monitor.wall, 3) if self._monitor.wall else "never",
             **{f"latency_{k}": v for k, v in self._latency.percentiles().items()},
             **{f"compute_{k}": v for k, v in self._compute.percentiles().items()},
-            "saving": stats.saving, "last_save": self._last_save,
-            "last_bad_state": self._last_bad, "last_warning": self._last_warning,
-            "last_error": stats.error or "",
+            "last_save": self._saves.last, "last_bad_state": self._last_bad, "last_warning": self._last_warning,
         }
-        if stats.error:
-            level, message = DiagnosticStatus.ERROR, f"learner failed: {stats.error}"
+        error = values["last_error"]
+        if error:
+            level, message = DiagnosticStatus.ERROR, f"learner failed: {error}"
         elif self._counts["bad_states"] and now - self._last_bad_wall < 2 * _WARN_THROTTLE_S:
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_bad}"
-        elif self._save_failure is not None:
-            level, message = DiagnosticStatus.WARN, f"{loop.mode}; {self._save_failure}"
+        elif self._saves.failure is not None:
+            level, message = DiagnosticStatus.WARN, f"{loop.mode}; {self._saves.failure}"
         elif self._stale:
             level, message = DiagnosticStatus.WARN, f"no valid state for {now - self._last_valid_wall:.1f} s"
         elif self._monitor.wall is not None and now - self._monitor.wall > self._stale_timeout_s:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -26,6 +26,12 @@ TASK_MODE, RETRAINING_MODE = "task", "retraining"
 MODES = (TASK_MODE, RETRAINING_MODE)
 REARM_STATES = 10
 """Consecutive states with d^u below the threshold that re-arm the automatic switch."""
+RUN_TIME_SETTINGS = ("own_criterion_epsilon", "criterion", "retraining_enabled", "in_distribution_exit_s",
+                     "min_retraining_steps", "task_return_floor")
+"""LoopSettings fields that may change between states (policy_node's run-time parameters)."""
+_LEARNER_FIELDS = {"aux_coef": "aux_coef", "upc_coef": "upc_coef", "criterion": "criterion",
+                   "own_criterion_epsilon": "uncertainty_threshold"}
+"""Run-time settings of the learner: the loop's name -> LearnerConfig's (epsilon is the learner's threshold)."""
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,15 @@ class StepResult:
 
 def _ignore(message: str) -> None:
     pass
+
+
+def method_name(criterion: str) -> str:
+    """The learner's method for a loop's ``criterion``: the own criterion is SeRO+OC."""
+    return "sero-oc" if criterion == "own" else "sero"
+
+
+def _learner_changes(changes: dict[str, object]) -> dict[str, object]:
+    return {_LEARNER_FIELDS[name]: value for name, value in changes.items() if name in _LEARNER_FIELDS}
 
 
 class RecoveryLoop:
@@ -191,6 +206,43 @@ class RecoveryLoop:
         self._pending = None
         self._new_episode = True
         self.last_state = None
+
+    # --- run-time changes ------------------------------------------------------------------
+    def check_changes(self, changes: dict[str, object]) -> None:
+        """ValueError or TypeError when ``changes`` (setting name -> value) would make the
+        learner's configuration invalid; changes nothing."""
+        replace(self.online.agent.learner.config, **_learner_changes(changes))
+
+    def apply_changes(self, changes: dict[str, object]) -> None:
+        """Apply run-time changes (names of RUN_TIME_SETTINGS, ``updates_per_step``, ``aux_coef``,
+        ``upc_coef``); the learner takes its part between two updates."""
+        for name, value in changes.items():
+            if name in RUN_TIME_SETTINGS:
+                setattr(self.settings, name, value)
+        if "updates_per_step" in changes:
+            self.online.updates_per_step = changes["updates_per_step"]
+        if learner := _learner_changes(changes):
+            self.online.set_config(**learner)
+
+    def status(self) -> dict[str, object]:
+        """The loop's figures for diagnostics: mode, learner, d^u and the rule, the episode, counts."""
+        stats = self.online.stats()
+        config, rule = self.online.agent.learner.config, self.detector.settings
+        return {
+            "mode": self.mode, "task": self.task.spec.name, "method": method_name(self.settings.criterion),
+            "updates": stats.updates, "online_updates": stats.online_updates,
+            "updates_per_s": round(stats.updates_per_s, 3), "update_to_data": round(stats.update_to_data, 4),
+            "buffer_size": stats.buffer_size, "alpha": round(stats.alpha, 6), "policy_version": stats.policy_version,
+            **{k: round(v, 6) for k, v in stats.losses.items()},
+            "uncertainty_distance": round(self.uncertainty, 6), "threshold": rule.threshold,
+            "confirm_states": rule.confirm_states, "smoothing_states": rule.smoothing_states,
+            "epsilon": self.settings.own_criterion_epsilon, "nonfinite_distances": self.estimator.nonfinite_distances,
+            "retraining_enabled": self.settings.retraining_enabled, "auto_armed": self.auto_armed,
+            "criterion": self.settings.criterion, "aux_coef": config.aux_coef, "upc_coef": config.upc_coef,
+            "episode_steps": self.episode_steps, "episode_return": round(self.episode_return, 3),
+            "last_episode_return": round(self.last_episode_return, 3), **self.counts,
+            "saving": stats.saving, "last_error": stats.error or "",
+        }
 
     # --- states --------------------------------------------------------------------------
     def step(self, state: RobotState, send: Callable[[np.ndarray], None]) -> StepResult:

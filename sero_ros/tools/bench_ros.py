@@ -73,12 +73,9 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,38 +83,30 @@ from pathlib import Path
 import numpy as np
 
 from sero_ros.nodes.parameters import POLICY_NODE, by_name, node_arguments
-from sero_ros.resources import MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, params_file, shipped_checkpoint
+from sero_ros.resources import STACK_NODES as NODES, params_file, shipped_checkpoint
 from sero_ros.tasks import get_task
+from sero_ros.tools.graph import GraphProbe, quiet_domain_probe
+from sero_ros.tools.processes import NodeExited, Stack, use_fast_discovery
 
 SIM_STATUS, POLICY_STATUS = "sim_bridge: simulation", "policy_node: control"
 RATIO_TARGET, P99_TARGET_MS, MISSED_TARGET = 0.8, 5.0, 0
 MAX_ROUND_S = 8.0
 """Longest round of phase (a): the frozen policy process must stay well inside DDS's
 participant lease (Fast DDS: 20 s by default) of the processes that watch it."""
-STOP_TIMEOUT_S = 15.0
 DRAIN_S = 3.5
 """After phase (b)'s window: time for samples the middleware repairs late to reach the bench."""
 REPUBLISH_S = 30.0
 LATE_DELIVERY_NS = 500_000_000
 TINY_TRAINING_STEPS = 600
 
-# Fast DDS announces a new participant a few times at startup and then every 3 s; on a busy
-# machine the first announcements are often missed and a node is found seconds late. The
-# bench's processes announce every 0.2 s (as the tests do), unless the user has a profile.
-_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <participant profile_name="sero_bench_ros" is_default_profile="true">
-    <rtps><builtin><discovery_config>
-      <leaseDuration><sec>60</sec><nanosec>0</nanosec></leaseDuration>
-      <leaseAnnouncement><sec>0</sec><nanosec>200000000</nanosec></leaseAnnouncement>
-    </discovery_config></builtin></rtps>
-  </participant>
-</profiles>
-"""
-
 
 class BenchError(RuntimeError):
-    """The bench could not measure (a node died, nothing moved): the message says why."""
+    """The bench could not measure (nothing moved): the message says why."""
+
+
+BENCH_ERRORS = (BenchError, NodeExited, TimeoutError)
+"""What ends a bench with a message instead of a traceback: it could not measure, a node
+stopped by itself (NodeExited names it and its log), or an answer never came."""
 
 
 _POLICY = by_name(POLICY_NODE)
@@ -155,24 +144,16 @@ class BenchRosOptions:
 
 
 # --- the bench's own view of the graph ------------------------------------------------------
-class _Graph:
+class BenchGraph(GraphProbe):
     """The bench's rclpy node on the stack's domain: /diagnostics (and, in phase (b), the
     source timestamps of every state and command)."""
 
     def __init__(self, domain_id: int):
-        import rclpy
+        super().__init__(domain_id, f"sero_bench_ros_{os.getpid()}")
         from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
 
         from sero_ros.nodes.ros_conversions import DIAGNOSTICS_TOPIC
 
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(f"sero_bench_ros_{os.getpid()}", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
         self.status: dict[str, list[tuple[int, dict[str, str]]]] = {}
         """status name -> [(header stamp ns, values)] in arrival order."""
         self._since_ns = 0
@@ -230,20 +211,6 @@ class _Graph:
         self._timing_subscriptions = []
         self.states, self.commands, self.late_deliveries = [], [], 0
 
-    def spin_for(self, seconds: float) -> None:
-        deadline = time.monotonic() + seconds
-        while (left := deadline - time.monotonic()) > 0:
-            self.executor.spin_once(timeout_sec=min(0.05, left))
-
-    def spin_until(self, condition: Callable[[], bool], timeout: float, what: str,
-                   check: Callable[[], None] = lambda: None) -> None:
-        deadline = time.monotonic() + timeout
-        while not condition():
-            check()
-            if time.monotonic() > deadline:
-                raise BenchError(f"no {what} within {timeout:g} s")
-            self.executor.spin_once(timeout_sec=0.05)
-
     def count(self, name: str) -> int:
         return len(self.status.get(name, ()))
 
@@ -258,96 +225,24 @@ class _Graph:
         self.spin_until(lambda: self.count(name) > seen, timeout, f"/diagnostics from '{name}'", check)
         return self.status[name][seen]
 
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.context.try_shutdown()
 
-
-def _wait_for_learning(graph: _Graph, stack: "_Stack", timeout: float) -> None:
-    """Until policy_node reports online updates (this stack's: see ``_Graph.forget``)."""
+def wait_for_learning(graph: BenchGraph, stack: Stack, timeout: float) -> None:
+    """Until policy_node reports online updates (this stack's: see ``BenchGraph.forget``)."""
     def learning() -> bool:
         latest = graph.latest(POLICY_STATUS)
-        return latest is not None and _number(latest[1], "online_updates", 0) > 0
+        return latest is not None and status_number(latest[1], "online_updates", 0) > 0
 
     graph.spin_until(learning, timeout, "learning in policy_node (online_updates > 0)", stack.check)
 
 
-def _number(values: dict[str, str], key: str, default: float = math.nan) -> float:
+def status_number(values: dict[str, str], key: str, default: float = math.nan) -> float:
     try:
         return float(values[key])
     except (KeyError, ValueError):
         return default
 
 
-# --- the node processes ----------------------------------------------------------------------
-class _Stack:
-    """sim_bridge_node, ood_monitor_node and policy_node as processes (like ``sero demo``)."""
-
-    def __init__(self, label: str, arguments: dict[str, list[str]], env: dict[str, str], log_dir: Path):
-        self.label = label
-        self.log_dir = log_dir
-        self.processes: dict[str, subprocess.Popen] = {}
-        self.exit_codes: dict[str, int] = {}
-        for name, module in NODES:
-            log = (log_dir / f"{label}_{name}.log").open("w")
-            # A session of their own: a Ctrl-C in the terminal reaches only the bench, which
-            # then stops them in order.
-            self.processes[name] = subprocess.Popen(
-                [sys.executable, "-m", module, "--ros-args", *arguments[name]], env=env,
-                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-            log.close()
-        self._frozen = False
-
-    def check(self) -> None:
-        """BenchError naming the node (and its log) when one has stopped by itself."""
-        for name, process in self.processes.items():
-            code = process.poll()
-            if code is not None:
-                log = self.log_dir / f"{self.label}_{name}.log"
-                tail = "\n".join(log.read_text(errors="replace").splitlines()[-15:])
-                raise BenchError(f"{name} exited with code {code} during the {self.label} phase "
-                                 f"(log {log}):\n{tail}")
-
-    def freeze_policy(self) -> None:
-        self.processes["policy_node"].send_signal(signal.SIGSTOP)
-        self._frozen = True
-
-    def thaw_policy(self) -> None:
-        self.processes["policy_node"].send_signal(signal.SIGCONT)
-        self._frozen = False
-
-    def cpu_seconds(self) -> dict[str, float]:
-        """User + system CPU time of each process (all its threads) so far (Linux /proc)."""
-        ticks = os.sysconf("SC_CLK_TCK")
-        seconds = {}
-        for name, process in self.processes.items():
-            try:
-                with open(f"/proc/{process.pid}/stat") as stat:
-                    fields = stat.read().rsplit(")", 1)[1].split()
-                seconds[name] = (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
-            except (OSError, IndexError, ValueError):
-                seconds[name] = math.nan
-        return seconds
-
-    def stop(self) -> dict[str, int]:
-        """SIGINT, policy first (it saves while the others still run), then wait for all."""
-        if self._frozen:
-            self.thaw_policy()
-        for name in reversed(list(self.processes)):
-            if self.processes[name].poll() is None:
-                self.processes[name].send_signal(signal.SIGINT)
-        for name, process in self.processes.items():
-            try:
-                self.exit_codes[name] = process.wait(timeout=STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-                self.exit_codes[name] = -signal.SIGKILL
-        return self.exit_codes
-
-
-def _learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
+def learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
     """policy_node's parameters that fix the work per step, as the in-process loop has them
     (given explicitly, whatever the params file says)."""
     spec = get_task(options.task).spec
@@ -360,7 +255,7 @@ def _learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
             "torch_threads": options.torch_threads, "diagnostics_period_s": 0.2}
 
 
-def _arguments(task: str, sim: dict, monitor: dict, policy: dict) -> dict[str, list[str]]:
+def stack_arguments(task: str, sim: dict, monitor: dict, policy: dict) -> dict[str, list[str]]:
     params = params_file(task)
     common = ["--params-file", str(params)] if params.is_file() else []
     result = {}
@@ -376,40 +271,20 @@ class _InProcessLoop:
     the simulator (sim_bridge.simulation) stepped in this process on each command."""
 
     def __init__(self, options: BenchRosOptions, checkpoint: Path):
-        import torch
-
-        from sero_ros.core.agent import Agent
-        from sero_ros.core.detection import OodDetector
-        from sero_ros.core.learner import method_config
-        from sero_ros.core.online import OnlineLearner
-        from sero_ros.core.replay import ReplayBuffer
-        from sero_ros.runtime.recovery import RETRAINING_MODE, LoopSettings, RecoveryLoop
+        from sero_ros.nodes.parameters import defaults, detection_settings
+        from sero_ros.runtime.assembly import build_recovery
         from sim_bridge.simulation import Simulation
 
-        torch.manual_seed(options.seed)
         self.task = get_task(options.task)
-        spec = self.task.spec
-        self.replay = ReplayBuffer(spec.obs_size, spec.action_size, options.replay_capacity)
-        agent, _ = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
-                              mc_samples=options.mc_samples)
-        # What policy_node is given (``_learner_params``): sero-oc, the task's lambda and c.
-        config = method_config("sero-oc", spec.aux_coef, spec.upc_coef, batch_size=options.batch_size,
-                               divergence="sampled", uncertainty_threshold=spec.own_criterion_epsilon)
-        if agent.policy_org is None:
-            agent.begin_retraining(config)
-        else:
-            agent.learner.set_config(**config.as_dict())
-        # As policy_node with sync_updates: its learner thread at the same priority, and a
-        # new state waits until the learner has taken the updates owed before it.
-        self.online = OnlineLearner(agent, self.replay, learning_starts=options.learning_starts,
-                                    publish_every=options.publish_every, seed=options.seed, nice=0)
-        self.sim = Simulation(spec)
-        self.loop = RecoveryLoop(
-            self.task, self.online, agent.uncertainty_estimator(), OodDetector(),
-            LoopSettings(own_criterion_epsilon=spec.own_criterion_epsilon, in_distribution_exit_s=0.0,
-                         sync_updates=True),
-            action_low=self.sim.action_low, action_high=self.sim.action_high, seed=options.seed)
-        self.loop.set_mode(RETRAINING_MODE, "bench")
+        # Built as policy_node builds it, from the same values: its defaults and what the
+        # bench gives the node (learner_params); with sync_updates its learner thread runs
+        # at the same priority, and a new state waits until the learner took the updates owed.
+        values = {**defaults(POLICY_NODE, self.task.spec), **learner_params(options, checkpoint),
+                  "task": options.task, "learning_starts": options.learning_starts, "sync_updates": True,
+                  "seed": options.seed}
+        recovery = build_recovery(values, detection_settings(values))
+        self.replay, self.online, self.loop = recovery.replay, recovery.online, recovery.loop
+        self.sim = Simulation(self.task.spec)
         self.online.start()
         self._spawn_rng = np.random.default_rng(options.seed)
         self._spawn()
@@ -467,36 +342,24 @@ class _InProcessLoop:
 
 
 # --- helpers ---------------------------------------------------------------------------------------
-def _use_discovery_profile(log_dir: Path) -> None:
-    """Fast discovery for this process and the nodes (they inherit it), unless the user has
-    a Fast DDS profile of their own. Fast DDS reads it at this process's first participant."""
-    if "FASTRTPS_DEFAULT_PROFILES_FILE" not in os.environ:
-        profile = log_dir / "fastdds_profile.xml"
-        profile.write_text(_DISCOVERY_PROFILE)
-        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
-
-
-def _environment(log_dir: Path, domain_id: int) -> dict[str, str]:
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1",
-                ROS_LOG_DIR=str(log_dir / "ros_log"))
-
-
-def _quiet_domain(requested: int | None) -> tuple[int, _Graph]:
-    """The bench's graph on a domain where nobody else is heard (others' tests, a demo)."""
+def quiet_domain(requested: int | None) -> tuple[int, BenchGraph]:
+    """The bench's graph on ``requested``, else on a domain where nobody else is heard."""
     if requested is not None:
-        return requested, _Graph(requested)
-    start = zlib.crc32(f"sero_bench_ros:{os.getpid()}".encode())
-    for attempt in range(12):
-        domain_id = 1 + (start + attempt * 37) % MAX_ROS_DOMAIN_ID
-        graph = _Graph(domain_id)
-        graph.spin_for(0.3)
-        if len(graph.node.get_node_names()) <= 1:
-            return domain_id, graph
-        graph.close()
-    raise BenchError("no quiet ROS domain found (12 tried); pass one with --domain-id")
+        graph = BenchGraph(requested)
+    else:
+        try:
+            graph = quiet_domain_probe(BenchGraph, f"sero_bench_ros:{os.getpid()}")
+        except RuntimeError as error:
+            raise BenchError(str(error)) from None
+    return graph.domain_id, graph
 
 
-def _checkpoint(options: BenchRosOptions, log_dir: Path, say: Callable[[str], None]) -> tuple[Path, str]:
+def phase_stack(label: str, arguments: dict[str, list[str]], domain_id: int, log_dir: Path) -> Stack:
+    """The stack of one phase; its ROS logs in the bench's log directory too."""
+    return Stack(arguments, domain_id, log_dir, prefix=f"{label}_", environment={"ROS_LOG_DIR": str(log_dir / "ros_log")})
+
+
+def bench_checkpoint(options: BenchRosOptions, log_dir: Path, say: Callable[[str], None]) -> tuple[Path, str]:
     if options.checkpoint is not None:
         if not Path(options.checkpoint).is_file():
             raise FileNotFoundError(f"checkpoint not found: {options.checkpoint}")
@@ -515,14 +378,14 @@ def _checkpoint(options: BenchRosOptions, log_dir: Path, say: Callable[[str], No
                             f"(no shipped checkpoint at {shipped}); same network sizes, untrained behaviour")
 
 
-def _percentiles(values: list[float]) -> dict[str, float]:
+def percentiles(values: list[float]) -> dict[str, float]:
     if not values:
         return {"p50": None, "p99": None, "max": None}
     p50, p99 = np.percentile(values, [50, 99])
     return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(float(max(values)), 3)}
 
 
-def _round(value: float, digits: int = 3) -> float | None:
+def rounded(value: float, digits: int = 3) -> float | None:
     return None if value is None or not math.isfinite(value) else round(value, digits)
 
 
@@ -567,7 +430,7 @@ def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: i
             "unobserved_states": unobserved, "latencies_ms": latencies}
 
 
-def _kick_lockstep(graph: _Graph, stack: _Stack, timeout: float) -> None:
+def _kick_lockstep(graph: BenchGraph, stack: Stack, timeout: float) -> None:
     """Start the lock-step loop: /sim/reset (a fresh state) once a second until policy_node
     has received one. The sim's first state went out before the policy was there, and with
     ``republish_period_s: REPUBLISH_S`` it would not come again for that long. A reset is
@@ -582,7 +445,7 @@ def _kick_lockstep(graph: _Graph, stack: _Stack, timeout: float) -> None:
     try:
         while True:
             latest = graph.latest(POLICY_STATUS)
-            if latest is not None and _number(latest[1], "states", 0) > 0:
+            if latest is not None and status_number(latest[1], "states", 0) > 0:
                 return
             stack.check()
             if time.monotonic() > deadline:
@@ -600,16 +463,16 @@ def _stalled_seconds(messages: list[tuple[int, dict[str, str]]]) -> float:
     """Time between consecutive simulator /diagnostics messages in which it did not step."""
     stalled = 0
     for (t0, before), (t1, after) in zip(messages, messages[1:]):
-        if _number(after, "steps") <= _number(before, "steps"):
+        if status_number(after, "steps") <= status_number(before, "steps"):
             stalled += t1 - t0
     return stalled * 1e-9
 
 
 # --- phase (a) ---------------------------------------------------------------------------------------
-def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph: _Graph, log_dir: Path,
+def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, graph: BenchGraph, log_dir: Path,
                     say: Callable[[str], None]) -> tuple[dict, Path]:
     saved = log_dir / "lockstep_policy.safetensors"
-    arguments = _arguments(
+    arguments = stack_arguments(
         options.task,
         # Republishing (of a state the frozen policy answered long ago) would make the thawed
         # policy resend its command: two commands in flight, one applied to the wrong state.
@@ -618,7 +481,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
              "republish_period_s": REPUBLISH_S},
         monitor={"checkpoint": checkpoint, "torch_threads": options.torch_threads,
                  "mc_samples": options.mc_samples},
-        policy={**_learner_params(options, checkpoint), "learning_starts": options.learning_starts,
+        policy={**learner_params(options, checkpoint), "learning_starts": options.learning_starts,
                 "sync_updates": options.sync_updates, "seed": options.seed, "save_path": saved,
                 "save_on_shutdown": True, "save_replay": True,
                 # A frozen round is neither stale input nor a lost reset: without these the
@@ -628,13 +491,13 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
     say("phase (a): lock-step stack starting")
     loop = _InProcessLoop(options, checkpoint)
     graph.forget()   # only this stack's diagnostics count
-    stack = _Stack("lockstep", arguments, env, log_dir)
+    stack = phase_stack("lockstep", arguments, graph.domain_id, log_dir)
     try:
         _kick_lockstep(graph, stack, options.startup_timeout_s)
-        _wait_for_learning(graph, stack, options.startup_timeout_s)
+        wait_for_learning(graph, stack, options.startup_timeout_s)
         graph.spin_for(options.warmup_s)
         stack.check()
-        stack.freeze_policy()
+        stack.pause("policy_node")
         loop.warm_up(options.warmup_s, options.updates_per_step, options.startup_timeout_s)
 
         rounds = max(2, math.ceil(options.seconds / MAX_ROUND_S))
@@ -643,7 +506,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
         details = []
         ros_updates = ros_transitions = 0.0
         for _ in range(rounds):
-            stack.thaw_policy()
+            stack.resume("policy_node")
             graph.spin_for(0.5)                                      # settle, not counted
             sim0 = graph.next_status(SIM_STATUS, stack.check)
             policy0 = graph.next_status(POLICY_STATUS, stack.check)
@@ -652,12 +515,12 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
             sim1 = graph.next_status(SIM_STATUS, stack.check)
             policy1 = graph.next_status(POLICY_STATUS, stack.check)
             cpu1 = stack.cpu_seconds()
-            stack.freeze_policy()
+            stack.pause("policy_node")
             seconds = (sim1[0] - sim0[0]) * 1e-9
-            steps = _number(sim1[1], "steps") - _number(sim0[1], "steps")
+            steps = status_number(sim1[1], "steps") - status_number(sim0[1], "steps")
             stalled = _stalled_seconds([m for m in graph.status[SIM_STATUS] if sim0[0] <= m[0] <= sim1[0]])
-            transitions = _number(policy1[1], "transitions") - _number(policy0[1], "transitions")
-            updates = _number(policy1[1], "online_updates") - _number(policy0[1], "online_updates")
+            transitions = status_number(policy1[1], "transitions") - status_number(policy0[1], "transitions")
+            updates = status_number(policy1[1], "online_updates") - status_number(policy0[1], "online_updates")
             if steps <= 0:
                 raise BenchError(f"the lock-step loop did not move in a {seconds:.1f} s round "
                                  f"(logs in {log_dir})")
@@ -671,7 +534,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
                             **{f"ros_cpu_s_{name}": cpu1[name] - cpu0[name] for name in cpu0},
                             **{f"inprocess_{key}": value for key, value in local.items()},
                             "inprocess_updates_per_step_setting": inprocess_setting})
-        stack.thaw_policy()
+        stack.resume("policy_node")
         final = graph.latest(POLICY_STATUS)[1]
         sim_final = graph.latest(SIM_STATUS)[1]
     finally:
@@ -696,29 +559,29 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
         "updates_per_step_matched": abs(ros_utd - local_utd) <= 0.05 * max(ros_utd, local_utd, 0.1),
         "ros_updates_per_s": round(total("ros_updates") / total("ros_seconds"), 2),
         "inprocess_updates_per_s": round(total("inprocess_updates") / total("inprocess_seconds"), 2),
-        "ros_cpu_cores": _round(total("ros_cpu_s") / total("ros_seconds")),
-        "inprocess_cpu_cores": _round(total("inprocess_cpu_s") / total("inprocess_seconds")),
-        "ros_cpu_ms_per_step": _round(total("ros_cpu_s") / total("ros_steps") * 1e3),
-        "inprocess_cpu_ms_per_step": _round(total("inprocess_cpu_s") / total("inprocess_steps") * 1e3),
-        "ros_cpu_ms_per_step_by_node": {name: _round(total(f"ros_cpu_s_{name}") / total("ros_steps") * 1e3)
+        "ros_cpu_cores": rounded(total("ros_cpu_s") / total("ros_seconds")),
+        "inprocess_cpu_cores": rounded(total("inprocess_cpu_s") / total("inprocess_seconds")),
+        "ros_cpu_ms_per_step": rounded(total("ros_cpu_s") / total("ros_steps") * 1e3),
+        "inprocess_cpu_ms_per_step": rounded(total("inprocess_cpu_s") / total("inprocess_steps") * 1e3),
+        "ros_cpu_ms_per_step_by_node": {name: rounded(total(f"ros_cpu_s_{name}") / total("ros_steps") * 1e3)
                                         for name, _ in NODES},
-        "cpu_per_step_ratio": _round(total("inprocess_cpu_s") / total("inprocess_steps")
+        "cpu_per_step_ratio": rounded(total("inprocess_cpu_s") / total("inprocess_steps")
                                      / (total("ros_cpu_s") / total("ros_steps"))),
         # policy_node's compute_*: its callback start to the command's publication, here
         # including the sync_updates hold (waiting for the update of the transition before).
-        "lockstep_policy_answer_p50_ms": _round(_number(final, "compute_p50_ms")),
-        "lockstep_policy_answer_p99_ms": _round(_number(final, "compute_p99_ms")),
+        "lockstep_policy_answer_p50_ms": rounded(status_number(final, "compute_p50_ms")),
+        "lockstep_policy_answer_p99_ms": rounded(status_number(final, "compute_p99_ms")),
         "ratio_per_round": [round(d["ros_steps"] / d["ros_seconds"]
                                   / (d["inprocess_steps"] / d["inprocess_seconds"]), 3) for d in details],
-        "lockstep_stalled_s": _round(total("ros_stalled_s"), 2),
+        "lockstep_stalled_s": rounded(total("ros_stalled_s"), 2),
         "lockstep_rounds": len(details),
         "lockstep_ros_seconds": round(total("ros_seconds"), 2),
         "lockstep_inprocess_seconds": round(total("inprocess_seconds"), 2),
         "ros_steps": int(total("ros_steps")), "inprocess_steps": int(total("inprocess_steps")),
-        "ros_resent_commands": int(_number(final, "resent", 0)),
-        "sim_commands_ignored": int(_number(sim_final, "commands_ignored", 0)),
-        "ros_episodes": int(_number(final, "episodes", 0)),
-        "lockstep_rounds_detail": [{k: _round(v) for k, v in d.items()} for d in details],
+        "ros_resent_commands": int(status_number(final, "resent", 0)),
+        "sim_commands_ignored": int(status_number(sim_final, "commands_ignored", 0)),
+        "ros_episodes": int(status_number(final, "episodes", 0)),
+        "lockstep_rounds_detail": [{k: rounded(v) for k, v in d.items()} for d in details],
         "lockstep_exit_codes": codes,
     }
     if ros_utd < 0.95 * options.updates_per_step:
@@ -733,7 +596,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, env: dict, graph
     return result, saved
 
 
-def timed_window(graph: _Graph, stack: _Stack, start_ns: int,
+def timed_window(graph: BenchGraph, stack: Stack, start_ns: int,
                  end_ns: int) -> tuple[list[tuple[int, int]], list[int]]:
     """The states the sim published in [start_ns, end_ns] (source timestamps, sorted) and the
     commands published from start_ns to 1 s after end_ns, once late samples are in: a sample
@@ -756,18 +619,18 @@ def _write_timing(path: Path, states: list[tuple[int, int]], commands: list[int]
 
 
 # --- phase (b) ---------------------------------------------------------------------------------------
-def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path | None, env: dict,
-                   graph: _Graph, log_dir: Path, say: Callable[[str], None]) -> dict:
+def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path | None,
+                   graph: BenchGraph, log_dir: Path, say: Callable[[str], None]) -> dict:
     spec = get_task(options.task).spec
     rate_hz = 1.0 / spec.dt
     resume = resume_from is not None and resume_from.is_file()
-    arguments = _arguments(
+    arguments = stack_arguments(
         options.task,
         sim={"spawn": "ood", "lockstep": False, "rate_hz": rate_hz, "seed": options.seed + 1,
              "diagnostics_period_s": 0.2},
         monitor={"checkpoint": checkpoint, "torch_threads": options.torch_threads,
                  "mc_samples": options.mc_samples},
-        policy={**_learner_params(options, checkpoint),
+        policy={**learner_params(options, checkpoint),
                 "learning_starts": options.learning_starts if resume else options.batch_size,
                 "sync_updates": False,   # real time: the learner never holds a command
                 "seed": options.seed + 1,
@@ -776,9 +639,9 @@ def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path
     say(f"phase (b): real-time stack at {rate_hz:g} Hz starting"
         + (" (resuming the learner of phase (a))" if resume else ""))
     graph.forget()   # only this stack's diagnostics count
-    stack = _Stack("latency", arguments, env, log_dir)
+    stack = phase_stack("latency", arguments, graph.domain_id, log_dir)
     try:
-        _wait_for_learning(graph, stack, options.startup_timeout_s)
+        wait_for_learning(graph, stack, options.startup_timeout_s)
         graph.spin_for(options.warmup_s)
         graph.watch_timing()
         graph.spin_for(0.5)   # the new subscriptions match; not counted
@@ -800,10 +663,10 @@ def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path
     window_s = (sim1[0] - sim0[0]) * 1e-9
     periods = control_periods(states, commands, round(spec.dt * 1e9))
     latencies = periods.pop("latencies_ms")
-    window = _percentiles(latencies)
+    window = percentiles(latencies)
     values = policy1[1]
-    reported = {k: _round(_number(values, f"latency_{k}_ms")) for k in ("p50", "p99", "max")}
-    updates = _number(values, "online_updates") - _number(policy0[1], "online_updates")
+    reported = {k: rounded(status_number(values, f"latency_{k}_ms")) for k in ("p50", "p99", "max")}
+    updates = status_number(values, "online_updates") - status_number(policy0[1], "online_updates")
     return {
         "control_rate_hz": round(rate_hz, 3),
         "control_latency_p50_ms": window["p50"],
@@ -816,19 +679,19 @@ def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path
         "policy_reported_latency_p50_ms": reported["p50"],
         "policy_reported_latency_p99_ms": reported["p99"],
         "policy_reported_latency_max_ms": reported["max"],
-        "policy_compute_p50_ms": _round(_number(values, "compute_p50_ms")),
-        "policy_compute_p99_ms": _round(_number(values, "compute_p99_ms")),
+        "policy_compute_p50_ms": rounded(status_number(values, "compute_p50_ms")),
+        "policy_compute_p99_ms": rounded(status_number(values, "compute_p99_ms")),
         "missed_periods": int(periods["missed_periods"]),
         "missed_periods_target": MISSED_TARGET,
         **{k: int(v) for k, v in periods.items() if k != "missed_periods"},
         "bench_late_deliveries": late,
         "latency_seconds": round(window_s, 2),
         "latency_wall_s": round(wall, 2),
-        "latency_sim_steps": int(_number(sim1[1], "steps") - _number(sim0[1], "steps")),
-        "latency_policy_commands": int(_number(values, "commands") - _number(policy0[1], "commands")),
-        "latency_sim_step_rate_hz": _round(_number(sim1[1], "step_rate_hz")),
+        "latency_sim_steps": int(status_number(sim1[1], "steps") - status_number(sim0[1], "steps")),
+        "latency_policy_commands": int(status_number(values, "commands") - status_number(policy0[1], "commands")),
+        "latency_sim_step_rate_hz": rounded(status_number(sim1[1], "step_rate_hz")),
         "latency_learner_updates": int(updates),
-        "latency_learner_updates_per_s": _round(updates / window_s if window_s > 0 else math.nan),
+        "latency_learner_updates_per_s": rounded(updates / window_s if window_s > 0 else math.nan),
         "latency_learner_resumed": resume,
         "latency_exit_codes": codes,
     }
@@ -857,7 +720,7 @@ def bench_ros(options: BenchRosOptions) -> dict:
 
 def _bench(options: BenchRosOptions, log_dir: Path, say: Callable[[str], None]) -> dict:
     started = time.monotonic()
-    checkpoint, checkpoint_source = _checkpoint(options, log_dir, say)
+    checkpoint, checkpoint_source = bench_checkpoint(options, log_dir, say)
     domain_id, graph = None, None
     result: dict = {"task": options.task, "checkpoint": str(checkpoint), "checkpoint_source": checkpoint_source,
                     "seconds_per_phase": options.seconds, "torch_threads": options.torch_threads,
@@ -865,16 +728,15 @@ def _bench(options: BenchRosOptions, log_dir: Path, say: Callable[[str], None]) 
                     "mc_samples": options.mc_samples,
                     "cpu_count": os.cpu_count(), "load_average_1m": round(os.getloadavg()[0], 2)}
     try:
-        _use_discovery_profile(log_dir)
-        domain_id, graph = _quiet_domain(options.domain_id)
-        env = _environment(log_dir, domain_id)
+        use_fast_discovery(log_dir)
+        domain_id, graph = quiet_domain(options.domain_id)
         result["ros_domain_id"] = domain_id
         saved = None
         if "lockstep" in options.phases:
-            lockstep, saved = _lockstep_phase(options, checkpoint, env, graph, log_dir, say)
+            lockstep, saved = _lockstep_phase(options, checkpoint, graph, log_dir, say)
             result.update(lockstep)
         if "latency" in options.phases:
-            result.update(_latency_phase(options, checkpoint, saved, env, graph, log_dir, say))
+            result.update(_latency_phase(options, checkpoint, saved, graph, log_dir, say))
     finally:
         if graph is not None:
             graph.close()
@@ -903,7 +765,7 @@ def run_cli(args) -> int:
                               log_dir=args.log_dir, domain_id=args.domain_id, progress=say)
     try:
         result = bench_ros(options)
-    except BenchError as error:
+    except BENCH_ERRORS as error:
         print(f"sero bench ros: error: {error}", file=sys.stderr)
         return 1
     print_result(result, args.json)

@@ -66,10 +66,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from sero_ros.bench_ros import (POLICY_STATUS, SIM_STATUS, BenchError, BenchRosOptions, _arguments, _checkpoint,
-                                _environment, _Graph, _learner_params, _percentiles, _quiet_domain, _round,
-                                _Stack, _use_discovery_profile, _wait_for_learning, control_periods, print_result,
-                                timed_window)
+from sero_ros.tools.bench_ros import (BENCH_ERRORS, POLICY_STATUS, SIM_STATUS, BenchError, BenchGraph,
+                                      BenchRosOptions, bench_checkpoint, control_periods, learner_params,
+                                      percentiles, phase_stack, print_result, quiet_domain, rounded,
+                                      stack_arguments, timed_window, wait_for_learning)
+from sero_ros.tools.processes import use_fast_discovery
 from sero_ros.nodes.parameters import POLICY_NODE, by_name
 from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.resources import STACK_NODES
@@ -149,7 +150,7 @@ class _Counters:
     def __init__(self) -> None:
         self.series: dict[str, list[tuple[int, dict[str, float]]]] = {name: [] for name in _KEYS}
 
-    def take(self, graph: _Graph) -> None:
+    def take(self, graph: BenchGraph) -> None:
         for name, messages in graph.status.items():
             keys = _KEYS.get(name)
             if keys is not None:
@@ -200,7 +201,7 @@ class _Counters:
         series = self.series[POLICY_STATUS]
         for (_, v0), (t1, v1) in zip(series, series[1:]):
             if start_ns <= t1 <= end_ns and v1["episodes"] > v0["episodes"]:
-                returns += [_round(v1["last_episode_return"], 1)] * int(v1["episodes"] - v0["episodes"])
+                returns += [rounded(v1["last_episode_return"], 1)] * int(v1["episodes"] - v0["episodes"])
         return returns
 
 
@@ -242,14 +243,14 @@ def bench_soak(options: SoakOptions) -> dict:
     graph = None
     try:
         started = time.monotonic()
-        checkpoint, source = _checkpoint(options.as_bench_options(), log_dir, say)
-        _use_discovery_profile(log_dir)
-        domain_id, graph = _quiet_domain(options.domain_id)
+        checkpoint, source = bench_checkpoint(options.as_bench_options(), log_dir, say)
+        use_fast_discovery(log_dir)
+        domain_id, graph = quiet_domain(options.domain_id)
         result = {"minutes": options.minutes, "task": options.task, "checkpoint": str(checkpoint),
                   "checkpoint_source": source, "ros_domain_id": domain_id, "torch_threads": options.torch_threads,
                   "batch_size": options.batch_size, "replay_capacity": options.replay_capacity,
                   "cpu_count": os.cpu_count(), "load_average_1m_start": round(os.getloadavg()[0], 2)}
-        result.update(_soak(options, checkpoint, _environment(log_dir, domain_id), graph, log_dir, say))
+        result.update(_soak(options, checkpoint, graph, log_dir, say))
         result["load_average_1m_end"] = round(os.getloadavg()[0], 2)
         result["wall_s"] = round(time.monotonic() - started, 1)
         result["log_dir"] = str(log_dir)
@@ -260,18 +261,18 @@ def bench_soak(options: SoakOptions) -> dict:
         torch.set_num_threads(threads)
 
 
-def _soak(options: SoakOptions, checkpoint: Path, env: dict, graph: _Graph, log_dir: Path,
+def _soak(options: SoakOptions, checkpoint: Path, graph: BenchGraph, log_dir: Path,
           say: Callable[[str], None]) -> dict:
     spec = get_task(options.task).spec
     rate_hz, dt_ns = 1.0 / spec.dt, round(spec.dt * 1e9)
     episode = {} if options.max_episode_steps is None else {"max_episode_steps": options.max_episode_steps}
-    arguments = _arguments(
+    arguments = stack_arguments(
         options.task,
         sim={"spawn": "ood", "lockstep": False, "rate_hz": rate_hz, "seed": options.seed + 1,
              "diagnostics_period_s": DIAGNOSTICS_S},
         monitor={"checkpoint": checkpoint, "torch_threads": options.torch_threads,
                  "mc_samples": options.mc_samples, "diagnostics_period_s": DIAGNOSTICS_S},
-        policy={**_learner_params(options.as_bench_options(), checkpoint),
+        policy={**learner_params(options.as_bench_options(), checkpoint),
                 "learning_starts": options.learning_starts,
                 "sync_updates": False,    # real time: the learner never holds a command
                 "seed": options.seed + 1, "reset_service": RESET_SERVICE, "sim_node": SIM_NODE,
@@ -285,14 +286,14 @@ def _soak(options: SoakOptions, checkpoint: Path, env: dict, graph: _Graph, log_
     say(f"{options.task} at {rate_hz:g} Hz, retraining on, {options.minutes:g} min; nodes starting "
         f"(logs in {log_dir})")
     graph.forget()
-    stack = _Stack("soak", arguments, env, log_dir)
-    pids = {name: process.pid for name, process in stack.processes.items()}
+    stack = phase_stack("soak", arguments, graph.domain_id, log_dir)
+    pids = {name: node.pid for name, node in stack.nodes.items()}
 
     def rss() -> dict[str, float]:
-        return {name: _round(resident_mb(pids[name]), 1) for name in names}
+        return {name: rounded(resident_mb(pids[name]), 1) for name in names}
 
     try:
-        _wait_for_learning(graph, stack, options.startup_timeout_s)
+        wait_for_learning(graph, stack, options.startup_timeout_s)
         graph.spin_for(options.warmup_s)
         graph.watch_timing()
         graph.spin_for(0.5)   # the new subscriptions match; not counted
@@ -327,7 +328,7 @@ def _soak(options: SoakOptions, checkpoint: Path, env: dict, graph: _Graph, log_
         sim1 = graph.next_status(SIM_STATUS, stack.check)
         wall = time.monotonic() - wall0
         cpu1, rss_end = stack.cpu_seconds(), rss()
-        hwm = {name: _round(resident_mb(pids[name], "VmHWM"), 1) for name in names}
+        hwm = {name: rounded(resident_mb(pids[name], "VmHWM"), 1) for name in names}
         peak = {name: max(peak[name], rss_end[name]) for name in names}
         samples.append({"elapsed_s": round(wall, 1), **rss_end})
         states, commands = timed_window(graph, stack, sim0[0], sim1[0])   # also more diagnostics
@@ -341,7 +342,7 @@ def _soak(options: SoakOptions, checkpoint: Path, env: dict, graph: _Graph, log_
     seconds = (end - start) * 1e-9
     missed_at: list[int] = []
     periods = control_periods(states, commands, dt_ns, missed_at)
-    latency = _percentiles(periods.pop("latencies_ms"))
+    latency = percentiles(periods.pop("latencies_ms"))
     spans = counters.reset_intervals(dt_ns)
     at_resets = sum(_in_spans(t, spans) for t in missed_at)
     policy0, policy1 = counters.first_after(POLICY_STATUS, start), counters.first_after(POLICY_STATUS, end)
@@ -363,9 +364,9 @@ def _soak(options: SoakOptions, checkpoint: Path, env: dict, graph: _Graph, log_
         "control_rate_hz": round(rate_hz, 3),
         "window_s": round(seconds, 2), "window_wall_s": round(wall, 2),
         "rss_mb_start": rss_start, "rss_mb_end": rss_end, "rss_mb_peak": peak,
-        "rss_mb_growth": {name: _round(rss_end[name] - rss_start[name], 1) for name in names},
+        "rss_mb_growth": {name: rounded(rss_end[name] - rss_start[name], 1) for name in names},
         "rss_mb_hwm": hwm, "rss_mb_samples": samples,
-        "bench_rss_mb_end": _round(resident_mb(os.getpid()), 1),
+        "bench_rss_mb_end": rounded(resident_mb(os.getpid()), 1),
         "missed_periods": int(periods.pop("missed_periods")),
         "missed_periods_at_resets": at_resets,
         "missed_periods_steady": len(missed_at) - at_resets,
@@ -380,8 +381,8 @@ def _soak(options: SoakOptions, checkpoint: Path, env: dict, graph: _Graph, log_
         "commands_rejected": int(sim_values1["commands_rejected"] - sim_values0["commands_rejected"]),
         "policy_bad_states": int(policy1[1]["bad_states"] - policy0[1]["bad_states"]),
         "updates": int(updates),
-        "updates_per_s": _round(updates / update_seconds if update_seconds > 0 else math.nan, 2),
-        "update_to_data": _round(policy1[1]["update_to_data"]),
+        "updates_per_s": rounded(updates / update_seconds if update_seconds > 0 else math.nan, 2),
+        "update_to_data": rounded(policy1[1]["update_to_data"]),
         "updates_total": int(policy1[1]["online_updates"]),
         "transitions": int(policy1[1]["transitions"] - policy0[1]["transitions"]),
         "buffer_size_end": int(policy1[1]["buffer_size"]),
@@ -392,7 +393,7 @@ def _soak(options: SoakOptions, checkpoint: Path, env: dict, graph: _Graph, log_
         "control_latency_max_ms": latency["max"],
         "control_latency_definition": "sim publishes state -> policy_node publishes its command "
                                       "(DDS source timestamps), measurement window only",
-        "cpu_cores": {name: _round((cpu1[name] - cpu0[name]) / wall) for name in names},
+        "cpu_cores": {name: rounded((cpu1[name] - cpu0[name]) / wall) for name in names},
         "exit_codes": codes,
     }
     return result
@@ -406,7 +407,7 @@ def _rss_text(rss: dict[str, float]) -> str:
     return ", ".join(f"{name} {value:.1f}" for name, value in rss.items())
 
 
-def _progress(elapsed: float, window_s: float, rss: dict[str, float], counters: _Counters, graph: _Graph,
+def _progress(elapsed: float, window_s: float, rss: dict[str, float], counters: _Counters, graph: BenchGraph,
               start_ns: int, dt_ns: int) -> str:
     latest = counters.series[POLICY_STATUS][-1][1] if counters.series[POLICY_STATUS] else {}
     horizon = time.time_ns() - ANSWER_GRACE_NS
@@ -439,7 +440,7 @@ def run_cli(args) -> int:
                           progress=say)
     try:
         result = bench_soak(options)
-    except BenchError as error:
+    except BENCH_ERRORS as error:
         print(f"sero bench soak: error: {error}", file=sys.stderr)
         return 1
     print_result(result, args.json)

@@ -19,7 +19,6 @@ import math
 import os
 import re
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -29,10 +28,11 @@ from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
 from sero_ros.runtime.episode_log import EpisodeRecord, read_episode_log
-from sero_ros.resources import MAX_ROS_DOMAIN_ID, STACK_NODES as NODES, params_file, shipped_checkpoint
+from sero_ros.resources import params_file, shipped_checkpoint
 from sero_ros.tasks import EPISODE_STEPS, get_task
+from sero_ros.tools.graph import GraphProbe, parameter_service
+from sero_ros.tools.processes import Stack, domain_from_environment
 
-STOP_TIMEOUT_S = 10.0
 STARTUP_TIMEOUT_S = 60.0
 RECOVERED_SHARE = 0.9
 """Recovered: a whole task-mode episode scores at least this share of the Normal return (the
@@ -43,6 +43,11 @@ episode that went back to task mode."""
 GIF_FRAME_S = 0.05
 KEEP_STATES_S = 60.0
 """``until_recovered`` keeps this much robot time of states, to render the robot getting up."""
+RECENT_QUEUE_DEPTH = 2000
+SNAPSHOT_DELAY_S = 1.0
+"""Wall time from the mode message of a switch to task to the snapshot of the recent states:
+the mode comes on a topic of its own, and states published before the switch may still wait
+in the demo's queue (a lock-step simulator runs hundreds of states a second)."""
 
 
 class DemoError(Exception):
@@ -80,126 +85,121 @@ class DemoOptions:
     """``until_recovered``: print the summary as JSON (the last line of the output)."""
 
 
-class _Status:
+class _Status(GraphProbe):
     """The demo's view of the graph: latest mode, d^u, the policy's diagnostics and (to
     render the recovery) the robot's recent states."""
 
     def __init__(self, domain_id: int, task_name: str, keep_s: float = 0.0):
-        import rclpy
+        super().__init__(domain_id, "sero_demo")
         from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import Odometry
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
-        from std_msgs.msg import Float32, String
+        from std_msgs.msg import String
         from std_srvs.srv import Trigger
 
-        from sero_ros.nodes.node_support import EVERY_STATE_QOS, StateAssembler
         from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
-                                                     MODE_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE, STATE_QOS,
-                                                     UNCERTAINTY_TOPIC)
+                                                     MODE_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE)
 
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("sero_demo", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
         self.mode = "?"
-        self.uncertainty = float("nan")
         self.policy: dict[str, str] = {}
         self.switches: list[tuple[float, str]] = []
         self.node.create_subscription(String, MODE_TOPIC, self._on_mode, LATCHED_QOS)
-        self.node.create_subscription(Float32, UNCERTAINTY_TOPIC, self._on_distance, STATE_QOS)
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, 10)
-        self.push_client = self.node.create_client(Trigger, PUSH_OOD_SERVICE)
-        # (stamp s, qpos, qvel) of the last keep_s of robot time; snapshot at each switch to task.
-        self.keep_s = keep_s
-        self.recent: deque[tuple[float, object, object]] = deque()
-        self.recent_at_task_switch: list[tuple[float, object, object]] = []
+        # Made now: the flip and the floor must come at the start of an episode, not once found.
+        self.client(Trigger, PUSH_OOD_SERVICE)
+        self.client(SetParameters, parameter_service("policy_node"))
+        # The raw messages of the robot's states over the last keep_s of robot time, decoded only
+        # to render: a lock-step simulator publishes hundreds a second, more than a busy
+        # machine leaves the demo time to decode. A snapshot of them shortly after each
+        # switch to task (once the states queued before it are in).
+        self._spec = get_task(task_name).spec
+        self._types = {"joint_states": JointState, "odom": Odometry}
+        self.recent: deque[tuple[str, bytes]] = deque(maxlen=max(1, round(keep_s / self._spec.dt)) * 2)
+        self._at_task_switch: list[tuple[str, bytes]] = []
+        self._snapshot_due: float | None = None
         if keep_s > 0:
-            spec = get_task(task_name).spec
-            self._assembler = StateAssembler(spec)
-            # Deep (200): a demo descheduled for a moment on a busy machine catches up (the GIF's frames).
-            self.node.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, EVERY_STATE_QOS)
-            if spec.floating_base:
-                self.node.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, EVERY_STATE_QOS)
+            deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=RECENT_QUEUE_DEPTH,
+                              reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+            self.node.create_subscription(JointState, JOINT_STATES_TOPIC,
+                                          lambda raw: self.recent.append(("joint_states", raw)), deep, raw=True)
+            if self._spec.floating_base:
+                self.node.create_subscription(Odometry, ODOM_TOPIC,
+                                              lambda raw: self.recent.append(("odom", raw)), deep, raw=True)
 
     def _on_mode(self, msg) -> None:
         if msg.data != self.mode:
             self.switches.append((time.monotonic(), msg.data))
             if msg.data == "task" and self.mode == "retraining":
-                self.recent_at_task_switch = list(self.recent)
+                self._snapshot_due = time.monotonic() + SNAPSHOT_DELAY_S
         self.mode = msg.data
 
-    def _on_distance(self, msg) -> None:
-        self.uncertainty = msg.data
+    @property
+    def uncertainty(self) -> float:
+        """policy_node's latest d^u, from its diagnostics: a subscription to every d^u would
+        double the demo's callbacks, and a lock-step simulator runs hundreds of states a second."""
+        return float(self.policy.get("uncertainty_distance", "nan"))
 
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
             if "policy" in status.name:
                 self.policy = {kv.key: kv.value for kv in status.values}
 
-    def _keep(self, state) -> None:
-        if state is None:
-            return
-        stamp_s = state.stamp_ns * 1e-9
-        if self.recent and stamp_s <= self.recent[-1][0]:
-            return   # a republication
-        self.recent.append((stamp_s, state.qpos, state.qvel))
-        while self.recent and self.recent[0][0] < stamp_s - self.keep_s:
-            self.recent.popleft()
+    def newest_stamp_s(self) -> float:
+        """The stamp of the newest state received (NaN before the first)."""
+        from rclpy.serialization import deserialize_message
 
-    def _on_joint_state(self, msg) -> None:
-        try:
-            self._keep(self._assembler.on_joint_state(msg))
-        except ValueError:
-            pass   # the policy reports malformed states; the GIF just misses one
+        from sero_ros.nodes.ros_conversions import stamp_nanoseconds
 
-    def _on_odom(self, msg) -> None:
-        try:
-            self._keep(self._assembler.on_odom(msg))
-        except ValueError:
-            pass
+        for kind, raw in reversed(self.recent):
+            if kind == "joint_states":
+                return stamp_nanoseconds(deserialize_message(raw, self._types[kind]).header.stamp) * 1e-9
+        return math.nan
 
-    def spin_for(self, seconds: float) -> None:
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=min(0.05, max(0.0, deadline - time.monotonic())))
-            if _STOP.is_set():
-                raise KeyboardInterrupt
+    def decoded(self, messages: list[tuple[str, bytes]]) -> list[tuple[float, object, object]]:
+        """(stamp s, qpos, qvel) of the states in ``messages``, republications left out."""
+        from rclpy.serialization import deserialize_message
 
-    def set_policy_parameter(self, name: str, value: float, timeout_s: float = 10.0) -> str | None:
-        """Set one of policy_node's parameters; None when done, else why not."""
-        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-        from rcl_interfaces.srv import SetParameters
+        from sero_ros.nodes.node_support import StateAssembler
 
-        client = self.node.create_client(SetParameters, "policy_node/set_parameters")
-        try:
-            if not client.wait_for_service(timeout_sec=timeout_s):
-                return f"{client.srv_name} is not available"
-            value_msg = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(value))
-            future = client.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=value_msg)]))
-            deadline = time.monotonic() + timeout_s
-            while not future.done() and time.monotonic() < deadline:
-                self.spin_for(0.05)
-            if not future.done():
-                return f"{client.srv_name} did not answer"
-            result = future.result().results[0]
-            return None if result.successful else result.reason
-        finally:
-            self.node.destroy_client(client)
+        assembler, states = StateAssembler(self._spec), []
+        for kind, raw in messages:
+            msg = deserialize_message(raw, self._types[kind])
+            try:
+                state = assembler.on_joint_state(msg) if kind == "joint_states" else assembler.on_odom(msg)
+            except ValueError:
+                continue   # the policy reports malformed states; the GIF just misses one
+            if state is not None and (not states or state.stamp_ns * 1e-9 > states[-1][0]):
+                states.append((state.stamp_ns * 1e-9, state.qpos, state.qvel))
+        return states
+
+    def spin_once(self, timeout_s: float) -> None:
+        super().spin_once(timeout_s)
+        if self._snapshot_due is not None and time.monotonic() >= self._snapshot_due:
+            self._take_snapshot()
+        if _STOP.is_set():
+            raise KeyboardInterrupt
+
+    def states_at_task_switch(self) -> list[tuple[float, object, object]]:
+        """The recent states as they were shortly after the last switch back to task."""
+        self._take_snapshot()
+        return self.decoded(self._at_task_switch)
+
+    def _take_snapshot(self) -> None:
+        if self._snapshot_due is not None:
+            self._at_task_switch, self._snapshot_due = list(self.recent), None
 
     def push_ood(self, timeout_s: float = 30.0) -> str:
+        """/sim/push_ood's reply, or why there is none."""
         from std_srvs.srv import Trigger
 
-        if not self.push_client.wait_for_service(timeout_sec=timeout_s):
-            return f"{self.push_client.srv_name} is not available"
-        future = self.push_client.call_async(Trigger.Request())
-        deadline = time.monotonic() + timeout_s
-        while not future.done() and time.monotonic() < deadline:
-            self.spin_for(0.05)
-        return future.result().message if future.done() else f"{self.push_client.srv_name} did not answer"
+        from sero_ros.nodes.ros_conversions import PUSH_OOD_SERVICE
+
+        try:
+            return self.call(Trigger, PUSH_OOD_SERVICE, timeout=timeout_s).message
+        except TimeoutError as error:
+            return str(error)
 
     def line(self, elapsed: float) -> str:
         p = self.policy
@@ -208,44 +208,16 @@ class _Status:
                 f"updates={p.get('updates', '?'):>6}  updates/s={float(p.get('updates_per_s', 'nan')):6.1f}  "
                 f"buffer={p.get('buffer_size', '?')}")
 
-    def close(self) -> None:
-        self.node.destroy_node()
-        self.context.try_shutdown()
-
-
-def _start(name: str, module: str, arguments: list[str], env: dict, log_dir: Path) -> subprocess.Popen:
-    log = (log_dir / f"{name}.log").open("w")
-    return subprocess.Popen([sys.executable, "-m", module, "--ros-args", *arguments], env=env,
-                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-
-
-def _stop(processes: dict[str, subprocess.Popen]) -> dict[str, int]:
-    """SIGINT every node (policy first, so it saves while the sim still runs), then wait."""
-    codes = {}
-    for name in reversed(list(processes)):
-        if processes[name].poll() is None:
-            processes[name].send_signal(signal.SIGINT)
-    for name, process in processes.items():
-        try:
-            codes[name] = process.wait(timeout=STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            codes[name] = process.wait()
-    return codes
-
 
 def _domain_id(options: DemoOptions) -> int:
     """``options.domain_id``, else the user's ROS_DOMAIN_ID (as every ROS tool), else one of
-    the demo's own. An empty ROS_DOMAIN_ID counts as unset, as in ROS (rcl)."""
+    the demo's own."""
     if options.domain_id is not None:
         return options.domain_id
-    text = os.environ.get("ROS_DOMAIN_ID", "")
-    if not text:
-        return 100 + os.getpid() % 100
-    if not (text.isascii() and text.isdigit() and int(text) <= MAX_ROS_DOMAIN_ID):
-        raise DemoError(f"ROS_DOMAIN_ID={text!r} is not a ROS domain id (an integer from 0 to "
-                        f"{MAX_ROS_DOMAIN_ID}); set another or unset it")
-    return int(text)
+    try:
+        return domain_from_environment(default=100 + os.getpid() % 100)
+    except ValueError as error:
+        raise DemoError(str(error)) from None
 
 
 # --- recovery, measured from the policy's episode log ------------------------------------
@@ -426,7 +398,7 @@ def render_states(task_name: str, states: list[tuple[float, object, object]], ou
 def _getting_up_states(status: _Status, record: EpisodeRecord, dt: float) -> list[tuple[float, object, object]]:
     """The states recorded around the first in-distribution state of ``record`` (else the last
     ones before the switch back to task)."""
-    kept = status.recent_at_task_switch
+    kept = status.states_at_task_switch()
     start_s = record.stamp_s - record.steps * dt   # no reset inside an episode: one dt a step
     up_s = start_s + record.first_in_distribution_step * dt
     around = [s for s in kept if max(start_s, up_s - GIF_BEFORE_S) - dt / 2 <= s[0] <= up_s + GIF_AFTER_S]
@@ -458,7 +430,6 @@ def run_demo(options: DemoOptions) -> int:
     name = "recovery" if options.until_recovered else "demo"
     out_dir = (options.out_dir or Path("runs") / f"{name}-{options.task}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
     saved_policy = out_dir / "policy.safetensors"
     say = _say_to(sys.stderr if options.json else sys.stdout)
     say(f"sero demo: {options.task}, checkpoint {checkpoint} ({header.training_steps} training steps), "
@@ -478,18 +449,17 @@ def run_demo(options: DemoOptions) -> int:
     arguments = {node: common + node_arguments(node, {"task": options.task, **values})
                  for node, values in parameters.items()}
     status = _Status(domain_id, options.task, keep_s=KEEP_STATES_S if options.until_recovered else 0.0)
-    processes: dict[str, subprocess.Popen] = {}
+    stack: Stack | None = None
     started = time.monotonic()
     # Ctrl-C and SIGTERM stop the nodes; SIGINT explicitly: a shell starts a background job ignoring it.
     _STOP.clear()
     previous = {signum: signal.signal(signum, _interrupt) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
-        for node, module in NODES:
-            processes[node] = _start(node, module, arguments[node], env, out_dir)
+        stack = Stack(arguments, domain_id, out_dir)
         # The clock starts once the policy is up (loading torch and the checkpoint takes a while).
         while status.mode == "?" and time.monotonic() - started < STARTUP_TIMEOUT_S:
             status.spin_for(0.25)
-            if any(process.poll() is not None for process in processes.values()):
+            if stack.crashed():
                 break
         if status.mode == "?":
             say(f"sero demo: the policy did not come up within {STARTUP_TIMEOUT_S:.0f} s; "
@@ -497,17 +467,18 @@ def run_demo(options: DemoOptions) -> int:
         say(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
     except KeyboardInterrupt:
         say("\nsero demo: interrupted while starting; stopping the nodes")
-        _stop_and_report(processes, say)
+        if stack is not None:
+            _stop_and_report(stack, say)
         return 130
     try:
         if options.until_recovered:
-            return _until_recovered(options, status, processes, out_dir, say, checkpoint)
-        return _short_demo(options, status, processes, out_dir, say, saved_policy)
+            return _until_recovered(options, status, stack, out_dir, say, checkpoint)
+        return _short_demo(options, status, stack, out_dir, say, saved_policy)
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
-        if processes:
-            _stop(processes)
+        if stack is not None:
+            stack.stop()
         status.close()
 
 
@@ -521,19 +492,14 @@ def _say_to(stream):
     return say
 
 
-def _crashed(processes: dict[str, subprocess.Popen]) -> list[str]:
-    return [name for name, process in processes.items() if process.poll() is not None]
-
-
-def _stop_and_report(processes: dict[str, subprocess.Popen], say) -> dict[str, int]:
-    codes = _stop(processes)
-    processes.clear()   # stopped: run_demo's cleanup has nothing left to do
+def _stop_and_report(stack: Stack, say) -> dict[str, int]:
+    codes = stack.stop()
     failed = {name: code for name, code in codes.items() if code != 0}
     say(f"sero demo: nodes stopped ({'all cleanly' if not failed else f'exit codes {failed}'})")
     return failed
 
 
-def _short_demo(options: DemoOptions, status: _Status, processes, out_dir: Path, say, saved_policy: Path) -> int:
+def _short_demo(options: DemoOptions, status: _Status, stack: Stack, out_dir: Path, say, saved_policy: Path) -> int:
     interactive = sys.stdout.isatty()
     started = time.monotonic()
     pushed = options.push_after_s is None
@@ -541,7 +507,7 @@ def _short_demo(options: DemoOptions, status: _Status, processes, out_dir: Path,
     try:
         while (elapsed := time.monotonic() - started) < options.duration_s:
             status.spin_for(0.25)
-            if crashed := _crashed(processes):
+            if crashed := stack.crashed():
                 say(f"\nsero demo: {', '.join(crashed)} stopped unexpectedly; see {out_dir}/<node>.log")
                 return 1
             if not pushed and elapsed >= options.push_after_s:
@@ -555,7 +521,7 @@ def _short_demo(options: DemoOptions, status: _Status, processes, out_dir: Path,
         say()
     except KeyboardInterrupt:
         say("\nsero demo: interrupted, stopping the nodes")
-    failed = _stop_and_report(processes, say)
+    failed = _stop_and_report(stack, say)
     for when, mode in status.switches:
         say(f"  mode -> {mode} at t={when - started:.1f}s")
     if status.mode == "retraining":
@@ -569,7 +535,7 @@ def _short_demo(options: DemoOptions, status: _Status, processes, out_dir: Path,
     return 0 if not failed else 1
 
 
-def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: Path, say,
+def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_dir: Path, say,
                      checkpoint: Path) -> int:
     spec = get_task(options.task).spec
     log_path = out_dir / "episodes.csv"
@@ -591,7 +557,7 @@ def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: 
         say("sero demo: a first Normal episode gives the return to recover ...")
         while not records:
             status.spin_for(0.05)
-            if crashed := _crashed(processes):
+            if crashed := stack.crashed():
                 raise _Crash(crashed)
             records = read_episode_log(log_path)
         first = records[0]
@@ -601,14 +567,14 @@ def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: 
                             f"running; see {out_dir}/policy_node.log")
         normal_return = first.episode_return
         # Flip once the next episode runs: a flip during the reset would be undone by it.
-        while not status.recent or status.recent[-1][0] < first.stamp_s + 1.5 * spec.dt:
+        while not status.newest_stamp_s() >= first.stamp_s + 1.5 * spec.dt:
             status.spin_for(0.05)
-            if crashed := _crashed(processes):
+            if crashed := stack.crashed():
                 raise _Crash(crashed)
         # Upright is not yet back at the task: a whole task-mode episode below 90 % of this
         # return sends the policy back to retraining (policy_node's task_return_floor).
         floor = RECOVERED_SHARE * normal_return
-        refused = status.set_policy_parameter("task_return_floor", floor)
+        refused = status.set_parameter("policy_node", "task_return_floor", floor)
         if refused is not None:
             raise DemoError(f"could not set policy_node's task_return_floor: {refused}")
         say(f"sero demo: Normal return {normal_return:.1f} (task_return_floor {floor:.1f}); flipping the robot")
@@ -621,7 +587,7 @@ def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: 
         # 3. Until recovered, or max_steps after the flip.
         while True:
             status.spin_for(0.25)
-            if crashed := _crashed(processes):
+            if crashed := stack.crashed():
                 raise _Crash(crashed)
             records = read_episode_log(log_path)
             recovery = measure_recovery(records, push, spec.dt, normal_return)
@@ -646,7 +612,7 @@ def _until_recovered(options: DemoOptions, status: _Status, processes, out_dir: 
     if interactive:
         say()
     wall_s = time.monotonic() - started
-    failed = _stop_and_report(processes, say)
+    failed = _stop_and_report(stack, say)
     records = read_episode_log(log_path)
     if push is None:
         say(f"sero demo: stopped before the flip ({outcome}); logs: {out_dir}")

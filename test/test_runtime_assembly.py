@@ -1,0 +1,116 @@
+"""What policy_node (and the in-process side of `sero bench ros`) builds from its parameter
+values (runtime.assembly), the loop's run-time changes and status, and the learner's saves
+(runtime.saves): ROS-free, on a real tiny checkpoint."""
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pytest
+
+from sero_helpers import tiny_checkpoint
+from sero_ros.core.agent import Agent
+from sero_ros.nodes.parameters import POLICY_NODE, defaults, detection_settings
+from sero_ros.runtime.assembly import build_recovery
+from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE
+from sero_ros.runtime.saves import CheckpointSaves
+from sero_ros.tasks import get_task
+
+SPEC = get_task("half_cheetah").spec
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_checkpoint(tmp_path_factory)
+
+
+def _values(checkpoint: Path, **changes) -> dict:
+    return {**defaults(POLICY_NODE, SPEC), "checkpoint": str(checkpoint), "torch_threads": 1, **changes}
+
+
+def _build(values: dict, **kwargs):
+    recovery = build_recovery(values, detection_settings(values), **kwargs)
+    return recovery
+
+
+def test_the_defaults_build_the_studys_retraining_start_in_task_mode(checkpoint: Path) -> None:
+    values = _values(checkpoint, random_steps=500, learning_starts=256)
+    recovery = _build(values)
+    learner = recovery.agent.learner
+    assert recovery.loop.mode == TASK_MODE
+    assert learner.updates == 0 and learner.alpha == pytest.approx(1.0)   # fresh learner, alpha = 1
+    assert recovery.agent.policy_org is not None                          # pi_org: the trained actor
+    assert recovery.online.learning_starts == 500                          # no update during random steps
+    settings = recovery.loop.settings
+    assert settings.random_steps == 500 and settings.own_criterion_epsilon == SPEC.own_criterion_epsilon
+    assert learner.config.aux_coef == SPEC.aux_coef and learner.config.upc_coef == SPEC.upc_coef
+    assert "training steps" in recovery.source and recovery.replay.capacity == values["replay_capacity"]
+    assert recovery.loop.status()["method"] == "sero-oc"   # the own criterion is SeRO+OC
+
+
+def test_initial_mode_retraining_starts_there(checkpoint: Path) -> None:
+    switches = []
+    recovery = _build(_values(checkpoint, initial_mode=RETRAINING_MODE),
+                      on_switch=lambda *switch: switches.append(switch))
+    assert recovery.loop.mode == RETRAINING_MODE and switches == [(TASK_MODE, RETRAINING_MODE,
+                                                                   "initial_mode parameter")]
+
+
+def test_run_time_changes_reach_the_loop_and_the_learner(checkpoint: Path) -> None:
+    loop = _build(_values(checkpoint)).loop
+    loop.apply_changes({"criterion": "explicit", "task_return_floor": 100.0, "updates_per_step": 2.0,
+                        "aux_coef": 0.25, "own_criterion_epsilon": 0.3, "uncertainty_threshold": 0.5})
+    assert loop.settings.criterion == "explicit" and loop.settings.task_return_floor == 100.0
+    assert loop.settings.own_criterion_epsilon == 0.3 and loop.online.updates_per_step == 2.0
+    config = loop.online.agent.learner.config   # the learner thread is not running: applied at once
+    assert (config.criterion, config.aux_coef, config.uncertainty_threshold) == ("explicit", 0.25, 0.3)
+    status = loop.status()
+    assert status["method"] == "sero" and status["aux_coef"] == 0.25 and status["epsilon"] == 0.3
+
+
+def test_an_invalid_learner_change_is_refused_and_changes_nothing(checkpoint: Path) -> None:
+    loop = _build(_values(checkpoint)).loop
+    before = loop.online.agent.learner.config
+    with pytest.raises(ValueError, match="uncertainty_threshold"):
+        loop.check_changes({"own_criterion_epsilon": 1.5})
+    with pytest.raises(ValueError, match="aux_coef"):
+        loop.check_changes({"aux_coef": -1.0})
+    assert loop.online.agent.learner.config == before
+
+
+def test_saves_resume_and_report_what_they_did(checkpoint: Path, tmp_path: Path) -> None:
+    save_path = tmp_path / "retrained.safetensors"
+    recovery = _build(_values(checkpoint))
+    saves = CheckpointSaves(recovery.loop, save_path, save_replay=False)
+    assert not saves.unsaved() and saves.last == "" and saves.failure is None
+    path = saves.save("service")
+    assert path == save_path and "at 0 updates (service)" in saves.last
+    agent, header = Agent.load(save_path, SPEC.name, SPEC.obs_size, SPEC.action_size)
+    assert header.extra["saved_because"] == "service" and agent.policy_org is not None
+
+    resumed = _build(_values(checkpoint, resume=True), save_path=save_path)
+    assert "resumed" in resumed.source
+    fresh = _build(_values(checkpoint, resume=False), save_path=save_path)
+    assert "training steps" in fresh.source
+
+
+def test_a_background_save_refuses_a_second_one_meanwhile(checkpoint: Path, tmp_path: Path) -> None:
+    recovery = _build(_values(checkpoint))
+    saves = CheckpointSaves(recovery.loop, tmp_path / "p.safetensors", save_replay=False)
+    release, done = threading.Event(), []
+    real_save = recovery.online.save
+
+    def slow_save(*args, **kwargs):
+        release.wait(10.0)
+        return real_save(*args, **kwargs)
+
+    recovery.online.save = slow_save
+    assert saves.in_background("service", lambda path, error: done.append((path, error)))
+    assert not saves.in_background("service", lambda path, error: None)   # one at a time
+    release.set()
+    saves.join(10.0)
+    assert done == [(tmp_path / "p.safetensors", None)]
+    recovery.online.save = lambda *args, **kwargs: (_ for _ in ()).throw(OSError("disk full"))
+    assert saves.in_background("service", lambda path, error: done.append((path, error)))
+    saves.join(10.0)
+    assert isinstance(done[-1][1], OSError) and saves.failure == "service save failed: disk full"
