@@ -6,7 +6,8 @@ older code report the same milestones), beside the offline run of the same setti
 
 Writes OUT_JSON (docs/results/online_recovery_<robot>[_<variant>].json), copies the episode
 log next to it (docs/results/online/<name>_episodes.csv) and, with --offline, the offline
-run's progress CSV (docs/results/online/<name>_offline.csv), which `sero report` reads; draws
+run's progress CSV (docs/results/online/<offline run>.csv, named after the offline run's
+directory and shared by every online run compared with it), which `sero report` reads; draws
 docs/media/<name>_episodes.png (returns per episode, the flip, the first switch back to task).
 An older summary lacks the flip's stamp and wall time: the stamp comes from the demo's log
 line ("... at sim time X s"), the wall time from the detection it timed.
@@ -52,8 +53,9 @@ def main() -> None:
     name = args.out.stem
     shutil.copyfile(args.run / "episodes.csv", results / "online" / f"{name}_episodes.csv")
     if args.offline is not None:
-        shutil.copyfile(args.offline, results / "online" / f"{name}_offline.csv")
-        summary["offline_run"] = f"online/{name}_offline.csv"
+        offline = f"online/{args.offline.resolve().parent.name}.csv"
+        shutil.copyfile(args.offline, results / offline)
+        summary["offline_run"] = offline
     args.out.write_text(json.dumps(summary, indent=2) + "\n")
     plot_episodes(records, recovery, results.parent / "media" / f"{name}_episodes.png")
     print(json.dumps(summary))

@@ -59,8 +59,8 @@ _CALIBRATE_NAME = re.compile(r"calibrate_(?P<task>[a-z0-9_]+)\.json")
 CALIBRATE_KEYS = ("auroc", "false_switches_per_hour", "normal_hours", "pushes", "pushes_detected",
                   "detection_delay_median_s", "detection_delay_max_s", "settings")
 _ONLINE_NAME = re.compile(r"online_recovery_(?P<task>half_cheetah|hopper|walker2d|ant)(?:_(?P<variant>[a-z0-9_]+))?\.json")
-ONLINE_KEYS = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "wall_s",
-               "final_task_return", "normal_return", "settings")
+ONLINE_KEYS = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "steps_since_push",
+               "wall_s", "final_task_return", "normal_return", "settings")
 _RUN_DIR = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<method>[a-z0-9-]+)-seed(?P<seed>\d+)")
 _MARKER = re.compile(r"<!-- (/?)report:([a-z0-9-]+) -->")
 
@@ -488,18 +488,18 @@ def online_recovery_table(results: Results) -> str:
             offline = (f"{reached:,}" if reached is not None else
                        f"not within {curve.last_step:,} (best {max(curve.returns):.0f})")
         rows.append([
-            _title(task), f"{loop}, {settings.get('updates_per_step', 1):g} update/step",
+            _title(task), f"{loop}, {settings.get('updates_per_step', 1):g} update/step", str(settings.get("seed", "?")),
             kilo(settings["training_steps"]) if isinstance(settings.get("training_steps"), int) else "?",
             f"{settings.get('random_steps', '?'):,}" if isinstance(settings.get("random_steps"), int) else "?",
             "yes" if summary["recovered"] else "no", steps("steps_to_detect"), steps("steps_to_in_distribution"),
             steps("steps_to_task"),
             "none" if final is None else f"{final:.0f} of {summary['normal_return']:.0f}",
-            f"{summary['wall_s'] / 60:.0f} min", offline])
+            f"{summary['steps_since_push']:,}", f"{summary['wall_s'] / 60:.0f} min", offline])
     if not rows:
         return "No online recovery measured yet."
-    return _table(["robot", "loop", "policy steps", "random steps", "recovered", "steps to detection",
-                   "to first in-distribution state", "to task mode by itself", "whole task-mode episode",
-                   "wall time", f"offline, same settings and seed: first evaluation at {REACH_FRACTION:.0%}"], rows)
+    return _table(["robot", "loop", "seed", "policy steps", "random steps", "recovered", "steps to detection",
+                   "to first in-distribution state", "to task mode by itself", "last whole task-mode episode",
+                   "steps run after the flip", "wall time", f"offline, same settings and seed: first evaluation at {REACH_FRACTION:.0%}"], rows)
 
 
 def retrained_table(results: Results) -> str:
