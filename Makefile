@@ -18,8 +18,9 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py
 
 test: $(STAMP)
 	@# pytest exits 5 when it collects no tests: that is not a failure of the code.
+	@# -n 2: two workers, a test file each at a time (its module fixtures stay on one worker);
 	@# --durations: the slowest tests at the end, to keep the suite short.
-	$(PY) -m pytest -q --durations=15 test; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15 test; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
 
 # make demo DEMO_ARGS=--recovered: the retrained policy turns the flipped robot over itself.
 demo: $(STAMP)

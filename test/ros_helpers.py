@@ -27,7 +27,7 @@ from rclpy.qos import QoSProfile
 from sero_ros.nodes.ros_conversions import STATE_QOS
 from sero_ros.resources import MAX_ROS_DOMAIN_ID
 from sero_ros.tools.graph import GraphProbe
-from sero_ros.tools.processes import use_fast_discovery
+from sero_ros.tools.processes import DEMO_DOMAIN_IDS, use_fast_discovery
 
 Message = TypeVar("Message")
 
@@ -36,15 +36,16 @@ Message = TypeVar("Message")
 use_fast_discovery(Path(tempfile.mkdtemp(prefix="sero_ros_tests_")))
 
 _next_domain = itertools.count(zlib.crc32(str(os.getpid()).encode()))
+_DOMAIN_IDS = [domain for domain in range(1, MAX_ROS_DOMAIN_ID + 1) if domain not in DEMO_DOMAIN_IDS]
 
 
 def free_domain_client(name: str = "test_client", probe_s: float = 0.2, attempts: int = 10) -> RosClient:
     """A RosClient on a ROS domain of its own: ids are handed out in turn from a start
-    that depends on this process's id (no two clients of one test run share one), and an
-    id on which other nodes are already heard within ``probe_s`` (someone else's tests on
-    this machine) is skipped."""
+    that depends on this process's id (no two clients of one test run share one), outside
+    the domains of a demo running on this machine, and an id on which other nodes are
+    already heard within ``probe_s`` (someone else's tests) is skipped."""
     for _ in range(attempts):
-        domain_id = 1 + next(_next_domain) % MAX_ROS_DOMAIN_ID
+        domain_id = _DOMAIN_IDS[next(_next_domain) % len(_DOMAIN_IDS)]
         client = RosClient(domain_id, f"{name}_{domain_id}")  # rosout wants one name per node
         client.spin_for(probe_s)
         if not client.others_heard():

@@ -3,6 +3,7 @@ every test module of a session, and parameter / diagnostics access over rclpy.""
 from __future__ import annotations
 
 import fcntl
+import os
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +27,10 @@ policy itself has barely learned to run. (1000 random steps of 1500 gave OOD sta
 
 
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory, task: str = "half_cheetah") -> Path:
-    """final.safetensors of a ``TINY_STEPS`` training run, trained once per test session."""
-    root = tmp_path_factory.getbasetemp() / f"tiny-checkpoint-{task}"
+    """final.safetensors of a ``TINY_STEPS`` training run, trained once per test session
+    (under pytest-xdist once for all workers: their base directories share a parent)."""
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / f"tiny-checkpoint-{task}"
     root.mkdir(parents=True, exist_ok=True)
     final = root / "final.safetensors"
     with open(root / ".lock", "w") as lock:

@@ -130,7 +130,14 @@ def test_service_switches_mode_and_learning_runs(ros, stack) -> None:
     response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
     assert response.success and response.message == "task"
     wait_mode(stack, "task", mode_count)
-    settled = policy_diagnostics(stack, lambda v: v["mode"] == "task")
+    # The update in flight at the switch may still finish: settled once two reports in a row agree.
+    reports = [policy_diagnostics(stack, lambda v: v["mode"] == "task")]
+
+    def same_as_the_one_before(values: dict[str, str]) -> bool:
+        reports.append(values)
+        return values["online_updates"] == reports[-2]["online_updates"]
+
+    settled = policy_diagnostics(stack, same_as_the_one_before)
     ros.spin_for(1.0)
     assert policy_diagnostics(stack)["online_updates"] == settled["online_updates"], "task mode must not learn"
 

@@ -556,7 +556,10 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, graph: BenchGrap
         "inprocess_updates": options.inprocess_updates,
         "ros_updates_per_step": round(ros_utd, 3),
         "inprocess_updates_per_step": round(local_utd, 3),
-        "updates_per_step_matched": abs(ros_utd - local_utd) <= 0.05 * max(ros_utd, local_utd, 0.1),
+        # Within 5 %, or within the window edges: an update in flight when a round ends counts
+        # in the next, one per round either side (a short run on a busy machine has few steps).
+        "updates_per_step_matched": abs(ros_utd - local_utd) <= max(0.05 * max(ros_utd, local_utd, 0.1),
+                                                                    2 * len(details) / total("inprocess_steps")),
         "ros_updates_per_s": round(total("ros_updates") / total("ros_seconds"), 2),
         "inprocess_updates_per_s": round(total("inprocess_updates") / total("inprocess_seconds"), 2),
         "ros_cpu_cores": rounded(total("ros_cpu_s") / total("ros_seconds")),

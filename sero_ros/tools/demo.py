@@ -31,7 +31,7 @@ from sero_ros.runtime.episode_log import EpisodeRecord, read_episode_log
 from sero_ros.resources import params_file, shipped_checkpoint
 from sero_ros.tasks import EPISODE_STEPS, get_task
 from sero_ros.tools.graph import GraphProbe, parameter_service
-from sero_ros.tools.processes import Stack, domain_from_environment
+from sero_ros.tools.processes import DEMO_DOMAIN_IDS, Stack, domain_from_environment
 
 STARTUP_TIMEOUT_S = 60.0
 RECOVERED_SHARE = 0.9
@@ -215,7 +215,7 @@ def _domain_id(options: DemoOptions) -> int:
     if options.domain_id is not None:
         return options.domain_id
     try:
-        return domain_from_environment(default=100 + os.getpid() % 100)
+        return domain_from_environment(default=DEMO_DOMAIN_IDS[os.getpid() % len(DEMO_DOMAIN_IDS)])
     except ValueError as error:
         raise DemoError(str(error)) from None
 

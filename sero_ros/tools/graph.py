@@ -9,6 +9,7 @@ from collections.abc import Callable
 from typing import Any
 
 from sero_ros.resources import MAX_ROS_DOMAIN_ID
+from sero_ros.tools.processes import DEMO_DOMAIN_IDS
 
 
 class GraphProbe:
@@ -98,11 +99,12 @@ def parameter_service(node: str) -> str:
 def quiet_domain_probe(make: Callable[[int], GraphProbe], key: str, attempts: int = 12,
                        probe_s: float = 0.3) -> GraphProbe:
     """``make(domain_id)`` on a domain where nobody else is heard within ``probe_s`` (others'
-    tests, a demo). Ids are tried in a sequence that starts from ``key`` (e.g. the tool's name
+    tests, a demo), outside the demo's own domains. Ids are tried in a sequence that starts from ``key`` (e.g. the tool's name
     and process id), so two tools started together do not try the same ids."""
     start = zlib.crc32(key.encode())
+    ids = [domain for domain in range(1, MAX_ROS_DOMAIN_ID + 1) if domain not in DEMO_DOMAIN_IDS]
     for attempt in range(attempts):
-        probe = make(1 + (start + attempt * 37) % MAX_ROS_DOMAIN_ID)
+        probe = make(ids[(start + attempt * 37) % len(ids)])
         probe.spin_for(probe_s)
         if not probe.others_heard():
             return probe

@@ -31,6 +31,10 @@ _FAST_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 """
 
 STOP_TIMEOUT_S = 15.0
+DEMO_DOMAIN_IDS = range(100, 200)
+"""Where ``sero demo`` runs when ROS_DOMAIN_ID is unset (100 + its pid % 100). Benches and the
+tests keep out of it: a probe for a quiet domain can miss a busy machine's demo, whose nodes
+announce themselves only every few seconds."""
 
 
 def use_fast_discovery(directory: Path) -> None:
