@@ -217,7 +217,8 @@ def test_a_tagged_command_is_applied_to_its_own_state_only(cheetah: Bridge) -> N
     after = len(cheetah.states)
     publisher.publish(command_msg([0.1] * 6, answers_stamp_ns=cheetah.stamp))
     cheetah.next_state(after)
-    assert cheetah.counters()["steps"] == start["steps"] + 1
+    # A status sent before the step may arrive after its state: wait for one that counts it.
+    assert cheetah.counters(steps=start["steps"] + 1)["steps"] == start["steps"] + 1
 
 
 def test_bad_commands_are_rejected_counted_and_never_applied(cheetah: Bridge) -> None:
@@ -263,7 +264,7 @@ def test_reset_uses_the_spawn_parameter(cheetah: Bridge) -> None:
     qpos, qvel = cheetah.state()
     assert cheetah.task.is_in_distribution(qpos, qvel)
     assert np.all(np.abs(qpos - sim.init_qpos) <= 0.1)
-    assert cheetah.counters()["resets"] >= 2
+    cheetah.counters(resets=2)   # a status that counts both (one sent before may arrive after)
 
 
 @pytest.mark.parametrize("name", ["cheetah", "ant"])
@@ -282,7 +283,7 @@ def test_push_ood_puts_the_robot_out_of_distribution(name: str, request: pytest.
         odom = bridge.odoms.wait(lambda msg: stamp_nanoseconds(msg.header.stamp) == bridge.stamp)
         assert odom.pose.pose.position.z == 0.25
         assert abs(odom.pose.pose.orientation.x) == pytest.approx(1.0)  # rotated pi about x: upside down
-    assert bridge.counters()["ood_pushes"] >= 1
+    bridge.counters(ood_pushes=1)
 
 
 def test_free_running_steps_on_a_timer_and_holds_the_last_command(
