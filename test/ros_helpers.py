@@ -36,7 +36,12 @@ Message = TypeVar("Message")
 use_fast_discovery(Path(tempfile.mkdtemp(prefix="sero_ros_tests_")))
 
 _next_domain = itertools.count(zlib.crc32(str(os.getpid()).encode()))
-_DOMAIN_IDS = [domain for domain in range(1, MAX_ROS_DOMAIN_ID + 1) if domain not in DEMO_DOMAIN_IDS]
+# Under pytest-xdist each worker has ids of its own (every n-th): the quiet-domain probe
+# cannot be relied on to hear another worker's nodes in time on a busy machine.
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw"))
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+_DOMAIN_IDS = [domain for domain in range(1, MAX_ROS_DOMAIN_ID + 1)
+               if domain not in DEMO_DOMAIN_IDS and domain % _WORKERS == _WORKER]
 
 
 def free_domain_client(name: str = "test_client", probe_s: float = 0.2, attempts: int = 10) -> RosClient:
@@ -52,6 +57,14 @@ def free_domain_client(name: str = "test_client", probe_s: float = 0.2, attempts
             return client
         client.close()
     raise RuntimeError(f"no quiet ROS domain found in {attempts} tries")
+
+
+def free_domain_id() -> int:
+    """A domain id of this test process's own (as ``free_domain_client``), for a tool that
+    opens the domain itself (``sero bench ros --domain-id``)."""
+    client = free_domain_client("domain_probe")
+    client.close()
+    return client.domain_id
 
 
 class Inbox(Generic[Message]):

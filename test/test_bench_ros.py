@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from ros_helpers import free_domain_id
 import sero_ros.tools.bench_ros as bench_ros_module
 from sero_ros.tools.bench_ros import BenchRosOptions, bench_ros, control_periods
 from sero_ros.cli import build_parser
@@ -34,7 +35,8 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def result(tiny_checkpoint: Path, tmp_path_factory) -> dict:
     return bench_ros(BenchRosOptions(checkpoint=tiny_checkpoint, seconds=2.0, batch_size=64, learning_starts=64,
-                                     warmup_s=0.5, log_dir=tmp_path_factory.mktemp("bench-ros-logs")))
+                                     warmup_s=0.5, log_dir=tmp_path_factory.mktemp("bench-ros-logs"),
+                                     domain_id=free_domain_id()))
 
 
 def test_the_json_has_every_key(result: dict) -> None:

@@ -7,6 +7,7 @@ import os
 
 import pytest
 
+from ros_helpers import free_domain_id
 import sero_ros.tools.bench_soak as soak_module
 from sero_ros.tools.bench_ros import POLICY_STATUS, SIM_STATUS
 from sero_ros.tools.bench_soak import SoakOptions, bench_soak, resident_mb
@@ -27,6 +28,7 @@ def run(tmp_path_factory) -> tuple[dict, list[str]]:
         patch.setattr(soak_module, "PROGRESS_S", 5.0)   # "once a minute", in a 12 s run
         result = bench_soak(SoakOptions(minutes=MINUTES, batch_size=64, learning_starts=64, warmup_s=1.0,
                                         max_episode_steps=60, log_dir=tmp_path_factory.mktemp("soak"),
+                                        domain_id=free_domain_id(),
                                         progress=lines.append))
     return result, lines
 
