@@ -21,7 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-from sero_ros.tools.bench_learner import _filled_replay, _sb3_sac
+from sero_ros.tools.bench_learner import filled_replay, sb3_sac
 from sero_ros.core.learner import Learner, method_config, training_reward, upc_divergence
 from sero_ros.core.networks import GaussianPolicy, TwinCritic
 from sero_ros.core.replay import Batch
@@ -81,8 +81,8 @@ def main() -> None:
     config = method_config("sero", spec.aux_coef, spec.upc_coef)
     shipped = Learner(copy.deepcopy(policy), copy.deepcopy(critic), config, copy.deepcopy(policy))
     split = SplitLearner(copy.deepcopy(policy), copy.deepcopy(critic), config, copy.deepcopy(policy))
-    replay = _filled_replay(spec.obs_size, spec.action_size, 10_000, rng)
-    baseline = _sb3_sac(spec.obs_size, spec.action_size, 10_000, config.batch_size, rng)
+    replay = filled_replay(spec.obs_size, spec.action_size, 10_000, rng)
+    baseline = sb3_sac(spec.obs_size, spec.action_size, 10_000, config.batch_size, rng)
 
     def ours(learner: Learner, threads: int) -> None:
         torch.set_num_threads(threads)

@@ -16,7 +16,8 @@ from sero_ros.core.uncertainty import UncertaintyEstimator, uncertainty_distance
 from sero_ros.tasks import get_task
 
 
-def _filled_replay(obs_size: int, action_size: int, rows: int, rng: np.random.Generator) -> ReplayBuffer:
+def filled_replay(obs_size: int, action_size: int, rows: int, rng: np.random.Generator) -> ReplayBuffer:
+    """A replay buffer of ``rows`` random transitions (what the update reads; the values do not matter)."""
     replay = ReplayBuffer(obs_size, action_size, rows)
     for _ in range(rows):
         replay.add(rng.normal(size=obs_size), rng.uniform(-1, 1, action_size), rng.normal(size=obs_size),
@@ -24,7 +25,7 @@ def _filled_replay(obs_size: int, action_size: int, rows: int, rng: np.random.Ge
     return replay
 
 
-def _sb3_sac(obs_size: int, action_size: int, rows: int, batch_size: int, rng: np.random.Generator):
+def sb3_sac(obs_size: int, action_size: int, rows: int, batch_size: int, rng: np.random.Generator):
     """Stable-Baselines3's SAC with the study's sizes, its buffer filled with random rows."""
     try:
         import gymnasium as gym
@@ -79,8 +80,8 @@ def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_
                               method_config("sero", spec.aux_coef, spec.upc_coef, batch_size=batch_size,
                                             bf16_matmuls=bf16), copy.deepcopy(policy))
                 for bf16 in (False, True)}
-    replay = _filled_replay(spec.obs_size, spec.action_size, 10_000, rng)
-    baseline = _sb3_sac(spec.obs_size, spec.action_size, 10_000, batch_size, rng)
+    replay = filled_replay(spec.obs_size, spec.action_size, 10_000, rng)
+    baseline = sb3_sac(spec.obs_size, spec.action_size, 10_000, batch_size, rng)
 
     def ours(learner: Learner) -> None:
         for _ in range(updates_per_round):
