@@ -81,7 +81,11 @@ def test_until_recovered_the_whole_cycle_by_itself(tmp_path: Path, ros) -> None:
     log = (tmp_path / "policy_node.log").read_text()
     assert "task -> retraining (d^u" in log and "-> task (in-distribution (own criterion)" in log, log
     rows = read_episode_log(tmp_path / "episodes.csv")
-    assert [(r.start_mode, r.end) for r in rows[:2]] == [("task", "truncated"), ("task", "switched")]
+    # Whole task-mode episodes until the one the switch cut (a lock-step simulator without
+    # learning runs an episode in a few seconds: the flip may come an episode or two late).
+    cut = next(i for i, r in enumerate(rows) if r.end == "switched")
+    assert cut >= 1 and all((r.start_mode, r.end) == ("task", "truncated") for r in rows[:cut]), rows
+    assert rows[cut].start_mode == "task" and rows[cut + 1].start_mode == "retraining"
     assert rows[-1].whole_task_mode and rows[-1].steps == 1000
     assert (tmp_path / "episodes.png").stat().st_size > 0
     assert summary["gif_frames"] > 20 and (tmp_path / "recovery.gif").stat().st_size > 0
