@@ -41,6 +41,13 @@ def wait_for(condition, timeout: float = 20.0) -> None:
         time.sleep(0.01)
 
 
+def _settled(online: OnlineLearner, quiet_s: float = 0.2) -> bool:
+    """No update owed and none finished for ``quiet_s`` (the one in flight is done)."""
+    before = online.stats().online_updates
+    time.sleep(quiet_s)
+    return not online.behind() and online.stats().online_updates == before
+
+
 def weights(policy) -> torch.Tensor:
     return torch.cat([p.detach().flatten() for p in policy.parameters()])
 
@@ -135,7 +142,11 @@ def test_learner_exception_stops_learning_and_keeps_the_last_good_weights() -> N
         rng = np.random.default_rng(4)
         online.set_enabled(True)
         add(online, 26, rng)
-        wait_for(lambda: online.stats().online_updates == 10 and online.policy_version == 2)
+        # About 10 updates owed (26 stored, learning from 16; one more when the learner saw
+        # the 16th before the rest): published at 10, then nothing until 15.
+        wait_for(lambda: online.policy_version == 2 and not online.behind())
+        wait_for(lambda: _settled(online))
+        assert online.policy_version == 2 and 10 <= online.stats().online_updates < 15
         good = online.acting_policy
         good_weights = weights(good).clone()
 
