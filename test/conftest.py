@@ -14,6 +14,11 @@ from typing import Any
 
 import pytest
 
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "serial: a wall-clock deadline of the product (e.g. a node ends within "
+                                       "2 s of SIGINT); `make test` runs these after the others, alone")
+
 from ros_helpers import RosClient, free_domain_client
 from sero_ros.resources import parameter_arguments
 from sero_ros.tools.processes import NodeProcess

@@ -358,6 +358,7 @@ def test_bad_checkpoint_or_parameters_end_the_node_at_start_with_the_reason(ros_
 
 
 # --- clean shutdown --------------------------------------------------------------------------
+@pytest.mark.serial
 def test_sigint_and_sigterm_end_each_node_within_2_s_cleanly_and_the_policy_saves(
         ros_domain, launch, checkpoint, tmp_path) -> None:
     stacks = {}
