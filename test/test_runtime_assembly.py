@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -28,9 +29,11 @@ def _values(checkpoint: Path, **changes) -> dict:
     return {**defaults(POLICY_NODE, SPEC), "checkpoint": str(checkpoint), "torch_threads": 1, **changes}
 
 
-def _build(values: dict, **kwargs):
-    recovery = build_recovery(values, detection_settings(values), **kwargs)
-    return recovery
+def _build(values: dict, **kwargs) -> SimpleNamespace:
+    """The loop, its learner thread with the agent and replay buffer, and where its policy came from."""
+    loop, source = build_recovery(values, detection_settings(values), **kwargs)
+    return SimpleNamespace(loop=loop, online=loop.online, agent=loop.online.agent, replay=loop.online.replay,
+                           source=source)
 
 
 def test_the_defaults_build_the_studys_retraining_start_in_task_mode(checkpoint: Path) -> None:

@@ -110,7 +110,7 @@ class PolicyNode(LifecycleNode):
     def _configure(self) -> None:
         values = self._values
         p = values.__getitem__
-        self._detection = detection_settings(values)
+        detection = detection_settings(values)
         self._task = get_task(p("task"))
         spec = self._task.spec
         self._save_path = Path(p("save_path")) if p("save_path") else default_save_path(spec.name)
@@ -126,12 +126,12 @@ class PolicyNode(LifecycleNode):
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self._last_warning = ""
         self._mode_pub.publish(String(data=TASK_MODE))
-        recovery = build_recovery(values, self._detection, save_path=self._save_path, episodic=self._episodic,
+        self._loop, source = build_recovery(values, detection, save_path=self._save_path, episodic=self._episodic,
                                   episode_log=self._episode_log, on_switch=self._on_switch,
                                   on_learner_error=self._on_learner_error, periodic_save=lambda: self._saves.save("periodic"),
                                   on_save_error=self._on_periodic_save_error,
                                   info=self.get_logger().info, warn=self._warn)
-        self._agent, self._online, self._loop = recovery.agent, recovery.online, recovery.loop
+        self._online = self._loop.online
         self._saves = CheckpointSaves(self._loop, self._save_path, p("save_replay"))
         self._save_on_shutdown: bool = p("save_on_shutdown")
         self._stale_timeout_s: float = p("stale_timeout_s")
@@ -181,8 +181,8 @@ class PolicyNode(LifecycleNode):
         # with the GIL held, in whichever thread it strikes).
         gc.freeze()
         self.get_logger().info(
-            f"{spec.name}: policy from {recovery.source}, method {method_name(p('criterion'))} (lambda {p('aux_coef')}, "
-            f"c {p('upc_coef')}), rule {self._detection}, epsilon {p('own_criterion_epsilon')}, "
+            f"{spec.name}: policy from {source}, method {method_name(p('criterion'))} (lambda {p('aux_coef')}, "
+            f"c {p('upc_coef')}), rule {detection}, epsilon {p('own_criterion_epsilon')}, "
             f"N={self._loop.estimator.n_samples}, "
             f"{'episodic via ' + p('reset_service') if self._episodic else 'non-episodic'}; "
             f"checkpoints go to {self._save_path}")

@@ -6,7 +6,6 @@ in-process side of ``sero bench ros`` build through here, so both run the same t
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,18 +35,6 @@ def learner_config(values: Mapping[str, object]) -> LearnerConfig:
                          bf16_matmuls=values["bf16_matmuls"])
 
 
-@dataclass
-class Recovery:
-    """What ``build_recovery`` made. ``source`` says where the policy came from (for the log)."""
-
-    task: Task
-    agent: Agent
-    replay: ReplayBuffer
-    online: OnlineLearner
-    loop: RecoveryLoop
-    source: str
-
-
 def _load_agent(values: Mapping[str, object], task: Task, replay: ReplayBuffer,
                 save_path: Path | None) -> tuple[Agent, str]:
     spec = task.spec
@@ -72,9 +59,10 @@ def build_recovery(values: Mapping[str, object], detection: DetectionSettings, *
                    periodic_save: Callable[[], None] | None = None,
                    on_save_error: Callable[[str], None] | None = None,
                    info: Callable[[str], None] = lambda message: None,
-                   warn: Callable[[str], None] = lambda message: None) -> Recovery:
+                   warn: Callable[[str], None] = lambda message: None) -> tuple[RecoveryLoop, str]:
     """The loop of ``values`` (policy_node's parameters, every one of its table), in task mode
-    unless ``initial_mode`` says retraining; the learner thread is built, not started.
+    unless ``initial_mode`` says retraining, and where its policy came from (for the log). Its
+    learner thread (``loop.online``, with the agent and the replay buffer) is built, not started.
     ``save_path``: the node's own checkpoint, loaded instead when ``resume`` is set and it exists."""
     torch.set_num_threads(values["torch_threads"])
     torch.manual_seed(values["seed"])
@@ -104,4 +92,4 @@ def build_recovery(values: Mapping[str, object], detection: DetectionSettings, *
                         seed=values["seed"], episode_log=episode_log, on_switch=on_switch, info=info, warn=warn)
     if values["initial_mode"] == RETRAINING_MODE:
         loop.set_mode(RETRAINING_MODE, "initial_mode parameter")
-    return Recovery(task, agent, replay, online, loop, source)
+    return loop, source

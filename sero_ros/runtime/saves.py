@@ -49,13 +49,11 @@ class CheckpointSaves:
 
         def work() -> None:
             try:
-                path = self.save(why)
-            except Exception as error:  # noqa: BLE001 - reported through done
-                self._thread = None
-                done(None, error)
-                return
+                path, error = self.save(why), None
+            except Exception as failure:  # noqa: BLE001 - reported through done
+                path, error = None, failure
             self._thread = None
-            done(path, None)
+            done(path, error)
 
         self._thread = threading.Thread(target=work, name="sero-save", daemon=True)
         self._thread.start()

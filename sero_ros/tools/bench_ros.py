@@ -282,8 +282,8 @@ class _InProcessLoop:
         values = {**defaults(POLICY_NODE, self.task.spec), **learner_params(options, checkpoint),
                   "task": options.task, "learning_starts": options.learning_starts, "sync_updates": True,
                   "seed": options.seed}
-        recovery = build_recovery(values, detection_settings(values))
-        self.replay, self.online, self.loop = recovery.replay, recovery.online, recovery.loop
+        self.loop, _ = build_recovery(values, detection_settings(values))
+        self.online, self.replay = self.loop.online, self.loop.online.replay
         self.sim = Simulation(self.task.spec)
         self.online.start()
         self._spawn_rng = np.random.default_rng(options.seed)
