@@ -26,6 +26,7 @@ setup(
             "sero = sero_ros.cli:main",
             "policy_node = sero_ros.nodes.policy_node:main",
             "ood_monitor_node = sero_ros.nodes.ood_monitor_node:main",
+            "learner_node = sero_ros.nodes.learner_node:main",
             "sim_bridge_node = sim_bridge.sim_bridge_node:main",
         ],
     },

@@ -3,10 +3,12 @@ the installed params/<robot>.yaml.
 
     ros2 launch sero_ros sero.launch.py robot:=hopper
     ros2 launch sero_ros sero.launch.py namespace:=robot1 lockstep:=false
+    ros2 launch sero_ros sero.launch.py learner:=remote     # + learner_node; start_learner:=false: not here
 """
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch.conditions import IfCondition
+from launch.substitutions import AndSubstitution, EqualsSubstitution, LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 from launch_ros.substitutions import FindPackageShare
@@ -18,6 +20,7 @@ def generate_launch_description() -> LaunchDescription:
     lockstep = ParameterValue(LaunchConfiguration("lockstep"), value_type=bool)
     params = PathJoinSubstitution([FindPackageShare("sero_ros"), "params", [robot, ".yaml"]])
     checkpoint = {"checkpoint": LaunchConfiguration("checkpoint")}
+    learner = LaunchConfiguration("learner")
     return LaunchDescription([
         DeclareLaunchArgument("robot", default_value="half_cheetah",
                               description="the task: half_cheetah, hopper, walker2d or ant"),
@@ -29,6 +32,11 @@ def generate_launch_description() -> LaunchDescription:
                                           "policy allows); false: at the robot's real rate"),
         DeclareLaunchArgument("retraining_enabled", default_value="true",
                               description="policy_node switches to retraining by itself"),
+        DeclareLaunchArgument("learner", default_value="local",
+                              description="local: policy_node learns in a thread; remote: learner_node does, over DDS"),
+        DeclareLaunchArgument("start_learner", default_value="true",
+                              description="with learner:=remote, start learner_node here too (false: it runs "
+                                          "on another machine of the same ROS domain)"),
         Node(package="sero_ros", executable="sim_bridge_node", namespace=namespace,
              parameters=[params, {"lockstep": lockstep}]),
         Node(package="sero_ros", executable="ood_monitor_node", namespace=namespace,
@@ -36,6 +44,10 @@ def generate_launch_description() -> LaunchDescription:
         Node(package="sero_ros", executable="policy_node", namespace=namespace,
              parameters=[params, checkpoint, {
                  # the learner sets the pace only where the simulator waits for it
-                 "sync_updates": lockstep,
+                 "sync_updates": lockstep, "learner": learner,
                  "retraining_enabled": ParameterValue(LaunchConfiguration("retraining_enabled"), value_type=bool)}]),
+        Node(package="sero_ros", executable="learner_node", namespace=namespace,
+             parameters=[params, checkpoint, {"sync_updates": lockstep}],
+             condition=IfCondition(AndSubstitution(EqualsSubstitution(learner, "remote"),
+                                                   LaunchConfiguration("start_learner")))),
     ])

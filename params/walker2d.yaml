@@ -48,3 +48,21 @@ sim_bridge:                         # the node name of sim_bridge_node
     spawn: normal
     lockstep: true
     seed: 0
+
+learner_node:                     # only with policy_node's learner: remote (README, "The learner on another machine")
+  ros__parameters:
+    task: walker2d
+    own_criterion_epsilon: 0.4
+    aux_coef: 1.0
+    upc_coef: 0.3
+    criterion: own
+    divergence: sampled
+    batch_size: 256
+    learning_starts: 256
+    updates_per_step: 1.0
+    sync_updates: true
+    publish_every_updates: 10
+    replay_capacity: 1000000
+    save_replay: true
+    save_every_updates: 10000
+    seed: 0

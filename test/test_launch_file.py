@@ -22,11 +22,12 @@ def _keyword(call: ast.Call, name: str):
     return next((ast.literal_eval(k.value) for k in call.keywords if k.arg == name), None)
 
 
-def test_the_launch_file_starts_the_three_installed_executables() -> None:
+def test_the_launch_file_starts_the_installed_executables() -> None:
     tree = ast.parse(LAUNCH.read_text())
     scripts = set(re.findall(r'"(\w+) = [\w.]+:main"', (ROOT / "setup.py").read_text()))
     nodes = _calls(tree, "Node")
-    assert {_keyword(node, "executable") for node in nodes} == {"sim_bridge_node", "ood_monitor_node", "policy_node"}
+    assert {_keyword(node, "executable") for node in nodes} == {"sim_bridge_node", "ood_monitor_node", "policy_node",
+                                                                 "learner_node"}
     assert {_keyword(node, "package") for node in nodes} == {"sero_ros"}
     assert {_keyword(node, "executable") for node in nodes} <= scripts
 
@@ -36,7 +37,7 @@ def test_the_launch_file_declares_the_documented_arguments() -> None:
     arguments = {ast.literal_eval(call.args[0]): _keyword(call, "default_value")
                  for call in _calls(tree, "DeclareLaunchArgument")}
     assert arguments == {"robot": "half_cheetah", "checkpoint": "", "namespace": "", "lockstep": "true",
-                         "retraining_enabled": "true"}
+                         "retraining_enabled": "true", "learner": "local", "start_learner": "true"}
     assert arguments["robot"] in TASK_NAMES
 
 

@@ -14,7 +14,7 @@ from sero_ros.tasks import TASK_NAMES, get_task
 
 ROOT = Path(__file__).resolve().parent.parent
 README_SECTIONS = {"policy_node": "policy_node", "ood_monitor_node": "ood_monitor_node",
-                   "sim_bridge": "sim_bridge_node"}
+                   "sim_bridge": "sim_bridge_node", "learner_node": "learner_node"}
 
 
 def readme_rows(section: str) -> dict[str, tuple[str, str]]:
@@ -36,6 +36,8 @@ def readme_default(value: object) -> str:
         return str(value).lower()
     if isinstance(value, str):
         return f"`{value}`" if value else "`''`"
+    if isinstance(value, tuple):
+        return f"`[{', '.join(value)}]`"
     return str(value)
 
 

@@ -14,7 +14,7 @@ from sero_ros.core.agent import Agent
 from sero_ros.nodes.parameters import POLICY_NODE, defaults, detection_settings
 from sero_ros.runtime.assembly import build_recovery
 from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE
-from sero_ros.runtime.saves import CheckpointSaves
+from sero_ros.runtime.saves import loop_saves
 from sero_ros.tasks import get_task
 
 SPEC = get_task("half_cheetah").spec
@@ -84,7 +84,7 @@ def test_an_invalid_learner_change_is_refused_and_changes_nothing(checkpoint: Pa
 def test_saves_resume_and_report_what_they_did(checkpoint: Path, tmp_path: Path) -> None:
     save_path = tmp_path / "retrained.safetensors"
     recovery = _build(_values(checkpoint))
-    saves = CheckpointSaves(recovery.loop, save_path, save_replay=False)
+    saves = loop_saves(recovery.loop, save_path, save_replay=False)
     assert not saves.unsaved() and saves.last == "" and saves.failure is None
     path = saves.save("service")
     assert path == save_path and "at 0 updates (service)" in saves.last
@@ -99,7 +99,7 @@ def test_saves_resume_and_report_what_they_did(checkpoint: Path, tmp_path: Path)
 
 def test_a_background_save_refuses_a_second_one_meanwhile(checkpoint: Path, tmp_path: Path) -> None:
     recovery = _build(_values(checkpoint))
-    saves = CheckpointSaves(recovery.loop, tmp_path / "p.safetensors", save_replay=False)
+    saves = loop_saves(recovery.loop, tmp_path / "p.safetensors", save_replay=False)
     release, done = threading.Event(), []
     real_save = recovery.online.save
 

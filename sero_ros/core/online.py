@@ -26,6 +26,8 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
   counters, sigma_max, pi_org) atomically between two updates. It pauses the learner,
   never the control thread: the replay buffer is snapshotted without holding its lock
   for the copy. After a failed update it refuses (the file keeps the last good state).
+- ``on_publish(policy, version)`` (a callback) gets each publication, in the learner thread
+  (learner_node sends the weights to its policy nodes from there).
 - ``periodic_save`` (a callback, every ``save_every_updates`` updates) runs in the learner
   thread between two updates. Its failure (disk full, no permission) is no learner
   failure: it goes to ``on_save_error`` and learning goes on.
@@ -129,7 +131,8 @@ class OnlineLearner:
                  seed: int = 0, on_error: Callable[[str], None] | None = None,
                  save_every_updates: int = 0, nice: int = 10,
                  periodic_save: Callable[[], object] | None = None,
-                 on_save_error: Callable[[str], None] | None = None):
+                 on_save_error: Callable[[str], None] | None = None,
+                 on_publish: Callable[[GaussianPolicy, int], None] | None = None):
         if learning_starts < 1:
             raise ValueError(f"learning_starts must be >= 1, got {learning_starts}")
         if updates_per_step <= 0:
@@ -151,6 +154,7 @@ class OnlineLearner:
         self._periodic_save = periodic_save
         self._on_save_error = on_save_error
         self._on_error = on_error
+        self._on_publish = on_publish
         self._rng = np.random.default_rng(seed)
 
         self._acting = _frozen_copy(agent.policy)
@@ -206,6 +210,11 @@ class OnlineLearner:
                 self._stored_learning += 1
                 self._credit = min(self._credit + self.updates_per_step, self.max_backlog)
                 self._cond.notify_all()
+
+    @property
+    def buffer_size(self) -> int:
+        """Transitions in the replay buffer."""
+        return len(self.replay)
 
     def behind(self) -> bool:
         """True while updates are owed for the transitions stored so far (one being done is not)."""
@@ -333,6 +342,8 @@ class OnlineLearner:
         self._last_good = state
         self._acting = _frozen_copy(self.agent.policy)   # one reference swap: atomic for the control thread
         self._version += 1
+        if self._on_publish is not None:
+            self._on_publish(self._acting, self._version)   # e.g. learner_node sends them out
 
     def publish_now(self, wait: bool = False) -> None:
         """Have the learner publish its current weights (e.g. when retraining ends) after the

@@ -26,6 +26,7 @@ from rclpy.experimental import EventsExecutor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
@@ -64,7 +65,8 @@ def descriptor(type_: int, description: str, *, read_only: bool = False, constra
             IntegerRange(from_value=int(integer_range[0]), to_value=int(integer_range[1]))])
 
 
-_PARAMETER_TYPES = {bool: BOOL, int: INTEGER, float: DOUBLE, str: STRING}
+_PARAMETER_TYPES = {bool: BOOL, int: INTEGER, float: DOUBLE, str: STRING,
+                    tuple: ParameterType.PARAMETER_STRING_ARRAY}
 
 
 def declare_parameters(node: Node, parameters: tuple[ParameterSpec, ...]) -> dict[str, object]:
@@ -79,17 +81,27 @@ def declare_parameters(node: Node, parameters: tuple[ParameterSpec, ...]) -> dic
         default = parameter.default_for(spec) if spec is not None else parameter.default
         kind = type(default)
         value_range = parameter.value_range
-        values[parameter.name] = node.declare_parameter(parameter.name, default, descriptor(
+        # A list: declared by its type, as rclpy cannot tell an empty list's (unset: the default).
+        value = node.declare_parameter(parameter.name, Parameter.Type.STRING_ARRAY if kind is tuple else default,
+                                       descriptor(
             _PARAMETER_TYPES[kind], parameter.description, read_only=not parameter.run_time,
             constraints=f"one of: {', '.join(parameter.choices)}" if parameter.choices else "",
             floating_range=value_range if kind is float else None,
             integer_range=value_range if kind is int else None)).value
+        values[parameter.name] = (tuple(value) if value is not None else default) if kind is tuple else value
         if parameter.name == "task":
             reason = check_choice(by_name(parameters), "task", values["task"])
             if reason is not None:
                 raise StartupError(reason)
             spec = get_task(values["task"]).spec
     return values
+
+
+def default_save_path(task: str, kind: str = "retrained") -> Path:
+    """$ROS_HOME/sero/<task>_<kind>.safetensors (ROS_HOME defaults to ~/.ros): policy_node's
+    saves are ``retrained``, learner_node's ``learner``."""
+    ros_home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
+    return Path(ros_home) / "sero" / f"{task}_{kind}.safetensors"
 
 
 class StartupError(Exception):
@@ -408,7 +420,7 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
     os._exit(0)
 
 
-STACK_NODE_NAMES = ("policy_node", "ood_monitor_node", "sim_bridge")
+STACK_NODE_NAMES = ("policy_node", "ood_monitor_node", "sim_bridge", "learner_node")
 """The node names of this stack: the sections a params file of ours may have."""
 
 

@@ -12,9 +12,11 @@ from sero_ros.core.detection import DetectionSettings
 from sero_ros.core.learner import CRITERIA, DIVERGENCES
 from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.runtime.recovery import MODES, TASK_MODE
+
+LEARNER_PLACES = ("local", "remote")
 from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, VARIANTS, TaskSpec
 
-Value = bool | int | float | str
+Value = bool | int | float | str | tuple[str, ...]
 
 SAVE_EVERY_UPDATES = 10_000
 """Default of ``save_every_updates``. Measured on this project's 2-core machine: one update
@@ -166,6 +168,47 @@ POLICY_NODE = (
                   "Scheduling priority of the learner thread below the control thread (Linux nice levels; 0: "
                   "the same; not used with sync_updates)", value_range=(0, 19)),
     TORCH_THREADS,
+    ParameterSpec("learner", "local",
+                  "Where the learning runs: local (a thread of this node) or remote (learner_node, over DDS: this "
+                  "node acts, computes d^u, sends its transitions and swaps in the weights that come back)",
+                  choices=LEARNER_PLACES),
+    ParameterSpec("learner_timeout_s", 5.0,
+                  "learner: remote: nothing heard from learner_node for this long is a silent learner (WARN; "
+                  "control goes on with the last good weights, a lock-step state no longer waits for it)",
+                  value_range=(0.1, 600.0)),
+)
+
+_POLICY = by_name(POLICY_NODE)
+LEARNER_NODE = (
+    TASK,
+    ParameterSpec("checkpoint", "", "Trained policy the learning starts from ('': the shipped "
+                                    "checkpoints/<task>.safetensors); the policy nodes' own"),
+    ParameterSpec("robots", (),
+                  "Namespaces of the policy nodes to learn from, all of this task, into one replay buffer; each "
+                  "gets the weights (relative names resolve in this node's namespace); []: the policy node of "
+                  "this node's own namespace"),
+    *(_POLICY[name] for name in ("own_criterion_epsilon", "aux_coef", "upc_coef", "criterion", "divergence",
+                                 "bf16_matmuls", "batch_size", "keep_learner_state")),
+    ParameterSpec("random_steps", 0,
+                  "No update before the buffer holds this many transitions (give the policy nodes the same "
+                  "random_steps: they act at random meanwhile, the study's start)", value_range=(0, 10_000_000)),
+    *(_POLICY[name] for name in ("learning_starts", "updates_per_step", "publish_every_updates",
+                                 "replay_capacity")),
+    ParameterSpec("sync_updates", False,
+                  "Lock-step simulation only: acknowledge a transition once the updates owed for it have begun, "
+                  "so a policy node with sync_updates keeps the study's one update per step"),
+    ParameterSpec("save_path", "",
+                  "Where the learner's full state goes ('': $ROS_HOME/sero/<task>_learner.safetensors)"),
+    *(_POLICY[name] for name in ("save_replay", "save_on_shutdown", "save_every_updates")),
+    ParameterSpec("resume", False, "Start from save_path (learner state and replay buffer) when it exists"),
+    _POLICY["seed"],
+    ParameterSpec("progress_period_s", 0.5,
+                  "Wall-clock seconds between two progress messages to each policy node when no transition "
+                  "comes (they tell a silent learner from an idle one)", value_range=(0.01, 60.0)),
+    DIAGNOSTICS_PERIOD,
+    ParameterSpec("learner_nice", 0, "Nice levels of the learner thread below this node's callbacks (Linux)",
+                  value_range=(0, 19)),
+    TORCH_THREADS,
 )
 
 OOD_MONITOR_NODE = (
@@ -198,7 +241,8 @@ SIM_BRIDGE = (
 )
 
 NODE_PARAMETERS: dict[str, tuple[ParameterSpec, ...]] = {
-    "policy_node": POLICY_NODE, "ood_monitor_node": OOD_MONITOR_NODE, "sim_bridge": SIM_BRIDGE}
+    "policy_node": POLICY_NODE, "ood_monitor_node": OOD_MONITOR_NODE, "sim_bridge": SIM_BRIDGE,
+    "learner_node": LEARNER_NODE}
 """Each node's table, by node name."""
 
 

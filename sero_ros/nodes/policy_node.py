@@ -9,7 +9,6 @@ docs/DESIGN.md, "policy_node"; its parameters: the README.
 from __future__ import annotations
 
 import gc
-import os
 import sys
 import time
 from pathlib import Path
@@ -28,9 +27,10 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from sero_ros.core.checkpoint import remove_stale_temporaries
+from sero_ros.nodes.learner_link import LearnerLink
 from sero_ros.nodes.node_support import (LatencyStats, ResetHandshake, StartupError, StateAssembler, TopicWatch,
                                          configure_and_activate, configure_or_refuse, declare_parameters,
-                                         destroy_entities, run_node)
+                                         default_save_path, destroy_entities, run_node)
 from sero_ros.nodes.parameters import (POLICY_NODE, by_name, check_choice, detection_settings,
                                        detection_settings_with)
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
@@ -40,7 +40,7 @@ from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JO
 from sero_ros.runtime.assembly import build_recovery
 from sero_ros.runtime.episode_log import EpisodeLog
 from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE, RobotState, method_name
-from sero_ros.runtime.saves import CheckpointSaves
+from sero_ros.runtime.saves import loop_saves
 from sero_ros.tasks import get_task
 
 NODE_NAME = "policy_node"
@@ -49,12 +49,6 @@ _WARN_THROTTLE_S = 2.0
 _RESEND_AFTER_S = 0.2
 """A republished state we already answered gets its command again only if that command went
 out this long ago (it was lost); a republication crossing a fresh command is left alone."""
-
-
-def default_save_path(task: str) -> Path:
-    """$ROS_HOME/sero/<task>_retrained.safetensors (ROS_HOME defaults to ~/.ros)."""
-    ros_home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
-    return Path(ros_home) / "sero" / f"{task}_retrained.safetensors"
 
 
 class PolicyNode(LifecycleNode):
@@ -126,13 +120,19 @@ class PolicyNode(LifecycleNode):
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self._last_warning = ""
         self._mode_pub.publish(String(data=TASK_MODE))
+        self._link = LearnerLink(self, spec.name) if p("learner") == "remote" else None
         self._loop, source = build_recovery(values, detection, save_path=self._save_path, episodic=self._episodic,
                                   episode_log=self._episode_log, on_switch=self._on_switch,
                                   on_learner_error=self._on_learner_error, periodic_save=lambda: self._saves.save("periodic"),
                                   on_save_error=self._on_periodic_save_error,
+                                  send_transition=self._link.send if self._link is not None else None,
                                   info=self.get_logger().info, warn=self._warn)
         self._online = self._loop.online
-        self._saves = CheckpointSaves(self._loop, self._save_path, p("save_replay"))
+        self._learner_silent = False
+        if self._link is not None:
+            self._link.learner = self._online
+            self._link.start()
+        self._saves = loop_saves(self._loop, self._save_path, p("save_replay"))
         self._save_on_shutdown: bool = p("save_on_shutdown")
         self._stale_timeout_s: float = p("stale_timeout_s")
 
@@ -332,6 +332,13 @@ class PolicyNode(LifecycleNode):
             return
         now = time.monotonic()
         self._loop.check_learner()
+        if self._link is not None and self._online.silent() != self._learner_silent:
+            self._learner_silent = not self._learner_silent
+            if self._learner_silent:
+                self._warn(f"learner_node silent for {self._online.silence_s:g} s: control goes on with the last "
+                           f"good weights (version {self._online.policy_version})")
+            else:
+                self.get_logger().info("learner_node is back")
         if self._reset is not None:
             self._reset.retry_if_due()
         if not self._stale and now - self._last_valid_wall > self._stale_timeout_s:
@@ -380,6 +387,8 @@ class PolicyNode(LifecycleNode):
         self._ready = self._active = False
         self._monitor.close()
         self._online.stop()
+        if self._link is not None:
+            self._link.close()
         if self._episode_log is not None:
             self._episode_log.close()
         self._saves.join(10.0)
@@ -405,7 +414,11 @@ class PolicyNode(LifecycleNode):
             **{f"latency_{k}": v for k, v in self._latency.percentiles().items()},
             **{f"compute_{k}": v for k, v in self._compute.percentiles().items()},
             "last_save": self._saves.last, "last_bad_state": self._last_bad, "last_warning": self._last_warning,
+            "learner": "remote" if self._link is not None else "local",
         }
+        if self._link is not None:
+            values.update(self._online.counts, learner_silent=self._learner_silent,
+                          last_weights_refusal=self._online.last_refusal)
         error = values["last_error"]
         if error:
             level, message = DiagnosticStatus.ERROR, f"learner failed: {error}"
@@ -415,6 +428,9 @@ class PolicyNode(LifecycleNode):
             level, message = DiagnosticStatus.WARN, f"{loop.mode}; {self._saves.failure}"
         elif self._stale:
             level, message = DiagnosticStatus.WARN, f"no valid state for {now - self._last_valid_wall:.1f} s"
+        elif self._learner_silent:
+            level, message = DiagnosticStatus.WARN, (f"{loop.mode}; learner_node silent: acting with the weights "
+                                                     f"of version {self._online.policy_version}")
         elif self._monitor.wall is not None and now - self._monitor.wall > self._stale_timeout_s:
             level, message = DiagnosticStatus.WARN, (
                 f"{loop.mode}; {UNCERTAINTY_TOPIC} silent for {now - self._monitor.wall:.1f} s "

@@ -40,6 +40,11 @@ IS_OOD_TOPIC = "sero/is_ood"
 MODE_TOPIC = "sero/mode"
 SET_RETRAINING_SERVICE = "sero/set_retraining"
 SAVE_SERVICE = "sero/save_checkpoint"
+TRANSITIONS_TOPIC = "sero/transitions"
+WEIGHTS_TOPIC = "sero/policy_weights"
+PROGRESS_TOPIC = "sero/learner_progress"
+"""The learner over DDS (``learner: remote``; core.wire has the layouts): transitions from a
+policy node, weights and progress from learner_node, each in the robot's namespace."""
 SIM_NODE = "sim_bridge"
 """sim_bridge_node's node name: policy_node sets its ``spawn`` parameter before a reset."""
 ODOM_FRAME = "odom"
@@ -59,7 +64,12 @@ LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 """Latched topics such as /sero/mode: a late subscriber still gets the current value
-(it must ask for TRANSIENT_LOCAL too)."""
+(it must ask for TRANSIENT_LOCAL too). The policy weights too: a policy node that (re)starts
+gets the latest at once."""
+TRANSITIONS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+"""Every transition counts: reliable, and deep enough for 8 s of a 125 Hz robot while the
+learner is descheduled."""
 
 _FREE_QPOS = 7  # x y z qw qx qy qz
 _FREE_QVEL = 6  # vx vy vz (world) wx wy wz (body)
@@ -251,3 +261,16 @@ def diagnostic_array(statuses: Sequence[DiagnosticStatus], stamp: Time) -> Diagn
 def diagnostic_values(status: DiagnosticStatus) -> dict[str, str]:
     """A DiagnosticStatus's key-value pairs as a dict (for monitors and tests)."""
     return {kv.key: kv.value for kv in status.values}
+
+
+def array_msg(values: np.ndarray, label: str) -> Float64MultiArray:
+    """A float64 array with one layout dimension labelled ``label`` (core.wire's formats)."""
+    msg = Float64MultiArray()
+    msg.data = values.tolist() if isinstance(values, np.ndarray) else list(values)
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(msg.data), stride=len(msg.data))]
+    return msg
+
+
+def array_label(msg: Float64MultiArray) -> str:
+    """The label of an array's first layout dimension ('' when it has none)."""
+    return msg.layout.dim[0].label if msg.layout.dim else ""

@@ -1,7 +1,8 @@
 """A RecoveryLoop and what it drives, built from policy_node's parameter values (by the names
 the README lists): the agent from its checkpoint (or from the node's own save, to resume) set
-up for retraining, the replay buffer, the learner thread and the loop. policy_node and the
-in-process side of ``sero bench ros`` build through here, so both run the same thing.
+up for retraining, the replay buffer, the learner thread and the loop. policy_node, learner_node
+(``build_learner``) and the in-process side of ``sero bench ros`` build through here, so all
+run the same thing.
 """
 from __future__ import annotations
 
@@ -14,12 +15,14 @@ import torch
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import DetectionSettings, OodDetector
 from sero_ros.core.learner import LearnerConfig, method_config
+from sero_ros.core.networks import GaussianPolicy
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.runtime.episode_log import EpisodeLog
 from sero_ros.runtime.recovery import RETRAINING_MODE, LoopSettings, RecoveryLoop, method_name
-from sero_ros.tasks import Task, get_task
+from sero_ros.runtime.remote import RemoteLearner
+from sero_ros.tasks import get_task
 
 LOOP_SETTINGS = ("own_criterion_epsilon", "criterion", "retraining_enabled", "in_distribution_exit_s",
                  "task_return_floor", "min_retraining_steps", "max_episode_steps", "random_steps",
@@ -35,21 +38,60 @@ def learner_config(values: Mapping[str, object]) -> LearnerConfig:
                          bf16_matmuls=values["bf16_matmuls"])
 
 
-def _load_agent(values: Mapping[str, object], task: Task, replay: ReplayBuffer,
+def _load_agent(values: Mapping[str, object], replay: ReplayBuffer | None,
                 save_path: Path | None) -> tuple[Agent, str]:
-    spec = task.spec
+    """The agent of the node's checkpoint, or of its own save to resume; ``torch_threads`` and
+    ``seed`` set first."""
+    torch.set_num_threads(values["torch_threads"])
+    torch.manual_seed(values["seed"])
+    spec = get_task(values["task"]).spec
     if values["resume"] and save_path is not None and save_path.exists():
         agent, header = Agent.load(save_path, spec.name, spec.obs_size, spec.action_size,
-                                   replay=replay, mc_samples=values["mc_samples"])
-        source = f"{save_path} (resumed: {header.updates} updates, {len(replay)} transitions)"
+                                   replay=replay, mc_samples=values.get("mc_samples"))
+        held = f", {len(replay)} transitions" if replay is not None else ""
+        source = f"{save_path} (resumed: {header.updates} updates{held})"
     else:
         checkpoint = values["checkpoint"] or str(shipped_checkpoint(spec.name))
         agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
-                                   mc_samples=values["mc_samples"])
+                                   mc_samples=values.get("mc_samples"))
         source = f"{checkpoint} ({header.method}, {header.training_steps} training steps)"
     if agent.sigma_max is None:
         raise ValueError(f"{source}: the checkpoint has no sigma_max (train it with `sero train`)")
     return agent, source
+
+
+def build_learner(values: Mapping[str, object], save_path: Path | None = None, *,
+                  on_learner_error: Callable[[str], None] | None = None,
+                  periodic_save: Callable[[], None] | None = None,
+                  on_save_error: Callable[[str], None] | None = None,
+                  on_publish: Callable[[GaussianPolicy, int], None] | None = None) -> tuple[OnlineLearner, str]:
+    """The learner of ``values`` (policy_node's or learner_node's parameters: the names they
+    share) set up for retraining, its thread built, not started, and where its policy came
+    from (for the log). ``save_path``: the node's own checkpoint, loaded instead when
+    ``resume`` is set and it exists."""
+    spec = get_task(values["task"]).spec
+    replay = ReplayBuffer(spec.obs_size, spec.action_size, values["replay_capacity"])
+    agent, source = _load_agent(values, replay, save_path)
+    _begin_retraining(agent, values)
+    online = OnlineLearner(
+        # No update while the actions are random (the study's start).
+        agent, replay, learning_starts=max(values["learning_starts"], values["random_steps"]),
+        updates_per_step=values["updates_per_step"], publish_every=values["publish_every_updates"],
+        seed=values["seed"], on_error=on_learner_error, save_every_updates=values["save_every_updates"],
+        periodic_save=periodic_save, on_save_error=on_save_error, on_publish=on_publish,
+        # In sync the learner is the loop's critical path and latency does not matter.
+        nice=0 if values["sync_updates"] else values["learner_nice"])
+    return online, source
+
+
+def _begin_retraining(agent: Agent, values: Mapping[str, object]) -> None:
+    config = learner_config(values)
+    if agent.policy_org is None:
+        # pi_org: a frozen copy of the trained policy; the learner starts fresh unless kept
+        # (no learning happens in task mode, so this is the start of the first retraining).
+        agent.begin_retraining(config, keep_learner_state=values["keep_learner_state"])
+    else:
+        agent.learner.set_config(**config.as_dict())  # a retrained checkpoint keeps its pi_org
 
 
 def build_recovery(values: Mapping[str, object], detection: DetectionSettings, *, save_path: Path | None = None,
@@ -58,37 +100,33 @@ def build_recovery(values: Mapping[str, object], detection: DetectionSettings, *
                    on_learner_error: Callable[[str], None] | None = None,
                    periodic_save: Callable[[], None] | None = None,
                    on_save_error: Callable[[str], None] | None = None,
+                   send_transition: Callable[[np.ndarray], None] | None = None,
                    info: Callable[[str], None] = lambda message: None,
                    warn: Callable[[str], None] = lambda message: None) -> tuple[RecoveryLoop, str]:
     """The loop of ``values`` (policy_node's parameters, every one of its table), in task mode
-    unless ``initial_mode`` says retraining, and where its policy came from (for the log). Its
-    learner thread (``loop.online``, with the agent and the replay buffer) is built, not started.
-    ``save_path``: the node's own checkpoint, loaded instead when ``resume`` is set and it exists."""
-    torch.set_num_threads(values["torch_threads"])
-    torch.manual_seed(values["seed"])
-    task = get_task(values["task"])
-    spec = task.spec
-    replay = ReplayBuffer(spec.obs_size, spec.action_size, values["replay_capacity"])
-    agent, source = _load_agent(values, task, replay, save_path)
-    config = learner_config(values)
-    if agent.policy_org is None:
-        # pi_org: a frozen copy of the trained policy; the learner starts fresh unless kept
-        # (no learning happens in task mode, so this is the start of the first retraining).
-        agent.begin_retraining(config, keep_learner_state=values["keep_learner_state"])
+    unless ``initial_mode`` says retraining, and where its policy came from (for the log).
+
+    ``learner: local``: its learner thread (``loop.online``, with the agent and the replay
+    buffer) is built, not started. ``learner: remote``: ``loop.online`` is a RemoteLearner that
+    hands each transition to ``send_transition`` (core.wire's layout) and takes weights from
+    the transport. ``save_path``: the node's own checkpoint, loaded instead when ``resume`` is
+    set and it exists."""
+    if values["learner"] == "remote":
+        if send_transition is None:
+            raise ValueError("learner: remote needs send_transition, the transport to learner_node")
+        agent, source = _load_agent(values, None, save_path)
+        _begin_retraining(agent, values)   # pi_org for d^u; the learning state is learner_node's
+        online = RemoteLearner(agent, send_transition, silence_s=values["learner_timeout_s"],
+                               updates_per_step=values["updates_per_step"], warn=warn)
     else:
-        agent.learner.set_config(**config.as_dict())  # a retrained checkpoint keeps its pi_org
-    online = OnlineLearner(
-        # No update while the actions are random (the study's start).
-        agent, replay, learning_starts=max(values["learning_starts"], values["random_steps"]),
-        updates_per_step=values["updates_per_step"], publish_every=values["publish_every_updates"],
-        seed=values["seed"], on_error=on_learner_error, save_every_updates=values["save_every_updates"],
-        periodic_save=periodic_save, on_save_error=on_save_error,
-        # In sync the learner is the loop's critical path and latency does not matter.
-        nice=0 if values["sync_updates"] else values["learner_nice"])
+        online, source = build_learner(values, save_path, on_learner_error=on_learner_error,
+                                       periodic_save=periodic_save, on_save_error=on_save_error)
+    task = get_task(values["task"])
+    agent = online.agent
     settings = LoopSettings(episodic=episodic, **{name: values[name] for name in LOOP_SETTINGS})
     loop = RecoveryLoop(task, online, agent.uncertainty_estimator(), OodDetector(detection), settings,
-                        action_low=np.asarray(agent.spec.action_low or [-1.0] * spec.action_size),
-                        action_high=np.asarray(agent.spec.action_high or [1.0] * spec.action_size),
+                        action_low=np.asarray(agent.spec.action_low or [-1.0] * task.spec.action_size),
+                        action_high=np.asarray(agent.spec.action_high or [1.0] * task.spec.action_size),
                         seed=values["seed"], episode_log=episode_log, on_switch=on_switch, info=info, warn=warn)
     if values["initial_mode"] == RETRAINING_MODE:
         loop.set_mode(RETRAINING_MODE, "initial_mode parameter")

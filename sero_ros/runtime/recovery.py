@@ -112,7 +112,8 @@ def method_name(criterion: str) -> str:
     return "sero-oc" if criterion == "own" else "sero"
 
 
-def _learner_changes(changes: dict[str, object]) -> dict[str, object]:
+def learner_changes(changes: dict[str, object]) -> dict[str, object]:
+    """The learner's part of run-time changes, by LearnerConfig's names."""
     return {_LEARNER_FIELDS[name]: value for name, value in changes.items() if name in _LEARNER_FIELDS}
 
 
@@ -211,7 +212,7 @@ class RecoveryLoop:
     def check_changes(self, changes: dict[str, object]) -> None:
         """ValueError or TypeError when ``changes`` (setting name -> value) would make the
         learner's configuration invalid; changes nothing."""
-        replace(self.online.agent.learner.config, **_learner_changes(changes))
+        replace(self.online.agent.learner.config, **learner_changes(changes))
 
     def apply_changes(self, changes: dict[str, object]) -> None:
         """Apply run-time changes (names of RUN_TIME_SETTINGS, ``updates_per_step``, ``aux_coef``,
@@ -221,7 +222,7 @@ class RecoveryLoop:
                 setattr(self.settings, name, value)
         if "updates_per_step" in changes:
             self.online.updates_per_step = changes["updates_per_step"]
-        if learner := _learner_changes(changes):
+        if learner := learner_changes(changes):
             self.online.set_config(**learner)
 
     def status(self) -> dict[str, object]:
@@ -325,7 +326,7 @@ class RecoveryLoop:
              send: Callable[[np.ndarray], None]) -> None:
         """Send the command for ``state``; its step waits in ``_pending`` (``distance``: its
         d^u, NaN until known)."""
-        if self.mode == RETRAINING_MODE and len(self.online.replay) < self.settings.random_steps:
+        if self.mode == RETRAINING_MODE and self.online.buffer_size < self.settings.random_steps:
             action = self._random_actions.uniform(self._action_low, self._action_high)
         else:
             action = self.online.act(obs, deterministic=self.mode == TASK_MODE).astype(np.float64)

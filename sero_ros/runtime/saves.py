@@ -1,6 +1,7 @@
 """The online learner's checkpoints, ROS-free: saved on request (in a thread of its own, so
 control goes on), every ``save_every_updates`` updates (in the learner thread) and at
-shutdown; each atomic (core.checkpoint), and what the last one did kept for diagnostics."""
+shutdown; each atomic (core.checkpoint), and what the last one did kept for diagnostics.
+policy_node saves its loop's learner (``loop_saves``), learner_node its OnlineLearner."""
 from __future__ import annotations
 
 import threading
@@ -11,9 +12,12 @@ from sero_ros.runtime.recovery import RecoveryLoop, method_name
 
 
 class CheckpointSaves:
-    def __init__(self, loop: RecoveryLoop, path: Path, save_replay: bool):
-        self._loop, self.path, self._save_replay = loop, path, save_replay
-        self._saved_updates = loop.online.agent.learner.updates
+    """Saves of ``online`` (an OnlineLearner, or a RemoteLearner: its policy only) to ``path``;
+    ``describe()`` gives the method and the header's extra fields at each save."""
+
+    def __init__(self, online, path: Path, save_replay: bool, describe: Callable[[], tuple[str, dict]]):
+        self._online, self.path, self._save_replay, self._describe = online, path, save_replay, describe
+        self._saved_updates = online.agent.learner.updates
         self._thread: threading.Thread | None = None
         self.last = ""
         """Where and at how many updates the last good save went, and why."""
@@ -22,16 +26,15 @@ class CheckpointSaves:
 
     def unsaved(self) -> bool:
         """Updates since the last save (or since the checkpoint was loaded)."""
-        return self._loop.online.agent.learner.updates != self._saved_updates
+        return self._online.agent.learner.updates != self._saved_updates
 
     def save(self, why: str) -> Path:
         """Save now, in this thread (``why``: service, periodic, shutdown, ...)."""
-        online = self._loop.online
-        extra = {"online": True, "mode": self._loop.mode, "episodes": self._loop.counts["episodes"],
-                 "saved_because": why}
+        online = self._online
+        method, extra = self._describe()
         try:
             # At shutdown the control loop and the learner have stopped: nothing adds transitions.
-            path = online.save(self.path, method_name(self._loop.settings.criterion), extra, self._save_replay,
+            path = online.save(self.path, method, {**extra, "saved_because": why}, self._save_replay,
                                quiescent=why == "shutdown")
         except Exception as error:
             self.failure = f"{why} save failed: {error}"
@@ -44,7 +47,7 @@ class CheckpointSaves:
     def in_background(self, why: str, done: Callable[[Path | None, Exception | None], None]) -> bool:
         """Save in a thread of its own; ``done(path, None)`` or ``done(None, error)`` from that
         thread. False (and nothing started) while another save runs."""
-        if self._thread is not None or self._loop.online.saving:
+        if self._thread is not None or self._online.saving:
             return False
 
         def work() -> None:
@@ -64,3 +67,10 @@ class CheckpointSaves:
         thread = self._thread
         if thread is not None:
             thread.join(timeout_s)
+
+
+def loop_saves(loop: RecoveryLoop, path: Path, save_replay: bool) -> CheckpointSaves:
+    """The saves of a policy node's loop: its learner, with the mode and episodes it reached."""
+    return CheckpointSaves(loop.online, path, save_replay, lambda: (
+        method_name(loop.settings.criterion),
+        {"online": True, "mode": loop.mode, "episodes": loop.counts["episodes"]}))

@@ -1,0 +1,204 @@
+"""The wire format between a policy node and a learner node (``learner: remote``), ROS-free.
+
+Standard messages only, so any ROS 2 tool can record and replay them (docs/DESIGN.md, "The
+learner over DDS"):
+
+- A **transition** is one flat float64 array (std_msgs/Float64MultiArray ``data``)::
+
+      [version, obs_size, action_size, sequence,
+       obs (obs_size), action (action_size), next_obs (obs_size),
+       task_reward, terminated, in_distribution, uncertainty, next_uncertainty]
+
+  ``sequence`` counts the sender's transitions from 1 (float64 holds integers exactly up to
+  2^53); the learner acknowledges the last one it took. The layout's one dimension is
+  labelled ``sero_transition/<version>/<task>``, so another robot's stream is refused by name
+  even where the sizes agree.
+- **Weights** are a safetensors payload (std_msgs/UInt8MultiArray ``data``) of the acting
+  policy's tensors, whose metadata says what they are for: format, task, sizes, the policy
+  version (publications so far) and the learner's update count.
+
+Decoding checks everything (version, task, sizes, finite values, tensor names and shapes)
+and raises ``WireError`` naming the first problem; nothing half-decoded gets out.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load, save
+
+from .networks import GaussianPolicy
+
+TRANSITION_VERSION = 1
+WEIGHTS_FORMAT = "sero_policy_weights/1"
+_TRANSITION_HEADER = 4   # version, obs_size, action_size, sequence
+_TRANSITION_TAIL = 5     # task_reward, terminated, in_distribution, uncertainty, next_uncertainty
+_METADATA_KEY = "sero_weights"
+
+
+class WireError(ValueError):
+    """A transition or a weights payload that is malformed or meant for something else."""
+
+
+def transition_label(task: str) -> str:
+    """The label of a transition array's dimension: the format's version and the robot task."""
+    return f"sero_transition/{TRANSITION_VERSION}/{task}"
+
+
+def transition_length(obs_size: int, action_size: int) -> int:
+    return _TRANSITION_HEADER + 2 * obs_size + action_size + _TRANSITION_TAIL
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One decoded transition, in the shapes ``ReplayBuffer.add`` takes."""
+
+    sequence: int
+    obs: np.ndarray
+    action: np.ndarray
+    next_obs: np.ndarray
+    task_reward: float
+    terminated: bool
+    in_distribution: bool
+    uncertainty: float
+    next_uncertainty: float
+
+
+def encode_transition(sequence: int, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray,
+                      task_reward: float, terminated: bool, in_distribution: bool, uncertainty: float,
+                      next_uncertainty: float) -> np.ndarray:
+    obs_size, action_size = len(obs), len(action)
+    return np.concatenate((
+        [TRANSITION_VERSION, obs_size, action_size, sequence], obs, action, next_obs,
+        [task_reward, float(terminated), float(in_distribution), uncertainty, next_uncertainty],
+    )).astype(np.float64)
+
+
+def decode_transition(data: np.ndarray, label: str, task: str, obs_size: int, action_size: int) -> Transition:
+    """The transition in ``data`` (with its layout ``label``) for ``task``; WireError otherwise."""
+    expected_label = transition_label(task)
+    if label != expected_label:
+        raise WireError(f"transition labelled {label!r}, expected {expected_label!r}")
+    data = np.asarray(data, dtype=np.float64)
+    if len(data) < _TRANSITION_HEADER:
+        raise WireError(f"transition of {len(data)} values: shorter than its header")
+    version, sent_obs, sent_action, sequence = data[:_TRANSITION_HEADER]
+    if version != TRANSITION_VERSION:
+        raise WireError(f"transition format version {version:g}, this node reads {TRANSITION_VERSION}")
+    if (sent_obs, sent_action) != (obs_size, action_size):
+        raise WireError(f"transition for obs {sent_obs:g} / action {sent_action:g} values, "
+                        f"{task} has {obs_size} / {action_size}")
+    expected = transition_length(obs_size, action_size)
+    if len(data) != expected:
+        raise WireError(f"transition of {len(data)} values, {task} needs {expected}")
+    if not np.isfinite(data).all():
+        bad = int(np.flatnonzero(~np.isfinite(data))[0])
+        raise WireError(f"transition {sequence:g} holds {data[bad]} at index {bad}")
+    if sequence < 1 or sequence != math.floor(sequence):
+        raise WireError(f"transition sequence number {sequence:g} is not a positive integer")
+    obs_end, action_end = _TRANSITION_HEADER + obs_size, _TRANSITION_HEADER + obs_size + action_size
+    next_end = action_end + obs_size
+    reward, terminated, in_distribution, uncertainty, next_uncertainty = data[next_end:]
+    for name, flag in (("terminated", terminated), ("in_distribution", in_distribution)):
+        if flag not in (0.0, 1.0):
+            raise WireError(f"transition {sequence:g}: {name} is {flag:g}, not 0 or 1")
+    return Transition(int(sequence), data[_TRANSITION_HEADER:obs_end], data[obs_end:action_end],
+                      data[action_end:next_end], float(reward), bool(terminated), bool(in_distribution),
+                      float(uncertainty), float(next_uncertainty))
+
+
+@dataclass(frozen=True)
+class WeightsHeader:
+    task: str
+    obs_size: int
+    action_size: int
+    hidden_size: int
+    policy_version: int
+    """Publications of improved weights so far (the learner's count)."""
+    updates: int
+    """The learner's gradient updates behind these weights."""
+
+
+def encode_weights(policy: GaussianPolicy, header: WeightsHeader) -> bytes:
+    metadata = {"format": WEIGHTS_FORMAT, **header.__dict__}
+    tensors = {name: tensor.detach().contiguous() for name, tensor in policy.state_dict().items()}
+    return save(tensors, metadata={_METADATA_KEY: json.dumps(metadata)})
+
+
+def decode_weights(payload: bytes, reference: GaussianPolicy, task: str) -> tuple[dict[str, torch.Tensor], WeightsHeader]:
+    """The tensors of ``payload`` checked against ``reference`` (same names and shapes) and
+    ``task``, and their header; WireError naming the first problem otherwise."""
+    try:
+        tensors = load(bytes(payload))
+    except (SafetensorError, ValueError, RuntimeError) as error:
+        raise WireError(f"weights payload of {len(payload)} bytes is no safetensors data ({error})") from error
+    header = _weights_header(payload)
+    if header.task != task:
+        raise WireError(f"weights for {header.task}, this policy is for {task}")
+    sizes = (header.obs_size, header.action_size, header.hidden_size)
+    expected_sizes = (reference.obs_size, reference.action_size, reference.hidden_size)
+    if sizes != expected_sizes:
+        raise WireError(f"weights for obs/action/hidden sizes {sizes}, this policy has {expected_sizes}")
+    expected = reference.state_dict()
+    if set(tensors) != set(expected):
+        raise WireError(f"weights tensors {sorted(tensors)} do not match the policy's {sorted(expected)}")
+    for name, tensor in tensors.items():
+        if tensor.shape != expected[name].shape:
+            raise WireError(f"weights tensor {name} has shape {tuple(tensor.shape)}, "
+                            f"the policy needs {tuple(expected[name].shape)}")
+        if not bool(torch.isfinite(tensor).all()):
+            raise WireError(f"weights tensor {name} holds non-finite values")
+    return tensors, header
+
+
+def _weights_header(payload: bytes) -> WeightsHeader:
+    # A safetensors file starts with the 8-byte little-endian length of its JSON header.
+    length = int.from_bytes(bytes(payload[:8]), "little")
+    try:
+        metadata = json.loads(bytes(payload[8:8 + length]))["__metadata__"][_METADATA_KEY]
+        fields = json.loads(metadata)
+    except (KeyError, TypeError, ValueError) as error:
+        raise WireError(f"weights payload has no {_METADATA_KEY} header ({error!r})") from error
+    if fields.pop("format", None) != WEIGHTS_FORMAT:
+        raise WireError(f"weights payload is not {WEIGHTS_FORMAT}")
+    try:
+        return WeightsHeader(**fields)
+    except TypeError as error:
+        raise WireError(f"weights header does not fit: {error}") from error
+
+
+PROGRESS_LABEL = "sero_learner_progress/1"
+"""Label of a progress array (std_msgs/Float64MultiArray): what the learner took from one robot::
+
+    [acknowledged_sequence, buffer_size, updates, policy_version, alpha]
+
+``acknowledged_sequence``: the last of that robot's transitions the learner stored (0: none
+since it started); with ``sync_updates`` sent once the updates owed for it have begun."""
+
+
+@dataclass(frozen=True)
+class LearnerProgress:
+    acknowledged_sequence: int
+    buffer_size: int
+    updates: int
+    policy_version: int
+    alpha: float
+
+
+def encode_progress(progress: LearnerProgress) -> list[float]:
+    return [float(progress.acknowledged_sequence), float(progress.buffer_size), float(progress.updates),
+            float(progress.policy_version), float(progress.alpha)]
+
+
+def decode_progress(data, label: str) -> LearnerProgress:
+    if label != PROGRESS_LABEL:
+        raise WireError(f"progress labelled {label!r}, expected {PROGRESS_LABEL!r}")
+    values = np.asarray(data, dtype=np.float64)
+    if len(values) != 5 or not np.isfinite(values).all() or (values[:4] < 0).any():
+        raise WireError(f"progress {list(values)} is not [sequence, buffer_size, updates, policy_version, alpha]")
+    sequence, buffer_size, updates, version, alpha = values
+    return LearnerProgress(int(sequence), int(buffer_size), int(updates), int(version), float(alpha))

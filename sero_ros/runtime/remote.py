@@ -1,0 +1,177 @@
+"""A policy node's side of a learner in another process (``learner: remote``), ROS-free.
+
+``RemoteLearner`` answers the calls ``RecoveryLoop`` makes on ``core.online.OnlineLearner``,
+so the loop runs the same either way: it acts with the last good weights, sends each
+transition through ``send`` (core.wire's layout) instead of storing it, and takes what the
+learner sends back: progress (``on_progress``) and improved weights (``on_weights``, checked
+before they are swapped in with one reference swap). The ROS transport is the policy node's
+(nodes/learner_link.py); docs/DESIGN.md, "The learner over DDS", has the whole exchange.
+
+- ``sync_updates`` (a lock-step simulation): ``behind`` is true while a sent transition is
+  not yet acknowledged; the learner acknowledges once the updates owed for it have begun,
+  so the loop keeps the study's one update per step across the two processes.
+- A learner silent for ``silence_s`` (killed, unplugged, not started) never holds the loop:
+  ``behind`` is then false, control goes on with the last good weights, and ``silent`` says so.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from sero_ros.core.agent import Agent
+from sero_ros.core.online import HOLD_LIMIT_S, OnlineStats
+from sero_ros.core.wire import LearnerProgress, WireError, decode_weights, encode_transition
+
+
+class RemoteLearner:
+    """The learner seen from the policy: weights in, transitions out (module docstring)."""
+
+    def __init__(self, agent: Agent, send: Callable[[np.ndarray], None], *, silence_s: float = 5.0,
+                 updates_per_step: float = 1.0, warn: Callable[[str], None] = lambda message: None):
+        self.agent = agent
+        """Holds pi_org and sigma_max (d^u stays local) and a mirror of the learner's settings and count."""
+        self._send = send
+        self.silence_s = silence_s
+        self.updates_per_step = updates_per_step
+        """The remote learner's own parameter decides; kept so that run-time changes apply somewhere visible."""
+        self._warn = warn
+        self._acting = copy.deepcopy(agent.policy).requires_grad_(False)
+        self._version = 0
+        self._enabled = False
+        self._stopped = False
+        self._cond = threading.Condition()
+        self._sent = 0
+        self._acknowledged = 0
+        self._buffer_size = 0
+        self._alpha = math.nan
+        self._heard = time.monotonic()   # a learner gets silence_s to show up
+        self._rate_mark = (time.monotonic(), agent.learner.updates)
+        self.counts = dict(transitions_sent=0, weights_taken=0, weights_refused=0, progress_refused=0)
+        self.last_refusal = ""
+        self.error: str | None = None
+        """Always None: the learner's failures are its own (its /diagnostics), not this node's."""
+
+    # --- what RecoveryLoop calls ---------------------------------------------------------
+    @property
+    def acting_policy(self):
+        return self._acting
+
+    @property
+    def policy_version(self) -> int:
+        return self._version
+
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        return self._acting.act(torch.as_tensor(obs, dtype=torch.float32), deterministic).numpy()
+
+    def add_transition(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, task_reward: float,
+                       terminated: bool, in_distribution: bool, uncertainty: float, next_uncertainty: float) -> None:
+        """Send one transition (ValueError, nothing sent, for non-finite values: as the replay refuses them)."""
+        values = encode_transition(self._sent + 1, obs, action, next_obs, task_reward, terminated,
+                                   in_distribution, uncertainty, next_uncertainty)
+        if not np.isfinite(values).all():
+            raise ValueError("the transition holds non-finite values")
+        self._send(values)
+        with self._cond:
+            self._sent += 1
+        self.counts["transitions_sent"] += 1
+
+    @property
+    def buffer_size(self) -> int:
+        """The learner's buffer as last reported, plus what was sent since."""
+        with self._cond:
+            return self._buffer_size + self._sent - self._acknowledged
+
+    def silent(self) -> bool:
+        """Nothing heard from the learner for ``silence_s``."""
+        return time.monotonic() - self._heard > self.silence_s
+
+    def behind(self) -> bool:
+        with self._cond:
+            return self._enabled and self._acknowledged < self._sent and not self.silent()
+
+    def wait_until_caught_up(self, timeout_s: float = HOLD_LIMIT_S) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: self._stopped or not self.behind(), timeout_s)
+
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    def set_enabled(self, enabled: bool) -> None:
+        with self._cond:
+            self._enabled = enabled
+            self._cond.notify_all()
+
+    def set_config(self, **changes) -> None:
+        self.agent.learner.set_config(**changes)
+        self._warn(f"learner: remote: {', '.join(changes)} changed here (this node's view); the learning "
+                   "follows learner_node's own parameters: set them there")
+
+    def publish_now(self, wait: bool = False) -> None:
+        """Nothing to do: the learner sends its weights every ``publish_every_updates``."""
+
+    def start(self) -> None:
+        self._heard = time.monotonic()
+
+    def stop(self, timeout: float = 0.0) -> None:
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+
+    @property
+    def saving(self) -> bool:
+        return False
+
+    def save(self, path, method: str, extra: dict | None = None, include_replay: bool = True,
+             quiescent: bool = False):
+        """The acting policy (with pi_org and sigma_max) as a checkpoint: the learning state and
+        the replay buffer are learner_node's, in its own saves."""
+        self.agent.policy.load_state_dict(self._acting.state_dict())
+        return self.agent.save(path, method, None, extra={"learner": "remote", "policy_version": self._version,
+                                                          **(extra or {})})
+
+    def stats(self) -> OnlineStats:
+        now = time.monotonic()
+        updates = self.agent.learner.updates
+        last_time, last_updates = self._rate_mark
+        self._rate_mark = (now, updates)
+        with self._cond:
+            return OnlineStats(enabled=self._enabled, updates=updates, online_updates=updates,
+                               updates_per_s=(updates - last_updates) / max(now - last_time, 1e-9),
+                               stored=self._sent, buffer_size=self._buffer_size + self._sent - self._acknowledged,
+                               update_to_data=math.nan, alpha=self._alpha, policy_version=self._version)
+
+    # --- what the transport calls (its own thread) ---------------------------------------
+    def on_progress(self, progress: LearnerProgress) -> None:
+        with self._cond:
+            self._heard = time.monotonic()
+            # 0: the learner has taken nothing from this robot since it started (a restart):
+            # nothing earlier is waited for.
+            self._acknowledged = progress.acknowledged_sequence if progress.acknowledged_sequence else self._sent
+            self._buffer_size = progress.buffer_size
+            self._alpha = progress.alpha
+            self.agent.learner.updates = progress.updates
+            self._cond.notify_all()
+
+    def on_weights(self, payload: bytes) -> None:
+        """Swap in the weights of ``payload``; WireError (counted, the acting policy kept) when
+        they are not for this policy."""
+        try:
+            tensors, header = decode_weights(payload, self._acting, self.agent.spec.task)
+        except WireError as error:
+            self.counts["weights_refused"] += 1
+            self.last_refusal = str(error)
+            raise
+        policy = copy.deepcopy(self._acting)
+        policy.load_state_dict(tensors)
+        self._acting = policy   # one reference swap: the control thread sees old or new, never half
+        self._version = header.policy_version
+        self.counts["weights_taken"] += 1
+        with self._cond:
+            self._heard = time.monotonic()
