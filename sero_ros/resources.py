@@ -9,12 +9,18 @@ from pathlib import Path
 
 _SOURCE_ROOT = Path(__file__).resolve().parent.parent
 
-STACK_NODES: tuple[tuple[str, str], ...] = (
-    ("sim_bridge", "sim_bridge.sim_bridge_node"),
-    ("ood_monitor_node", "sero_ros.nodes.ood_monitor_node"),
-    ("policy_node", "sero_ros.nodes.policy_node"),
-)
-"""The stack's node processes in start order: (node name, module run with ``python -m``)."""
+NODE_MODULES: dict[str, str] = {
+    "sim_bridge": "sim_bridge.sim_bridge_node",
+    "ood_monitor_node": "sero_ros.nodes.ood_monitor_node",
+    "learner_node": "sero_ros.nodes.learner_node",
+    "policy_node": "sero_ros.nodes.policy_node",
+}
+"""Every node process a tool starts, in start order: node name -> module run with ``python -m``.
+learner_node (only with policy_node's ``learner: remote``) comes up before the policy it serves."""
+
+STACK_NODES: tuple[tuple[str, str], ...] = tuple(
+    (name, module) for name, module in NODE_MODULES.items() if name != "learner_node")
+"""The stack's three node processes in start order: (node name, module)."""
 
 MAX_ROS_DOMAIN_ID = 232
 """The highest ROS_DOMAIN_ID whose ports the DDS default port mapping (7400 + 250 * id + ...) keeps

@@ -43,7 +43,7 @@ class _Robot:
     """One policy node this learner serves."""
 
     name: str
-    """Its namespace as given in ``robots`` ('' for this node's own)."""
+    """Its namespace as given in ``robots``; ``own`` for this node's own (``robots: []``)."""
     weights_pub: object
     progress_pub: object
     last_sequence: int = 0
@@ -73,7 +73,7 @@ class LearnerNode(Node):
             raise ValueError(f"robots lists a namespace twice: {list(names)}")
         self._prefixes = [f"{name.strip('/')}/" if name else "" for name in names]
         for name, prefix in zip(names, self._prefixes):
-            robot = _Robot(name, self.create_publisher(UInt8MultiArray, prefix + WEIGHTS_TOPIC, LATCHED_QOS),
+            robot = _Robot(name.strip("/") or "own", self.create_publisher(UInt8MultiArray, prefix + WEIGHTS_TOPIC, LATCHED_QOS),
                            self.create_publisher(Float64MultiArray, prefix + PROGRESS_TOPIC, TRANSITIONS_QOS))
             self.create_subscription(Float64MultiArray, prefix + TRANSITIONS_TOPIC,
                                      lambda msg, robot=robot: self._on_transition(robot, msg), TRANSITIONS_QOS)
@@ -115,7 +115,7 @@ class LearnerNode(Node):
         except (WireError, ValueError) as error:   # ValueError: the replay buffer refused it
             robot.counts["refused"] += 1
             self._counts["refused"] += 1
-            self._last_refusal = f"{robot.name or '.'}: {error}"
+            self._last_refusal = f"{robot.name}: {error}"
             self.get_logger().warning(f"transition refused, not stored: {self._last_refusal}",
                                       throttle_duration_sec=_WARN_THROTTLE_S)
             return
@@ -201,7 +201,7 @@ class LearnerNode(Node):
             **{k: round(v, 6) for k, v in stats.losses.items()}, **self._counts,
             "weights_bytes": self._weights_bytes,
             **{f"weights_publish_ms_{k}": v for k, v in self._publish_cost.percentiles().items()},
-            **{f"{robot.name or '.'}.{key}": value for robot in self._robots for key, value in robot.counts.items()},
+            **{f"{robot.name}.{key}": value for robot in self._robots for key, value in robot.counts.items()},
             "last_save": self._saves.last, "last_refusal": self._last_refusal, "last_warning": self._last_warning,
             "saving": stats.saving, "last_error": stats.error or "",
         }

@@ -1,5 +1,6 @@
 """Node processes for the tools and the tests: each node its own process, as ``ros2 run``
-starts it, and the stack's three nodes started and stopped in order.
+starts it, and the stack's nodes (the three, or four with a learner_node) started and stopped
+in order.
 
 One launcher for ``sero demo``, ``sero bench ros|soak`` and the process tests.
 """
@@ -13,7 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from sero_ros.resources import MAX_ROS_DOMAIN_ID, STACK_NODES
+from sero_ros.resources import MAX_ROS_DOMAIN_ID, NODE_MODULES
 
 # Fast DDS announces a new participant a few times at startup and then every 3 s; on a busy
 # machine the first announcements are often missed and a node is found seconds late. The
@@ -31,6 +32,9 @@ _FAST_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 """
 
 STOP_TIMEOUT_S = 15.0
+STOPS_AFTER = {"learner_node": "policy_node"}
+"""A node that gets its SIGINT only once the named one has exited: learner_node takes (and saves)
+every transition the policy sent before it stopped."""
 DEMO_DOMAIN_IDS = range(100, 200)
 """Where ``sero demo`` runs when ROS_DOMAIN_ID is unset (100 + its pid % 100). Benches and the
 tests keep out of it: a probe for a quiet domain can miss a busy machine's demo, whose nodes
@@ -145,17 +149,25 @@ class NodeExited(RuntimeError):
 
 
 class Stack:
-    """sim_bridge_node, ood_monitor_node and policy_node as processes, started in that order.
+    """The nodes of ``arguments`` as processes, started in ``resources.NODE_MODULES`` order:
+    sim_bridge_node, ood_monitor_node, learner_node (when given: policy_node's ``learner:
+    remote``), policy_node.
 
-    ``arguments``: each node's ``--ros-args`` (by node name); logs ``<log_dir>/<prefix><node>.log``.
+    ``arguments``: each node's ``--ros-args`` (by node name; ValueError for a name
+    NODE_MODULES lacks); logs ``<log_dir>/<prefix><node>.log``.
     """
 
     def __init__(self, arguments: dict[str, list[str]], domain_id: int, log_dir: Path, prefix: str = "",
                  environment: dict[str, str] | None = None):
+        unknown = sorted(set(arguments) - set(NODE_MODULES))
+        if unknown:
+            raise ValueError(f"no stack node {', '.join(map(repr, unknown))} (known: {', '.join(NODE_MODULES)})")
         self.nodes: dict[str, NodeProcess] = {}
         self._paused: set[str] = set()
         try:
-            for name, module in STACK_NODES:
+            for name, module in NODE_MODULES.items():
+                if name not in arguments:
+                    continue
                 self.nodes[name] = NodeProcess(module, arguments[name], domain_id,
                                                log_path=Path(log_dir) / f"{prefix}{name}.log", own_session=True,
                                                environment=environment)
@@ -187,16 +199,28 @@ class Stack:
         return {name: node.cpu_seconds() for name, node in self.nodes.items()}
 
     def stop(self, timeout: float = STOP_TIMEOUT_S) -> dict[str, int]:
-        """SIGINT, policy first (it saves while the simulator still runs), then wait for all;
-        a node that hangs is killed (exit code -9). Stopping a stopped stack gives the same codes."""
+        """SIGINT in reverse start order, policy first (it saves while the simulator still runs),
+        then wait for all; a node of ``STOPS_AFTER`` (learner_node) gets its SIGINT once the node
+        it serves has exited. A node that hangs is killed (exit code -9). Codes in start order;
+        stopping a stopped stack gives the same codes."""
         for name in list(self._paused):
             self.resume(name)
-        for node in reversed(list(self.nodes.values())):
-            node.interrupt(signal.SIGINT)
-        codes = {}
-        for name, node in self.nodes.items():
-            try:
-                codes[name] = node.stop(signal.SIGINT, timeout)
-            except TimeoutError:
-                codes[name] = -signal.SIGKILL
-        return codes
+        deferred = {name: STOPS_AFTER[name] for name in self.nodes if STOPS_AFTER.get(name) in self.nodes}
+        for name in reversed(list(self.nodes)):
+            if name not in deferred:
+                self.nodes[name].interrupt(signal.SIGINT)
+        codes: dict[str, int] = {}
+
+        def wait(name: str) -> None:
+            if name not in codes:
+                try:
+                    codes[name] = self.nodes[name].stop(signal.SIGINT, timeout)
+                except TimeoutError:
+                    codes[name] = -signal.SIGKILL
+
+        for name, after in deferred.items():
+            wait(after)
+            wait(name)
+        for name in self.nodes:
+            wait(name)
+        return {name: codes[name] for name in self.nodes}
