@@ -209,8 +209,8 @@ def test_weights_of_another_size_are_refused(obs_size: int, hidden_size: int, si
 
 
 def test_weights_whose_tensors_do_not_have_the_shapes_their_header_claims_are_refused() -> None:
-    payload = encode_weights(_policy(hidden_size=16), _header())   # header: hidden 8, tensors: hidden 16
-    with pytest.raises(WireError, match=r"has shape \(16, 2\), the policy needs \(8, 2\)"):
+    payload = encode_weights(_policy(obs_size=3), _header())   # header: obs 2; tensors: obs 3 (fc1 only)
+    with pytest.raises(WireError, match=r"tensor encoder.fc1.weight has shape \(8, 3\), the policy needs \(8, 2\)"):
         decode_weights(payload, _policy(), TASK)
 
 

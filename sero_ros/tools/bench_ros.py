@@ -82,14 +82,16 @@ from pathlib import Path
 
 import numpy as np
 
-from sero_ros.nodes.parameters import POLICY_NODE, by_name, node_arguments
-from sero_ros.resources import STACK_NODES as NODES, params_file, shipped_checkpoint
+from sero_ros.nodes.parameters import LEARNER_NODE, LEARNER_PLACES, POLICY_NODE, by_name, node_arguments
+from sero_ros.resources import params_file, shipped_checkpoint
 from sero_ros.tasks import get_task
 from sero_ros.tools.graph import GraphProbe, quiet_domain_probe
 from sero_ros.tools.processes import NodeExited, Stack, use_fast_discovery
 
-SIM_STATUS, POLICY_STATUS = "sim_bridge: simulation", "policy_node: control"
-RATIO_TARGET, P99_TARGET_MS, MISSED_TARGET = 0.8, 5.0, 0
+SIM_STATUS, POLICY_STATUS, LEARNER_STATUS = "sim_bridge: simulation", "policy_node: control", "learner_node: learner"
+RATIO_TARGETS = {"local": 0.8, "remote": 0.95}
+"""Phase (a)'s target ratio by where policy_node's learner runs (reported, never asserted)."""
+P99_TARGET_MS, MISSED_TARGET = 5.0, 0
 MAX_ROUND_S = 8.0
 """Longest round of phase (a): the frozen policy process must stay well inside DDS's
 participant lease (Fast DDS: 20 s by default) of the processes that watch it."""
@@ -136,6 +138,9 @@ class BenchRosOptions:
     publish_every: int = _POLICY["publish_every_updates"].default
     seed: int = 0
     phases: tuple[str, ...] = ("lockstep", "latency")
+    learner: str = "local"
+    """Where policy_node's learner runs: local (its thread) or remote (a learner_node process;
+    the run then measures the local stack too, side by side: module docstring)."""
     log_dir: Path | None = None
     domain_id: int | None = None
     warmup_s: float = 2.0
@@ -255,13 +260,50 @@ def learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
             "torch_threads": options.torch_threads, "diagnostics_period_s": 0.2}
 
 
-def stack_arguments(task: str, sim: dict, monitor: dict, policy: dict) -> dict[str, list[str]]:
+def with_learner(learner: str, policy: dict, **own) -> tuple[dict, dict | None]:
+    """policy_node's values for a ``learner`` placement, and learner_node's (None for local).
+    remote: learner_node gets every learner setting among ``policy`` (learner_params and the
+    phase's own, the same values: its table shares their names), then ``own`` (its save_path,
+    resume)."""
+    if learner not in LEARNER_PLACES:
+        raise ValueError(f"learner must be one of {', '.join(LEARNER_PLACES)}, got {learner!r}")
+    if learner == "local":
+        return policy, None
+    table = by_name(LEARNER_NODE)
+    return {**policy, "learner": "remote"}, {**{k: v for k, v in policy.items() if k in table}, **own}
+
+
+def stack_arguments(task: str, sim: dict, monitor: dict, policy: dict,
+                    learner: dict | None = None) -> dict[str, list[str]]:
+    """Each node's ``--ros-args`` (the task's params file, then ``values``); learner_node only
+    when ``learner`` is given (``with_learner``)."""
     params = params_file(task)
     common = ["--params-file", str(params)] if params.is_file() else []
-    result = {}
-    for name, values in (("sim_bridge", sim), ("ood_monitor_node", monitor), ("policy_node", policy)):
-        result[name] = common + node_arguments(name, {"task": task, **values})
-    return result
+    nodes = {"sim_bridge": sim, "ood_monitor_node": monitor, "learner_node": learner, "policy_node": policy}
+    return {name: common + node_arguments(name, {"task": task, **values})
+            for name, values in nodes.items() if values is not None}
+
+
+def weights_cost(learner_status: dict[str, str] | None, phase: str) -> dict:
+    """(c) from learner_node's last /diagnostics of ``phase``: bytes and milliseconds (encode +
+    publish, p50 and p99 over its last <= 2000) per weights publication. None without a
+    learner_node: the local learner swaps a reference, nothing is serialised or sent."""
+    if learner_status is None:
+        return {"weights_bytes": None, "weights_publish_ms": None, "weights_publish_p99_ms": None,
+                "weights_publications": None, "weights_phase": None}
+    return {"weights_bytes": int(status_number(learner_status, "weights_bytes", 0)),
+            "weights_publish_ms": rounded(status_number(learner_status, "weights_publish_ms_p50_ms")),
+            "weights_publish_p99_ms": rounded(status_number(learner_status, "weights_publish_ms_p99_ms")),
+            "weights_publications": int(status_number(learner_status, "weights_published", 0)),
+            "weights_phase": phase}
+
+
+def resumable(saved: Path | None, fresh: Path) -> dict:
+    """A node's save_path and resume in phase (b): phase (a)'s save when there is one, else
+    ``fresh`` (a path of its own, nothing resumed)."""
+    if saved is not None and saved.is_file():
+        return {"save_path": saved, "resume": True}
+    return {"save_path": fresh, "resume": False}
 
 
 # --- the in-process loop -----------------------------------------------------------------------
@@ -352,6 +394,11 @@ def quiet_domain(requested: int | None) -> tuple[int, BenchGraph]:
         except RuntimeError as error:
             raise BenchError(str(error)) from None
     return graph.domain_id, graph
+
+
+def phase_label(phase: str, learner: str) -> str:
+    """A phase's name in the log directory (node logs, saves): ``lockstep``, ``lockstep_remote``, ..."""
+    return phase if learner == "local" else f"{phase}_{learner}"
 
 
 def phase_stack(label: str, arguments: dict[str, list[str]], domain_id: int, log_dir: Path) -> Stack:
@@ -469,9 +516,24 @@ def _stalled_seconds(messages: list[tuple[int, dict[str, str]]]) -> float:
 
 
 # --- phase (a) ---------------------------------------------------------------------------------------
-def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, graph: BenchGraph, log_dir: Path,
-                    say: Callable[[str], None]) -> tuple[dict, Path]:
-    saved = log_dir / "lockstep_policy.safetensors"
+def _lockstep_phase(options: BenchRosOptions, learner: str, checkpoint: Path, graph: BenchGraph, log_dir: Path,
+                    say: Callable[[str], None]) -> tuple[dict, dict[str, Path]]:
+    """Phase (a) with policy_node's learner ``learner``; the result and the saves of the nodes
+    that learned (by node name), for phase (b) to resume."""
+    label = phase_label("lockstep", learner)
+    saves = {"policy_node": log_dir / f"{label}_policy.safetensors"}
+    if learner == "remote":
+        saves["learner_node"] = log_dir / f"{label}_learner.safetensors"
+    policy, learner_values = with_learner(
+        learner,
+        {**learner_params(options, checkpoint), "learning_starts": options.learning_starts,
+         "sync_updates": options.sync_updates, "seed": options.seed, "save_path": saves["policy_node"],
+         "save_on_shutdown": True, "save_replay": True,
+         # A frozen round is neither stale input, nor a lost reset, nor a silent learner:
+         # without these the node would send a zero command (a second command in flight in the
+         # lock-step loop) or a second reset on thawing, or stop waiting for its learner.
+         "stale_timeout_s": 600.0, "reset_timeout_s": 600.0, "learner_timeout_s": 600.0},
+        save_path=saves.get("learner_node"))
     arguments = stack_arguments(
         options.task,
         # Republishing (of a state the frozen policy answered long ago) would make the thawed
@@ -481,18 +543,14 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, graph: BenchGrap
              "republish_period_s": REPUBLISH_S},
         monitor={"checkpoint": checkpoint, "torch_threads": options.torch_threads,
                  "mc_samples": options.mc_samples},
-        policy={**learner_params(options, checkpoint), "learning_starts": options.learning_starts,
-                "sync_updates": options.sync_updates, "seed": options.seed, "save_path": saved,
-                "save_on_shutdown": True, "save_replay": True,
-                # A frozen round is neither stale input nor a lost reset: without these the
-                # node would send a zero command (a second command in flight in the lock-step
-                # loop) or a second reset on thawing.
-                "stale_timeout_s": 600.0, "reset_timeout_s": 600.0})
-    say("phase (a): lock-step stack starting")
+        policy=policy, learner=learner_values)
+    say(f"phase (a), learner {learner}: lock-step stack starting")
     loop = _InProcessLoop(options, checkpoint)
     graph.forget()   # only this stack's diagnostics count
-    stack = phase_stack("lockstep", arguments, graph.domain_id, log_dir)
+    stack = phase_stack(label, arguments, graph.domain_id, log_dir)
     try:
+        if learner_values is not None:   # its learner up before the first state, so none waits for it
+            graph.next_status(LEARNER_STATUS, stack.check, options.startup_timeout_s)
         _kick_lockstep(graph, stack, options.startup_timeout_s)
         wait_for_learning(graph, stack, options.startup_timeout_s)
         graph.spin_for(options.warmup_s)
@@ -502,7 +560,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, graph: BenchGrap
 
         rounds = max(2, math.ceil(options.seconds / MAX_ROUND_S))
         round_s = options.seconds / rounds
-        say(f"phase (a): {rounds} rounds of {round_s:.1f} s per side")
+        say(f"phase (a), learner {learner}: {rounds} rounds of {round_s:.1f} s per side")
         details = []
         ros_updates = ros_transitions = 0.0
         for _ in range(rounds):
@@ -537,6 +595,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, graph: BenchGrap
         stack.resume("policy_node")
         final = graph.latest(POLICY_STATUS)[1]
         sim_final = graph.latest(SIM_STATUS)[1]
+        learner_final = graph.latest(LEARNER_STATUS) if learner_values is not None else None
     finally:
         codes = stack.stop()
         loop.close()
@@ -550,7 +609,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, graph: BenchGrap
         "ros_steps_per_s": round(ros_rate, 2),
         "inprocess_steps_per_s": round(local_rate, 2),
         "ratio": round(ros_rate / local_rate, 3),
-        "ratio_target": RATIO_TARGET,
+        "ratio_target": RATIO_TARGETS[learner],
         "updates_per_step_setting": options.updates_per_step,
         "sync_updates": options.sync_updates,
         "inprocess_updates": options.inprocess_updates,
@@ -567,7 +626,7 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, graph: BenchGrap
         "ros_cpu_ms_per_step": rounded(total("ros_cpu_s") / total("ros_steps") * 1e3),
         "inprocess_cpu_ms_per_step": rounded(total("inprocess_cpu_s") / total("inprocess_steps") * 1e3),
         "ros_cpu_ms_per_step_by_node": {name: rounded(total(f"ros_cpu_s_{name}") / total("ros_steps") * 1e3)
-                                        for name, _ in NODES},
+                                        for name in arguments},
         "cpu_per_step_ratio": rounded(total("inprocess_cpu_s") / total("inprocess_steps")
                                      / (total("ros_cpu_s") / total("ros_steps"))),
         # policy_node's compute_*: its callback start to the command's publication, here
@@ -586,17 +645,18 @@ def _lockstep_phase(options: BenchRosOptions, checkpoint: Path, graph: BenchGrap
         "ros_episodes": int(status_number(final, "episodes", 0)),
         "lockstep_rounds_detail": [{k: rounded(v) for k, v in d.items()} for d in details],
         "lockstep_exit_codes": codes,
+        **weights_cost(learner_final[1] if learner_final is not None else None, "lockstep"),
     }
     if ros_utd < 0.95 * options.updates_per_step:
         result["note"] = (
-            f"policy_node's learner did {ros_utd:.3f} updates per step of the "
+            f"policy_node's learner ({learner}) did {ros_utd:.3f} updates per step of the "
             f"{options.updates_per_step:g} asked"
             + ("" if options.sync_updates else " (sync_updates off: it never slows the lock-step loop)")
             + "; "
             + (f"the in-process loop was run at the same {local_utd:.3f} (like for like)"
                if options.inprocess_updates == "matched" else
                f"the in-process loop did {local_utd:.3f}: NOT like for like"))
-    return result, saved
+    return result, saves
 
 
 def timed_window(graph: BenchGraph, stack: Stack, start_ns: int,
