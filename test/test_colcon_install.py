@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-EXECUTABLES = ("policy_node", "ood_monitor_node", "sim_bridge_node", "sero")
+EXECUTABLES = ("policy_node", "ood_monitor_node", "learner_node", "sim_bridge_node", "sero")
 
 
 def _copy_package(destination: Path) -> None:

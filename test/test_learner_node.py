@@ -13,7 +13,8 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
-from sero_helpers import tiny_checkpoint, untrained_checkpoint, wait_diagnostics
+from sero_helpers import (ROS_OWN_PARAMETERS, declared_parameter_types, readme_parameters, tiny_checkpoint,
+                          untrained_checkpoint, wait_diagnostics)
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import load_checkpoint
 from sero_ros.core.wire import TRANSITION_VERSION, WeightsHeader, encode_transition, encode_weights, transition_label
@@ -147,6 +148,8 @@ def test_what_does_not_fit_is_refused_and_counted_on_both_ends_and_a_silent_lear
     except TimeoutError:
         raise TimeoutError(_explain([learner])) from None
     assert "hopper" in values["last_refusal"], values
+    # What it declares is what the README's table lists.
+    assert readme_parameters("learner_node") == set(declared_parameter_types(client, "learner_node")) - ROS_OWN_PARAMETERS
     assert learner.stop(signal.SIGINT) == 0
 
     # The policy end, with no learner at all (a learner's latched weights would race ours).

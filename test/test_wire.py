@@ -241,6 +241,14 @@ def test_a_safetensors_payload_without_the_metadata_header_is_refused() -> None:
         decode_weights(_payload(_policy().state_dict(), None), _policy(), TASK)
 
 
+@pytest.mark.parametrize("metadata", ["[1]", '"x"', "3"])
+def test_a_metadata_header_that_is_json_but_no_object_is_refused(metadata: str) -> None:
+    payload = save({name: t.contiguous() for name, t in _policy().state_dict().items()},
+                   metadata={"sero_weights": metadata})
+    with pytest.raises(WireError, match="is not a JSON object"):
+        decode_weights(payload, _policy(), TASK)
+
+
 def test_a_payload_of_another_format_is_refused() -> None:
     with pytest.raises(WireError, match=f"is not {WEIGHTS_FORMAT}"):
         decode_weights(_payload(_policy().state_dict(), _fields(format="sero_policy_weights/2")), _policy(), TASK)
@@ -305,8 +313,9 @@ def test_progress_with_another_label_is_refused(label: str) -> None:
     [math.nan, 340.0, 56.0, 3.0, 0.5],
     [12.0, 340.0, 56.0, 3.0, math.nan],   # alpha
     [12.0, math.inf, 56.0, 3.0, 0.5],
+    [2.5, 340.0, 56.0, 3.0, 0.5],         # a count that is no integer
 ], ids=["4 values", "6 values", "empty", "sequence -1", "buffer -1", "updates -1", "version -1",
-        "sequence nan", "alpha nan", "buffer inf"])
+        "sequence nan", "alpha nan", "buffer inf", "sequence 2.5"])
 def test_malformed_progress_is_refused(data: list[float]) -> None:
     with pytest.raises(WireError, match=r"is not \[sequence, buffer_size, updates, policy_version, alpha\]"):
         decode_progress(data, PROGRESS_LABEL)

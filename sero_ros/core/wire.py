@@ -163,6 +163,8 @@ def _weights_header(payload: bytes) -> WeightsHeader:
         fields = json.loads(metadata)
     except (KeyError, TypeError, ValueError) as error:
         raise WireError(f"weights payload has no {_METADATA_KEY} header ({error!r})") from error
+    if not isinstance(fields, dict):
+        raise WireError(f"weights payload's {_METADATA_KEY} header is not a JSON object")
     if fields.pop("format", None) != WEIGHTS_FORMAT:
         raise WireError(f"weights payload is not {WEIGHTS_FORMAT}")
     try:
@@ -198,7 +200,8 @@ def decode_progress(data, label: str) -> LearnerProgress:
     if label != PROGRESS_LABEL:
         raise WireError(f"progress labelled {label!r}, expected {PROGRESS_LABEL!r}")
     values = np.asarray(data, dtype=np.float64)
-    if len(values) != 5 or not np.isfinite(values).all() or (values[:4] < 0).any():
+    if (len(values) != 5 or not np.isfinite(values).all() or (values[:4] < 0).any()
+            or (values[:4] != np.floor(values[:4])).any()):
         raise WireError(f"progress {list(values)} is not [sequence, buffer_size, updates, policy_version, alpha]")
     sequence, buffer_size, updates, version, alpha = values
     return LearnerProgress(int(sequence), int(buffer_size), int(updates), int(version), float(alpha))

@@ -85,7 +85,11 @@ class RemoteLearner:
     def buffer_size(self) -> int:
         """The learner's buffer as last reported, plus what was sent since."""
         with self._cond:
-            return self._buffer_size + self._sent - self._acknowledged
+            return self._buffer_size + self._unacknowledged()
+
+    def _unacknowledged(self) -> int:
+        # A learner that served an earlier run of this node may acknowledge more than was sent.
+        return max(0, self._sent - self._acknowledged)
 
     def silent(self) -> bool:
         """Nothing heard from the learner for ``silence_s``."""
@@ -144,7 +148,7 @@ class RemoteLearner:
         with self._cond:
             return OnlineStats(enabled=self._enabled, updates=updates, online_updates=updates,
                                updates_per_s=(updates - last_updates) / max(now - last_time, 1e-9),
-                               stored=self._sent, buffer_size=self._buffer_size + self._sent - self._acknowledged,
+                               stored=self._sent, buffer_size=self._buffer_size + self._unacknowledged(),
                                update_to_data=math.nan, alpha=self._alpha, policy_version=self._version)
 
     # --- what the transport calls (its own thread) ---------------------------------------
