@@ -24,7 +24,7 @@ from sero_ros.core.networks import GaussianPolicy
 from sero_ros.core.wire import (LearnerProgress, PROGRESS_LABEL, WeightsHeader, WireError, decode_transition,
                                 encode_progress, encode_weights)
 from sero_ros.nodes.node_support import LatencyStats, declare_parameters, default_save_path, run_node
-from sero_ros.nodes.parameters import LEARNER_NODE, by_name, check_choice
+from sero_ros.nodes.parameters import LEARNER_NODE, by_name, refused_choice
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, LATCHED_QOS, PROGRESS_TOPIC, TRANSITIONS_QOS,
                                             TRANSITIONS_TOPIC, WEIGHTS_TOPIC, array_label, array_msg,
                                             diagnostic_array, diagnostic_status)
@@ -155,10 +155,9 @@ class LearnerNode(Node):
 
     # --- parameters ----------------------------------------------------------------------
     def _check_parameters(self, parameters) -> SetParametersResult:
-        for parameter in parameters:
-            reason = check_choice(_PARAMETERS, parameter.name, parameter.value)
-            if reason is not None:
-                return SetParametersResult(successful=False, reason=reason)
+        reason = refused_choice(_PARAMETERS, parameters)
+        if reason is not None:
+            return SetParametersResult(successful=False, reason=reason)
         if self._ready:
             try:
                 replace(self._online.agent.learner.config, **learner_changes({q.name: q.value for q in parameters}))

@@ -37,7 +37,7 @@ from sero_ros.core.detection import OodDetector
 from sero_ros.nodes.node_support import (EVERY_STATE_QOS, StartupError, StateAssembler, configure_and_activate,
                                          configure_or_refuse, declare_parameters, destroy_entities,
                                          run_node)
-from sero_ros.nodes.parameters import (OOD_MONITOR_NODE, by_name, check_choice, detection_settings,
+from sero_ros.nodes.parameters import (OOD_MONITOR_NODE, by_name, refused_choice, detection_settings,
                                        detection_settings_with)
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
@@ -123,10 +123,9 @@ class OodMonitorNode(LifecycleNode):
 
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        for parameter in parameters:
-            reason = check_choice(_PARAMETERS, parameter.name, parameter.value)
-            if reason is not None:
-                return SetParametersResult(successful=False, reason=reason)
+        reason = refused_choice(_PARAMETERS, parameters)
+        if reason is not None:
+            return SetParametersResult(successful=False, reason=reason)
         # Called for the startup values too: apply only once the node is built.
         if not hasattr(self, "_flag"):
             return SetParametersResult(successful=True)

@@ -11,9 +11,8 @@ from dataclasses import dataclass
 from sero_ros.core.detection import DetectionSettings
 from sero_ros.core.learner import CRITERIA, DIVERGENCES
 from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
+from sero_ros.resources import LEARNER_PLACES
 from sero_ros.runtime.recovery import MODES, TASK_MODE
-
-LEARNER_PLACES = ("local", "remote")
 from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, VARIANTS, TaskSpec
 
 Value = bool | int | float | str | tuple[str, ...]
@@ -48,6 +47,15 @@ def check_choice(parameters: dict[str, ParameterSpec], name: str, value: object)
     spec = parameters.get(name)
     if spec is not None and spec.choices and value not in spec.choices:
         return f"{name} must be one of {', '.join(spec.choices)}, got {value!r}"
+    return None
+
+
+def refused_choice(parameters: dict[str, ParameterSpec], changes) -> str | None:
+    """Why one of ``changes`` (rclpy Parameters being set) is not among its choices; None: all are."""
+    for change in changes:
+        reason = check_choice(parameters, change.name, change.value)
+        if reason is not None:
+            return reason
     return None
 
 

@@ -31,7 +31,7 @@ from sero_ros.nodes.learner_link import LearnerLink
 from sero_ros.nodes.node_support import (LatencyStats, ResetHandshake, StartupError, StateAssembler, TopicWatch,
                                          configure_and_activate, configure_or_refuse, declare_parameters,
                                          default_save_path, destroy_entities, run_node)
-from sero_ros.nodes.parameters import (POLICY_NODE, by_name, check_choice, detection_settings,
+from sero_ros.nodes.parameters import (POLICY_NODE, by_name, refused_choice, detection_settings,
                                        detection_settings_with)
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
                                             MODE_TOPIC, ODOM_TOPIC, SAVE_SERVICE, SET_RETRAINING_SERVICE,
@@ -190,10 +190,9 @@ class PolicyNode(LifecycleNode):
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         """Validation beyond the descriptors' types and ranges; changes nothing."""
-        for parameter in parameters:
-            reason = check_choice(_PARAMETERS, parameter.name, parameter.value)
-            if reason is not None:
-                return SetParametersResult(successful=False, reason=reason)
+        reason = refused_choice(_PARAMETERS, parameters)
+        if reason is not None:
+            return SetParametersResult(successful=False, reason=reason)
         if self._ready:
             try:
                 detection_settings_with(self._loop.detector.settings, parameters)
