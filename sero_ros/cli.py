@@ -12,7 +12,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sero_ros.core.learner import DIVERGENCES, RETRAIN_METHODS
-from sero_ros.resources import MAX_ROS_DOMAIN_ID, shipped_checkpoint
+from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES
 
 
@@ -185,7 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
     learner.add_argument("--threads", type=_positive_int, default=None)
     learner.add_argument("--json", action="store_true")
     ros = bench_kinds.add_parser("ros", help="ROS stack: lock-step steps/s vs the in-process loop; "
-                                             "real-time control latency and missed periods")
+                                             "real-time control latency and missed periods",
+                                 description="Phase (a): lock-step steps/s of the ROS stack against the in-process "
+                                             "loop, in alternating rounds; phase (b): real-time control at the task's "
+                                             "rate (1/dt: half_cheetah 20 Hz, hopper 125 Hz) with learning on. "
+                                             "Details: sero_ros/tools/bench_ros.py.")
     ros.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
     ros.add_argument("--checkpoint", type=Path, default=None,
                      help="policy (default: the shipped one; without it a tiny one is trained for the bench)")
@@ -195,8 +199,15 @@ def build_parser() -> argparse.ArgumentParser:
     ros.add_argument("--inprocess-updates", choices=("matched", "setting"), default="matched",
                      help="in-process updates per step: what the ROS learner achieved (default) or the setting")
     ros.add_argument("--no-sync-updates", action="store_true",
-                     help="lock-step phase: let policy_node's learner fall behind instead of holding commands")
+                     help="lock-step phase: let the learner (policy_node's, or learner_node) fall behind "
+                          "instead of holding commands")
     ros.add_argument("--phase", choices=("both", "lockstep", "latency"), default="both")
+    ros.add_argument("--learner", choices=LEARNER_PLACES, default="local",
+                     help="where policy_node's learner runs: local (its thread, default) or remote (a learner_node "
+                          "process, over DDS). remote also measures the local stack in the same run: the top-level "
+                          "keys are the remote stack's, 'local' holds the local stack's under the same keys; "
+                          "weights_bytes / weights_publish_ms (p50) / weights_publish_p99_ms: learner_node's cost "
+                          "per weights publication (null for local)")
     ros.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
     ros.add_argument("--domain-id", type=_domain_id, default=None,
                      help=f"ROS_DOMAIN_ID, 0-{MAX_ROS_DOMAIN_ID} (default: a quiet one)")

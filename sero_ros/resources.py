@@ -18,6 +18,9 @@ NODE_MODULES: dict[str, str] = {
 """Every node process a tool starts, in start order: node name -> module run with ``python -m``.
 learner_node (only with policy_node's ``learner: remote``) comes up before the policy it serves."""
 
+LEARNER_PLACES = ("local", "remote")
+"""Where policy_node's learner runs (its ``learner`` parameter): its own thread or learner_node."""
+
 STACK_NODES: tuple[tuple[str, str], ...] = tuple(
     (name, module) for name, module in NODE_MODULES.items() if name != "learner_node")
 """The stack's three node processes in start order: (node name, module)."""

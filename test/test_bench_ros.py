@@ -10,7 +10,10 @@ import torch
 
 from ros_helpers import free_domain_id
 import sero_ros.tools.bench_ros as bench_ros_module
-from sero_ros.tools.bench_ros import BenchRosOptions, bench_ros, control_periods
+from sero_ros.nodes.parameters import LEARNER_NODE, by_name
+from sero_ros.tools.bench_ros import (BenchRosOptions, bench_ros, control_periods, learner_params, stack_arguments,
+                                      with_learner)
+from sero_ros.tools.processes import Stack
 from sero_ros.cli import build_parser
 from sero_ros.offline import RunOptions, train
 
@@ -42,6 +45,9 @@ def result(tiny_checkpoint: Path, tmp_path_factory) -> dict:
 def test_the_json_has_every_key(result: dict) -> None:
     for key in KEYS:
         assert key in result, key
+    # the local learner (the default): no weights go over the wire, no side-by-side figures
+    assert result["learner"] == "local" and "local" not in result
+    assert result["weights_bytes"] is None and result["weights_publish_ms"] is None
     for key in ("ros_updates_per_step", "inprocess_updates_per_step", "ros_updates_per_s",
                 "inprocess_updates_per_s", "control_periods", "latency_seconds", "lockstep_ros_seconds",
                 "lockstep_inprocess_seconds", "torch_threads", "task", "checkpoint", "log_dir"):
@@ -148,6 +154,29 @@ def test_cli_arguments() -> None:
     args = build_parser().parse_args(["bench", "ros", "--seconds", "3", "--phase", "latency", "--json"])
     assert (args.bench, args.seconds, args.phase, args.json) == ("ros", 3.0, "latency", True)
     assert args.task == "half_cheetah" and args.checkpoint is None and args.inprocess_updates == "matched"
+    assert args.learner == "local"
+    assert build_parser().parse_args(["bench", "ros", "--learner", "remote"]).learner == "remote"
+
+
+def test_a_remote_learner_gets_the_policy_nodes_learner_settings(tmp_path: Path) -> None:
+    options = BenchRosOptions()
+    policy = {**learner_params(options, tmp_path / "c.safetensors"), "learning_starts": 64, "sync_updates": True,
+              "seed": 3, "save_path": tmp_path / "policy.safetensors", "stale_timeout_s": 600.0}
+    assert with_learner("local", policy, save_path=tmp_path / "learner.safetensors") == (policy, None)
+    remote, learner = with_learner("remote", policy, save_path=tmp_path / "learner.safetensors")
+    assert remote == {**policy, "learner": "remote"}
+    shared = set(by_name(LEARNER_NODE)) & set(policy)
+    assert {"batch_size", "updates_per_step", "publish_every_updates", "sync_updates", "learning_starts",
+            "aux_coef", "upc_coef", "checkpoint", "seed", "learner_nice"} <= shared
+    assert learner == {**{name: policy[name] for name in shared}, "save_path": tmp_path / "learner.safetensors"}
+    arguments = stack_arguments("half_cheetah", {}, {}, remote, learner)
+    assert list(arguments) == ["sim_bridge", "ood_monitor_node", "learner_node", "policy_node"]
+    assert "stale_timeout_s" not in " ".join(arguments["learner_node"])   # only names its table has
+
+
+def test_a_stack_refuses_a_node_it_does_not_know(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="no stack node 'planner_node'"):
+        Stack({"planner_node": []}, 0, tmp_path)
 
 
 def test_bad_options_fail_before_anything_starts(tmp_path: Path) -> None:
@@ -155,3 +184,5 @@ def test_bad_options_fail_before_anything_starts(tmp_path: Path) -> None:
         bench_ros(BenchRosOptions(seconds=0, log_dir=tmp_path))
     with pytest.raises(ValueError):
         bench_ros(BenchRosOptions(inprocess_updates="more", log_dir=tmp_path))
+    with pytest.raises(ValueError, match="learner"):
+        bench_ros(BenchRosOptions(learner="elsewhere", log_dir=tmp_path))

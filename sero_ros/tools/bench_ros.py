@@ -2,10 +2,24 @@
 
 Two phases, each on a fresh three-process stack (sim_bridge_node, ood_monitor_node,
 policy_node in ``retraining`` mode with learning on), started like ``sero demo`` on a ROS
-domain of its own, stopped with SIGINT (policy first) and waited for.
+domain of its own, stopped with SIGINT (policy first) and waited for. ``--learner remote``
+(``learner``): the stack has a fourth process, learner_node, started before policy_node
+(``learner: remote``) and stopped after it, with the learner settings the bench gives
+policy_node otherwise (``learner_params`` and the phase's own: ``with_learner``), and each
+phase also runs on the local stack, one after the other (the remote first).
+
+The JSON: the run's settings (``task``, ``control_rate_hz`` = 1/dt of the task, the rate of
+phase (b), ...), ``learner`` (``local`` or ``remote``) and the figures below of that stack;
+a remote run adds ``local``: the local stack's figures of the same run under the same keys
+(``local.ratio``, ``local.control_latency_p99_ms``, ...), its own in-process rounds and
+``targets_met`` included. (c) The cost of sending weights, from learner_node's /diagnostics
+at the end of phase (b) (of (a) when (b) did not run: ``weights_phase``): ``weights_bytes``
+(one payload), ``weights_publish_ms`` / ``weights_publish_p99_ms`` (p50 / p99 of encoding
+and publishing one, over its last <= 2000), ``weights_publications``; all null for the
+local learner, whose weight swap is a reference in the process.
 
 (a) Lock-step throughput (``sim_bridge lockstep: true``). Environment steps per second
-    through the three processes, side by side with the in-process loop: the gym env of the
+    through the stack's processes, side by side with the in-process loop: the gym env of the
     same task variant (OOD, the retraining phase) and the same Agent / OnlineLearner doing
     the same work per step as policy_node (stochastic action of the acting copy, d^u of the
     new state with the same N, one stored transition, updates, a weight swap every
@@ -30,18 +44,28 @@ domain of its own, stopped with SIGINT (policy first) and waited for.
     ``updates_per_step_matched`` whether they agree (and in ``note`` when the ROS side did
     fewer than asked). ``--no-sync-updates`` measures the free-running learner;
     ``--inprocess-updates setting`` makes the in-process loop do exactly the setting.
-    ``ratio`` = ``ros_steps_per_s / inprocess_steps_per_s`` (target >= 0.8), per round in
-    ``ratio_per_round``. CPU: ``ros_cpu_cores`` / ``inprocess_cpu_cores`` is the CPU each side
-    got while it ran (on a busy machine the side with more runnable threads tends to get
-    more), ``*_cpu_ms_per_step`` the CPU work per step, less sensitive to the load, and
-    ``ros_cpu_ms_per_step_by_node`` where the stack's goes. ``lockstep_stalled_s``: time in
-    the ROS rounds in which the sim did not step at all (a message the middleware had to
-    repair, a node descheduled): a stall, not slowness.
+    ``ratio`` = ``ros_steps_per_s / inprocess_steps_per_s`` (``ratio_target``: 0.8 local,
+    0.95 remote; reported, not asserted), per round in ``ratio_per_round``. CPU:
+    ``ros_cpu_cores`` / ``inprocess_cpu_cores`` is the CPU each side got while it ran (on a
+    busy machine the side with more runnable threads tends to get more),
+    ``*_cpu_ms_per_step`` the CPU work per step, less sensitive to the load, and
+    ``ros_cpu_ms_per_step_by_node`` where the stack's goes (learner_node's included).
+    ``lockstep_stalled_s``: time in the ROS rounds in which the sim did not step at all (a
+    message the middleware had to repair, a node descheduled): a stall, not slowness.
+
+    learner remote: both policy_node and learner_node run with ``sync_updates`` (a state
+    waits for learner_node's acknowledgement that the update owed has begun), the ROS
+    side's updates are those learner_node reports back, and the in-process loop stays the
+    local learner thread. learner_node is not frozen in the in-process rounds: it gets no
+    transitions then, so it idles; what it sends the frozen policy meanwhile (progress) is
+    lost and repaired at its writer's next heartbeat, 0.1 s in the tools' Fast DDS profile
+    (processes.use_fast_discovery; at the default 3 s: a 1-3 s stall after every thaw).
 
 (b) Real-time control (``lockstep: false``, ``rate_hz`` = 1/dt of the task, 20 Hz for
-    HalfCheetah) with the learner running (policy_node resumes the learner state and replay
-    buffer that phase (a) saved, so updates run from the first state; non-episodic,
-    ``reset_service: ''``, so no reset handshake interrupts control).
+    HalfCheetah, 125 Hz for Hopper) with the learner running (the learning node, policy_node
+    or learner_node, resumes the learner state and replay buffer that phase (a) saved, so
+    updates run from the first state; a remote policy_node resumes its acting weights;
+    non-episodic, ``reset_service: ''``, so no reset handshake interrupts control).
 
     - ``control_latency_p50_ms`` / ``_p99_ms`` / ``_max_ms``: over the measurement window
       only, from the sim's publication of a state to policy_node's publication of its
@@ -62,10 +86,12 @@ domain of its own, stopped with SIGINT (policy first) and waited for.
       ``unobserved_states``) is not judged. ``latency_sim_steps`` and
       ``latency_policy_commands`` (the nodes' counters between /diagnostics messages, so
       their windows may differ by a diagnostics period, a few states) cross-check it.
-      Target 0. The raw timestamps are kept in ``latency_timing.csv`` in the log directory.
+      Target 0. The raw timestamps are kept in ``latency_timing.csv`` (the remote stack's
+      in ``latency_remote_timing.csv``) in the log directory.
 
 Everything a node writes goes to the log directory (``--log-dir``, default a new temporary
-one, kept and named in the output). Without a shipped checkpoint for the task, a tiny
+one, kept and named in the output), named by phase (``lockstep_``, ``latency_``; with a
+``_remote`` suffix for the remote stack). Without a shipped checkpoint for the task, a tiny
 policy is trained for the bench into the log directory (``checkpoint_source`` says so).
 """
 from __future__ import annotations
@@ -82,8 +108,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sero_ros.nodes.parameters import LEARNER_NODE, LEARNER_PLACES, POLICY_NODE, by_name, node_arguments
-from sero_ros.resources import params_file, shipped_checkpoint
+from sero_ros.nodes.parameters import LEARNER_NODE, POLICY_NODE, by_name, node_arguments
+from sero_ros.resources import LEARNER_PLACES, params_file, shipped_checkpoint
 from sero_ros.tasks import get_task
 from sero_ros.tools.graph import GraphProbe, quiet_domain_probe
 from sero_ros.tools.processes import NodeExited, Stack, use_fast_discovery
@@ -92,6 +118,8 @@ SIM_STATUS, POLICY_STATUS, LEARNER_STATUS = "sim_bridge: simulation", "policy_no
 RATIO_TARGETS = {"local": 0.8, "remote": 0.95}
 """Phase (a)'s target ratio by where policy_node's learner runs (reported, never asserted)."""
 P99_TARGET_MS, MISSED_TARGET = 5.0, 0
+LOCAL_KEY = "local"
+"""With ``learner: remote``: the key of the local stack's figures, measured in the same run."""
 MAX_ROUND_S = 8.0
 """Longest round of phase (a): the frozen policy process must stay well inside DDS's
 participant lease (Fast DDS: 20 s by default) of the processes that watch it."""
@@ -249,7 +277,9 @@ def status_number(values: dict[str, str], key: str, default: float = math.nan) -
 
 def learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
     """policy_node's parameters that fix the work per step, as the in-process loop has them
-    (given explicitly, whatever the params file says)."""
+    (given explicitly, whatever the params file says). ``learner_nice``: policy_node's default,
+    given so that a learner_node on the same machine (``with_learner``) yields to control as
+    policy_node's learner thread does (learner_node's own default is 0: a machine of its own)."""
     spec = get_task(options.task).spec
     return {"checkpoint": checkpoint, "initial_mode": "retraining", "retraining_enabled": True,
             "in_distribution_exit_s": 0.0, "criterion": "own", "divergence": "sampled",
@@ -257,6 +287,7 @@ def learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
             "own_criterion_epsilon": spec.own_criterion_epsilon, "mc_samples": options.mc_samples,
             "updates_per_step": float(options.updates_per_step), "batch_size": options.batch_size,
             "replay_capacity": options.replay_capacity, "publish_every_updates": options.publish_every,
+            "learner_nice": _POLICY["learner_nice"].default,
             "torch_threads": options.torch_threads, "diagnostics_period_s": 0.2}
 
 
@@ -265,8 +296,6 @@ def with_learner(learner: str, policy: dict, **own) -> tuple[dict, dict | None]:
     remote: learner_node gets every learner setting among ``policy`` (learner_params and the
     phase's own, the same values: its table shares their names), then ``own`` (its save_path,
     resume)."""
-    if learner not in LEARNER_PLACES:
-        raise ValueError(f"learner must be one of {', '.join(LEARNER_PLACES)}, got {learner!r}")
     if learner == "local":
         return policy, None
     table = by_name(LEARNER_NODE)
@@ -664,7 +693,8 @@ def timed_window(graph: BenchGraph, stack: Stack, start_ns: int,
     """The states the sim published in [start_ns, end_ns] (source timestamps, sorted) and the
     commands published from start_ns to 1 s after end_ns, once late samples are in: a sample
     the middleware lost reaches a reliable reader only when its writer's next heartbeat
-    (Fast DDS: every 3 s) asks for a repair, and the samples after it wait for it."""
+    (Fast DDS: every 3 s by default, 0.1 s in the tools' profile: processes.use_fast_discovery)
+    asks for a repair, and the samples after it wait for it."""
     graph.spin_for(DRAIN_S)
     stack.check()
     states = sorted(s for s in graph.states if start_ns <= s[0] <= end_ns)
@@ -682,27 +712,34 @@ def _write_timing(path: Path, states: list[tuple[int, int]], commands: list[int]
 
 
 # --- phase (b) ---------------------------------------------------------------------------------------
-def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path | None,
+def _latency_phase(options: BenchRosOptions, learner: str, checkpoint: Path, saved: dict[str, Path],
                    graph: BenchGraph, log_dir: Path, say: Callable[[str], None]) -> dict:
+    """Phase (b) with policy_node's learner ``learner``, each node resuming its ``saved`` state
+    of phase (a) when there is one."""
     spec = get_task(options.task).spec
     rate_hz = 1.0 / spec.dt
-    resume = resume_from is not None and resume_from.is_file()
+    label = phase_label("latency", learner)
+    own = {node: resumable(saved.get(node), log_dir / f"{label}_{node.removesuffix('_node')}.safetensors")
+           for node in ("policy_node", "learner_node")}
+    resume = own["policy_node" if learner == "local" else "learner_node"]["resume"]   # the learning node's
+    policy, learner_values = with_learner(
+        learner,
+        {**learner_params(options, checkpoint),
+         "learning_starts": options.learning_starts if resume else options.batch_size,
+         "sync_updates": False,   # real time: the learner never holds a command
+         "seed": options.seed + 1, **own["policy_node"], "save_on_shutdown": False, "reset_service": ""},
+        **own["learner_node"])
     arguments = stack_arguments(
         options.task,
         sim={"spawn": "ood", "lockstep": False, "rate_hz": rate_hz, "seed": options.seed + 1,
              "diagnostics_period_s": 0.2},
         monitor={"checkpoint": checkpoint, "torch_threads": options.torch_threads,
                  "mc_samples": options.mc_samples},
-        policy={**learner_params(options, checkpoint),
-                "learning_starts": options.learning_starts if resume else options.batch_size,
-                "sync_updates": False,   # real time: the learner never holds a command
-                "seed": options.seed + 1,
-                "save_path": resume_from if resume else log_dir / "latency_policy.safetensors",
-                "resume": resume, "save_on_shutdown": False, "reset_service": ""})
-    say(f"phase (b): real-time stack at {rate_hz:g} Hz starting"
+        policy=policy, learner=learner_values)
+    say(f"phase (b), learner {learner}: real-time stack at {rate_hz:g} Hz starting"
         + (" (resuming the learner of phase (a))" if resume else ""))
     graph.forget()   # only this stack's diagnostics count
-    stack = phase_stack("latency", arguments, graph.domain_id, log_dir)
+    stack = phase_stack(label, arguments, graph.domain_id, log_dir)
     try:
         wait_for_learning(graph, stack, options.startup_timeout_s)
         graph.spin_for(options.warmup_s)
@@ -710,16 +747,17 @@ def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path
         graph.spin_for(0.5)   # the new subscriptions match; not counted
         sim0 = graph.next_status(SIM_STATUS, stack.check)
         policy0 = graph.next_status(POLICY_STATUS, stack.check)
-        say(f"phase (b): measuring {options.seconds:g} s")
+        say(f"phase (b), learner {learner}: measuring {options.seconds:g} s")
         wall = time.monotonic()
         graph.spin_for(options.seconds)
         sim1 = graph.next_status(SIM_STATUS, stack.check)
         policy1 = graph.next_status(POLICY_STATUS, stack.check)
         wall = time.monotonic() - wall
+        learner_final = graph.latest(LEARNER_STATUS) if learner_values is not None else None
         states, commands = timed_window(graph, stack, sim0[0], sim1[0])
         late = graph.late_deliveries
         graph.unwatch_timing()
-        _write_timing(log_dir / "latency_timing.csv", states, commands)
+        _write_timing(log_dir / f"{label}_timing.csv", states, commands)
     finally:
         codes = stack.stop()
 
@@ -731,7 +769,6 @@ def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path
     reported = {k: rounded(status_number(values, f"latency_{k}_ms")) for k in ("p50", "p99", "max")}
     updates = status_number(values, "online_updates") - status_number(policy0[1], "online_updates")
     return {
-        "control_rate_hz": round(rate_hz, 3),
         "control_latency_p50_ms": window["p50"],
         "control_latency_p99_ms": window["p99"],
         "control_latency_max_ms": window["max"],
@@ -757,6 +794,7 @@ def _latency_phase(options: BenchRosOptions, checkpoint: Path, resume_from: Path
         "latency_learner_updates_per_s": rounded(updates / window_s if window_s > 0 else math.nan),
         "latency_learner_resumed": resume,
         "latency_exit_codes": codes,
+        **weights_cost(learner_final[1] if learner_final is not None else None, "latency"),
     }
 
 
@@ -770,6 +808,8 @@ def bench_ros(options: BenchRosOptions) -> dict:
         raise ValueError(f"seconds must be > 0, got {options.seconds}")
     if options.inprocess_updates not in ("matched", "setting"):
         raise ValueError(f"inprocess_updates must be matched or setting, got {options.inprocess_updates!r}")
+    if options.learner not in LEARNER_PLACES:
+        raise ValueError(f"learner must be one of {', '.join(LEARNER_PLACES)}, got {options.learner!r}")
     get_task(options.task)  # an unknown task fails here, before anything starts
     log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="sero_bench_ros_")).resolve()
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -786,34 +826,51 @@ def _bench(options: BenchRosOptions, log_dir: Path, say: Callable[[str], None]) 
     checkpoint, checkpoint_source = bench_checkpoint(options, log_dir, say)
     domain_id, graph = None, None
     result: dict = {"task": options.task, "checkpoint": str(checkpoint), "checkpoint_source": checkpoint_source,
+                    "control_rate_hz": round(1.0 / get_task(options.task).spec.dt, 3),
                     "seconds_per_phase": options.seconds, "torch_threads": options.torch_threads,
                     "batch_size": options.batch_size, "learning_starts": options.learning_starts,
                     "mc_samples": options.mc_samples,
                     "cpu_count": os.cpu_count(), "load_average_1m": round(os.getloadavg()[0], 2)}
+    # The run's placement first, then (remote) the local stack beside it, phase by phase, so
+    # that the two of a phase run minutes apart at most.
+    placements = dict.fromkeys((options.learner, "local"))
+    by_placement: dict[str, dict] = {learner: {"learner": learner} for learner in placements}
+    saves: dict[str, dict[str, Path]] = {learner: {} for learner in placements}
     try:
         use_fast_discovery(log_dir)
         domain_id, graph = quiet_domain(options.domain_id)
         result["ros_domain_id"] = domain_id
-        saved = None
         if "lockstep" in options.phases:
-            lockstep, saved = _lockstep_phase(options, checkpoint, graph, log_dir, say)
-            result.update(lockstep)
+            for learner in placements:
+                lockstep, saves[learner] = _lockstep_phase(options, learner, checkpoint, graph, log_dir, say)
+                by_placement[learner].update(lockstep)
         if "latency" in options.phases:
-            result.update(_latency_phase(options, checkpoint, saved, graph, log_dir, say))
+            for learner in placements:
+                by_placement[learner].update(
+                    _latency_phase(options, learner, checkpoint, saves[learner], graph, log_dir, say))
     finally:
         if graph is not None:
             graph.close()
-    met = {}
-    if "ratio" in result:
-        met["ratio"] = result["ratio"] >= RATIO_TARGET
-    if "control_latency_p99_ms" in result:
-        p99 = result["control_latency_p99_ms"]
-        met["control_latency_p99"] = p99 is not None and p99 <= P99_TARGET_MS
-        met["missed_periods"] = result["missed_periods"] <= MISSED_TARGET
-    result["targets_met"] = met
+    for figures in by_placement.values():
+        figures["targets_met"] = targets_met(figures)
+    result.update(by_placement[options.learner])
+    if options.learner != "local":
+        result[LOCAL_KEY] = by_placement["local"]
     result["wall_s"] = round(time.monotonic() - started, 1)
     result["log_dir"] = str(log_dir)
     return result
+
+
+def targets_met(figures: dict) -> dict[str, bool]:
+    """Each target against the figures of one placement (reported, never asserted)."""
+    met = {}
+    if "ratio" in figures:
+        met["ratio"] = figures["ratio"] >= figures["ratio_target"]
+    if "control_latency_p99_ms" in figures:
+        p99 = figures["control_latency_p99_ms"]
+        met["control_latency_p99"] = p99 is not None and p99 <= P99_TARGET_MS
+        met["missed_periods"] = figures["missed_periods"] <= MISSED_TARGET
+    return met
 
 
 def run_cli(args) -> int:
@@ -825,6 +882,7 @@ def run_cli(args) -> int:
                               torch_threads=args.threads or 1, updates_per_step=args.updates_per_step,
                               inprocess_updates=args.inprocess_updates, sync_updates=not args.no_sync_updates,
                               phases=("lockstep", "latency") if args.phase == "both" else (args.phase,),
+                              learner=args.learner,
                               log_dir=args.log_dir, domain_id=args.domain_id, progress=say)
     try:
         result = bench_ros(options)
@@ -837,11 +895,13 @@ def run_cli(args) -> int:
 
 def print_result(result: dict, as_json: bool) -> None:
     """A bench's result on stdout: one JSON line, or a key: value table (without the
-    per-round ``*_detail`` lists)."""
+    per-round ``*_detail`` lists; the local stack's figures of a remote run as ``local.<key>``)."""
     if as_json:
         print(json.dumps(result))
         return
-    width = max(len(key) for key in result)
-    for key, value in result.items():
+    rows = {key: value for key, value in result.items() if key != LOCAL_KEY}
+    rows.update({f"{LOCAL_KEY}.{key}": value for key, value in result.get(LOCAL_KEY, {}).items()})
+    width = max(len(key) for key in rows)
+    for key, value in rows.items():
         if not key.endswith("_detail"):
             print(f"{key:>{width}}: {value}")

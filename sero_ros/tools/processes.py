@@ -20,6 +20,10 @@ from sero_ros.resources import MAX_ROS_DOMAIN_ID, NODE_MODULES
 # machine the first announcements are often missed and a node is found seconds late. The
 # tools' and tests' processes announce every 0.2 s, unless the user has a profile of their own.
 # The long lease keeps a participant on the graph while a bench holds the policy stopped.
+# A reliable writer's heartbeat (Fast DDS: every 3 s) is what gets a lost sample repaired, and
+# the samples after it wait for it; a process held stopped (``sero bench ros``) loses what is
+# sent to it meanwhile (learner_node's acknowledgements and progress to a frozen policy_node:
+# measured, a 1-3 s stall after every thaw, none at 0.1 s). The tools' writers beat every 0.1 s.
 _FAST_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <participant profile_name="sero_ros_tools" is_default_profile="true">
@@ -28,6 +32,11 @@ _FAST_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
       <leaseAnnouncement><sec>0</sec><nanosec>200000000</nanosec></leaseAnnouncement>
     </discovery_config></builtin></rtps>
   </participant>
+  <data_writer profile_name="sero_ros_tools_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>
 """
 
