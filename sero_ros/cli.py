@@ -208,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "keys are the remote stack's, 'local' holds the local stack's under the same keys; "
                           "weights_bytes / weights_publish_ms (p50) / weights_publish_p99_ms: learner_node's cost "
                           "per weights publication (null for local)")
+    ros.add_argument("--pin-learner", action="store_true",
+                     help="with --learner remote: learner_node alone on the last CPU, the remote stack's other nodes "
+                          "on the rest, as if the learner ran on a machine of its own")
     ros.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
     ros.add_argument("--domain-id", type=_domain_id, default=None,
                      help=f"ROS_DOMAIN_ID, 0-{MAX_ROS_DOMAIN_ID} (default: a quiet one)")

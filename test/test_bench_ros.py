@@ -3,6 +3,7 @@ targets: those belong to the benchmark), and the control-period bookkeeping on h
 timestamps."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -11,15 +12,16 @@ import torch
 from ros_helpers import free_domain_id
 import sero_ros.tools.bench_ros as bench_ros_module
 from sero_ros.nodes.parameters import LEARNER_NODE, by_name
-from sero_ros.tools.bench_ros import (BenchRosOptions, bench_ros, control_periods, learner_params, stack_arguments,
-                                      with_learner)
+from sero_ros.tools.bench_ros import (BenchError, BenchRosOptions, bench_ros, control_periods, learner_cpus,
+                                      learner_params, stack_arguments, with_learner)
 from sero_ros.tools.processes import Stack
 from sero_ros.cli import build_parser
 from sero_ros.offline import RunOptions, train
 
 DT_NS = 50_000_000  # HalfCheetah: 20 Hz
 KEYS = ("ros_steps_per_s", "inprocess_steps_per_s", "ratio", "control_latency_p50_ms",
-        "control_latency_p99_ms", "missed_periods")
+        "control_latency_p99_ms", "missed_periods", "learner", "control_rate_hz", "weights_bytes",
+        "weights_publish_ms")
 
 
 @pytest.fixture(scope="module")
@@ -36,18 +38,28 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def result(tiny_checkpoint: Path, tmp_path_factory) -> dict:
+def remote_result(tiny_checkpoint: Path, tmp_path_factory) -> dict:
+    """One run with the learner remote, which measures the local stack beside it."""
     return bench_ros(BenchRosOptions(checkpoint=tiny_checkpoint, seconds=2.0, batch_size=64, learning_starts=64,
                                      warmup_s=0.5, log_dir=tmp_path_factory.mktemp("bench-ros-logs"),
-                                     domain_id=free_domain_id()))
+                                     domain_id=free_domain_id(), learner="remote"))
+
+
+@pytest.fixture(scope="module", params=["remote", "local"])
+def result(remote_result: dict, request) -> dict:
+    """Each stack's figures with the run's settings (the local stack's are under 'local')."""
+    if request.param == "remote":
+        return remote_result
+    return {**{k: v for k, v in remote_result.items() if k != "local"}, **remote_result["local"]}
 
 
 def test_the_json_has_every_key(result: dict) -> None:
     for key in KEYS:
         assert key in result, key
-    # the local learner (the default): no weights go over the wire, no side-by-side figures
-    assert result["learner"] == "local" and "local" not in result
-    assert result["weights_bytes"] is None and result["weights_publish_ms"] is None
+    if result["learner"] == "local":   # no weights over the wire
+        assert result["weights_bytes"] is None and result["weights_publish_ms"] is None
+    else:   # HalfCheetah's policy is about 295 kB; each publication takes a measurable time
+        assert result["weights_bytes"] > 100_000 and 0 < result["weights_publish_ms"] < 1000
     for key in ("ros_updates_per_step", "inprocess_updates_per_step", "ros_updates_per_s",
                 "inprocess_updates_per_s", "control_periods", "latency_seconds", "lockstep_ros_seconds",
                 "lockstep_inprocess_seconds", "torch_threads", "task", "checkpoint", "log_dir"):
@@ -62,7 +74,8 @@ def test_rates_are_positive_and_the_ratio_is_theirs(result: dict) -> None:
     assert len(result["ratio_per_round"]) == result["lockstep_rounds"] >= 2
     assert result["lockstep_ros_seconds"] > 0 and result["lockstep_inprocess_seconds"] > 0
     by_node = result["ros_cpu_ms_per_step_by_node"]
-    assert set(by_node) == {"sim_bridge", "ood_monitor_node", "policy_node"}
+    assert set(by_node) == {"sim_bridge", "ood_monitor_node", "policy_node"} | (
+        {"learner_node"} if result["learner"] == "remote" else set())
     assert sum(by_node.values()) == pytest.approx(result["ros_cpu_ms_per_step"], rel=0.02)
 
 
@@ -186,3 +199,16 @@ def test_bad_options_fail_before_anything_starts(tmp_path: Path) -> None:
         bench_ros(BenchRosOptions(inprocess_updates="more", log_dir=tmp_path))
     with pytest.raises(ValueError, match="learner"):
         bench_ros(BenchRosOptions(learner="elsewhere", log_dir=tmp_path))
+    with pytest.raises(ValueError, match="pin_learner"):
+        bench_ros(BenchRosOptions(pin_learner=True, log_dir=tmp_path))   # nothing to pin: the learner is local
+
+
+def test_pinning_puts_learner_node_alone_on_the_last_cpu(monkeypatch) -> None:
+    arguments = {"sim_bridge": [], "ood_monitor_node": [], "learner_node": [], "policy_node": []}
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 2, 5})
+    cpus = learner_cpus(arguments)
+    assert cpus.pop("learner_node") == {5}
+    assert set(cpus.values()) == {frozenset({0, 2})} and set(cpus) == set(arguments) - {"learner_node"}
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {3})
+    with pytest.raises(BenchError, match="at least 2 CPUs"):
+        learner_cpus(arguments)

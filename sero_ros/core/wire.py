@@ -129,7 +129,8 @@ def encode_weights(policy: GaussianPolicy, header: WeightsHeader) -> bytes:
     return save(tensors, metadata={_METADATA_KEY: json.dumps(metadata)})
 
 
-def decode_weights(payload: bytes, reference: GaussianPolicy, task: str) -> tuple[dict[str, torch.Tensor], WeightsHeader]:
+def decode_weights(payload: bytes, reference: GaussianPolicy,
+                   task: str) -> tuple[dict[str, torch.Tensor], WeightsHeader]:
     """The tensors of ``payload`` checked against ``reference`` (same names and shapes) and
     ``task``, and their header; WireError naming the first problem otherwise."""
     try:
@@ -174,7 +175,8 @@ def _weights_header(payload: bytes) -> WeightsHeader:
 
 
 PROGRESS_LABEL = "sero_learner_progress/1"
-"""Label of a progress array (std_msgs/Float64MultiArray): what the learner took from one robot::
+"""Label of a progress array (std_msgs/Float64MultiArray): what the learner took from one robot,
+every ``progress_period_s`` and, with ``sync_updates``, after each transition::
 
     [acknowledged_sequence, buffer_size, updates, policy_version, alpha]
 

@@ -73,7 +73,8 @@ class LearnerNode(Node):
             raise ValueError(f"robots lists a namespace twice: {list(names)}")
         self._prefixes = [f"{name.strip('/')}/" if name else "" for name in names]
         for name, prefix in zip(names, self._prefixes):
-            robot = _Robot(name.strip("/") or "own", self.create_publisher(UInt8MultiArray, prefix + WEIGHTS_TOPIC, LATCHED_QOS),
+            robot = _Robot(name.strip("/") or "own",
+                           self.create_publisher(UInt8MultiArray, prefix + WEIGHTS_TOPIC, LATCHED_QOS),
                            self.create_publisher(Float64MultiArray, prefix + PROGRESS_TOPIC, TRANSITIONS_QOS))
             self.create_subscription(Float64MultiArray, prefix + TRANSITIONS_TOPIC,
                                      lambda msg, robot=robot: self._on_transition(robot, msg), TRANSITIONS_QOS)
@@ -94,9 +95,10 @@ class LearnerNode(Node):
         self._online.set_enabled(True)   # credit comes only with transitions: idle until they do
         self._ready = True
         config = self._online.agent.learner.config
+        topics = ", ".join(self.resolve_topic_name(prefix + TRANSITIONS_TOPIC) for prefix in self._prefixes)
         self.get_logger().info(
             f"{spec.name}: learning from {source}, method {method_name(values['criterion'])} (lambda "
-            f"{config.aux_coef}, c {config.upc_coef}), for {', '.join(self.resolve_topic_name(prefix + TRANSITIONS_TOPIC) for prefix in self._prefixes)}"
+            f"{config.aux_coef}, c {config.upc_coef}), from {topics}"
             f"{', in sync with the policies' if self._sync else ''}; saves go to {self._save_path}")
 
     # --- transitions in, progress out ----------------------------------------------------
@@ -122,8 +124,10 @@ class LearnerNode(Node):
         robot.last_sequence = transition.sequence
         robot.counts["transitions"] += 1
         if self._sync:
-            self._online.wait_until_caught_up()   # the update owed for it has begun (or the wait timed out)
-        self._send_progress(robot)
+            # Acknowledged once the update owed for it has begun (or the wait timed out): the
+            # lock-step policy waits for that. Otherwise progress goes out with the heartbeat only.
+            self._online.wait_until_caught_up()
+            self._send_progress(robot)
 
     def _send_progress(self, robot: _Robot) -> None:
         stats = self._online

@@ -41,7 +41,13 @@ class RemoteLearner:
         self.updates_per_step = updates_per_step
         """The remote learner's own parameter decides; kept so that run-time changes apply somewhere visible."""
         self._warn = warn
+        # Two copies: new weights go into the spare, then one swap under _act_lock makes it the
+        # acting one. A step acting meanwhile holds the lock, so the copy written next (the old
+        # acting one) is never in use: no deep copy per publication (it cost the control
+        # thread milliseconds of GIL at 125 Hz).
         self._acting = copy.deepcopy(agent.policy).requires_grad_(False)
+        self._spare = copy.deepcopy(self._acting)
+        self._act_lock = threading.Lock()
         self._version = 0
         self._enabled = False
         self._stopped = False
@@ -60,6 +66,7 @@ class RemoteLearner:
     # --- what RecoveryLoop calls ---------------------------------------------------------
     @property
     def acting_policy(self):
+        """The acting weights; unchanged until the swap after next (``act`` is always safe)."""
         return self._acting
 
     @property
@@ -67,7 +74,8 @@ class RemoteLearner:
         return self._version
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        return self._acting.act(torch.as_tensor(obs, dtype=torch.float32), deterministic).numpy()
+        with self._act_lock:
+            return self._acting.act(torch.as_tensor(obs, dtype=torch.float32), deterministic).numpy()
 
     def add_transition(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, task_reward: float,
                        terminated: bool, in_distribution: bool, uncertainty: float, next_uncertainty: float) -> None:
@@ -136,7 +144,8 @@ class RemoteLearner:
              quiescent: bool = False):
         """The acting policy (with pi_org and sigma_max) as a checkpoint: the learning state and
         the replay buffer are learner_node's, in its own saves."""
-        self.agent.policy.load_state_dict(self._acting.state_dict())
+        with self._act_lock:
+            self.agent.policy.load_state_dict(self._acting.state_dict())
         return self.agent.save(path, method, None, extra={"learner": "remote", "policy_version": self._version,
                                                           **(extra or {})})
 
@@ -172,9 +181,12 @@ class RemoteLearner:
             self.counts["weights_refused"] += 1
             self.last_refusal = str(error)
             raise
-        policy = copy.deepcopy(self._acting)
-        policy.load_state_dict(tensors)
-        self._acting = policy   # one reference swap: the control thread sees old or new, never half
+        spare = self._spare
+        with torch.no_grad():
+            for name, tensor in spare.state_dict().items():
+                tensor.copy_(tensors[name])
+        with self._act_lock:   # the control thread acts with the old weights or the new, never half
+            self._spare, self._acting = self._acting, spare
         self._version = header.policy_version
         self.counts["weights_taken"] += 1
         with self._cond:

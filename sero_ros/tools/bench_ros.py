@@ -169,6 +169,10 @@ class BenchRosOptions:
     learner: str = "local"
     """Where policy_node's learner runs: local (its thread) or remote (a learner_node process;
     the run then measures the local stack too, side by side: module docstring)."""
+    pin_learner: bool = False
+    """learner remote: learner_node alone on the last CPU, the stack's other nodes on the rest
+    (the learner as if on a machine of its own); the in-process loop and the local stack stay
+    unpinned."""
     log_dir: Path | None = None
     domain_id: int | None = None
     warmup_s: float = 2.0
@@ -430,9 +434,22 @@ def phase_label(phase: str, learner: str) -> str:
     return phase if learner == "local" else f"{phase}_{learner}"
 
 
-def phase_stack(label: str, arguments: dict[str, list[str]], domain_id: int, log_dir: Path) -> Stack:
+def learner_cpus(arguments: dict[str, list[str]]) -> dict[str, frozenset[int]]:
+    """``--pin-learner``: learner_node on the last CPU this process may use, every other node of
+    ``arguments`` on the others."""
+    available = sorted(os.sched_getaffinity(0))
+    if len(available) < 2:
+        raise BenchError(f"--pin-learner needs at least 2 CPUs, this process may use {available}")
+    control, learner = frozenset(available[:-1]), frozenset(available[-1:])
+    return {name: learner if name == "learner_node" else control for name in arguments}
+
+
+def phase_stack(label: str, arguments: dict[str, list[str]], domain_id: int, log_dir: Path,
+                pin_learner: bool = False) -> Stack:
     """The stack of one phase; its ROS logs in the bench's log directory too."""
-    return Stack(arguments, domain_id, log_dir, prefix=f"{label}_", environment={"ROS_LOG_DIR": str(log_dir / "ros_log")})
+    cpus = learner_cpus(arguments) if pin_learner and "learner_node" in arguments else None
+    return Stack(arguments, domain_id, log_dir, prefix=f"{label}_",
+                 environment={"ROS_LOG_DIR": str(log_dir / "ros_log")}, cpus=cpus)
 
 
 def bench_checkpoint(options: BenchRosOptions, log_dir: Path, say: Callable[[str], None]) -> tuple[Path, str]:
@@ -576,7 +593,7 @@ def _lockstep_phase(options: BenchRosOptions, learner: str, checkpoint: Path, gr
     say(f"phase (a), learner {learner}: lock-step stack starting")
     loop = _InProcessLoop(options, checkpoint)
     graph.forget()   # only this stack's diagnostics count
-    stack = phase_stack(label, arguments, graph.domain_id, log_dir)
+    stack = phase_stack(label, arguments, graph.domain_id, log_dir, options.pin_learner)
     try:
         if learner_values is not None:   # its learner up before the first state, so none waits for it
             graph.next_status(LEARNER_STATUS, stack.check, options.startup_timeout_s)
@@ -739,7 +756,7 @@ def _latency_phase(options: BenchRosOptions, learner: str, checkpoint: Path, sav
     say(f"phase (b), learner {learner}: real-time stack at {rate_hz:g} Hz starting"
         + (" (resuming the learner of phase (a))" if resume else ""))
     graph.forget()   # only this stack's diagnostics count
-    stack = phase_stack(label, arguments, graph.domain_id, log_dir)
+    stack = phase_stack(label, arguments, graph.domain_id, log_dir, options.pin_learner)
     try:
         wait_for_learning(graph, stack, options.startup_timeout_s)
         graph.spin_for(options.warmup_s)
@@ -810,6 +827,8 @@ def bench_ros(options: BenchRosOptions) -> dict:
         raise ValueError(f"inprocess_updates must be matched or setting, got {options.inprocess_updates!r}")
     if options.learner not in LEARNER_PLACES:
         raise ValueError(f"learner must be one of {', '.join(LEARNER_PLACES)}, got {options.learner!r}")
+    if options.pin_learner and options.learner != "remote":
+        raise ValueError("pin_learner pins learner_node: it needs learner remote")
     get_task(options.task)  # an unknown task fails here, before anything starts
     log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="sero_bench_ros_")).resolve()
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -829,7 +848,7 @@ def _bench(options: BenchRosOptions, log_dir: Path, say: Callable[[str], None]) 
                     "control_rate_hz": round(1.0 / get_task(options.task).spec.dt, 3),
                     "seconds_per_phase": options.seconds, "torch_threads": options.torch_threads,
                     "batch_size": options.batch_size, "learning_starts": options.learning_starts,
-                    "mc_samples": options.mc_samples,
+                    "mc_samples": options.mc_samples, "pin_learner": options.pin_learner,
                     "cpu_count": os.cpu_count(), "load_average_1m": round(os.getloadavg()[0], 2)}
     # The run's placement first, then (remote) the local stack beside it, phase by phase, so
     # that the two of a phase run minutes apart at most.
@@ -882,7 +901,7 @@ def run_cli(args) -> int:
                               torch_threads=args.threads or 1, updates_per_step=args.updates_per_step,
                               inprocess_updates=args.inprocess_updates, sync_updates=not args.no_sync_updates,
                               phases=("lockstep", "latency") if args.phase == "both" else (args.phase,),
-                              learner=args.learner,
+                              learner=args.learner, pin_learner=args.pin_learner,
                               log_dir=args.log_dir, domain_id=args.domain_id, progress=say)
     try:
         result = bench_ros(options)

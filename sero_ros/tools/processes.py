@@ -77,12 +77,12 @@ class NodeProcess:
     stdout and stderr go to ``log_path`` (a pipe could fill up and block the node), else to a
     temporary file that ``close()`` removes. ``own_session``: a Ctrl-C in the terminal then
     reaches only the tool, which stops its nodes in order. ``environment``: variables added to
-    this process's.
+    this process's. ``cpus``: the CPUs it (and every thread it starts) may run on (Linux).
     """
 
     def __init__(self, module: str, ros_arguments: list[str], domain_id: int, *, log_path: Path | None = None,
                  arguments: tuple[str, ...] = (), own_session: bool = False,
-                 environment: dict[str, str] | None = None) -> None:
+                 environment: dict[str, str] | None = None, cpus: frozenset[int] | None = None) -> None:
         self.module = module
         self._temporary_log = log_path is None
         if log_path is None:
@@ -94,7 +94,8 @@ class NodeProcess:
         with open(self.log_path, "ab") as log:
             self.process = subprocess.Popen([sys.executable, "-m", module, *arguments, "--ros-args", *ros_arguments],
                                             stdout=log, stderr=subprocess.STDOUT, env=env,
-                                            start_new_session=own_session)
+                                            start_new_session=own_session,
+                                            preexec_fn=None if cpus is None else lambda: os.sched_setaffinity(0, cpus))
 
     @property
     def pid(self) -> int:
@@ -163,11 +164,12 @@ class Stack:
     remote``), policy_node.
 
     ``arguments``: each node's ``--ros-args`` (by node name; ValueError for a name
-    NODE_MODULES lacks); logs ``<log_dir>/<prefix><node>.log``.
+    NODE_MODULES lacks); logs ``<log_dir>/<prefix><node>.log``; ``cpus``: CPUs by node name
+    (NodeProcess's), for the nodes it names.
     """
 
     def __init__(self, arguments: dict[str, list[str]], domain_id: int, log_dir: Path, prefix: str = "",
-                 environment: dict[str, str] | None = None):
+                 environment: dict[str, str] | None = None, cpus: dict[str, frozenset[int]] | None = None):
         unknown = sorted(set(arguments) - set(NODE_MODULES))
         if unknown:
             raise ValueError(f"no stack node {', '.join(map(repr, unknown))} (known: {', '.join(NODE_MODULES)})")
@@ -179,7 +181,7 @@ class Stack:
                     continue
                 self.nodes[name] = NodeProcess(module, arguments[name], domain_id,
                                                log_path=Path(log_dir) / f"{prefix}{name}.log", own_session=True,
-                                               environment=environment)
+                                               environment=environment, cpus=(cpus or {}).get(name))
         except BaseException:
             self.stop()
             raise
