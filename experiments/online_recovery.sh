@@ -23,8 +23,9 @@ case "${1:?which run: lockstep, lockstep-min5000, offline, realtime-1, realtime-
       --checkpoint checkpoints/half_cheetah.safetensors --out runs/online/half_cheetah-sero-oc-seed0-offline \
       --threads 1 --no-progress --save-every 10000 > runs/online/half_cheetah-sero-oc-seed0-offline.log 2>&1 & ;;
   realtime-[124])
+    # 72000 steps: one hour of the robot's time at 20 Hz.
     updates="${1#realtime-}"
-    nohup .venv/bin/sero demo --until-recovered --real-time --updates-per-step "$updates" --max-steps 500000 \
+    nohup .venv/bin/sero demo --until-recovered --real-time --updates-per-step "$updates" --max-steps 72000 \
       --out "runs/online/half_cheetah-realtime-u$updates-seed0" --json \
       > "runs/online/half_cheetah-realtime-u$updates-seed0.log" 2>&1 & ;;
   *) echo "unknown run: $1" >&2; exit 2 ;;
