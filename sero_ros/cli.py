@@ -138,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--recovered", action="store_true",
                       help="the shipped retrained policy (checkpoints/<task>_retrained.safetensors) with "
                            "retraining off: it turns the flipped robot over by itself")
+    demo.add_argument("--learner", choices=LEARNER_PLACES, default="local",
+                      help="where the learning runs: local (policy_node's thread) or remote (a learner_node process "
+                           "beside the stack, over DDS)")
     demo.add_argument("--out", type=Path, default=None,
                       help="log directory (default runs/demo-<task>-<time>, runs/recovery-<task>-<time>)")
     recovery = demo.add_argument_group(
@@ -343,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
                                             max_steps=args.max_steps, random_steps=args.random_steps,
                                             updates_per_step=args.updates_per_step, real_time=args.real_time,
                                             min_retraining_steps=args.min_retraining_steps,
-                                            seed=args.seed, json=args.json))
+                                            seed=args.seed, learner=args.learner, json=args.json))
             except DemoError as error:
                 print(f"sero: error: {error}", file=sys.stderr)
                 return 2

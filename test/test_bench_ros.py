@@ -11,9 +11,9 @@ import torch
 
 from ros_helpers import free_domain_id
 import sero_ros.tools.bench_ros as bench_ros_module
-from sero_ros.nodes.parameters import LEARNER_NODE, by_name
+from sero_ros.nodes.parameters import LEARNER_NODE, by_name, with_learner
 from sero_ros.tools.bench_ros import (BenchError, BenchRosOptions, bench_ros, control_periods, learner_cpus,
-                                      learner_params, stack_arguments, with_learner)
+                                      learner_params, stack_arguments)
 from sero_ros.tools.processes import Stack
 from sero_ros.cli import build_parser
 from sero_ros.offline import RunOptions, train

@@ -10,17 +10,20 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from sero_ros.core.agent import Agent
 from sero_ros.runtime.episode_log import read_episode_log
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import get_task
 
 
-def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, ros) -> None:
+@pytest.mark.parametrize("learner", ["local", "remote"])
+def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, ros, learner: str) -> None:
     assert shipped_checkpoint("half_cheetah").is_file()
     env = dict(os.environ, ROS_DOMAIN_ID=str(ros.domain_id))
     result = subprocess.run([sys.executable, "-m", "sero_ros.cli", "demo", "--duration", "15",
-                             "--push-after", "3", "--out", str(tmp_path)],
+                             "--push-after", "3", "--out", str(tmp_path), "--learner", learner],
                             env=env, capture_output=True, text=True, timeout=180)
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
@@ -32,8 +35,10 @@ def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, r
     assert "still retraining after" in output and "--recovered" in output, output   # what to try next
     assert "Traceback" not in output
     assert (tmp_path / "policy.safetensors").is_file()
-    for node in ("sim_bridge", "ood_monitor_node", "policy_node"):
+    for node in ("sim_bridge", "ood_monitor_node", "policy_node") + (("learner_node",) if learner == "remote" else ()):
         assert (tmp_path / f"{node}.log").is_file()
+    # remote: the learning state is learner_node's, saved beside the policy's checkpoint
+    assert (tmp_path / "learner.safetensors").is_file() == (learner == "remote")
 
 
 def test_recovered_demo_turns_the_flipped_robot_over_without_learning(tmp_path: Path, ros) -> None:

@@ -266,6 +266,16 @@ def node_arguments(node: str, values: dict[str, object]) -> list[str]:
     return parameter_arguments(values)
 
 
+def with_learner(learner: str, policy: dict[str, object], **own) -> tuple[dict, dict | None]:
+    """policy_node's values for a ``learner`` placement, and learner_node's (None for local).
+    remote: learner_node gets every one of ``policy``'s values its table shares by name (the
+    learner's settings), then ``own`` (e.g. its save_path), for a tool that starts both."""
+    if learner == "local":
+        return policy, None
+    table = by_name(LEARNER_NODE)
+    return {**policy, "learner": "remote"}, {**{k: v for k, v in policy.items() if k in table}, **own}
+
+
 def defaults(parameters: tuple[ParameterSpec, ...], spec: TaskSpec) -> dict[str, Value]:
     """Every parameter's default for the robot of ``spec`` (what a node with no overrides has)."""
     return {parameter.name: parameter.default_for(spec) for parameter in parameters}

@@ -108,7 +108,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sero_ros.nodes.parameters import LEARNER_NODE, POLICY_NODE, by_name, node_arguments
+from sero_ros.nodes.parameters import POLICY_NODE, by_name, node_arguments, with_learner
 from sero_ros.resources import LEARNER_PLACES, params_file, shipped_checkpoint
 from sero_ros.tasks import get_task
 from sero_ros.tools.graph import GraphProbe, quiet_domain_probe
@@ -293,17 +293,6 @@ def learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
             "replay_capacity": options.replay_capacity, "publish_every_updates": options.publish_every,
             "learner_nice": _POLICY["learner_nice"].default,
             "torch_threads": options.torch_threads, "diagnostics_period_s": 0.2}
-
-
-def with_learner(learner: str, policy: dict, **own) -> tuple[dict, dict | None]:
-    """policy_node's values for a ``learner`` placement, and learner_node's (None for local).
-    remote: learner_node gets every learner setting among ``policy`` (learner_params and the
-    phase's own, the same values: its table shares their names), then ``own`` (its save_path,
-    resume)."""
-    if learner == "local":
-        return policy, None
-    table = by_name(LEARNER_NODE)
-    return {**policy, "learner": "remote"}, {**{k: v for k, v in policy.items() if k in table}, **own}
 
 
 def stack_arguments(task: str, sim: dict, monitor: dict, policy: dict,

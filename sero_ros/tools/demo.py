@@ -81,6 +81,9 @@ class DemoOptions:
     real_time: bool = False
     """``until_recovered``: the simulator at the robot's rate (``lockstep: false``) instead of lock-step."""
     seed: int = 0
+    learner: str = "local"
+    """Where policy_node's learner runs: local (its thread) or remote (a learner_node process
+    beside the stack, saving to ``learner.safetensors`` in the run directory)."""
     json: bool = False
     """``until_recovered``: print the summary as JSON (the last line of the output)."""
 
@@ -419,7 +422,7 @@ def _cpu_model() -> str:
 
 # --- the demo ----------------------------------------------------------------------------
 def run_demo(options: DemoOptions) -> int:
-    from sero_ros.nodes.parameters import node_arguments
+    from sero_ros.nodes.parameters import node_arguments, with_learner
 
     checkpoint = (options.checkpoint or shipped_checkpoint(options.task)).resolve()
     header = read_header(checkpoint)  # fails early, with the reason, on a bad checkpoint
@@ -445,7 +448,10 @@ def run_demo(options: DemoOptions) -> int:
                       sync_updates=not options.real_time)
         sim.update(lockstep=not options.real_time, seed=options.seed)
     common = ["--params-file", str(params)]
+    policy, learner = with_learner(options.learner, policy, save_path=out_dir / "learner.safetensors")
     parameters = {"sim_bridge": sim, "ood_monitor_node": {"checkpoint": checkpoint}, "policy_node": policy}
+    if learner is not None:
+        parameters["learner_node"] = learner
     arguments = {node: common + node_arguments(node, {"task": options.task, **values})
                  for node, values in parameters.items()}
     status = _Status(domain_id, options.task, keep_s=KEEP_STATES_S if options.until_recovered else 0.0)
