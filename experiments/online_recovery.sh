@@ -3,14 +3,14 @@
 # the study's retraining start, seed 0; and the offline run it is compared with (same loop
 # settings: SeRO+OC as policy_node's shipped criterion, lambda 3, c 0.5, epsilon 0.4,
 # 10k random steps, 1 update per step). Each command runs in the background and logs to runs/online/.
-#   bash experiments/online_recovery.sh lockstep|lockstep-min5000|offline|realtime-1|realtime-2|realtime-4 [SEED]
+#   bash experiments/online_recovery.sh lockstep|lockstep-min5000|offline|realtime-1|realtime-2|realtime-4|hopper-lockstep [SEED]
 # lockstep-min5000: retraining lasts at least 5000 steps before going back to task mode.
 # SEED (default 0) is the runs' seed; a seed other than 0 is in the run's name.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mkdir -p runs/online
 seed="${2:-0}"
-case "${1:?which run: lockstep, lockstep-min5000, offline, realtime-1, realtime-2 or realtime-4}" in
+case "${1:?which run: lockstep, lockstep-min5000, offline, realtime-1, realtime-2, realtime-4 or hopper-lockstep}" in
   lockstep)
     nohup .venv/bin/sero demo --until-recovered --max-steps 500000 --out runs/online/half_cheetah-lockstep-seed0 \
       --json > runs/online/half_cheetah-lockstep-seed0.log 2>&1 & ;;
@@ -28,5 +28,11 @@ case "${1:?which run: lockstep, lockstep-min5000, offline, realtime-1, realtime-
     nohup .venv/bin/sero demo --until-recovered --real-time --updates-per-step "$updates" --max-steps 72000 \
       --out "runs/online/half_cheetah-realtime-u$updates-seed0" --json \
       > "runs/online/half_cheetah-realtime-u$updates-seed0.log" 2>&1 & ;;
+  hopper-lockstep)
+    # Hopper, the shipped 300k policy: offline SeRO with the study's start recovered it at 205k
+    # (docs/RESULTS.md, "The retraining start"); the same loop over ROS, at most 300k steps.
+    run="runs/online/hopper-lockstep-seed$seed"
+    nohup .venv/bin/sero demo --task hopper --until-recovered --max-steps 300000 --seed "$seed" \
+      --out "$run" --json > "$run.log" 2>&1 & ;;
   *) echo "unknown run: $1" >&2; exit 2 ;;
 esac

@@ -283,3 +283,11 @@ def test_a_setting_changed_here_warns_that_the_learner_node_decides() -> None:
     remote.set_config(aux_coef=0.25)
     assert remote.agent.learner.config.aux_coef == 0.25
     assert len(warnings) == 1 and "aux_coef" in warnings[0] and "learner_node" in warnings[0]
+
+
+def test_updates_per_step_changed_here_warns_that_the_learner_node_decides() -> None:
+    warnings: list[str] = []
+    remote, _ = make_remote(warn=warnings.append)
+    remote.updates_per_step = 4.0
+    assert remote.updates_per_step == 4.0
+    assert len(warnings) == 1 and "updates_per_step" in warnings[0] and "learner_node" in warnings[0]

@@ -38,9 +38,8 @@ class RemoteLearner:
         """Holds pi_org and sigma_max (d^u stays local) and a mirror of the learner's settings and count."""
         self._send = send
         self.silence_s = silence_s
-        self.updates_per_step = updates_per_step
-        """The remote learner's own parameter decides; kept so that run-time changes apply somewhere visible."""
         self._warn = warn
+        self._updates_per_step = updates_per_step
         # Two copies: new weights go into the spare, then one swap under _act_lock makes it the
         # acting one. A step acting meanwhile holds the lock, so the copy written next (the old
         # acting one) is never in use: no deep copy per publication (it cost the control
@@ -119,6 +118,17 @@ class RemoteLearner:
         with self._cond:
             self._enabled = enabled
             self._cond.notify_all()
+
+    @property
+    def updates_per_step(self) -> float:
+        """This node's setting; the learning follows learner_node's own ``updates_per_step``."""
+        return self._updates_per_step
+
+    @updates_per_step.setter
+    def updates_per_step(self, value: float) -> None:
+        self._updates_per_step = value
+        self._warn("learner: remote: updates_per_step changed here only; set learner_node's to change the "
+                   "learning")
 
     def set_config(self, **changes) -> None:
         self.agent.learner.set_config(**changes)
