@@ -240,7 +240,8 @@ class RecoveryLoop:
             "epsilon": self.settings.own_criterion_epsilon, "nonfinite_distances": self.estimator.nonfinite_distances,
             "retraining_enabled": self.settings.retraining_enabled, "auto_armed": self.auto_armed,
             "criterion": self.settings.criterion, "aux_coef": config.aux_coef, "upc_coef": config.upc_coef,
-            "episode_steps": self.episode_steps, "episode_return": round(self.episode_return, 3),
+            "total_steps": self.total_steps, "episode_steps": self.episode_steps,
+            "episode_return": round(self.episode_return, 3),
             "last_episode_return": round(self.last_episode_return, 3), **self.counts,
             "saving": stats.saving, "last_error": stats.error or "",
         }

@@ -655,10 +655,13 @@ class _Crash(Exception):
 def _recovery_line(elapsed: float, status: _Status, recovery: Recovery, records: list[EpisodeRecord]) -> str:
     p = status.policy
     last = records[-1].episode_return if records else math.nan
+    steps = recovery.steps_since_push
+    if recovery.push_total_steps is not None and "total_steps" in p:   # live, between two episodes' rows
+        steps = max(steps, int(p["total_steps"]) - recovery.push_total_steps)
     reached = ("back in task" if recovery.steps_to_task is not None else
                "got up" if recovery.steps_to_in_distribution is not None else
                "detected" if recovery.steps_to_detect is not None else "pushed")
-    return (f"t={elapsed:6.0f}s  steps after flip={recovery.steps_since_push:>8}  mode={status.mode:<10} "
+    return (f"t={elapsed:6.0f}s  steps after flip={steps:>8}  mode={status.mode:<10} "
             f"d^u={status.uncertainty:5.3f}  last episode return={last:8.1f}  "
             f"updates/s={float(p.get('updates_per_s', 'nan')):6.1f}  ({reached})")
 
