@@ -6,6 +6,8 @@
 # Per robot: SeRO seed 0 for 1M steps (the study's retraining length), SeRO seeds 1-2 and
 # SAC-zero seeds 0-2 for 200k, SeRO+OC and SAC-env seed 0 for 200k; on Hopper also SeRO with
 # the trained learner kept (--keep-learner-state: the start before the protocol fix).
+# Order: a 1M training run and a grid run side by side (two at a time), so that grids begin as
+# soon as their policy lands while the last 1M policies train (session 10's order).
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
 # (replacing the 300k-policy runs there); the ablation and the checks live under runs/check/.
 defaults:
@@ -19,10 +21,9 @@ runs:
   - {task: hopper, method: sero, seed: 0, steps: 500000, checkpoint: checkpoints/hopper.safetensors,
      out: runs/check/hopper-sero-seed0}
   - {task: walker2d, method: sac, seed: 0, steps: 1000000}
-  - {task: ant, method: sac, seed: 0, steps: 1000000}
-  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # hopper: the grid from its 1M policy
   - {task: hopper, method: sero, seed: 0, steps: 1000000, checkpoint: runs/hopper-sac-seed0/final.safetensors}
+  - {task: ant, method: sac, seed: 0, steps: 1000000}   # the next 1M policy, between Hopper's grid runs
   - {task: hopper, method: sero, seed: 1, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sero, seed: 2, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
@@ -32,6 +33,7 @@ runs:
   - {task: hopper, method: sac-env, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors, out: runs/check/hopper-sero-kept-seed0,
      options: {save_every: 10000, keep_learner_state: true}}
+  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # walker2d: the grid from its 1M policy
   - {task: walker2d, method: sero, seed: 0, steps: 1000000, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: walker2d, method: sero, seed: 1, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
