@@ -181,6 +181,9 @@ def test_service_brings_it_back_to_task(ros, stack) -> None:
     # re-arm states and rise again (the designed re-arm), which would race the check.
     assert set_parameter(ros, POLICY, "retraining_enabled", False).successful
     try:
+        # Retraining for sure: on a busy machine the test before may end with the policy back
+        # in task mode by its criterion, and then asking for task mode switches nothing.
+        assert ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True)).message == "retraining"
         switches = int(policy_diagnostics(stack)["switches"])
         mode_count = len(stack["mode"])
         response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
