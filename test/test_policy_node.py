@@ -184,7 +184,7 @@ def test_service_brings_it_back_to_task(ros, stack) -> None:
         # Retraining for sure: on a busy machine the test before may end with the policy back
         # in task mode by its criterion, and then asking for task mode switches nothing.
         assert ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True)).message == "retraining"
-        switches = int(policy_diagnostics(stack)["switches"])
+        switches = int(policy_diagnostics(stack, lambda v: v["mode"] == "retraining")["switches"])
         mode_count = len(stack["mode"])
         response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
         assert response.success and response.message == "task"
