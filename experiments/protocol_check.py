@@ -1,6 +1,7 @@
 """The first check of the retraining start: HopperOOD from the shipped 300k policy with the
 study's start (fresh learner, 10k random steps: runs/check/, experiments/protocol.yaml)
-beside the committed runs that kept the trained learner (docs/results/retrain_hopper_*).
+beside the committed runs that kept the trained learner (docs/results/hopper_300k/retrain_hopper_*,
+with that policy's eval JSON).
 
 Copies each check run's progress.csv to docs/results/protocol_check/, draws
 docs/media/protocol_check_hopper.png (return, alpha, critic loss, Q at the spawn) and prints
@@ -24,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "docs" / "results"
 METHODS = ("sero", "sac-zero")
 STARTS = {"fresh (the study's)": RESULTS / "protocol_check" / "hopper_{method}_fresh_seed0.csv",
-          "kept (before the fix)": RESULTS / "retrain_hopper_{method}_seed0.csv"}
+          "kept (before the fix)": RESULTS / "hopper_300k" / "retrain_hopper_{method}_seed0.csv"}
 
 
 def rows(path: Path) -> list[dict]:
@@ -48,7 +49,7 @@ def main() -> None:
         run = ROOT / "runs" / "check" / f"hopper-{method}-seed0" / "progress.csv"
         if run.exists():
             shutil.copyfile(run, str(STARTS["fresh (the study's)"]).format(method=method))
-    normal = json.loads((RESULTS / "eval_hopper.json").read_text())["normal"]["mean"]
+    normal = json.loads((RESULTS / "hopper_300k" / "eval_hopper.json").read_text())["normal"]["mean"]
     figure, axes = plt.subplots(2, 2, figsize=(11, 7))
     table = ["| method | start | steps so far | first eval > 10 % of Normal | first eval >= 90 % of Normal | "
              "best return | last return | alpha at 50k / last | critic loss median, 20-60k | Q at the spawn, last |",
