@@ -93,10 +93,11 @@ def test_retraining_summary_numbers_and_reach_step(docs: Path) -> None:
     assert summary.best_mean == pytest.approx((900 + 950 + 200) / 3)
     # 90% of the eval JSON's Normal return 1000 is 900: seed 0 at 15k, seed 1 at 10k, seed 2 never
     assert summary.reach == (15000, 10000, None)
+    assert summary.back == (10000, 5000, 5000)  # 10 % of 1000
     table = report.retraining_table(results)
-    assert "| HalfCheetah | SeRO | 0, 1, 2 | 10k–15k | 633 (200 to 900) | 683 | 900 | 15k / 10k / not reached |" in table
+    assert "| HalfCheetah | SeRO | 0, 1, 2 | 10k–15k | 633 (200 to 900) | 683 | 10k / 5k / 5k | 900 | 15k / 10k / not reached |" in table
     assert "Normal return of the trained policy: HalfCheetah 1000 (results/eval_half_cheetah.json, 20 episodes)." in table
-    assert "| HalfCheetah | SAC-zero | 0 | 10k | 0.0 | 0.0 | 900 | not reached |" in table
+    assert "| HalfCheetah | SAC-zero | 0 | 10k | 0.0 | 0.0 | not reached | 900 | not reached |" in table
     assert table.index("SeRO |") < table.index("SAC-zero |")
 
 
@@ -104,7 +105,7 @@ def test_reach_falls_back_to_the_training_curve_without_eval_json(docs: Path) ->
     (docs / "results" / "eval_half_cheetah.json").unlink()
     results = report.load_results(docs / "results")
     assert report.reference_return(results, "half_cheetah")[0] == 950.0  # last training evaluation
-    assert "| HalfCheetah | SeRO | 0, 1, 2 | 10k–15k | 633 (200 to 900) | 683 | 855 | 15k / 10k / not reached |" \
+    assert "| HalfCheetah | SeRO | 0, 1, 2 | 10k–15k | 633 (200 to 900) | 683 | 10k / 5k / 5k | 855 | 15k / 10k / not reached |" \
         in report.retraining_table(results)
 
 
@@ -320,3 +321,66 @@ def test_online_recovery_table_beside_the_offline_run_of_the_same_settings(docs:
     (results / "online_recovery_half_cheetah.json").write_text(json.dumps(summary))
     with pytest.raises(report.ReportError, match="offline run .*missing.csv does not exist"):
         report.online_recovery_table(report.load_results(results))
+
+
+def _grid(results: Path, task: str, curves: dict[str, list[list[float]]]) -> None:
+    """Retraining runs of ``task``: per method, one list of returns per seed, evaluated every 5k."""
+    for method, seeds in curves.items():
+        for seed, returns in enumerate(seeds):
+            write_csv(results / f"retrain_{task}_{method}_seed{seed}.csv",
+                      [(5000 * (i + 1), r) for i, r in enumerate(returns)])
+
+
+def test_findings_judged_on_a_common_horizon(docs: Path) -> None:
+    """The study's four findings on hand-made curves (Normal 1000: 10 % is 100, 90 % is 900,
+    evaluations every 5k, judged within 20k)."""
+    results = docs / "results"
+    for old in results.glob("retrain_*.csv"):
+        old.unlink()
+    _grid(results, "half_cheetah", {
+        "sac-env": [[0, 0, 50, 0]],                                  # never at 100: stuck
+        "sac-zero": [[0, 0, 0, 0], [0, 200, 800, 850]],              # back, never at 900: fails
+        "sero": [[0, 500, 900, 950], [0, 0, 950, 990], [0, 0, 0, 0]],  # 900 at 15k, 15k, never
+        "sero-oc": [[0, 100, 400, 920, 990]],                         # 900 at 20k: inside 15k..never
+    })
+    found = {f.claim: f for f in report.findings(report.load_results(results), "half_cheetah", min_steps=20000)}
+    stuck = found["SAC-env stays stuck (never back in distribution)"]
+    assert stuck.verdict == "reproduced" and stuck.evidence.startswith("1 of 1 seeds never at 10% within 20k")
+    fails = found["SAC-zero fails to recover"]
+    assert fails.verdict == "reproduced" and "2 of 2 seeds never at 90% within 20k" in fails.evidence
+    sero = found["SeRO recovers and restores the training return"]
+    assert sero.verdict == "reproduced" and "2 of 3 seeds at 90% within 20k (first at it: 15k / 15k / never)" in sero.evidence
+    # SeRO+OC ran 25k but is judged within SeRO's 20k, where it reached 900 at 20k
+    oc = found["SeRO+OC matches SeRO"]
+    assert oc.verdict == "reproduced" and "SeRO+OC 20k" in oc.evidence
+
+    # A SAC-env seed that came back, a SAC-zero seed that recovered, SeRO on one seed of
+    # three (15k), and SeRO+OC at 10k: faster than SeRO's range (15k to never)
+    _grid(results, "half_cheetah", {"sac-env": [[0, 150, 0, 0]], "sac-zero": [[0, 0, 0, 0], [0, 900, 950, 950]],
+                                    "sero": [[0, 0, 0, 0], [0, 0, 950, 990], [0, 0, 0, 0]],
+                                    "sero-oc": [[0, 950, 950, 950]]})
+    found = {f.claim: f for f in report.findings(report.load_results(results), "half_cheetah", min_steps=20000)}
+    assert [f.verdict for f in found.values()] == ["not reproduced"] * 4
+    assert "(inside SeRO's seed range: no)" in found["SeRO+OC matches SeRO"].evidence
+    # neither recovers: nothing to match
+    _grid(results, "half_cheetah", {"sero": [[0, 0, 0, 0]] * 3, "sero-oc": [[0, 0, 0, 0]]})
+    found = {f.claim: f for f in report.findings(report.load_results(results), "half_cheetah", min_steps=20000)}
+    assert found["SeRO+OC matches SeRO"].verdict == "not shown: neither recovered"
+
+
+def test_findings_open_until_the_runs_are_long_enough_and_slower_elsewhere(docs: Path) -> None:
+    results = docs / "results"
+    _grid(results, "hopper", {"sero": [[0, 950, 950, 950], [0, 0, 950, 950]],   # 90 % at 10k and 15k
+                              "sac-zero": [[0, 0, 0, 950], [0, 0, 950, 950]]})  # at 20k and 15k
+    write_eval(results / "eval_hopper.json")
+    loaded = report.load_results(results)
+    found = {f.claim: f for f in report.findings(loaded, "hopper", min_steps=20000)}
+    slower = found["SAC-zero recovers slower than SeRO"]
+    # medians over two seeds: SAC-zero (15k + 20k) / 2, SeRO (10k + 15k) / 2
+    assert slower.verdict == "reproduced" and "SAC-zero 17.5k" in slower.evidence and "SeRO 12.5k" in slower.evidence
+    assert found["SAC-env stays stuck (never back in distribution)"].verdict == "open: no SAC-env run yet"
+    assert found["SeRO+OC matches SeRO"].verdict == "open: no SeRO+OC run yet"
+    # with the grid's horizon (200k) these 20k runs are too short to judge
+    table = report.findings_table(loaded)
+    assert "| Hopper | SeRO recovers and restores the training return | shortest run at 20k | open: runs shorter than 200k |" in table
+    assert table.index("| HalfCheetah |") < table.index("| Hopper |")

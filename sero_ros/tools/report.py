@@ -47,9 +47,14 @@ METHOD_TITLES = {"sero": "SeRO", "sero-oc": "SeRO+OC", "sac-zero": "SAC-zero", "
 REACH_FRACTION = 0.9
 """A retraining run has recovered once its evaluation return reaches this share of the
 trained policy's Normal-task return."""
+BACK_FRACTION = 0.1
+"""A retraining run has come back (the robot in-distribution and scoring: the OOD task pays
+nothing out of distribution) once its evaluation return reaches this share of it."""
+FINDING_STEPS = 200_000
+"""The grid's retraining length: the study's findings are judged on runs at least this long."""
 
 BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "retraining-figures",
-          "retrained-table", "detection-table", "online-recovery-table")
+          "findings-table", "retrained-table", "detection-table", "online-recovery-table")
 REQUIRED_COLUMNS = ("step", "eval_return_mean")
 
 _TRAIN_NAME = re.compile(r"train_(?P<task>[a-z0-9_]+?)_seed(?P<seed>\d+)\.csv")
@@ -345,6 +350,8 @@ class RetrainSummary:
     reach: tuple[int | None, ...] | None
     """Per seed, the first step at REACH_FRACTION of the reference return (None: not reached);
     None when there is no reference return."""
+    back: tuple[int | None, ...] | None
+    """Per seed, the first step at BACK_FRACTION of it, likewise."""
 
 
 def retrain_summary(results: Results, task: str, method: str) -> RetrainSummary:
@@ -353,11 +360,107 @@ def retrain_summary(results: Results, task: str, method: str) -> RetrainSummary:
     curves = [runs[s] for s in seeds]
     finals = [c.returns[-1] for c in curves]
     reference = reference_return(results, task)
-    reach = None
+    reach = back = None
     if reference is not None:
         reach = tuple(first_reach(c, REACH_FRACTION * reference[0]) for c in curves)
+        back = tuple(first_reach(c, BACK_FRACTION * reference[0]) for c in curves)
     return RetrainSummary(task, method, seeds, tuple(c.last_step for c in curves), sum(finals) / len(finals),
-                          min(finals), max(finals), sum(max(c.returns) for c in curves) / len(curves), reach)
+                          min(finals), max(finals), sum(max(c.returns) for c in curves) / len(curves), reach, back)
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One of the study's retraining findings on one robot, judged on our runs."""
+
+    task: str
+    claim: str
+    evidence: str
+    verdict: str
+    """``reproduced``, ``not reproduced``, or ``open: <why>`` (runs missing or too short)."""
+
+
+def _reach_within(curve: Curve, threshold: float, horizon: int) -> int | None:
+    step = first_reach(curve, threshold)
+    return step if step is not None and step <= horizon else None
+
+
+def findings(results: Results, task: str, min_steps: int = FINDING_STEPS) -> list[Finding]:
+    """The study's four retraining findings (docs/METHOD.md, "What the study reported") on
+    one robot's runs. Runs are compared within a common horizon: the shortest of the runs a
+    finding looks at, which must be at least ``min_steps``; a step a run did not reach
+    within it counts as never."""
+    runs = results.retrain.get(task, {})
+    reference = reference_return(results, task)
+    claims = {
+        "sac-env": "SAC-env stays stuck (never back in distribution)",
+        "sac-zero": ("SAC-zero fails to recover" if task == "half_cheetah" else "SAC-zero recovers slower than SeRO"),
+        "sero": "SeRO recovers and restores the training return",
+        "sero-oc": "SeRO+OC matches SeRO",
+    }
+    needs = {"sac-env": ("sac-env",), "sac-zero": ("sac-zero",) if task == "half_cheetah" else ("sac-zero", "sero"),
+             "sero": ("sero",), "sero-oc": ("sero-oc", "sero")}
+    out = []
+    for key, claim in claims.items():
+        missing = [METHOD_TITLES[m] for m in needs[key] if m not in runs]
+        if reference is None:
+            out.append(Finding(task, claim, "", "open: no Normal return to compare with"))
+            continue
+        if missing:
+            out.append(Finding(task, claim, "", f"open: no {' or '.join(missing)} run yet"))
+            continue
+        curves = {m: [runs[m][s] for s in sorted(runs[m])] for m in needs[key]}
+        horizon = min(c.last_step for cs in curves.values() for c in cs)
+        if horizon < min_steps:
+            out.append(Finding(task, claim, f"shortest run at {kilo(horizon)}",
+                               f"open: runs shorter than {kilo(min_steps)}"))
+            continue
+        reach = {m: [_reach_within(c, REACH_FRACTION * reference[0], horizon) for c in cs] for m, cs in curves.items()}
+        back = {m: [_reach_within(c, BACK_FRACTION * reference[0], horizon) for c in cs] for m, cs in curves.items()}
+        steps = lambda values: " / ".join("never" if s is None else kilo(s) for s in values)  # noqa: E731
+        within = f"within {kilo(horizon)}"
+        if key == "sac-env":
+            stuck = sum(s is None for s in back["sac-env"])
+            evidence = (f"{stuck} of {len(back['sac-env'])} seeds never at {BACK_FRACTION:.0%} {within} "
+                        f"(first at it: {steps(back['sac-env'])})")
+            verdict = stuck == len(back["sac-env"])
+        elif key == "sac-zero" and task == "half_cheetah":
+            failed = sum(s is None for s in reach["sac-zero"])
+            evidence = (f"{failed} of {len(reach['sac-zero'])} seeds never at {REACH_FRACTION:.0%} {within} "
+                        f"(first at it: {steps(reach['sac-zero'])})")
+            verdict = failed == len(reach["sac-zero"])
+        elif key == "sac-zero":
+            sac_zero, sero = _median_steps(reach["sac-zero"]), _median_steps(reach["sero"])
+            evidence = (f"median step to {REACH_FRACTION:.0%} {within}: SAC-zero {_steps_or_never(sac_zero)} "
+                        f"({steps(reach['sac-zero'])}), SeRO {_steps_or_never(sero)} ({steps(reach['sero'])})")
+            verdict = sero < sac_zero
+        elif key == "sero":
+            recovered = sum(s is not None for s in reach["sero"])
+            seeds = len(reach["sero"])
+            evidence = f"{recovered} of {seeds} seeds at {REACH_FRACTION:.0%} {within} (first at it: {steps(reach['sero'])})"
+            verdict = recovered >= 2 and 2 * recovered > seeds
+        else:
+            sero = [math.inf if s is None else s for s in reach["sero"]]
+            oc = [math.inf if s is None else s for s in reach["sero-oc"]]
+            inside = all(min(sero) <= s <= max(sero) for s in oc)
+            evidence = (f"step to {REACH_FRACTION:.0%} {within}: SeRO+OC {steps(reach['sero-oc'])}, "
+                        f"SeRO {steps(reach['sero'])} (inside SeRO's seed range: {'yes' if inside else 'no'})")
+            if all(math.isinf(s) for s in sero + oc):
+                out.append(Finding(task, claim, evidence, "not shown: neither recovered"))
+                continue
+            verdict = inside
+        out.append(Finding(task, claim, evidence, "reproduced" if verdict else "not reproduced"))
+    return out
+
+
+def _median_steps(values: list[int | None]) -> float:
+    """The median step, a seed that never got there counting as infinitely late."""
+    ordered = sorted(math.inf if v is None else v for v in values)
+    middle = len(ordered) // 2
+    return ordered[middle] if len(ordered) % 2 else (ordered[middle - 1] + ordered[middle]) / 2
+
+
+def _steps_or_never(value: float) -> str:
+    return "never" if math.isinf(value) else kilo(int(value))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -517,6 +620,15 @@ def retrained_table(results: Results) -> str:
     return _table(["robot", "policy", "Normal", "OOD", "OOD, raw r^e"], rows)
 
 
+def findings_table(results: Results) -> str:
+    """Per robot with retraining runs, the study's four findings and whether ours reproduce them."""
+    rows = [[_title(f.task), f.claim, f.evidence, f.verdict]
+            for task in _task_order(results.retrain) for f in findings(results, task)]
+    if not rows:
+        return "No retraining runs in the results yet."
+    return _table(["robot", "the study's finding", "our runs", "verdict"], rows)
+
+
 def retraining_table(results: Results) -> str:
     rows = []
     for task in _task_order(results.retrain):
@@ -527,18 +639,18 @@ def retraining_table(results: Results) -> str:
             final = _ret(summary.final_mean)
             if n > 1:
                 final += f" ({_ret(summary.final_low)} to {_ret(summary.final_high)})"
-            if summary.reach is None:
-                reach = "no Normal return"
-            else:
-                reach = " / ".join(kilo(s) if s is not None else "not reached" for s in summary.reach)
+            per_seed = lambda values: (  # noqa: E731
+                "no Normal return" if values is None else
+                " / ".join(kilo(s) if s is not None else "not reached" for s in values))
             target = f"{_ret(REACH_FRACTION * reference[0])}" if reference else "–"
             rows.append([_title(task), METHOD_TITLES.get(method, method),
                          ", ".join(str(s) for s in summary.seeds), _span(summary.last_steps), final,
-                         _ret(summary.best_mean), target, reach])
+                         _ret(summary.best_mean), per_seed(summary.back), target, per_seed(summary.reach)])
     if not rows:
         return "No retraining runs in the results yet."
     table = _table(["robot", "method", "seeds", "steps so far", "last evaluation (mean; min to max over seeds)",
-                    "best evaluation (mean over seeds of each seed's best)", f"{REACH_FRACTION:.0%} of Normal",
+                    "best evaluation (mean over seeds of each seed's best)",
+                    f"first step at {BACK_FRACTION:.0%} of Normal (per seed)", f"{REACH_FRACTION:.0%} of Normal",
                     "first step at it (per seed)"], rows)
     sources = []
     for task in _task_order(results.retrain):
@@ -735,6 +847,7 @@ def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> lis
         "table1": table1(results),
         "retraining-table": retraining_table(results),
         "retraining-figures": _figure_block("retraining", drawn["retraining"], results, media_link),
+        "findings-table": findings_table(results),
         "retrained-table": retrained_table(results),
         "detection-table": detection_table(results),
         "online-recovery-table": online_recovery_table(results),
