@@ -29,8 +29,9 @@ case "${1:?which run: lockstep, lockstep-min5000, offline, realtime-1, realtime-
       --out "runs/online/half_cheetah-realtime-u$updates-seed0" --json \
       > "runs/online/half_cheetah-realtime-u$updates-seed0.log" 2>&1 & ;;
   hopper-lockstep)
-    # Hopper, the shipped 300k policy: offline SeRO with the study's start recovered it at 205k
-    # (docs/RESULTS.md, "The retraining start"); the same loop over ROS, at most 300k steps.
+    # Hopper, the shipped policy (1M steps since session 11; the first run, on the 300k policy,
+    # is runs/online/hopper-lockstep-seed0-300k): the loop of the grid's offline SeRO+OC run of
+    # the same seed (experiments/grid.yaml, runs/hopper-sero-oc-seed0), over ROS, at most 300k steps.
     run="runs/online/hopper-lockstep-seed$seed"
     nohup .venv/bin/sero demo --task hopper --until-recovered --max-steps 300000 --seed "$seed" \
       --out "$run" --json > "$run.log" 2>&1 & ;;

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -161,8 +162,9 @@ def test_report_rewrites_only_the_blocks_and_is_idempotent(docs: Path) -> None:
     assert any(n.startswith("rewrote") for n in notes)
     media = docs / "media"
     names = sorted(p.name for p in media.iterdir())
-    assert names == ["retrain_half_cheetah.csv", "retrain_half_cheetah.png", "train_half_cheetah.csv",
-                     "train_half_cheetah.png"]
+    assert names == ["retrain_half_cheetah.csv", "retrain_half_cheetah.png", "retrain_half_cheetah_learner.csv",
+                     "retrain_half_cheetah_learner.png", "train_half_cheetah.csv", "train_half_cheetah.png"]
+    assert "![HalfCheetah learner](media/retrain_half_cheetah_learner.png)" in text
     for png in media.glob("*.png"):
         data = png.read_bytes()
         assert data.startswith(b"\x89PNG") and 5_000 < len(data) < 150_000
@@ -384,3 +386,22 @@ def test_findings_open_until_the_runs_are_long_enough_and_slower_elsewhere(docs:
     table = report.findings_table(loaded)
     assert "| Hopper | SeRO recovers and restores the training return | shortest run at 20k | open: runs shorter than 200k |" in table
     assert table.index("| HalfCheetah |") < table.index("| Hopper |")
+
+
+def test_learner_columns_beside_the_returns(tmp_path: Path) -> None:
+    """alpha, critic loss, Q at the spawn and the share of OOD states with d^u < 1 as logged;
+    empty cells (nan) are left out of the mean over seeds."""
+    header = "step,eval_return_mean,alpha,critic_loss,q_at_spawn,ood_share_below_1\n"
+    (tmp_path / "a.csv").write_text(header + "5000,0,0.5,10,-3,0.0\n10000,1,0.25,,-2,0.5\n")
+    (tmp_path / "b.csv").write_text(header + "5000,0,0.3,20,-1,\n10000,1,0.35,4,0,0.25\n")
+    curves = [report.read_curve(tmp_path / n) for n in ("a.csv", "b.csv")]
+    assert curves[0].learner["alpha"] == (0.5, 0.25) and math.isnan(curves[0].learner["critic_loss"][1])
+    loss = report.aggregate_learner(curves, "critic_loss")
+    assert [(p.step, p.seeds, p.mean) for p in loss] == [(5000, 2, 15.0), (10000, 1, 4.0)]
+    share = report.aggregate_learner(curves, "ood_share_below_1")
+    assert [(p.step, p.seeds, p.low, p.high) for p in share] == [(5000, 1, 0.0, 0.0), (10000, 2, 0.25, 0.5)]
+    assert report.aggregate_learner([report.read_curve(write_csv(tmp_path / "c.csv", [(5000, 1.0)]))],
+                                    "q_at_spawn") == []  # not a column of that file
+    (tmp_path / "d.csv").write_text(header + "5000,0,0.5,lots,-3,0.0\n")
+    with pytest.raises(ReportError, match="d.csv, line 2: critic_loss 'lots' is not a number"):
+        report.read_curve(tmp_path / "d.csv")

@@ -56,6 +56,9 @@ FINDING_STEPS = 200_000
 BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "retraining-figures",
           "findings-table", "retrained-table", "detection-table", "online-recovery-table")
 REQUIRED_COLUMNS = ("step", "eval_return_mean")
+LEARNER_COLUMNS = {"alpha": "alpha", "critic_loss": "critic loss", "q_at_spawn": "Q at the OOD spawn",
+                   "ood_share_below_1": "share of OOD states with d^u < 1"}
+"""What a retraining run logs beside its returns, drawn per robot under its return curves."""
 
 _TRAIN_NAME = re.compile(r"train_(?P<task>[a-z0-9_]+?)_seed(?P<seed>\d+)\.csv")
 _RETRAIN_NAME = re.compile(r"retrain_(?P<task>[a-z0-9_]+?)_(?P<method>[a-z0-9-]+)_seed(?P<seed>\d+)\.csv")
@@ -83,6 +86,8 @@ class Curve:
     steps: tuple[int, ...]
     returns: tuple[float, ...]
     episodes: int | None = None
+    learner: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    """LEARNER_COLUMNS the file has, one value per step (nan where a row left it empty)."""
 
     @property
     def last_step(self) -> int:
@@ -158,6 +163,8 @@ def read_curve(path: Path) -> Curve:
         raise ReportError(f"{path}: header lacks column(s) {', '.join(missing)} "
                           f"(has {', '.join(rows.fieldnames)})")
     by_step: dict[int, float] = {}
+    learner_by_step: dict[int, dict[str, float]] = {}
+    columns = [name for name in LEARNER_COLUMNS if name in rows.fieldnames]
     episodes = None
     for row in rows:
         line = rows.line_num
@@ -175,6 +182,12 @@ def read_curve(path: Path) -> Curve:
         if not math.isfinite(value) or step < 0:
             raise ReportError(f"{path}, line {line}: step {step} / eval_return_mean {value} out of range")
         by_step[step] = value
+        learner_by_step[step] = {}
+        for name in columns:
+            try:
+                learner_by_step[step][name] = float(row[name] or "nan")
+            except ValueError:
+                raise ReportError(f"{path}, line {line}: {name} {row[name]!r} is not a number") from None
         if row.get("episodes"):
             try:
                 episodes = int(row["episodes"])
@@ -184,7 +197,8 @@ def read_curve(path: Path) -> Curve:
     if not by_step:
         raise ReportError(f"{path}: no evaluation rows")
     steps = tuple(sorted(by_step))
-    return Curve(path, steps, tuple(by_step[s] for s in steps), episodes)
+    learner = {name: tuple(learner_by_step[s][name] for s in steps) for name in columns}
+    return Curve(path, steps, tuple(by_step[s] for s in steps), episodes, learner)
 
 
 def read_eval(path: Path) -> EvalResult:
@@ -315,6 +329,17 @@ def aggregate(curves: list[Curve]) -> list[Point]:
     for step in steps:
         values = [table[step] for table in lookup if step in table]
         points.append(Point(step, len(values), sum(values) / len(values), min(values), max(values)))
+    return points
+
+
+def aggregate_learner(curves: list[Curve], column: str) -> list[Point]:
+    """Mean, min and max of a LEARNER_COLUMNS column over the runs with a finite value at each step."""
+    lookup = [dict(zip(c.steps, c.learner[column])) for c in curves if column in c.learner]
+    points = []
+    for step in sorted({s for table in lookup for s in table}):
+        values = [table[step] for table in lookup if math.isfinite(table.get(step, math.nan))]
+        if values:
+            points.append(Point(step, len(values), sum(values) / len(values), min(values), max(values)))
     return points
 
 
@@ -712,6 +737,28 @@ def _figure(title: str, xlabel: str, series: list[tuple[str, str, list[Point]]],
         return _png(figure)
 
 
+def _learner_figure(title: str, series: dict[str, list[tuple[str, str, list[Point]]]]) -> bytes:
+    """One panel per LEARNER_COLUMNS column: per method, the mean over seeds with its band."""
+    with matplotlib.rc_context(_RC):
+        figure = Figure(figsize=(9.0, 5.6), layout="constrained")
+        panels = figure.subplots(2, 2).ravel()
+        for axes, (column, label) in zip(panels, LEARNER_COLUMNS.items()):
+            for name, color, points in series[column]:
+                _draw(axes, points, color, name)
+            if not series[column]:
+                axes.text(0.5, 0.5, "not logged by these runs", ha="center", va="center", transform=axes.transAxes)
+            if column in ("alpha", "critic_loss") and any(p.low > 0 for _, _, ps in series[column] for p in ps):
+                axes.set_yscale("log")
+            axes.set_title(label)
+            axes.set_xlabel("retraining steps (thousands)")
+            axes.set_xlim(left=0)
+            axes.grid(alpha=0.3)
+        handles, labels = panels[0].get_legend_handles_labels()
+        figure.legend(handles, labels, loc="outside right upper", frameon=False)
+        figure.suptitle(title)
+        return _png(figure)
+
+
 def _curve_csv(rows: list[tuple[str, Point]]) -> bytes:
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
@@ -734,7 +781,7 @@ def _write_if_changed(path: Path, data: bytes) -> bool:
 def figures(results: Results, media: Path) -> dict[str, list[tuple[str, Path, Path]]]:
     """Writes the PNGs (and the plotted numbers as CSV beside them) into ``media``.
     Returns, per phase, (task, png, csv) of every figure; the paths are relative to ``media``."""
-    out: dict[str, list[tuple[str, Path, Path]]] = {"training": [], "retraining": []}
+    out: dict[str, list[tuple[str, Path, Path]]] = {"training": [], "retraining": [], "learner": []}
     for task in _task_order(results.train):
         points = aggregate([results.train[task][s] for s in sorted(results.train[task])])
         png = _figure(f"{_title(task)}: training phase (Normal task)", "training steps (thousands)",
@@ -750,6 +797,17 @@ def figures(results: Results, media: Path) -> dict[str, list[tuple[str, Path, Pa
         png = _figure(f"{_title(task)}OOD: retraining (reward of OOD states zeroed)", "retraining steps (thousands)",
                       series, _eval_reference(results, task))
         out["retraining"].append((task, *_save(media, f"retrain_{task}", png, rows)))
+        learner, rows = {column: [] for column in LEARNER_COLUMNS}, []
+        for method in _method_order(results.retrain[task]):
+            runs = results.retrain[task][method]
+            for column in LEARNER_COLUMNS:
+                points = aggregate_learner([runs[s] for s in sorted(runs)], column)
+                if points:
+                    learner[column].append((METHOD_TITLES.get(method, method), _COLORS.get(method, "C9"), points))
+                    rows += [(f"{method}:{column}", p) for p in points]
+        if rows:
+            png = _learner_figure(f"{_title(task)}OOD: the learner during retraining", learner)
+            out["learner"].append((task, *_save(media, f"retrain_{task}_learner", png, rows)))
     return out
 
 
@@ -764,7 +822,7 @@ def _save(media: Path, stem: str, png: bytes, rows: list[tuple[str, Point]]) -> 
     return Path(f"{stem}.png"), Path(f"{stem}.csv")
 
 
-def _figure_block(phase: str, entries, results: Results, media_link: str) -> str:
+def _figure_block(phase: str, entries, results: Results, media_link: str, learner=()) -> str:
     if not entries:
         return f"No {phase} runs in the results yet."
     parts = []
@@ -782,6 +840,13 @@ def _figure_block(phase: str, entries, results: Results, media_link: str) -> str
                         f"(`{_rel_name(results.evals[task].path)}`)")
         parts.append(f"![{_title(task)} {phase}]({media_link}/{png})\n\n{caption}. "
                      f"Plotted numbers: `{media_link}/{data}`.")
+        for learner_task, learner_png, learner_data in learner:
+            if learner_task == task:
+                parts.append(f"![{_title(task)} learner]({media_link}/{learner_png})\n\n{_title(task)}: what the "
+                             "learner logged at each evaluation (alpha, critic loss, Q of the OOD spawn state, "
+                             "share of the evaluation's OOD states with d^u < 1); line: mean over the seeds with "
+                             "a value at that step, band: min–max. Plotted numbers: "
+                             f"`{media_link}/{learner_data}`.")
     return "\n\n".join(parts)
 
 
@@ -846,7 +911,7 @@ def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> lis
         "training-figures": _figure_block("training", drawn["training"], results, media_link),
         "table1": table1(results),
         "retraining-table": retraining_table(results),
-        "retraining-figures": _figure_block("retraining", drawn["retraining"], results, media_link),
+        "retraining-figures": _figure_block("retraining", drawn["retraining"], results, media_link, drawn["learner"]),
         "findings-table": findings_table(results),
         "retrained-table": retrained_table(results),
         "detection-table": detection_table(results),
@@ -854,7 +919,7 @@ def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> lis
     }
     new_text, missing = rewrite_blocks(text, blocks, str(doc))
     changed = _write_if_changed(doc, new_text.encode())
-    notes = [f"{len(drawn['training']) + len(drawn['retraining'])} figures in {media}",
+    notes = [f"{sum(len(entries) for entries in drawn.values())} figures in {media}",
              f"{'rewrote' if changed else 'unchanged'} {doc}"]
     notes += [f"note: {doc} has no <!-- report:{name} --> block; not written" for name in missing]
     return notes
