@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"sero: error: {error}", file=sys.stderr)
                 return 2
         elif args.command == "sweep":
-            from sero_ros.sweep import SpecError, load_spec, run_sweep
+            from sero_ros.sweep import SpecError, load_spec, progress_line, run_sweep
 
             try:
                 runs = load_spec(args.spec, args.runs_dir)
@@ -362,7 +362,8 @@ def main(argv: list[str] | None = None) -> int:
                 for run in runs:
                     state = "finished" if run.finished else "to run"
                     after = f" after {', '.join(run.needs)}" if run.needs else ""
-                    print(f"{run.name}: {state}{after}: sero {' '.join(run.argv)}")
+                    where = f" ({progress_line(run)})" if state == "to run" and progress_line(run) else ""
+                    print(f"{run.name}: {state}{after}{where}: sero {' '.join(run.argv)}")
                 return 0
             outcome = run_sweep(runs, args.max_parallel, args.address, args.report_every, args.nice)
             for name, result in outcome.items():

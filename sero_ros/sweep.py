@@ -269,7 +269,7 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
             if time.monotonic() - last_report >= report_every_s:
                 last_report = time.monotonic()
                 for run in running.values():
-                    say(f"sweep: {run.name}: {_progress_line(run)}")
+                    say(f"sweep: {run.name}: {progress_line(run) or f'step 0 of {run.steps}'}")
     except KeyboardInterrupt:
         say(f"sweep: stopping {len(running)} run(s); each writes its resume file (up to {STOP_TIMEOUT_S:.0f} s)")
         ray.get(stop_flag.set.remote())
@@ -278,7 +278,7 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
                 code = ray.get(ref, timeout=STOP_TIMEOUT_S + 10 * POLL_S)
             except Exception as error:  # noqa: BLE001 - report each run, whatever became of it
                 code = f"no exit code: {type(error).__name__}"
-            outcome[run.name] = (f"stopped at {_progress_line(run)} (exit {code}); the same command "
+            outcome[run.name] = (f"stopped at {progress_line(run) or f'step 0 of {run.steps}'} (exit {code}); the same command "
                                  "continues it")
             say(f"sweep: {run.name}: {outcome[run.name]}")
     finally:
@@ -289,8 +289,9 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
     return outcome
 
 
-def _progress_line(run: Run) -> str:
+def progress_line(run: Run) -> str:
+    """Where a run stands by its progress log ('' when it has logged nothing yet)."""
     row = last_progress(run.out)
     if row is None:
-        return f"step 0 of {run.steps}"
+        return ""
     return f"step {row['step']} of {run.steps}, last evaluation {float(row['eval_return_mean']):.1f}"

@@ -90,6 +90,23 @@ runs:
     assert (tmp_path / "runs" / "hopper-sero-seed0" / FINAL_FILE).stat().st_mtime_ns == stamp
 
 
+def test_a_dry_run_lists_each_run_where_it_stands_and_starts_nothing(tmp_path: Path, capsys) -> None:
+    spec = _spec(tmp_path, f"""\
+runs:
+  - {{task: hopper, method: sac, steps: 200}}
+  - {{task: hopper, method: sero, steps: 100, checkpoint: {tmp_path}/runs/hopper-sac-seed0/final.safetensors}}
+""")
+    train = tmp_path / "runs" / "hopper-sac-seed0"
+    train.mkdir(parents=True)
+    (train / "progress.csv").write_text("step,eval_return_mean,wall_s\n100,12.5,2.0\n")
+    assert cli.main(["sweep", str(spec), "--runs-dir", str(tmp_path / "runs"), "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"{train}: to run (step 100 of 200, last evaluation 12.5): sero train --task hopper")
+    assert lines[1].startswith(f"{tmp_path / 'runs' / 'hopper-sero-seed0'}: to run after {train}: sero retrain")
+    assert sorted(p.name for p in train.iterdir()) == ["progress.csv"]
+    assert not (tmp_path / "runs" / "hopper-sero-seed0").exists()
+
+
 def test_a_finished_run_asked_for_more_steps_is_not_finished(tmp_path: Path) -> None:
     from sero_ros.sweep import Run
 
