@@ -162,6 +162,10 @@ def build_parser() -> argparse.ArgumentParser:
                           help="the simulator at the robot's rate (lockstep false) instead of lock-step")
     recovery.add_argument("--seed", type=_node_seed, default=0, help="seed of the nodes (spawn noise, learner)")
     recovery.add_argument("--json", action="store_true", help="print the summary as JSON (the last line)")
+    recovery.add_argument("--resume", action="store_true",
+                          help="continue the cut-off run in --out (the command that started it, plus --resume; "
+                               "--max-steps may grow): the policy comes back from its saved learner and replay, "
+                               "retraining from the OOD spawn")
 
     sweep = commands.add_parser("sweep", help="a grid of train/retrain runs from a YAML SPEC, as Ray tasks "
                                               "(finished runs skipped, cut-off runs resumed)")
@@ -337,6 +341,8 @@ def main(argv: list[str] | None = None) -> int:
                                                    ("--no-retraining", args.no_retraining)) if given]
             if args.until_recovered and short_only:
                 parser.error(f"--until-recovered flips the robot and retrains: {short_only[0]} does not go with it")
+            if args.resume and not (args.until_recovered and args.out):
+                parser.error("--resume continues an --until-recovered run: give --until-recovered and its --out")
             checkpoint = shipped_checkpoint(args.task, retrained=True) if args.recovered else args.checkpoint
             try:
                 return run_demo(DemoOptions(task=args.task, checkpoint=checkpoint, duration_s=args.duration,
@@ -346,7 +352,8 @@ def main(argv: list[str] | None = None) -> int:
                                             max_steps=args.max_steps, random_steps=args.random_steps,
                                             updates_per_step=args.updates_per_step, real_time=args.real_time,
                                             min_retraining_steps=args.min_retraining_steps,
-                                            seed=args.seed, learner=args.learner, json=args.json))
+                                            seed=args.seed, learner=args.learner, json=args.json,
+                                            resume=args.resume))
             except DemoError as error:
                 print(f"sero: error: {error}", file=sys.stderr)
                 return 2

@@ -120,3 +120,26 @@ def test_until_recovered_stopped_with_ctrl_c_leaves_a_checkpoint_and_a_summary(t
     agent, header = Agent.load(saved, "half_cheetah", spec.obs_size, spec.action_size)
     assert header.updates > 0 and agent.policy_org is not None
     assert "Traceback" not in output
+
+    # Continued with the command that started it: only --max-steps may change.
+    resumed = _demo(["--random-steps", "0", "--resume", "--seed", "3"], tmp_path, ros)
+    output, _ = resumed.communicate(timeout=60)
+    assert resumed.returncode == 2 and "has seed 0, this command 3" in output, output
+    rows_before = len(read_episode_log(tmp_path / "episodes.csv"))
+    limit = summary["steps_since_push"] + 1500
+    resumed = _demo(["--random-steps", "0", "--resume", "--max-steps", str(limit), "--json"], tmp_path, ros)
+    output, _ = resumed.communicate(timeout=240)
+    assert resumed.returncode == 3, output   # max steps reached, not recovered
+    assert f"continuing the run in {tmp_path} from {summary['steps_since_push']} steps after the flip" in output
+    continued = json.loads(output.strip().splitlines()[-1])
+    assert continued["outcome"] == f"max steps ({limit}) reached" and continued["steps_since_push"] >= limit
+    assert [r["at_row"] for r in continued["resumes"]] == [rows_before]
+    assert continued["steps_to_detect"] == summary["steps_to_detect"]          # the run's own milestones
+    assert continued["push_stamp_s"] == summary["push_stamp_s"] and continued["wall_s"] > summary["wall_s"]
+    assert continued["settings"] == {**summary["settings"], "max_steps": limit}
+    rows = read_episode_log(tmp_path / "episodes.csv")
+    assert rows[rows_before].start_mode == "retraining"   # back from the OOD spawn, retraining
+    assert "resumed:" in (tmp_path / "policy_node.log").read_text()   # from its own save, replay and all
+    _, header_after = Agent.load(saved, "half_cheetah", spec.obs_size, spec.action_size)
+    assert header_after.updates > header.updates
+    assert "Traceback" not in output

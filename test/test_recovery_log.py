@@ -2,6 +2,7 @@
 --until-recovered` reads from it (demo.measure_recovery), on hand-made episodes."""
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from sero_ros.runtime.episode_log import FIELDS, EpisodeLog, EpisodeRecord, read_episode_log
-from sero_ros.tools.demo import DemoError, Push, measure_recovery, parse_push_reply
+from sero_ros.tools.demo import DemoError, Push, Resume, measure_recovery, parse_push_reply, previous_run, stitched
 
 DT = 0.05
 NAN = math.nan
@@ -119,3 +120,58 @@ def test_the_push_reply_gives_its_stamp_or_a_clear_error() -> None:
         == pytest.approx(12.344)
     with pytest.raises(DemoError, match="did not push: /sim/push_ood is not available"):
         parse_push_reply("/sim/push_ood is not available")
+
+
+def test_a_continued_run_is_stitched_into_one_and_measured_across_the_resume() -> None:
+    """A run cut off after its first retraining episode and continued: the new node counts its
+    steps and its simulator the stamps from 0 again, 500 s of wall time went by in between."""
+    before = [NORMAL, PUSHED,
+              record(3, "retraining", "retraining", "truncated", 1000, 0.0, 2012, 100.75, wall_time=20.0)]
+    after = [record(1, "retraining", "task", "truncated", 1000, 5000.0, 1000, 50.0, first_in=300,
+                    switch_to_task=500, wall_time=530.0),
+             record(2, "task", "task", "truncated", 1000, 8550.0, 2000, 100.05, first_in=0, wall_time=540.0)]
+    runs = stitched(before + after, [Resume(at_row=3, gap_s=500.0)], DT)
+    assert runs[:3] == before
+    # steps and stamps go on from the row before (the first episode one dt after it); wall time leaves out the gap
+    assert [r.total_steps for r in runs[3:]] == [3012, 4012]
+    assert [r.stamp_s for r in runs[3:]] == pytest.approx([100.75 + DT + 50.0, 100.75 + DT + 100.05])
+    assert [r.wall_time for r in runs[3:]] == pytest.approx([30.0, 40.0])
+    assert runs[3].switch_to_task_wall_time == pytest.approx(30.0) and math.isnan(runs[4].switch_to_task_wall_time)
+    result = measure_recovery(runs, PUSH, DT, normal_return=9000.0)
+    # what the same run without the cut gives (test_milestones_count_control_steps_from_the_flip)
+    assert result.steps_to_in_distribution == 2012 + 300 - 1007 and result.steps_to_task == 2012 + 500 - 1007
+    assert result.recovered and result.steps_to_recovered == 4012 - 1007
+    assert result.wall_s_to_task == pytest.approx(19.0)
+    assert stitched(before, [Resume(at_row=3, gap_s=9.0)], DT) == before   # resumed, no row of its own yet
+
+
+def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
+    settings = {"checkpoint": "checkpoints/half_cheetah.safetensors", "random_steps": 10000,
+                "min_retraining_steps": 0, "updates_per_step": 1.0, "seed": 0, "lockstep": True,
+                "learner": "local", "max_steps": 1000, "task_return_floor": 900.0}
+    summary = {"task": "half_cheetah", "recovered": False, "steps_since_push": 5000, "push_stamp_s": 8.0,
+               "push_wall_time": 1.0, "settings": settings}
+    with pytest.raises(DemoError, match="summary.json does not exist: no run to continue there"):
+        previous_run(tmp_path, settings, 9000, "half_cheetah")
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    with pytest.raises(DemoError, match="policy.safetensors does not exist"):
+        previous_run(tmp_path, settings, 9000, "half_cheetah")
+    (tmp_path / "policy.safetensors").write_bytes(b"saved")
+    assert previous_run(tmp_path, {**settings, "max_steps": 9000}, 9000, "half_cheetah") == summary
+    with pytest.raises(DemoError, match="holds a run of 'half_cheetah', not 'hopper'"):
+        previous_run(tmp_path, settings, 9000, "hopper")
+    with pytest.raises(DemoError, match="has updates_per_step 1.0, this command 2.0"):
+        previous_run(tmp_path, {**settings, "updates_per_step": 2.0}, 9000, "half_cheetah")
+    with pytest.raises(DemoError, match="at 5000 steps after the flip, --max-steps is 5000"):
+        previous_run(tmp_path, settings, 5000, "half_cheetah")
+    # a run from before 'learner' was recorded ran the local learner
+    old = {**summary, "settings": {k: v for k, v in settings.items() if k != "learner"}}
+    (tmp_path / "summary.json").write_text(json.dumps(old))
+    assert previous_run(tmp_path, settings, 9000, "half_cheetah") == old
+    with pytest.raises(DemoError, match="has learner 'local', this command 'remote'"):
+        previous_run(tmp_path, {**settings, "learner": "remote"}, 9000, "half_cheetah")
+    for done, why in (({"recovered": True, "steps_to_recovered": 4000}, "recovered at 4000 steps"),
+                      ({"push_stamp_s": None}, "stopped before the flip")):
+        (tmp_path / "summary.json").write_text(json.dumps({**summary, **done}))
+        with pytest.raises(DemoError, match=why):
+            previous_run(tmp_path, settings, 9000, "half_cheetah")

@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
@@ -86,6 +86,8 @@ class DemoOptions:
     beside the stack, saving to ``learner.safetensors`` in the run directory)."""
     json: bool = False
     """``until_recovered``: print the summary as JSON (the last line of the output)."""
+    resume: bool = False
+    """``until_recovered``: continue the cut-off run in ``out_dir`` (``previous_run``)."""
 
 
 class _Status(GraphProbe):
@@ -318,6 +320,84 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
     return result
 
 
+@dataclass(frozen=True)
+class Resume:
+    """Where a cut-off run was continued (``sero demo --until-recovered --resume``)."""
+    at_row: int
+    """Rows of the episode log written before it."""
+    gap_s: float
+    """Wall time from the last of those rows to the continued run's start: not the run's time."""
+
+
+def stitched(records: list[EpisodeRecord], resumes: list[Resume], dt: float) -> list[EpisodeRecord]:
+    """The episode log of a run continued at ``resumes``, as one run. A continued policy node
+    counts its control steps from 0 again and its simulator its stamps, so from each resume on
+    both go on from the row before it (the first episode starting one ``dt`` after the last),
+    and the wall times leave out the gap."""
+    starts = {resume.at_row: resume for resume in resumes}
+    out: list[EpisodeRecord] = []
+    step_offset, stamp_offset, wall_offset = 0, 0.0, 0.0
+    for row, record in enumerate(records):
+        if row in starts and out:
+            before = out[-1]
+            step_offset = before.total_steps - (record.total_steps - record.steps)
+            stamp_offset = before.stamp_s + dt - (record.stamp_s - record.steps * dt)
+            wall_offset -= starts[row].gap_s
+        if not (step_offset or stamp_offset or wall_offset):
+            out.append(record)   # the run's first part, as it was logged
+            continue
+        out.append(replace(record, total_steps=record.total_steps + step_offset,
+                           stamp_s=record.stamp_s + stamp_offset, wall_time=record.wall_time + wall_offset,
+                           first_in_distribution_wall_time=record.first_in_distribution_wall_time + wall_offset,
+                           switch_to_task_wall_time=record.switch_to_task_wall_time + wall_offset))
+    return out
+
+
+RESUME_MUST_MATCH = ("checkpoint", "random_steps", "min_retraining_steps", "updates_per_step", "seed", "lockstep",
+                     "learner")
+"""A continued run is the same run: these settings of its summary must be the command's."""
+
+
+def previous_run(out_dir: Path, settings: dict, max_steps: int, task: str) -> dict:
+    """The summary of the cut-off run in ``out_dir`` to continue, checked against the
+    ``settings`` of this command (``_run_settings``): only ``max_steps`` may differ."""
+    path = out_dir / "summary.json"
+    if not path.is_file():
+        raise DemoError(f"--resume: {path} does not exist: no run to continue there (leave out --resume to start one)")
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise DemoError(f"--resume: cannot read {path}: {error}") from None
+    if summary.get("task") != task:
+        raise DemoError(f"--resume: {out_dir} holds a run of {summary.get('task')!r}, not {task!r}")
+    if summary.get("recovered"):
+        raise DemoError(f"--resume: the run in {out_dir} recovered at {summary.get('steps_to_recovered')} steps "
+                        "after the flip: nothing to continue")
+    if summary.get("push_stamp_s") is None or summary.get("push_wall_time") is None:
+        raise DemoError(f"--resume: the run in {out_dir} stopped before the flip: start it again without --resume")
+    if not (out_dir / "policy.safetensors").is_file():
+        raise DemoError(f"--resume: {out_dir / 'policy.safetensors'} does not exist: the policy's learning was "
+                        "not saved, nothing to continue from")
+    theirs = summary.get("settings", {})
+    for key in RESUME_MUST_MATCH:
+        value = theirs.get(key, "local" if key == "learner" else None)  # runs before 'learner' was recorded
+        same = (Path(value).resolve() == Path(settings[key]).resolve() if key == "checkpoint" and value
+                else value == settings[key])
+        if not same:
+            raise DemoError(f"--resume: the run in {out_dir} has {key} {value!r}, this command {settings[key]!r}: "
+                            "continue it with the command that started it")
+    if summary["steps_since_push"] >= max_steps:
+        raise DemoError(f"--resume: the run in {out_dir} is at {summary['steps_since_push']} steps after the flip, "
+                        f"--max-steps is {max_steps}: give a larger --max-steps")
+    return summary
+
+
+def continued_seed(seed: int, steps_since_push: int) -> int:
+    """The nodes' seed in a continued run: from the run's seed and where it stood, so the
+    continuation does not replay the random draws it started with."""
+    return (seed + steps_since_push) % 2**31
+
+
 def summary_dict(recovery: Recovery, task: str, wall_s: float, settings: dict) -> dict:
     keys = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "steps_to_recovered",
             "final_task_return",
@@ -439,14 +519,25 @@ def run_demo(options: DemoOptions) -> int:
         f"ROS_DOMAIN_ID={domain_id}, logs in {out_dir}")
     policy = {"checkpoint": checkpoint, "save_path": saved_policy, "retraining_enabled": options.retraining}
     sim = {"spawn": "normal", "lockstep": True}
+    cut_off_run = None
     if options.until_recovered:
-        if (out_dir / "episodes.csv").exists():
-            raise DemoError(f"{out_dir} already holds a run (episodes.csv); choose another --out")
+        seed = options.seed
+        if options.resume:
+            cut_off_run = previous_run(out_dir, _run_settings(options, checkpoint), options.max_steps, options.task)
+            # Back where a cut-off run always goes on: a retraining episode from the OOD spawn,
+            # the learner and its replay as saved (so no second random phase), the same floor.
+            seed = continued_seed(options.seed, cut_off_run["steps_since_push"])
+            policy.update(resume=True, initial_mode="retraining",
+                          task_return_floor=cut_off_run["settings"]["task_return_floor"])
+            sim["spawn"] = "ood"
+        elif (out_dir / "episodes.csv").exists():
+            raise DemoError(f"{out_dir} already holds a run (episodes.csv); choose another --out, or continue "
+                            "it with --resume")
         policy.update(episode_log=out_dir / "episodes.csv", random_steps=options.random_steps,
-                      updates_per_step=options.updates_per_step, seed=options.seed,
+                      updates_per_step=options.updates_per_step, seed=seed,
                       min_retraining_steps=options.min_retraining_steps,
                       sync_updates=not options.real_time)
-        sim.update(lockstep=not options.real_time, seed=options.seed)
+        sim.update(lockstep=not options.real_time, seed=seed)
     common = ["--params-file", str(params)]
     policy, learner = with_learner(options.learner, policy, save_path=out_dir / "learner.safetensors")
     parameters = {"sim_bridge": sim, "ood_monitor_node": {"checkpoint": checkpoint}, "policy_node": policy}
@@ -478,7 +569,7 @@ def run_demo(options: DemoOptions) -> int:
         return 130
     try:
         if options.until_recovered:
-            return _until_recovered(options, status, stack, out_dir, say, checkpoint)
+            return _until_recovered(options, status, stack, out_dir, say, checkpoint, cut_off_run)
         return _short_demo(options, status, stack, out_dir, say, saved_policy)
     finally:
         for signum, handler in previous.items():
@@ -541,61 +632,51 @@ def _short_demo(options: DemoOptions, status: _Status, stack: Stack, out_dir: Pa
     return 0 if not failed else 1
 
 
+def _run_settings(options: DemoOptions, checkpoint: Path) -> dict:
+    """What an ``until_recovered`` run is (its summary's ``settings``)."""
+    settings = {"checkpoint": _relative(checkpoint), "training_steps": read_header(checkpoint).training_steps,
+                "random_steps": options.random_steps, "min_retraining_steps": options.min_retraining_steps,
+                "updates_per_step": options.updates_per_step, "seed": options.seed,
+                "lockstep": not options.real_time, "learner": options.learner, "max_steps": options.max_steps,
+                "cpu": _cpu_model()}
+    if options.real_time:
+        settings["rate_hz"] = round(1.0 / get_task(options.task).spec.dt, 3)
+    return settings
+
+
 def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_dir: Path, say,
-                     checkpoint: Path) -> int:
+                     checkpoint: Path, previous: dict | None) -> int:
     spec = get_task(options.task).spec
     log_path = out_dir / "episodes.csv"
     started = time.monotonic()
     interactive = sys.stdout.isatty() and not options.json
-    settings = {"checkpoint": _relative(checkpoint), "training_steps": read_header(checkpoint).training_steps,
-                "random_steps": options.random_steps, "min_retraining_steps": options.min_retraining_steps,
-                "updates_per_step": options.updates_per_step, "seed": options.seed,
-                "lockstep": not options.real_time, "max_steps": options.max_steps, "cpu": _cpu_model()}
-    if options.real_time:
-        settings["rate_hz"] = round(1.0 / spec.dt, 3)
+    settings = _run_settings(options, checkpoint)
     push: Push | None = None
-    recovery: Recovery | None = None
-    records: list[EpisodeRecord] = []
+    resumes: list[Resume] = []
+    wall_before = 0.0
     outcome = "interrupted"
     last_print = 0.0
+    if previous is not None:
+        # A continued run: the flip and the Normal return are the run's; its wall time goes on.
+        push = Push(previous["push_stamp_s"], previous["push_wall_time"])
+        normal_return = previous["normal_return"]
+        settings = {**previous["settings"], "learner": options.learner, "max_steps": options.max_steps}
+        before = read_episode_log(log_path)
+        resumes = [Resume(**r) for r in previous.get("resumes", [])]
+        resumes.append(Resume(at_row=len(before), gap_s=round(time.time() - (before[-1].wall_time if before
+                                                                              else push.wall_time), 3)))
+        wall_before = previous["wall_s"]
+        say(f"sero demo: continuing the run in {out_dir} from {previous['steps_since_push']} steps after the flip "
+            f"(Normal return {normal_return:.1f}), retraining from the OOD spawn")
     try:
-        # 1. The Normal return: the first whole episode, the trained policy in task mode.
-        say("sero demo: a first Normal episode gives the return to recover ...")
-        while not records:
-            status.spin_for(0.05)
-            if crashed := stack.crashed():
-                raise _Crash(crashed)
-            records = read_episode_log(log_path)
-        first = records[0]
-        if not (first.whole_task_mode and first.end == "truncated"):
-            raise DemoError(f"the policy left task mode before the robot was flipped (episode 1 ended "
-                            f"{first.end} after {first.steps} steps): the decision rule fired on normal "
-                            f"running; see {out_dir}/policy_node.log")
-        normal_return = first.episode_return
-        # Flip once the next episode runs: a flip during the reset would be undone by it.
-        while not status.newest_stamp_s() >= first.stamp_s + 1.5 * spec.dt:
-            status.spin_for(0.05)
-            if crashed := stack.crashed():
-                raise _Crash(crashed)
-        # Upright is not yet back at the task: a whole task-mode episode below 90 % of this
-        # return sends the policy back to retraining (policy_node's task_return_floor).
-        floor = RECOVERED_SHARE * normal_return
-        refused = status.set_parameter("policy_node", "task_return_floor", floor)
-        if refused is not None:
-            raise DemoError(f"could not set policy_node's task_return_floor: {refused}")
-        say(f"sero demo: Normal return {normal_return:.1f} (task_return_floor {floor:.1f}); flipping the robot")
-        settings["task_return_floor"] = round(floor, 3)
-        # 2. The flip, at the start of the second episode.
-        asked = time.time()   # the flip comes between the request and its reply
-        reply = status.push_ood()
-        push = Push(parse_push_reply(reply), asked)
-        say(f"sero demo: {reply}")
+        if previous is None:
+            push, normal_return = _flip_after_a_normal_episode(status, stack, out_dir, log_path, spec, settings, say)
         # 3. Until recovered, or max_steps after the flip.
         while True:
             status.spin_for(0.25)
             if crashed := stack.crashed():
                 raise _Crash(crashed)
-            records = read_episode_log(log_path)
+            records = stitched(read_episode_log(log_path), resumes, spec.dt)
             recovery = measure_recovery(records, push, spec.dt, normal_return)
             if recovery.recovered:
                 outcome = "recovered"
@@ -604,7 +685,8 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
                 outcome = f"max steps ({options.max_steps}) reached"
                 break
             elapsed = time.monotonic() - started
-            line = _recovery_line(elapsed, status, recovery, records)
+            live_offset = records[resumes[-1].at_row - 1].total_steps if resumes and resumes[-1].at_row else 0
+            line = _recovery_line(elapsed, status, recovery, records, live_offset)
             if interactive:
                 say("\r" + line, end="")
             elif elapsed - last_print >= 10.0:
@@ -617,23 +699,28 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
         outcome = "crashed"
     if interactive:
         say()
-    wall_s = time.monotonic() - started
+    wall_s = wall_before + time.monotonic() - started
     failed = _stop_and_report(stack, say)
-    records = read_episode_log(log_path)
+    raw = read_episode_log(log_path)
     if push is None:
         say(f"sero demo: stopped before the flip ({outcome}); logs: {out_dir}")
         return 1
-    recovery = measure_recovery(records, push, spec.dt, records[0].episode_return)
+    records = stitched(raw, resumes, spec.dt)
+    recovery = measure_recovery(records, push, spec.dt, normal_return)
     summary = summary_dict(recovery, options.task, wall_s, settings)
     summary.update(outcome=outcome, push_stamp_s=push.stamp_s, push_wall_time=round(push.wall_time, 3))
+    if resumes:
+        summary["resumes"] = [asdict(resume) for resume in resumes]
     saved = out_dir / "policy.safetensors"
     # Nothing learned (no update yet): the policy is still the one the demo started from.
     summary["checkpoint"] = _relative(saved if saved.exists() else checkpoint)
     plot_episodes(records, recovery, out_dir / "episodes.png")
-    if recovery.getting_up is not None:
-        frames = render_states(options.task, _getting_up_states(status, recovery.getting_up, spec.dt),
-                               out_dir / "recovery.gif")
-        summary["gif_frames"] = frames
+    # The GIF is rendered from the states this segment of the run kept.
+    row = next((i for i, record in enumerate(records) if record is recovery.getting_up), None)
+    if row is not None and row >= (resumes[-1].at_row if resumes else 0):
+        frames = render_states(options.task, _getting_up_states(status, raw[row], spec.dt), out_dir / "recovery.gif")
+        if frames:
+            summary["gif_frames"] = frames
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     for line in summary_lines(summary):
         say(line)
@@ -646,18 +733,59 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
     return 0 if recovery.recovered or outcome == "interrupted" else 3
 
 
+def _flip_after_a_normal_episode(status: _Status, stack: Stack, out_dir: Path, log_path: Path, spec,
+                                 settings: dict, say) -> tuple[Push, float]:
+    """Steps 1 and 2 of a run: the Normal return of a first whole episode, then the flip at
+    the start of the next; the floor goes into ``settings``."""
+    records: list[EpisodeRecord] = []
+    # 1. The Normal return: the first whole episode, the trained policy in task mode.
+    say("sero demo: a first Normal episode gives the return to recover ...")
+    while not records:
+        status.spin_for(0.05)
+        if crashed := stack.crashed():
+            raise _Crash(crashed)
+        records = read_episode_log(log_path)
+    first = records[0]
+    if not (first.whole_task_mode and first.end == "truncated"):
+        raise DemoError(f"the policy left task mode before the robot was flipped (episode 1 ended "
+                        f"{first.end} after {first.steps} steps): the decision rule fired on normal "
+                        f"running; see {out_dir}/policy_node.log")
+    normal_return = first.episode_return
+    # Flip once the next episode runs: a flip during the reset would be undone by it.
+    while not status.newest_stamp_s() >= first.stamp_s + 1.5 * spec.dt:
+        status.spin_for(0.05)
+        if crashed := stack.crashed():
+            raise _Crash(crashed)
+    # Upright is not yet back at the task: a whole task-mode episode below 90 % of this
+    # return sends the policy back to retraining (policy_node's task_return_floor).
+    floor = RECOVERED_SHARE * normal_return
+    refused = status.set_parameter("policy_node", "task_return_floor", floor)
+    if refused is not None:
+        raise DemoError(f"could not set policy_node's task_return_floor: {refused}")
+    say(f"sero demo: Normal return {normal_return:.1f} (task_return_floor {floor:.1f}); flipping the robot")
+    settings["task_return_floor"] = round(floor, 3)
+    # 2. The flip, at the start of the second episode.
+    asked = time.time()   # the flip comes between the request and its reply
+    reply = status.push_ood()
+    push = Push(parse_push_reply(reply), asked)
+    say(f"sero demo: {reply}")
+    return push, normal_return
+
+
 class _Crash(Exception):
     def __init__(self, names: list[str]):
         super().__init__(", ".join(names))
         self.names = names
 
 
-def _recovery_line(elapsed: float, status: _Status, recovery: Recovery, records: list[EpisodeRecord]) -> str:
+def _recovery_line(elapsed: float, status: _Status, recovery: Recovery, records: list[EpisodeRecord],
+                   live_offset: int = 0) -> str:
+    """The live status; ``live_offset``: steps of the run before a resume (the node counts from 0)."""
     p = status.policy
     last = records[-1].episode_return if records else math.nan
     steps = recovery.steps_since_push
     if recovery.push_total_steps is not None and "total_steps" in p:   # live, between two episodes' rows
-        steps = max(steps, int(p["total_steps"]) - recovery.push_total_steps)
+        steps = max(steps, int(p["total_steps"]) + live_offset - recovery.push_total_steps)
     reached = ("back in task" if recovery.steps_to_task is not None else
                "got up" if recovery.steps_to_in_distribution is not None else
                "detected" if recovery.steps_to_detect is not None else "pushed")
