@@ -18,9 +18,10 @@ import argparse
 import json
 import re
 import shutil
+from dataclasses import asdict
 from pathlib import Path
 
-from sero_ros.tools.demo import Push, measure_recovery, plot_episodes, summary_dict
+from sero_ros.tools.demo import Push, Resume, measure_recovery, plot_episodes, stitched, summary_dict
 from sero_ros.runtime.episode_log import read_episode_log
 from sero_ros.tasks import get_task
 
@@ -32,8 +33,9 @@ def main() -> None:
     parser.add_argument("--offline", type=Path, default=None)
     args = parser.parse_args()
     old = json.loads((args.run / "summary.json").read_text())
-    records = read_episode_log(args.run / "episodes.csv")
     dt = get_task(old["task"]).spec.dt
+    resumes = [Resume(**r) for r in old.get("resumes", [])]   # a run continued with --resume
+    records = stitched(read_episode_log(args.run / "episodes.csv"), resumes, dt)
     stamp = old.get("push_stamp_s")
     if stamp is None:
         log = Path(f"{args.run}.log").read_text()
@@ -48,6 +50,8 @@ def main() -> None:
     summary = summary_dict(recovery, old["task"], old["wall_s"], old["settings"])
     summary.update(outcome=old["outcome"], push_stamp_s=stamp, push_wall_time=round(wall, 3),
                    checkpoint=old["checkpoint"])
+    if resumes:
+        summary["resumes"] = [asdict(resume) for resume in resumes]
     results = args.out.parent
     (results / "online").mkdir(parents=True, exist_ok=True)
     name = args.out.stem
