@@ -25,6 +25,8 @@ from sero_ros.tools.demo import DemoError, DemoOptions, _domain_id
     (["demo", "--duration", "0"], "--duration"),
     (["demo", "--duration", "nan"], "--duration"),
     (["demo", "--push-after", "-1"], "--push-after"),
+    (["demo", "--resume", "--out", "runs/x"], "--resume"),          # continues an --until-recovered run
+    (["demo", "--until-recovered", "--resume"], "--resume"),        # ... the one in --out
     (["bench", "ros", "--seconds", "0"], "--seconds"),
     (["bench", "ros", "--updates-per-step", "0"], "--updates-per-step"),
     (["bench", "ros", "--domain-id", "233"], "--domain-id"),
