@@ -57,7 +57,8 @@ BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "r
           "findings-table", "retrained-table", "detection-table", "online-recovery-table")
 REQUIRED_COLUMNS = ("step", "eval_return_mean")
 LEARNER_COLUMNS = {"alpha": "alpha", "critic_loss": "critic loss", "q_at_spawn": "Q at the OOD spawn",
-                   "ood_share_below_1": "share of OOD states with d^u < 1"}
+                   "ood_share_below_1": "share of OOD states with d^u < 1",
+                   "ood_median_unclamped": "median d^u of OOD states, unclamped"}
 """What a retraining run logs beside its returns, drawn per robot under its return curves."""
 
 _TRAIN_NAME = re.compile(r"train_(?P<task>[a-z0-9_]+?)_seed(?P<seed>\d+)\.csv")
@@ -740,14 +741,17 @@ def _figure(title: str, xlabel: str, series: list[tuple[str, str, list[Point]]],
 def _learner_figure(title: str, series: dict[str, list[tuple[str, str, list[Point]]]]) -> bytes:
     """One panel per LEARNER_COLUMNS column: per method, the mean over seeds with its band."""
     with matplotlib.rc_context(_RC):
-        figure = Figure(figsize=(9.0, 5.6), layout="constrained")
-        panels = figure.subplots(2, 2).ravel()
+        figure = Figure(figsize=(11.0, 5.6), layout="constrained")
+        panels = figure.subplots(2, 3).ravel()
+        for unused in panels[len(LEARNER_COLUMNS):]:
+            unused.set_axis_off()
         for axes, (column, label) in zip(panels, LEARNER_COLUMNS.items()):
             for name, color, points in series[column]:
                 _draw(axes, points, color, name)
             if not series[column]:
                 axes.text(0.5, 0.5, "not logged by these runs", ha="center", va="center", transform=axes.transAxes)
-            if column in ("alpha", "critic_loss") and any(p.low > 0 for _, _, ps in series[column] for p in ps):
+            if column in ("alpha", "critic_loss", "ood_median_unclamped") and any(
+                    p.low > 0 for _, _, ps in series[column] for p in ps):
                 axes.set_yscale("log")
             axes.set_title(label)
             axes.set_xlabel("retraining steps (thousands)")
@@ -844,7 +848,8 @@ def _figure_block(phase: str, entries, results: Results, media_link: str, learne
             if learner_task == task:
                 parts.append(f"![{_title(task)} learner]({media_link}/{learner_png})\n\n{_title(task)}: what the "
                              "learner logged at each evaluation (alpha, critic loss, Q of the OOD spawn state, "
-                             "share of the evaluation's OOD states with d^u < 1); line: mean over the seeds with "
+                             "share of the evaluation's OOD states with d^u < 1 and their median d^u before the "
+                             "clamp at 1); line: mean over the seeds with "
                              "a value at that step, band: min–max. Plotted numbers: "
                              f"`{media_link}/{learner_data}`.")
     return "\n\n".join(parts)
