@@ -381,6 +381,9 @@ def test_findings_open_until_the_runs_are_long_enough_and_slower_elsewhere(docs:
     # medians over two seeds: SAC-zero (15k + 20k) / 2, SeRO (10k + 15k) / 2
     assert slower.verdict == "reproduced" and "SAC-zero 17.5k" in slower.evidence and "SeRO 12.5k" in slower.evidence
     assert found["SAC-env stays stuck (never back in distribution)"].verdict == "open: no SAC-env run yet"
+    _grid(results, "hopper", {"sac-zero": [[0, 0, 0, 0]] * 2, "sero": [[0, 0, 0, 0]] * 2})
+    neither = report.findings(report.load_results(results), "hopper", min_steps=20000)
+    assert [f.verdict for f in neither if f.claim.startswith("SAC-zero")] == ["not shown: neither recovered"]
     assert found["SeRO+OC matches SeRO"].verdict == "open: no SeRO+OC run yet"
     # with the grid's horizon (200k) these 20k runs are too short to judge
     table = report.findings_table(loaded)

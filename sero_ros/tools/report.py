@@ -458,6 +458,9 @@ def findings(results: Results, task: str, min_steps: int = FINDING_STEPS) -> lis
             sac_zero, sero = _median_steps(reach["sac-zero"]), _median_steps(reach["sero"])
             evidence = (f"median step to {REACH_FRACTION:.0%} {within}: SAC-zero {_steps_or_never(sac_zero)} "
                         f"({steps(reach['sac-zero'])}), SeRO {_steps_or_never(sero)} ({steps(reach['sero'])})")
+            if math.isinf(sero) and math.isinf(sac_zero):
+                out.append(Finding(task, claim, evidence, "not shown: neither recovered"))
+                continue
             verdict = sero < sac_zero
         elif key == "sero":
             recovered = sum(s is not None for s in reach["sero"])
