@@ -4,34 +4,37 @@
 # settings: SeRO+OC as policy_node's shipped criterion, lambda 3, c 0.5, epsilon 0.4,
 # 10k random steps, 1 update per step) are entries of experiments/grid.yaml, out
 # runs/online/half_cheetah-sero-oc-seed<S>-offline. Each command runs in the background and
-# logs to runs/online/; a run cut off goes on with the same command's `sero demo ... --resume`.
-#   bash experiments/online_recovery.sh lockstep|lockstep-min5000|realtime-1|realtime-2|realtime-4|hopper-lockstep [SEED]
+# logs to runs/online/ (appended).
+#   bash experiments/online_recovery.sh lockstep|lockstep-min5000|realtime-1|realtime-2|realtime-4|hopper-lockstep [SEED [OPTION...]]
 # lockstep-min5000: retraining lasts at least 5000 steps before going back to task mode.
 # SEED (default 0) is the runs' seed; a seed other than 0 is in the run's name.
+# OPTIONs go to `sero demo` after the run's own (a later one wins): a run cut off goes on with
+#   bash experiments/online_recovery.sh realtime-4 0 --resume --max-steps 144000
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mkdir -p runs/online
 seed="${2:-0}"
+extra=("${@:3}")
 case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realtime-4 or hopper-lockstep}" in
   lockstep)
     nohup .venv/bin/sero demo --until-recovered --max-steps 500000 --out runs/online/half_cheetah-lockstep-seed0 \
-      --json > runs/online/half_cheetah-lockstep-seed0.log 2>&1 & ;;
+      --json "${extra[@]}" >> runs/online/half_cheetah-lockstep-seed0.log 2>&1 & ;;
   lockstep-min5000)
     run="runs/online/half_cheetah-lockstep-min5000-seed$seed"
     nohup .venv/bin/sero demo --until-recovered --max-steps 500000 --min-retraining-steps 5000 --seed "$seed" \
-      --out "$run" --json > "$run.log" 2>&1 & ;;
+      --out "$run" --json "${extra[@]}" >> "$run.log" 2>&1 & ;;
   realtime-[124])
     # 72000 steps: one hour of the robot's time at 20 Hz.
     updates="${1#realtime-}"
     nohup .venv/bin/sero demo --until-recovered --real-time --updates-per-step "$updates" --max-steps 72000 \
-      --out "runs/online/half_cheetah-realtime-u$updates-seed0" --json \
-      > "runs/online/half_cheetah-realtime-u$updates-seed0.log" 2>&1 & ;;
+      --out "runs/online/half_cheetah-realtime-u$updates-seed0" --json "${extra[@]}" \
+      >> "runs/online/half_cheetah-realtime-u$updates-seed0.log" 2>&1 & ;;
   hopper-lockstep)
     # Hopper, the shipped policy (1M steps since session 11; the first run, on the 300k policy,
     # is runs/online/hopper-lockstep-seed0-300k): the loop of the grid's offline SeRO+OC run of
     # the same seed (experiments/grid.yaml, runs/hopper-sero-oc-seed0), over ROS, at most 300k steps.
     run="runs/online/hopper-lockstep-seed$seed"
     nohup .venv/bin/sero demo --task hopper --until-recovered --max-steps 300000 --seed "$seed" \
-      --out "$run" --json > "$run.log" 2>&1 & ;;
+      --out "$run" --json "${extra[@]}" >> "$run.log" 2>&1 & ;;
   *) echo "unknown run: $1" >&2; exit 2 ;;
 esac
