@@ -108,9 +108,15 @@ class Bridge:
                                     after=len(self.diagnostics), timeout=timeout)
         return msg.status[0]
 
-    def counters(self, **expected_at_least: int) -> dict[str, int]:
-        """The integer counters of the next status with every named counter >= its value."""
-        status = self.diagnostic(lambda v: all(int(v[key]) >= n for key, n in expected_at_least.items()))
+    def counters(self, since_stamp_ns: int | None = None, **expected_at_least: int) -> dict[str, int]:
+        """The integer counters of the next status with every named counter >= its value and,
+        with ``since_stamp_ns``, a sim time at least that state's (a status sent before a step
+        may arrive after its state)."""
+        def wanted(v) -> bool:
+            if since_stamp_ns is not None and float(v["sim_time"]) * 1e9 < since_stamp_ns - self.dt_ns / 2:
+                return False
+            return all(int(v[key]) >= n for key, n in expected_at_least.items())
+        status = self.diagnostic(wanted)
         return {key: int(value) for key, value in diagnostic_values(status).items() if value.isdigit()}
 
 
@@ -192,8 +198,8 @@ def test_lockstep_steps_once_per_command_and_waits_otherwise(cheetah: Bridge) ->
 
 def test_commands_before_the_next_state_are_counted_not_applied(cheetah: Bridge) -> None:
     cheetah.step([0.0] * 6)  # the publisher is matched and the loop is idle
-    start = cheetah.counters()
     stamp = cheetah.stamp
+    start = cheetah.counters(since_stamp_ns=stamp)   # the step counted
     publisher = cheetah.ros.publisher(Float64MultiArray, COMMAND_TOPIC)
     for _ in range(10):  # a burst, all answering the same state
         publisher.publish(command_msg([0.1] * 6))
