@@ -21,6 +21,9 @@ runs:
   - {task: hopper, method: sero, seed: 0, steps: 500000, checkpoint: checkpoints/hopper.safetensors,
      out: runs/check/hopper-sero-seed0}
   - {task: walker2d, method: sac, seed: 0, steps: 1000000}
+  # hopper: the grid from its 1M policy
+  - {task: hopper, method: sero, seed: 0, steps: 1000000, checkpoint: runs/hopper-sac-seed0/final.safetensors}
+  - {task: ant, method: sac, seed: 0, steps: 1000000}   # the next 1M policy, between Hopper's grid runs
   # the offline runs beside the online HalfCheetah recoveries over ROS (experiments/online_recovery.sh:
   # SeRO+OC, 10k random steps, from the 300k policy shipped until the 1M one lands; both finish
   # long before it, which is the last of the 1M runs here)
@@ -28,9 +31,6 @@ runs:
      out: runs/online/half_cheetah-sero-oc-seed0-offline}
   - {task: half_cheetah, method: sero-oc, seed: 1, steps: 300000, checkpoint: checkpoints/half_cheetah.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed1-offline}
-  # hopper: the grid from its 1M policy
-  - {task: hopper, method: sero, seed: 0, steps: 1000000, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: ant, method: sac, seed: 0, steps: 1000000}   # the next 1M policy, between Hopper's grid runs
   - {task: hopper, method: sero, seed: 1, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sero, seed: 2, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
