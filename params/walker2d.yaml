@@ -12,7 +12,7 @@ policy_node:
     hysteresis: 0.05                # the flag falls below threshold - hysteresis
     own_criterion_epsilon: 0.4      # the study's epsilon: in-distribution while d^u < it (criterion: own)
     retraining_enabled: true        # switch to retraining by itself (run-time)
-    in_distribution_exit_s: 10.0    # back to task after this long in-distribution; 0: never (run-time)
+    in_distribution_exit_s: 2.0     # back to task after this long in-distribution (250 states at 125 Hz; an episode is 8 s); 0: never (run-time)
     aux_coef: 1.0                   # lambda (run-time)
     upc_coef: 0.3                   # c (run-time)
     criterion: own                  # own: d^u < epsilon (SeRO+OC); explicit: the task's predicate

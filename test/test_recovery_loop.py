@@ -53,13 +53,14 @@ class Driver:
         self.online = OnlineLearner(agent, ReplayBuffer(SPEC.obs_size, SPEC.action_size, 1000), learning_starts=16)
         self.distance = ScriptedDistance()
         self.switches: list[tuple[str, str, str]] = []
+        self.warnings: list[str] = []
         self.log_path = tmp_path / "episodes.csv" if tmp_path else None
         self.loop = RecoveryLoop(
             TASK, self.online, self.distance, OodDetector(detection),
             LoopSettings(**{"own_criterion_epsilon": 0.4, "in_distribution_exit_s": 0.5, **settings}),
             action_low=-np.ones(SPEC.action_size), action_high=np.ones(SPEC.action_size), seed=7,
             episode_log=EpisodeLog(self.log_path) if self.log_path else None,
-            on_switch=lambda *switch: self.switches.append(switch))
+            on_switch=lambda *switch: self.switches.append(switch), warn=self.warnings.append)
         self.stamp_ns = 0
         self.sent: list[np.ndarray] = []
 
@@ -116,6 +117,20 @@ def test_back_to_task_after_exit_s_of_robot_time_by_the_criterion() -> None:
     explicit.loop.set_mode(RETRAINING_MODE, "test")
     explicit.run(UPRIGHT, [0.9] * 11)
     assert explicit.loop.mode == TASK_MODE
+
+
+def test_an_exit_time_no_episode_lasts_is_a_warning() -> None:
+    """The time in distribution starts again with each episode: an exit time of at least an
+    episode's length (Hopper's 1000 steps are 8 s) would keep the policy retraining for good."""
+    assert Driver().warnings == []                                  # 0.5 s against 1000 x 0.05 s
+    short = Driver(max_episode_steps=10)                            # 10 x 0.05 s = 0.5 s, not more
+    assert short.warnings == ["in_distribution_exit_s 0.5 s is not shorter than an episode (10 steps of "
+                              "0.05 s = 0.5 s): retraining will never go back to task mode by itself"]
+    driver = Driver()
+    driver.loop.apply_changes({"in_distribution_exit_s": 60.0})     # at run time too
+    assert len(driver.warnings) == 1 and "60 s is not shorter than an episode" in driver.warnings[0]
+    assert Driver(episodic=False, in_distribution_exit_s=60.0).warnings == []   # a robot: no episodes
+    assert Driver(max_episode_steps=10, in_distribution_exit_s=0.0).warnings == []   # 0: never, asked for
 
 
 def test_the_ood_task_terminates_on_leaving_the_distribution_again_and_task_mode_does_not() -> None:

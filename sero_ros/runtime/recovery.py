@@ -136,6 +136,7 @@ class RecoveryLoop:
         self._episode_log = episode_log
         self._on_switch = on_switch or (lambda previous, mode, reason: None)
         self._info, self._warn = info, warn
+        self._warn_if_exit_outlasts_an_episode()
 
         self.mode = TASK_MODE
         self.last_state: RobotState | None = None
@@ -220,10 +221,22 @@ class RecoveryLoop:
         for name, value in changes.items():
             if name in RUN_TIME_SETTINGS:
                 setattr(self.settings, name, value)
+        if "in_distribution_exit_s" in changes:
+            self._warn_if_exit_outlasts_an_episode()
         if "updates_per_step" in changes:
             self.online.updates_per_step = changes["updates_per_step"]
         if learner := learner_changes(changes):
             self.online.set_config(**learner)
+
+    def _warn_if_exit_outlasts_an_episode(self) -> None:
+        """An exit time no episode lasts means retraining never ends by itself (the time in
+        distribution starts again with each episode): a misconfiguration, said once."""
+        settings = self.settings
+        episode_s = settings.max_episode_steps * self.task.spec.dt
+        if settings.episodic and 0 < episode_s <= settings.in_distribution_exit_s:
+            self._warn(f"in_distribution_exit_s {settings.in_distribution_exit_s:g} s is not shorter than an "
+                       f"episode ({settings.max_episode_steps} steps of {self.task.spec.dt:g} s = {episode_s:g} s): "
+                       "retraining will never go back to task mode by itself")
 
     def status(self) -> dict[str, object]:
         """The loop's figures for diagnostics: mode, learner, d^u and the rule, the episode, counts."""
