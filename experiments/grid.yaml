@@ -3,11 +3,13 @@
 # so a sweep of this file continues them or skips them when finished). Each robot's grid starts
 # from its 1M-step training run's final.safetensors and waits for it.
 #   nohup .venv/bin/sero sweep experiments/grid.yaml --max-parallel 2 --nice 19 >> runs/sweep-grid.log 2>&1 &
-# Per robot: SeRO seed 0 for 1M steps (the study's retraining length), SeRO seeds 1-2 and
-# SAC-zero seeds 0-2 for 200k, SeRO+OC and SAC-env seed 0 for 200k; on Hopper also SeRO with
-# the trained learner kept (--keep-learner-state: the start before the protocol fix).
-# Order: a 1M training run and a grid run side by side (two at a time), so that grids begin as
-# soon as their policy lands while the last 1M policies train (session 10's order).
+# Per robot: SeRO seeds 0-2 and SAC-zero seeds 0-2, SeRO+OC and SAC-env seed 0, 200k steps
+# each; on Hopper also SeRO with the trained learner kept (--keep-learner-state: the start
+# before the protocol fix). SeRO seed 0 then goes on to the study's 1M retraining steps in
+# experiments/grid_1m.yaml, swept after this file (same run directories: the sweep continues a
+# finished run asked for more steps).
+# Order (since session 12): the 1M training runs first, two at a time, because every grid but
+# Hopper's waits for one; then the offline runs beside the online recoveries; then the grids.
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
 # (replacing the 300k-policy runs there); the ablation and the checks live under runs/check/.
 defaults:
@@ -21,16 +23,16 @@ runs:
   - {task: hopper, method: sero, seed: 0, steps: 500000, checkpoint: checkpoints/hopper.safetensors,
      out: runs/check/hopper-sero-seed0}
   - {task: walker2d, method: sac, seed: 0, steps: 1000000}
-  # hopper: the grid from its 1M policy
-  - {task: hopper, method: sero, seed: 0, steps: 1000000, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: ant, method: sac, seed: 0, steps: 1000000}   # the next 1M policy, between Hopper's grid runs
+  - {task: ant, method: sac, seed: 0, steps: 1000000}
+  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # the offline runs beside the online HalfCheetah recoveries over ROS (experiments/online_recovery.sh:
-  # SeRO+OC, 10k random steps, from the 300k policy shipped until the 1M one lands; both finish
-  # long before it, which is the last of the 1M runs here)
+  # SeRO+OC, 10k random steps, from the 300k policy the online runs started from)
   - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed0-offline}
   - {task: half_cheetah, method: sero-oc, seed: 1, steps: 300000, checkpoint: checkpoints/half_cheetah.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed1-offline}
+  # hopper: the grid from its 1M policy
+  - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sero, seed: 1, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sero, seed: 2, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
@@ -40,9 +42,8 @@ runs:
   - {task: hopper, method: sac-env, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors, out: runs/check/hopper-sero-kept-seed0,
      options: {save_every: 10000, keep_learner_state: true}}
-  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # walker2d: the grid from its 1M policy
-  - {task: walker2d, method: sero, seed: 0, steps: 1000000, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
+  - {task: walker2d, method: sero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: walker2d, method: sero, seed: 1, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: walker2d, method: sero, seed: 2, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: walker2d, method: sac-zero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
@@ -51,7 +52,7 @@ runs:
   - {task: walker2d, method: sero-oc, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: walker2d, method: sac-env, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   # ant: the grid from its 1M policy
-  - {task: ant, method: sero, seed: 0, steps: 1000000, checkpoint: runs/ant-sac-seed0/final.safetensors}
+  - {task: ant, method: sero, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
   - {task: ant, method: sero, seed: 1, checkpoint: runs/ant-sac-seed0/final.safetensors}
   - {task: ant, method: sero, seed: 2, checkpoint: runs/ant-sac-seed0/final.safetensors}
   - {task: ant, method: sac-zero, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
@@ -60,7 +61,7 @@ runs:
   - {task: ant, method: sero-oc, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
   - {task: ant, method: sac-env, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
   # half_cheetah: the grid from its 1M policy
-  - {task: half_cheetah, method: sero, seed: 0, steps: 1000000, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
+  - {task: half_cheetah, method: sero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sero, seed: 1, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sero, seed: 2, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sac-zero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}

@@ -1,0 +1,12 @@
+# SeRO seed 0 for the study's 1,000,000 retraining steps, per robot: the grid's SeRO seed 0
+# runs (experiments/grid.yaml, 200k) continued from their resume files, after that grid.
+#   nohup .venv/bin/sero sweep experiments/grid_1m.yaml --max-parallel 2 --nice 19 >> runs/sweep-grid.log 2>&1 &
+# `sero report --collect runs` copies each to docs/results/retrain_<task>_sero_seed0.csv.
+defaults:
+  steps: 1000000
+  options: {save_every: 10000}
+runs:
+  - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
+  - {task: walker2d, method: sero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
+  - {task: ant, method: sero, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
+  - {task: half_cheetah, method: sero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
