@@ -417,68 +417,88 @@ def findings(results: Results, task: str, min_steps: int = FINDING_STEPS) -> lis
     within it counts as never."""
     runs = results.retrain.get(task, {})
     reference = reference_return(results, task)
-    claims = {
-        "sac-env": "SAC-env stays stuck (never back in distribution)",
-        "sac-zero": ("SAC-zero fails to recover" if task == "half_cheetah" else "SAC-zero recovers slower than SeRO"),
-        "sero": "SeRO recovers and restores the training return",
-        "sero-oc": "SeRO+OC matches SeRO",
-    }
-    needs = {"sac-env": ("sac-env",), "sac-zero": ("sac-zero",) if task == "half_cheetah" else ("sac-zero", "sero"),
-             "sero": ("sero",), "sero-oc": ("sero-oc", "sero")}
     out = []
-    for key, claim in claims.items():
-        missing = [METHOD_TITLES[m] for m in needs[key] if m not in runs]
+    for claim, methods, judge in _finding_judges(task):
+        missing = [METHOD_TITLES[m] for m in methods if m not in runs]
         if reference is None:
             out.append(Finding(task, claim, "", "open: no Normal return to compare with"))
             continue
         if missing:
             out.append(Finding(task, claim, "", f"open: no {' or '.join(missing)} run yet"))
             continue
-        curves = {m: [runs[m][s] for s in sorted(runs[m])] for m in needs[key]}
+        curves = {m: [runs[m][s] for s in sorted(runs[m])] for m in methods}
         horizon = min(c.last_step for cs in curves.values() for c in cs)
         if horizon < min_steps:
             out.append(Finding(task, claim, f"shortest run at {kilo(horizon)}",
                                f"open: runs shorter than {kilo(min_steps)}"))
             continue
-        reach = {m: [_reach_within(c, REACH_FRACTION * reference[0], horizon) for c in cs] for m, cs in curves.items()}
-        back = {m: [_reach_within(c, BACK_FRACTION * reference[0], horizon) for c in cs] for m, cs in curves.items()}
-        steps = lambda values: " / ".join("never" if s is None else kilo(s) for s in values)  # noqa: E731
-        within = f"within {kilo(horizon)}"
-        if key == "sac-env":
-            stuck = sum(s is None for s in back["sac-env"])
-            evidence = (f"{stuck} of {len(back['sac-env'])} seeds never at {BACK_FRACTION:.0%} {within} "
-                        f"(first at it: {steps(back['sac-env'])})")
-            verdict = stuck == len(back["sac-env"])
-        elif key == "sac-zero" and task == "half_cheetah":
-            failed = sum(s is None for s in reach["sac-zero"])
-            evidence = (f"{failed} of {len(reach['sac-zero'])} seeds never at {REACH_FRACTION:.0%} {within} "
-                        f"(first at it: {steps(reach['sac-zero'])})")
-            verdict = failed == len(reach["sac-zero"])
-        elif key == "sac-zero":
-            sac_zero, sero = _median_steps(reach["sac-zero"]), _median_steps(reach["sero"])
-            evidence = (f"median step to {REACH_FRACTION:.0%} {within}: SAC-zero {_steps_or_never(sac_zero)} "
-                        f"({steps(reach['sac-zero'])}), SeRO {_steps_or_never(sero)} ({steps(reach['sero'])})")
-            if math.isinf(sero) and math.isinf(sac_zero):
-                out.append(Finding(task, claim, evidence, "not shown: neither recovered"))
-                continue
-            verdict = sero < sac_zero
-        elif key == "sero":
-            recovered = sum(s is not None for s in reach["sero"])
-            seeds = len(reach["sero"])
-            evidence = f"{recovered} of {seeds} seeds at {REACH_FRACTION:.0%} {within} (first at it: {steps(reach['sero'])})"
-            verdict = recovered >= 2 and 2 * recovered > seeds
-        else:
-            sero = [math.inf if s is None else s for s in reach["sero"]]
-            oc = [math.inf if s is None else s for s in reach["sero-oc"]]
-            inside = all(min(sero) <= s <= max(sero) for s in oc)
-            evidence = (f"step to {REACH_FRACTION:.0%} {within}: SeRO+OC {steps(reach['sero-oc'])}, "
-                        f"SeRO {steps(reach['sero'])} (inside SeRO's seed range: {'yes' if inside else 'no'})")
-            if all(math.isinf(s) for s in sero + oc):
-                out.append(Finding(task, claim, evidence, "not shown: neither recovered"))
-                continue
-            verdict = inside
-        out.append(Finding(task, claim, evidence, "reproduced" if verdict else "not reproduced"))
+        steps_to = {fraction: {m: [_reach_within(c, fraction * reference[0], horizon) for c in cs]
+                               for m, cs in curves.items()}
+                    for fraction in (BACK_FRACTION, REACH_FRACTION)}
+        evidence, verdict = judge(steps_to[REACH_FRACTION], steps_to[BACK_FRACTION], f"within {kilo(horizon)}")
+        out.append(Finding(task, claim, evidence, verdict))
     return out
+
+
+Steps = dict[str, list[int | None]]
+"""Per method, per seed: the first step at a share of the Normal return, None for never."""
+
+
+def _finding_judges(task: str):
+    """(claim, the methods it compares, its judge) per finding; a judge takes the steps to
+    REACH_FRACTION and to BACK_FRACTION and the horizon's words, and gives the evidence and
+    the verdict."""
+    sac_zero = (("SAC-zero fails to recover", ("sac-zero",), _judge_sac_zero_fails) if task == "half_cheetah" else
+                ("SAC-zero recovers slower than SeRO", ("sac-zero", "sero"), _judge_sac_zero_slower))
+    return [("SAC-env stays stuck (never back in distribution)", ("sac-env",), _judge_sac_env_stuck), sac_zero,
+            ("SeRO recovers and restores the training return", ("sero",), _judge_sero_recovers),
+            ("SeRO+OC matches SeRO", ("sero-oc", "sero"), _judge_sero_oc_matches)]
+
+
+def _judge_sac_env_stuck(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
+    stuck = sum(s is None for s in back["sac-env"])
+    return (f"{stuck} of {len(back['sac-env'])} seeds never at {BACK_FRACTION:.0%} {within} "
+            f"(first at it: {_per_seed(back['sac-env'])})"), _verdict(stuck == len(back["sac-env"]))
+
+
+def _judge_sac_zero_fails(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
+    failed = sum(s is None for s in reach["sac-zero"])
+    return (f"{failed} of {len(reach['sac-zero'])} seeds never at {REACH_FRACTION:.0%} {within} "
+            f"(first at it: {_per_seed(reach['sac-zero'])})"), _verdict(failed == len(reach["sac-zero"]))
+
+
+def _judge_sac_zero_slower(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
+    sac_zero, sero = _median_steps(reach["sac-zero"]), _median_steps(reach["sero"])
+    evidence = (f"median step to {REACH_FRACTION:.0%} {within}: SAC-zero {_steps_or_never(sac_zero)} "
+                f"({_per_seed(reach['sac-zero'])}), SeRO {_steps_or_never(sero)} ({_per_seed(reach['sero'])})")
+    if math.isinf(sero) and math.isinf(sac_zero):
+        return evidence, "not shown: neither recovered"
+    return evidence, _verdict(sero < sac_zero)
+
+
+def _judge_sero_recovers(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
+    recovered, seeds = sum(s is not None for s in reach["sero"]), len(reach["sero"])
+    return (f"{recovered} of {seeds} seeds at {REACH_FRACTION:.0%} {within} (first at it: {_per_seed(reach['sero'])})",
+            _verdict(recovered >= 2 and 2 * recovered > seeds))
+
+
+def _judge_sero_oc_matches(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
+    sero = [math.inf if s is None else s for s in reach["sero"]]
+    oc = [math.inf if s is None else s for s in reach["sero-oc"]]
+    inside = all(min(sero) <= s <= max(sero) for s in oc)
+    evidence = (f"step to {REACH_FRACTION:.0%} {within}: SeRO+OC {_per_seed(reach['sero-oc'])}, "
+                f"SeRO {_per_seed(reach['sero'])} (inside SeRO's seed range: {'yes' if inside else 'no'})")
+    if all(math.isinf(s) for s in sero + oc):
+        return evidence, "not shown: neither recovered"
+    return evidence, _verdict(inside)
+
+
+def _verdict(reproduced: bool) -> str:
+    return "reproduced" if reproduced else "not reproduced"
+
+
+def _per_seed(values: list[int | None]) -> str:
+    return " / ".join("never" if s is None else kilo(s) for s in values)
 
 
 def _median_steps(values: list[int | None]) -> float:
