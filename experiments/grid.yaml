@@ -26,10 +26,11 @@ runs:
   - {task: ant, method: sac, seed: 0, steps: 1000000}
   - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # the offline runs beside the online HalfCheetah recoveries over ROS (experiments/online_recovery.sh:
-  # SeRO+OC, 10k random steps, from the 300k policy the online runs started from)
-  - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah.safetensors,
+  # SeRO+OC, 10k random steps, from the 300k policy the online runs started from, kept as
+  # checkpoints/half_cheetah_300k.safetensors once the 1M policy is shipped)
+  - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed0-offline}
-  - {task: half_cheetah, method: sero-oc, seed: 1, steps: 300000, checkpoint: checkpoints/half_cheetah.safetensors,
+  - {task: half_cheetah, method: sero-oc, seed: 1, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed1-offline}
   # hopper: the grid from its 1M policy
   - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Online recovery over ROS (issue: autonomous online recovery), HalfCheetah, the shipped policy,
-# the study's retraining start, seed 0. The offline runs they are compared with (same loop
+# Online recovery over ROS (issue: autonomous online recovery), HalfCheetah from its 300k-step
+# policy (checkpoints/half_cheetah_300k.safetensors, the shipped policy until its 1M one), the
+# study's retraining start, seed 0. The offline runs they are compared with (same loop
 # settings: SeRO+OC as policy_node's shipped criterion, lambda 3, c 0.5, epsilon 0.4,
 # 10k random steps, 1 update per step) are entries of experiments/grid.yaml, out
 # runs/online/half_cheetah-sero-oc-seed<S>-offline. Each command runs in the background and
@@ -15,18 +16,19 @@ cd "$(dirname "$0")/.."
 mkdir -p runs/online
 seed="${2:-0}"
 extra=("${@:3}")
+hc_300k=checkpoints/half_cheetah_300k.safetensors
 case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realtime-4 or hopper-lockstep}" in
   lockstep)
-    nohup .venv/bin/sero demo --until-recovered --max-steps 500000 --out runs/online/half_cheetah-lockstep-seed0 \
+    nohup .venv/bin/sero demo --checkpoint "$hc_300k" --until-recovered --max-steps 500000 --out runs/online/half_cheetah-lockstep-seed0 \
       --json "${extra[@]}" >> runs/online/half_cheetah-lockstep-seed0.log 2>&1 & ;;
   lockstep-min5000)
     run="runs/online/half_cheetah-lockstep-min5000-seed$seed"
-    nohup .venv/bin/sero demo --until-recovered --max-steps 500000 --min-retraining-steps 5000 --seed "$seed" \
+    nohup .venv/bin/sero demo --checkpoint "$hc_300k" --until-recovered --max-steps 500000 --min-retraining-steps 5000 --seed "$seed" \
       --out "$run" --json "${extra[@]}" >> "$run.log" 2>&1 & ;;
   realtime-[124])
     # 72000 steps: one hour of the robot's time at 20 Hz.
     updates="${1#realtime-}"
-    nohup .venv/bin/sero demo --until-recovered --real-time --updates-per-step "$updates" --max-steps 72000 \
+    nohup .venv/bin/sero demo --checkpoint "$hc_300k" --until-recovered --real-time --updates-per-step "$updates" --max-steps 72000 \
       --out "runs/online/half_cheetah-realtime-u$updates-seed0" --json "${extra[@]}" \
       >> "runs/online/half_cheetah-realtime-u$updates-seed0.log" 2>&1 & ;;
   hopper-lockstep)

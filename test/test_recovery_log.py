@@ -146,7 +146,8 @@ def test_a_continued_run_is_stitched_into_one_and_measured_across_the_resume() -
 
 
 def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
-    settings = {"checkpoint": "checkpoints/half_cheetah.safetensors", "random_steps": 10000,
+    settings = {"checkpoint": "checkpoints/half_cheetah.safetensors", "checkpoint_sha256": "ab12",
+                "training_steps": 300000, "random_steps": 10000,
                 "min_retraining_steps": 0, "updates_per_step": 1.0, "seed": 0, "lockstep": True,
                 "learner": "local", "max_steps": 1000, "task_return_floor": 900.0}
     summary = {"task": "half_cheetah", "recovered": False, "steps_since_push": 5000, "push_stamp_s": 8.0,
@@ -170,6 +171,20 @@ def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
     assert previous_run(tmp_path, settings, 9000, "half_cheetah") == old
     with pytest.raises(DemoError, match="has learner 'local', this command 'remote'"):
         previous_run(tmp_path, {**settings, "learner": "remote"}, 9000, "half_cheetah")
+    # the trained policy: the same contents, wherever the file is now; a newer policy shipped
+    # under the same path is another run's start
+    moved = {**settings, "checkpoint": "elsewhere/half_cheetah.safetensors"}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    assert previous_run(tmp_path, moved, 9000, "half_cheetah") == summary
+    with pytest.raises(DemoError, match="started from another trained policy"):
+        previous_run(tmp_path, {**settings, "checkpoint_sha256": "cd34"}, 9000, "half_cheetah")
+    # runs from before the hash was recorded: the same path and training steps
+    unhashed = {**summary, "settings": {k: v for k, v in settings.items() if k != "checkpoint_sha256"}}
+    (tmp_path / "summary.json").write_text(json.dumps(unhashed))
+    assert previous_run(tmp_path, {**settings, "checkpoint_sha256": "cd34"}, 9000, "half_cheetah") == unhashed
+    for other in ({"training_steps": 1000000}, {"checkpoint": "elsewhere/half_cheetah.safetensors"}):
+        with pytest.raises(DemoError, match=r"\('checkpoints/half_cheetah.safetensors', 300000 training steps\)"):
+            previous_run(tmp_path, {**settings, **other}, 9000, "half_cheetah")
     for done, why in (({"recovered": True, "steps_to_recovered": 4000}, "recovered at 4000 steps"),
                       ({"push_stamp_s": None}, "stopped before the flip")):
         (tmp_path / "summary.json").write_text(json.dumps({**summary, **done}))

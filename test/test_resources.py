@@ -28,9 +28,13 @@ def test_every_shipped_checkpoint_loads_for_its_robot_with_sigma_max() -> None:
     """The trained policies in checkpoints/ (issue 4: 300k training steps at least)."""
     from sero_ros.core.checkpoint import load_checkpoint
 
+    from sero_ros.tasks import TASK_NAMES
+
     shipped = sorted((resources._SOURCE_ROOT / "checkpoints").glob("*.safetensors"))
     assert {path.stem for path in shipped} >= {"half_cheetah", "half_cheetah_retrained", "hopper", "walker2d", "ant"}
     for path in shipped:
-        header, tensors = load_checkpoint(path, task=path.stem.removesuffix("_retrained"))
+        # <task>.safetensors, or <task>_<what>.safetensors (retrained, an earlier policy kept)
+        task = next(name for name in TASK_NAMES if path.stem == name or path.stem.startswith(name + "_"))
+        header, tensors = load_checkpoint(path, task=task)
         assert tensors["sigma_max"].shape == (header.hidden_size,) and (tensors["sigma_max"] > 0).any(), path
         assert header.training_steps >= 300_000, path

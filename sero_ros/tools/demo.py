@@ -14,6 +14,7 @@ what it learned) and the demo says where everything is.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -353,9 +354,9 @@ def stitched(records: list[EpisodeRecord], resumes: list[Resume], dt: float) -> 
     return out
 
 
-RESUME_MUST_MATCH = ("checkpoint", "random_steps", "min_retraining_steps", "updates_per_step", "seed", "lockstep",
-                     "learner")
-"""A continued run is the same run: these settings of its summary must be the command's."""
+RESUME_MUST_MATCH = ("random_steps", "min_retraining_steps", "updates_per_step", "seed", "lockstep", "learner")
+"""A continued run is the same run: these settings of its summary must be the command's, and
+so must its trained policy (``_same_trained_policy``)."""
 
 
 def previous_run(out_dir: Path, settings: dict, max_steps: int, task: str) -> dict:
@@ -381,15 +382,29 @@ def previous_run(out_dir: Path, settings: dict, max_steps: int, task: str) -> di
     theirs = summary.get("settings", {})
     for key in RESUME_MUST_MATCH:
         value = theirs.get(key, "local" if key == "learner" else None)  # runs before 'learner' was recorded
-        same = (Path(value).resolve() == Path(settings[key]).resolve() if key == "checkpoint" and value
-                else value == settings[key])
-        if not same:
+        if value != settings[key]:
             raise DemoError(f"--resume: the run in {out_dir} has {key} {value!r}, this command {settings[key]!r}: "
                             "continue it with the command that started it")
+    if not _same_trained_policy(theirs, settings):
+        raise DemoError(f"--resume: the run in {out_dir} started from another trained policy "
+                        f"({theirs.get('checkpoint')!r}, {theirs.get('training_steps')} training steps) than this "
+                        f"command's {settings['checkpoint']!r} ({settings['training_steps']} training steps): give "
+                        "--checkpoint the policy the run started from")
     if summary["steps_since_push"] >= max_steps:
         raise DemoError(f"--resume: the run in {out_dir} is at {summary['steps_since_push']} steps after the flip, "
                         f"--max-steps is {max_steps}: give a larger --max-steps")
     return summary
+
+
+def _same_trained_policy(theirs: dict, settings: dict) -> bool:
+    """The run's trained policy is the command's: the same file contents (it may have moved;
+    a shipped checkpoint replaced by a newer one keeps its path), or, for runs from before
+    the hash was recorded, the same path and training steps."""
+    if "checkpoint_sha256" in theirs:
+        return theirs["checkpoint_sha256"] == settings["checkpoint_sha256"]
+    return (theirs.get("checkpoint") is not None
+            and Path(theirs["checkpoint"]).resolve() == Path(settings["checkpoint"]).resolve()
+            and theirs.get("training_steps") == settings["training_steps"])
 
 
 def continued_seed(seed: int, steps_since_push: int) -> int:
@@ -634,7 +649,8 @@ def _short_demo(options: DemoOptions, status: _Status, stack: Stack, out_dir: Pa
 
 def _run_settings(options: DemoOptions, checkpoint: Path) -> dict:
     """What an ``until_recovered`` run is (its summary's ``settings``)."""
-    settings = {"checkpoint": _relative(checkpoint), "training_steps": read_header(checkpoint).training_steps,
+    settings = {"checkpoint": _relative(checkpoint), "checkpoint_sha256": _sha256(checkpoint),
+                "training_steps": read_header(checkpoint).training_steps,
                 "random_steps": options.random_steps, "min_retraining_steps": options.min_retraining_steps,
                 "updates_per_step": options.updates_per_step, "seed": options.seed,
                 "lockstep": not options.real_time, "learner": options.learner, "max_steps": options.max_steps,
@@ -642,6 +658,10 @@ def _run_settings(options: DemoOptions, checkpoint: Path) -> dict:
     if options.real_time:
         settings["rate_hz"] = round(1.0 / get_task(options.task).spec.dt, 3)
     return settings
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_dir: Path, say,
@@ -660,7 +680,8 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
         # A continued run: the flip and the Normal return are the run's; its wall time goes on.
         push = Push(previous["push_stamp_s"], previous["push_wall_time"])
         normal_return = previous["normal_return"]
-        settings = {**previous["settings"], "learner": options.learner, "max_steps": options.max_steps}
+        settings = {**previous["settings"], "learner": options.learner, "max_steps": options.max_steps,
+                    "checkpoint_sha256": settings["checkpoint_sha256"]}
         before = read_episode_log(log_path)
         resumes = [Resume(**r) for r in previous.get("resumes", [])]
         resumes.append(Resume(at_row=len(before), gap_s=round(time.time() - (before[-1].wall_time if before
