@@ -301,7 +301,7 @@ def test_online_recovery_table_beside_the_offline_run_of_the_same_settings(docs:
                "settings": {"training_steps": 300000, "random_steps": 10000, "updates_per_step": 1.0,
                             "lockstep": True, "seed": 0}, "offline_run": "online_offline_half_cheetah_sero-oc_seed0.csv"}
     (results / "online_recovery_half_cheetah.json").write_text(json.dumps(summary))
-    write_csv(results / "online_offline_half_cheetah_sero-oc_seed0.csv", [(5000, 10.0), (60000, 950.0)])
+    write_csv(results / "online_offline_half_cheetah_sero-oc_seed0.csv", [(5000, 10.0), (40000, 905.0), (60000, 950.0)])
     stuck = {**summary, "recovered": False, "steps_to_task": None, "final_task_return": None, "offline_run": None,
              "steps_since_push": 181005,
              "settings": {**summary["settings"], "lockstep": False, "rate_hz": 20.0, "updates_per_step": 2.0,
@@ -309,7 +309,8 @@ def test_online_recovery_table_beside_the_offline_run_of_the_same_settings(docs:
     (results / "online_recovery_half_cheetah_realtime_u2.json").write_text(json.dumps(stuck))
     table = report.online_recovery_table(report.load_results(results))
     lines = table.splitlines()
-    # Lock-step first; 90 % of the eval JSON's Normal return (1000) is first reached at 60k offline.
+    # Lock-step first; offline judged by the online run's bar, 90 % of its Normal return 1010
+    # (909: at 60k), not by the shipped policy's eval JSON (1000, so 900: at 40k).
     assert lines[2] == ("| HalfCheetah | lock-step, 1 update/step | 0 | 300k | 10,000 | yes | 5 | 61,000 | 61,300 | "
                         "960 of 1010 | 62,300 | 30 min | 60,000 |")
     assert lines[3].startswith("| HalfCheetah | real time, 20.0 Hz, retraining >= 5,000 steps, 2 update/step | 1 | "

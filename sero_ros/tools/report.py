@@ -613,7 +613,8 @@ def detection_table(results: Results) -> str:
 
 def online_recovery_table(results: Results) -> str:
     """``sero demo --until-recovered`` per robot and loop, beside the offline run of the same
-    settings and seed (``offline_run``: a progress CSV in the results directory)."""
+    settings and seed (``offline_run``: a progress CSV in the results directory), judged by
+    the same bar: 90 % of the online run's Normal return."""
     known = list(STUDY_TABLE1)
 
     def order(item: tuple[str, dict]) -> tuple:
@@ -635,8 +636,9 @@ def online_recovery_table(results: Results) -> str:
             if not path.is_file():
                 raise ReportError(f"online recovery of {task}: offline run {path} does not exist")
             curve = read_curve(path)
-            reference = reference_return(results, task)
-            reached = first_reach(curve, REACH_FRACTION * reference[0]) if reference else None
+            # The online run's own bar: its Normal return is the policy it started from, which
+            # need not be the one shipped now (eval_<task>.json).
+            reached = first_reach(curve, REACH_FRACTION * summary["normal_return"])
             offline = (f"{reached:,}" if reached is not None else
                        f"not within {curve.last_step:,} (best {max(curve.returns):.0f})")
         rows.append([
@@ -651,7 +653,8 @@ def online_recovery_table(results: Results) -> str:
         return "No online recovery measured yet."
     return _table(["robot", "loop", "seed", "policy steps", "random steps", "recovered", "steps to detection",
                    "to first in-distribution state", "to task mode by itself", "last whole task-mode episode",
-                   "steps run after the flip", "wall time", f"offline, same settings and seed: first evaluation at {REACH_FRACTION:.0%}"], rows)
+                   "steps run after the flip", "wall time", f"offline, same settings and seed: first evaluation at {REACH_FRACTION:.0%} of the online run's Normal return"],
+                  rows)
 
 
 def retrained_table(results: Results) -> str:
