@@ -1,7 +1,8 @@
 # The retraining grid (issue: the study's four findings on all four robots), after the
 # protocol's runs (experiments/protocol.yaml: the same entries first, the same run directories,
 # so a sweep of this file continues them or skips them when finished). Each robot's grid starts
-# from its 1M-step training run's final.safetensors and waits for it.
+# from its 1M-step training run's final.safetensors and waits for it; a finished training run
+# becomes the shipped policy with `bash experiments/ship_policy.sh <task>`.
 #   nohup .venv/bin/sero sweep experiments/grid.yaml --max-parallel 2 --nice 19 >> runs/sweep-grid.log 2>&1 &
 # Per robot: SeRO seeds 0-2 and SAC-zero seeds 0-2, SeRO+OC and SAC-env seed 0, 200k steps
 # each; on Hopper also SeRO with the trained learner kept (--keep-learner-state: the start
