@@ -505,7 +505,7 @@ def _getting_up_states(status: _Status, record: EpisodeRecord, dt: float) -> lis
     return [s for s in kept if s[0] >= kept[-1][0] - GIF_BEFORE_S - GIF_AFTER_S]
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -654,7 +654,7 @@ def _run_settings(options: DemoOptions, checkpoint: Path) -> dict:
                 "random_steps": options.random_steps, "min_retraining_steps": options.min_retraining_steps,
                 "updates_per_step": options.updates_per_step, "seed": options.seed,
                 "lockstep": not options.real_time, "learner": options.learner, "max_steps": options.max_steps,
-                "cpu": _cpu_model()}
+                "cpu": cpu_model()}
     if options.real_time:
         settings["rate_hz"] = round(1.0 / get_task(options.task).spec.dt, 3)
     return settings
