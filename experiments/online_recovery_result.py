@@ -48,8 +48,12 @@ def main() -> None:
         wall = detected.wall_time - old["wall_s_to_detect"]
     recovery = measure_recovery(records, Push(stamp, wall), dt, old["normal_return"])
     summary = summary_dict(recovery, old["task"], old["wall_s"], old["settings"])
-    summary.update(outcome=old["outcome"], push_stamp_s=stamp, push_wall_time=round(wall, 3),
-                   checkpoint=old["checkpoint"])
+    outcome = old["outcome"]
+    if outcome == "recovered" and not recovery.recovered:
+        # measured again with a stricter criterion than the code that ran it
+        outcome = "stopped at a recovery the current criterion does not accept"
+    summary.update(outcome=outcome, push_stamp_s=stamp, push_wall_time=round(wall, 3),
+                   checkpoint=old["checkpoint"], flips_again=old.get("flips_again", 0))
     if resumes:
         summary["resumes"] = [asdict(resume) for resume in resumes]
     results = args.out.parent

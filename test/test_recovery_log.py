@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from sero_ros.runtime.episode_log import FIELDS, EpisodeLog, EpisodeRecord, read_episode_log
-from sero_ros.tools.demo import DemoError, Push, Resume, measure_recovery, parse_push_reply, previous_run, stitched
+from sero_ros.tools.demo import (DemoError, Push, Resume, measure_recovery, needs_another_flip, parse_push_reply,
+                                 previous_run, stitched)
 
 DT = 0.05
 NAN = math.nan
@@ -18,13 +19,14 @@ NAN = math.nan
 
 def record(episode: int, start_mode: str, end_mode: str, end: str, steps: int, episode_return: float,
            total_steps: int, stamp_s: float, first_in: int = -1, switch_to_task: int = -1,
-           wall_time: float = 0.0) -> EpisodeRecord:
+           wall_time: float = 0.0, left: int | None = -1) -> EpisodeRecord:
     return EpisodeRecord(episode=episode, start_mode=start_mode, end_mode=end_mode, end=end, steps=steps,
                          episode_return=episode_return, total_steps=total_steps, stamp_s=stamp_s,
                          wall_time=wall_time, first_in_distribution_step=first_in,
                          first_in_distribution_wall_time=wall_time if first_in >= 0 else NAN,
                          switch_to_task_step=switch_to_task,
-                         switch_to_task_wall_time=wall_time if switch_to_task >= 0 else NAN, updates=0)
+                         switch_to_task_wall_time=wall_time if switch_to_task >= 0 else NAN, updates=0,
+                         left_distribution_step=left)
 
 
 def test_the_log_appends_rows_reads_them_back_and_refuses_a_foreign_file(tmp_path: Path) -> None:
@@ -51,6 +53,28 @@ def test_the_log_appends_rows_reads_them_back_and_refuses_a_foreign_file(tmp_pat
         EpisodeLog(other)
     assert other.read_text() == "step,eval_return_mean\n1,2\n"   # left as it was
     assert read_episode_log(tmp_path / "missing.csv") == []
+
+
+def test_a_log_from_before_left_distribution_step_is_read_and_continued_in_its_columns(tmp_path: Path) -> None:
+    old_columns = FIELDS[:FIELDS.index("left_distribution_step")]
+    path = tmp_path / "episodes.csv"
+    row = record(1, "retraining", "task", "truncated", 1000, 500.0, 1000, 50.0, first_in=70, switch_to_task=300)
+    path.write_text(",".join(old_columns) + "\n" + ",".join(str(getattr(row, name)) for name in old_columns) + "\n")
+    (read,) = read_episode_log(path)
+    assert read.left_distribution_step is None and read.stayed_in_after_switch is None   # not recorded
+    log = EpisodeLog(path)   # a resumed run goes on in the file's own columns
+    log.append(replace(row, episode=2, left_distribution_step=-1))
+    log.close()
+    assert path.read_text().splitlines()[0] == ",".join(old_columns)
+    assert [r.episode for r in read_episode_log(path)] == [1, 2]
+
+
+def test_stayed_in_after_the_switch_back() -> None:
+    back = record(1, "retraining", "task", "truncated", 1000, 900.0, 1000, 50.0, first_in=70, switch_to_task=300)
+    assert replace(back, left_distribution_step=-1).stayed_in_after_switch is True
+    assert replace(back, left_distribution_step=340).stayed_in_after_switch is False   # fell in task mode
+    assert replace(back, switch_to_task_step=1000).stayed_in_after_switch is True      # switched at the end
+    assert replace(back, switch_to_task_step=-1, left_distribution_step=-1).stayed_in_after_switch is None
 
 
 def test_first_in_distribution_total_steps_and_whole_task_mode() -> None:
@@ -86,6 +110,52 @@ def test_milestones_count_control_steps_from_the_flip() -> None:
     assert result.steps_since_push == 4012 - 1007 and result.switches_to_retraining == 1
     assert result.getting_up is runs[3]
     assert result.retraining_steps == 1000 + 500   # episode 3 whole, episode 4 until its switch
+
+
+def test_a_switch_back_counts_only_when_the_robot_stayed_up_to_its_episode_end() -> None:
+    """A task-mode episode starts at the Normal spawn: after a switch back the robot fell (in
+    task mode, unnoticed), so the good episode that follows shows nothing of getting up."""
+    fell = record(3, "retraining", "task", "truncated", 1000, 1037.0, 2012, 100.75, first_in=72,
+                  switch_to_task=313, left=340)
+    good = record(4, "task", "task", "truncated", 1000, 0.95 * 9000.0, 3012, 150.8, first_in=0)
+    result = measure_recovery([NORMAL, PUSHED, fell, good], PUSH, DT, 9000.0)
+    assert not result.recovered and result.switch_backs_not_kept == 1
+    assert result.steps_to_task == 2012 - 1000 + 313 - 1007   # the milestone is still the first switch
+    kept = record(5, "retraining", "task", "truncated", 1000, 6000.0, 4012, 200.85, first_in=60, switch_to_task=400)
+    again = replace(good, episode=6, total_steps=5012, stamp_s=250.9)
+    flipped = replace(PUSHED, episode=5, total_steps=3020, stamp_s=151.2)   # flipped again, detected
+    result = measure_recovery([NORMAL, PUSHED, fell, good, flipped, replace(kept, total_steps=4020, stamp_s=201.25),
+                               replace(again, total_steps=5020, stamp_s=251.3)], PUSH, DT, 9000.0)
+    assert result.recovered and result.steps_to_recovered == 5020 - 1007 and result.switch_backs_not_kept == 1
+    # a whole task-mode episode that left distribution before its end does not count either
+    left_late = replace(good, left_distribution_step=900)
+    kept_then_left = [NORMAL, PUSHED, replace(kept, episode=3, total_steps=2012, stamp_s=100.75), left_late]
+    assert not measure_recovery(kept_then_left, PUSH, DT, 9000.0).recovered
+    # logs from before left_distribution_step: a switch at the episode's last step is kept;
+    # one before it cannot be shown to be
+    at_the_end = replace(fell, switch_to_task_step=1000, left_distribution_step=None)
+    assert measure_recovery([NORMAL, PUSHED, at_the_end, good], PUSH, DT, 9000.0).recovered
+    unknown = replace(fell, left_distribution_step=None)
+    result = measure_recovery([NORMAL, PUSHED, unknown, replace(good, left_distribution_step=None)], PUSH, DT, 9000.0)
+    assert not result.recovered and result.switch_backs_not_kept == 1
+
+
+def test_the_demo_flips_again_only_when_task_mode_would_go_on_without_a_recovery() -> None:
+    fell = record(3, "retraining", "task", "truncated", 1000, 1037.0, 2012, 100.75, first_in=72,
+                  switch_to_task=313, left=340)
+    good = record(4, "task", "task", "truncated", 1000, 0.95 * 9000.0, 3012, 150.8, first_in=0)
+    floor = 0.9 * 9000.0
+    runs = [NORMAL, PUSHED, fell, good]
+    assert needs_another_flip(runs, measure_recovery(runs, PUSH, DT, 9000.0), floor)
+    below = runs[:-1] + [replace(good, episode_return=0.5 * 9000.0)]   # the floor sends it back to retraining
+    assert not needs_another_flip(below, measure_recovery(below, PUSH, DT, 9000.0), floor)
+    kept = runs[:2] + [replace(fell, left_distribution_step=-1), good]   # recovered: nothing to test again
+    assert not needs_another_flip(kept, measure_recovery(kept, PUSH, DT, 9000.0), floor)
+    before_any_switch_back = [NORMAL]
+    assert not needs_another_flip(before_any_switch_back, measure_recovery(before_any_switch_back, PUSH, DT, 9000.0),
+                                  floor)
+    cut = runs[:-1] + [replace(good, end="switched", steps=400)]   # noticed and back in retraining
+    assert not needs_another_flip(cut, measure_recovery(cut, PUSH, DT, 9000.0), floor)
 
 
 def test_not_recovered_below_ninety_percent_nor_before_back_in_task_nor_on_a_cut_episode() -> None:
@@ -149,7 +219,7 @@ def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
     settings = {"checkpoint": "checkpoints/half_cheetah.safetensors", "checkpoint_sha256": "ab12",
                 "training_steps": 300000, "random_steps": 10000,
                 "min_retraining_steps": 0, "updates_per_step": 1.0, "seed": 0, "lockstep": True,
-                "learner": "local", "max_steps": 1000, "task_return_floor": 900.0}
+                "learner": "local", "max_steps": 1000, "in_distribution_exit_s": 10.0, "task_return_floor": 900.0}
     summary = {"task": "half_cheetah", "recovered": False, "steps_since_push": 5000, "push_stamp_s": 8.0,
                "push_wall_time": 1.0, "settings": settings}
     with pytest.raises(DemoError, match="summary.json does not exist: no run to continue there"):
@@ -163,6 +233,8 @@ def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
         previous_run(tmp_path, settings, 9000, "hopper")
     with pytest.raises(DemoError, match="has updates_per_step 1.0, this command 2.0"):
         previous_run(tmp_path, {**settings, "updates_per_step": 2.0}, 9000, "half_cheetah")
+    with pytest.raises(DemoError, match="has in_distribution_exit_s 10.0, this command 2.0"):   # the params file changed
+        previous_run(tmp_path, {**settings, "in_distribution_exit_s": 2.0}, 9000, "half_cheetah")
     with pytest.raises(DemoError, match="at 5000 steps after the flip, --max-steps is 5000"):
         previous_run(tmp_path, settings, 5000, "half_cheetah")
     # a run from before 'learner' was recorded ran the local learner

@@ -218,13 +218,18 @@ def test_the_episode_log_records_the_cut_episode_and_the_switch_back(tmp_path) -
     driver.run(FLIPPED, [0.9] * 2)
     driver.run(UPRIGHT, [0.3] * 12)        # up, and back in task 10 states later
     assert driver.loop.mode == TASK_MODE
+    driver.run(FLIPPED, [0.3] * 2)         # down again, and d^u does not say so: task mode goes on
+    assert driver.loop.mode == TASK_MODE
     driver.loop.settings.max_episode_steps = driver.loop.episode_steps + 1
     assert driver.feed(UPRIGHT, 0.1).episode_over
     cut, back = read_episode_log(driver.log_path)
     assert (cut.start_mode, cut.end_mode, cut.end, cut.steps) == (TASK_MODE, TASK_MODE, "switched", 6)
     assert cut.first_in_distribution_step == 0 and cut.total_steps == 6
+    assert cut.left_distribution_step == 4   # the first flipped state
     assert (back.start_mode, back.end_mode, back.end) == (RETRAINING_MODE, TASK_MODE, "truncated")
     assert back.first_in_distribution_step == 3 and back.switch_to_task_step == 13
+    # 14: the state at the switch completes no step (its action was retraining's, dropped)
+    assert back.left_distribution_step == 14 == back.steps - 2 and back.stayed_in_after_switch is False
     assert back.total_steps == 6 + back.steps and back.stamp_s == pytest.approx(driver.stamp_ns * 1e-9)
 
 

@@ -297,7 +297,7 @@ def test_online_recovery_table_beside_the_offline_run_of_the_same_settings(docs:
     results = docs / "results"
     summary = {"task": "half_cheetah", "recovered": True, "steps_to_detect": 5, "steps_to_in_distribution": 61000,
                "steps_to_task": 61300, "final_task_return": 960.0, "normal_return": 1010.0, "wall_s": 1800.0,
-               "steps_since_push": 62300,
+               "steps_since_push": 62300, "switch_backs_not_kept": 1,
                "settings": {"training_steps": 300000, "random_steps": 10000, "updates_per_step": 1.0,
                             "lockstep": True, "seed": 0}, "offline_run": "online_offline_half_cheetah_sero-oc_seed0.csv"}
     (results / "online_recovery_half_cheetah.json").write_text(json.dumps(summary))
@@ -305,16 +305,17 @@ def test_online_recovery_table_beside_the_offline_run_of_the_same_settings(docs:
     stuck = {**summary, "recovered": False, "steps_to_task": None, "final_task_return": None, "offline_run": None,
              "steps_since_push": 181005,
              "settings": {**summary["settings"], "lockstep": False, "rate_hz": 20.0, "updates_per_step": 2.0,
-                          "min_retraining_steps": 5000, "seed": 1}}
+                          "min_retraining_steps": 5000, "seed": 1, "in_distribution_exit_s": 2.0}}
     (results / "online_recovery_half_cheetah_realtime_u2.json").write_text(json.dumps(stuck))
     table = report.online_recovery_table(report.load_results(results))
     lines = table.splitlines()
     # Lock-step first; offline judged by the online run's bar, 90 % of its Normal return 1010
     # (909: at 60k), not by the shipped policy's eval JSON (1000, so 900: at 40k).
-    assert lines[2] == ("| HalfCheetah | lock-step, 1 update/step | 0 | 300k | 10,000 | yes | 5 | 61,000 | 61,300 | "
+    assert lines[2] == ("| HalfCheetah | lock-step, 1 update/step | 0 | 300k | 10,000 | yes | 5 | 61,000 | 61,300 | 1 | "
                         "960 of 1010 | 62,300 | 30 min | 60,000 |")
-    assert lines[3].startswith("| HalfCheetah | real time, 20.0 Hz, retraining >= 5,000 steps, 2 update/step | 1 | "
-                               "300k | 10,000 | no | 5 | 61,000 | not reached | none | 181,005 |")
+    assert lines[3].startswith("| HalfCheetah | real time, 20.0 Hz, retraining >= 5,000 steps, to task after 2 s in "
+                               "distribution, 2 update/step | 1 | "
+                               "300k | 10,000 | no | 5 | 61,000 | not reached | 1 | none | 181,005 |")
     del stuck["steps_to_task"]
     (results / "online_recovery_half_cheetah_realtime_u2.json").write_text(json.dumps(stuck))
     with pytest.raises(report.ReportError, match="realtime_u2.json: lacks steps_to_task"):

@@ -7,6 +7,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
 
 from sero_ros.core.detection import DetectionSettings
 from sero_ros.core.learner import CRITERIA, DIVERGENCES
@@ -161,7 +164,7 @@ POLICY_NODE = (
                   "Where /sero/save_checkpoint writes ('': $ROS_HOME/sero/<task>_retrained.safetensors)"),
     ParameterSpec("episode_log", "",
                   "CSV file that gets one row per episode (mode, steps, return, first in-distribution state, "
-                  "switch to task; runtime.episode_log), appended to; '': none"),
+                  "switch to task, left distribution again; runtime.episode_log), appended to; '': none"),
     ParameterSpec("save_replay", True, "Include the replay buffer in saved checkpoints"),
     ParameterSpec("save_on_shutdown", True, "Save on shutdown when learning happened since the last save"),
     ParameterSpec("save_every_updates", SAVE_EVERY_UPDATES,
@@ -279,6 +282,13 @@ def with_learner(learner: str, policy: dict[str, object], **own) -> tuple[dict, 
 def defaults(parameters: tuple[ParameterSpec, ...], spec: TaskSpec) -> dict[str, Value]:
     """Every parameter's default for the robot of ``spec`` (what a node with no overrides has)."""
     return {parameter.name: parameter.default_for(spec) for parameter in parameters}
+
+
+def policy_node_value(params: Path, name: str, spec: TaskSpec) -> Value:
+    """policy_node's parameter ``name`` as the params file ``params`` sets it, else its default."""
+    sections = yaml.safe_load(params.read_text(encoding="utf-8")) or {}
+    given = (sections.get("policy_node") or {}).get("ros__parameters") or {}
+    return given[name] if name in given else _POLICY[name].default_for(spec)
 
 
 def detection_settings(values: dict[str, object]) -> DetectionSettings:

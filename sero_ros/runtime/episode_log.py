@@ -42,6 +42,11 @@ class EpisodeRecord:
     """Unix time of that switch (NaN: none)."""
     updates: int
     """The learner's updates so far."""
+    left_distribution_step: int | None = None
+    """Step at which the robot, in distribution earlier in the episode, first left it again (by
+    the task's predicate; in retraining that ends the episode, in task mode it does not: a fall
+    there is the decision rule's to notice); -1: it did not; None: not recorded (a log from
+    before this column)."""
 
     @property
     def first_in_distribution_total_steps(self) -> int | None:
@@ -55,9 +60,26 @@ class EpisodeRecord:
         """Controlled in task mode from its first step to its last."""
         return self.start_mode == self.end_mode == "task" and self.switch_to_task_step < 0
 
+    @property
+    def stayed_in_after_switch(self) -> bool | None:
+        """After this episode's switch back to task mode, the robot stayed in distribution to the
+        episode's end (True also when the switch came at its last step); None: no switch, or
+        not recorded."""
+        if self.switch_to_task_step < 0:
+            return None
+        if self.switch_to_task_step >= self.steps:
+            return True
+        if self.left_distribution_step is None:
+            return None
+        return not self.left_distribution_step > self.switch_to_task_step
+
 
 FIELDS = tuple(field.name for field in fields(EpisodeRecord))
-_CASTS = {field.name: {"int": int, "float": float, "str": str}[field.type] for field in fields(EpisodeRecord)}
+_BEFORE_LEFT_DISTRIBUTION = FIELDS[:FIELDS.index("left_distribution_step")]
+"""The header of logs written before ``left_distribution_step``: read, and appended to, as they are."""
+_CASTS = {field.name: {"int": int, "float": float, "str": str,
+                       "int | None": lambda text: int(text) if text else None}[field.type]
+          for field in fields(EpisodeRecord)}
 
 
 class EpisodeLog:
@@ -69,13 +91,15 @@ class EpisodeLog:
         if existing:
             with self.path.open(newline="") as file:
                 header = next(csv.reader(file), [])
-            if tuple(header) != FIELDS:
+            if tuple(header) not in (FIELDS, _BEFORE_LEFT_DISTRIBUTION):
                 raise ValueError(f"{self.path} exists and is not an episode log (its header is "
                                  f"{','.join(header)[:120]!r}); remove it or choose another path")
+            columns = tuple(header)   # an older log goes on in its own columns
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            columns = FIELDS
         self._file: IO[str] = self.path.open("a", newline="")
-        self._writer = csv.DictWriter(self._file, fieldnames=FIELDS)
+        self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore")
         if not existing:
             self._writer.writeheader()
             self._file.flush()
@@ -103,7 +127,7 @@ def read_episode_log(path: Path) -> list[EpisodeRecord]:
             if None in row.values() or None in row:   # a line still being written
                 continue
             try:
-                records.append(EpisodeRecord(**{name: _CASTS[name](row[name]) for name in FIELDS}))
-            except (KeyError, ValueError):
+                records.append(EpisodeRecord(**{name: _CASTS[name](row[name]) for name in FIELDS if name in row}))
+            except (TypeError, ValueError):   # a required column missing, or a value that is not one
                 continue
     return records

@@ -154,6 +154,7 @@ class RecoveryLoop:
         self._episode_start_mode = TASK_MODE
         self._first_in_distribution: tuple[int, float] | None = None   # (step, unix time)
         self._switch_to_task: tuple[int, float] | None = None          # (step, unix time)
+        self._left_distribution_step = -1   # first step out again after being in; -1: none
         self._episode_index = 0
         self.total_steps = 0
         self._retraining_steps = 0   # since the last switch to retraining
@@ -391,6 +392,7 @@ class RecoveryLoop:
         self._episode_start_mode = self.mode
         self._first_in_distribution = (0, time.time()) if in_distribution else None
         self._switch_to_task = None
+        self._left_distribution_step = -1
 
     def _complete_step(self, state: RobotState, in_distribution: bool
                        ) -> tuple[bool, bool, tuple[_Pending, float] | None]:
@@ -407,6 +409,8 @@ class RecoveryLoop:
         # (in task mode a robot that falls is not reset away: noticing it is the loop's job).
         score, leaves_again = self._ood_episode.step(task_reward, in_distribution)
         self.episode_return += score
+        if leaves_again and self._left_distribution_step < 0:
+            self._left_distribution_step = self.episode_steps
         if in_distribution and self._first_in_distribution is None:
             self._first_in_distribution = (self.episode_steps, time.time())
         episodic = self.settings.episodic
@@ -458,7 +462,8 @@ class RecoveryLoop:
             steps=self.episode_steps, episode_return=self.episode_return, total_steps=self.total_steps,
             stamp_s=stamp_s, wall_time=time.time(), first_in_distribution_step=first_step,
             first_in_distribution_wall_time=first_wall, switch_to_task_step=switch_step,
-            switch_to_task_wall_time=switch_wall, updates=self.online.agent.learner.updates)
+            switch_to_task_wall_time=switch_wall, updates=self.online.agent.learner.updates,
+            left_distribution_step=self._left_distribution_step)
         try:
             self._episode_log.append(record)
         except OSError as error:

@@ -255,13 +255,17 @@ class Recovery:
     wall_s_to_in_distribution: float | None = None
     wall_s_to_task: float | None = None
     final_task_return: float | None = None
-    """The return of the last whole task-mode episode after a switch back to task."""
+    """The return of the last whole task-mode episode after a switch back to task (kept or not)."""
     steps_to_recovered: int | None = None
     """The end of the whole task-mode episode that recovered."""
     push_total_steps: int | None = None
     """The policy's ``total_steps`` at the pushed state."""
     steps_since_push: int = 0
     switches_to_retraining: int = 0
+    switch_backs_not_kept: int = 0
+    """Switches back to task mode after which the robot left distribution again before its
+    episode ended, unnoticed by the decision rule; in logs from before ``left_distribution_step``,
+    every switch before its episode's last step (they cannot show it was kept)."""
     retraining_steps: int = 0
     """Control steps in retraining mode (every transition the learner could learn from)."""
     updates: int = 0
@@ -279,8 +283,11 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
     the pushed episode the steps after the push are (stamp - push stamp) / dt; later ones are
     counted by the log's ``total_steps``. The milestones are the first after the push: the
     switch to retraining, the first in-distribution state of a retraining episode, the switch
-    back to task mode. Recovered: after a switch back, a whole task-mode episode of full length
-    at ``RECOVERED_SHARE`` of ``normal_return`` or more (``steps_to_recovered``: its end).
+    back to task mode. Recovered: after a switch back that was kept (the robot stayed in
+    distribution to that episode's end), a whole task-mode episode of full length that stayed
+    in distribution, at ``RECOVERED_SHARE`` of ``normal_return`` or more
+    (``steps_to_recovered``: its end). In simulation a task-mode episode starts at the Normal
+    spawn, so the kept switch is what shows the robot up and running from where it fell.
     """
     result = Recovery(normal_return=normal_return)
     after = [r for r in records if r.stamp_s >= push.stamp_s - dt / 2]
@@ -293,7 +300,7 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
     result.updates = after[-1].updates
     result.retraining_steps = sum(r.switch_to_task_step if r.switch_to_task_step >= 0 else r.steps
                                   for r in after if r.start_mode == "retraining")
-    back_in_task = False
+    back_in_task = kept = False   # kept: the last switch back was kept (the robot stayed in)
     for record in after:
         if record.start_mode == "retraining" and result.steps_to_in_distribution is None:
             first_in = record.first_in_distribution_total_steps
@@ -301,7 +308,8 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
                 result.steps_to_in_distribution = since(first_in)
                 result.wall_s_to_in_distribution = record.first_in_distribution_wall_time - push.wall_time
         if record.switch_to_task_step >= 0:
-            back_in_task = True
+            back_in_task, kept = True, record.stayed_in_after_switch is True
+            result.switch_backs_not_kept += not kept
             result.getting_up = record
             if result.steps_to_task is None:
                 result.steps_to_task = since(record.total_steps - record.steps + record.switch_to_task_step)
@@ -314,7 +322,8 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
             back_in_task = False
         elif back_in_task and record.whole_task_mode and record.steps >= episode_steps:
             result.final_task_return = record.episode_return
-            if record.episode_return >= RECOVERED_SHARE * normal_return:
+            stayed_in = record.left_distribution_step is None or record.left_distribution_step < 0
+            if kept and stayed_in and record.episode_return >= RECOVERED_SHARE * normal_return:
                 result.recovered = True
                 result.steps_to_recovered = since(record.total_steps)
                 break
@@ -354,7 +363,8 @@ def stitched(records: list[EpisodeRecord], resumes: list[Resume], dt: float) -> 
     return out
 
 
-RESUME_MUST_MATCH = ("random_steps", "min_retraining_steps", "updates_per_step", "seed", "lockstep", "learner")
+RESUME_MUST_MATCH = ("random_steps", "min_retraining_steps", "updates_per_step", "seed", "lockstep", "learner",
+                     "in_distribution_exit_s")
 """A continued run is the same run: these settings of its summary must be the command's, and
 so must its trained policy (``_same_trained_policy``)."""
 
@@ -417,7 +427,7 @@ def summary_dict(recovery: Recovery, task: str, wall_s: float, settings: dict) -
     keys = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "steps_to_recovered",
             "final_task_return",
             "normal_return", "wall_s_to_detect", "wall_s_to_in_distribution", "wall_s_to_task",
-            "steps_since_push", "switches_to_retraining", "retraining_steps", "updates")
+            "steps_since_push", "switches_to_retraining", "switch_backs_not_kept", "retraining_steps", "updates")
     summary = {"task": task, **{key: getattr(recovery, key) for key in keys}, "wall_s": round(wall_s, 1)}
     for key, value in summary.items():
         if isinstance(value, float):
@@ -441,6 +451,7 @@ def summary_lines(summary: dict) -> list[str]:
         f"  {'last whole task-mode episode':<32} "
         + ("none" if final is None else f"return {final:.1f} of the Normal {summary['normal_return']:.1f} "
                                         f"({final / summary['normal_return']:.0%})"),
+        f"  {'switches back not kept (fell)':<32} {summary['switch_backs_not_kept']:>8}",
     ]
 
 
@@ -649,11 +660,15 @@ def _short_demo(options: DemoOptions, status: _Status, stack: Stack, out_dir: Pa
 
 def _run_settings(options: DemoOptions, checkpoint: Path) -> dict:
     """What an ``until_recovered`` run is (its summary's ``settings``)."""
+    from sero_ros.nodes.parameters import policy_node_value
+
     settings = {"checkpoint": _relative(checkpoint), "checkpoint_sha256": _sha256(checkpoint),
                 "training_steps": read_header(checkpoint).training_steps,
                 "random_steps": options.random_steps, "min_retraining_steps": options.min_retraining_steps,
                 "updates_per_step": options.updates_per_step, "seed": options.seed,
                 "lockstep": not options.real_time, "learner": options.learner, "max_steps": options.max_steps,
+                "in_distribution_exit_s": policy_node_value(params_file(options.task), "in_distribution_exit_s",
+                                                            get_task(options.task).spec),
                 "cpu": cpu_model()}
     if options.real_time:
         settings["rate_hz"] = round(1.0 / get_task(options.task).spec.dt, 3)
@@ -676,6 +691,7 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
     wall_before = 0.0
     outcome = "interrupted"
     last_print = 0.0
+    flips_again, flipped_after = 0, -1   # flipped_after: total_steps of the episode last flipped after
     if previous is not None:
         # A continued run: the flip and the Normal return are the run's; its wall time goes on.
         push = Push(previous["push_stamp_s"], previous["push_wall_time"])
@@ -687,6 +703,7 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
         resumes.append(Resume(at_row=len(before), gap_s=round(time.time() - (before[-1].wall_time if before
                                                                               else push.wall_time), 3)))
         wall_before = previous["wall_s"]
+        flips_again = previous.get("flips_again", 0)
         say(f"sero demo: continuing the run in {out_dir} from {previous['steps_since_push']} steps after the flip "
             f"(Normal return {normal_return:.1f}), retraining from the OOD spawn")
     try:
@@ -705,6 +722,19 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
             if recovery.steps_since_push >= options.max_steps:
                 outcome = f"max steps ({options.max_steps}) reached"
                 break
+            this_part = len(records) > (resumes[-1].at_row if resumes else 0)   # a row of the live nodes
+            if this_part and records[-1].total_steps > flipped_after and needs_another_flip(
+                    records, recovery, settings["task_return_floor"]):
+                flipped_after = records[-1].total_steps
+                _wait_for_the_next_episode(status, stack, records[-1], spec)
+                reply = status.push_ood()
+                try:
+                    parse_push_reply(reply)
+                    flips_again += 1
+                except DemoError:
+                    pass   # said below; the next whole task-mode episode tries again
+                say(("\n" if interactive else "") + f"sero demo: the robot fell again after its switch back to "
+                    f"task mode ({recovery.switch_backs_not_kept} such switches so far); flipping it again: {reply}")
             elapsed = time.monotonic() - started
             live_offset = records[resumes[-1].at_row - 1].total_steps if resumes and resumes[-1].at_row else 0
             line = _recovery_line(elapsed, status, recovery, records, live_offset)
@@ -729,7 +759,8 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
     records = stitched(raw, resumes, spec.dt)
     recovery = measure_recovery(records, push, spec.dt, normal_return)
     summary = summary_dict(recovery, options.task, wall_s, settings)
-    summary.update(outcome=outcome, push_stamp_s=push.stamp_s, push_wall_time=round(push.wall_time, 3))
+    summary.update(outcome=outcome, push_stamp_s=push.stamp_s, push_wall_time=round(push.wall_time, 3),
+                   flips_again=flips_again)
     if resumes:
         summary["resumes"] = [asdict(resume) for resume in resumes]
     saved = out_dir / "policy.safetensors"
@@ -772,11 +803,7 @@ def _flip_after_a_normal_episode(status: _Status, stack: Stack, out_dir: Path, l
                         f"{first.end} after {first.steps} steps): the decision rule fired on normal "
                         f"running; see {out_dir}/policy_node.log")
     normal_return = first.episode_return
-    # Flip once the next episode runs: a flip during the reset would be undone by it.
-    while not status.newest_stamp_s() >= first.stamp_s + 1.5 * spec.dt:
-        status.spin_for(0.05)
-        if crashed := stack.crashed():
-            raise _Crash(crashed)
+    _wait_for_the_next_episode(status, stack, first, spec)
     # Upright is not yet back at the task: a whole task-mode episode below 90 % of this
     # return sends the policy back to retraining (policy_node's task_return_floor).
     floor = RECOVERED_SHARE * normal_return
@@ -791,6 +818,25 @@ def _flip_after_a_normal_episode(status: _Status, stack: Stack, out_dir: Path, l
     push = Push(parse_push_reply(reply), asked)
     say(f"sero demo: {reply}")
     return push, normal_return
+
+
+def _wait_for_the_next_episode(status: _Status, stack: Stack, record: EpisodeRecord, spec) -> None:
+    """Until the episode after ``record`` runs: a flip during the reset would be undone by it."""
+    while not status.newest_stamp_s() >= record.stamp_s + 1.5 * spec.dt:
+        status.spin_for(0.05)
+        if crashed := stack.crashed():
+            raise _Crash(crashed)
+
+
+def needs_another_flip(records: list[EpisodeRecord], recovery: Recovery, floor: float) -> bool:
+    """The policy stays in task mode (its last whole task-mode episode reached the floor) but
+    the run has not shown a recovery: the robot fell again after its switch back, unnoticed,
+    and task-mode episodes start at the Normal spawn, so only another flip tests it again."""
+    if recovery.recovered or not records:
+        return False
+    last = records[-1]
+    return (last.whole_task_mode and last.end == "truncated" and last.steps >= EPISODE_STEPS
+            and last.episode_return >= floor and recovery.steps_to_task is not None)
 
 
 class _Crash(Exception):

@@ -628,6 +628,8 @@ def online_recovery_table(results: Results) -> str:
         loop = "lock-step" if settings.get("lockstep", True) else f"real time, {settings.get('rate_hz', '?')} Hz"
         if settings.get("min_retraining_steps"):
             loop += f", retraining >= {settings['min_retraining_steps']:,} steps"
+        if "in_distribution_exit_s" in settings:
+            loop += f", to task after {settings['in_distribution_exit_s']:g} s in distribution"
         steps = lambda key: "not reached" if summary[key] is None else f"{summary[key]:,}"  # noqa: E731
         final = summary["final_task_return"]
         offline = "none"
@@ -646,13 +648,15 @@ def online_recovery_table(results: Results) -> str:
             kilo(settings["training_steps"]) if isinstance(settings.get("training_steps"), int) else "?",
             f"{settings.get('random_steps', '?'):,}" if isinstance(settings.get("random_steps"), int) else "?",
             "yes" if summary["recovered"] else "no", steps("steps_to_detect"), steps("steps_to_in_distribution"),
-            steps("steps_to_task"),
+            steps("steps_to_task"), str(summary.get("switch_backs_not_kept", "?")),
             "none" if final is None else f"{final:.0f} of {summary['normal_return']:.0f}",
             f"{summary['steps_since_push']:,}", f"{summary['wall_s'] / 60:.0f} min", offline])
     if not rows:
         return "No online recovery measured yet."
     return _table(["robot", "loop", "seed", "policy steps", "random steps", "recovered", "steps to detection",
-                   "to first in-distribution state", "to task mode by itself", "last whole task-mode episode",
+                   "to first in-distribution state", "to task mode by itself",
+                   "switches back not kept (the robot left distribution before the episode's end)",
+                   "last whole task-mode episode",
                    "steps run after the flip", "wall time", f"offline, same settings and seed: first evaluation at {REACH_FRACTION:.0%} of the online run's Normal return"],
                   rows)
 
