@@ -55,18 +55,20 @@ def test_the_log_appends_rows_reads_them_back_and_refuses_a_foreign_file(tmp_pat
     assert read_episode_log(tmp_path / "missing.csv") == []
 
 
-def test_a_log_from_before_left_distribution_step_is_read_and_continued_in_its_columns(tmp_path: Path) -> None:
+def test_a_log_from_before_left_distribution_step_is_read_and_given_the_column_when_continued(tmp_path: Path) -> None:
     old_columns = FIELDS[:FIELDS.index("left_distribution_step")]
     path = tmp_path / "episodes.csv"
     row = record(1, "retraining", "task", "truncated", 1000, 500.0, 1000, 50.0, first_in=70, switch_to_task=300)
     path.write_text(",".join(old_columns) + "\n" + ",".join(str(getattr(row, name)) for name in old_columns) + "\n")
     (read,) = read_episode_log(path)
     assert read.left_distribution_step is None and read.stayed_in_after_switch is None   # not recorded
-    log = EpisodeLog(path)   # a resumed run goes on in the file's own columns
+    log = EpisodeLog(path)   # a resumed run: the log gains the column, its rows kept as they were
     log.append(replace(row, episode=2, left_distribution_step=-1))
     log.close()
-    assert path.read_text().splitlines()[0] == ",".join(old_columns)
-    assert [r.episode for r in read_episode_log(path)] == [1, 2]
+    assert path.read_text().splitlines()[0] == ",".join(FIELDS)
+    first, second = read_episode_log(path)
+    assert first == read and second.left_distribution_step == -1
+    assert [p.name for p in tmp_path.iterdir()] == ["episodes.csv"]
 
 
 def test_stayed_in_after_the_switch_back() -> None:
@@ -257,8 +259,25 @@ def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
     for other in ({"training_steps": 1000000}, {"checkpoint": "elsewhere/half_cheetah.safetensors"}):
         with pytest.raises(DemoError, match=r"\('checkpoints/half_cheetah.safetensors', 300000 training steps\)"):
             previous_run(tmp_path, {**settings, **other}, 9000, "half_cheetah")
-    for done, why in (({"recovered": True, "steps_to_recovered": 4000}, "recovered at 4000 steps"),
-                      ({"push_stamp_s": None}, "stopped before the flip")):
-        (tmp_path / "summary.json").write_text(json.dumps({**summary, **done}))
-        with pytest.raises(DemoError, match=why):
-            previous_run(tmp_path, settings, 9000, "half_cheetah")
+    (tmp_path / "summary.json").write_text(json.dumps({**summary, "push_stamp_s": None}))
+    with pytest.raises(DemoError, match="stopped before the flip"):
+        previous_run(tmp_path, settings, 9000, "half_cheetah")
+    # recovered: nothing to continue, unless today's criterion says it was not (a switch back
+    # the robot fell after, which an older demo took for a recovery)
+    push = {"push_stamp_s": PUSH.stamp_s, "push_wall_time": PUSH.wall_time, "normal_return": 9000.0}
+    done = {**summary, **push, "recovered": True, "steps_to_recovered": 3005}
+    (tmp_path / "summary.json").write_text(json.dumps(done))
+    log = EpisodeLog(tmp_path / "episodes.csv")
+    for row in (NORMAL, PUSHED, record(3, "retraining", "task", "truncated", 1000, 1037.0, 2012, 100.75, first_in=72,
+                                       switch_to_task=313, left=340),
+                record(4, "task", "task", "truncated", 1000, 8600.0, 3012, 150.8, first_in=0)):
+        log.append(row)
+    log.close()
+    assert previous_run(tmp_path, settings, 9000, "half_cheetah") == done
+    log = EpisodeLog(tmp_path / "episodes.csv")
+    log.append(record(5, "retraining", "task", "truncated", 1000, 6000.0, 4012, 200.85, first_in=60,
+                      switch_to_task=400))
+    log.append(record(6, "task", "task", "truncated", 1000, 8600.0, 5012, 250.9, first_in=0))
+    log.close()
+    with pytest.raises(DemoError, match="recovered at 3005 steps"):
+        previous_run(tmp_path, settings, 9000, "half_cheetah")

@@ -76,7 +76,8 @@ class EpisodeRecord:
 
 FIELDS = tuple(field.name for field in fields(EpisodeRecord))
 _BEFORE_LEFT_DISTRIBUTION = FIELDS[:FIELDS.index("left_distribution_step")]
-"""The header of logs written before ``left_distribution_step``: read, and appended to, as they are."""
+"""The header of logs written before ``left_distribution_step``: read as they are, given the
+column before a run appends to them."""
 _CASTS = {field.name: {"int": int, "float": float, "str": str,
                        "int | None": lambda text: int(text) if text else None}[field.type]
           for field in fields(EpisodeRecord)}
@@ -91,15 +92,15 @@ class EpisodeLog:
         if existing:
             with self.path.open(newline="") as file:
                 header = next(csv.reader(file), [])
-            if tuple(header) not in (FIELDS, _BEFORE_LEFT_DISTRIBUTION):
+            if tuple(header) == _BEFORE_LEFT_DISTRIBUTION:
+                _add_the_new_columns(self.path)
+            elif tuple(header) != FIELDS:
                 raise ValueError(f"{self.path} exists and is not an episode log (its header is "
                                  f"{','.join(header)[:120]!r}); remove it or choose another path")
-            columns = tuple(header)   # an older log goes on in its own columns
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            columns = FIELDS
         self._file: IO[str] = self.path.open("a", newline="")
-        self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore")
+        self._writer = csv.DictWriter(self._file, fieldnames=FIELDS)
         if not existing:
             self._writer.writeheader()
             self._file.flush()
@@ -114,6 +115,20 @@ class EpisodeLog:
 
     def close(self) -> None:
         self._file.close()
+
+
+def _add_the_new_columns(path: Path) -> None:
+    """Rewrite a log from before ``left_distribution_step`` with today's header, its rows
+    as they were (the new column empty: not recorded), so a continued run records it. The
+    rewrite goes to a temporary file first: a crash leaves the old log whole."""
+    with path.open(newline="") as file:
+        rows = list(csv.DictReader(file))
+    temporary = path.with_name(path.name + ".tmp")
+    with temporary.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=FIELDS, restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+    temporary.replace(path)
 
 
 def read_episode_log(path: Path) -> list[EpisodeRecord]:

@@ -381,11 +381,11 @@ def previous_run(out_dir: Path, settings: dict, max_steps: int, task: str) -> di
         raise DemoError(f"--resume: cannot read {path}: {error}") from None
     if summary.get("task") != task:
         raise DemoError(f"--resume: {out_dir} holds a run of {summary.get('task')!r}, not {task!r}")
-    if summary.get("recovered"):
-        raise DemoError(f"--resume: the run in {out_dir} recovered at {summary.get('steps_to_recovered')} steps "
-                        "after the flip: nothing to continue")
     if summary.get("push_stamp_s") is None or summary.get("push_wall_time") is None:
         raise DemoError(f"--resume: the run in {out_dir} stopped before the flip: start it again without --resume")
+    if summary.get("recovered") and _recovered_by_todays_criterion(out_dir, summary, task):
+        raise DemoError(f"--resume: the run in {out_dir} recovered at {summary.get('steps_to_recovered')} steps "
+                        "after the flip: nothing to continue")
     if not (out_dir / "policy.safetensors").is_file():
         raise DemoError(f"--resume: {out_dir / 'policy.safetensors'} does not exist: the policy's learning was "
                         "not saved, nothing to continue from")
@@ -404,6 +404,16 @@ def previous_run(out_dir: Path, settings: dict, max_steps: int, task: str) -> di
         raise DemoError(f"--resume: the run in {out_dir} is at {summary['steps_since_push']} steps after the flip, "
                         f"--max-steps is {max_steps}: give a larger --max-steps")
     return summary
+
+
+def _recovered_by_todays_criterion(out_dir: Path, summary: dict, task: str) -> bool:
+    """A run that stopped as recovered, measured again from its log: a stricter criterion
+    than its code's (a kept switch back) may say it is not, and then it can go on."""
+    dt = get_task(task).spec.dt
+    records = stitched(read_episode_log(out_dir / "episodes.csv"), [Resume(**r) for r in summary.get("resumes", [])],
+                       dt)
+    push = Push(summary["push_stamp_s"], summary["push_wall_time"])
+    return measure_recovery(records, push, dt, summary["normal_return"]).recovered
 
 
 def _same_trained_policy(theirs: dict, settings: dict) -> bool:
