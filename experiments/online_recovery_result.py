@@ -52,6 +52,9 @@ def main() -> None:
     if outcome == "recovered" and not recovery.recovered:
         # measured again with a stricter criterion than the code that ran it
         outcome = "stopped at a recovery the current criterion does not accept"
+    elif recovery.recovered and outcome != "recovered":
+        summary["outcome_of_the_run"] = outcome   # its log shows a recovery it ran past
+        outcome = "recovered"
     summary.update(outcome=outcome, push_stamp_s=stamp, push_wall_time=round(wall, 3),
                    checkpoint=old["checkpoint"], flips_again=old.get("flips_again", 0))
     if resumes:

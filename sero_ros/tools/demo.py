@@ -724,7 +724,8 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
             status.spin_for(0.25)
             if crashed := stack.crashed():
                 raise _Crash(crashed)
-            records = stitched(read_episode_log(log_path), resumes, spec.dt)
+            raw = read_episode_log(log_path)
+            records = stitched(raw, resumes, spec.dt)
             recovery = measure_recovery(records, push, spec.dt, normal_return)
             if recovery.recovered:
                 outcome = "recovered"
@@ -736,7 +737,7 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
             if this_part and records[-1].total_steps > flipped_after and needs_another_flip(
                     records, recovery, settings["task_return_floor"]):
                 flipped_after = records[-1].total_steps
-                _wait_for_the_next_episode(status, stack, records[-1], spec)
+                _wait_for_the_next_episode(status, stack, raw[-1], spec)   # the live nodes' own stamps
                 reply = status.push_ood()
                 try:
                     parse_push_reply(reply)
