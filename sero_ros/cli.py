@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
                            help="sim hours of Normal running to choose on, and as many to measure on (default 1)")
     calibrate.add_argument("--pushes", type=_positive_int, default=50,
                            help="pushes into the OOD state to choose on, and as many to measure on (default 50)")
+    calibrate.add_argument("--falls", type=_non_negative_int, default=50,
+                           help="falls (random-action knocks that leave the robot down) to choose on, and as many "
+                                "to measure on (default 50)")
     calibrate.add_argument("--seed", type=_seed, default=0)
     calibrate.add_argument("--json", action="store_true", help="print the result as JSON")
     calibrate.add_argument("--out", type=Path, default=None, help="also write the JSON to this file")
@@ -298,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
             torch.set_num_threads(1)
             say = (lambda text: print(text, file=sys.stderr)) if args.json else print
             result = run_calibration(args.checkpoint or shipped_checkpoint(args.task), args.task, args.hours,
-                                     args.pushes, args.seed, progress=not args.no_progress, say=say)
+                                     args.pushes, args.seed, progress=not args.no_progress, say=say, falls=args.falls)
             text = json.dumps(result, indent=2)
             if args.out:
                 args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -68,9 +68,13 @@ def test_measure_counts_false_switches_detections_and_delays() -> None:
     recording.normal = [np.array([0.1, 0.9, 0.9, 0.9, 0.1, 0.1]), np.array([0.1] * 10)]   # one false switch
     recording.pushes = [(np.array([0.1, 0.1, 0.9, 0.9, 0.9, 0.9]), 2),      # fires 2 states after the push
                         (np.array([0.1, 0.1, 0.9, 0.2, 0.2, 0.2]), 2)]      # never confirmed: missed
+    recording.falls = [(np.array([0.1, 0.1, 0.5, 0.9, 0.9, 0.9, 0.9]), 2, 3),   # fires within the window
+                       (np.array([0.1, 0.9, 0.9, 0.9, 0.1, 0.2, 0.2]), 4, 5),   # a switch before the knock
+                       (np.array([0.1, 0.1, 0.2, 0.3, 0.2, 0.3, 0.2]), 2, 3)]   # fallen, d^u low: missed
     result = measure(RULE, recording)
-    assert result["false_switches"] == 1 and result["pushes_detected"] == 1
+    assert result["false_switches"] == 1 + 1 and result["pushes_detected"] == 1
     assert result["missed"] == 1 and result["detection_delay_median_s"] == pytest.approx(0.1)
+    assert result["falls"] == 3 and result["falls_detected"] == 1
 
 
 def test_auroc_by_hand() -> None:
@@ -88,13 +92,15 @@ def test_sero_calibrate_reports_the_issue_keys_measured_apart_from_the_choice(tm
 
     out = tmp_path / "calibrate.json"
     assert cli.main(["calibrate", "--task", "half_cheetah", "--checkpoint", str(shipped_checkpoint("half_cheetah")),
-                     "--hours", "0.005", "--pushes", "3", "--json", "--out", str(out), "--no-progress"]) == 0
+                     "--hours", "0.005", "--pushes", "3", "--falls", "2", "--json", "--out", str(out),
+                     "--no-progress"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert json.loads(out.read_text()) == result
     for key in ("auroc", "false_switches_per_hour", "normal_hours", "pushes", "pushes_detected",
                 "detection_delay_median_s", "detection_delay_max_s", "settings"):
         assert key in result, key
     assert result["pushes"] == 3 and result["normal_hours"] >= 0.005
+    assert result["falls"] == 2 and 0 <= result["falls_detected"] <= 2
     assert result["seed"] != result["selection"]["seed"]   # measured on other episodes than chosen on
     DetectionSettings(**result["settings"])                 # a valid rule
     assert 0.0 <= result["auroc"] <= 1.0

@@ -1,10 +1,12 @@
 """``sero calibrate``: measure d^u on a robot's shipped policy and choose the decision rule.
 
 Records the per-state d^u of Normal episodes (hours of simulated running, the standard
-spawn noise) and of pushes into the OOD spawn state in the middle of Normal episodes (what
-/sim/push_ood does), with the policy acting deterministically as in task mode. The rule's
-settings are chosen on one recording and measured on another (other seeds), so the
-reported false switches are not the ones the choice was made on.
+spawn noise), of pushes into the OOD spawn state in the middle of Normal episodes (what
+/sim/push_ood does) and of falls (a knock of random actions in mid-run until the task's
+predicate fails, the robot still down PUSH_WINDOW_S later), with the policy acting
+deterministically as in task mode. The rule's settings are chosen on one recording and
+measured on another (other seeds), so the reported false switches are not the ones the
+choice was made on.
 """
 from __future__ import annotations
 
@@ -27,6 +29,8 @@ PUSH_WINDOW_S = 2.0
 """How long after a push the rule has to fire for the push to count as detected."""
 PUSH_AFTER_S = (1.0, 5.0)
 """A push comes after this much Normal running (uniform), so the robot is in its stride."""
+KNOCK_MAX_S = 3.0
+"""A knock is random actions for at most this long; a robot still up after it is no fall."""
 DELAY_TARGET_S = 0.25
 """Median detection delay the issue asks for (sim seconds)."""
 GRID = dict(threshold=(0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
@@ -46,6 +50,11 @@ class Recording:
     """d^u of a push episode's states, and the index of the first state after the push."""
     ood: list[float] = field(default_factory=list)
     """d^u of the out-of-distribution states after the pushes."""
+    falls: list[tuple[np.ndarray, int, int]] = field(default_factory=list)
+    """d^u of a fall episode's states, the index of the knock's first state and of the first
+    state out of distribution."""
+    fallen: list[float] = field(default_factory=list)
+    """d^u of the out-of-distribution states after the falls."""
 
     @property
     def normal_hours(self) -> float:
@@ -53,9 +62,9 @@ class Recording:
 
 
 def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
-           progress: bool = True) -> Recording:
-    """Normal running for ``hours`` of sim time and ``pushes`` pushes, from episodes seeded
-    ``seed``, ``seed + 1``, ...; d^u with its own dropout generator, seeded likewise."""
+           progress: bool = True, falls: int = 0) -> Recording:
+    """Normal running for ``hours`` of sim time, ``pushes`` pushes and ``falls`` falls, from
+    episodes seeded ``seed``, ``seed + 1``, ...; d^u with its own dropout generator, seeded likewise."""
     task = get_task(task_name)
     estimator = agent.uncertainty_estimator(torch.Generator().manual_seed(seed))
     distance: Callable[[np.ndarray], float] = lambda obs: estimator.state_distance(torch.as_tensor(obs))  # noqa: E731
@@ -64,7 +73,7 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
     recording = Recording(dt=task.spec.dt)
     rng = np.random.default_rng(seed)
     target_steps = int(hours * 3600.0 / task.spec.dt)
-    bar = tqdm(total=target_steps + pushes, disable=not progress, desc=f"calibrate {task_name}", unit="state",
+    bar = tqdm(total=target_steps + pushes + falls, disable=not progress, desc=f"calibrate {task_name}", unit="state",
                mininterval=1.0 if sys.stderr.isatty() else 30.0, file=sys.stderr)
     episode_seed = seed
     steps = 0
@@ -102,6 +111,35 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
                 recording.ood.append(value)
             obs, *_ = env.step(agent.act(obs, deterministic=True))
         recording.pushes.append((np.asarray(distances), pushed_at))
+        bar.update(1)
+    while len(recording.falls) < falls:
+        obs, _ = env.reset(seed=episode_seed)
+        episode_seed += 1
+        distances = [distance(obs)]
+        for _ in range(int(rng.integers(*push_steps))):
+            obs, _, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
+            if terminated or truncated:
+                break
+            distances.append(distance(obs))
+        knocked_at, fell_at = len(distances), None
+        for _ in range(int(KNOCK_MAX_S / task.spec.dt)):
+            obs, *_ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+            distances.append(distance(obs))
+            if not env.task.is_in_distribution(env.sim.qpos, env.sim.qvel):
+                fell_at = len(distances) - 1
+                break
+        if fell_at is None:
+            continue   # still up after the knock
+        down = []
+        for _ in range(window):
+            obs, *_ = env.step(agent.act(obs, deterministic=True))
+            distances.append(distance(obs))
+            if not env.task.is_in_distribution(env.sim.qpos, env.sim.qvel):
+                down.append(distances[-1])
+        if env.task.is_in_distribution(env.sim.qpos, env.sim.qvel):
+            continue   # a stumble: back up by itself
+        recording.falls.append((np.asarray(distances), knocked_at, fell_at))
+        recording.fallen += down
         bar.update(1)
     bar.close()
     return recording
@@ -168,20 +206,32 @@ def measure(settings: DetectionSettings, recording: Recording) -> dict:
             delays.append((after[0] - pushed_at) * recording.dt)
         else:
             missed += 1
+    falls_detected = 0
+    window = int(round(PUSH_WINDOW_S / recording.dt))
+    for distances, knocked_at, fell_at in recording.falls:
+        intervals = flag_intervals(settings, distances)
+        false_switches += sum(rise < knocked_at for rise, _ in intervals)
+        # noticed during the knock or within the window after the fall
+        falls_detected += any(knocked_at <= rise <= fell_at + window or (rise < knocked_at < fall)
+                              for rise, fall in intervals if fall > knocked_at)
     hours = recording.normal_hours
     return {"false_switches": false_switches,
             "false_switches_per_hour": false_switches / hours if hours else float("nan"),
             "pushes": len(recording.pushes), "pushes_detected": len(delays), "missed": missed,
             "detection_delay_median_s": float(np.median(delays)) if delays else float("nan"),
-            "detection_delay_max_s": float(np.max(delays)) if delays else float("nan")}
+            "detection_delay_max_s": float(np.max(delays)) if delays else float("nan"),
+            "falls": len(recording.falls), "falls_detected": falls_detected}
 
 
 def choose(recording: Recording) -> tuple[DetectionSettings, dict]:
     """Settings of ``GRID`` for ``recording``. Among those with no false switch, every push
     detected and a median delay within ``DELAY_TARGET_S``: the highest threshold, then the
     most evidence (states confirmed and smoothed over), which hold best against a rarer
-    spike than the recording had. Failing that: the fewest false switches, then missed
-    pushes, then the shortest delay."""
+    spike than the recording had, then the most falls noticed. Failing that: the fewest
+    false switches, then missed pushes, then the most falls, then the shortest delay.
+    Falls come after the threshold: choosing them first picked Hopper a rule (0.25 over 8
+    states, 4 in a row) with no false switch on the recording it was chosen on and 3 in the
+    hour it was measured on (docs/RESULTS.md, "Detection")."""
     results = []
     for threshold, confirm, smoothing in itertools.product(*GRID.values()):
         settings = DetectionSettings(threshold, confirm, smoothing, min(HYSTERESIS, threshold))
@@ -190,24 +240,25 @@ def choose(recording: Recording) -> tuple[DetectionSettings, dict]:
                 and r["detection_delay_median_s"] <= DELAY_TARGET_S]
     if feasible:
         return max(feasible, key=lambda sr: (sr[0].threshold, sr[0].confirm_states + sr[0].smoothing_states,
-                                             -sr[1]["detection_delay_median_s"]))
-    return min(results, key=lambda sr: (sr[1]["false_switches"], sr[1]["missed"],
+                                             sr[1]["falls_detected"], -sr[1]["detection_delay_median_s"]))
+    return min(results, key=lambda sr: (sr[1]["false_switches"], sr[1]["missed"], -sr[1]["falls_detected"],
                                         sr[1]["detection_delay_median_s"], -sr[0].threshold))
 
 
 def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
-              progress: bool = True, say=print) -> dict:
+              progress: bool = True, say=print, falls: int = 0) -> dict:
     """Choose the rule on one recording (seed ``seed``) and measure it on another (seed
     ``seed + 100000``); the JSON of ``sero calibrate --json``."""
     task = get_task(task_name)
     agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size)
     if agent.sigma_max is None:
         raise ValueError(f"{checkpoint}: has no sigma_max (train it with `sero train`)")
-    say(f"calibrate {task_name}: choosing on {hours:g} h of Normal running and {pushes} pushes (seed {seed})")
-    selection = record(agent, task_name, hours, pushes, seed, progress)
+    say(f"calibrate {task_name}: choosing on {hours:g} h of Normal running, {pushes} pushes and {falls} falls "
+        f"(seed {seed})")
+    selection = record(agent, task_name, hours, pushes, seed, progress, falls)
     settings, chosen_on = choose(selection)
     say(f"calibrate {task_name}: chose {settings}; measuring on {hours:g} h more (seed {seed + 100_000})")
-    held_out = record(agent, task_name, hours, pushes, seed + 100_000, progress)
+    held_out = record(agent, task_name, hours, pushes, seed + 100_000, progress, falls)
     result = measure(settings, held_out)
     normal = np.concatenate(held_out.normal)
     met = (result["false_switches"] == 0 and result["missed"] == 0
@@ -220,12 +271,15 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
         "pushes": result["pushes"], "pushes_detected": result["pushes_detected"],
         "detection_delay_median_s": result["detection_delay_median_s"],
         "detection_delay_max_s": result["detection_delay_max_s"],
+        "falls": result["falls"], "falls_detected": result["falls_detected"],
         "settings": settings.as_dict(), "targets_met": bool(met),
         "normal_distance": {"median": float(np.median(normal)), "p99": float(np.percentile(normal, 99)),
                             "p9999": float(np.percentile(normal, 99.99)), "max": float(normal.max())},
         "ood_distance": {"median": float(np.median(held_out.ood)) if held_out.ood else float("nan"),
                          "share_above_threshold": float(np.mean(np.asarray(held_out.ood) > settings.threshold))
                          if held_out.ood else float("nan")},
+        "fallen_distance": {"median": float(np.median(held_out.fallen)) if held_out.fallen else float("nan"),
+                            "auroc": auroc(normal, np.asarray(held_out.fallen))},
         "selection": {"normal_hours": selection.normal_hours, "seed": seed, **chosen_on},
         # What the former default rule (0.4, 3 states in a row, no smoothing) does on the same states.
         "former_default": {"settings": DetectionSettings().as_dict(), **measure(DetectionSettings(), held_out)},
