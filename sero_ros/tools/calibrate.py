@@ -92,7 +92,10 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
         bar.update(len(distances))
     push_steps = (int(PUSH_AFTER_S[0] / task.spec.dt), int(PUSH_AFTER_S[1] / task.spec.dt))
     window = int(round(PUSH_WINDOW_S / task.spec.dt))
-    for _ in range(pushes):
+
+    def run_a_while() -> tuple[np.ndarray, list[float]]:
+        """A new Normal episode run 1-5 s (the robot in its stride): its last obs and d^u so far."""
+        nonlocal episode_seed
         obs, _ = env.reset(seed=episode_seed)
         episode_seed += 1
         distances = [distance(obs)]
@@ -101,6 +104,10 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
             if terminated or truncated:
                 break
             distances.append(distance(obs))
+        return obs, distances
+
+    for _ in range(pushes):
+        obs, distances = run_a_while()
         pushed_at = len(distances)
         spawn(env.task, env.sim, "ood", rng)
         obs = env.task.observation(env.sim.qpos, env.sim.qvel)
@@ -113,14 +120,7 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
         recording.pushes.append((np.asarray(distances), pushed_at))
         bar.update(1)
     while len(recording.falls) < falls:
-        obs, _ = env.reset(seed=episode_seed)
-        episode_seed += 1
-        distances = [distance(obs)]
-        for _ in range(int(rng.integers(*push_steps))):
-            obs, _, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
-            if terminated or truncated:
-                break
-            distances.append(distance(obs))
+        obs, distances = run_a_while()
         knocked_at, fell_at = len(distances), None
         for _ in range(int(KNOCK_MAX_S / task.spec.dt)):
             obs, *_ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
