@@ -285,8 +285,12 @@ def test_detection_table_from_calibrate_json(docs: Path) -> None:
                    "settings": {"threshold": 0.9, "confirm_states": 4, "smoothing_states": 2, "hysteresis": 0.05}}
     (docs / "results" / "calibrate_hopper.json").write_text(json.dumps(calibration))
     table = report.detection_table(report.load_results(docs / "results"))
-    assert "| Hopper | 300k | 0.9988 | 0.9 / 4 / 2 / 0.05 | 0.00 in 1.00 h | 49 of 50 | 0.048 / 0.400 | no |" in table
+    assert ("| Hopper | 300k | 0.9988 | 0.9 / 4 / 2 / 0.05 | 0.00 in 1.00 h | 49 of 50 | 0.048 / 0.400 | no | "
+            "not measured |") in table   # a calibration from before --falls
     assert "| Ant | not calibrated yet |" in table
+    (docs / "results" / "calibrate_hopper.json").write_text(json.dumps({**calibration, "falls": 50, "falls_detected": 7}))
+    table = report.detection_table(report.load_results(docs / "results"))
+    assert "| 0.048 / 0.400 | no | 7 of 50 |" in table
     del calibration["auroc"]
     (docs / "results" / "calibrate_hopper.json").write_text(json.dumps(calibration))
     with pytest.raises(report.ReportError, match="calibrate_hopper.json: lacks auroc"):

@@ -590,12 +590,13 @@ def table1(results: Results) -> str:
 
 def detection_table(results: Results) -> str:
     """``sero calibrate`` per robot: how well d^u tells the states apart, and what the chosen
-    rule did on Normal running and pushes it was not chosen on."""
+    rule did on Normal running, pushes and falls it was not chosen on (calibrations from
+    before ``--falls``: not measured)."""
     rows = []
     for task in _task_order(set(results.calibrations) | set(STUDY_TABLE1)):
         result = results.calibrations.get(task)
         if result is None:
-            rows.append([_title(task), "not calibrated yet"] + [""] * 6)
+            rows.append([_title(task), "not calibrated yet"] + [""] * 7)
             continue
         rule = result["settings"]
         steps = result.get("training_steps")
@@ -605,10 +606,11 @@ def detection_table(results: Results) -> str:
             f"{result['false_switches_per_hour']:.2f} in {result['normal_hours']:.2f} h",
             f"{result['pushes_detected']} of {result['pushes']}",
             f"{_num(result['detection_delay_median_s'], 3)} / {_num(result['detection_delay_max_s'], 3)}",
-            "yes" if result.get("targets_met") else "no"])
+            "yes" if result.get("targets_met") else "no",
+            f"{result['falls_detected']} of {result['falls']}" if "falls" in result else "not measured"])
     return _table(["robot", "policy steps", "AUROC (per state)", "rule: threshold / confirm / smoothing / hysteresis",
                    "false switches per hour (Normal running)", "pushes detected", "delay median / max (s)",
-                   "targets met"], rows)
+                   "targets met", "falls noticed (not a target)"], rows)
 
 
 def online_recovery_table(results: Results) -> str:
