@@ -44,10 +44,11 @@ def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, r
 def test_recovered_demo_turns_the_flipped_robot_over_without_learning(tmp_path: Path, ros) -> None:
     """--recovered: the shipped retrained policy, retraining off. Flipped at once, it gets up
     and runs: its first (1000-step, task-mode) episode scores like running, not like lying
-    upside down (the trained policy scores about 0 there)."""
+    upside down (the trained policy scores about 0 there). 40 s: a loaded machine (two test
+    workers beside training runs) once took more than 20 s for the first 1000 lock-step steps."""
     assert shipped_checkpoint("half_cheetah", retrained=True).is_file()
     env = dict(os.environ, ROS_DOMAIN_ID=str(ros.domain_id))
-    result = subprocess.run([sys.executable, "-m", "sero_ros.cli", "demo", "--recovered", "--duration", "20",
+    result = subprocess.run([sys.executable, "-m", "sero_ros.cli", "demo", "--recovered", "--duration", "40",
                              "--push-after", "0", "--out", str(tmp_path)],
                             env=env, capture_output=True, text=True, timeout=180)
     output = result.stdout + result.stderr
