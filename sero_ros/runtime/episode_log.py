@@ -71,7 +71,7 @@ class EpisodeRecord:
             return True
         if self.left_distribution_step is None:
             return None
-        return not self.left_distribution_step > self.switch_to_task_step
+        return self.left_distribution_step <= self.switch_to_task_step   # -1: never left
 
 
 FIELDS = tuple(field.name for field in fields(EpisodeRecord))

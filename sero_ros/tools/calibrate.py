@@ -211,9 +211,8 @@ def measure(settings: DetectionSettings, recording: Recording) -> dict:
     for distances, knocked_at, fell_at in recording.falls:
         intervals = flag_intervals(settings, distances)
         false_switches += sum(rise < knocked_at for rise, _ in intervals)
-        # noticed during the knock or within the window after the fall
-        falls_detected += any(knocked_at <= rise <= fell_at + window or (rise < knocked_at < fall)
-                              for rise, fall in intervals if fall > knocked_at)
+        # the flag up at some point from the knock to the window's end after the fall
+        falls_detected += any(rise <= fell_at + window and fall > knocked_at for rise, fall in intervals)
     hours = recording.normal_hours
     return {"false_switches": false_switches,
             "false_switches_per_hour": false_switches / hours if hours else float("nan"),
@@ -246,7 +245,7 @@ def choose(recording: Recording) -> tuple[DetectionSettings, dict]:
 
 
 def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
-              progress: bool = True, say=print, falls: int = 0) -> dict:
+              progress: bool = True, say=print, *, falls: int) -> dict:
     """Choose the rule on one recording (seed ``seed``) and measure it on another (seed
     ``seed + 100000``); the JSON of ``sero calibrate --json``."""
     task = get_task(task_name)
