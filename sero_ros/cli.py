@@ -296,12 +296,17 @@ def main(argv: list[str] | None = None) -> int:
                               f"max {spread['max']:.3f}; above {spread['threshold']:g} at "
                               f"{100 * spread['fraction_above_threshold']:.1f}% of {spread['states']} states")
         elif args.command == "calibrate":
-            from sero_ros.tools.calibrate import calibrate as run_calibration
+            from sero_ros.tools.calibrate import CalibrationError, calibrate as run_calibration
 
             torch.set_num_threads(1)
             say = (lambda text: print(text, file=sys.stderr)) if args.json else print
-            result = run_calibration(args.checkpoint or shipped_checkpoint(args.task), args.task, args.hours,
-                                     args.pushes, args.seed, progress=not args.no_progress, say=say, falls=args.falls)
+            try:
+                result = run_calibration(args.checkpoint or shipped_checkpoint(args.task), args.task, args.hours,
+                                         args.pushes, args.seed, progress=not args.no_progress, say=say,
+                                         falls=args.falls)
+            except CalibrationError as error:
+                print(f"sero: error: {error}", file=sys.stderr)
+                return 2
             text = json.dumps(result, indent=2)
             if args.out:
                 args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -104,3 +104,16 @@ def test_sero_calibrate_reports_the_issue_keys_measured_apart_from_the_choice(tm
     assert result["seed"] != result["selection"]["seed"]   # measured on other episodes than chosen on
     DetectionSettings(**result["settings"])                 # a valid rule
     assert 0.0 <= result["auroc"] <= 1.0
+
+
+def test_sero_calibrate_gives_up_with_a_clear_error_on_a_robot_that_never_falls(monkeypatch, capsys) -> None:
+    from sero_ros import cli
+    from sero_ros.resources import shipped_checkpoint
+    from sero_ros.tools import calibrate
+
+    monkeypatch.setattr(calibrate, "KNOCK_MAX_S", 0.0)   # no random action at all: nothing ever falls
+    monkeypatch.setattr(calibrate, "KNOCKS_PER_FALL", 2)
+    assert cli.main(["calibrate", "--task", "half_cheetah", "--checkpoint", str(shipped_checkpoint("half_cheetah")),
+                     "--hours", "0.001", "--pushes", "1", "--falls", "3", "--json", "--no-progress"]) == 2
+    error = capsys.readouterr().err
+    assert "only 0 of 3 falls in 6 knocks" in error and "--falls" in error

@@ -31,12 +31,18 @@ PUSH_AFTER_S = (1.0, 5.0)
 """A push comes after this much Normal running (uniform), so the robot is in its stride."""
 KNOCK_MAX_S = 3.0
 """A knock is random actions for at most this long; a robot still up after it is no fall."""
+KNOCKS_PER_FALL = 20
+"""Knocks tried per fall asked for before giving up (a robot that random actions cannot topple)."""
 DELAY_TARGET_S = 0.25
 """Median detection delay the issue asks for (sim seconds)."""
 GRID = dict(threshold=(0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
             confirm_states=(1, 2, 3, 4, 6, 8, 12, 16),
             smoothing_states=(1, 2, 4, 8, 16))
 HYSTERESIS = 0.05
+
+
+class CalibrationError(Exception):
+    """A recording that cannot be made as asked."""
 
 
 @dataclass
@@ -119,7 +125,13 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
             obs, *_ = env.step(agent.act(obs, deterministic=True))
         recording.pushes.append((np.asarray(distances), pushed_at))
         bar.update(1)
+    knocks = 0
     while len(recording.falls) < falls:
+        if knocks == KNOCKS_PER_FALL * falls:
+            raise CalibrationError(f"calibrate {task_name}: only {len(recording.falls)} of {falls} falls in {knocks} knocks "
+                               f"of {KNOCK_MAX_S:g} s of random actions; this robot rarely falls from them: "
+                               "ask for fewer (--falls) or none (--falls 0)")
+        knocks += 1
         obs, distances = run_a_while()
         knocked_at, fell_at = len(distances), None
         for _ in range(int(KNOCK_MAX_S / task.spec.dt)):
