@@ -10,7 +10,7 @@
 # experiments/grid_1m.yaml, swept after this file (same run directories: the sweep continues a
 # finished run asked for more steps).
 # Order (since session 12): the 1M training runs first, two at a time, because every grid but
-# Hopper's waits for one; then the offline runs beside the online recoveries; then the grids.
+# Hopper's waits for one (Walker2d's SeRO seed 0 right after its policy); then the offline runs beside the online recoveries; then the grids.
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
 # (replacing the 300k-policy runs there); the ablation and the checks live under runs/check/.
 defaults:
@@ -24,6 +24,9 @@ runs:
   - {task: hopper, method: sero, seed: 0, steps: 500000, checkpoint: checkpoints/hopper.safetensors,
      out: runs/check/hopper-sero-seed0}
   - {task: walker2d, method: sac, seed: 0, steps: 1000000}
+  # Walker2d's SeRO seed 0 as soon as its 1M policy lands (session 13): the first retraining
+  # from a 1M policy other than Hopper's, ahead of HalfCheetah's 1M training
+  - {task: walker2d, method: sero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: ant, method: sac, seed: 0, steps: 1000000}
   - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # the offline runs beside the online HalfCheetah recoveries over ROS (experiments/online_recovery.sh:
@@ -45,7 +48,6 @@ runs:
   - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors, out: runs/check/hopper-sero-kept-seed0,
      options: {save_every: 10000, keep_learner_state: true}}
   # walker2d: the grid from its 1M policy
-  - {task: walker2d, method: sero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: walker2d, method: sero, seed: 1, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: walker2d, method: sero, seed: 2, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: walker2d, method: sac-zero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
