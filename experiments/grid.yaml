@@ -9,8 +9,9 @@
 # before the protocol fix). SeRO seed 0 then goes on to the study's 1M retraining steps in
 # experiments/grid_1m.yaml, swept after this file (same run directories: the sweep continues a
 # finished run asked for more steps).
-# Order (since session 12): the 1M training runs first, two at a time, because every grid but
-# Hopper's waits for one (Walker2d's SeRO seed 0 right after its policy); then the offline runs beside the online recoveries; then the grids.
+# Order (since session 13): Walker2d's and Ant's 1M training runs, Walker2d's SeRO seed 0 as
+# soon as its policy lands, the offline runs beside the online HalfCheetah recoveries, then
+# HalfCheetah's 1M training; then the grids.
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
 # (replacing the 300k-policy runs there); the ablation and the checks live under runs/check/.
 defaults:
@@ -28,14 +29,14 @@ runs:
   # from a 1M policy other than Hopper's, ahead of HalfCheetah's 1M training
   - {task: walker2d, method: sero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
   - {task: ant, method: sac, seed: 0, steps: 1000000}
-  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # the offline runs beside the online HalfCheetah recoveries over ROS (experiments/online_recovery.sh:
   # SeRO+OC, 10k random steps, from the 300k policy the online runs started from, kept as
   # checkpoints/half_cheetah_300k.safetensors once the 1M policy is shipped)
-  - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
-     out: runs/online/half_cheetah-sero-oc-seed0-offline}
   - {task: half_cheetah, method: sero-oc, seed: 1, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed1-offline}
+  - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
+     out: runs/online/half_cheetah-sero-oc-seed0-offline}
+  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # hopper: the grid from its 1M policy
   - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
   - {task: hopper, method: sero, seed: 1, checkpoint: runs/hopper-sac-seed0/final.safetensors}
