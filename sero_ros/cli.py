@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--falls", type=_non_negative_int, default=50,
                            help="falls (random-action knocks that leave the robot down) to choose on, and as many "
                                 "to measure on (default 50)")
+    calibrate.add_argument("--criterion", choices=("own", "explicit"), default="own",
+                           help="policy_node's criterion the rule is for (default own: the threshold is at "
+                                "least the task's epsilon, else the switch back would fight the rule)")
     calibrate.add_argument("--seed", type=_seed, default=0)
     calibrate.add_argument("--json", action="store_true", help="print the result as JSON")
     calibrate.add_argument("--out", type=Path, default=None, help="also write the JSON to this file")
@@ -303,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 result = run_calibration(args.checkpoint or shipped_checkpoint(args.task), args.task, args.hours,
                                          args.pushes, args.seed, progress=not args.no_progress, say=say,
-                                         falls=args.falls)
+                                         falls=args.falls, criterion=args.criterion)
             except CalibrationError as error:
                 print(f"sero: error: {error}", file=sys.stderr)
                 return 2

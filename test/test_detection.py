@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sero_ros.tools.calibrate import Recording, auroc, flag_intervals, measure
+from sero_ros.tools.calibrate import Recording, auroc, choose, flag_intervals, measure
 from sero_ros.core.detection import DetectionSettings, OodDetector, run_rule
 
 RULE = DetectionSettings(threshold=0.5, confirm_states=3, smoothing_states=1, hysteresis=0.1)
@@ -77,6 +77,19 @@ def test_measure_counts_false_switches_detections_and_delays() -> None:
     assert result["falls"] == 3 and result["falls_detected"] == 1
 
 
+def test_choose_keeps_the_threshold_at_least_the_given_minimum() -> None:
+    """Pushes that only reach d^u 0.28: the highest threshold that catches them is 0.25; with
+    the own criterion's epsilon 0.4 as the floor no rule catches them, and the chooser says so
+    (missed pushes) rather than going below the floor."""
+    recording = Recording(dt=0.05)
+    recording.normal = [np.full(400, 0.05)]
+    recording.pushes = [(np.r_[np.full(20, 0.05), np.full(40, 0.28)], 20)] * 3
+    settings, result = choose(recording)
+    assert settings.threshold == 0.25 and result["missed"] == 0 and result["false_switches"] == 0
+    settings, result = choose(recording, min_threshold=0.4)
+    assert settings.threshold >= 0.4 and result["missed"] == 3
+
+
 def test_auroc_by_hand() -> None:
     assert auroc(np.array([0.1, 0.2]), np.array([0.8, 0.9])) == 1.0
     assert auroc(np.array([0.9, 0.8]), np.array([0.1, 0.2])) == 0.0
@@ -102,6 +115,7 @@ def test_sero_calibrate_reports_the_issue_keys_measured_apart_from_the_choice(tm
     assert result["pushes"] == 3 and result["normal_hours"] >= 0.005
     assert result["falls"] == 2 and 0 <= result["falls_detected"] <= 2
     assert result["seed"] != result["selection"]["seed"]   # measured on other episodes than chosen on
+    assert result["criterion"] == "own" and result["settings"]["threshold"] >= result["min_threshold"] == 0.4
     DetectionSettings(**result["settings"])                 # a valid rule
     assert 0.0 <= result["auroc"] <= 1.0
 

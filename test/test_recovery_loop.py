@@ -271,3 +271,21 @@ def test_back_to_task_waits_for_the_minimum_retraining_steps() -> None:
     assert driver.loop.mode == RETRAINING_MODE
     driver.feed(UPRIGHT, 0.1)          # the 20th step
     assert driver.loop.mode == TASK_MODE
+
+
+def test_a_rule_threshold_below_the_own_criterion_epsilon_is_a_warning() -> None:
+    """d^u between the two would switch to retraining and count as in distribution for the
+    switch back: back and forth (the fallen Hopper's d^u of about 0.2 sits there)."""
+    low = DetectionSettings(0.2, 3, 1, 0.05)
+    warned = Driver(detection=low).warnings
+    assert len(warned) == 1 and "uncertainty_threshold 0.2 is below own_criterion_epsilon 0.4" in warned[0]
+    assert Driver(detection=low, criterion="explicit").warnings == []   # the task's predicate decides the way back
+    assert Driver(detection=DetectionSettings(0.4, 3, 1, 0.05)).warnings == []
+    driver = Driver()
+    driver.loop.set_detection(low)                                      # at run time: the rule ...
+    assert len(driver.warnings) == 1 and driver.loop.detector.settings == low
+    driver.loop.apply_changes({"criterion": "explicit"})
+    driver.loop.apply_changes({"own_criterion_epsilon": 0.5})
+    assert len(driver.warnings) == 1                                    # explicit: no conflict
+    driver.loop.apply_changes({"criterion": "own"})                     # ... or the criterion
+    assert len(driver.warnings) == 2 and "below own_criterion_epsilon 0.5" in driver.warnings[1]

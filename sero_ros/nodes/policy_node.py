@@ -207,7 +207,7 @@ class PolicyNode(LifecycleNode):
         self._loop.apply_changes({q.name: q.value for q in parameters})
         detection = detection_settings_with(self._loop.detector.settings, parameters)
         if detection is not None:
-            self._loop.detector.configure(detection)
+            self._loop.set_detection(detection)
         self.get_logger().info("parameters set: " + ", ".join(f"{q.name}={q.value}" for q in parameters))
 
     # --- modes -------------------------------------------------------------------------

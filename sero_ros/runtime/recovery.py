@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from sero_ros.core.detection import OodDetector
+from sero_ros.core.detection import DetectionSettings, OodDetector
 from sero_ros.runtime.episode_log import EpisodeLog, EpisodeRecord
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.uncertainty import UncertaintyEstimator
@@ -137,6 +137,7 @@ class RecoveryLoop:
         self._on_switch = on_switch or (lambda previous, mode, reason: None)
         self._info, self._warn = info, warn
         self._warn_if_exit_outlasts_an_episode()
+        self._warn_if_the_rule_fights_the_criterion()
 
         self.mode = TASK_MODE
         self.last_state: RobotState | None = None
@@ -224,10 +225,29 @@ class RecoveryLoop:
                 setattr(self.settings, name, value)
         if "in_distribution_exit_s" in changes:
             self._warn_if_exit_outlasts_an_episode()
+        if {"own_criterion_epsilon", "criterion"} & changes.keys():
+            self._warn_if_the_rule_fights_the_criterion()
         if "updates_per_step" in changes:
             self.online.updates_per_step = changes["updates_per_step"]
         if learner := learner_changes(changes):
             self.online.set_config(**learner)
+
+    def set_detection(self, settings: DetectionSettings) -> None:
+        """New decision-rule settings (a run-time parameter change); the detector starts over."""
+        self.detector.configure(settings)
+        self._warn_if_the_rule_fights_the_criterion()
+
+    def _warn_if_the_rule_fights_the_criterion(self) -> None:
+        """Under the own criterion, a rule threshold below epsilon sends states with d^u between
+        the two to retraining, while the same states count as in distribution for the switch
+        back (and for the reward): the policy would go back and forth. Said, not refused: the
+        user may mean it for a while."""
+        threshold, epsilon = self.detector.settings.threshold, self.settings.own_criterion_epsilon
+        if self.settings.criterion == "own" and threshold < epsilon:
+            self._warn(f"uncertainty_threshold {threshold:g} is below own_criterion_epsilon {epsilon:g}: "
+                       f"states with d^u between them switch to retraining and count as in distribution for the "
+                       f"switch back, so the policy would go back and forth; raise the threshold to at least "
+                       f"{epsilon:g} or use criterion explicit")
 
     def _warn_if_exit_outlasts_an_episode(self) -> None:
         """An exit time no episode lasts means retraining never ends by itself (the time in

@@ -234,19 +234,24 @@ def measure(settings: DetectionSettings, recording: Recording) -> dict:
             "falls": len(recording.falls), "falls_detected": falls_detected}
 
 
-def choose(recording: Recording) -> tuple[DetectionSettings, dict]:
-    """Settings of ``GRID`` for ``recording``. Among those with no false switch, every push
-    detected and a median delay within ``DELAY_TARGET_S``: the highest threshold, then the
-    most evidence (states confirmed and smoothed over), which hold best against a rarer
-    spike than the recording had, then the most falls noticed. Failing that: the fewest
-    false switches, then missed pushes, then the most falls, then the shortest delay.
+def choose(recording: Recording, min_threshold: float = 0.0) -> tuple[DetectionSettings, dict]:
+    """Settings of ``GRID`` with a threshold of at least ``min_threshold`` for ``recording``.
+    Among those with no false switch, every push detected and a median delay within
+    ``DELAY_TARGET_S``: the highest threshold, then the most evidence (states confirmed and
+    smoothed over), which hold best against a rarer spike than the recording had, then the
+    most falls noticed. Failing that: the fewest false switches, then missed pushes, then
+    the most falls, then the shortest delay.
     Falls come after the threshold: choosing them first picked Hopper a rule (0.25 over 8
     states, 4 in a row) with no false switch on the recording it was chosen on and 3 in the
     hour it was measured on (docs/RESULTS.md, "Detection")."""
     results = []
     for threshold, confirm, smoothing in itertools.product(*GRID.values()):
+        if threshold < min_threshold:
+            continue
         settings = DetectionSettings(threshold, confirm, smoothing, min(HYSTERESIS, threshold))
         results.append((settings, measure(settings, recording)))
+    if not results:
+        raise CalibrationError(f"no threshold of the grid {GRID['threshold']} is at least {min_threshold:g}")
     feasible = [(s, r) for s, r in results if r["false_switches"] == 0 and r["missed"] == 0
                 and r["detection_delay_median_s"] <= DELAY_TARGET_S]
     if feasible:
@@ -257,17 +262,20 @@ def choose(recording: Recording) -> tuple[DetectionSettings, dict]:
 
 
 def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
-              progress: bool = True, say=print, *, falls: int) -> dict:
+              progress: bool = True, say=print, *, falls: int, criterion: str = "own") -> dict:
     """Choose the rule on one recording (seed ``seed``) and measure it on another (seed
-    ``seed + 100000``); the JSON of ``sero calibrate --json``."""
+    ``seed + 100000``); the JSON of ``sero calibrate --json``. With the own ``criterion``
+    (policy_node's default) the threshold is at least the task's epsilon: a lower one would
+    switch to retraining on states the criterion counts as in distribution for the switch back."""
     task = get_task(task_name)
+    min_threshold = task.spec.own_criterion_epsilon if criterion == "own" else 0.0
     agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size)
     if agent.sigma_max is None:
         raise ValueError(f"{checkpoint}: has no sigma_max (train it with `sero train`)")
     say(f"calibrate {task_name}: choosing on {hours:g} h of Normal running, {pushes} pushes and {falls} falls "
         f"(seed {seed})")
     selection = record(agent, task_name, hours, pushes, seed, progress, falls)
-    settings, chosen_on = choose(selection)
+    settings, chosen_on = choose(selection, min_threshold)
     say(f"calibrate {task_name}: chose {settings}; measuring on {hours:g} h more (seed {seed + 100_000})")
     held_out = record(agent, task_name, hours, pushes, seed + 100_000, progress, falls)
     result = measure(settings, held_out)
@@ -284,6 +292,7 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
         "detection_delay_max_s": result["detection_delay_max_s"],
         "falls": result["falls"], "falls_detected": result["falls_detected"],
         "settings": settings.as_dict(), "targets_met": bool(met),
+        "criterion": criterion, "min_threshold": min_threshold,
         "normal_distance": {"median": float(np.median(normal)), "p99": float(np.percentile(normal, 99)),
                             "p9999": float(np.percentile(normal, 99.99)), "max": float(normal.max())},
         "ood_distance": {"median": float(np.median(held_out.ood)) if held_out.ood else float("nan"),
