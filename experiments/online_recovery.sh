@@ -6,7 +6,8 @@
 # 10k random steps, 1 update per step) are entries of experiments/grid.yaml, out
 # runs/online/half_cheetah-sero-oc-seed<S>-offline. Each command runs in the background and
 # logs to runs/online/ (appended).
-#   bash experiments/online_recovery.sh lockstep|lockstep-min5000|realtime-1|realtime-2|realtime-4|hopper-lockstep [SEED [OPTION...]]
+#   bash experiments/online_recovery.sh lockstep|lockstep-min5000|realtime-1|realtime-2|realtime-4|<robot>-lockstep [SEED [OPTION...]]
+# (<robot>: hopper, walker2d or ant)
 # lockstep-min5000: retraining lasts at least 5000 steps before going back to task mode.
 # SEED (default 0) is the runs' seed; a seed other than 0 is in the run's name.
 # OPTIONs go to `sero demo` after the run's own (a later one wins): a run cut off goes on with
@@ -17,7 +18,7 @@ mkdir -p runs/online
 seed="${2:-0}"
 extra=("${@:3}")
 hc_300k=checkpoints/half_cheetah_300k.safetensors
-case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realtime-4 or hopper-lockstep}" in
+case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realtime-4 or <robot>-lockstep (hopper, walker2d, ant)}" in
   lockstep)
     nohup .venv/bin/sero demo --checkpoint "$hc_300k" --until-recovered --max-steps 500000 --out runs/online/half_cheetah-lockstep-seed0 \
       --json "${extra[@]}" >> runs/online/half_cheetah-lockstep-seed0.log 2>&1 & ;;
@@ -31,12 +32,14 @@ case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realti
     nohup .venv/bin/sero demo --checkpoint "$hc_300k" --until-recovered --real-time --updates-per-step "$updates" --max-steps 72000 \
       --out "runs/online/half_cheetah-realtime-u$updates-seed0" --json "${extra[@]}" \
       >> "runs/online/half_cheetah-realtime-u$updates-seed0.log" 2>&1 & ;;
-  hopper-lockstep)
-    # Hopper, the shipped policy (1M steps since session 11; the first run, on the 300k policy,
-    # is runs/online/hopper-lockstep-seed0-300k): the loop of the grid's offline SeRO+OC run of
-    # the same seed (experiments/grid.yaml, runs/hopper-sero-oc-seed0), over ROS, at most 300k steps.
-    run="runs/online/hopper-lockstep-seed$seed"
-    nohup .venv/bin/sero demo --task hopper --until-recovered --max-steps 300000 --seed "$seed" \
+  hopper-lockstep|walker2d-lockstep|ant-lockstep)
+    # The robot's shipped policy (Hopper's 1M steps since session 11; its first run, on the 300k
+    # policy, is runs/online/hopper-lockstep-seed0-300k): the loop of the grid's offline SeRO+OC
+    # run of the same seed (experiments/grid.yaml, runs/<robot>-sero-oc-seed<S>), over ROS, at
+    # most 300k steps.
+    robot="${1%-lockstep}"
+    run="runs/online/$robot-lockstep-seed$seed"
+    nohup .venv/bin/sero demo --task "$robot" --until-recovered --max-steps 300000 --seed "$seed" \
       --out "$run" --json "${extra[@]}" >> "$run.log" 2>&1 & ;;
   *) echo "unknown run: $1" >&2; exit 2 ;;
 esac
