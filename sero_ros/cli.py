@@ -164,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     recovery.add_argument("--min-retraining-steps", type=_non_negative_int, default=0,
                           help="retraining lasts at least this many steps before going back to task mode "
                                "(policy_node's min_retraining_steps; default 0)")
+    recovery.add_argument("--criterion", choices=("own", "explicit"), default=None,
+                          help="policy_node's criterion for the reward and the way back to task mode: own "
+                               "(d^u < epsilon) or explicit (the task's predicate); default: the params file's")
     recovery.add_argument("--real-time", action="store_true",
                           help="the simulator at the robot's rate (lockstep false) instead of lock-step")
     recovery.add_argument("--seed", type=_node_seed, default=0, help="seed of the nodes (spawn noise, learner)")
@@ -352,6 +355,8 @@ def main(argv: list[str] | None = None) -> int:
                                                    ("--no-retraining", args.no_retraining)) if given]
             if args.until_recovered and short_only:
                 parser.error(f"--until-recovered flips the robot and retrains: {short_only[0]} does not go with it")
+            if args.criterion is not None and not args.until_recovered:
+                parser.error("--criterion is a setting of an --until-recovered run")
             if args.resume and not (args.until_recovered and args.out):
                 parser.error("--resume continues an --until-recovered run: give --until-recovered and its --out")
             checkpoint = shipped_checkpoint(args.task, retrained=True) if args.recovered else args.checkpoint
@@ -363,7 +368,8 @@ def main(argv: list[str] | None = None) -> int:
                                             max_steps=args.max_steps, random_steps=args.random_steps,
                                             updates_per_step=args.updates_per_step, real_time=args.real_time,
                                             min_retraining_steps=args.min_retraining_steps,
-                                            seed=args.seed, learner=args.learner, json=args.json,
+                                            seed=args.seed, learner=args.learner, criterion=args.criterion,
+                                            json=args.json,
                                             resume=args.resume))
             except DemoError as error:
                 print(f"sero: error: {error}", file=sys.stderr)

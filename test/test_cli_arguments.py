@@ -27,6 +27,8 @@ from sero_ros.tools.demo import DemoError, DemoOptions, _domain_id
     (["demo", "--push-after", "-1"], "--push-after"),
     (["demo", "--resume", "--out", "runs/x"], "--resume"),          # continues an --until-recovered run
     (["demo", "--until-recovered", "--resume"], "--resume"),        # ... the one in --out
+    (["demo", "--criterion", "explicit"], "--criterion"),           # a setting of an --until-recovered run
+    (["demo", "--until-recovered", "--criterion", "oc"], "--criterion"),
     (["bench", "ros", "--seconds", "0"], "--seconds"),
     (["bench", "ros", "--updates-per-step", "0"], "--updates-per-step"),
     (["bench", "ros", "--domain-id", "233"], "--domain-id"),

@@ -103,9 +103,10 @@ def test_until_recovered_the_whole_cycle_by_itself(tmp_path: Path, ros) -> None:
 
 
 def test_until_recovered_stopped_with_ctrl_c_leaves_a_checkpoint_and_a_summary(tmp_path: Path, ros) -> None:
-    """The trained (not retrained) policy retrains from the flip on; SIGINT once the learner has
-    updated: the nodes stop, the policy's save loads, and the summary says what was reached."""
-    demo = _demo(["--random-steps", "0"], tmp_path, ros)
+    """The trained (not retrained) policy retrains from the flip on, with the explicit criterion
+    (SeRO); SIGINT once the learner has updated: the nodes stop, the policy's save loads, and
+    the summary says what was reached."""
+    demo = _demo(["--random-steps", "0", "--criterion", "explicit"], tmp_path, ros)
     log = tmp_path / "policy_node.log"
     deadline = time.monotonic() + 180
     while "task -> retraining" not in (log.read_text() if log.exists() else ""):
@@ -118,7 +119,8 @@ def test_until_recovered_stopped_with_ctrl_c_leaves_a_checkpoint_and_a_summary(t
     assert "interrupted" in output and "not recovered" in output and "nodes stopped (all cleanly)" in output, output
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["outcome"] == "interrupted" and summary["recovered"] is False
-    assert summary["steps_to_detect"] is not None
+    assert summary["steps_to_detect"] is not None and summary["settings"]["criterion"] == "explicit"
+    assert "method sero (" in log.read_text(), log.read_text()[-2000:]   # not sero-oc, the params file's
     saved = tmp_path / "policy.safetensors"
     assert summary["checkpoint"] == str(saved)
     spec = get_task("half_cheetah").spec
@@ -127,12 +129,13 @@ def test_until_recovered_stopped_with_ctrl_c_leaves_a_checkpoint_and_a_summary(t
     assert "Traceback" not in output
 
     # Continued with the command that started it: only --max-steps may change.
-    resumed = _demo(["--random-steps", "0", "--resume", "--seed", "3"], tmp_path, ros)
+    resumed = _demo(["--random-steps", "0", "--resume"], tmp_path, ros)
     output, _ = resumed.communicate(timeout=60)
-    assert resumed.returncode == 2 and "has seed 0, this command 3" in output, output
+    assert resumed.returncode == 2 and "has criterion 'explicit', this command 'own'" in output, output
     rows_before = len(read_episode_log(tmp_path / "episodes.csv"))
     limit = summary["steps_since_push"] + 1500
-    resumed = _demo(["--random-steps", "0", "--resume", "--max-steps", str(limit), "--json"], tmp_path, ros)
+    resumed = _demo(["--random-steps", "0", "--criterion", "explicit", "--resume", "--max-steps", str(limit),
+                     "--json"], tmp_path, ros)
     output, _ = resumed.communicate(timeout=240)
     assert resumed.returncode == 3, output   # max steps reached, not recovered
     assert f"continuing the run in {tmp_path} from {summary['steps_since_push']} steps after the flip" in output

@@ -221,7 +221,8 @@ def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
     settings = {"checkpoint": "checkpoints/half_cheetah.safetensors", "checkpoint_sha256": "ab12",
                 "training_steps": 300000, "random_steps": 10000,
                 "min_retraining_steps": 0, "updates_per_step": 1.0, "seed": 0, "lockstep": True,
-                "learner": "local", "max_steps": 1000, "in_distribution_exit_s": 10.0, "task_return_floor": 900.0}
+                "learner": "local", "max_steps": 1000, "in_distribution_exit_s": 10.0, "criterion": "own",
+                "task_return_floor": 900.0}
     summary = {"task": "half_cheetah", "recovered": False, "steps_since_push": 5000, "push_stamp_s": 8.0,
                "push_wall_time": 1.0, "settings": settings}
     with pytest.raises(DemoError, match="summary.json does not exist: no run to continue there"):
@@ -239,12 +240,16 @@ def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
         previous_run(tmp_path, {**settings, "in_distribution_exit_s": 2.0}, 9000, "half_cheetah")
     with pytest.raises(DemoError, match="at 5000 steps after the flip, --max-steps is 5000"):
         previous_run(tmp_path, settings, 5000, "half_cheetah")
-    # a run from before 'learner' was recorded ran the local learner
-    old = {**summary, "settings": {k: v for k, v in settings.items() if k != "learner"}}
+    with pytest.raises(DemoError, match="has criterion 'own', this command 'explicit'"):
+        previous_run(tmp_path, {**settings, "criterion": "explicit"}, 9000, "half_cheetah")
+    # a run from before 'learner' and 'criterion' were recorded ran the local learner and the own criterion
+    old = {**summary, "settings": {k: v for k, v in settings.items() if k not in ("learner", "criterion")}}
     (tmp_path / "summary.json").write_text(json.dumps(old))
     assert previous_run(tmp_path, settings, 9000, "half_cheetah") == old
     with pytest.raises(DemoError, match="has learner 'local', this command 'remote'"):
         previous_run(tmp_path, {**settings, "learner": "remote"}, 9000, "half_cheetah")
+    with pytest.raises(DemoError, match="has criterion 'own', this command 'explicit'"):
+        previous_run(tmp_path, {**settings, "criterion": "explicit"}, 9000, "half_cheetah")
     # the trained policy: the same contents, wherever the file is now; a newer policy shipped
     # under the same path is another run's start
     moved = {**settings, "checkpoint": "elsewhere/half_cheetah.safetensors"}

@@ -82,6 +82,9 @@ class DemoOptions:
     real_time: bool = False
     """``until_recovered``: the simulator at the robot's rate (``lockstep: false``) instead of lock-step."""
     seed: int = 0
+    criterion: str | None = None
+    """``until_recovered``: policy_node's criterion, own (d^u < epsilon) or explicit (the task's
+    predicate); None: the params file's (own as shipped)."""
     learner: str = "local"
     """Where policy_node's learner runs: local (its thread) or remote (a learner_node process
     beside the stack, saving to ``learner.safetensors`` in the run directory)."""
@@ -364,9 +367,11 @@ def stitched(records: list[EpisodeRecord], resumes: list[Resume], dt: float) -> 
 
 
 RESUME_MUST_MATCH = ("random_steps", "min_retraining_steps", "updates_per_step", "seed", "lockstep", "learner",
-                     "in_distribution_exit_s")
+                     "in_distribution_exit_s", "criterion")
 """A continued run is the same run: these settings of its summary must be the command's, and
 so must its trained policy (``_same_trained_policy``)."""
+RECORDED_LATER = {"learner": "local", "criterion": "own"}
+"""What a run from before a setting was recorded in its summary ran with."""
 
 
 def previous_run(out_dir: Path, settings: dict, max_steps: int, task: str) -> dict:
@@ -391,7 +396,7 @@ def previous_run(out_dir: Path, settings: dict, max_steps: int, task: str) -> di
                         "not saved, nothing to continue from")
     theirs = summary.get("settings", {})
     for key in RESUME_MUST_MATCH:
-        value = theirs.get(key, "local" if key == "learner" else None)  # runs before 'learner' was recorded
+        value = theirs.get(key, RECORDED_LATER.get(key))
         if value != settings[key]:
             raise DemoError(f"--resume: the run in {out_dir} has {key} {value!r}, this command {settings[key]!r}: "
                             "continue it with the command that started it")
@@ -573,6 +578,8 @@ def run_demo(options: DemoOptions) -> int:
                       updates_per_step=options.updates_per_step, seed=seed,
                       min_retraining_steps=options.min_retraining_steps,
                       sync_updates=not options.real_time)
+        if options.criterion is not None:
+            policy["criterion"] = options.criterion
         sim.update(lockstep=not options.real_time, seed=seed)
     common = ["--params-file", str(params)]
     policy, learner = with_learner(options.learner, policy, save_path=out_dir / "learner.safetensors")
@@ -679,6 +686,8 @@ def _run_settings(options: DemoOptions, checkpoint: Path) -> dict:
                 "lockstep": not options.real_time, "learner": options.learner, "max_steps": options.max_steps,
                 "in_distribution_exit_s": policy_node_value(params_file(options.task), "in_distribution_exit_s",
                                                             get_task(options.task).spec),
+                "criterion": options.criterion or policy_node_value(params_file(options.task), "criterion",
+                                                                    get_task(options.task).spec),
                 "cpu": cpu_model()}
     if options.real_time:
         settings["rate_hz"] = round(1.0 / get_task(options.task).spec.dt, 3)
