@@ -36,10 +36,14 @@ case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realti
     # The robot's shipped policy (Hopper's 1M steps since session 11; its first run, on the 300k
     # policy, is runs/online/hopper-lockstep-seed0-300k): the loop of the grid's offline SeRO+OC
     # run of the same seed (experiments/grid.yaml, runs/<robot>-sero-oc-seed<S>), over ROS, at
-    # most 300k steps.
+    # most 300k steps. Walker2d with the explicit criterion (SeRO, compared with
+    # runs/walker2d-sero-seed<S>): lying face down, most of its states are under epsilon, so
+    # the own criterion would send it back to task mode while still down (docs/RESULTS.md).
     robot="${1%-lockstep}"
+    criterion=own
+    if [ "$robot" = walker2d ]; then criterion=explicit; fi
     run="runs/online/$robot-lockstep-seed$seed"
     nohup .venv/bin/sero demo --task "$robot" --until-recovered --max-steps 300000 --seed "$seed" \
-      --out "$run" --json "${extra[@]}" >> "$run.log" 2>&1 & ;;
+      --criterion "$criterion" --out "$run" --json "${extra[@]}" >> "$run.log" 2>&1 & ;;
   *) echo "unknown run: $1" >&2; exit 2 ;;
 esac
