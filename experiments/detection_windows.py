@@ -28,7 +28,8 @@ from sero_ros.core.agent import Agent
 from sero_ros.core.detection import DetectionSettings
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, get_task
-from sero_ros.tools.calibrate import DELAY_TARGET_S, GRID, HYSTERESIS, Recording, measure, record
+from sero_ros.tools.calibrate import (GRID, HYSTERESIS, Recording, meets_targets, measure, record,
+                                      smoothed_distances)
 from sero_ros.tools.demo import cpu_model
 
 SMOOTHING = GRID["smoothing_states"] + (32, 64, 128)
@@ -51,18 +52,10 @@ def peak_over_threshold(settings: DetectionSettings, recording: Recording) -> fl
     row, over the threshold: how near the rule came to a false switch (1 or more: it switched)."""
     peak = 0.0
     for distances in recording.normal:
-        sums = np.cumsum(distances)
-        smoothed = sums.copy()
-        smoothed[settings.smoothing_states:] -= sums[:-settings.smoothing_states]
-        smoothed /= np.minimum(np.arange(1, len(distances) + 1), settings.smoothing_states)
+        smoothed = smoothed_distances(distances, settings.smoothing_states)
         if len(smoothed) >= settings.confirm_states:
             peak = max(peak, float(sliding_window_view(smoothed, settings.confirm_states).min(axis=1).max()))
     return peak / settings.threshold
-
-
-def meets_targets(result: dict) -> bool:
-    return (result["false_switches"] == 0 and result["missed"] == 0
-            and result["detection_delay_median_s"] <= DELAY_TARGET_S)
 
 
 def main() -> None:

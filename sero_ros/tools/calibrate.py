@@ -128,9 +128,9 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
     knocks = 0
     while len(recording.falls) < falls:
         if knocks == KNOCKS_PER_FALL * falls:
-            raise CalibrationError(f"calibrate {task_name}: only {len(recording.falls)} of {falls} falls in {knocks} knocks "
-                               f"of {KNOCK_MAX_S:g} s of random actions; this robot rarely falls from them: "
-                               "ask for fewer (--falls) or none (--falls 0)")
+            raise CalibrationError(f"calibrate {task_name}: only {len(recording.falls)} of {falls} falls in "
+                                   f"{knocks} knocks of {KNOCK_MAX_S:g} s of random actions; this robot rarely "
+                                   "falls from them: ask for fewer (--falls) or none (--falls 0)")
         knocks += 1
         obs, distances = run_a_while()
         knocked_at, fell_at = len(distances), None
@@ -176,17 +176,28 @@ def auroc(negatives: np.ndarray, positives: np.ndarray) -> float:
     return float((positive_ranks - len(positives) * (len(positives) + 1) / 2) / (len(positives) * len(negatives)))
 
 
+def smoothed_distances(distances: np.ndarray, window: int) -> np.ndarray:
+    """The rule's running mean of d^u over the last ``window`` states (fewer at the start)."""
+    distances = np.asarray(distances, dtype=np.float64)
+    sums = np.cumsum(distances)
+    smoothed = sums.copy()
+    smoothed[window:] -= sums[:-window]
+    return smoothed / np.minimum(np.arange(1, len(distances) + 1), window)
+
+
+def meets_targets(result: dict) -> bool:
+    """The issue's targets for a ``measure`` result: no false switch, every push detected,
+    median delay within ``DELAY_TARGET_S``."""
+    return (result["false_switches"] == 0 and result["missed"] == 0
+            and result["detection_delay_median_s"] <= DELAY_TARGET_S)
+
+
 def flag_intervals(settings: DetectionSettings, distances: np.ndarray) -> list[tuple[int, int]]:
     """(rise, fall) of each time the rule's flag is up, for a fresh detector: the flag rises
     at state ``rise`` and is down again from state ``fall`` on (the length when it stays up).
     What ``OodDetector`` gives state by state (tested against it), fast enough for hours of
     states and a grid of settings."""
-    distances = np.asarray(distances, dtype=np.float64)
-    window = settings.smoothing_states
-    sums = np.cumsum(distances)
-    smoothed = sums.copy()
-    smoothed[window:] -= sums[:-window]
-    smoothed /= np.minimum(np.arange(1, len(distances) + 1), window)
+    smoothed = smoothed_distances(distances, settings.smoothing_states)
     above = smoothed > settings.threshold
     low = smoothed < settings.threshold - settings.hysteresis
     edges = np.flatnonzero(np.diff(np.r_[0, above.astype(np.int8), 0]))
@@ -252,8 +263,7 @@ def choose(recording: Recording, min_threshold: float = 0.0) -> tuple[DetectionS
         results.append((settings, measure(settings, recording)))
     if not results:
         raise CalibrationError(f"no threshold of the grid {GRID['threshold']} is at least {min_threshold:g}")
-    feasible = [(s, r) for s, r in results if r["false_switches"] == 0 and r["missed"] == 0
-                and r["detection_delay_median_s"] <= DELAY_TARGET_S]
+    feasible = [(s, r) for s, r in results if meets_targets(r)]
     if feasible:
         return max(feasible, key=lambda sr: (sr[0].threshold, sr[0].confirm_states + sr[0].smoothing_states,
                                              sr[1]["falls_detected"], -sr[1]["detection_delay_median_s"]))
@@ -280,8 +290,6 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
     held_out = record(agent, task_name, hours, pushes, seed + 100_000, progress, falls)
     result = measure(settings, held_out)
     normal = np.concatenate(held_out.normal)
-    met = (result["false_switches"] == 0 and result["missed"] == 0
-           and result["detection_delay_median_s"] <= DELAY_TARGET_S)
     return {
         "task": task_name, "checkpoint": checkpoint.name, "training_steps": header.training_steps,
         "auroc": auroc(normal, np.asarray(held_out.ood)),
@@ -291,7 +299,7 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
         "detection_delay_median_s": result["detection_delay_median_s"],
         "detection_delay_max_s": result["detection_delay_max_s"],
         "falls": result["falls"], "falls_detected": result["falls_detected"],
-        "settings": settings.as_dict(), "targets_met": bool(met),
+        "settings": settings.as_dict(), "targets_met": meets_targets(result),
         "criterion": criterion, "min_threshold": min_threshold,
         "normal_distance": {"median": float(np.median(normal)), "p99": float(np.percentile(normal, 99)),
                             "p9999": float(np.percentile(normal, 99.99)), "max": float(normal.max())},
