@@ -1,34 +1,27 @@
-# The retraining grid (issue: the study's four findings on all four robots), after the
-# protocol's runs (experiments/protocol.yaml: the same entries first, the same run directories,
-# so a sweep of this file continues them or skips them when finished). Each robot's grid starts
-# from its 1M-step training run's final.safetensors and waits for it; a finished training run
-# becomes the shipped policy with `bash experiments/ship_policy.sh <task>`.
+# The retraining grid (issue: the study's four findings on all four robots). Each robot's grid
+# starts from its 1M-step policy: the shipped checkpoints/<robot>.safetensors where it has landed
+# (Hopper, Walker2d: trained by experiments/protocol.yaml, shipped with
+# `bash experiments/ship_policy.sh <task>`), else its training run's final.safetensors, which the
+# sweep waits for (Ant, HalfCheetah; ship them the same way when they finish).
 #   nohup .venv/bin/sero sweep experiments/grid.yaml --max-parallel 2 --nice 19 >> runs/sweep-grid.log 2>&1 &
 # Per robot: SeRO seeds 0-2 and SAC-zero seeds 0-2, SeRO+OC and SAC-env seed 0, 200k steps
 # each; on Hopper also SeRO with the trained learner kept (--keep-learner-state: the start
 # before the protocol fix). SeRO seed 0 then goes on to the study's 1M retraining steps in
 # experiments/grid_1m.yaml, swept after this file (same run directories: the sweep continues a
 # finished run asked for more steps).
-# Order (since session 13): Walker2d's and Ant's 1M training runs, Walker2d's SeRO seed 0 as
-# soon as its policy lands, the offline runs beside the online HalfCheetah recoveries, then
-# HalfCheetah's 1M training; then the grids.
+# Order (since session 14, whose machine came without the runs/ of earlier sessions, so Ant's
+# 1M training started again): Walker2d's SeRO seed 0 beside Ant's 1M training, then
+# HalfCheetah's 1M training (the long runs gate the grids), the offline runs beside the online
+# HalfCheetah recoveries, then the grids.
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
 # (replacing the 300k-policy runs there); the ablation and the checks live under runs/check/.
 defaults:
   steps: 200000
   options: {save_every: 10000}
 runs:
-  # experiments/protocol.yaml
-  - {task: hopper, method: sac, seed: 0, steps: 1000000}
-  - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors,
-     out: runs/check/hopper-sac-zero-seed0}
-  - {task: hopper, method: sero, seed: 0, steps: 500000, checkpoint: checkpoints/hopper.safetensors,
-     out: runs/check/hopper-sero-seed0}
-  - {task: walker2d, method: sac, seed: 0, steps: 1000000}
-  # Walker2d's SeRO seed 0 as soon as its 1M policy lands (session 13): the first retraining
-  # from a 1M policy other than Hopper's, ahead of HalfCheetah's 1M training
-  - {task: walker2d, method: sero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
+  - {task: walker2d, method: sero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   - {task: ant, method: sac, seed: 0, steps: 1000000}
+  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # the offline runs beside the online HalfCheetah recoveries over ROS (experiments/online_recovery.sh:
   # SeRO+OC, 10k random steps, from the 300k policy the online runs started from, kept as
   # checkpoints/half_cheetah_300k.safetensors once the 1M policy is shipped)
@@ -36,26 +29,25 @@ runs:
      out: runs/online/half_cheetah-sero-oc-seed1-offline}
   - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed0-offline}
-  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # hopper: the grid from its 1M policy
-  - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: hopper, method: sero, seed: 1, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: hopper, method: sero, seed: 2, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: hopper, method: sac-zero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: hopper, method: sac-zero, seed: 1, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: hopper, method: sac-zero, seed: 2, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: hopper, method: sero-oc, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: hopper, method: sac-env, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors, out: runs/check/hopper-sero-kept-seed0,
+  - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  - {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
+  - {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
+  - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  - {task: hopper, method: sac-zero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
+  - {task: hopper, method: sac-zero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
+  - {task: hopper, method: sero-oc, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  - {task: hopper, method: sac-env, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors, out: runs/check/hopper-sero-kept-seed0,
      options: {save_every: 10000, keep_learner_state: true}}
   # walker2d: the grid from its 1M policy
-  - {task: walker2d, method: sero, seed: 1, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
-  - {task: walker2d, method: sero, seed: 2, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
-  - {task: walker2d, method: sac-zero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
-  - {task: walker2d, method: sac-zero, seed: 1, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
-  - {task: walker2d, method: sac-zero, seed: 2, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
-  - {task: walker2d, method: sero-oc, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
-  - {task: walker2d, method: sac-env, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
+  - {task: walker2d, method: sero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
+  - {task: walker2d, method: sero, seed: 2, checkpoint: checkpoints/walker2d.safetensors}
+  - {task: walker2d, method: sac-zero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
+  - {task: walker2d, method: sac-zero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
+  - {task: walker2d, method: sac-zero, seed: 2, checkpoint: checkpoints/walker2d.safetensors}
+  - {task: walker2d, method: sero-oc, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
+  - {task: walker2d, method: sac-env, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   # ant: the grid from its 1M policy
   - {task: ant, method: sero, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
   - {task: ant, method: sero, seed: 1, checkpoint: runs/ant-sac-seed0/final.safetensors}

@@ -6,7 +6,7 @@ defaults:
   steps: 1000000
   options: {save_every: 10000}
 runs:
-  - {task: hopper, method: sero, seed: 0, checkpoint: runs/hopper-sac-seed0/final.safetensors}
-  - {task: walker2d, method: sero, seed: 0, checkpoint: runs/walker2d-sac-seed0/final.safetensors}
+  - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  - {task: walker2d, method: sero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   - {task: ant, method: sero, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
