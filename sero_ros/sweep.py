@@ -102,6 +102,9 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
             checkpoint = Path(run.argv[run.argv.index("--checkpoint") + 1]).resolve()
             if checkpoint in finals:
                 run.needs.append(finals[checkpoint])
+            elif not checkpoint.is_file():
+                raise SpecError(f"{path}:{run.line}: checkpoint {checkpoint} does not exist, and no run of "
+                                "this SPEC writes it")
     return runs
 
 

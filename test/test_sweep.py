@@ -49,11 +49,31 @@ runs:
     ("{task: hopper, method: sac, steps: 10, options: {dropout: 2}}", r"spec.yaml:3: argument --dropout: must be in"),
     ("{task: hopper, method: sac, steps: 10, checkpoint: x}", r"spec.yaml:3: 'checkpoint' is for retraining runs"),
     ("{task: hopper, method: sac, steps: 20}", r"spec.yaml:3: writes to runs/hopper-sac-seed0 like the run on line 2"),
+    ("{task: hopper, method: sero, steps: 10, checkpoint: runs/hopper-sac-seed9/final.safetensors}",
+     r"spec.yaml:3: checkpoint .*hopper-sac-seed9/final.safetensors does not exist, and no run of this SPEC writes it"),
 ])
 def test_a_bad_run_is_refused_with_its_line_and_reason(tmp_path: Path, run: str, reason: str) -> None:
     spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sac, steps: 10}}\n  - {run}\n")
     with pytest.raises(SpecError, match=reason):
         load_spec(spec)
+
+
+def test_the_committed_specs_load_on_a_fresh_clone(tmp_path: Path, monkeypatch) -> None:
+    """experiments/*.yaml start from the shipped checkpoints or from runs of their own; the 1M
+    continuation (grid_1m.yaml) loads once the grid's training runs have their final files."""
+    repo = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "checkpoints").symlink_to(repo / "checkpoints")
+    grid = load_spec(repo / "experiments" / "grid.yaml")
+    assert load_spec(repo / "experiments" / "protocol.yaml")
+    with pytest.raises(SpecError, match="grid_1m.yaml:.*ant-sac-seed0/final.safetensors does not exist"):
+        load_spec(repo / "experiments" / "grid_1m.yaml")
+    for run in grid:
+        if run.argv[0] == "train":
+            (run.out).mkdir(parents=True)
+            (run.out / FINAL_FILE).write_bytes(b"")
+    continued = load_spec(repo / "experiments" / "grid_1m.yaml")
+    assert {run.name for run in continued} <= {run.name for run in grid}
 
 
 def test_the_cli_refuses_a_bad_spec_before_starting_anything(tmp_path: Path, capsys) -> None:
