@@ -10,9 +10,10 @@
 # experiments/grid_1m.yaml, swept after this file (same run directories: the sweep continues a
 # finished run asked for more steps).
 # Order (since session 14, whose machine came without the runs/ of earlier sessions, so Ant's
-# 1M training started again): Walker2d's SeRO seed 0 beside Ant's 1M training, then
-# HalfCheetah's 1M training (the long runs gate the grids), the offline runs beside the online
-# HalfCheetah recoveries, then the grids.
+# 1M training started again): Walker2d's SeRO seed 0 beside Ant's 1M training, then the
+# offline run beside the recovered online HalfCheetah run (seed 1: it ends within a session),
+# HalfCheetah's 1M training (the long runs gate the grids), the other offline HalfCheetah run,
+# then the grids.
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
 # (replacing the 300k-policy runs there); the ablation and the checks live under runs/check/.
 defaults:
@@ -21,12 +22,12 @@ defaults:
 runs:
   - {task: walker2d, method: sero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   - {task: ant, method: sac, seed: 0, steps: 1000000}
-  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # the offline runs beside the online HalfCheetah recoveries over ROS (experiments/online_recovery.sh:
   # SeRO+OC, 10k random steps, from the 300k policy the online runs started from, kept as
   # checkpoints/half_cheetah_300k.safetensors once the 1M policy is shipped)
   - {task: half_cheetah, method: sero-oc, seed: 1, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed1-offline}
+  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed0-offline}
   # hopper: the grid from its 1M policy
