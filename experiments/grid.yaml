@@ -37,7 +37,9 @@ runs:
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sac-zero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sac-zero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
-  - {task: hopper, method: sero-oc, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  # SeRO+OC seed 0 finished in session 12 (docs/results/retrain_hopper_sero-oc_seed0.csv; its final
+  # checkpoint is checkpoints/hopper_retrained.safetensors), before this machine lost runs/:
+  #   {task: hopper, method: sero-oc, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sac-env, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors, out: runs/check/hopper-sero-kept-seed0,
      options: {save_every: 10000, keep_learner_state: true}}
