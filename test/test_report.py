@@ -251,6 +251,23 @@ def test_collect_copies_progress_under_the_scheme(tmp_path: Path) -> None:
         report.collect(tmp_path / "absent", results)
 
 
+def test_collect_keeps_a_longer_log_until_the_run_in_progress_finishes(tmp_path: Path) -> None:
+    run = tmp_path / "runs" / "ant-sac-seed0"
+    run.mkdir(parents=True)
+    results = tmp_path / "results"
+    results.mkdir()
+    shipped = write_csv(results / "train_ant_seed0.csv", [(5000, 1.0), (10000, 2.0), (15000, 3.0)], "\n")
+    before = shipped.read_bytes()
+    write_csv(run / "progress.csv", [(5000, 4.0), (10000, 5.0)], "\n")
+    notes = report.collect(tmp_path / "runs", results)
+    assert shipped.read_bytes() == before
+    assert notes == [f"kept {shipped} (to step 15,000) over {run / 'progress.csv'} (in progress, step 10,000): "
+                     "it replaces a longer log when it finishes"]
+    (run / "final.safetensors").write_bytes(b"")
+    assert report.collect(tmp_path / "runs", results)[0].startswith("copied")
+    assert shipped.read_bytes() == (run / "progress.csv").read_bytes()
+
+
 def test_cli_report(docs: Path, capsys) -> None:
     from sero_ros.cli import main
 

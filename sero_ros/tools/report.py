@@ -285,7 +285,10 @@ def load_results(directory: Path) -> Results:
 
 def collect(runs: Path, results: Path) -> list[str]:
     """Copies the complete lines of each run directory's progress.csv into ``results`` under
-    the naming scheme; runs without an evaluation yet are skipped. Returns one line per run."""
+    the naming scheme; runs without an evaluation yet are skipped, and a run in progress does
+    not replace a log that reached further (e.g. the shipped policy's, while its successor
+    trains, or the log of a run lost with its machine): it does once it finishes. Returns one
+    line per run."""
     runs, results = Path(runs), Path(results)
     if not runs.is_dir():
         raise ReportError(f"runs directory {runs} does not exist")
@@ -304,6 +307,13 @@ def collect(runs: Path, results: Path) -> list[str]:
         task, method, seed = match["task"], match["method"], int(match["seed"])
         name = f"train_{task}_seed{seed}.csv" if method == "sac" else f"retrain_{task}_{method}_seed{seed}.csv"
         state = "finished" if (run / "final.safetensors").exists() else "in progress"
+        if state == "in progress" and (results / name).is_file():
+            kept = read_curve(results / name).steps[-1]
+            running = int(list(csv.DictReader(io.StringIO(data.decode())))[-1]["step"])
+            if kept > running:
+                notes.append(f"kept {results / name} (to step {kept:,}) over {progress} (in progress, "
+                             f"step {running:,}): it replaces a longer log when it finishes")
+                continue
         changed = _write_if_changed(results / name, data)
         notes.append(f"{'copied' if changed else 'unchanged'} {progress} -> {results / name} ({state})")
     return notes
