@@ -387,6 +387,16 @@ def test_findings_judged_on_a_common_horizon(docs: Path) -> None:
     found = {f.claim: f for f in report.findings(report.load_results(results), "half_cheetah", min_steps=20000)}
     assert [f.verdict for f in found.values()] == ["not reproduced"] * 4
     assert "(inside SeRO's seed range: no)" in found["SeRO+OC matches SeRO"].evidence
+    # SeRO with fewer seeds than the grid's three: open while the seeds to come can decide it
+    for sero, verdict in [([[0, 0, 0, 0]], "open: 1 of the grid's 3 seeds run"),
+                          ([[0, 950, 950, 950]], "open: 1 of the grid's 3 seeds run"),
+                          ([[0, 0, 0, 0]] * 2, "not reproduced"),
+                          ([[0, 950, 950, 950]] * 2, "reproduced")]:
+        for old in results.glob("retrain_half_cheetah_sero_seed*.csv"):
+            old.unlink()
+        _grid(results, "half_cheetah", {"sero": sero})
+        found = {f.claim: f for f in report.findings(report.load_results(results), "half_cheetah", min_steps=20000)}
+        assert found["SeRO recovers and restores the training return"].verdict == verdict, sero
     # neither recovers: nothing to match
     _grid(results, "half_cheetah", {"sero": [[0, 0, 0, 0]] * 3, "sero-oc": [[0, 0, 0, 0]]})
     found = {f.claim: f for f in report.findings(report.load_results(results), "half_cheetah", min_steps=20000)}

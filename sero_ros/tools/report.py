@@ -52,6 +52,9 @@ BACK_FRACTION = 0.1
 nothing out of distribution) once its evaluation return reaches this share of it."""
 FINDING_STEPS = 200_000
 """The grid's retraining length: the study's findings are judged on runs at least this long."""
+SERO_SEEDS = 3
+"""The grid's SeRO seeds (experiments/grid.yaml): "SeRO recovers" waits for them unless the
+seeds run so far already decide it."""
 
 BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "retraining-figures",
           "findings-table", "retrained-table", "detection-table", "online-recovery-table")
@@ -488,8 +491,14 @@ def _judge_sac_zero_slower(reach: Steps, back: Steps, within: str) -> tuple[str,
 
 def _judge_sero_recovers(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
     recovered, seeds = sum(s is not None for s in reach["sero"]), len(reach["sero"])
-    return (f"{recovered} of {seeds} seeds at {REACH_FRACTION:.0%} {within} (first at it: {_per_seed(reach['sero'])})",
-            _verdict(recovered >= 2 and 2 * recovered > seeds))
+    evidence = f"{recovered} of {seeds} seeds at {REACH_FRACTION:.0%} {within} (first at it: {_per_seed(reach['sero'])})"
+    # at least 2 seeds and a majority, counting the grid's seeds still to run either way
+    to_run = max(SERO_SEEDS - seeds, 0)
+    if recovered >= 2 and 2 * recovered > seeds + to_run:
+        return evidence, _verdict(True)
+    if recovered + to_run < 2 or 2 * (recovered + to_run) <= seeds + to_run:
+        return evidence, _verdict(False)
+    return evidence, f"open: {seeds} of the grid's {SERO_SEEDS} seeds run"
 
 
 def _judge_sero_oc_matches(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
@@ -890,9 +899,9 @@ def _figure_block(phase: str, entries, results: Results, media_link: str, learne
             if learner_task == task:
                 parts.append(f"![{_title(task)} learner]({media_link}/{learner_png})\n\n{_title(task)}: what the "
                              "learner logged at each evaluation (alpha, critic loss, Q of the OOD spawn state, "
-                             "share of the evaluation's OOD states with d^u < 1 and their median d^u before the "
-                             "clamp at 1); line: mean over the seeds with "
-                             "a value at that step, band: min–max. Plotted numbers: "
+                             "share of the OOD states retraining visited since the evaluation before with "
+                             "d^u < 1 and their median d^u before the clamp at 1); line: mean over the seeds "
+                             "with a value at that step, band: min–max. Plotted numbers: "
                              f"`{media_link}/{learner_data}`.")
     return "\n\n".join(parts)
 
