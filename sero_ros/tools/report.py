@@ -289,8 +289,8 @@ def load_results(directory: Path) -> Results:
 def collect(runs: Path, results: Path) -> list[str]:
     """Copies the complete lines of each run directory's progress.csv into ``results`` under
     the naming scheme; runs without an evaluation yet are skipped, and a run in progress does
-    not replace a log that reached further (e.g. the shipped policy's, while its successor
-    trains, or the log of a run lost with its machine): it does once it finishes. Returns one
+    not replace a log that reached further (the log of a run lost with its machine, or the
+    shipped policy's while its successor is behind it): it does once it finishes. Returns one
     line per run."""
     runs, results = Path(runs), Path(results)
     if not runs.is_dir():
