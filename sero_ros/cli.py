@@ -135,9 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
     demo.add_argument("--checkpoint", type=Path, default=None,
                       help="policy to run (default: the shipped checkpoints/<task>.safetensors)")
-    demo.add_argument("--duration", type=_positive_float, default=90.0, help="seconds before it stops (default 90)")
+    demo.add_argument("--duration", type=_positive_float, default=90.0, help="seconds from the stack being up (the policy acting) to the stop (default 90)")
     demo.add_argument("--push-after", type=_non_negative_float, default=8.0,
-                      help="seconds of normal running before the robot is flipped (default 8)")
+                      help="seconds of normal running, from the stack being up, before the robot is flipped "
+                           "(default 8)")
     demo.add_argument("--no-push", action="store_true", help="never flip the robot")
     demo.add_argument("--no-retraining", action="store_true",
                       help="only act: watch a (retrained) policy without learning")

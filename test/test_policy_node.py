@@ -524,8 +524,9 @@ def test_retraining_starts_fresh_and_updates_only_after_the_random_steps(ros_dom
 
 def test_a_managed_policy_controls_only_while_active(ros_domain, launch, checkpoint, tmp_path) -> None:
     """autostart false: unconfigured until the lifecycle services say; configure loads the
-    checkpoint (no command yet), activate starts control, deactivate sends one zero command
-    and answers no more, cleanup saves what was learned; configure and activate again work."""
+    checkpoint (no command, no mode yet), activate starts control and publishes the mode,
+    deactivate sends one zero command and answers no more, cleanup saves what was learned;
+    configure and activate again work."""
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
 
@@ -535,6 +536,7 @@ def test_a_managed_policy_controls_only_while_active(ros_domain, launch, checkpo
                     reset_service="", autostart=False, initial_mode="retraining", learning_starts=16,
                     batch_size=16, save_path=str(save), in_distribution_exit_s=0.0)
     commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
+    modes = client.inbox(String, "/sero/mode", LATCHED_QOS)
     state = lambda: client.call(GetState, "/policy_node/get_state", timeout=START_TIMEOUT).current_state.label  # noqa: E731
 
     def change(transition: int) -> None:
@@ -558,8 +560,10 @@ def test_a_managed_policy_controls_only_while_active(ros_domain, launch, checkpo
     assert state() == "unconfigured"
     change(Transition.TRANSITION_CONFIGURE)
     assert state() == "inactive" and not answered()
+    assert len(modes) == 0   # a mode message means "acting" (sero demo's clock starts on it)
     change(Transition.TRANSITION_ACTIVATE)
     assert state() == "active" and answered()
+    assert modes.wait(timeout=5.0).data == "retraining"
     for _ in range(40):   # transitions to learn from (16 before updates start)
         answered()
     before = len(commands)

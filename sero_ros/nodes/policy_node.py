@@ -78,6 +78,9 @@ class PolicyNode(LifecycleNode):
             self._learner_started = True
         self._online.set_enabled(self._loop.mode == RETRAINING_MODE)
         self._active = True
+        # Only now: a first mode message means the checkpoint is loaded and the policy acts
+        # (sero demo starts its clock on it).
+        self._mode_pub.publish(String(data=self._loop.mode))
         self.get_logger().info(f"active ({self._loop.mode})")
         return TransitionCallbackReturn.SUCCESS
 
@@ -119,7 +122,6 @@ class PolicyNode(LifecycleNode):
         self._mode_pub = self.create_publisher(String, MODE_TOPIC, LATCHED_QOS)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self._last_warning = ""
-        self._mode_pub.publish(String(data=TASK_MODE))
         self._link = LearnerLink(self, spec.name) if p("learner") == "remote" else None
         self._loop, source = build_recovery(values, detection, save_path=self._save_path, episodic=self._episodic,
                                   episode_log=self._episode_log, on_switch=self._on_switch,
@@ -212,7 +214,8 @@ class PolicyNode(LifecycleNode):
 
     # --- modes -------------------------------------------------------------------------
     def _on_switch(self, previous: str, mode: str, reason: str) -> None:
-        self._mode_pub.publish(String(data=mode))
+        if self._active:   # while inactive, activation publishes the mode reached
+            self._mode_pub.publish(String(data=mode))
         self.get_logger().info(f"mode: {previous} -> {mode} ({reason})")
 
     def _on_set_retraining(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:

@@ -144,6 +144,11 @@ class _Status(GraphProbe):
                 self._snapshot_due = time.monotonic() + SNAPSHOT_DELAY_S
         self.mode = msg.data
 
+    def up(self, remote: bool) -> bool:
+        """policy_node acts (its first mode message comes on activation) and, with a remote
+        learner, has taken learner_node's first weights."""
+        return self.mode != "?" and (not remote or int(self.policy.get("weights_taken", "0")) > 0)
+
     @property
     def uncertainty(self) -> float:
         """policy_node's latest d^u, from its diagnostics: a subscription to every d^u would
@@ -596,14 +601,18 @@ def run_demo(options: DemoOptions) -> int:
     previous = {signum: signal.signal(signum, _interrupt) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         stack = Stack(arguments, domain_id, out_dir)
-        # The clock starts once the policy is up (loading torch and the checkpoint takes a while).
-        while status.mode == "?" and time.monotonic() - started < STARTUP_TIMEOUT_S:
+        # The clock starts once the policy acts (loading torch and the checkpoint takes a while)
+        # and, with a remote learner, once the learner's first weights reached it: a push
+        # before then would leave the demo's time to start-up, not to retraining.
+        remote = learner is not None
+        while not status.up(remote) and time.monotonic() - started < STARTUP_TIMEOUT_S:
             status.spin_for(0.25)
             if stack.crashed():
                 break
-        if status.mode == "?":
-            say(f"sero demo: the policy did not come up within {STARTUP_TIMEOUT_S:.0f} s; "
-                f"see {out_dir}/policy_node.log")
+        if not status.up(remote):
+            waited_for = "the policy" if status.mode == "?" else "learner_node's weights"
+            say(f"sero demo: {waited_for} did not come up within {STARTUP_TIMEOUT_S:.0f} s; "
+                f"see {out_dir}/{'policy_node' if status.mode == '?' else 'learner_node'}.log")
         say(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
     except KeyboardInterrupt:
         say("\nsero demo: interrupted while starting; stopping the nodes")
