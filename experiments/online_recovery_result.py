@@ -3,6 +3,7 @@ from the run's episodes.csv with the current `sero_ros.tools.demo.measure_recove
 older code report the same milestones), beside the offline run of the same settings.
 
     .venv/bin/python experiments/online_recovery_result.py RUN_DIR OUT_JSON [--offline PROGRESS_CSV]
+    .venv/bin/python experiments/online_recovery_result.py --offline PROGRESS_CSV --only-offline OUT_JSON
 
 Writes OUT_JSON (docs/results/online_recovery_<robot>[_<variant>].json), copies the episode
 log next to it (docs/results/online/<name>_episodes.csv) and, with --offline, the offline
@@ -10,7 +11,8 @@ run's progress CSV (docs/results/online/<offline run>.csv, named after the offli
 directory and shared by every online run compared with it), which `sero report` reads; draws
 docs/media/<name>_episodes.png (returns per episode, the flip, the first switch back to task).
 An older summary lacks the flip's stamp and wall time: the stamp comes from the demo's log
-line ("... at sim time X s"), the wall time from the detection it timed.
+line ("... at sim time X s"), the wall time from the detection it timed. --only-offline adds
+(or brings up to date) the offline run of a committed OUT_JSON whose run directory is gone.
 """
 from __future__ import annotations
 
@@ -28,10 +30,21 @@ from sero_ros.tasks import get_task
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("run", type=Path)
-    parser.add_argument("out", type=Path)
+    parser.add_argument("run", type=Path, nargs="?")
+    parser.add_argument("out", type=Path, nargs="?")
     parser.add_argument("--offline", type=Path, default=None)
+    parser.add_argument("--only-offline", type=Path, default=None, metavar="OUT_JSON")
     args = parser.parse_args()
+    if args.only_offline is not None:
+        if args.offline is None or args.run is not None:
+            parser.error("--only-offline OUT_JSON takes --offline PROGRESS_CSV and no RUN_DIR")
+        summary = json.loads(args.only_offline.read_text())
+        attach_offline(summary, args.offline, args.only_offline.parent)
+        args.only_offline.write_text(json.dumps(summary, indent=2) + "\n")
+        print(json.dumps(summary))
+        return
+    if args.run is None or args.out is None:
+        parser.error("RUN_DIR and OUT_JSON are required")
     old = json.loads((args.run / "summary.json").read_text())
     dt = get_task(old["task"]).spec.dt
     resumes = [Resume(**r) for r in old.get("resumes", [])]   # a run continued with --resume
@@ -64,12 +77,21 @@ def main() -> None:
     name = args.out.stem
     shutil.copyfile(args.run / "episodes.csv", results / "online" / f"{name}_episodes.csv")
     if args.offline is not None:
-        offline = f"online/{args.offline.resolve().parent.name}.csv"
-        shutil.copyfile(args.offline, results / offline)
-        summary["offline_run"] = offline
+        attach_offline(summary, args.offline, results)
     args.out.write_text(json.dumps(summary, indent=2) + "\n")
     plot_episodes(records, recovery, results.parent / "media" / f"{name}_episodes.png")
     print(json.dumps(summary))
+
+
+def attach_offline(summary: dict, progress_csv: Path, results: Path) -> None:
+    """Copy the offline run's progress CSV to ``results``/online/<its run directory>.csv and name it
+    in ``summary``."""
+    if not progress_csv.is_file():
+        raise SystemExit(f"online_recovery_result: offline run {progress_csv} does not exist")
+    offline = f"online/{progress_csv.resolve().parent.name}.csv"
+    (results / "online").mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(progress_csv, results / offline)
+    summary["offline_run"] = offline
 
 
 if __name__ == "__main__":
