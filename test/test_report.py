@@ -268,6 +268,28 @@ def test_collect_keeps_a_longer_log_until_the_run_in_progress_finishes(tmp_path:
     assert shipped.read_bytes() == (run / "progress.csv").read_bytes()
 
 
+def test_collect_keeps_the_evaluated_policys_training_log_until_its_successor_finishes(tmp_path: Path) -> None:
+    """Ant's 1M training passing the shipped 300k policy's step: Table 1 still evaluates the
+    300k policy, so its log stays until the 1M run finishes (and is shipped)."""
+    run = tmp_path / "runs" / "ant-sac-seed0"
+    run.mkdir(parents=True)
+    results = tmp_path / "results"
+    results.mkdir()
+    shipped = write_csv(results / "train_ant_seed0.csv", [(5000, 1.0), (10000, 2.0)], "\n")
+    before = shipped.read_bytes()
+    write_csv(run / "progress.csv", [(5000, 4.0), (10000, 5.0), (15000, 6.0)], "\n")
+    evaluation = {"training_steps": 10000, "episodes": 20, "normal": {"mean": 2.0, "std": 0.1},
+                  "ood": {"mean": 0.0, "std": 0.0, "task_reward_mean": 1.0, "task_reward_std": 0.0}}
+    (results / "eval_ant.json").write_text(json.dumps(evaluation))
+    notes = report.collect(tmp_path / "runs", results)
+    assert shipped.read_bytes() == before
+    assert notes == [f"kept {shipped} (to step 10,000) over {run / 'progress.csv'} (in progress, step 15,000): "
+                     "the log of the policy eval_ant.json evaluates; it replaces it when it finishes"]
+    (results / "eval_ant.json").write_text(json.dumps({**evaluation, "training_steps": 5000}))   # another policy's
+    assert report.collect(tmp_path / "runs", results)[0].startswith("copied")
+    assert shipped.read_bytes() == (run / "progress.csv").read_bytes()
+
+
 def test_cli_report(docs: Path, capsys) -> None:
     from sero_ros.cli import main
 

@@ -288,9 +288,10 @@ def load_results(directory: Path) -> Results:
 
 def collect(runs: Path, results: Path) -> list[str]:
     """Copies the complete lines of each run directory's progress.csv into ``results`` under
-    the naming scheme; runs without an evaluation yet are skipped, and a run in progress does
-    not replace a log that reached further (the log of a run lost with its machine, or the
-    shipped policy's while its successor is behind it): it does once it finishes. Returns one
+    the naming scheme; runs without an evaluation yet are skipped, and a run in progress
+    replaces neither a log that reached further (the log of a run lost with its machine) nor
+    the training log of the policy Table 1 evaluates (``eval_<task>.json``'s training steps:
+    the shipped policy's, while its successor trains): it does once it finishes. Returns one
     line per run."""
     runs, results = Path(runs), Path(results)
     if not runs.is_dir():
@@ -313,9 +314,16 @@ def collect(runs: Path, results: Path) -> list[str]:
         if state == "in progress" and (results / name).is_file():
             kept = read_curve(results / name).steps[-1]
             running = int(list(csv.DictReader(io.StringIO(data.decode())))[-1]["step"])
+            evaluated = results / f"eval_{task}.json"
             if kept > running:
+                why = "it replaces a longer log when it finishes"
+            elif method == "sac" and evaluated.is_file() and read_eval(evaluated).training_steps == kept:
+                why = f"the log of the policy {evaluated.name} evaluates; it replaces it when it finishes"
+            else:
+                why = None
+            if why is not None:
                 notes.append(f"kept {results / name} (to step {kept:,}) over {progress} (in progress, "
-                             f"step {running:,}): it replaces a longer log when it finishes")
+                             f"step {running:,}): {why}")
                 continue
         changed = _write_if_changed(results / name, data)
         notes.append(f"{'copied' if changed else 'unchanged'} {progress} -> {results / name} ({state})")
