@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 from sero_ros.tools.bench_learner import filled_replay, sb3_sac
-from sero_ros.core.learner import Learner, method_config, training_reward, upc_divergence
+from sero_ros.core.learner import Learner, training_reward, upc_divergence
+from sero_ros.core.methods import method_config
 from sero_ros.core.networks import GaussianPolicy, TwinCritic
 from sero_ros.core.replay import Batch
 from sero_ros.tasks import get_task

@@ -11,7 +11,7 @@ from pathlib import Path
 # Offscreen MuJoCo rendering (sero render); MuJoCo reads this when it is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from sero_ros.core.learner import DIVERGENCES, RETRAIN_METHODS
+from sero_ros.core.methods import DIVERGENCES, RETRAIN_METHODS
 from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES
 

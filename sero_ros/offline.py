@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from sero_ros.core.agent import Agent, AgentSpec
 from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_checkpoint, read_header
-from sero_ros.core.learner import method_config
+from sero_ros.core.methods import method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, sigma_max_over
 from sero_ros.tasks import get_task

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import yaml
 
-from sero_ros.core.learner import RETRAIN_METHODS
+from sero_ros.core.methods import RETRAIN_METHODS
 from sero_ros.offline import FINAL_FILE, last_progress
 from sero_ros.tasks import TASK_NAMES
 

@@ -88,7 +88,7 @@ def untrained_checkpoint(path: Path, task: str) -> Path:
 
     from sero_ros.core.agent import Agent
     from sero_ros.offline import agent_spec_for
-    from sero_ros.core.learner import method_config
+    from sero_ros.core.methods import method_config
     from sim_bridge.envs import make_env
 
     torch.manual_seed(0)

@@ -14,7 +14,7 @@ from safetensors.torch import save_file
 from sero_ros.core.agent import Agent, AgentSpec
 from sero_ros.core.checkpoint import (CheckpointError, CheckpointHeader, load_checkpoint, read_header,
                                       save_checkpoint)
-from sero_ros.core.learner import method_config
+from sero_ros.core.methods import method_config
 from sero_ros.core.replay import ReplayBuffer
 
 OBS, ACT, HIDDEN = 17, 6, 32   # half_cheetah's sizes, small networks

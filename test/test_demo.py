@@ -133,7 +133,7 @@ def test_until_recovered_stopped_with_ctrl_c_leaves_a_checkpoint_and_a_summary(t
     output, _ = resumed.communicate(timeout=60)
     assert resumed.returncode == 2 and "has criterion 'explicit', this command 'own'" in output, output
     rows_before = len(read_episode_log(tmp_path / "episodes.csv"))
-    limit = summary["steps_since_push"] + 1500
+    limit = summary["steps_since_push"] + 1   # the first episode of the continued run ends it
     resumed = _demo(["--random-steps", "0", "--criterion", "explicit", "--resume", "--max-steps", str(limit),
                      "--json"], tmp_path, ros)
     output, _ = resumed.communicate(timeout=240)

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -203,7 +202,7 @@ def test_any_joint_state_is_refused_with_a_reason_or_gives_d_u_in_0_1_and_a_fini
     except ValueError as error:
         assert str(error), "a refusal names its reason"
         return
-    distance = estimator.state_distance(torch.as_tensor(obs))
+    distance = estimator.state_distance(obs)
     assert 0.0 <= distance <= 1.0
     action = agent.act(obs, deterministic=True)
     assert action.shape == (TASK.spec.action_size,) and np.all(np.isfinite(action))

@@ -14,8 +14,8 @@ import pytest
 import torch
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution, kl_divergence
 
-from sero_ros.core.learner import (METHODS, RETRAIN_METHODS, Learner, LearnerConfig, gaussian_kl,
-                                   in_distribution_mask, method_config, training_reward, upc_divergence)
+from sero_ros.core.learner import Learner, gaussian_kl, in_distribution_mask, training_reward, upc_divergence
+from sero_ros.core.methods import METHODS, RETRAIN_METHODS, LearnerConfig, method_config
 from sero_ros.core.networks import LOG_STD_MAX, LOG_STD_MIN, GaussianPolicy, TwinCritic
 from sero_ros.core.replay import Batch, ReplayBuffer
 

@@ -13,7 +13,7 @@ import torch
 
 from sero_ros import cli
 from sero_ros.core.checkpoint import load_checkpoint, read_header
-from sero_ros.core.learner import RETRAIN_METHODS
+from sero_ros.core.methods import RETRAIN_METHODS
 from sero_ros.offline import FINAL_FILE, RESUME_FILE, RunLog, RunOptions, train
 from sero_ros.tasks import get_task
 from sim_bridge.envs import make_env

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from sero_ros.core.agent import Agent, AgentSpec
-from sero_ros.core.learner import method_config
+from sero_ros.core.methods import method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 

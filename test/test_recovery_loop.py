@@ -12,7 +12,7 @@ import torch
 
 from sero_ros.core.agent import Agent, AgentSpec
 from sero_ros.core.detection import DetectionSettings, OodDetector
-from sero_ros.core.learner import method_config
+from sero_ros.core.methods import method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.runtime.episode_log import EpisodeLog, read_episode_log
@@ -36,8 +36,8 @@ class ScriptedDistance:
         self.nonfinite_distances = 0
         self.seen: list[np.ndarray] = []
 
-    def state_distance(self, obs: torch.Tensor) -> float:
-        self.seen.append(obs.numpy().copy())
+    def state_distance(self, obs: np.ndarray) -> float:
+        self.seen.append(obs.copy())
         return self.script.pop(0)
 
 

@@ -37,7 +37,7 @@ from ros_helpers import Inbox, RosClient
 from sero_helpers import tiny_checkpoint, wait_diagnostics
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import read_header, stale_temporaries
-from sero_ros.core.learner import method_config
+from sero_ros.core.methods import method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
 from sero_ros.nodes.ros_conversions import joint_state_msg, to_stamp

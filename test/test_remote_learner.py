@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from sero_ros.core.agent import Agent, AgentSpec
-from sero_ros.core.learner import method_config
+from sero_ros.core.methods import method_config
 from sero_ros.core.networks import GaussianPolicy
 from sero_ros.core.wire import (LearnerProgress, WeightsHeader, WireError, decode_transition, encode_weights,
                                 transition_label)

@@ -2,6 +2,9 @@
 have no ament environment): the caller's own error then names the expected path."""
 from __future__ import annotations
 
+import subprocess
+import sys
+
 from sero_ros import resources
 
 
@@ -38,3 +41,13 @@ def test_every_shipped_checkpoint_loads_for_its_robot_with_sigma_max() -> None:
         header, tensors = load_checkpoint(path, task=task)
         assert tensors["sigma_max"].shape == (header.hidden_size,) and (tensors["sigma_max"] > 0).any(), path
         assert header.training_steps >= 300_000, path
+
+
+def test_the_simulator_node_and_the_command_line_start_without_torch() -> None:
+    """torch takes seconds of CPU to import: sim_bridge_node, `sero --help`, `sero demo`'s own
+    process and a checkpoint header's read do not need it, and a stack starts that much sooner."""
+    code = ("import sys, sim_bridge.sim_bridge_node, sero_ros.cli, sero_ros.tools.demo, sero_ros.core.checkpoint\n"
+            "loaded = [name for name in sys.modules if name == 'torch' or name.startswith('torch.')]\n"
+            "assert not loaded, loaded[:5]")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr

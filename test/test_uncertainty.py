@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from sero_ros.core.agent import Agent, AgentSpec
-from sero_ros.core.learner import method_config
+from sero_ros.core.methods import method_config
 from sero_ros.core.networks import DropoutEncoder, GaussianPolicy, keep_mask
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import (SigmaMax, UncertaintyEstimator, mc_dropout_variance, sigma_max_over,

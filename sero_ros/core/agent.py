@@ -15,7 +15,8 @@ import torch
 
 from .checkpoint import (CheckpointError, CheckpointHeader, check_sizes, load_checkpoint,
                          load_module_state, module_tensors, save_checkpoint)
-from .learner import Learner, LearnerConfig
+from .learner import Learner
+from .methods import LearnerConfig
 from .networks import GaussianPolicy, TwinCritic
 from .replay import ReplayBuffer
 from .uncertainty import UncertaintyEstimator

@@ -13,11 +13,15 @@ import tempfile
 from glob import escape as glob_escape
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save
+
+if TYPE_CHECKING:
+    import torch
+# torch itself is imported where tensors are written or read: a header alone (``sero demo``,
+# ``sero report``) is read without loading it.
 
 FORMAT_VERSION = 1
 _HEADER_KEY = "sero"
@@ -51,6 +55,7 @@ class CheckpointHeader:
 
 def _library_versions() -> dict:
     import safetensors
+    import torch
 
     return {"torch": torch.__version__, "numpy": np.__version__, "safetensors": safetensors.__version__}
 
@@ -58,6 +63,8 @@ def _library_versions() -> dict:
 def save_checkpoint(path: str | os.PathLike, header: CheckpointHeader,
                     tensors: dict[str, torch.Tensor]) -> Path:
     """Write ``tensors`` and ``header`` to ``path`` atomically."""
+    from safetensors.torch import save
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     header.versions = _library_versions()
@@ -116,6 +123,8 @@ def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> tuple[C
     header = read_header(path)
     if task is not None and header.task != task:
         raise CheckpointError(f"{path}: checkpoint is for task '{header.task}', not '{task}'")
+    from safetensors.torch import load_file
+
     try:
         tensors = load_file(path)
     except (SafetensorError, OSError, ValueError) as error:

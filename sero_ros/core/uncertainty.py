@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from .networks import GaussianPolicy
@@ -98,11 +99,11 @@ class UncertaintyEstimator:
         self.nonfinite_distances = 0
         """States whose d^u came out non-finite and was taken as 1 (``state_distance``)."""
 
-    def state_distance(self, obs: torch.Tensor) -> float:
-        """d^u of one state as a float, for acting on it: a non-finite d^u (which a finite but
-        absurd observation can still give) counts as the worst case, 1, so a glitch never
+    def state_distance(self, obs: np.ndarray) -> float:
+        """d^u of one observation as a float, for acting on it: a non-finite d^u (which a finite
+        but absurd observation can still give) counts as the worst case, 1, so a glitch never
         makes the robot look in-distribution; ``nonfinite_distances`` counts them."""
-        distance = float(self(obs))
+        distance = float(self(torch.as_tensor(obs)))
         if math.isfinite(distance):
             return distance
         self.nonfinite_distances += 1

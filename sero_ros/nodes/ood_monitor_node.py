@@ -177,7 +177,7 @@ class OodMonitorNode(LifecycleNode):
             self._reject(str(error))
             return
         nonfinite = self._estimator.nonfinite_distances
-        distance = self._estimator.state_distance(torch.as_tensor(obs))
+        distance = self._estimator.state_distance(obs)
         if self._estimator.nonfinite_distances > nonfinite:
             self.get_logger().error("d^u came out non-finite: taken as 1, the worst case",
                                     throttle_duration_sec=_WARN_THROTTLE_S)

@@ -12,7 +12,7 @@ from pathlib import Path
 import yaml
 
 from sero_ros.core.detection import DetectionSettings
-from sero_ros.core.learner import CRITERIA, DIVERGENCES
+from sero_ros.core.methods import CRITERIA, DIVERGENCES
 from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.resources import LEARNER_PLACES
 from sero_ros.runtime.recovery import MODES, TASK_MODE

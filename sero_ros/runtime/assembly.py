@@ -14,7 +14,7 @@ import torch
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import DetectionSettings, OodDetector
-from sero_ros.core.learner import LearnerConfig, method_config
+from sero_ros.core.methods import LearnerConfig, method_config
 from sero_ros.core.networks import GaussianPolicy
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer

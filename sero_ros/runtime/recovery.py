@@ -12,15 +12,17 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from sero_ros.core.detection import DetectionSettings, OodDetector
 from sero_ros.runtime.episode_log import EpisodeLog, EpisodeRecord
-from sero_ros.core.online import OnlineLearner
-from sero_ros.core.uncertainty import UncertaintyEstimator
 from sero_ros.tasks.base import OodEpisode, Task
+
+if TYPE_CHECKING:   # the loop is handed them; sim_bridge's imports of this module stay without torch
+    from sero_ros.core.online import OnlineLearner
+    from sero_ros.core.uncertainty import UncertaintyEstimator
 
 TASK_MODE, RETRAINING_MODE = "task", "retraining"
 MODES = (TASK_MODE, RETRAINING_MODE)
@@ -351,7 +353,7 @@ class RecoveryLoop:
 
     def _distance(self, obs: np.ndarray) -> float:
         nonfinite = self.estimator.nonfinite_distances
-        distance = self.estimator.state_distance(torch.as_tensor(obs))
+        distance = self.estimator.state_distance(obs)
         if self.estimator.nonfinite_distances > nonfinite:
             self._warn("d^u came out non-finite: taken as 1, the worst case")
         self.uncertainty = distance

@@ -9,7 +9,8 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from sero_ros.core.learner import Learner, method_config
+from sero_ros.core.learner import Learner
+from sero_ros.core.methods import method_config
 from sero_ros.core.networks import GaussianPolicy, TwinCritic
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, uncertainty_distance

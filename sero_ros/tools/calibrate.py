@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import itertools
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,7 +72,6 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
     episodes seeded ``seed``, ``seed + 1``, ...; d^u with its own dropout generator, seeded likewise."""
     task = get_task(task_name)
     estimator = agent.uncertainty_estimator(torch.Generator().manual_seed(seed))
-    distance: Callable[[np.ndarray], float] = lambda obs: estimator.state_distance(torch.as_tensor(obs))  # noqa: E731
     torch.manual_seed(seed)   # the policy's dropout when acting
     env = make_env(task_name, "normal")
     recording = Recording(dt=task.spec.dt)
@@ -86,13 +84,13 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
     while steps < target_steps:
         obs, _ = env.reset(seed=episode_seed)
         episode_seed += 1
-        distances = [distance(obs)]
+        distances = [estimator.state_distance(obs)]
         done = False
         while not done and steps + len(distances) < target_steps:
             obs, _, terminated, truncated, info = env.step(agent.act(obs, deterministic=True))
             done = terminated or truncated
             if info["in_distribution"]:
-                distances.append(distance(obs))
+                distances.append(estimator.state_distance(obs))
         recording.normal.append(np.asarray(distances))
         steps += len(distances)
         bar.update(len(distances))
@@ -104,12 +102,12 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
         nonlocal episode_seed
         obs, _ = env.reset(seed=episode_seed)
         episode_seed += 1
-        distances = [distance(obs)]
+        distances = [estimator.state_distance(obs)]
         for _ in range(int(rng.integers(*push_steps))):
             obs, _, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
             if terminated or truncated:
                 break
-            distances.append(distance(obs))
+            distances.append(estimator.state_distance(obs))
         return obs, distances
 
     for _ in range(pushes):
@@ -118,7 +116,7 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
         spawn(env.task, env.sim, "ood", rng)
         obs = env.task.observation(env.sim.qpos, env.sim.qvel)
         for _ in range(window):
-            value = distance(obs)
+            value = estimator.state_distance(obs)
             distances.append(value)
             if not env.task.is_in_distribution(env.sim.qpos, env.sim.qvel):
                 recording.ood.append(value)
@@ -136,7 +134,7 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
         knocked_at, fell_at = len(distances), None
         for _ in range(int(KNOCK_MAX_S / task.spec.dt)):
             obs, *_ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
-            distances.append(distance(obs))
+            distances.append(estimator.state_distance(obs))
             if not env.task.is_in_distribution(env.sim.qpos, env.sim.qvel):
                 fell_at = len(distances) - 1
                 break
@@ -145,7 +143,7 @@ def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
         down = []
         for _ in range(window):
             obs, *_ = env.step(agent.act(obs, deterministic=True))
-            distances.append(distance(obs))
+            distances.append(estimator.state_distance(obs))
             if not env.task.is_in_distribution(env.sim.qpos, env.sim.qvel):
                 down.append(distances[-1])
         if env.task.is_in_distribution(env.sim.qpos, env.sim.qvel):

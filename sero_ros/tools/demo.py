@@ -610,9 +610,10 @@ def run_demo(options: DemoOptions) -> int:
             if stack.crashed():
                 break
         if not status.up(remote):
-            waited_for = "the policy" if status.mode == "?" else "learner_node's weights"
+            waited_for, node = (("the policy", "policy_node") if status.mode == "?"
+                                else ("learner_node's weights", "learner_node"))
             say(f"sero demo: {waited_for} did not come up within {STARTUP_TIMEOUT_S:.0f} s; "
-                f"see {out_dir}/{'policy_node' if status.mode == '?' else 'learner_node'}.log")
+                f"see {out_dir}/{node}.log")
         say(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
     except KeyboardInterrupt:
         say("\nsero demo: interrupted while starting; stopping the nodes")
