@@ -44,20 +44,27 @@ def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, r
 def test_recovered_demo_turns_the_flipped_robot_over_without_learning(tmp_path: Path, ros) -> None:
     """--recovered: the shipped retrained policy, retraining off. Flipped at once, it gets up
     and runs: its first (1000-step, task-mode) episode scores like running, not like lying
-    upside down (the trained policy scores about 0 there). 40 s: a loaded machine (two test
-    workers beside training runs) once took more than 20 s for the first 1000 lock-step steps."""
+    upside down (the trained policy scores about 0 there). Ctrl-C once that episode is in the
+    log: a loaded machine (two test workers beside training runs) once took more than 20 s for
+    the first 1000 lock-step steps, and the demo's --duration would be waited out in full."""
     assert shipped_checkpoint("half_cheetah", retrained=True).is_file()
     env = dict(os.environ, ROS_DOMAIN_ID=str(ros.domain_id))
-    result = subprocess.run([sys.executable, "-m", "sero_ros.cli", "demo", "--recovered", "--duration", "40",
+    demo = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", "demo", "--recovered", "--duration", "150",
                              "--push-after", "0", "--out", str(tmp_path)],
-                            env=env, capture_output=True, text=True, timeout=180)
-    output = result.stdout + result.stderr
-    assert result.returncode == 0, output
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = tmp_path / "policy_node.log"
+    deadline = time.monotonic() + 150
+    while "episode 1 (task)" not in (log.read_text() if log.exists() else ""):
+        assert demo.poll() is None and time.monotonic() < deadline, demo.communicate()[0]
+        time.sleep(0.5)
+    demo.send_signal(signal.SIGINT)
+    output, _ = demo.communicate(timeout=60)
+    assert demo.returncode == 0, output
     assert "half_cheetah_retrained.safetensors" in output and "flipping the robot: pushed" in output, output
     assert not any(line.strip().startswith("mode -> retraining") for line in output.splitlines()), output
-    log = (tmp_path / "policy_node.log").read_text()
-    returns = [float(line.rsplit("return ", 1)[1]) for line in log.splitlines() if "episode 1 (task)" in line]
-    assert returns and returns[0] > 3000.0, log[-2000:]
+    returns = [float(line.rsplit("return ", 1)[1]) for line in log.read_text().splitlines()
+               if "episode 1 (task)" in line]
+    assert returns and returns[0] > 3000.0, log.read_text()[-2000:]
 
 
 def _demo(arguments: list[str], tmp_path: Path, ros, **kwargs) -> subprocess.Popen:
