@@ -12,8 +12,9 @@
 # Order (since session 14, whose machine came without the runs/ of earlier sessions, so Ant's
 # 1M training started again): Walker2d's SeRO seed 0 beside Ant's 1M training, then the
 # offline run beside the recovered online HalfCheetah run (seed 1: it ends within a session),
-# Hopper's SeRO seeds (session 15), HalfCheetah's 1M training (the long runs gate the grids),
-# the other offline HalfCheetah run, then the rest of the grids.
+# Hopper's SeRO seed 0 (session 15), then (since session 17) HalfCheetah's 1M training before
+# Hopper's SeRO seeds 1-2: it is the longest run and gates both the shipped policies and the
+# HalfCheetah grid. Then the other offline HalfCheetah run, then the rest of the grids.
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
 # (replacing the 300k-policy runs there); the ablation and the checks live under runs/check/.
 defaults:
@@ -27,12 +28,12 @@ runs:
   # checkpoints/half_cheetah_300k.safetensors once the 1M policy is shipped)
   - {task: half_cheetah, method: sero-oc, seed: 1, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed1-offline}
-  # hopper: the grid from its 1M policy; its SeRO seeds first (session 15), before the
-  # HalfCheetah 1M training, so that one robot's findings fill while the long runs go on
+  # hopper: the grid from its 1M policy; SeRO seed 0 first (session 15), so that one robot's
+  # findings fill while the long runs go on; HalfCheetah's 1M training takes the next free core
   - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   - {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
-  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
      out: runs/online/half_cheetah-sero-oc-seed0-offline}
   # hopper: the rest of its grid
