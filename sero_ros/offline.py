@@ -484,7 +484,7 @@ def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: i
     with OOD states zeroed (the env's reward) and under the raw task reward; and how d^u is
     spread over the visited states (what an uncertainty threshold would see)."""
     task = get_task(task_name)
-    agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size)
+    agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size, learning=False)
     _seed_everything(seed)
     # d^u's dropout masks come from a generator of their own, so the episodes (whose policy
     # draws dropout from torch's global one) are the same with or without it.

@@ -124,6 +124,31 @@ def test_agent_round_trip(tmp_path: Path, retraining: bool) -> None:
     assert loaded.learner.log_alpha.item() == agent.learner.log_alpha.item()
 
 
+@pytest.mark.parametrize("retraining", [False, True], ids=["trained", "retraining"])
+def test_an_agent_loaded_to_act_acts_and_measures_as_the_full_one(tmp_path: Path, retraining: bool) -> None:
+    agent, replay = _trained_agent(retraining)
+    path = agent.save(tmp_path / "agent.safetensors", "sero" if retraining else "sac", replay)
+    acting, header = Agent.load(path, "half_cheetah", OBS, ACT, learning=False)
+    assert header.updates == agent.learner.updates and acting.training_steps == 1234
+    _assert_same_state(acting.policy, agent.policy)
+    assert torch.equal(acting.sigma_max, agent.sigma_max)
+    assert (acting.policy_org is not None) == retraining
+    obs = np.random.default_rng(2).normal(size=OBS).astype(np.float32)
+    for deterministic in (True, False):
+        torch.manual_seed(5)
+        a = agent.act(obs, deterministic)
+        torch.manual_seed(5)
+        assert np.array_equal(a, acting.act(obs, deterministic))
+    # d^u with the same dropout masks: under pi_org once retraining has one, else the policy.
+    full = agent.uncertainty_estimator(torch.Generator().manual_seed(4)).state_distance(obs)
+    assert acting.uncertainty_estimator(torch.Generator().manual_seed(4)).state_distance(obs) == full
+    assert acting.critic is None
+    with pytest.raises(RuntimeError, match="act only"):
+        acting.learner
+    with pytest.raises(ValueError, match="learning=True"):
+        Agent.load(path, "half_cheetah", OBS, ACT, replay=ReplayBuffer(OBS, ACT, 100), learning=False)
+
+
 def test_policy_only_checkpoint_leaves_the_replay_alone(tmp_path: Path) -> None:
     agent, _ = _trained_agent()
     path = agent.save(tmp_path / "final.safetensors", "sac")

@@ -51,3 +51,22 @@ def test_the_simulator_node_and_the_command_line_start_without_torch() -> None:
             "assert not loaded, loaded[:5]")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
+
+
+def test_what_only_acts_or_measures_builds_no_optimiser() -> None:
+    """torch's optimiser imports torch._dynamo at its first use, about 2.7 s of CPU: the
+    monitor's way of loading a checkpoint (learning=False) acts and measures d^u without one."""
+    code = ("import sys\n"
+            "import numpy as np\n"
+            "from sero_ros.core.agent import Agent\n"
+            "from sero_ros.resources import shipped_checkpoint\n"
+            "from sero_ros.tasks import get_task\n"
+            "spec = get_task('hopper').spec\n"
+            "agent, _ = Agent.load(shipped_checkpoint('hopper'), 'hopper', spec.obs_size, spec.action_size,"
+            " learning=False)\n"
+            "obs = np.zeros(spec.obs_size, np.float32)\n"
+            "agent.act(obs, True)\n"
+            "agent.uncertainty_estimator().state_distance(obs)\n"
+            "assert 'torch._dynamo' not in sys.modules\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr

@@ -88,7 +88,7 @@ class OodMonitorNode(LifecycleNode):
         self._task = get_task(value("task"))
         spec = self._task.spec
         checkpoint = value("checkpoint") or str(shipped_checkpoint(spec.name))
-        agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size)
+        agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size, learning=False)
         if agent.sigma_max is None:
             raise StartupError(f"{checkpoint}: has no sigma_max (train it with `sero train` to get one)")
         self._estimator = agent.uncertainty_estimator()

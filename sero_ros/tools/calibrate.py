@@ -277,7 +277,7 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
     switch to retraining on states the criterion counts as in distribution for the switch back."""
     task = get_task(task_name)
     min_threshold = task.spec.own_criterion_epsilon if criterion == "own" else 0.0
-    agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size)
+    agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size, learning=False)
     if agent.sigma_max is None:
         raise ValueError(f"{checkpoint}: has no sigma_max (train it with `sero train`)")
     say(f"calibrate {task_name}: choosing on {hours:g} h of Normal running, {pushes} pushes and {falls} falls "

@@ -25,7 +25,7 @@ def render_episode(checkpoint: Path, task_name: str, variant: str, out: Path, st
     from sim_bridge.envs import make_env
 
     task = get_task(task_name)
-    agent, _ = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size)
+    agent, _ = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size, learning=False)
     env = make_env(task_name, variant, render_mode="rgb_array", width=width, height=height)
     obs, info = env.reset(seed=seed)
     frames = [env.render()]
