@@ -20,13 +20,22 @@ from sero_ros.tasks import get_task
 
 @pytest.mark.parametrize("learner", ["local", "remote"])
 def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, ros, learner: str) -> None:
+    """Ctrl-C once the acting policy has taken updated weights (its status line counts them):
+    a loaded machine once stopped a fixed 15 s run before the remote learner's first update
+    reached the policy, and then there is rightly nothing to save."""
     assert shipped_checkpoint("half_cheetah").is_file()
     env = dict(os.environ, ROS_DOMAIN_ID=str(ros.domain_id))
-    result = subprocess.run([sys.executable, "-m", "sero_ros.cli", "demo", "--duration", "15",
+    demo = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", "demo", "--duration", "150",
                              "--push-after", "3", "--out", str(tmp_path), "--learner", learner],
-                            env=env, capture_output=True, text=True, timeout=180)
-    output = result.stdout + result.stderr
-    assert result.returncode == 0, output
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in demo.stdout:
+        lines.append(line)
+        if "mode=retraining" in line and int(line.split("updates=")[1].split()[0]) > 0:
+            demo.send_signal(signal.SIGINT)
+            break
+    output = "".join(lines) + demo.communicate(timeout=60)[0]
+    assert demo.returncode == 0, output
     assert "flipping the robot: pushed" in output, output
     # The switch comes from the policy's own d^u after the push, not from a spike before it.
     switches = [line for line in output.splitlines() if line.strip().startswith("mode ->")]
@@ -34,7 +43,7 @@ def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, r
     assert "nodes stopped (all cleanly)" in output, output
     assert "still retraining after" in output and "--recovered" in output, output   # what to try next
     assert "Traceback" not in output
-    assert (tmp_path / "policy.safetensors").is_file()
+    assert (tmp_path / "policy.safetensors").is_file(), output
     for node in ("sim_bridge", "ood_monitor_node", "policy_node") + (("learner_node",) if learner == "remote" else ()):
         assert (tmp_path / f"{node}.log").is_file()
     # remote: the learning state is learner_node's, saved beside the policy's checkpoint
