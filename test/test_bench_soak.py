@@ -21,6 +21,14 @@ KEYS = ("minutes", "task", "rss_mb_start", "rss_mb_end", "rss_mb_peak", "rss_mb_
 MINUTES = 0.2
 
 
+# Linux 6.x keeps a process's RSS in per-CPU counters and reads them approximately: each
+# CPU may hold back up to max(32, 2 x CPUs) pages of each of the three that make RSS (anon,
+# file, shmem), 0.75 MiB on 2 cores. So a VmRSS sample may exceed the VmHWM read later by up
+# to that (342.8 vs 343.0 MiB was seen in CI).
+CPUS = os.cpu_count() or 1
+RSS_COUNTER_SLACK_MB = 3 * max(32, 2 * CPUS) * CPUS * 4096 / 2**20
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> tuple[dict, list[str]]:
     lines: list[str] = []
@@ -50,7 +58,7 @@ def test_resident_memory_of_every_node(run) -> None:
             assert 20 < value < 4000, (key, name, value)   # a Python process with rclpy and torch
     for name in NODES:
         assert result["rss_mb_peak"][name] >= max(result["rss_mb_start"][name], result["rss_mb_end"][name])
-        assert result["rss_mb_hwm"][name] >= result["rss_mb_peak"][name] - 0.1
+        assert result["rss_mb_hwm"][name] >= result["rss_mb_peak"][name] - RSS_COUNTER_SLACK_MB
     samples = result["rss_mb_samples"]
     assert len(samples) >= 3 and samples[0]["elapsed_s"] == 0.0
     assert [s["elapsed_s"] for s in samples] == sorted(s["elapsed_s"] for s in samples)
