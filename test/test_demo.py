@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -28,13 +29,18 @@ def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, r
     demo = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", "demo", "--duration", "150",
                              "--push-after", "3", "--out", str(tmp_path), "--learner", learner],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    watchdog = threading.Timer(240.0, demo.kill)   # a demo that hangs fails this test, not the suite
+    watchdog.start()
     lines = []
-    for line in demo.stdout:
-        lines.append(line)
-        if "mode=retraining" in line and int(line.split("updates=")[1].split()[0]) > 0:
-            demo.send_signal(signal.SIGINT)
-            break
-    output = "".join(lines) + demo.communicate(timeout=60)[0]
+    try:
+        for line in demo.stdout:
+            lines.append(line)
+            if "mode=retraining" in line and int(line.split("updates=")[1].split()[0]) > 0:
+                demo.send_signal(signal.SIGINT)
+                break
+        output = "".join(lines) + demo.communicate(timeout=60)[0]
+    finally:
+        watchdog.cancel()
     assert demo.returncode == 0, output
     assert "flipping the robot: pushed" in output, output
     # The switch comes from the policy's own d^u after the push, not from a spike before it.
