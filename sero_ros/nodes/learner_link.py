@@ -18,6 +18,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
 from sero_ros.core.wire import WireError, decode_progress, transition_label
+from sero_ros.nodes.node_support import close_side_node
 from sero_ros.nodes.ros_conversions import (LATCHED_QOS, PROGRESS_TOPIC, TRANSITIONS_QOS, TRANSITIONS_TOPIC,
                                             WEIGHTS_TOPIC, array_label, array_msg)
 from sero_ros.runtime.remote import RemoteLearner
@@ -77,7 +78,4 @@ class LearnerLink:
             pass
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(2 * _STOP_POLL_S + 1.0)
-        self._node.destroy_node()
+        close_side_node(self._node, self._thread, self._stop)

@@ -352,9 +352,28 @@ class TopicWatch:
             pass  # the context is shutting down: the owner stops too
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2 * _STOP_POLL_S + 1.0)
-        self._node.destroy_node()
+        close_side_node(self._node, self._thread, self._stop)
+
+
+SIDE_NODE_JOIN_S = 5.0
+"""How long closing a side node waits for its spin thread to end."""
+
+
+def close_side_node(node: Node, thread: threading.Thread, stop: threading.Event) -> None:
+    """Stop a side node's spin thread (``stop`` ends its loop), then destroy the node.
+
+    rclpy does not support destroying a node that another thread is still spinning: it can
+    hang or crash in the middleware. So the node goes only once the thread has ended (its
+    spin_once times out every _STOP_POLL_S, so that is at once unless the machine is very
+    busy); a thread still alive after SIDE_NODE_JOIN_S keeps its node to the process's exit."""
+    stop.set()
+    if thread.is_alive():
+        thread.join(SIDE_NODE_JOIN_S)
+    if thread.is_alive():
+        print(f"{node.get_name()}: its spin thread did not end within {SIDE_NODE_JOIN_S:g} s; the node is left "
+              "to the process's exit", file=sys.stderr, flush=True)
+        return
+    node.destroy_node()
 
 
 def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThreadedExecutor,
