@@ -3,15 +3,19 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
 import pytest
 
+from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
 from std_msgs.msg import Float32
 
-from sero_ros.nodes.node_support import LatencyStats, StateAssembler, TopicWatch
+from sero_ros.nodes import node_support
+from sero_ros.nodes.node_support import LatencyStats, SideNode, StateAssembler, TopicWatch
+from sero_ros.nodes.ros_conversions import STATE_QOS
 from sero_ros.runtime.recovery import RobotState
 from sero_ros.nodes.ros_conversions import joint_state_msg, odometry_msg, to_stamp
 from sero_ros.tasks import get_task
@@ -144,3 +148,32 @@ def test_topic_watch_keeps_the_latest_value_from_a_side_node(ros) -> None:
         watch.close()
         owner.destroy_node()
     assert time.monotonic() - started < 1.0
+
+
+def test_a_side_node_is_not_destroyed_while_its_thread_still_spins_it(ros, monkeypatch, capfd) -> None:
+    """rclpy does not support destroying a node another thread spins: a side node whose
+    callback is still running at close is left alone (and said so), and goes at a later close."""
+    monkeypatch.setattr(node_support, "SIDE_NODE_JOIN_S", 0.3)
+    owner = Node("stuck_owner", context=ros.context)
+    side = SideNode(owner, "side", "stuck spin")
+    inside, release = threading.Event(), threading.Event()
+
+    def block(_msg: Float32) -> None:
+        inside.set()
+        release.wait(10.0)
+
+    side.node.create_subscription(Float32, "/stuck", block, STATE_QOS)
+    side.start()
+    try:
+        ros.publish(Float32, "/stuck", Float32(data=1.0))
+        assert inside.wait(5.0), "the side node's callback never ran"
+        side.close()
+        assert "stuck_owner_side: its spin thread did not end within 0.3 s" in capfd.readouterr().err
+        assert side.node.get_topic_names_and_types()     # still a live node
+    finally:
+        release.set()
+    side.close()
+    with pytest.raises(InvalidHandle):    # destroyed this time
+        side.node.get_topic_names_and_types()
+    assert not capfd.readouterr().err
+    owner.destroy_node()

@@ -1,29 +1,22 @@
 """policy_node's link to learner_node (``learner: remote``): transitions out, weights and
 progress in, for a ``runtime.remote.RemoteLearner``.
 
-The subscriptions live in a node of their own, ``<owner>_learner_link`` in the owner's
-namespace (topic names resolved with the owner's remappings), spun in a thread of its own:
+The subscriptions live in a side node (``node_support.SideNode``), ``<owner>_learner_link``:
 a lock-step state that waits for the learner's acknowledgement (``sync_updates``) blocks the
 owner's executor, and decoding a weights payload (300 kB for HalfCheetah) stays off the
 control thread. Publishing the transitions from the control thread is thread-safe.
 """
 from __future__ import annotations
 
-import threading
-
 import numpy as np
-from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
 from sero_ros.core.wire import WireError, decode_progress, transition_label
-from sero_ros.nodes.node_support import close_side_node
+from sero_ros.nodes.node_support import SideNode
 from sero_ros.nodes.ros_conversions import (LATCHED_QOS, PROGRESS_TOPIC, TRANSITIONS_QOS, TRANSITIONS_TOPIC,
                                             WEIGHTS_TOPIC, array_label, array_msg)
 from sero_ros.runtime.remote import RemoteLearner
-
-_STOP_POLL_S = 0.1
 
 
 class LearnerLink:
@@ -32,21 +25,17 @@ class LearnerLink:
         """Set once the loop is built (it needs ``send`` first)."""
         self._owner = owner
         self._label = transition_label(task)
-        self._node = Node(f"{owner.get_name()}_learner_link", namespace=owner.get_namespace(),
-                          context=owner.context, use_global_arguments=False, start_parameter_services=False)
-        self._transitions = self._node.create_publisher(
+        self._side = SideNode(owner, "learner_link", "learner link")
+        node = self._side.node
+        self._transitions = node.create_publisher(
             Float64MultiArray, owner.resolve_topic_name(TRANSITIONS_TOPIC), TRANSITIONS_QOS)
-        self._node.create_subscription(UInt8MultiArray, owner.resolve_topic_name(WEIGHTS_TOPIC),
-                                       self._on_weights, LATCHED_QOS)
-        self._node.create_subscription(Float64MultiArray, owner.resolve_topic_name(PROGRESS_TOPIC),
-                                       self._on_progress, TRANSITIONS_QOS)
-        self._executor = EventsExecutor(context=owner.context)
-        self._executor.add_node(self._node)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, name="learner link", daemon=True)
+        node.create_subscription(UInt8MultiArray, owner.resolve_topic_name(WEIGHTS_TOPIC),
+                              self._on_weights, LATCHED_QOS)
+        node.create_subscription(Float64MultiArray, owner.resolve_topic_name(PROGRESS_TOPIC),
+                              self._on_progress, TRANSITIONS_QOS)
 
     def start(self) -> None:
-        self._thread.start()
+        self._side.start()
 
     def send(self, values: np.ndarray) -> None:
         """Publish one transition (core.wire's layout); from the control thread."""
@@ -70,12 +59,5 @@ class LearnerLink:
             self.learner.counts["progress_refused"] += 1
             self._owner.get_logger().warning(f"learner progress refused: {error}", throttle_duration_sec=2.0)
 
-    def _spin(self) -> None:
-        try:
-            while not self._stop.is_set() and self._node.context.ok():
-                self._executor.spin_once(timeout_sec=_STOP_POLL_S)
-        except ExternalShutdownException:
-            pass
-
     def close(self) -> None:
-        close_side_node(self._node, self._thread, self._stop)
+        self._side.close()

@@ -319,61 +319,72 @@ _STOP_POLL_S = 0.1
 """The longest a stop request waits while the node is idle."""
 
 
-class TopicWatch:
-    """The latest value of a std_msgs/Float32 topic and when it came (``time.monotonic``),
-    for reporting only.
+SIDE_NODE_JOIN_S = 5.0
+"""How long closing a side node waits for its spin thread to end."""
 
-    The subscription lives in a node of its own, ``<owner>_watch`` in the owner's namespace
-    (the topic name resolved with the owner's remappings), spun by rclpy's C++
-    EventsExecutor in a thread. Taking a message per state through the owner's Python
-    executor cost the owner's control thread about 0.3 ms each.
-    """
 
-    def __init__(self, owner: Node, topic: str):
-        self.value = math.nan
-        self.wall: float | None = None
-        self._node = Node(f"{owner.get_name()}_watch", namespace=owner.get_namespace(),
-                          context=owner.context, use_global_arguments=False, start_parameter_services=False)
-        self._node.create_subscription(Float32, owner.resolve_topic_name(topic), self._on_message, STATE_QOS)
+class SideNode:
+    """A node beside the owner's, ``<owner>_<suffix>`` in the owner's namespace, spun by
+    rclpy's C++ EventsExecutor in a thread of its own, so that its callbacks never wait in
+    the owner's executor (nor hold it up). Create its entities on ``node`` (topic names resolved
+    with the owner's ``resolve_topic_name``, so the owner's remappings hold), then ``start``."""
+
+    def __init__(self, owner: Node, suffix: str, thread_name: str):
+        self.node = Node(f"{owner.get_name()}_{suffix}", namespace=owner.get_namespace(),
+                         context=owner.context, use_global_arguments=False, start_parameter_services=False)
         self._executor = EventsExecutor(context=owner.context)
-        self._executor.add_node(self._node)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, name=f"watch {topic}", daemon=True)
-        self._thread.start()
+        self._thread = threading.Thread(target=self._spin, name=thread_name, daemon=True)
 
-    def _on_message(self, msg: Float32) -> None:
-        self.value, self.wall = msg.data, time.monotonic()
+    def start(self) -> None:
+        self._executor.add_node(self.node)
+        self._thread.start()
 
     def _spin(self) -> None:
         try:
-            while not self._stop.is_set() and self._node.context.ok():
+            while not self._stop.is_set() and self.node.context.ok():
                 self._executor.spin_once(timeout_sec=_STOP_POLL_S)
         except ExternalShutdownException:
             pass  # the context is shutting down: the owner stops too
 
     def close(self) -> None:
-        close_side_node(self._node, self._thread, self._stop)
+        """End the spin thread, then destroy the node.
+
+        rclpy does not support destroying a node that another thread is still spinning: it
+        can hang or crash in the middleware. So the node goes only once the thread has ended
+        (its spin_once times out every _STOP_POLL_S, so that is at once unless the machine is
+        very busy); a thread still alive after SIDE_NODE_JOIN_S keeps its node to the
+        process's exit."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(SIDE_NODE_JOIN_S)
+        if self._thread.is_alive():
+            print(f"{self.node.get_name()}: its spin thread did not end within {SIDE_NODE_JOIN_S:g} s; the node "
+                  "is left to the process's exit", file=sys.stderr, flush=True)
+            return
+        self.node.destroy_node()
 
 
-SIDE_NODE_JOIN_S = 5.0
-"""How long closing a side node waits for its spin thread to end."""
+class TopicWatch:
+    """The latest value of a std_msgs/Float32 topic and when it came (``time.monotonic``),
+    for reporting only.
 
+    The subscription lives in a side node, ``<owner>_watch``: taking a message per state
+    through the owner's Python executor cost the owner's control thread about 0.3 ms each.
+    """
 
-def close_side_node(node: Node, thread: threading.Thread, stop: threading.Event) -> None:
-    """Stop a side node's spin thread (``stop`` ends its loop), then destroy the node.
+    def __init__(self, owner: Node, topic: str):
+        self.value = math.nan
+        self.wall: float | None = None
+        self._side = SideNode(owner, "watch", f"watch {topic}")
+        self._side.node.create_subscription(Float32, owner.resolve_topic_name(topic), self._on_message, STATE_QOS)
+        self._side.start()
 
-    rclpy does not support destroying a node that another thread is still spinning: it can
-    hang or crash in the middleware. So the node goes only once the thread has ended (its
-    spin_once times out every _STOP_POLL_S, so that is at once unless the machine is very
-    busy); a thread still alive after SIDE_NODE_JOIN_S keeps its node to the process's exit."""
-    stop.set()
-    if thread.is_alive():
-        thread.join(SIDE_NODE_JOIN_S)
-    if thread.is_alive():
-        print(f"{node.get_name()}: its spin thread did not end within {SIDE_NODE_JOIN_S:g} s; the node is left "
-              "to the process's exit", file=sys.stderr, flush=True)
-        return
-    node.destroy_node()
+    def _on_message(self, msg: Float32) -> None:
+        self.value, self.wall = msg.data, time.monotonic()
+
+    def close(self) -> None:
+        self._side.close()
 
 
 def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThreadedExecutor,
