@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ from safetensors.torch import save_file
 from sero_ros.core.agent import Agent, AgentSpec
 from sero_ros.core.checkpoint import (CheckpointError, CheckpointHeader, load_checkpoint, read_header,
                                       save_checkpoint)
-from sero_ros.core.methods import method_config
+from sero_ros.core.methods import LearnerConfig, method_config
 from sero_ros.core.replay import ReplayBuffer
 
 OBS, ACT, HIDDEN = 17, 6, 32   # half_cheetah's sizes, small networks
@@ -147,6 +148,31 @@ def test_an_agent_loaded_to_act_acts_and_measures_as_the_full_one(tmp_path: Path
         acting.learner
     with pytest.raises(ValueError, match="learning=True"):
         Agent.load(path, "half_cheetah", OBS, ACT, replay=ReplayBuffer(OBS, ACT, 100), learning=False)
+
+
+def test_an_acting_only_checkpoint_loads_to_act_and_to_learn_afresh(tmp_path: Path) -> None:
+    """``save_acting`` (a policy beside a remote learner) writes no learning state and says so:
+    a load for learning gets a fresh learner, where a full checkpoint short of its critic is refused."""
+    agent, _ = _trained_agent(retraining=True)
+    config = replace(agent.learner.config, aux_coef=0.5)
+    path = agent.save_acting(tmp_path / "acting.safetensors", "sero", updates=77, config=config)
+    header, tensors = load_checkpoint(path, "half_cheetah")
+    assert header.extra["acting_only"] is True and header.updates == 77
+    assert LearnerConfig(**header.learner_config) == config
+    assert sorted({name.split(".")[0] for name in tensors}) == ["policy", "policy_org", "sigma_max"]
+    for learning in (False, True):
+        loaded, _ = Agent.load(path, "half_cheetah", OBS, ACT, learning=learning)
+        _assert_same_state(loaded.policy, agent.policy)
+        _assert_same_state(loaded.policy_org, agent.policy_org)
+        assert torch.equal(loaded.sigma_max, agent.sigma_max) and loaded.training_steps == 1234
+    fresh = loaded.learner   # learning=True: a new critic, alpha = 1, no update yet, the saved settings
+    assert fresh.updates == 0 and fresh.alpha == pytest.approx(1.0) and fresh.config == config
+    assert not fresh.optimizer.state_dict()["state"]
+    # Without the mark, the same tensors are a damaged full checkpoint.
+    header.extra.pop("acting_only")
+    save_checkpoint(tmp_path / "unmarked.safetensors", header, tensors)
+    with pytest.raises(CheckpointError, match="'critic' tensors"):
+        Agent.load(tmp_path / "unmarked.safetensors", "half_cheetah", OBS, ACT)
 
 
 def test_policy_only_checkpoint_leaves_the_replay_alone(tmp_path: Path) -> None:

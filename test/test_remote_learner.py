@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from sero_ros.core.agent import Agent, AgentSpec
+from sero_ros.core.checkpoint import load_checkpoint
 from sero_ros.core.methods import method_config
 from sero_ros.core.networks import GaussianPolicy
 from sero_ros.core.wire import (LearnerProgress, WeightsHeader, WireError, decode_transition, encode_weights,
@@ -22,13 +23,16 @@ TASK, OBS, ACT, HIDDEN = "half_cheetah", 2, 1, 8
 OBSERVATION = np.array([0.3, -0.2], dtype=np.float32)
 
 
+CONFIG = method_config("sero-oc", 3.0, 0.5, batch_size=16)
+
+
 def make_agent(seed: int = 0) -> Agent:
-    """A tiny agent in its retraining phase (pi_org set). No dropout, so that a deterministic
-    action is a function of the weights alone."""
+    """A tiny agent to act only, in its retraining phase (pi_org set), as the policy node's
+    assembly builds it. No dropout, so that a deterministic action is a function of the weights alone."""
     torch.manual_seed(seed)
     agent = Agent(AgentSpec(TASK, OBS, ACT, hidden_size=HIDDEN, dropout_p=0.0, mc_samples=2),
-                  method_config("sac", 0.0, 0.0, batch_size=16), sigma_max=torch.ones(HIDDEN))
-    agent.begin_retraining(method_config("sero-oc", 3.0, 0.5, batch_size=16))
+                  method_config("sac", 0.0, 0.0, batch_size=16), sigma_max=torch.ones(HIDDEN), learning=False)
+    agent.freeze_policy_org()
     return agent
 
 
@@ -41,7 +45,7 @@ class Sent(list):
 
 def make_remote(silence_s: float = 5.0, **options) -> tuple[RemoteLearner, Sent]:
     sent = Sent()
-    return RemoteLearner(make_agent(), sent.append, silence_s=silence_s, **options), sent
+    return RemoteLearner(make_agent(), sent.append, CONFIG, silence_s=silence_s, **options), sent
 
 
 def add(remote: RemoteLearner, reward: float = 0.0, obs=(0.1, 0.2)) -> None:
@@ -200,7 +204,7 @@ def test_buffer_size_is_the_reported_size_plus_the_unacknowledged_sends() -> Non
     assert remote.buffer_size == 100 + 3 - 1 == 102
     stats = remote.stats()
     assert (stats.buffer_size, stats.stored, stats.updates, stats.alpha) == (102, 3, 40, 0.25)
-    assert remote.agent.learner.updates == 40                      # the learner's count, mirrored
+    assert remote.updates == 40                                    # the learner's count, mirrored
     remote.on_progress(progress(3, buffer_size=102))
     assert remote.buffer_size == 102
 
@@ -273,15 +277,22 @@ def test_save_writes_the_acting_weights_with_pi_org_as_a_checkpoint(tmp_path: Pa
     assert_same_tensors(loaded.policy.state_dict(), policy.state_dict())   # the acting weights
     assert_same_tensors(loaded.policy_org.state_dict(), pi_org)            # pi_org untouched by the swap
     assert header.extra["learner"] == "remote" and header.extra["policy_version"] == 7
-    assert header.extra["reason"] == "test"
-    assert header.method == "sero-oc" and header.updates == 40
+    assert header.extra["reason"] == "test" and header.extra["acting_only"] is True
+    assert header.method == "sero-oc" and header.updates == 40 and header.learner_config == CONFIG.as_dict()
+    # no learning state: the learner's is learner_node's, and a load for learning starts a fresh one
+    assert not any(name.startswith(("critic.", "target_critic.", "optimizer.", "log_alpha"))
+                   for name in load_checkpoint(path, TASK)[1])
+    assert loaded.learner.updates == 0 and loaded.learner.alpha == pytest.approx(1.0)
 
 
 def test_a_setting_changed_here_warns_that_the_learner_node_decides() -> None:
     warnings: list[str] = []
     remote, _ = make_remote(warn=warnings.append)
     remote.set_config(aux_coef=0.25)
-    assert remote.agent.learner.config.aux_coef == 0.25
+    assert remote.config.aux_coef == 0.25
+    with pytest.raises(ValueError, match="aux_coef"):
+        remote.set_config(aux_coef=-1.0)
+    assert remote.config.aux_coef == 0.25
     assert len(warnings) == 1 and "aux_coef" in warnings[0] and "learner_node" in warnings[0]
 
 

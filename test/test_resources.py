@@ -55,11 +55,15 @@ def test_the_simulator_node_and_the_command_line_start_without_torch() -> None:
 
 def test_what_only_acts_or_measures_builds_no_optimiser() -> None:
     """torch's optimiser imports torch._dynamo at its first use, about 2.7 s of CPU: the
-    monitor's way of loading a checkpoint (learning=False) acts and measures d^u without one."""
-    code = ("import sys\n"
+    monitor's way of loading a checkpoint (learning=False) acts and measures d^u without one,
+    and so does the loop of a policy node whose learner is remote, up to a save."""
+    code = ("import sys, tempfile\n"
             "import numpy as np\n"
+            "from pathlib import Path\n"
             "from sero_ros.core.agent import Agent\n"
+            "from sero_ros.nodes.parameters import POLICY_NODE, defaults, detection_settings\n"
             "from sero_ros.resources import shipped_checkpoint\n"
+            "from sero_ros.runtime.assembly import build_recovery\n"
             "from sero_ros.tasks import get_task\n"
             "spec = get_task('hopper').spec\n"
             "agent, _ = Agent.load(shipped_checkpoint('hopper'), 'hopper', spec.obs_size, spec.action_size,"
@@ -67,6 +71,10 @@ def test_what_only_acts_or_measures_builds_no_optimiser() -> None:
             "obs = np.zeros(spec.obs_size, np.float32)\n"
             "agent.act(obs, True)\n"
             "agent.uncertainty_estimator().state_distance(obs)\n"
+            "values = {**defaults(POLICY_NODE, spec), 'task': 'hopper', 'learner': 'remote', 'torch_threads': 1}\n"
+            "loop, _ = build_recovery(values, detection_settings(values), send_transition=lambda values: None)\n"
+            "loop.online.act(obs, True)\n"
+            "loop.online.save(Path(tempfile.mkdtemp()) / 'p.safetensors', 'sero', {})\n"
             "assert 'torch._dynamo' not in sys.modules\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr

@@ -14,6 +14,7 @@ from sero_ros.core.agent import Agent
 from sero_ros.nodes.parameters import POLICY_NODE, defaults, detection_settings
 from sero_ros.runtime.assembly import build_recovery
 from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE
+from sero_ros.runtime.remote import RemoteLearner
 from sero_ros.runtime.saves import loop_saves
 from sero_ros.tasks import get_task
 
@@ -32,8 +33,8 @@ def _values(checkpoint: Path, **changes) -> dict:
 def _build(values: dict, **kwargs) -> SimpleNamespace:
     """The loop, its learner thread with the agent and replay buffer, and where its policy came from."""
     loop, source = build_recovery(values, detection_settings(values), **kwargs)
-    return SimpleNamespace(loop=loop, online=loop.online, agent=loop.online.agent, replay=loop.online.replay,
-                           source=source)
+    return SimpleNamespace(loop=loop, online=loop.online, agent=loop.online.agent,
+                           replay=getattr(loop.online, "replay", None), source=source)   # a remote learner has none
 
 
 def test_the_defaults_build_the_studys_retraining_start_in_task_mode(checkpoint: Path) -> None:
@@ -95,6 +96,26 @@ def test_saves_resume_and_report_what_they_did(checkpoint: Path, tmp_path: Path)
     assert "resumed" in resumed.source
     fresh = _build(_values(checkpoint, resume=False), save_path=save_path)
     assert "training steps" in fresh.source
+
+
+def test_a_remote_learner_loop_acts_without_learning_state_and_saves_the_acting_policy(checkpoint: Path,
+                                                                                     tmp_path: Path) -> None:
+    """learner: remote: the policy side loads its checkpoint to act only (no critic, no optimiser:
+    the learning is learner_node's), keeps pi_org for d^u, and its saves say what they hold."""
+    sent = []
+    recovery = _build(_values(checkpoint, learner="remote", aux_coef=0.25), send_transition=sent.append)
+    assert isinstance(recovery.online, RemoteLearner) and recovery.agent.critic is None
+    assert recovery.agent.policy_org is not None and recovery.online.config.aux_coef == 0.25
+    assert recovery.loop.status()["aux_coef"] == 0.25
+    saves = loop_saves(recovery.loop, tmp_path / "remote.safetensors", save_replay=True)
+    saves.save("service")
+    agent, header = Agent.load(saves.path, SPEC.name, SPEC.obs_size, SPEC.action_size)
+    assert header.extra["acting_only"] is True and header.extra["learner"] == "remote"
+    resumed = _build(_values(checkpoint, learner="remote", resume=True), save_path=saves.path,
+                     send_transition=sent.append)
+    assert "resumed" in resumed.source
+    local = _build(_values(checkpoint, resume=True), save_path=saves.path)   # the same save, learned here
+    assert "the learner starts fresh" in local.source and local.online.updates == 0
 
 
 def test_a_background_save_refuses_a_second_one_meanwhile(checkpoint: Path, tmp_path: Path) -> None:

@@ -21,6 +21,9 @@ from .networks import GaussianPolicy, TwinCritic
 from .replay import ReplayBuffer
 from .uncertainty import UncertaintyEstimator
 
+ACTING_ONLY = "acting_only"
+"""The header's extra field of a checkpoint with no learning state (``Agent.save_acting``)."""
+
 
 @dataclass(frozen=True)
 class AgentSpec:
@@ -90,15 +93,20 @@ class Agent:
         retraining starts"): a new critic and target critic, new optimisers, and log alpha
         from ``config.initial_alpha`` (alpha = 1). ``keep_learner_state`` keeps the trained
         critic, target, alpha and Adam state instead (an ablation)."""
-        if self.sigma_max is None:
-            raise ValueError("the agent has no sigma_max: train it first (sero train) to get one")
-        self.policy_org = copy.deepcopy(self.policy).requires_grad_(False)
+        self.freeze_policy_org()
         if keep_learner_state:
             self.learner.policy_org = self.policy_org
             self.learner.set_config(**config.as_dict())
             return
         self.critic = TwinCritic(self.spec.obs_size, self.spec.action_size, self.spec.hidden_size)
         self._learner = Learner(self.policy, self.critic, config, self.policy_org)
+
+    def freeze_policy_org(self) -> None:
+        """pi_org becomes a frozen copy of the current policy: the reference of d^u from here on.
+        All an agent loaded to act only needs to retrain when its learner is elsewhere."""
+        if self.sigma_max is None:
+            raise ValueError("the agent has no sigma_max: train it first (sero train) to get one")
+        self.policy_org = copy.deepcopy(self.policy).requires_grad_(False)
 
     def uncertainty_estimator(self, generator: torch.Generator | None = None) -> UncertaintyEstimator:
         """d^u under pi_org (or the current policy before retraining) and sigma_max; dropout
@@ -109,18 +117,23 @@ class Agent:
         return UncertaintyEstimator(reference, self.sigma_max, self.spec.mc_samples, generator)
 
     # -- checkpoints --------------------------------------------------------------------
-    def state_tensors(self, replay: ReplayBuffer | None = None) -> dict[str, torch.Tensor]:
-        """Everything needed to carry on learning, as named tensors."""
-        tensors = {
-            **module_tensors(self.policy, "policy"),
-            **module_tensors(self.critic, "critic"),
-            **module_tensors(self.learner.target_critic, "target_critic"),
-            "log_alpha": self.learner.log_alpha.detach().reshape(1),
-        }
+    def acting_tensors(self) -> dict[str, torch.Tensor]:
+        """What acting and d^u need (policy, pi_org, sigma_max), as named tensors."""
+        tensors = module_tensors(self.policy, "policy")
         if self.policy_org is not None:
             tensors.update(module_tensors(self.policy_org, "policy_org"))
         if self.sigma_max is not None:
             tensors["sigma_max"] = self.sigma_max
+        return tensors
+
+    def state_tensors(self, replay: ReplayBuffer | None = None) -> dict[str, torch.Tensor]:
+        """Everything needed to carry on learning, as named tensors."""
+        tensors = {
+            **self.acting_tensors(),
+            **module_tensors(self.critic, "critic"),
+            **module_tensors(self.learner.target_critic, "target_critic"),
+            "log_alpha": self.learner.log_alpha.detach().reshape(1),
+        }
         for index, state in self.learner.optimizer.state_dict()["state"].items():
             for key, value in state.items():
                 tensors[f"optimizer.{index}.{key}"] = torch.as_tensor(value).reshape(-1) if key == "step" else value
@@ -131,15 +144,26 @@ class Agent:
 
     def save(self, path: str | os.PathLike, method: str, replay: ReplayBuffer | None = None,
              extra: dict | None = None) -> Path:
-        header = CheckpointHeader(
+        header = self._header(method, self.learner.updates, self.learner.config, extra or {})
+        return save_checkpoint(path, header, self.state_tensors(replay))
+
+    def save_acting(self, path: str | os.PathLike, method: str, updates: int, config: LearnerConfig,
+                    extra: dict | None = None) -> Path:
+        """Save what acting and d^u need only, for an agent whose learning state is kept
+        elsewhere (a remote learner's): ``updates`` and ``config`` are that learner's. Marked
+        ``acting_only`` in the header: a load for learning then starts a fresh learner, where a
+        full checkpoint that lacks a critic is refused."""
+        header = self._header(method, updates, config, {**(extra or {}), ACTING_ONLY: True})
+        return save_checkpoint(path, header, self.acting_tensors())
+
+    def _header(self, method: str, updates: int, config: LearnerConfig, extra: dict) -> CheckpointHeader:
+        return CheckpointHeader(
             task=self.spec.task, obs_size=self.spec.obs_size, action_size=self.spec.action_size,
             hidden_size=self.spec.hidden_size, dropout_p=self.spec.dropout_p,
             mc_samples=self.spec.mc_samples, training_steps=self.training_steps,
-            updates=self.learner.updates, method=method, learner_config=self.learner.config.as_dict(),
-            extra={"action_low": list(self.spec.action_low), "action_high": list(self.spec.action_high),
-                   **(extra or {})},
+            updates=updates, method=method, learner_config=config.as_dict(),
+            extra={"action_low": list(self.spec.action_low), "action_high": list(self.spec.action_high), **extra},
         )
-        return save_checkpoint(path, header, self.state_tensors(replay))
 
     @classmethod
     def load(cls, path: str | os.PathLike, task: str, obs_size: int, action_size: int,
@@ -148,7 +172,9 @@ class Agent:
         """Rebuild an agent from ``path`` for ``task``; sizes are checked before anything loads.
 
         ``replay`` is refilled from the checkpoint when it holds one. ``learning=False``: the
-        policy, pi_org and sigma_max only (see the class).
+        policy, pi_org and sigma_max only (see the class). An ``acting_only`` checkpoint
+        (``save_acting``) loaded for learning gets a fresh learner: no critic, alpha or
+        optimiser state, 0 updates.
         """
         if replay is not None and not learning:
             raise ValueError("a replay buffer is only refilled for learning (learning=True)")
@@ -172,13 +198,12 @@ class Agent:
             load_module_state(policy_org, tensors, "policy_org", path)
             policy_org.requires_grad_(False)
         agent = cls(spec, config, sigma_max, policy_org, learning)
-        if not learning:
+        agent.training_steps = header.training_steps
+        if not learning or extra.get(ACTING_ONLY):
             load_module_state(agent.policy, tensors, "policy", path)
-            agent.training_steps = header.training_steps
             return agent, header
         agent.load_learning_state(tensors, path)
         agent.learner.updates = header.updates
-        agent.training_steps = header.training_steps
         if replay is not None and "replay.obs" in tensors:
             columns = {name[len("replay."):]: t.numpy() for name, t in tensors.items() if name.startswith("replay.")}
             try:

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from .agent import Agent
+from .methods import LearnerConfig
 from .networks import GaussianPolicy
 from .replay import ReplayBuffer
 
@@ -239,6 +240,16 @@ class OnlineLearner:
             if not enabled:
                 self._credit = 0.0
             self._cond.notify_all()
+
+    @property
+    def config(self) -> LearnerConfig:
+        """The learner's settings now."""
+        return self.agent.learner.config
+
+    @property
+    def updates(self) -> int:
+        """Updates done so far (of the checkpoint's learner, counted on)."""
+        return self.agent.learner.updates
 
     def set_config(self, **changes) -> None:
         """Change learner settings (lambda, c, threshold, criterion) at run time.

@@ -94,7 +94,7 @@ class LearnerNode(Node):
         self._online.start()
         self._online.set_enabled(True)   # credit comes only with transitions: idle until they do
         self._ready = True
-        config = self._online.agent.learner.config
+        config = self._online.config
         topics = ", ".join(self.resolve_topic_name(prefix + TRANSITIONS_TOPIC) for prefix in self._prefixes)
         self.get_logger().info(
             f"{spec.name}: learning from {source}, method {method_name(values['criterion'])} (lambda "
@@ -130,10 +130,10 @@ class LearnerNode(Node):
             self._send_progress(robot)
 
     def _send_progress(self, robot: _Robot) -> None:
-        stats = self._online
+        online = self._online
         robot.progress_pub.publish(array_msg(encode_progress(LearnerProgress(
-            robot.last_sequence, stats.buffer_size, stats.agent.learner.updates, stats.policy_version,
-            stats.agent.learner.alpha)), PROGRESS_LABEL))
+            robot.last_sequence, online.buffer_size, online.updates, online.policy_version,
+            online.agent.learner.alpha)), PROGRESS_LABEL))
 
     def _heartbeat(self) -> None:
         for robot in self._robots:
@@ -145,7 +145,7 @@ class LearnerNode(Node):
         try:
             payload = encode_weights(policy, WeightsHeader(
                 self._spec.name, self._spec.obs_size, self._spec.action_size, policy.hidden_size, version,
-                self._online.agent.learner.updates))
+                self._online.updates))
             msg = UInt8MultiArray()
             msg.data = payload
             for robot in self._robots:
@@ -164,7 +164,7 @@ class LearnerNode(Node):
             return SetParametersResult(successful=False, reason=reason)
         if self._ready:
             try:
-                replace(self._online.agent.learner.config, **learner_changes({q.name: q.value for q in parameters}))
+                replace(self._online.config, **learner_changes({q.name: q.value for q in parameters}))
             except (TypeError, ValueError) as error:
                 return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sero_ros.core.agent import Agent
+from sero_ros.core.agent import ACTING_ONLY, Agent
+from sero_ros.core.checkpoint import CheckpointHeader
 from sero_ros.core.detection import DetectionSettings, OodDetector
 from sero_ros.core.methods import LearnerConfig, method_config
 from sero_ros.core.networks import GaussianPolicy
@@ -38,26 +39,29 @@ def learner_config(values: Mapping[str, object]) -> LearnerConfig:
                          bf16_matmuls=values["bf16_matmuls"])
 
 
-def _load_agent(values: Mapping[str, object], replay: ReplayBuffer | None,
-                save_path: Path | None) -> tuple[Agent, str]:
-    """The agent of the node's checkpoint, or of its own save to resume; ``torch_threads`` and
-    ``seed`` set first."""
+def _load_agent(values: Mapping[str, object], replay: ReplayBuffer | None, save_path: Path | None,
+                learning: bool = True) -> tuple[Agent, CheckpointHeader, str]:
+    """The agent of the node's checkpoint, or of its own save to resume, its header, and where
+    it came from (for the log); ``torch_threads`` and ``seed`` set first. ``learning=False``:
+    loaded to act only (``Agent.load``)."""
     torch.set_num_threads(values["torch_threads"])
     torch.manual_seed(values["seed"])
     spec = get_task(values["task"]).spec
     if values["resume"] and save_path is not None and save_path.exists():
         agent, header = Agent.load(save_path, spec.name, spec.obs_size, spec.action_size,
-                                   replay=replay, mc_samples=values.get("mc_samples"))
+                                   replay=replay, mc_samples=values.get("mc_samples"), learning=learning)
         held = f", {len(replay)} transitions" if replay is not None else ""
         source = f"{save_path} (resumed: {header.updates} updates{held})"
     else:
         checkpoint = values["checkpoint"] or str(shipped_checkpoint(spec.name))
         agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
-                                   mc_samples=values.get("mc_samples"))
+                                   mc_samples=values.get("mc_samples"), learning=learning)
         source = f"{checkpoint} ({header.method}, {header.training_steps} training steps)"
+    if learning and header.extra.get(ACTING_ONLY):
+        source += "; it holds the acting policy only (saved beside a remote learner): the learner starts fresh"
     if agent.sigma_max is None:
         raise ValueError(f"{source}: the checkpoint has no sigma_max (train it with `sero train`)")
-    return agent, source
+    return agent, header, source
 
 
 def build_learner(values: Mapping[str, object], save_path: Path | None = None, *,
@@ -71,7 +75,7 @@ def build_learner(values: Mapping[str, object], save_path: Path | None = None, *
     ``resume`` is set and it exists."""
     spec = get_task(values["task"]).spec
     replay = ReplayBuffer(spec.obs_size, spec.action_size, values["replay_capacity"])
-    agent, source = _load_agent(values, replay, save_path)
+    agent, _, source = _load_agent(values, replay, save_path)
     _begin_retraining(agent, values)
     online = OnlineLearner(
         # No update while the actions are random (the study's start).
@@ -114,10 +118,13 @@ def build_recovery(values: Mapping[str, object], detection: DetectionSettings, *
     if values["learner"] == "remote":
         if send_transition is None:
             raise ValueError("learner: remote needs send_transition, the transport to learner_node")
-        agent, source = _load_agent(values, None, save_path)
-        _begin_retraining(agent, values)   # pi_org for d^u; the learning state is learner_node's
-        online = RemoteLearner(agent, send_transition, silence_s=values["learner_timeout_s"],
-                               updates_per_step=values["updates_per_step"], warn=warn)
+        # Loaded to act only: the learning state is learner_node's; pi_org for d^u stays here.
+        agent, header, source = _load_agent(values, None, save_path, learning=False)
+        if agent.policy_org is None:
+            agent.freeze_policy_org()
+        online = RemoteLearner(agent, send_transition, learner_config(values), updates=header.updates,
+                               silence_s=values["learner_timeout_s"], updates_per_step=values["updates_per_step"],
+                               warn=warn)
     else:
         online, source = build_learner(values, save_path, on_learner_error=on_learner_error,
                                        periodic_save=periodic_save, on_save_error=on_save_error)

@@ -217,7 +217,7 @@ class RecoveryLoop:
     def check_changes(self, changes: dict[str, object]) -> None:
         """ValueError or TypeError when ``changes`` (setting name -> value) would make the
         learner's configuration invalid; changes nothing."""
-        replace(self.online.agent.learner.config, **learner_changes(changes))
+        replace(self.online.config, **learner_changes(changes))
 
     def apply_changes(self, changes: dict[str, object]) -> None:
         """Apply run-time changes (names of RUN_TIME_SETTINGS, ``updates_per_step``, ``aux_coef``,
@@ -264,7 +264,7 @@ class RecoveryLoop:
     def status(self) -> dict[str, object]:
         """The loop's figures for diagnostics: mode, learner, d^u and the rule, the episode, counts."""
         stats = self.online.stats()
-        config, rule = self.online.agent.learner.config, self.detector.settings
+        config, rule = self.online.config, self.detector.settings
         return {
             "mode": self.mode, "task": self.task.spec.name, "method": method_name(self.settings.criterion),
             "updates": stats.updates, "online_updates": stats.online_updates,
@@ -484,7 +484,7 @@ class RecoveryLoop:
             steps=self.episode_steps, episode_return=self.episode_return, total_steps=self.total_steps,
             stamp_s=stamp_s, wall_time=time.time(), first_in_distribution_step=first_step,
             first_in_distribution_wall_time=first_wall, switch_to_task_step=switch_step,
-            switch_to_task_wall_time=switch_wall, updates=self.online.agent.learner.updates,
+            switch_to_task_wall_time=switch_wall, updates=self.online.updates,
             left_distribution_step=self._left_distribution_step)
         try:
             self._episode_log.append(record)

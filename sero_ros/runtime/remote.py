@@ -20,11 +20,13 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import torch
 
 from sero_ros.core.agent import Agent
+from sero_ros.core.methods import LearnerConfig
 from sero_ros.core.online import HOLD_LIMIT_S, OnlineStats
 from sero_ros.core.wire import LearnerProgress, WireError, decode_weights, encode_transition
 
@@ -32,10 +34,15 @@ from sero_ros.core.wire import LearnerProgress, WireError, decode_weights, encod
 class RemoteLearner:
     """The learner seen from the policy: weights in, transitions out (module docstring)."""
 
-    def __init__(self, agent: Agent, send: Callable[[np.ndarray], None], *, silence_s: float = 5.0,
-                 updates_per_step: float = 1.0, warn: Callable[[str], None] = lambda message: None):
+    def __init__(self, agent: Agent, send: Callable[[np.ndarray], None], config: LearnerConfig, *,
+                 updates: int = 0, silence_s: float = 5.0, updates_per_step: float = 1.0,
+                 warn: Callable[[str], None] = lambda message: None):
         self.agent = agent
-        """Holds pi_org and sigma_max (d^u stays local) and a mirror of the learner's settings and count."""
+        """Acts and holds pi_org and sigma_max (d^u stays local); loaded to act only, as it never learns."""
+        self._config = config
+        """This node's view of the learner's settings (learner_node has its own parameters)."""
+        self._updates = updates
+        """learner_node's update count, as last reported."""
         self._send = send
         self.silence_s = silence_s
         self._warn = warn
@@ -56,7 +63,7 @@ class RemoteLearner:
         self._buffer_size = 0
         self._alpha = math.nan
         self._heard = time.monotonic()   # a learner gets silence_s to show up
-        self._rate_mark = (time.monotonic(), agent.learner.updates)
+        self._rate_mark = (time.monotonic(), updates)
         self.counts = dict(transitions_sent=0, weights_taken=0, weights_refused=0, progress_refused=0)
         self.last_refusal = ""
         self.error: str | None = None
@@ -130,8 +137,17 @@ class RemoteLearner:
         self._warn("learner: remote: updates_per_step changed here only; set learner_node's to change the "
                    "learning")
 
+    @property
+    def config(self) -> LearnerConfig:
+        return self._config
+
+    @property
+    def updates(self) -> int:
+        return self._updates
+
     def set_config(self, **changes) -> None:
-        self.agent.learner.set_config(**changes)
+        """ValueError (nothing changed) for invalid settings (pi_org, which UPC needs, is always set here)."""
+        self._config = replace(self._config, **changes)
         self._warn(f"learner: remote: {', '.join(changes)} changed here (this node's view); the learning "
                    "follows learner_node's own parameters: set them there")
 
@@ -152,16 +168,16 @@ class RemoteLearner:
 
     def save(self, path, method: str, extra: dict | None = None, include_replay: bool = True,
              quiescent: bool = False):
-        """The acting policy (with pi_org and sigma_max) as a checkpoint: the learning state and
-        the replay buffer are learner_node's, in its own saves."""
+        """The acting policy (with pi_org and sigma_max) as an acting-only checkpoint: the learning
+        state and the replay buffer are learner_node's, in its own saves."""
         with self._act_lock:
             self.agent.policy.load_state_dict(self._acting.state_dict())
-        return self.agent.save(path, method, None, extra={"learner": "remote", "policy_version": self._version,
-                                                          **(extra or {})})
+        return self.agent.save_acting(path, method, self._updates, self._config,
+                                      extra={"learner": "remote", "policy_version": self._version, **(extra or {})})
 
     def stats(self) -> OnlineStats:
         now = time.monotonic()
-        updates = self.agent.learner.updates
+        updates = self._updates
         last_time, last_updates = self._rate_mark
         self._rate_mark = (now, updates)
         with self._cond:
@@ -179,7 +195,7 @@ class RemoteLearner:
             self._acknowledged = progress.acknowledged_sequence if progress.acknowledged_sequence else self._sent
             self._buffer_size = progress.buffer_size
             self._alpha = progress.alpha
-            self.agent.learner.updates = progress.updates
+            self._updates = progress.updates
             self._cond.notify_all()
 
     def on_weights(self, payload: bytes) -> None:

@@ -17,7 +17,7 @@ class CheckpointSaves:
 
     def __init__(self, online, path: Path, save_replay: bool, describe: Callable[[], tuple[str, dict]]):
         self._online, self.path, self._save_replay, self._describe = online, path, save_replay, describe
-        self._saved_updates = online.agent.learner.updates
+        self._saved_updates = online.updates
         self._thread: threading.Thread | None = None
         self.last = ""
         """Where and at how many updates the last good save went, and why."""
@@ -26,7 +26,7 @@ class CheckpointSaves:
 
     def unsaved(self) -> bool:
         """Updates since the last save (or since the checkpoint was loaded)."""
-        return self._online.agent.learner.updates != self._saved_updates
+        return self._online.updates != self._saved_updates
 
     def save(self, why: str) -> Path:
         """Save now, in this thread (``why``: service, periodic, shutdown, ...)."""
@@ -40,7 +40,7 @@ class CheckpointSaves:
             self.failure = f"{why} save failed: {error}"
             raise
         self.failure = None
-        self._saved_updates = online.agent.learner.updates
+        self._saved_updates = online.updates
         self.last = f"{path} at {self._saved_updates} updates ({why})"
         return path
 

@@ -264,12 +264,21 @@ class BenchGraph(GraphProbe):
 
 
 def wait_for_learning(graph: BenchGraph, stack: Stack, timeout: float) -> None:
-    """Until policy_node reports online updates (this stack's: see ``BenchGraph.forget``)."""
+    """Until policy_node's online updates grow (this stack's: see ``BenchGraph.forget``). A
+    count above 0 is not enough: a resumed policy_node reports its save's count at once, and
+    with a remote learner that may be before learner_node has started."""
+    first: list[float] = []
+
     def learning() -> bool:
         latest = graph.latest(POLICY_STATUS)
-        return latest is not None and status_number(latest[1], "online_updates", 0) > 0
+        if latest is None:
+            return False
+        updates = status_number(latest[1], "online_updates", 0)
+        if not first:
+            first.append(updates)
+        return updates > first[0]
 
-    graph.spin_until(learning, timeout, "learning in policy_node (online_updates > 0)", stack.check)
+    graph.spin_until(learning, timeout, "learning in policy_node (online_updates growing)", stack.check)
 
 
 def status_number(values: dict[str, str], key: str, default: float = math.nan) -> float:
