@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -29,18 +30,8 @@ def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, r
     demo = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", "demo", "--duration", "150",
                              "--push-after", "3", "--out", str(tmp_path), "--learner", learner],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    watchdog = threading.Timer(240.0, demo.kill)   # a demo that hangs fails this test, not the suite
-    watchdog.start()
-    lines = []
-    try:
-        for line in demo.stdout:
-            lines.append(line)
-            if "mode=retraining" in line and int(line.split("updates=")[1].split()[0]) > 0:
-                demo.send_signal(signal.SIGINT)
-                break
-        output = "".join(lines) + demo.communicate(timeout=60)[0]
-    finally:
-        watchdog.cancel()
+    output = _interrupt_when(demo, lambda line: "mode=retraining" in line
+                             and int(line.split("updates=")[1].split()[0]) > 0)
     assert demo.returncode == 0, output
     assert "flipping the robot: pushed" in output, output
     # The switch comes from the policy's own d^u after the push, not from a spike before it.
@@ -80,6 +71,23 @@ def test_recovered_demo_turns_the_flipped_robot_over_without_learning(tmp_path: 
     returns = [float(line.rsplit("return ", 1)[1]) for line in log.read_text().splitlines()
                if "episode 1 (task)" in line]
     assert returns and returns[0] > 3000.0, log.read_text()[-2000:]
+
+
+def _interrupt_when(demo: subprocess.Popen, stop: Callable[[str], bool]) -> str:
+    """The demo's output, sent SIGINT at the first line of its live status for which ``stop``
+    holds; a demo that hangs is killed after 240 s (it fails its test, not the suite)."""
+    watchdog = threading.Timer(240.0, demo.kill)
+    watchdog.start()
+    lines = []
+    try:
+        for line in demo.stdout:
+            lines.append(line)
+            if stop(line):
+                demo.send_signal(signal.SIGINT)
+                break
+        return "".join(lines) + demo.communicate(timeout=60)[0]
+    finally:
+        watchdog.cancel()
 
 
 def _demo(arguments: list[str], tmp_path: Path, ros, **kwargs) -> subprocess.Popen:
@@ -126,17 +134,13 @@ def test_until_recovered_the_whole_cycle_by_itself(tmp_path: Path, ros) -> None:
 
 def test_until_recovered_stopped_with_ctrl_c_leaves_a_checkpoint_and_a_summary(tmp_path: Path, ros) -> None:
     """The trained (not retrained) policy retrains from the flip on, with the explicit criterion
-    (SeRO); SIGINT once the learner has updated: the nodes stop, the policy's save loads, and
-    the summary says what was reached."""
+    (SeRO); SIGINT once the learner is updating (its status line's updates/s, not a fixed wait,
+    which a loaded machine can outlast): the nodes stop, the policy's save loads, and the
+    summary says what was reached."""
     demo = _demo(["--random-steps", "0", "--criterion", "explicit"], tmp_path, ros)
     log = tmp_path / "policy_node.log"
-    deadline = time.monotonic() + 180
-    while "task -> retraining" not in (log.read_text() if log.exists() else ""):
-        assert demo.poll() is None and time.monotonic() < deadline, demo.communicate()[0]
-        time.sleep(0.5)
-    time.sleep(8.0)   # 256 transitions, then updates
-    demo.send_signal(signal.SIGINT)
-    output, _ = demo.communicate(timeout=60)
+    output = _interrupt_when(demo, lambda line: "mode=retraining" in line
+                             and float(line.split("updates/s=")[1].split()[0]) > 0)
     assert demo.returncode == 0, output
     assert "interrupted" in output and "not recovered" in output and "nodes stopped (all cleanly)" in output, output
     summary = json.loads((tmp_path / "summary.json").read_text())
