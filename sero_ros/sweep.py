@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 import os
 import signal
 import subprocess
@@ -297,4 +298,16 @@ def progress_line(run: Run) -> str:
     row = last_progress(run.out)
     if row is None:
         return ""
-    return f"step {row['step']} of {run.steps}, last evaluation {float(row['eval_return_mean']):.1f}"
+    line = f"step {row['step']} of {run.steps}, last evaluation {float(row['eval_return_mean']):.1f}"
+    try:
+        rate = float(row.get("steps_per_s") or "nan")
+    except ValueError:
+        rate = math.nan
+    left = run.steps - int(row["step"])
+    if rate > 0 and left > 0:   # the rate of the process that wrote the row (NaN fails the test)
+        line += f", {rate:.1f} steps/s ({_duration(left / rate)} to go at that rate)"
+    return line
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h" if seconds >= 5400 else f"{max(1, round(seconds / 60))} min"

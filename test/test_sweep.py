@@ -152,3 +152,17 @@ def test_a_run_yields_by_its_nice_level_and_its_session_group() -> None:
     autogroup = Path("/proc/sys/kernel/sched_autogroup_enabled")
     if autogroup.exists() and autogroup.read_text().strip() == "1":
         assert group.endswith("nice 7"), group
+
+
+@pytest.mark.parametrize("rate, step, expected", [
+    ("25.0", 100_000, ", 25.0 steps/s (10.0 h to go at that rate)"),
+    ("25.0", 990_000, ", 25.0 steps/s (7 min to go at that rate)"),
+    ("nan", 100_000, ""),   # no rate yet: nothing made up
+    ("25.0", 1_000_000, ""),   # done
+])
+def test_a_progress_line_says_how_long_a_run_has_to_go(tmp_path: Path, rate: str, step: int, expected: str) -> None:
+    from sero_ros.sweep import Run, progress_line
+
+    (tmp_path / "progress.csv").write_text(f"step,eval_return_mean,steps_per_s,wall_s\n{step},12.5,{rate},60.0\n")
+    assert progress_line(Run("r", [], tmp_path, steps=1_000_000, line=1)) == (
+        f"step {step} of 1000000, last evaluation 12.5" + expected)
