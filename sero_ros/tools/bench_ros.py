@@ -338,6 +338,10 @@ def resumable(saved: Path | None, fresh: Path) -> dict:
 
 
 # --- the in-process loop -----------------------------------------------------------------------
+ROUND_CATCH_UP_S = 10.0
+"""How long an in-process round waits at its end for the updates owed for its steps."""
+
+
 class _InProcessLoop:
     """policy_node's work per state without ROS: the same RecoveryLoop (runtime.recovery) in
     retraining with ``sync_updates``, its Agent and OnlineLearner with the learner thread, and
@@ -404,7 +408,9 @@ class _InProcessLoop:
         while time.perf_counter() - started < seconds:
             self._step()
             steps += 1
-        self.online.wait_until_caught_up()
+        # Not the loop's 1 s hold limit: on a starved machine the round's last updates came
+        # after it and, done during the ROS round, counted in neither (seen: 0.949 per step).
+        self.online.wait_until_caught_up(ROUND_CATCH_UP_S)
         after = self.online.stats()
         return {"seconds": time.perf_counter() - started, "cpu_s": time.process_time() - cpu,
                 "steps": steps, "updates": after.online_updates - before.online_updates,
