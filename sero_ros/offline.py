@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sero_ros.core.agent import Agent, AgentSpec
+from sero_ros.core.agent import ACTING_ONLY, Agent, AgentSpec
 from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_checkpoint, read_header
 from sero_ros.core.methods import method_config
 from sero_ros.core.replay import ReplayBuffer
@@ -442,7 +442,10 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
                                uncertainty_threshold=task.spec.own_criterion_epsilon,
                                batch_size=options.batch_size, divergence=divergence,
                                bf16_matmuls=options.bf16_matmuls)
-        agent, _ = Agent.load(checkpoint, options.task, task.spec.obs_size, task.spec.action_size)
+        agent, header = Agent.load(checkpoint, options.task, task.spec.obs_size, task.spec.action_size)
+        if keep_learner_state and header.extra.get(ACTING_ONLY):
+            raise CheckpointError(f"{checkpoint}: holds the acting policy only (saved by a policy_node beside a "
+                                  "remote learner): there is no learner state for --keep-learner-state to keep")
         if agent.sigma_max is None:
             raise CheckpointError(f"{checkpoint}: checkpoint has no sigma_max, so it is not a finished training "
                                   "checkpoint (a mid-training resume.safetensors, for instance); retrain from "

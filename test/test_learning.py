@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from sero_ros import cli
+from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import load_checkpoint, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
 from sero_ros.offline import FINAL_FILE, RESUME_FILE, RunLog, RunOptions, train
@@ -323,6 +324,21 @@ def test_keep_learner_state_retrains_with_the_trained_critic_alpha_and_adam(trai
     code = cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--steps", "40",
                      "--random-steps", "30", "--eval-every", "40", "--out", str(tmp_path / "run"), *TINY])
     assert code == 2
+
+
+def test_keep_learner_state_refuses_an_acting_only_checkpoint(trained: Path, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture) -> None:
+    """A policy_node beside a remote learner saves no learner state: there is nothing to keep."""
+    spec = get_task("hopper").spec
+    agent, header = Agent.load(trained / FINAL_FILE, "hopper", spec.obs_size, spec.action_size)
+    agent.freeze_policy_org()
+    acting = agent.save_acting(tmp_path / "acting.safetensors", "sero", header.updates, agent.learner.config)
+    arguments = ["retrain", "--task", "hopper", "--checkpoint", str(acting), "--steps", "30", "--random-steps",
+                 "30", "--eval-every", "30", "--out", str(tmp_path / "run"), *TINY]
+    assert cli.main([*arguments, "--keep-learner-state"]) == 2
+    assert "holds the acting policy only" in capsys.readouterr().err
+    assert not (tmp_path / "run" / FINAL_FILE).exists()
+    assert cli.main(arguments) == 0   # the study's start needs none
 
 
 def test_train_resume_with_other_network_settings_exits_2_naming_each_and_leaves_the_run(
