@@ -386,7 +386,7 @@ def test_findings_judged_on_a_common_horizon(docs: Path) -> None:
         old.unlink()
     _grid(results, "half_cheetah", {
         "sac-env": [[0, 0, 50, 0]],                                  # never at 100: stuck
-        "sac-zero": [[0, 0, 0, 0], [0, 200, 800, 850]],              # back, never at 900: fails
+        "sac-zero": [[0, 0, 0, 0], [0, 200, 800, 850], [0, 0, 0, 0]],  # back, never at 900: fails
         "sero": [[0, 500, 900, 950], [0, 0, 950, 990], [0, 0, 0, 0]],  # 900 at 15k, 15k, never
         "sero-oc": [[0, 100, 400, 920, 990]],                         # 900 at 20k: inside 15k..never
     })
@@ -394,7 +394,7 @@ def test_findings_judged_on_a_common_horizon(docs: Path) -> None:
     stuck = found["SAC-env stays stuck (never back in distribution)"]
     assert stuck.verdict == "reproduced" and stuck.evidence.startswith("1 of 1 seeds never at 10% within 20k")
     fails = found["SAC-zero fails to recover"]
-    assert fails.verdict == "reproduced" and "2 of 2 seeds never at 90% within 20k" in fails.evidence
+    assert fails.verdict == "reproduced" and "3 of 3 seeds never at 90% within 20k" in fails.evidence
     sero = found["SeRO recovers and restores the training return"]
     assert sero.verdict == "reproduced" and "2 of 3 seeds at 90% within 20k (first at it: 15k / 15k / never)" in sero.evidence
     # SeRO+OC ran 25k but is judged within SeRO's 20k, where it reached 900 at 20k
@@ -410,8 +410,8 @@ def test_findings_judged_on_a_common_horizon(docs: Path) -> None:
     assert [f.verdict for f in found.values()] == ["not reproduced"] * 4
     assert "(inside SeRO's seed range: no)" in found["SeRO+OC matches SeRO"].evidence
     # SeRO with fewer seeds than the grid's three: open while the seeds to come can decide it
-    for sero, verdict in [([[0, 0, 0, 0]], "open: 1 of the grid's 3 seeds run"),
-                          ([[0, 950, 950, 950]], "open: 1 of the grid's 3 seeds run"),
+    for sero, verdict in [([[0, 0, 0, 0]], "open: 1 of the grid's 3 SeRO seeds run"),
+                          ([[0, 950, 950, 950]], "open: 1 of the grid's 3 SeRO seeds run"),
                           ([[0, 0, 0, 0]] * 2, "not reproduced"),
                           ([[0, 950, 950, 950]] * 2, "reproduced")]:
         for old in results.glob("retrain_half_cheetah_sero_seed*.csv"):
@@ -425,6 +425,43 @@ def test_findings_judged_on_a_common_horizon(docs: Path) -> None:
     assert found["SeRO+OC matches SeRO"].verdict == "not shown: neither recovered"
 
 
+def test_findings_wait_for_the_grids_seeds_that_could_still_decide_them(docs: Path) -> None:
+    """SeRO+OC at 20k against one SeRO seed that never got there: a SeRO seed still to run
+    may widen SeRO's range over it, so the finding is open; inside the range it is decided.
+    SAC-zero failing on the seeds run so far waits for the grid's third; one that recovered
+    decides it."""
+    results = docs / "results"
+
+    def judged(curves: dict[str, list[list[float]]], task: str = "half_cheetah") -> dict[str, str]:
+        for old in results.glob("retrain_*.csv"):
+            old.unlink()
+        _grid(results, task, curves)
+        return {f.claim: f.verdict for f in report.findings(report.load_results(results), task, min_steps=20000)}
+
+    oc = [[0, 100, 400, 920]]   # 900 at 20k
+    matches = "SeRO+OC matches SeRO"
+    assert judged({"sero": [[0, 0, 0, 0]], "sero-oc": oc})[matches] == "open: 1 of the grid's 3 SeRO seeds run"
+    assert judged({"sero": [[0, 0, 0, 0]] * 3, "sero-oc": oc})[matches] == "not reproduced"
+    assert judged({"sero": [[0, 0, 0, 0], [0, 950, 950, 950]], "sero-oc": oc})[matches] == "reproduced"
+    fails = "SAC-zero fails to recover"
+    assert judged({"sac-zero": [[0, 0, 0, 0]] * 2})[fails] == "open: 2 of the grid's 3 SAC-zero seeds run"
+    assert judged({"sac-zero": [[0, 0, 0, 0], [0, 950, 950, 950]]})[fails] == "not reproduced"
+    # slower: SeRO 10k and 15k, a third anywhere: its median 10k to 15k
+    write_eval(results / "eval_hopper.json")
+    slower = "SAC-zero recovers slower than SeRO"
+    sero = [[0, 950, 950, 950], [0, 0, 950, 950]]
+    assert judged({"sero": sero, "sac-zero": [[0, 0, 0, 950]] * 2}, "hopper")[slower] == "reproduced"  # 20k at least
+    assert judged({"sero": sero, "sac-zero": [[0, 950, 950, 950]] * 2}, "hopper")[slower] == "not reproduced"
+    assert judged({"sero": sero, "sac-zero": [[0, 0, 950, 950]] * 2}, "hopper")[slower] == (
+        "open: 2 of the grid's 3 SeRO seeds run, 2 of the grid's 3 SAC-zero seeds run")   # 15k: either way
+    assert judged({"sero": [[0, 0, 0, 0]] * 3, "sac-zero": [[0, 0, 0, 0]]}, "hopper")[slower] == (
+        "open: 1 of the grid's 3 SAC-zero seeds run")   # not reproduced, or neither if the rest fail too
+    assert judged({"sero": [[0, 0, 0, 0]] * 3, "sac-zero": [[0, 0, 0, 0]] * 2}, "hopper")[slower] == (
+        "not shown: neither recovered")   # two of three never: SAC-zero's median is never too
+    assert judged({"sero": [[0, 0, 0, 0]] * 3, "sac-zero": [[0, 0, 0, 0]] * 3}, "hopper")[slower] == (
+        "not shown: neither recovered")
+
+
 def test_findings_open_until_the_runs_are_long_enough_and_slower_elsewhere(docs: Path) -> None:
     results = docs / "results"
     _grid(results, "hopper", {"sero": [[0, 950, 950, 950], [0, 0, 950, 950]],   # 90 % at 10k and 15k
@@ -433,10 +470,12 @@ def test_findings_open_until_the_runs_are_long_enough_and_slower_elsewhere(docs:
     loaded = report.load_results(results)
     found = {f.claim: f for f in report.findings(loaded, "hopper", min_steps=20000)}
     slower = found["SAC-zero recovers slower than SeRO"]
-    # medians over two seeds: SAC-zero (15k + 20k) / 2, SeRO (10k + 15k) / 2
-    assert slower.verdict == "reproduced" and "SAC-zero 17.5k" in slower.evidence and "SeRO 12.5k" in slower.evidence
+    # medians over the two seeds run: SAC-zero (15k + 20k) / 2, SeRO (10k + 15k) / 2; the
+    # grid's third seeds could still put both at 15k
+    assert "SAC-zero 17.5k" in slower.evidence and "SeRO 12.5k" in slower.evidence
+    assert slower.verdict.startswith("open: 2 of the grid's 3 SeRO seeds run")
     assert found["SAC-env stays stuck (never back in distribution)"].verdict == "open: no SAC-env run yet"
-    _grid(results, "hopper", {"sac-zero": [[0, 0, 0, 0]] * 2, "sero": [[0, 0, 0, 0]] * 2})
+    _grid(results, "hopper", {"sac-zero": [[0, 0, 0, 0]] * 3, "sero": [[0, 0, 0, 0]] * 3})
     neither = report.findings(report.load_results(results), "hopper", min_steps=20000)
     assert [f.verdict for f in neither if f.claim.startswith("SAC-zero")] == ["not shown: neither recovered"]
     assert found["SeRO+OC matches SeRO"].verdict == "open: no SeRO+OC run yet"

@@ -52,9 +52,9 @@ BACK_FRACTION = 0.1
 nothing out of distribution) once its evaluation return reaches this share of it."""
 FINDING_STEPS = 200_000
 """The grid's retraining length: the study's findings are judged on runs at least this long."""
-SERO_SEEDS = 3
-"""The grid's SeRO seeds (experiments/grid.yaml): "SeRO recovers" waits for them unless the
-seeds run so far already decide it."""
+GRID_SEEDS = {"sero": 3, "sac-zero": 3}
+"""The grid's seeds of SeRO and SAC-zero (experiments/grid.yaml; SeRO+OC and SAC-env have one):
+a finding on them waits for them unless the seeds run so far already decide it."""
 
 BLOCKS = ("training-table", "training-figures", "table1", "retraining-table", "retraining-figures",
           "findings-table", "retrained-table", "detection-table", "online-recovery-table")
@@ -484,29 +484,40 @@ def _judge_sac_env_stuck(reach: Steps, back: Steps, within: str) -> tuple[str, s
 
 def _judge_sac_zero_fails(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
     failed = sum(s is None for s in reach["sac-zero"])
-    return (f"{failed} of {len(reach['sac-zero'])} seeds never at {REACH_FRACTION:.0%} {within} "
-            f"(first at it: {_per_seed(reach['sac-zero'])})"), _verdict(failed == len(reach["sac-zero"]))
+    evidence = (f"{failed} of {len(reach['sac-zero'])} seeds never at {REACH_FRACTION:.0%} {within} "
+                f"(first at it: {_per_seed(reach['sac-zero'])})")
+    if failed < len(reach["sac-zero"]):
+        return evidence, _verdict(False)
+    return evidence, _open_while_to_run(reach, "sac-zero") or _verdict(True)
 
 
 def _judge_sac_zero_slower(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
     sac_zero, sero = _median_steps(reach["sac-zero"]), _median_steps(reach["sero"])
     evidence = (f"median step to {REACH_FRACTION:.0%} {within}: SAC-zero {_steps_or_never(sac_zero)} "
                 f"({_per_seed(reach['sac-zero'])}), SeRO {_steps_or_never(sero)} ({_per_seed(reach['sero'])})")
-    if math.isinf(sero) and math.isinf(sac_zero):
+    # Each median over the grid's seeds lies between its value with the seeds still to run
+    # all at once (step 0) and all never.
+    sero_low, sero_high = _median_range(reach["sero"], GRID_SEEDS["sero"])
+    zero_low, zero_high = _median_range(reach["sac-zero"], GRID_SEEDS["sac-zero"])
+    if sero_high < zero_low:
+        return evidence, _verdict(True)
+    if math.isinf(sero_low) and math.isinf(zero_low):
         return evidence, "not shown: neither recovered"
-    return evidence, _verdict(sero < sac_zero)
+    if sero_low >= zero_high and not math.isinf(zero_high):
+        return evidence, _verdict(False)
+    return evidence, _open_while_to_run(reach, "sero", "sac-zero")
 
 
 def _judge_sero_recovers(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
     recovered, seeds = sum(s is not None for s in reach["sero"]), len(reach["sero"])
     evidence = f"{recovered} of {seeds} seeds at {REACH_FRACTION:.0%} {within} (first at it: {_per_seed(reach['sero'])})"
     # at least 2 seeds and a majority, counting the grid's seeds still to run either way
-    to_run = max(SERO_SEEDS - seeds, 0)
+    to_run = max(GRID_SEEDS["sero"] - seeds, 0)
     if recovered >= 2 and 2 * recovered > seeds + to_run:
         return evidence, _verdict(True)
     if recovered + to_run < 2 or 2 * (recovered + to_run) <= seeds + to_run:
         return evidence, _verdict(False)
-    return evidence, f"open: {seeds} of the grid's {SERO_SEEDS} seeds run"
+    return evidence, _open_while_to_run(reach, "sero")
 
 
 def _judge_sero_oc_matches(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
@@ -515,9 +526,18 @@ def _judge_sero_oc_matches(reach: Steps, back: Steps, within: str) -> tuple[str,
     inside = all(min(sero) <= s <= max(sero) for s in oc)
     evidence = (f"step to {REACH_FRACTION:.0%} {within}: SeRO+OC {_per_seed(reach['sero-oc'])}, "
                 f"SeRO {_per_seed(reach['sero'])} (inside SeRO's seed range: {'yes' if inside else 'no'})")
-    if all(math.isinf(s) for s in sero + oc):
-        return evidence, "not shown: neither recovered"
-    return evidence, _verdict(inside)
+    if inside and not all(math.isinf(s) for s in sero + oc):
+        return evidence, _verdict(True)
+    # SeRO's seeds still to run can only widen its range
+    return evidence, _open_while_to_run(reach, "sero") or (
+        "not shown: neither recovered" if inside else _verdict(False))
+
+
+def _open_while_to_run(reach: Steps, *methods: str) -> str:
+    """'open: ...' while one of ``methods`` has run fewer seeds than the grid's, else ''."""
+    short = [f"{len(reach[m])} of the grid's {GRID_SEEDS[m]} {METHOD_TITLES[m]} seeds run" for m in methods
+             if len(reach[m]) < GRID_SEEDS[m]]
+    return f"open: {', '.join(short)}" if short else ""
 
 
 def _verdict(reproduced: bool) -> str:
@@ -528,11 +548,18 @@ def _per_seed(values: list[int | None]) -> str:
     return " / ".join("never" if s is None else kilo(s) for s in values)
 
 
-def _median_steps(values: list[int | None]) -> float:
+def _median_steps(values: list[int | None | float]) -> float:
     """The median step, a seed that never got there counting as infinitely late."""
     ordered = sorted(math.inf if v is None else v for v in values)
     middle = len(ordered) // 2
     return ordered[middle] if len(ordered) % 2 else (ordered[middle - 1] + ordered[middle]) / 2
+
+
+def _median_range(values: list[int | None], grid_seeds: int) -> tuple[float, float]:
+    """The lowest and highest median step over ``grid_seeds`` seeds that ``values`` (the seeds
+    run) leave possible: the seeds still to run at step 0, or never."""
+    to_run = max(grid_seeds - len(values), 0)
+    return _median_steps([*values, *[0] * to_run]), _median_steps([*values, *[None] * to_run])
 
 
 def _steps_or_never(value: float) -> str:
