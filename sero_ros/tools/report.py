@@ -548,7 +548,7 @@ def _per_seed(values: list[int | None]) -> str:
     return " / ".join("never" if s is None else kilo(s) for s in values)
 
 
-def _median_steps(values: list[int | None | float]) -> float:
+def _median_steps(values: list[int | None]) -> float:
     """The median step, a seed that never got there counting as infinitely late."""
     ordered = sorted(math.inf if v is None else v for v in values)
     middle = len(ordered) // 2
