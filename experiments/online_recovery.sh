@@ -6,9 +6,10 @@
 # 10k random steps, 1 update per step) are entries of experiments/grid.yaml, out
 # runs/online/half_cheetah-sero-oc-seed<S>-offline. Each command runs in the background and
 # logs to runs/online/ (appended).
-#   bash experiments/online_recovery.sh lockstep|lockstep-min5000|realtime-1|realtime-2|realtime-4|<robot>-lockstep [SEED [OPTION...]]
+#   bash experiments/online_recovery.sh lockstep|lockstep-min5000|realtime-1|realtime-2|realtime-4[-min5000]|<robot>-lockstep [SEED [OPTION...]]
 # (<robot>: hopper, walker2d or ant)
-# lockstep-min5000: retraining lasts at least 5000 steps before going back to task mode.
+# lockstep-min5000, realtime-N-min5000: retraining lasts at least 5000 steps before going back
+# to task mode.
 # SEED (default 0) is the runs' seed; a seed other than 0 is in the run's name.
 # OPTIONs go to `sero demo` after the run's own (a later one wins): a run cut off goes on with
 #   bash experiments/online_recovery.sh realtime-4 0 --resume --max-steps 144000
@@ -18,7 +19,7 @@ mkdir -p runs/online
 seed="${2:-0}"
 extra=("${@:3}")
 hc_300k=checkpoints/half_cheetah_300k.safetensors
-case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realtime-4 or <robot>-lockstep (hopper, walker2d, ant)}" in
+case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realtime-4 realtime-N-min5000 or <robot>-lockstep (hopper, walker2d, ant)}" in
   lockstep)
     nohup .venv/bin/sero demo --checkpoint "$hc_300k" --until-recovered --max-steps 500000 --out runs/online/half_cheetah-lockstep-seed0 \
       --json "${extra[@]}" >> runs/online/half_cheetah-lockstep-seed0.log 2>&1 & ;;
@@ -26,12 +27,15 @@ case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realti
     run="runs/online/half_cheetah-lockstep-min5000-seed$seed"
     nohup .venv/bin/sero demo --checkpoint "$hc_300k" --until-recovered --max-steps 500000 --min-retraining-steps 5000 --seed "$seed" \
       --out "$run" --json "${extra[@]}" >> "$run.log" 2>&1 & ;;
-  realtime-[124])
+  realtime-[124]|realtime-[124]-min5000)
     # 72000 steps: one hour of the robot's time at 20 Hz.
-    updates="${1#realtime-}"
+    variant="${1#realtime-}"
+    updates="${variant%-min5000}"
+    options=()
+    if [ "$variant" != "$updates" ]; then options=(--min-retraining-steps 5000); fi
+    run="runs/online/half_cheetah-realtime-u$variant-seed$seed"
     nohup .venv/bin/sero demo --checkpoint "$hc_300k" --until-recovered --real-time --updates-per-step "$updates" --max-steps 72000 \
-      --out "runs/online/half_cheetah-realtime-u$updates-seed0" --json "${extra[@]}" \
-      >> "runs/online/half_cheetah-realtime-u$updates-seed0.log" 2>&1 & ;;
+      "${options[@]}" --seed "$seed" --out "$run" --json "${extra[@]}" >> "$run.log" 2>&1 & ;;
   hopper-lockstep|walker2d-lockstep|ant-lockstep)
     # The robot's shipped policy (Hopper's 1M steps since session 11; its first run, on the 300k
     # policy, is runs/online/hopper-lockstep-seed0-300k): the loop of the grid's offline SeRO+OC
