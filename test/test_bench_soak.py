@@ -149,3 +149,18 @@ def test_bad_options_fail_before_anything_starts(tmp_path) -> None:
         bench_soak(SoakOptions(minutes=0, log_dir=tmp_path))
     with pytest.raises(ValueError):
         bench_soak(SoakOptions(task="no_such_robot", log_dir=tmp_path))
+
+
+def test_each_episode_counted_has_its_return_at_the_windows_edges() -> None:
+    """``episodes`` is the difference of policy_node's first messages at or after the window's
+    start and end; the returns are read from the same messages, so an episode ending just
+    after the window's end (seen in CI: 4 episodes, 3 returns) or just before its start is
+    on both lists or on neither."""
+    counters = soak_module._Counters()
+    counters.series[POLICY_STATUS] = [(stamp, {"episodes": float(episodes), "last_episode_return": ret})
+                                      for stamp, episodes, ret in [(90, 0, 0.0), (110, 1, 5.0), (150, 2, 6.0),
+                                                                   (190, 2, 6.0), (210, 3, 7.0)]]
+    start = counters.first_after(POLICY_STATUS, 100)    # the window: 100 .. 200
+    end = counters.first_after(POLICY_STATUS, 200)
+    assert end[1]["episodes"] - start[1]["episodes"] == 2
+    assert counters.episode_returns(start[0], end[0]) == [6.0, 7.0]

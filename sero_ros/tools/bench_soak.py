@@ -195,12 +195,14 @@ class _Counters:
         return spans
 
     def episode_returns(self, start_ns: int, end_ns: int) -> list[float]:
-        """The return of each episode that ended in the window (one per ``episodes`` step;
-        when two end between messages only the second's return is known, given for both)."""
+        """The return of each episode counted between policy_node's messages stamped
+        ``start_ns`` and ``end_ns`` (the ones ``episodes`` is the difference of; one per
+        ``episodes`` step; when two end between messages only the second's return is known,
+        given for both)."""
         returns = []
         series = self.series[POLICY_STATUS]
         for (_, v0), (t1, v1) in zip(series, series[1:]):
-            if start_ns <= t1 <= end_ns and v1["episodes"] > v0["episodes"]:
+            if start_ns < t1 <= end_ns and v1["episodes"] > v0["episodes"]:
                 returns += [rounded(v1["last_episode_return"], 1)] * int(v1["episodes"] - v0["episodes"])
         return returns
 
@@ -387,7 +389,7 @@ def _soak(options: SoakOptions, checkpoint: Path, graph: BenchGraph, log_dir: Pa
         "transitions": int(policy1[1]["transitions"] - policy0[1]["transitions"]),
         "buffer_size_end": int(policy1[1]["buffer_size"]),
         "episodes": int(policy1[1]["episodes"] - policy0[1]["episodes"]),
-        "episode_returns": counters.episode_returns(start, end),
+        "episode_returns": counters.episode_returns(policy0[0], policy1[0]),
         "resets": int(policy1[1]["resets"] - policy0[1]["resets"]),
         "control_latency_p50_ms": latency["p50"], "control_latency_p99_ms": latency["p99"],
         "control_latency_max_ms": latency["max"],
