@@ -10,7 +10,7 @@
 # (<robot>: hopper, walker2d or ant)
 # lockstep-min5000, realtime-N-min5000: retraining lasts at least 5000 steps before going back
 # to task mode.
-# SEED (default 0) is the runs' seed; a seed other than 0 is in the run's name.
+# SEED (default 0) is the runs' seed, in the run's name (the lock-step run without minimum: seed 0 only).
 # OPTIONs go to `sero demo` after the run's own (a later one wins): a run cut off goes on with
 #   bash experiments/online_recovery.sh realtime-4 0 --resume --max-steps 144000
 set -euo pipefail
@@ -19,7 +19,7 @@ mkdir -p runs/online
 seed="${2:-0}"
 extra=("${@:3}")
 hc_300k=checkpoints/half_cheetah_300k.safetensors
-case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realtime-4 realtime-N-min5000 or <robot>-lockstep (hopper, walker2d, ant)}" in
+case "${1:?which run: lockstep, lockstep-min5000, realtime-1, realtime-2, realtime-4, realtime-N-min5000 or <robot>-lockstep (hopper, walker2d, ant)}" in
   lockstep)
     nohup .venv/bin/sero demo --checkpoint "$hc_300k" --until-recovered --max-steps 500000 --out runs/online/half_cheetah-lockstep-seed0 \
       --json "${extra[@]}" >> runs/online/half_cheetah-lockstep-seed0.log 2>&1 & ;;
