@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sero_ros.tools.calibrate import Recording, auroc, choose, flag_intervals, measure
+from sero_ros.tools.calibrate import (Recording, auroc, choose, flag_intervals, measure, normal_peak,
+                                      rule_statistic, weakest_push)
 from sero_ros.core.detection import DetectionSettings, OodDetector, run_rule
 
 RULE = DetectionSettings(threshold=0.5, confirm_states=3, smoothing_states=1, hysteresis=0.1)
@@ -61,6 +62,16 @@ def test_the_fast_form_agrees_with_the_detector_state_by_state(seed: int) -> Non
     for rise, fall in flag_intervals(settings, distances):
         expected[rise:fall] = [True] * (fall - rise)
     assert flags == expected
+    # the statistic the chooser's margin is on: the flag first rises where it passes the threshold
+    above = np.flatnonzero(rule_statistic(settings, distances) > settings.threshold)
+    assert (flags.index(True) if True in flags else None) == (int(above[0]) if above.size else None)
+
+
+def test_rule_statistic_by_hand() -> None:
+    """Smoothed over 2: 0.1, 0.5, 0.5, 0.4; the least of each 2 in a row: -inf, 0.1, 0.5, 0.4."""
+    rule = DetectionSettings(threshold=0.5, confirm_states=2, smoothing_states=2)
+    assert rule_statistic(rule, np.array([0.1, 0.9, 0.1, 0.7])) == pytest.approx([-np.inf, 0.1, 0.5, 0.4])
+    assert rule_statistic(rule, np.array([0.9])).tolist() == [-np.inf]   # too short to confirm
 
 
 def test_measure_counts_false_switches_detections_and_delays() -> None:
@@ -78,16 +89,34 @@ def test_measure_counts_false_switches_detections_and_delays() -> None:
 
 
 def test_choose_keeps_the_threshold_at_least_the_given_minimum() -> None:
-    """Pushes that only reach d^u 0.28: the highest threshold that catches them is 0.25; with
-    the own criterion's epsilon 0.4 as the floor no rule catches them, and the chooser says so
-    (missed pushes) rather than going below the floor."""
+    """Normal at d^u 0.05, pushes that only reach 0.28: the grid's threshold nearest the
+    midpoint 0.165 is 0.15 (0.10 from either side); with the own criterion's epsilon 0.4 as
+    the floor no rule catches them, and the chooser says so (missed pushes) rather than
+    going below the floor."""
     recording = Recording(dt=0.05)
     recording.normal = [np.full(400, 0.05)]
     recording.pushes = [(np.r_[np.full(20, 0.05), np.full(40, 0.28)], 20)] * 3
     settings, result = choose(recording)
-    assert settings.threshold == 0.25 and result["missed"] == 0 and result["false_switches"] == 0
+    assert settings.threshold == 0.15 and result["missed"] == 0 and result["false_switches"] == 0
+    assert result["normal_peak"] == pytest.approx(0.05) and result["weakest_push"] == pytest.approx(0.28)
     settings, result = choose(recording, min_threshold=0.4)
     assert settings.threshold >= 0.4 and result["missed"] == 3
+
+
+def test_choose_puts_the_threshold_midway_between_the_normal_peak_and_the_weakest_push() -> None:
+    """Normal at 0.05 with one lone spike of 0.38; pushes to a steady 0.9. Rules that confirm
+    over more states than they smooth never see the spike (Normal peak 0.05), so the widest
+    margin is 0.4, at threshold 0.5; of those rules the quickest, 2 states in a row, unsmoothed.
+    The highest threshold without a false switch (0.8) would leave 0.1 to the pushes."""
+    recording = Recording(dt=0.001)   # every delay well within the target: only the margin decides
+    recording.normal = [np.r_[np.full(200, 0.05), 0.38, np.full(200, 0.05)]]
+    recording.pushes = [(np.r_[np.full(20, 0.05), np.full(40, 0.9)], 20)] * 3
+    settings, result = choose(recording)
+    assert (settings.threshold, settings.confirm_states, settings.smoothing_states) == (0.5, 2, 1)
+    assert result["normal_peak"] == pytest.approx(0.05) and result["weakest_push"] == pytest.approx(0.9)
+    single = DetectionSettings(threshold=0.5, confirm_states=1, smoothing_states=1)
+    assert normal_peak(single, recording) == pytest.approx(0.38)        # the spike, unconfirmed
+    assert weakest_push(single, recording) == pytest.approx(0.9)
 
 
 def test_auroc_by_hand() -> None:

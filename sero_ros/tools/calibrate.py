@@ -190,6 +190,39 @@ def meets_targets(result: dict) -> bool:
             and result["detection_delay_median_s"] <= DELAY_TARGET_S)
 
 
+def rule_statistic(settings: DetectionSettings, distances: np.ndarray) -> np.ndarray:
+    """Per state, the value the smoothed d^u has stayed above for the last ``confirm_states``
+    states (-inf before that many states): a fresh detector's flag rises at the first state
+    where this exceeds the threshold (tested against it)."""
+    smoothed = smoothed_distances(distances, settings.smoothing_states)
+    confirm = settings.confirm_states
+    statistic = np.full(len(smoothed), -np.inf)
+    if len(smoothed) >= confirm:
+        statistic[confirm - 1:] = np.lib.stride_tricks.sliding_window_view(smoothed, confirm).min(axis=1)
+    return statistic
+
+
+def _peak(values: np.ndarray) -> float:
+    return float(values.max()) if len(values) else -np.inf
+
+
+def normal_peak(settings: DetectionSettings, recording: Recording) -> float:
+    """The highest threshold at which the rule would have raised its flag in Normal running
+    (Normal episodes, and push and fall episodes before the push or knock): a threshold at or
+    above it gives no false switch on ``recording``."""
+    peaks = [_peak(rule_statistic(settings, episode)) for episode in recording.normal]
+    peaks += [_peak(rule_statistic(settings, distances)[:pushed_at]) for distances, pushed_at in recording.pushes]
+    peaks += [_peak(rule_statistic(settings, distances)[:knocked_at]) for distances, knocked_at, _ in recording.falls]
+    return max(peaks, default=-np.inf)
+
+
+def weakest_push(settings: DetectionSettings, recording: Recording) -> float:
+    """The lowest, over the pushes, of the rule's statistic at its highest after the push: a
+    threshold below it catches every push of ``recording`` (in time or not)."""
+    return min((_peak(rule_statistic(settings, distances)[pushed_at:]) for distances, pushed_at in recording.pushes),
+               default=np.inf)
+
+
 def flag_intervals(settings: DetectionSettings, distances: np.ndarray) -> list[tuple[int, int]]:
     """(rise, fall) of each time the rule's flag is up, for a fresh detector: the flag rises
     at state ``rise`` and is down again from state ``fall`` on (the length when it stays up).
@@ -240,19 +273,28 @@ def measure(settings: DetectionSettings, recording: Recording) -> dict:
             "pushes": len(recording.pushes), "pushes_detected": len(delays), "missed": missed,
             "detection_delay_median_s": float(np.median(delays)) if delays else float("nan"),
             "detection_delay_max_s": float(np.max(delays)) if delays else float("nan"),
-            "falls": len(recording.falls), "falls_detected": falls_detected}
+            "falls": len(recording.falls), "falls_detected": falls_detected,
+            "normal_peak": normal_peak(settings, recording), "weakest_push": weakest_push(settings, recording)}
+
+
+def margin(settings: DetectionSettings, result: dict) -> float:
+    """How far the threshold lies from both sides of a ``measure`` result: below it, the
+    rule's Normal peak; above it, its weakest push."""
+    return min(settings.threshold - result["normal_peak"], result["weakest_push"] - settings.threshold)
 
 
 def choose(recording: Recording, min_threshold: float = 0.0) -> tuple[DetectionSettings, dict]:
     """Settings of ``GRID`` with a threshold of at least ``min_threshold`` for ``recording``.
     Among those with no false switch, every push detected and a median delay within
-    ``DELAY_TARGET_S``: the highest threshold, then the most evidence (states confirmed and
-    smoothed over), which hold best against a rarer spike than the recording had, then the
-    most falls noticed. Failing that: the fewest false switches, then missed pushes, then
-    the most falls, then the shortest delay.
-    Falls come after the threshold: choosing them first picked Hopper a rule (0.25 over 8
-    states, 4 in a row) with no false switch on the recording it was chosen on and 3 in the
-    hour it was measured on (docs/RESULTS.md, "Detection")."""
+    ``DELAY_TARGET_S``: the widest ``margin`` - the threshold midway between the rule's
+    Normal peak and its weakest push, for the rule whose two lie furthest apart - then the
+    most falls noticed, then the shortest delay. Failing that: the fewest false switches,
+    then missed pushes, then the most falls, then the shortest delay.
+    A rule chosen with no room to spare does not hold on the next hour: the highest
+    threshold without a false switch picked Ant 0.4 on single states, which no Normal state
+    of the selection hour passed and the held-out hour's did, 3 times; ranking falls
+    first picked Hopper a rule with no false switch on its recording and 3 on the next
+    (docs/RESULTS.md, "Detection")."""
     results = []
     for threshold, confirm, smoothing in itertools.product(*GRID.values()):
         if threshold < min_threshold:
@@ -263,8 +305,8 @@ def choose(recording: Recording, min_threshold: float = 0.0) -> tuple[DetectionS
         raise CalibrationError(f"no threshold of the grid {GRID['threshold']} is at least {min_threshold:g}")
     feasible = [(s, r) for s, r in results if meets_targets(r)]
     if feasible:
-        return max(feasible, key=lambda sr: (sr[0].threshold, sr[0].confirm_states + sr[0].smoothing_states,
-                                             sr[1]["falls_detected"], -sr[1]["detection_delay_median_s"]))
+        return max(feasible, key=lambda sr: (round(margin(*sr), 9), sr[1]["falls_detected"],
+                                             -sr[1]["detection_delay_median_s"]))
     return min(results, key=lambda sr: (sr[1]["false_switches"], sr[1]["missed"], -sr[1]["falls_detected"],
                                         sr[1]["detection_delay_median_s"], -sr[0].threshold))
 
@@ -298,6 +340,8 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
         "detection_delay_max_s": result["detection_delay_max_s"],
         "falls": result["falls"], "falls_detected": result["falls_detected"],
         "settings": settings.as_dict(), "targets_met": meets_targets(result),
+        # Where the rule's Normal peak and weakest push fell on these states (chosen on: "selection").
+        "normal_peak": result["normal_peak"], "weakest_push": result["weakest_push"],
         "criterion": criterion, "min_threshold": min_threshold,
         "normal_distance": {"median": float(np.median(normal)), "p99": float(np.percentile(normal, 99)),
                             "p9999": float(np.percentile(normal, 99.99)), "max": float(normal.max())},
