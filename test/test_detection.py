@@ -160,3 +160,22 @@ def test_sero_calibrate_gives_up_with_a_clear_error_on_a_robot_that_never_falls(
                      "--hours", "0.001", "--pushes", "1", "--falls", "3", "--json", "--no-progress"]) == 2
     error = capsys.readouterr().err
     assert "only 0 of 3 falls in 6 knocks" in error and "--falls" in error
+
+
+@pytest.mark.parametrize("task", ["half_cheetah", "hopper", "walker2d", "ant"])
+def test_the_shipped_params_take_the_rule_their_calibration_chose(task: str) -> None:
+    """params/<robot>.yaml (both nodes) against docs/results/calibrate_<robot>.json: a
+    calibration committed without experiments/apply_calibration.py fails here."""
+    import json
+    from pathlib import Path
+
+    import yaml
+
+    from sero_ros.resources import params_file
+
+    chosen = json.loads((Path(__file__).parents[1] / "docs" / "results" / f"calibrate_{task}.json").read_text())
+    params = yaml.safe_load(params_file(task).read_text())
+    for node in ("policy_node", "ood_monitor_node"):
+        values = params[node]["ros__parameters"]
+        assert DetectionSettings(values["uncertainty_threshold"], values["ood_confirm_states"],
+                                 values["ood_smoothing_states"], values["hysteresis"]).as_dict() == chosen["settings"], node
