@@ -109,7 +109,7 @@ def test_until_recovered_the_whole_cycle_by_itself(tmp_path: Path, ros) -> None:
     assert demo.returncode == 0, output
     summary = json.loads(output.strip().splitlines()[-1])
     assert summary["recovered"] is True and summary["outcome"] == "recovered", summary
-    assert 0 < summary["steps_to_detect"] <= 20   # the calibrated rule: 3 states, smoothed over 4
+    assert 0 < summary["steps_to_detect"] <= 20   # the calibrated rule (params/half_cheetah.yaml): a few states
     assert summary["steps_to_detect"] < summary["steps_to_in_distribution"] < summary["steps_to_task"]
     assert summary["final_task_return"] >= 0.9 * summary["normal_return"] > 0
     assert summary["switches_to_retraining"] == 1 and summary["settings"]["random_steps"] == 0
