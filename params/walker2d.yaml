@@ -6,9 +6,9 @@
 policy_node:
   ros__parameters:
     task: walker2d
-    uncertainty_threshold: 0.95      # decision rule (sero calibrate, docs/results/calibrate_walker2d.json): smoothed d^u above it ...
+    uncertainty_threshold: 0.8      # decision rule (sero calibrate, docs/results/calibrate_walker2d.json): smoothed d^u above it ...
     ood_confirm_states: 2           # ... for this many states in a row -> retraining
-    ood_smoothing_states: 2         # d^u averaged over this many states
+    ood_smoothing_states: 1         # d^u averaged over this many states
     hysteresis: 0.05                # the flag falls below threshold - hysteresis
     own_criterion_epsilon: 0.4      # the study's epsilon: in-distribution while d^u < it (criterion: own)
     retraining_enabled: true        # switch to retraining by itself (run-time)
@@ -36,9 +36,9 @@ policy_node:
 ood_monitor_node:
   ros__parameters:
     task: walker2d
-    uncertainty_threshold: 0.95      # the decision rule: the same values as policy_node's
+    uncertainty_threshold: 0.8      # the decision rule: the same values as policy_node's
     ood_confirm_states: 2
-    ood_smoothing_states: 2
+    ood_smoothing_states: 1
     hysteresis: 0.05
     mc_samples: 30
 
