@@ -90,7 +90,7 @@ def test_measure_counts_false_switches_detections_and_delays() -> None:
 
 def test_choose_keeps_the_threshold_at_least_the_given_minimum() -> None:
     """Normal at d^u 0.05, pushes that only reach 0.28: the grid's threshold nearest the
-    midpoint 0.165 is 0.15 (0.10 from either side); with the own criterion's epsilon 0.4 as
+    midpoint 0.165 is 0.15 (0.10 above Normal, 0.13 below the pushes); with the own criterion's epsilon 0.4 as
     the floor no rule catches them, and the chooser says so (missed pushes) rather than
     going below the floor."""
     recording = Recording(dt=0.05)

@@ -207,9 +207,9 @@ def _peak(values: np.ndarray) -> float:
 
 
 def normal_peak(settings: DetectionSettings, recording: Recording) -> float:
-    """The highest threshold at which the rule would have raised its flag in Normal running
-    (Normal episodes, and push and fall episodes before the push or knock): a threshold at or
-    above it gives no false switch on ``recording``."""
+    """The rule's statistic at its highest in Normal running (Normal episodes, and push and
+    fall episodes before the push or knock): a threshold at or above it gives no false switch
+    on ``recording``."""
     peaks = [_peak(rule_statistic(settings, episode)) for episode in recording.normal]
     peaks += [_peak(rule_statistic(settings, distances)[:pushed_at]) for distances, pushed_at in recording.pushes]
     peaks += [_peak(rule_statistic(settings, distances)[:knocked_at]) for distances, knocked_at, _ in recording.falls]
