@@ -330,6 +330,9 @@ def main(argv: list[str] | None = None) -> int:
                       f"{result['pushes_detected']} of {result['pushes']} pushes detected, delay median "
                       f"{result['detection_delay_median_s']:.3f} s, max {result['detection_delay_max_s']:.3f} s; "
                       f"targets {'met' if result['targets_met'] else 'NOT met'}")
+                print(f"  margin: the rule's Normal peak {result['normal_peak']:.3f} (chosen on: "
+                      f"{result['selection']['normal_peak']:.3f}) and weakest push {result['weakest_push']:.3f} "
+                      f"({result['selection']['weakest_push']:.3f}) about its threshold {settings['threshold']:g}")
         elif args.command == "render":
             from sero_ros.tools.render import render_episode
 

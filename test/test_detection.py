@@ -149,6 +149,18 @@ def test_sero_calibrate_reports_the_issue_keys_measured_apart_from_the_choice(tm
     assert 0.0 <= result["auroc"] <= 1.0
 
 
+def test_sero_calibrate_prints_the_rule_its_targets_and_its_margin(capsys) -> None:
+    from sero_ros import cli
+    from sero_ros.resources import shipped_checkpoint
+
+    assert cli.main(["calibrate", "--task", "half_cheetah", "--checkpoint", str(shipped_checkpoint("half_cheetah")),
+                     "--hours", "0.002", "--pushes", "2", "--falls", "0", "--no-progress"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-3].startswith("half_cheetah: AUROC ") and "rule threshold" in lines[-3], lines
+    assert "false switches" in lines[-2] and "of 2 pushes detected" in lines[-2], lines
+    assert lines[-1].startswith("  margin: the rule's Normal peak ") and "(chosen on: " in lines[-1], lines
+
+
 def test_sero_calibrate_gives_up_with_a_clear_error_on_a_robot_that_never_falls(monkeypatch, capsys) -> None:
     from sero_ros import cli
     from sero_ros.resources import shipped_checkpoint
