@@ -63,8 +63,10 @@ def get_parameter(ros: RosClient, node: str, name: str) -> Any:
 
 def wait_diagnostics(inbox: Inbox[DiagnosticArray], node: str, predicate=lambda values, status: True,
                      timeout: float = 20.0, after: int = 0) -> dict[str, str]:
-    """The values of the first /diagnostics status of ``node`` that satisfies ``predicate``."""
+    """The values of the first /diagnostics status of ``node`` that satisfies ``predicate``;
+    TimeoutError naming the last messages ``node`` did send."""
     found: list[dict[str, str]] = []
+    messages: list[str] = []
 
     def match(msg: DiagnosticArray) -> bool:
         for status in msg.status:
@@ -72,12 +74,16 @@ def wait_diagnostics(inbox: Inbox[DiagnosticArray], node: str, predicate=lambda 
                 values = diagnostic_values(status)
                 values["_level"] = str(status.level[0] if isinstance(status.level, bytes) else status.level)
                 values["_message"] = status.message
+                messages.append(status.message)
                 if predicate(values, status):
                     found.append(values)
                     return True
         return False
 
-    inbox.wait(match, timeout=timeout, after=after)
+    try:
+        inbox.wait(match, timeout=timeout, after=after)
+    except TimeoutError as error:
+        raise TimeoutError(f"{error}; {node}'s last messages: {messages[-5:]}") from None
     return found[-1]
 
 

@@ -211,13 +211,9 @@ class TestFaults:
     def test_killed_monitor_policy_keeps_controlling_and_reports_the_stale_distance(self, ros, stack) -> None:
         commands, diagnostics = stack["commands"], stack["diagnostics"]
         kill_9(stack["monitor"])
-        sent, seen = len(commands), len(diagnostics.messages)
-        try:   # 30 s: a CI run beside three busy processes once saw none within 10 s
-            values = diagnostics_of(diagnostics, POLICY, lambda v: "silent" in v["_message"], timeout=30.0)
-        except TimeoutError:
-            messages = [status.message for msg in diagnostics.messages[seen:] for status in msg.status
-                        if status.name.startswith(f"{POLICY}:")]
-            raise TimeoutError(f"the policy's diagnostics since the kill, the last ones: {messages[-5:]}") from None
+        sent = len(commands)
+        # 30 s: a CI run beside three busy processes once saw none within 10 s
+        values = diagnostics_of(diagnostics, POLICY, lambda v: "silent" in v["_message"], timeout=30.0)
         assert values["_level"] == "1" and "uses its own" in values["_message"], values    # WARN
         assert float(values["monitor_age_s"]) > STALE_S and values["stale"] == "False", values
         # The documented fallback: control and learning go on with the node's own d^u.
