@@ -1,8 +1,8 @@
 # The retraining grid (issue: the study's four findings on all four robots). Each robot's grid
 # starts from its 1M-step policy: the shipped checkpoints/<robot>.safetensors where it has landed
-# (Hopper, Walker2d: trained by experiments/protocol.yaml, shipped with
+# (Hopper, Walker2d, Ant: trained by experiments/protocol.yaml, shipped with
 # `bash experiments/ship_policy.sh <task>`), else its training run's final.safetensors, which the
-# sweep waits for (Ant, HalfCheetah; ship them the same way when they finish).
+# sweep waits for (HalfCheetah; ship it the same way when it finishes).
 #   nohup .venv/bin/sero sweep experiments/grid.yaml --max-parallel 2 --nice 19 >> runs/sweep-grid.log 2>&1 &
 # Per robot: SeRO seeds 0-2 and SAC-zero seeds 0-2, SeRO+OC and SAC-env seed 0, 200k steps
 # each; on Hopper also SeRO with the trained learner kept (--keep-learner-state: the start
@@ -15,23 +15,28 @@
 # Hopper's SeRO seed 0 (session 15), then (since session 17) HalfCheetah's 1M training before
 # Hopper's SeRO seeds 1-2: it is the longest run and gates both the shipped policies and the
 # HalfCheetah grid. Then the other offline HalfCheetah run, then the rest of the grids.
+# Session 21's machine again came without runs/: the runs whose results are committed are
+# commented out below (their CSVs named), the rest start again, HalfCheetah's 1M training first.
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
 # (replacing the 300k-policy runs there); the ablation and the checks live under runs/check/.
 defaults:
   steps: 200000
   options: {save_every: 10000}
 runs:
-  - {task: walker2d, method: sero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
-  - {task: ant, method: sac, seed: 0, steps: 1000000}
+  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
+  # finished before session 21 (docs/results/retrain_walker2d_sero_seed0.csv; Ant's 1M policy is
+  # shipped as checkpoints/ant.safetensors, its curve docs/results/train_ant_seed0.csv):
+  #   {task: walker2d, method: sero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
+  #   {task: ant, method: sac, seed: 0, steps: 1000000}
   # the offline runs beside the online HalfCheetah recoveries over ROS (experiments/online_recovery.sh:
   # SeRO+OC, 10k random steps, from the 300k policy the online runs started from, kept as
   # checkpoints/half_cheetah_300k.safetensors once the 1M policy is shipped)
-  - {task: half_cheetah, method: sero-oc, seed: 1, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
-     out: runs/online/half_cheetah-sero-oc-seed1-offline}
-  # hopper: the grid from its 1M policy; SeRO seed 0 first (session 15), so that one robot's
-  # findings fill while the long runs go on; HalfCheetah's 1M training takes the next free core
-  - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
-  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
+  # finished (docs/results/online/half_cheetah-sero-oc-seed1-offline.csv):
+  #   {task: half_cheetah, method: sero-oc, seed: 1, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
+  #    out: runs/online/half_cheetah-sero-oc-seed1-offline}
+  # hopper: the grid from its 1M policy
+  # finished (docs/results/retrain_hopper_sero_seed0.csv):
+  #   {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
   - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
@@ -55,14 +60,14 @@ runs:
   - {task: walker2d, method: sero-oc, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sac-env, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   # ant: the grid from its 1M policy
-  - {task: ant, method: sero, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
-  - {task: ant, method: sero, seed: 1, checkpoint: runs/ant-sac-seed0/final.safetensors}
-  - {task: ant, method: sero, seed: 2, checkpoint: runs/ant-sac-seed0/final.safetensors}
-  - {task: ant, method: sac-zero, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
-  - {task: ant, method: sac-zero, seed: 1, checkpoint: runs/ant-sac-seed0/final.safetensors}
-  - {task: ant, method: sac-zero, seed: 2, checkpoint: runs/ant-sac-seed0/final.safetensors}
-  - {task: ant, method: sero-oc, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
-  - {task: ant, method: sac-env, seed: 0, checkpoint: runs/ant-sac-seed0/final.safetensors}
+  - {task: ant, method: sero, seed: 0, checkpoint: checkpoints/ant.safetensors}
+  - {task: ant, method: sero, seed: 1, checkpoint: checkpoints/ant.safetensors}
+  - {task: ant, method: sero, seed: 2, checkpoint: checkpoints/ant.safetensors}
+  - {task: ant, method: sac-zero, seed: 0, checkpoint: checkpoints/ant.safetensors}
+  - {task: ant, method: sac-zero, seed: 1, checkpoint: checkpoints/ant.safetensors}
+  - {task: ant, method: sac-zero, seed: 2, checkpoint: checkpoints/ant.safetensors}
+  - {task: ant, method: sero-oc, seed: 0, checkpoint: checkpoints/ant.safetensors}
+  - {task: ant, method: sac-env, seed: 0, checkpoint: checkpoints/ant.safetensors}
   # half_cheetah: the grid from its 1M policy
   - {task: half_cheetah, method: sero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sero, seed: 1, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
