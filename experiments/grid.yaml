@@ -14,7 +14,7 @@
 # offline run beside the recovered online HalfCheetah run (seed 1: it ends within a session),
 # Hopper's SeRO seed 0 (session 15), then (since session 17) HalfCheetah's 1M training before
 # Hopper's SeRO seeds 1-2: it is the longest run and gates both the shipped policies and the
-# HalfCheetah grid. Then the other offline HalfCheetah run, then the rest of the grids.
+# HalfCheetah grid. Then the rest of the grids.
 # Session 21's machine again came without runs/: the runs whose results are committed are
 # commented out below (their CSVs named), the rest start again, HalfCheetah's 1M training first.
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
@@ -39,8 +39,6 @@ runs:
   #   {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
-  - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
-     out: runs/online/half_cheetah-sero-oc-seed0-offline}
   # hopper: the rest of its grid
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sac-zero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
@@ -77,3 +75,8 @@ runs:
   - {task: half_cheetah, method: sac-zero, seed: 2, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sero-oc, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sac-env, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
+  # last (since session 21, which lost its 205k steps with runs/; those are committed as
+  # docs/results/online/half_cheetah-sero-oc-seed0-offline.csv): the other offline run beside
+  # the online HalfCheetah recoveries
+  - {task: half_cheetah, method: sero-oc, seed: 0, steps: 300000, checkpoint: checkpoints/half_cheetah_300k.safetensors,
+     out: runs/online/half_cheetah-sero-oc-seed0-offline}
