@@ -66,14 +66,17 @@ def test_the_committed_specs_load_on_a_fresh_clone(tmp_path: Path, monkeypatch) 
     (tmp_path / "checkpoints").symlink_to(repo / "checkpoints")
     grid = load_spec(repo / "experiments" / "grid.yaml")
     assert load_spec(repo / "experiments" / "protocol.yaml")
-    with pytest.raises(SpecError, match="grid_1m.yaml:.*ant-sac-seed0/final.safetensors does not exist"):
+    with pytest.raises(SpecError, match="grid_1m.yaml:.*half_cheetah-sac-seed0/final.safetensors does not exist"):
         load_spec(repo / "experiments" / "grid_1m.yaml")
     for run in grid:
         if run.argv[0] == "train":
             (run.out).mkdir(parents=True)
             (run.out / FINAL_FILE).write_bytes(b"")
-    continued = load_spec(repo / "experiments" / "grid_1m.yaml")
-    assert {run.name for run in continued} <= {run.name for run in grid}
+    continued = {run.name for run in load_spec(repo / "experiments" / "grid_1m.yaml")}
+    assert continued == {f"runs/{task}-sero-seed0" for task in ("hopper", "walker2d", "ant", "half_cheetah")}
+    # Where the grid still lists a SeRO seed-0 run (the others finished on a machine that lost
+    # runs/, so the 1M runs start them again), the continuation writes the same directory.
+    assert {run.name for run in grid if run.name.endswith("-sero-seed0")} <= continued
 
 
 def test_the_cli_refuses_a_bad_spec_before_starting_anything(tmp_path: Path, capsys) -> None:
