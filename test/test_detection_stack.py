@@ -1,6 +1,7 @@
 """The calibrated decision rule in the running stack: the shipped HalfCheetah policy on its
-shipped params, never pushed, stays in task mode episode after episode; a push is detected
-by the policy itself (and flagged by the monitor) within the rule's delay."""
+shipped params, never pushed, does not switch while the robot is upright, episode after
+episode; a push is detected by the policy itself (and flagged by the monitor) within the
+rule's delay."""
 from __future__ import annotations
 
 import re
@@ -8,25 +9,28 @@ from pathlib import Path
 
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
-from std_srvs.srv import Trigger
+from std_srvs.srv import SetBool, Trigger
 
 from sero_helpers import wait_diagnostics
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
-from sero_ros.nodes.ros_conversions import LATCHED_QOS
+from sero_ros.nodes.ros_conversions import LATCHED_QOS, SET_RETRAINING_SERVICE, stamp_seconds, state_from_msgs
 from sero_ros.tasks import get_task
 
 PARAMS = Path(__file__).resolve().parent.parent / "params" / "half_cheetah.yaml"
 START_TIMEOUT = 60.0
 EPISODES = 3
+SWITCH = re.compile(r"task -> retraining .*?at the state stamped ([0-9.]+) s")
 
 
-def test_never_pushed_stays_in_task_mode_and_a_push_is_detected_within_the_delay(
+def test_never_pushed_no_switch_while_upright_and_a_push_is_detected_within_the_delay(
         ros_domain, launch, tmp_path) -> None:
     client = ros_domain()
     modes = client.inbox(String, "/sero/mode", LATCHED_QOS)
     flags = client.inbox(Bool, "/sero/is_ood", EVERY_STATE_QOS)
     diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 100)
+    states = client.inbox(JointState, "/joint_states", EVERY_STATE_QOS)
     files = ("--params-file", str(PARAMS))
     sim = launch("sim_bridge.sim_bridge_node", ros=client, ros_arguments=files)
     monitor = launch("sero_ros.nodes.ood_monitor_node", ros=client, ros_arguments=files)
@@ -37,22 +41,37 @@ def test_never_pushed_stays_in_task_mode_and_a_push_is_detected_within_the_delay
                                    timeout=START_TIMEOUT + 120.0)
     except TimeoutError:
         raise TimeoutError("\n".join(p.output() for p in (sim, monitor, policy))) from None
-    assert [msg.data for msg in modes.messages] == ["task"], "normal running switched to retraining"
-    assert running["switches"] == "0" and not any(msg.data for msg in flags.messages), running
+    # Never pushed, the rule may still switch: the 300k policy turns itself over now and then
+    # (the lock-step run of session 21's machine did, 20 s into its third episode). A switch
+    # there is a detection; one at a state the task itself calls in distribution is a false alarm.
+    task = get_task("half_cheetah")
+    state_at = {round(stamp_seconds(msg.header.stamp), 3): msg for msg in states.messages}
+    switched = [float(stamp) for stamp in SWITCH.findall(policy.output())]
+    upright = [stamp for stamp in switched
+               if task.is_in_distribution(*state_from_msgs(task.spec, state_at[round(stamp, 3)]))]
+    assert not upright, f"normal running switched at upright states {upright}; policy_node's log:\n{policy.output()[-4000:]}"
+    assert running["switches"] == str(len(switched)), running
+    assert switched or not any(msg.data for msg in flags.messages), running
     assert int(running["truncations"]) >= EPISODES, running   # whole episodes, to the time limit
+    if switched:   # the robot had turned itself over: upright and in task mode again for the push
+        assert client.call(SetBool, f"/{SET_RETRAINING_SERVICE}", SetBool.Request(data=False)).success
+        assert client.call(Trigger, "/sim/reset").success
+        modes.wait(lambda msg: msg.data == "task", after=1, timeout=10.0)
+        # An operator's "task" holds the automatic switch until the robot looks normal again.
+        wait_diagnostics(diagnostics, "policy_node", lambda v, _: v["auto_armed"] == "True", after=len(diagnostics))
 
     rule = yaml.safe_load(PARAMS.read_text())["policy_node"]["ros__parameters"]
-    flagged_before = len(flags)
+    flagged_before, modes_before = len(flags), len(modes)
     pushed = client.call(Trigger, "/sim/push_ood")
     assert pushed.success
-    modes.wait(lambda msg: msg.data == "retraining", timeout=10.0)
+    modes.wait(lambda msg: msg.data == "retraining", after=modes_before, timeout=10.0)
     flags.wait(lambda msg: msg.data, after=flagged_before, timeout=10.0)   # the monitor's rule too
     # In sim time, from the pushed state to the one the switch came on: within the detection
     # target (0.25 s), and at most the rule's confirm + smoothing states (d^u of the flipped
     # robot is 1 from the first state on).
     pushed_at = float(re.search(r"at sim time ([0-9.]+) s", pushed.message).group(1))
-    client.spin_until(lambda: "at the state stamped" in policy.output(), 5.0, "the switch in the log")
-    switched_at = float(re.search(r"at the state stamped ([0-9.]+) s", policy.output()).group(1))
+    client.spin_until(lambda: len(SWITCH.findall(policy.output())) > len(switched), 5.0, "the switch in the log")
+    switched_at = float(SWITCH.findall(policy.output())[-1])
     dt = get_task("half_cheetah").spec.dt
     delay = switched_at - pushed_at
     assert 0.0 <= delay <= 0.25 + 1e-6, (pushed_at, switched_at)

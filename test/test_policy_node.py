@@ -29,6 +29,7 @@ from sero_ros.core.checkpoint import load_checkpoint
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
 from sero_ros.nodes.ros_conversions import LATCHED_QOS, answered_stamp, diagnostic_values, to_stamp
+from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, get_task
 from sim_bridge.sim_bridge_node import state_messages
 from sim_bridge.simulation import Simulation
@@ -368,10 +369,15 @@ def test_floating_base_robot_retraining_in_sync_with_the_learner(ros_domain, lau
     assert monitor_values["bad_states"] == "0", monitor_values
 
 
-def test_the_automatic_switch_waits_for_ood_confirm_states_in_a_row(ros_domain, launch, checkpoint) -> None:
+def test_the_automatic_switch_waits_for_ood_confirm_states_in_a_row(ros_domain, launch) -> None:
     """States published by the test itself (no simulator, non-episodic): two far-OOD states
-    between normal ones never switch; the third in a row does, and only then."""
+    between normal ones never switch; the third in a row does, and only then.
+
+    The shipped policy, not the test's quickly trained one: that one's d^u of the resting
+    state jumps to 1 in about 0.5 % of the MC-dropout draws (hidden units that hardly varied
+    in its 1500 training states), so a normal state could complete a run of three."""
     client = ros_domain()
+    checkpoint = shipped_checkpoint("half_cheetah")
     sim = Simulation(TASK.spec)
     agent, _ = Agent.load(checkpoint, TASK.spec.name, TASK.spec.obs_size, TASK.spec.action_size)
     estimator = agent.uncertainty_estimator()
