@@ -1,7 +1,6 @@
-"""The calibrated decision rule in the running stack: the shipped HalfCheetah policy on its
-shipped params, never pushed, does not switch while the robot is upright, episode after
-episode; a push is detected by the policy itself (and flagged by the monitor) within the
-rule's delay."""
+"""The calibrated decision rule in the running stack, the shipped HalfCheetah policy on its
+shipped params: never pushed, it does not switch while the robot is upright, episode after
+episode; pushed, the policy itself (and the monitor's flag) detects it within the rule's delay."""
 from __future__ import annotations
 
 import re
@@ -11,56 +10,65 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
-from std_srvs.srv import SetBool, Trigger
+from std_srvs.srv import Trigger
 
 from sero_helpers import wait_diagnostics
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
-from sero_ros.nodes.ros_conversions import LATCHED_QOS, SET_RETRAINING_SERVICE, stamp_seconds, state_from_msgs
+from sero_ros.nodes.ros_conversions import LATCHED_QOS, stamp_seconds, state_from_msgs
 from sero_ros.tasks import get_task
 
 PARAMS = Path(__file__).resolve().parent.parent / "params" / "half_cheetah.yaml"
+TASK = get_task("half_cheetah")
 START_TIMEOUT = 60.0
 EPISODES = 3
 SWITCH = re.compile(r"task -> retraining .*?at the state stamped ([0-9.]+) s")
 
 
-def test_never_pushed_no_switch_while_upright_and_a_push_is_detected_within_the_delay(
-        ros_domain, launch, tmp_path) -> None:
-    client = ros_domain()
-    modes = client.inbox(String, "/sero/mode", LATCHED_QOS)
-    flags = client.inbox(Bool, "/sero/is_ood", EVERY_STATE_QOS)
-    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 100)
-    states = client.inbox(JointState, "/joint_states", EVERY_STATE_QOS)
+def start_stack(client, launch, tmp_path: Path) -> dict:
+    """The three nodes on the shipped params, and the test's inboxes on their topics."""
+    inboxes = {"modes": client.inbox(String, "/sero/mode", LATCHED_QOS),
+               "flags": client.inbox(Bool, "/sero/is_ood", EVERY_STATE_QOS),
+               "diagnostics": client.inbox(DiagnosticArray, "/diagnostics", 100),
+               "states": client.inbox(JointState, "/joint_states", EVERY_STATE_QOS)}
     files = ("--params-file", str(PARAMS))
-    sim = launch("sim_bridge.sim_bridge_node", ros=client, ros_arguments=files)
-    monitor = launch("sero_ros.nodes.ood_monitor_node", ros=client, ros_arguments=files)
-    policy = launch("sero_ros.nodes.policy_node", ros=client, ros_arguments=files,
-                    save_path=str(tmp_path / "online.safetensors"), save_on_shutdown=False, diagnostics_period_s=0.25)
+    nodes = {"sim": launch("sim_bridge.sim_bridge_node", ros=client, ros_arguments=files),
+             "monitor": launch("sero_ros.nodes.ood_monitor_node", ros=client, ros_arguments=files),
+             "policy": launch("sero_ros.nodes.policy_node", ros=client, ros_arguments=files,
+                              save_path=str(tmp_path / "online.safetensors"), save_on_shutdown=False,
+                              diagnostics_period_s=0.25)}
+    return {**inboxes, **nodes}
+
+
+def wait_policy(stack: dict, predicate, timeout: float = START_TIMEOUT) -> dict[str, str]:
     try:
-        running = wait_diagnostics(diagnostics, "policy_node", lambda v, _: int(v["episodes"]) >= EPISODES,
-                                   timeout=START_TIMEOUT + 120.0)
+        return wait_diagnostics(stack["diagnostics"], "policy_node", lambda v, _: predicate(v), timeout=timeout)
     except TimeoutError:
-        raise TimeoutError("\n".join(p.output() for p in (sim, monitor, policy))) from None
+        raise TimeoutError("\n".join(stack[name].output() for name in ("sim", "monitor", "policy"))) from None
+
+
+def test_never_pushed_no_switch_while_upright(ros_domain, launch, tmp_path) -> None:
+    stack = start_stack(ros_domain(), launch, tmp_path)
+    running = wait_policy(stack, lambda v: int(v["episodes"]) >= EPISODES, timeout=START_TIMEOUT + 120.0)
     # Never pushed, the rule may still switch: the 300k policy turns itself over now and then
     # (the lock-step run of session 21's machine did, 20 s into its third episode). A switch
     # there is a detection; one at a state the task itself calls in distribution is a false alarm.
-    task = get_task("half_cheetah")
-    state_at = {round(stamp_seconds(msg.header.stamp), 3): msg for msg in states.messages}
-    switched = [float(stamp) for stamp in SWITCH.findall(policy.output())]
+    policy_log = stack["policy"].output()
+    state_at = {round(stamp_seconds(msg.header.stamp), 3): msg for msg in stack["states"].messages}
+    switched = [float(stamp) for stamp in SWITCH.findall(policy_log)]
     upright = [stamp for stamp in switched
-               if task.is_in_distribution(*state_from_msgs(task.spec, state_at[round(stamp, 3)]))]
-    assert not upright, f"normal running switched at upright states {upright}; policy_node's log:\n{policy.output()[-4000:]}"
+               if TASK.is_in_distribution(*state_from_msgs(TASK.spec, state_at[round(stamp, 3)]))]
+    assert not upright, f"normal running switched at upright states {upright}; policy_node's log:\n{policy_log[-4000:]}"
     assert running["switches"] == str(len(switched)), running
-    assert switched or not any(msg.data for msg in flags.messages), running
+    assert switched or not any(msg.data for msg in stack["flags"].messages), running
     assert int(running["truncations"]) >= EPISODES, running   # whole episodes, to the time limit
-    if switched:   # the robot had turned itself over: upright and in task mode again for the push
-        assert client.call(SetBool, f"/{SET_RETRAINING_SERVICE}", SetBool.Request(data=False)).success
-        assert client.call(Trigger, "/sim/reset").success
-        modes.wait(lambda msg: msg.data == "task", after=1, timeout=10.0)
-        # An operator's "task" holds the automatic switch until the robot looks normal again.
-        wait_diagnostics(diagnostics, "policy_node", lambda v, _: v["auto_armed"] == "True", after=len(diagnostics))
 
+
+def test_a_push_is_detected_within_the_delay(ros_domain, launch, tmp_path) -> None:
+    client = ros_domain()
+    stack = start_stack(client, launch, tmp_path)
+    wait_policy(stack, lambda v: int(v["states"]) >= 100 and v["mode"] == "task")
     rule = yaml.safe_load(PARAMS.read_text())["policy_node"]["ros__parameters"]
+    modes, flags = stack["modes"], stack["flags"]
     flagged_before, modes_before = len(flags), len(modes)
     pushed = client.call(Trigger, "/sim/push_ood")
     assert pushed.success
@@ -70,9 +78,9 @@ def test_never_pushed_no_switch_while_upright_and_a_push_is_detected_within_the_
     # target (0.25 s), and at most the rule's confirm + smoothing states (d^u of the flipped
     # robot is 1 from the first state on).
     pushed_at = float(re.search(r"at sim time ([0-9.]+) s", pushed.message).group(1))
-    client.spin_until(lambda: len(SWITCH.findall(policy.output())) > len(switched), 5.0, "the switch in the log")
-    switched_at = float(SWITCH.findall(policy.output())[-1])
-    dt = get_task("half_cheetah").spec.dt
-    delay = switched_at - pushed_at
-    assert 0.0 <= delay <= 0.25 + 1e-6, (pushed_at, switched_at)
-    assert round(delay / dt) + 1 <= rule["ood_confirm_states"] + rule["ood_smoothing_states"], delay
+    client.spin_until(lambda: SWITCH.search(stack["policy"].output()), 5.0, "the switch in the log")
+    switched = [float(stamp) for stamp in SWITCH.findall(stack["policy"].output())]
+    assert len(switched) == 1, switched
+    delay = switched[0] - pushed_at
+    assert 0.0 <= delay <= 0.25 + 1e-6, (pushed_at, switched[0])
+    assert round(delay / TASK.spec.dt) + 1 <= rule["ood_confirm_states"] + rule["ood_smoothing_states"], delay
