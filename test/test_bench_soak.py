@@ -1,9 +1,14 @@
 """``sero bench soak``: a 12-second soak gives every key with plausible numbers (not the
-benchmark's figures), and the counter bookkeeping on hand-made /diagnostics series."""
+benchmark's figures), policy_node stopped for STALL_S in it shows up as dropped states counted
+the same two ways, and the counter bookkeeping on hand-made /diagnostics series."""
 from __future__ import annotations
 
 import math
 import os
+import signal
+import threading
+import time
+from pathlib import Path
 
 import pytest
 
@@ -16,8 +21,9 @@ from sero_ros.cli import build_parser
 NODES = {"sim_bridge", "ood_monitor_node", "policy_node"}
 KEYS = ("minutes", "task", "rss_mb_start", "rss_mb_end", "rss_mb_peak", "rss_mb_samples", "missed_periods",
         "missed_periods_at_resets", "missed_periods_steady", "control_periods", "sim_steps", "sim_steps_expected",
-        "dropped_states", "dropped_states_monitor", "dropped_commands", "updates", "updates_per_s", "episodes",
-        "control_latency_p50_ms", "control_latency_p99_ms", "exit_codes", "interrupted")
+        "dropped_states", "dropped_states_by_sequence", "dropped_states_at_s", "dropped_states_monitor",
+        "dropped_commands", "updates", "updates_per_s", "episodes", "control_latency_p50_ms",
+        "control_latency_p99_ms", "exit_codes", "interrupted")
 MINUTES = 0.2
 
 
@@ -29,15 +35,48 @@ CPUS = os.cpu_count() or 1
 RSS_COUNTER_SLACK_MB = 3 * max(32, 2 * CPUS) * CPUS * 4096 / 2**20
 
 
+STALL_S = 1.5
+"""policy_node is stopped (SIGSTOP) this long once in the window: 30 states at 20 Hz, of which
+the reliable KEEP_LAST-10 link can deliver only the last 10 afterwards, so states do drop."""
+
+
+def _pid_with(text: str) -> int:
+    """The process whose command line contains ``text``."""
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and text in (entry / "cmdline").read_bytes().decode(errors="replace"):
+                return int(entry.name)
+        except OSError:
+            continue   # gone meanwhile
+    raise LookupError(text)
+
+
+def _stall(pid: int) -> None:
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(STALL_S)
+    os.kill(pid, signal.SIGCONT)
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> tuple[dict, list[str]]:
     lines: list[str] = []
+    log_dir = tmp_path_factory.mktemp("soak")
+    stalls: list[threading.Thread] = []
+
+    def progress(line: str) -> None:
+        lines.append(line)
+        if " min: RSS MiB " in line and not stalls:   # the first progress line: 5 s into the window
+            policy = _pid_with(str(log_dir / "soak_policy.safetensors"))
+            stalls.append(threading.Thread(target=_stall, args=(policy,)))
+            stalls[0].start()
+
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(soak_module, "PROGRESS_S", 5.0)   # "once a minute", in a 12 s run
         result = bench_soak(SoakOptions(minutes=MINUTES, batch_size=64, learning_starts=64, warmup_s=1.0,
-                                        max_episode_steps=60, log_dir=tmp_path_factory.mktemp("soak"),
-                                        domain_id=free_domain_id(),
-                                        progress=lines.append))
+                                        max_episode_steps=60, log_dir=log_dir, domain_id=free_domain_id(),
+                                        progress=progress))
+    assert len(stalls) == 1
+    stalls[0].join()
     return result, lines
 
 
@@ -85,15 +124,26 @@ def test_control_periods_and_the_sim_clock(run) -> None:
     assert 0 < result["control_latency_p50_ms"] <= result["control_latency_p99_ms"] < 1000
 
 
-def test_no_messages_lost(run) -> None:
+def test_dropped_states_are_counted_once_and_agree_with_the_nodes_own_count(run) -> None:
     result, _ = run
-    # Reliable delivery (KEEP_LAST 10) loses a message only when a reader falls 10 behind
-    # (0.5 s at 20 Hz: a node descheduled on a loaded machine), so a few may go. Below zero
-    # only by the +-1 of reading two nodes at different instants: a state counted twice (say,
-    # the one policy_node buffers during a reset handshake) would go negative by the resets.
+    # How many go in normal running is a figure of the benchmark, not of this test: in CI the
+    # other worker's tests share the 2 cores (on AMD EPYC policy_node once stalled about 1 s
+    # unforced: 25 of 237 went). What must hold is the bookkeeping, here with the forced stall.
+    # Below zero only by the +-1 of reading two nodes at different instants: a state counted
+    # twice (say, the one policy_node buffers during a reset handshake) would go negative by
+    # the resets.
     for key in ("dropped_states", "dropped_states_monitor", "dropped_commands"):
         assert isinstance(result[key], int), key
-        assert -2 <= result[key] <= 0.05 * result["sim_steps"], (key, result[key])
+        assert -2 <= result[key] <= result["sim_steps"], (key, result[key])
+    # The sim's counters minus the node's, against the gaps the node saw in the publisher's
+    # sequence numbers: two independent counts of the same losses.
+    own = result["dropped_states_by_sequence"]
+    stalled_states = round(STALL_S * 20)
+    assert stalled_states - 10 - 3 <= own <= result["sim_steps"], own
+    assert abs(result["dropped_states"] - own) <= 2, (result["dropped_states"], own)
+    at = result["dropped_states_at_s"]
+    assert sum(count for _, count in at) == own and all(0 < seconds <= result["window_s"] + 1 for seconds, _ in at)
+    assert any(4.0 <= seconds <= 9.0 and count >= stalled_states - 13 for seconds, count in at), at
 
 
 def test_progress_lines_and_a_clean_stop(run) -> None:

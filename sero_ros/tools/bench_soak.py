@@ -44,6 +44,11 @@ JSON keys:
   policy_node published minus commands the sim received. Two nodes' counters are read at
   different instants, so one of them is interpolated between its /diagnostics messages
   (every DIAGNOSTICS_S) to the other's stamp: about +-1, not more.
+  ``dropped_states_by_sequence``: policy_node's own count of the states its subscription
+  dropped (gaps in the publisher's sequence numbers, its ``dropped_states``) over the same
+  messages, a check on ``dropped_states``; ``dropped_states_at_s``: where in the window
+  they went, ``[seconds, count]`` per /diagnostics interval that saw some (one stall of the
+  node, or drops at every reset).
 - ``updates`` (policy_node's online updates in the window), ``updates_per_s``,
   ``update_to_data`` (updates per stored transition, the learner's own figure at the end),
   ``updates_total``; ``episodes`` (ended in the window), ``episode_returns`` (each one's
@@ -86,8 +91,8 @@ ANSWER_GRACE_NS = 1_000_000_000
 
 _KEYS = {
     SIM_STATUS: ("steps", "resets", "ood_pushes", "commands_received", "commands_rejected"),
-    POLICY_STATUS: ("states", "bad_states", "commands", "online_updates", "episodes", "resets",
-                    "transitions", "update_to_data", "buffer_size", "last_episode_return"),
+    POLICY_STATUS: ("states", "bad_states", "dropped_states", "commands", "online_updates", "episodes",
+                    "resets", "transitions", "update_to_data", "buffer_size", "last_episode_return"),
     MONITOR_STATUS: ("states", "bad_states", "published"),
 }
 """The /diagnostics values the soak keeps (as numbers), per status; the rest is dropped on
@@ -193,6 +198,13 @@ class _Counters:
                 else:
                     spans.append((start, end))
         return spans
+
+    def increments(self, name: str, key: str, start_ns: int, end_ns: int) -> list[tuple[int, float]]:
+        """(stamp, increase) of ``key`` for each of ``name``'s messages stamped in
+        (``start_ns``, ``end_ns``] where it went up since the message before."""
+        series = self.series[name]
+        return [(t1, v1[key] - v0[key]) for (_, v0), (t1, v1) in zip(series, series[1:])
+                if start_ns < t1 <= end_ns and v1[key] > v0[key]]
 
     def episode_returns(self, start_ns: int, end_ns: int) -> list[float]:
         """The return of each episode counted between policy_node's messages stamped
@@ -377,6 +389,9 @@ def _soak(options: SoakOptions, checkpoint: Path, graph: BenchGraph, log_dir: Pa
         "sim_steps": int(sim_steps), "sim_steps_expected": _int(seconds * rate_hz),
         "sim_steps_behind": _int(seconds * rate_hz - sim_steps),
         "dropped_states": dropped_states(policy0, policy1),
+        "dropped_states_by_sequence": int(policy1[1]["dropped_states"] - policy0[1]["dropped_states"]),
+        "dropped_states_at_s": [[round((stamp - start) * 1e-9, 1), int(count)] for stamp, count
+                                in counters.increments(POLICY_STATUS, "dropped_states", policy0[0], policy1[0])],
         "dropped_states_monitor": dropped_states(monitor0, monitor1),
         "dropped_commands": _int(commands_sent - (sim_values1["commands_received"]
                                                   - sim_values0["commands_received"])),
@@ -420,7 +435,7 @@ def _progress(elapsed: float, window_s: float, rss: dict[str, float], counters: 
     return (f"{elapsed / 60:.1f}/{window_s / 60:g} min: RSS MiB {_rss_text(rss)}; "
             f"updates {latest.get('online_updates', math.nan):.0f}, episodes {latest.get('episodes', math.nan):.0f}, "
             f"missed periods {periods['missed_periods']} of {periods['control_periods']} "
-            f"({at_resets} at resets)")
+            f"({at_resets} at resets), policy_node dropped {latest.get('dropped_states', math.nan):.0f} states")
 
 
 # --- the command -------------------------------------------------------------------------------------
