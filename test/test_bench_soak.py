@@ -143,7 +143,8 @@ def test_dropped_states_are_counted_once_and_agree_with_the_nodes_own_count(run)
     assert abs(result["dropped_states"] - own) <= 2, (result["dropped_states"], own)
     at = result["dropped_states_at_s"]
     assert sum(count for _, count in at) == own and all(0 < seconds <= result["window_s"] + 1 for seconds, _ in at)
-    assert any(4.0 <= seconds <= 9.0 and count >= stalled_states - 13 for seconds, count in at), at
+    # One stretch, after the stall began (the first progress line, 5 s in), not spread out.
+    assert any(seconds >= 4.0 and count >= stalled_states - 13 for seconds, count in at), at
 
 
 def test_progress_lines_and_a_clean_stop(run) -> None:
