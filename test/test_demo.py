@@ -145,6 +145,11 @@ def test_until_recovered_stopped_with_ctrl_c_leaves_a_checkpoint_and_a_summary(t
     assert "interrupted" in output and "not recovered" in output and "nodes stopped (all cleanly)" in output, output
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["outcome"] == "interrupted" and summary["recovered"] is False
+    # The steps of the retraining episode cut by the stop count (policy_node logs it, "stopped").
+    seen = max(int(line.split("steps after flip=")[1].split()[0]) for line in output.splitlines()
+               if "steps after flip=" in line)
+    assert summary["steps_since_push"] >= seen > summary["steps_to_detect"], (summary["steps_since_push"], seen)
+    assert read_episode_log(tmp_path / "episodes.csv")[-1].end == "stopped"
     assert summary["steps_to_detect"] is not None and summary["settings"]["criterion"] == "explicit"
     assert "method sero (" in log.read_text(), log.read_text()[-2000:]   # not sero-oc, the params file's
     saved = tmp_path / "policy.safetensors"

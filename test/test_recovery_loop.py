@@ -245,6 +245,18 @@ def test_stale_input_drops_the_episode_with_a_row_and_no_transition_across_the_g
     assert (dropped.end, dropped.steps, dropped.total_steps) == ("dropped", 3, 3)
 
 
+def test_a_node_that_stops_mid_episode_logs_the_steps_it_ran(tmp_path) -> None:
+    """policy_node at shutdown: the cut episode gets a row of its own, so a run continued
+    later counts its steps (they were run, and learned from)."""
+    driver = Driver(tmp_path)
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(FLIPPED, [1.0] * 5)
+    driver.loop.drop_episode("stopped")
+    (stopped,) = read_episode_log(driver.log_path)
+    assert (stopped.start_mode, stopped.end, stopped.steps, stopped.total_steps) == (RETRAINING_MODE, "stopped", 4, 4)
+    assert stopped.episode_return == 0.0 and not stopped.whole_task_mode
+
+
 def test_a_whole_task_mode_episode_below_the_floor_goes_back_to_retraining() -> None:
     driver = Driver(max_episode_steps=4, task_return_floor=1e6)
     driver.run(UPRIGHT, [0.1] * 4)

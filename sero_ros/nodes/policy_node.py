@@ -391,6 +391,7 @@ class PolicyNode(LifecycleNode):
         self._online.stop()
         if self._link is not None:
             self._link.close()
+        self._loop.drop_episode("stopped")   # the steps of a cut episode count (sero demo --resume)
         if self._episode_log is not None:
             self._episode_log.close()
         self._saves.join(10.0)

@@ -10,10 +10,11 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import IO
 
-ENDS = ("terminated", "truncated", "switched", "dropped")
+ENDS = ("terminated", "truncated", "switched", "dropped", "stopped")
 """How an episode ended: the task's termination, the time limit, a switch to retraining
-(the task-mode episode is cut there and a retraining episode starts at that state), or
-input that went stale (the next state starts a new episode)."""
+(the task-mode episode is cut there and a retraining episode starts at that state), input
+that went stale or the node deactivated (the next state starts a new episode), or the node
+shut down mid-episode (its steps count: a run continued later goes on from them)."""
 
 
 @dataclass(frozen=True)

@@ -204,11 +204,12 @@ class RecoveryLoop:
             self.set_mode(TASK_MODE, f"learner error: {self.learner_failure}")
             self.disarm("the learner failed")
 
-    def drop_episode(self) -> None:
-        """The state stream broke off (stale input): no transition across the gap, and the
-        next state starts a new episode."""
+    def drop_episode(self, end: str = "dropped") -> None:
+        """The state stream broke off (stale input, deactivation: ``dropped``) or the node
+        stops (``stopped``): no transition across the gap, the episode in progress is logged
+        with its steps so far, and the next state starts a new episode."""
         if not self._new_episode:
-            self._log_episode("dropped")
+            self._log_episode(end)
         self._pending = None
         self._new_episode = True
         self.last_state = None

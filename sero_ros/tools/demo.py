@@ -486,7 +486,7 @@ def plot_episodes(records: list[EpisodeRecord], recovery: Recovery, out: Path) -
     FigureCanvasAgg(figure)
     axes = figure.add_subplot()
     for mode, colour in (("task", "tab:blue"), ("retraining", "tab:orange")):
-        chosen = [r for r in records if r.start_mode == mode]
+        chosen = [r for r in records if r.start_mode == mode and r.end != "stopped"]   # a cut one: no return
         axes.plot([r.total_steps for r in chosen], [r.episode_return for r in chosen], "o", ms=3,
                   color=colour, label=f"episode started in {mode} mode")
     axes.axhline(RECOVERED_SHARE * recovery.normal_return, color="grey", ls="--", lw=1,
