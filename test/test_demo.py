@@ -122,10 +122,12 @@ def test_until_recovered_the_whole_cycle_by_itself(tmp_path: Path, ros) -> None:
     cut = next(i for i, r in enumerate(rows) if r.end == "switched")
     assert cut >= 1 and all((r.start_mode, r.end) == ("task", "truncated") for r in rows[:cut]), rows
     assert rows[cut].start_mode == "task" and rows[cut + 1].start_mode == "retraining"
-    assert rows[-1].whole_task_mode and rows[-1].steps == 1000
+    # The recovered episode, then at most the next one, cut by the stop (end "stopped").
+    recovered = rows[-2] if rows[-1].end == "stopped" else rows[-1]
+    assert recovered.whole_task_mode and recovered.steps == 1000 and recovered.end == "truncated", rows[-2:]
     # the switch back was kept: the robot stayed in distribution to that episode's end
     back = next(r for r in rows if r.switch_to_task_step >= 0)
-    assert back.left_distribution_step == -1 and rows[-1].left_distribution_step == -1, rows
+    assert back.left_distribution_step == -1 and recovered.left_distribution_step == -1, rows
     assert summary["switch_backs_not_kept"] == 0 and summary["flips_again"] == 0
     assert (tmp_path / "episodes.png").stat().st_size > 0
     assert summary["gif_frames"] > 20 and (tmp_path / "recovery.gif").stat().st_size > 0

@@ -217,6 +217,26 @@ def test_a_continued_run_is_stitched_into_one_and_measured_across_the_resume() -
     assert stitched(before, [Resume(at_row=3, gap_s=9.0)], DT) == before   # resumed, no row of its own yet
 
 
+def test_the_episode_a_stop_cut_counts_in_the_steps_and_the_continued_run_goes_on_after_it() -> None:
+    """Cut 400 steps into its second retraining episode (policy_node logs it, end ``stopped``):
+    those steps were run, so they count, and the continued run's steps follow them."""
+    cut = record(4, "retraining", "retraining", "stopped", 400, 0.0, 2412, 120.75, wall_time=40.0)
+    before = [NORMAL, PUSHED, record(3, "retraining", "retraining", "truncated", 1000, 0.0, 2012, 100.75), cut]
+    assert measure_recovery(before, PUSH, DT, 9000.0).steps_since_push == 2412 - 1007
+    after = [record(1, "retraining", "task", "truncated", 1000, 5000.0, 1000, 50.0, first_in=300, switch_to_task=500),
+             record(2, "task", "task", "truncated", 1000, 8550.0, 2000, 100.05, first_in=0)]
+    runs = stitched(before + after, [Resume(at_row=4, gap_s=60.0)], DT)
+    assert [r.total_steps for r in runs[4:]] == [3412, 4412]
+    result = measure_recovery(runs, PUSH, DT, 9000.0)
+    assert result.steps_to_task == 2412 + 500 - 1007 and result.retraining_steps == 1000 + 400 + 500
+    assert result.recovered and result.steps_to_recovered == 4412 - 1007
+    # A task-mode episode cut by a stop is no whole one: it neither recovers nor sets the final return.
+    cut_in_task = record(2, "task", "task", "stopped", 600, 8800.0, 4012, 130.0, first_in=0)
+    cut_short = measure_recovery([*runs[:5], cut_in_task], PUSH, DT, 9000.0)
+    assert not cut_short.recovered and cut_short.final_task_return is None
+    assert cut_short.steps_since_push == 4012 - 1007
+
+
 def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
     settings = {"checkpoint": "checkpoints/half_cheetah.safetensors", "checkpoint_sha256": "ab12",
                 "training_steps": 300000, "random_steps": 10000,
