@@ -318,6 +318,31 @@ def test_wait_until_caught_up_lets_a_lockstep_loop_keep_pace_with_the_learner() 
         online.stop()
 
 
+def test_wait_until_idle_waits_for_the_update_still_running() -> None:
+    """Caught up means the last update owed was taken, not done; idle means done, so a count
+    read then includes it."""
+    online = make_online()
+    slow, update = threading.Event(), online.agent.learner.update
+
+    def slow_update(batch):
+        slow.wait(10.0)
+        return update(batch)
+
+    online.agent.learner.update = slow_update
+    online.start()
+    try:
+        online.set_enabled(True)
+        add(online, 16, np.random.default_rng(10))   # learning_starts reached: one update owed
+        assert online.wait_until_caught_up(10.0)      # taken at once, and held by slow_update
+        assert online.stats().online_updates == 0
+        assert not online.wait_until_idle(0.2)        # still running
+        slow.set()
+        assert online.wait_until_idle(10.0) and online.stats().online_updates == 1
+    finally:
+        slow.set()
+        online.stop()
+
+
 def test_wait_until_caught_up_times_out_while_updates_are_owed_and_ends_on_failure() -> None:
     online = make_online()            # thread not started: owed updates are never taken
     rng = np.random.default_rng(8)

@@ -21,7 +21,8 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
 - ``behind()`` / ``wait_until_caught_up``: a loop that wants exactly ``updates_per_step`` (a
   lock-step simulation) waits before its next step until the learner has taken every update
   owed; the last one may still be running, so that update overlaps the loop's next step.
-  Failure, disabling and stopping end the wait too.
+  Failure, disabling and stopping end the wait too. ``wait_until_idle`` also waits for that
+  last one (for whoever counts the updates of a stretch of steps).
 - ``save`` writes the full learning state (networks, optimiser, alpha, replay buffer,
   counters, sigma_max, pi_org) atomically between two updates. It pauses the learner,
   never the control thread: the replay buffer is snapshotted without holding its lock
@@ -175,6 +176,7 @@ class OnlineLearner:
         self._replay_adds = 0       # rows written into the buffer (under _replay_lock)
         self._stored_learning = 0   # transitions stored while learning was possible
         self._online_updates = 0
+        self._updating = False      # an update taken from the credit is running
         self._losses: dict[str, float] = {}
         self._error: str | None = None
         self._pause_requests = 0    # saves waiting for the learner to step aside
@@ -226,6 +228,12 @@ class OnlineLearner:
         after ``timeout_s``."""
         with self._cond:
             return self._cond.wait_for(lambda: self._stop or not self._ready(), timeout_s)
+
+    def wait_until_idle(self, timeout_s: float) -> bool:
+        """Block until no update is owed and none is running (or the thread stops): True, or
+        False after ``timeout_s``. Updates counted after it include the last one taken."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._stop or not (self._ready() or self._updating), timeout_s)
 
     @property
     def enabled(self) -> bool:
@@ -309,6 +317,7 @@ class OnlineLearner:
                 update = self._ready()
                 if update:
                     self._credit -= 1.0
+                    self._updating = True
                     if not self._ready():
                         self._cond.notify_all()   # a loop waiting in wait_until_caught_up goes on
             try:
@@ -320,6 +329,10 @@ class OnlineLearner:
                     self.update_once()
             except Exception as error:  # noqa: BLE001 - any failure stops learning, not control
                 self._fail(error)
+            if update:
+                with self._cond:
+                    self._updating = False
+                    self._cond.notify_all()   # a wait_until_idle goes on
 
     def update_once(self) -> dict[str, float]:
         """One update (the thread's body; callable directly in tests)."""

@@ -410,7 +410,10 @@ class _InProcessLoop:
             steps += 1
         # Not the loop's 1 s hold limit: on a starved machine the round's last updates came
         # after it and, done during the ROS round, counted in neither (seen: 0.949 per step).
-        self.online.wait_until_caught_up(ROUND_CATCH_UP_S)
+        # Idle, not only caught up: the last update taken is still running then, and finished
+        # by the next round's start it counted in neither (one per round: 0.966-0.983 per step
+        # against the ROS side's 0.987-1.011 in 2-round runs, AMD EPYC).
+        self.online.wait_until_idle(ROUND_CATCH_UP_S)
         after = self.online.stats()
         return {"seconds": time.perf_counter() - started, "cpu_s": time.process_time() - cpu,
                 "steps": steps, "updates": after.online_updates - before.online_updates,
