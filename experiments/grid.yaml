@@ -37,7 +37,10 @@ runs:
   # hopper: the grid from its 1M policy
   # finished (docs/results/retrain_hopper_sero_seed0.csv):
   #   {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
-  - {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
+  # seed 1 was at 86-88 % of the Normal return from 170k to 195k and still rising when its 200k
+  # ended (session 23): it goes on to 300k (the study retrains 1M; the report judges the grid's
+  # findings within 200k either way)
+  - {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors, steps: 300000}
   - {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
   # hopper: the rest of its grid
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
