@@ -304,9 +304,13 @@ def progress_line(run: Run) -> str:
     except ValueError:
         rate = math.nan
     left = run.steps - int(row["step"])
-    if rate > 0 and left > 0:   # the rate of the process that wrote the row (NaN fails the test)
-        line += f", {rate:.1f} steps/s ({_duration(left / rate)} to go at that rate)"
-    return line
+    if not (rate > 0 and left > 0):   # the rate of the process that wrote the row (NaN fails the test)
+        return line
+    if row.get("updates") == "0":
+        # Random actions without updates run several times faster than learning: no estimate.
+        return line + f", {rate:.1f} steps/s (random actions, no updates yet)"
+    return line + f", {rate:.1f} steps/s ({_duration(left / rate)} to go at that rate)"
+
 
 
 def _duration(seconds: float) -> str:

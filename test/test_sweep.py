@@ -157,15 +157,19 @@ def test_a_run_yields_by_its_nice_level_and_its_session_group() -> None:
         assert group.endswith("nice 7"), group
 
 
-@pytest.mark.parametrize("rate, step, expected", [
-    ("25.0", 100_000, ", 25.0 steps/s (10.0 h to go at that rate)"),
-    ("25.0", 990_000, ", 25.0 steps/s (7 min to go at that rate)"),
-    ("nan", 100_000, ""),   # no rate yet: nothing made up
-    ("25.0", 1_000_000, ""),   # done
+@pytest.mark.parametrize("rate, step, updates, expected", [
+    ("25.0", 100_000, "90000", ", 25.0 steps/s (10.0 h to go at that rate)"),
+    ("25.0", 990_000, "980000", ", 25.0 steps/s (7 min to go at that rate)"),
+    ("nan", 100_000, "90000", ""),   # no rate yet: nothing made up
+    ("25.0", 1_000_000, "990000", ""),   # done
+    # the random phase runs many times faster than learning: its rate says nothing of the rest
+    ("248.8", 10_000, "0", ", 248.8 steps/s (random actions, no updates yet)"),
 ])
-def test_a_progress_line_says_how_long_a_run_has_to_go(tmp_path: Path, rate: str, step: int, expected: str) -> None:
+def test_a_progress_line_says_how_long_a_run_has_to_go(tmp_path: Path, rate: str, step: int, updates: str,
+                                                       expected: str) -> None:
     from sero_ros.sweep import Run, progress_line
 
-    (tmp_path / "progress.csv").write_text(f"step,eval_return_mean,steps_per_s,wall_s\n{step},12.5,{rate},60.0\n")
+    (tmp_path / "progress.csv").write_text(f"step,eval_return_mean,updates,steps_per_s,wall_s\n"
+                                           f"{step},12.5,{updates},{rate},60.0\n")
     assert progress_line(Run("r", [], tmp_path, steps=1_000_000, line=1)) == (
         f"step {step} of 1000000, last evaluation 12.5" + expected)
