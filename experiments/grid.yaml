@@ -41,6 +41,9 @@ runs:
   # ended (session 23): it goes on to 300k (the study retrains 1M; the report judges the grid's
   # findings within 200k either way)
   - {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors, steps: 300000}
+  # Ant's first retraining run before Hopper's last SeRO seed (session 23): Ant had none, and
+  # with two Hopper seeds short of 90 % at 200k the third cannot change Hopper's verdict
+  - {task: ant, method: sero, seed: 0, checkpoint: checkpoints/ant.safetensors}
   - {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
   # hopper: the rest of its grid
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
@@ -61,7 +64,6 @@ runs:
   - {task: walker2d, method: sero-oc, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sac-env, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   # ant: the grid from its 1M policy
-  - {task: ant, method: sero, seed: 0, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sero, seed: 1, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sero, seed: 2, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sac-zero, seed: 0, checkpoint: checkpoints/ant.safetensors}
