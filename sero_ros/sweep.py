@@ -312,6 +312,5 @@ def progress_line(run: Run) -> str:
     return line + f", {rate:.1f} steps/s ({_duration(left / rate)} to go at that rate)"
 
 
-
 def _duration(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h" if seconds >= 5400 else f"{max(1, round(seconds / 60))} min"
