@@ -44,6 +44,9 @@ runs:
   # Ant's first retraining run before Hopper's last SeRO seed (session 23): Ant had none, and
   # with two Hopper seeds short of 90 % at 200k the third cannot change Hopper's verdict
   - {task: ant, method: sero, seed: 0, checkpoint: checkpoints/ant.safetensors}
+  # Walker2d's second SeRO seed next (session 24): seed 0 never got up in 200k, and a second
+  # seed tells whether that trap is the robot's or the seed's
+  - {task: walker2d, method: sero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
   - {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
   # hopper: the rest of its grid
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
@@ -56,7 +59,6 @@ runs:
   - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors, out: runs/check/hopper-sero-kept-seed0,
      options: {save_every: 10000, keep_learner_state: true}}
   # walker2d: the grid from its 1M policy
-  - {task: walker2d, method: sero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sero, seed: 2, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sac-zero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sac-zero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
