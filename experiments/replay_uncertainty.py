@@ -2,9 +2,11 @@
 
 Each stored transition carries d^u(s) and whether s was in-distribution (the task's
 predicate), so the resume file of a finished run holds the whole retraining phase. Per
-window of retraining steps: the share of in-distribution states, and among the OOD states
-the share with d^u below 1 and below 0.5 (where the auxiliary reward -lambda d^u(s') can
-tell states apart at all: at 1 it is a constant).
+window of retraining steps: the share of in-distribution states and the mean task reward
+r^e they paid, and among the OOD states the share with d^u below 1 and below 0.5 (where the
+auxiliary reward -lambda d^u(s') can tell states apart at all: at 1 it is a constant) and
+their median d^u. Where r^e in distribution is no better than -lambda d^u out of it,
+getting up pays nothing until the robot also does its task.
 
     .venv/bin/python experiments/replay_uncertainty.py runs/half_cheetah-sero-seed0 ... \
         > docs/results/replay_uncertainty.json
@@ -27,6 +29,7 @@ def spread(run: Path) -> dict:
     header, tensors = load_checkpoint(run / RESUME_FILE)
     distances = tensors["replay.uncertainty"].numpy()
     inside = tensors["replay.in_distribution"].numpy() > 0.5
+    task_reward = tensors["replay.task_reward"].numpy()
     if len(distances) < header.extra.get("run_step", 0):
         raise SystemExit(f"{run}: the replay buffer no longer holds every step of the run")
     windows = []
@@ -37,7 +40,11 @@ def spread(run: Path) -> dict:
             "steps": f"{start}-{end}", "in_distribution": float(inside[window].mean()), "ood_states": len(ood),
             "ood_below_1": float(np.mean(ood < 1.0)) if len(ood) else None,
             "ood_below_0.5": float(np.mean(ood < 0.5)) if len(ood) else None,
+            "ood_median": float(np.median(ood)) if len(ood) else None,
+            "in_distribution_states": int(inside[window].sum()),
             "in_distribution_median": float(np.median(distances[window][inside[window]]))
+            if inside[window].any() else None,
+            "in_distribution_task_reward": float(task_reward[window][inside[window]].mean())
             if inside[window].any() else None})
     return {"run": str(run), "task": header.task, "method": header.method, "transitions": len(distances),
             "windows": windows}
