@@ -43,7 +43,9 @@ runs:
   - {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors, steps: 300000}
   # Ant's first retraining run before Hopper's last SeRO seed (session 23): Ant had none, and
   # with two Hopper seeds short of 90 % at 200k the third cannot change Hopper's verdict
-  - {task: ant, method: sero, seed: 0, checkpoint: checkpoints/ant.safetensors}
+  # seed 0 was not back at 200k (session 24), but from 175k on it reached distribution in some
+  # episodes and Q at the OOD spawn rose from -45 to 0: it goes on to 400k first
+  - {task: ant, method: sero, seed: 0, checkpoint: checkpoints/ant.safetensors, steps: 400000}
   # Walker2d's second SeRO seed next (session 24): seed 0 never got up in 200k, and a second
   # seed tells whether that trap is the robot's or the seed's
   - {task: walker2d, method: sero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
