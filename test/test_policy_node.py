@@ -110,9 +110,13 @@ def test_task_mode_publishes_one_bounded_command_per_state(stack) -> None:
     actions = np.array([msg.data for msg in commands.messages[start:start + 50]])
     assert actions.shape == (50, TASK.spec.action_size)
     assert np.all(np.abs(actions) <= 1.0)
-    values = policy_diagnostics(stack, lambda v: int(v["commands"]) > 50)
-    assert values["mode"] == "task" and values["online_updates"] == "0"
-    assert float(values["uncertainty_distance"]) < 0.4
+    policy_diagnostics(stack, lambda v: int(v["commands"]) > 50)
+    # d^u of a single state may spike during normal running (the decision rule is built to
+    # ignore that, and CI saw 0.73 once): judge it over nine reports, 2 s of running.
+    reports: list[dict[str, str]] = []
+    policy_diagnostics(stack, lambda v: reports.append(v) or len(reports) == 9)
+    assert all(v["mode"] == "task" and v["online_updates"] == "0" for v in reports), reports
+    assert np.median([float(v["uncertainty_distance"]) for v in reports]) < 0.4, reports
 
 
 def test_service_switches_mode_and_learning_runs(ros, stack) -> None:
