@@ -257,16 +257,22 @@ def _run_options(args, method: str):
                       progress=not args.no_progress, bf16_matmuls=args.bf16)
 
 
+def _set_torch_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command in ("train", "retrain") and args.batch_size > args.replay:
         parser.error(f"--batch-size {args.batch_size} is larger than --replay {args.replay}: "
                      "the buffer would never hold a batch, so no update would happen")
-    import torch
-
-    if getattr(args, "threads", None):
-        torch.set_num_threads(args.threads)
+    # bench ros and soak hand --threads to the nodes they start; the other commands that take it
+    # compute here. torch takes seconds to import, so what does not compute never loads it.
+    if getattr(args, "threads", None) and getattr(args, "bench", None) not in ("ros", "soak"):
+        _set_torch_threads(args.threads)
     from sero_ros.core.checkpoint import CheckpointError
 
     try:
@@ -305,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "calibrate":
             from sero_ros.tools.calibrate import CalibrationError, calibrate as run_calibration
 
-            torch.set_num_threads(1)
+            _set_torch_threads(1)
             say = (lambda text: print(text, file=sys.stderr)) if args.json else print
             try:
                 result = run_calibration(args.checkpoint or shipped_checkpoint(args.task), args.task, args.hours,
@@ -364,6 +370,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.resume and not (args.until_recovered and args.out):
                 parser.error("--resume continues an --until-recovered run: give --until-recovered and its --out")
             checkpoint = shipped_checkpoint(args.task, retrained=True) if args.recovered else args.checkpoint
+            if args.recovered and not checkpoint.exists():
+                shipped = [task for task in TASK_NAMES if shipped_checkpoint(task, retrained=True).exists()]
+                parser.error(f"--recovered: no retrained policy is shipped for {args.task} (its retraining has "
+                             f"not recovered yet: docs/RESULTS.md); shipped for: {', '.join(shipped) or 'none'}")
             try:
                 return run_demo(DemoOptions(task=args.task, checkpoint=checkpoint, duration_s=args.duration,
                                             push_after_s=None if args.no_push else args.push_after,

@@ -82,3 +82,27 @@ def test_demo_with_a_bad_ros_domain_id_exits_2_before_it_writes_anything(tmp_pat
     assert result.stderr.strip() == ("sero: error: ROS_DOMAIN_ID='abc' is not a ROS domain id (an integer "
                                      "from 0 to 232); set another or unset it")
     assert not out.exists()
+
+
+def test_demo_recovered_without_a_shipped_retrained_policy_names_the_ones_there(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    monkeypatch.setattr(cli, "shipped_checkpoint",
+                        lambda task, retrained=False: tmp_path / f"{task}{'_retrained' * retrained}.safetensors")
+    (tmp_path / "hopper_retrained.safetensors").write_bytes(b"")
+    with pytest.raises(SystemExit) as caught:
+        cli.main(["demo", "--recovered", "--task", "ant"])
+    assert caught.value.code == 2
+    error = capsys.readouterr().err
+    assert "no retrained policy is shipped for ant" in error and "shipped for: hopper" in error, error
+
+
+def test_the_demo_command_runs_without_loading_torch(tmp_path: Path) -> None:
+    """The demo's own process starts the nodes and watches them: torch (seconds to import)
+    is for the nodes. Stopped at its first check (a bad ROS_DOMAIN_ID), after the dispatch."""
+    code = ("import sys\nfrom sero_ros import cli\n"
+            f"assert cli.main(['demo', '--out', {str(tmp_path / 'demo')!r}]) == 2\n"
+            "loaded = [name for name in sys.modules if name == 'torch' or name.startswith('torch.')]\n"
+            "assert not loaded, loaded[:5]")
+    result = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, ROS_DOMAIN_ID="abc"),
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stdout + result.stderr

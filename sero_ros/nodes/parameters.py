@@ -196,8 +196,8 @@ LEARNER_NODE = (
                                     "checkpoints/<task>.safetensors); the policy nodes' own"),
     ParameterSpec("robots", (),
                   "Namespaces of the policy nodes to learn from, all of this task, into one replay buffer; each "
-                  "gets the weights (relative names resolve in this node's namespace); []: the policy node of "
-                  "this node's own namespace"),
+                  "gets the weights; names resolve in this node's namespace (a leading '/' is dropped); []: the "
+                  "policy node of this node's own namespace"),
     *(_POLICY[name] for name in ("own_criterion_epsilon", "aux_coef", "upc_coef", "criterion", "divergence",
                                  "bf16_matmuls", "batch_size", "keep_learner_state")),
     ParameterSpec("random_steps", 0,
@@ -214,8 +214,9 @@ LEARNER_NODE = (
     ParameterSpec("resume", False, "Start from save_path (learner state and replay buffer) when it exists"),
     _POLICY["seed"],
     ParameterSpec("progress_period_s", 0.5,
-                  "Wall-clock seconds between two progress messages to each policy node when no transition "
-                  "comes (they tell a silent learner from an idle one)", value_range=(0.01, 60.0)),
+                  "Wall-clock seconds between two progress messages to each policy node, whether transitions "
+                  "come or not (they tell a silent learner from an idle one); with sync_updates also one "
+                  "after each transition", value_range=(0.01, 60.0)),
     DIAGNOSTICS_PERIOD,
     ParameterSpec("learner_nice", 0, "Nice levels of the learner thread below this node's callbacks (Linux)",
                   value_range=(0, 19)),
