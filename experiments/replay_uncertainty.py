@@ -22,7 +22,8 @@ import numpy as np
 from sero_ros.core.checkpoint import load_checkpoint
 from sero_ros.offline import RESUME_FILE
 
-WINDOWS = ((0, 20_000), (20_000, 50_000), (50_000, 100_000), (100_000, 200_000))
+WINDOWS = ((0, 20_000), (20_000, 50_000), (50_000, 100_000), (100_000, 200_000), (200_000, 300_000),
+           (300_000, 400_000), (400_000, 600_000), (600_000, 1_000_000))   # those a run reached
 
 
 def spread(run: Path) -> dict:
@@ -33,7 +34,7 @@ def spread(run: Path) -> dict:
     if len(distances) < header.extra.get("run_step", 0):
         raise SystemExit(f"{run}: the replay buffer no longer holds every step of the run")
     windows = []
-    for start, end in WINDOWS:
+    for start, end in (window for window in WINDOWS if window[0] < len(distances)):
         window = slice(start, min(end, len(distances)))
         ood = distances[window][~inside[window]]
         windows.append({
