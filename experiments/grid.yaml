@@ -50,6 +50,11 @@ runs:
   # seed tells whether that trap is the robot's or the seed's
   - {task: walker2d, method: sero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
   - {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
+  # HalfCheetah's first runs from its 1M policy next (session 25): once that policy is shipped its
+  # runs from the 300k one leave the findings table, and HalfCheetah is where the study's
+  # sharpest finding lies (SAC-zero fails there, SeRO does not)
+  - {task: half_cheetah, method: sero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
+  - {task: half_cheetah, method: sac-zero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   # hopper: the rest of its grid
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sac-zero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
@@ -76,10 +81,8 @@ runs:
   - {task: ant, method: sero-oc, seed: 0, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sac-env, seed: 0, checkpoint: checkpoints/ant.safetensors}
   # half_cheetah: the grid from its 1M policy
-  - {task: half_cheetah, method: sero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sero, seed: 1, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sero, seed: 2, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
-  - {task: half_cheetah, method: sac-zero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sac-zero, seed: 1, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sac-zero, seed: 2, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
   - {task: half_cheetah, method: sero-oc, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
