@@ -933,7 +933,8 @@ def _figure_block(phase: str, entries, results: Results, media_link: str, learne
         for learner_task, learner_png, learner_data in learner:
             if learner_task == task:
                 parts.append(f"![{_title(task)} learner]({media_link}/{learner_png})\n\n{_title(task)}: what the "
-                             "learner logged at each evaluation (alpha, critic loss, Q of the OOD spawn state, "
+                             "learner logged at each evaluation (alpha, the critic loss of the last minibatch before it "
+                             "(summed over the two critics), Q of the OOD spawn state, "
                              "share of the OOD states retraining visited since the evaluation before with "
                              "d^u < 1 and their median d^u before the clamp at 1); line: mean over the seeds "
                              "with a value at that step, band: min–max. Plotted numbers: "
