@@ -137,9 +137,23 @@ def test_retrained_policy_beside_the_trained_one_not_in_table1(docs: Path) -> No
     results = report.load_results(docs / "results")
     assert set(results.evals) == set(results.retrained_evals) == {"half_cheetah"}
     table = report.retrained_table(results)
-    assert "| HalfCheetah | trained | 1000 ± 20 | 0.0 ± 0.0 | -500.0 ± 2.5 |" in table
-    assert "| HalfCheetah | retrained (SeRO) | 990 ± 10 | 900 ± 50 | 880 ± 55 |" in table
+    assert "| HalfCheetah | trained | 300k | 1000 ± 20 | 0.0 ± 0.0 | -500.0 ± 2.5 |" in table
+    assert "| HalfCheetah | retrained (SeRO) | 300k | 990 ± 10 | 900 ± 50 | 880 ± 55 |" in table
     assert "retrained" not in report.table1(results)
+
+
+def test_a_retrained_policy_is_shown_beside_the_policy_it_started_from(docs: Path) -> None:
+    # A 1M policy shipped since: the 300k one's eval moved to results/half_cheetah_300k/.
+    write_eval(docs / "results" / "eval_half_cheetah_retrained.json", normal=(990.0, 10.0), ood=(900.0, 50.0),
+               raw=(880.0, 55.0), method="sero", steps=300000)
+    write_eval(docs / "results" / "eval_half_cheetah.json", normal=(3000.0, 30.0), steps=1000000)
+    table = report.retrained_table(report.load_results(docs / "results"))
+    assert "| HalfCheetah | trained |" not in table           # not the 1M policy: it did not start from it
+    (docs / "results" / "half_cheetah_300k").mkdir()
+    write_eval(docs / "results" / "half_cheetah_300k" / "eval_half_cheetah.json")
+    table = report.retrained_table(report.load_results(docs / "results"))
+    assert "| HalfCheetah | trained | 300k | 1000 ± 20 | 0.0 ± 0.0 | -500.0 ± 2.5 |" in table
+    assert "3000" not in table
 
 
 def test_number_formats() -> None:

@@ -717,19 +717,32 @@ def online_recovery_table(results: Results) -> str:
                   rows)
 
 
+def _retrained_from(results: Results, task: str, retrained: EvalResult) -> EvalResult | None:
+    """The eval of the trained policy ``retrained`` started from: the shipped one's when its
+    training steps match, else the one a successor moved to ``<task>_<steps>/`` (as
+    experiments/ship_policy.sh does), else None."""
+    shipped = results.evals.get(task)
+    if shipped is None or retrained.training_steps is None or shipped.training_steps == retrained.training_steps:
+        return shipped
+    moved = results.directory / f"{task}_{kilo(retrained.training_steps)}" / f"eval_{task}.json"
+    return read_eval(moved) if moved.is_file() else None
+
+
 def retrained_table(results: Results) -> str:
-    """The shipped retrained policies on Normal and OOD, beside the trained ones."""
+    """The shipped retrained policies on Normal and OOD, beside the trained ones they started from."""
     rows = []
     for task in _task_order(results.retrained_evals):
-        retrained, trained = results.retrained_evals[task], results.evals.get(task)
+        retrained = results.retrained_evals[task]
+        trained = _retrained_from(results, task, retrained)
         for label, result in (("trained", trained), (f"retrained ({METHOD_TITLES.get(retrained.method, retrained.method)})",
                                                      retrained)):
             if result is not None:
-                rows.append([_title(task), label, mean_std(result.normal), mean_std(result.ood),
+                steps = kilo(result.training_steps) if result.training_steps is not None else "?"
+                rows.append([_title(task), label, steps, mean_std(result.normal), mean_std(result.ood),
                              mean_std(result.ood_raw)])
     if not rows:
         return "No retrained policy evaluated yet."
-    return _table(["robot", "policy", "Normal", "OOD", "OOD, raw r^e"], rows)
+    return _table(["robot", "policy", "training steps", "Normal", "OOD", "OOD, raw r^e"], rows)
 
 
 def findings_table(results: Results) -> str:
