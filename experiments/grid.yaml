@@ -1,8 +1,7 @@
 # The retraining grid (issue: the study's four findings on all four robots). Each robot's grid
-# starts from its 1M-step policy: the shipped checkpoints/<robot>.safetensors where it has landed
-# (Hopper, Walker2d, Ant: trained by experiments/protocol.yaml, shipped with
-# `bash experiments/ship_policy.sh <task>`), else its training run's final.safetensors, which the
-# sweep waits for (HalfCheetah; ship it the same way when it finishes).
+# starts from its 1M-step policy, the shipped checkpoints/<robot>.safetensors (trained by the
+# entries below or experiments/protocol.yaml, shipped with `bash experiments/ship_policy.sh <task>`;
+# HalfCheetah's in session 25).
 #   nohup .venv/bin/sero sweep experiments/grid.yaml --max-parallel 2 --nice 19 >> runs/sweep-grid.log 2>&1 &
 # Per robot: SeRO seeds 0-2 and SAC-zero seeds 0-2, SeRO+OC and SAC-env seed 0, 200k steps
 # each; on Hopper also SeRO with the trained learner kept (--keep-learner-state: the start
@@ -53,8 +52,8 @@ runs:
   # HalfCheetah's first runs from its 1M policy next (session 25): once that policy is shipped its
   # runs from the 300k one leave the findings table, and HalfCheetah is where the study's
   # sharpest finding lies (SAC-zero fails there, SeRO does not)
-  - {task: half_cheetah, method: sero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
-  - {task: half_cheetah, method: sac-zero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
+  - {task: half_cheetah, method: sero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
+  - {task: half_cheetah, method: sac-zero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
   # hopper: the rest of its grid
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sac-zero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
@@ -81,12 +80,12 @@ runs:
   - {task: ant, method: sero-oc, seed: 0, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sac-env, seed: 0, checkpoint: checkpoints/ant.safetensors}
   # half_cheetah: the grid from its 1M policy
-  - {task: half_cheetah, method: sero, seed: 1, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
-  - {task: half_cheetah, method: sero, seed: 2, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
-  - {task: half_cheetah, method: sac-zero, seed: 1, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
-  - {task: half_cheetah, method: sac-zero, seed: 2, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
-  - {task: half_cheetah, method: sero-oc, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
-  - {task: half_cheetah, method: sac-env, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
+  - {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors}
+  - {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors}
+  - {task: half_cheetah, method: sac-zero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors}
+  - {task: half_cheetah, method: sac-zero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors}
+  - {task: half_cheetah, method: sero-oc, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
+  - {task: half_cheetah, method: sac-env, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
   # last (since session 21, which lost its 205k steps with runs/; those are committed as
   # docs/results/online/half_cheetah-sero-oc-seed0-offline.csv): the other offline run beside
   # the online HalfCheetah recoveries

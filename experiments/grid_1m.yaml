@@ -11,4 +11,4 @@ runs:
   - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: walker2d, method: sero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   - {task: ant, method: sero, seed: 0, checkpoint: checkpoints/ant.safetensors}
-  - {task: half_cheetah, method: sero, seed: 0, checkpoint: runs/half_cheetah-sac-seed0/final.safetensors}
+  - {task: half_cheetah, method: sero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}

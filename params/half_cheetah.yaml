@@ -6,8 +6,8 @@
 policy_node:
   ros__parameters:
     task: half_cheetah
-    uncertainty_threshold: 0.7      # decision rule (sero calibrate, docs/results/calibrate_half_cheetah.json): smoothed d^u above it ...
-    ood_confirm_states: 6           # ... for this many states in a row -> retraining
+    uncertainty_threshold: 0.6      # decision rule (sero calibrate, docs/results/calibrate_half_cheetah.json): smoothed d^u above it ...
+    ood_confirm_states: 3           # ... for this many states in a row -> retraining
     ood_smoothing_states: 1         # d^u averaged over this many states
     hysteresis: 0.05                # the flag falls below threshold - hysteresis
     own_criterion_epsilon: 0.4      # the study's epsilon: in-distribution while d^u < it (criterion: own)
@@ -36,8 +36,8 @@ policy_node:
 ood_monitor_node:
   ros__parameters:
     task: half_cheetah
-    uncertainty_threshold: 0.7      # the decision rule: the same values as policy_node's
-    ood_confirm_states: 6
+    uncertainty_threshold: 0.6      # the decision rule: the same values as policy_node's
+    ood_confirm_states: 3
     ood_smoothing_states: 1
     hysteresis: 0.05
     mc_samples: 30
