@@ -59,19 +59,14 @@ def test_a_bad_run_is_refused_with_its_line_and_reason(tmp_path: Path, run: str,
 
 
 def test_the_committed_specs_load_on_a_fresh_clone(tmp_path: Path, monkeypatch) -> None:
-    """experiments/*.yaml start from the shipped checkpoints or from runs of their own; the 1M
-    continuation (grid_1m.yaml) loads once the grid's training runs have their final files."""
+    """experiments/*.yaml start from the shipped checkpoints (all four 1M-step policies since
+    session 25) or from nothing (training entries), so they load with no runs/ at all."""
     repo = Path(__file__).resolve().parents[1]
     monkeypatch.chdir(tmp_path)
     (tmp_path / "checkpoints").symlink_to(repo / "checkpoints")
     grid = load_spec(repo / "experiments" / "grid.yaml")
     assert load_spec(repo / "experiments" / "protocol.yaml")
-    with pytest.raises(SpecError, match="grid_1m.yaml:.*half_cheetah-sac-seed0/final.safetensors does not exist"):
-        load_spec(repo / "experiments" / "grid_1m.yaml")
-    for run in grid:
-        if run.argv[0] == "train":
-            (run.out).mkdir(parents=True)
-            (run.out / FINAL_FILE).write_bytes(b"")
+    assert not (tmp_path / "runs").exists()
     continued = {run.name for run in load_spec(repo / "experiments" / "grid_1m.yaml")}
     assert continued == {f"runs/{task}-sero-seed0" for task in ("hopper", "walker2d", "ant", "half_cheetah")}
     # Where the grid still lists a SeRO seed-0 run (the others finished on a machine that lost
