@@ -64,8 +64,28 @@ def chance(task: str, episodes: int, seed: int) -> dict:
             "in_distribution_states": in_distribution_states}
 
 
-def rollout(env, task: str, seed: int, knots: np.ndarray, every: int) -> tuple[float, int | None]:
-    """Best (lowest) shortfall along the open-loop sequence, and the first step inside."""
+def cross_entropy(evaluate, shape: tuple[int, int], low: np.ndarray, high: np.ndarray, population: int,
+                  elites: int, iterations: int, rng: np.random.Generator) -> tuple[np.ndarray, tuple, list]:
+    """The cross-entropy method over open-loop knot sequences of ``shape`` (knots, actions):
+    minimises ``evaluate(knots)``, any sortable key. Returns the best sequence, its key and
+    the best key of each round."""
+    mean, std = np.zeros(shape), np.ones(shape) * (high - low) / 2
+    best_knots, best_key, history = None, None, []
+    for _ in range(iterations):
+        samples = np.clip(mean + std * rng.standard_normal((population, *shape)), low, high)
+        keys = [evaluate(knots) for knots in samples]
+        order = sorted(range(population), key=lambda i: keys[i])
+        if best_key is None or keys[order[0]] < best_key:
+            best_knots, best_key = samples[order[0]], keys[order[0]]
+        chosen = samples[order[:elites]]
+        mean, std = chosen.mean(axis=0), chosen.std(axis=0) + 0.05
+        history.append(keys[order[0]])
+    return best_knots, best_key, history
+
+
+def rollout(env, task: str, seed: int, knots: np.ndarray, every: int) -> tuple[float, float]:
+    """Best (lowest) shortfall along the open-loop sequence, and the first step inside
+    (infinite if none): the search's key."""
     env.reset(seed=seed)
     best = math.inf
     for step in range(knots.shape[0] * every):
@@ -74,32 +94,22 @@ def rollout(env, task: str, seed: int, knots: np.ndarray, every: int) -> tuple[f
         best = min(best, gap)
         if gap == 0.0 and env.task.is_in_distribution(env.sim.qpos, env.sim.qvel):
             return 0.0, step + 1
-    return best, None
+    return best, math.inf
 
 
-def search(task: str, horizon: int, every: int, population: int, elites: int, iterations: int, seed: int) -> dict:
+def search(task: str, horizon: int, every: int, population: int, elites: int, iterations: int,
+           seed: int) -> tuple[dict, np.ndarray]:
+    """The search's summary, and its best sequence (the knots)."""
     env = make_env(task, "ood")
     low, high = env.action_space.low, env.action_space.high
-    rng = np.random.default_rng(seed)
-    shape = (horizon // every, low.size)
-    mean, std = np.zeros(shape), np.ones(shape) * (high - low) / 2
-    best_gap, best_first, history = math.inf, None, []
-    for _ in range(iterations):
-        samples = np.clip(mean + std * rng.standard_normal((population, *shape)), low, high)
-        scored = []
-        for knots in samples:
-            gap, first = rollout(env, task, seed, knots, every)
-            scored.append((gap, first if first is not None else math.inf))
-            if first is not None and (best_first is None or first < best_first):
-                best_first = first
-            best_gap = min(best_gap, gap)
-        order = sorted(range(population), key=lambda i: scored[i])
-        chosen = samples[order[:elites]]
-        mean, std = chosen.mean(axis=0), chosen.std(axis=0) + 0.05
-        history.append(round(scored[order[0]][0], 4))
-    return {"horizon_steps": horizon, "knot_every": every, "population": population, "iterations": iterations,
-            "reached_in_distribution": best_first is not None, "first_in_distribution_step": best_first,
-            "best_shortfall": round(best_gap, 4), "best_shortfall_per_iteration": history}
+    knots, (best_gap, first), history = cross_entropy(
+        lambda knots: rollout(env, task, seed, knots, every), (horizon // every, low.size), low, high,
+        population, elites, iterations, np.random.default_rng(seed))
+    reached = math.isfinite(first)
+    return ({"horizon_steps": horizon, "knot_every": every, "population": population, "iterations": iterations,
+             "reached_in_distribution": reached, "first_in_distribution_step": first if reached else None,
+             "best_shortfall": round(best_gap, 4),
+             "best_shortfall_per_iteration": [round(key[0], 4) for key in history]}, knots)
 
 
 def main() -> None:
@@ -117,8 +127,8 @@ def main() -> None:
     for task in args.tasks:
         started = time.monotonic()
         by_chance = chance(task, args.episodes, args.seed)
-        searched = search(task, args.horizon, args.every, args.population, max(4, args.population // 8),
-                          args.iterations, args.seed)
+        searched, _ = search(task, args.horizon, args.every, args.population, max(4, args.population // 8),
+                             args.iterations, args.seed)
         results["tasks"][task] = {"chance": by_chance, "search": searched}
         print(f"{task}: chance {by_chance['episodes_reaching_in_distribution']} of {args.episodes} episodes in "
               f"distribution (median first step {by_chance['first_in_distribution_step_median']}); search: "

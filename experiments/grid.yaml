@@ -52,7 +52,9 @@ runs:
   # HalfCheetah's first runs from its 1M policy next (session 25): once that policy is shipped its
   # runs from the 300k one leave the findings table, and HalfCheetah is where the study's
   # sharpest finding lies (SAC-zero fails there, SeRO does not)
-  - {task: half_cheetah, method: sero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
+  # seed 0 was at 50 % of the Normal return at 135k and rising by about 1000 every 20k (session 26):
+  # it goes on to 400k, as Ant's seed 0 did
+  - {task: half_cheetah, method: sero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
   - {task: half_cheetah, method: sac-zero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
   # hopper: the rest of its grid
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
