@@ -56,6 +56,10 @@ runs:
   # it goes on to 400k, as Ant's seed 0 did
   - {task: half_cheetah, method: sero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
   - {task: half_cheetah, method: sac-zero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
+  # Walker2d's SAC-zero seed 0 next (session 26): its reward is 0 out of distribution, so nothing
+  # pulls it into the low-d^u lying pose in which both SeRO seeds stayed (sero_reward_probe.py):
+  # does it get up where SeRO did not?
+  - {task: walker2d, method: sac-zero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   # hopper: the rest of its grid
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sac-zero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
@@ -68,7 +72,6 @@ runs:
      options: {save_every: 10000, keep_learner_state: true}}
   # walker2d: the grid from its 1M policy
   - {task: walker2d, method: sero, seed: 2, checkpoint: checkpoints/walker2d.safetensors}
-  - {task: walker2d, method: sac-zero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sac-zero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sac-zero, seed: 2, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sero-oc, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
