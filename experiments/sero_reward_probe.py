@@ -9,10 +9,15 @@ discounted return of that reward (gamma 0.99, the critic's) over one episode's f
 - still: zero actions, lying where it spawned;
 - get_up: the open-loop sequence that experiments/get_up_probe.py's search finds (scored by
   how close the robot comes to the predicate, blind to d^u): a way up that the model allows;
+- get_up_then_trained: that climb, with the shipped trained policy acting from the first
+  in-distribution state on: what getting up is worth to a policy that stays up;
 - sero_search: the same search scored by this return itself, i.e. what the reward,
-  optimised over whole open-loop plans, leads to;
+  optimised over whole open-loop plans, leads to; sero_search_then_trained: the same with
+  the trained policy taking over once up (the best climb for a policy that can stay up);
 - policy: with ``--policy TASK=CHECKPOINT``, that policy's deterministic rollout (a retraining
-  run's final policy, e.g. one that learned to lie).
+  run's final policy, e.g. one that learned to lie); policy_continued: its next ``--horizon``
+  steps; sero_search_from_policy: the best open-loop plan the search finds for those steps
+  instead, from where the policy has brought the robot (both counted from there).
 
 Lying forever at a distance d is worth -lambda d / (1 - gamma); a climb of k steps at d^u 1
 that ends in a fall is worth about -lambda (1 - gamma^k) / (1 - gamma): the climb pays only if
@@ -122,17 +127,30 @@ def open_loop(knots: np.ndarray, every: int):
     return lambda step, obs: knots[min(step // every, len(knots) - 1)]
 
 
-def policy_then(agent: Agent, steps: int, then=None):
-    """Act with the policy (deterministic) for ``steps`` steps, then with ``then`` (if given)."""
+def deterministic(agent: Agent):
+    return lambda step, obs: agent.act(obs, deterministic=True)
+
+
+def switch(first, steps: int, then):
+    """Act with ``first`` for ``steps`` steps, then with ``then`` (its steps counted from 0)."""
+    return lambda step, obs: first(step, obs) if step < steps else then(step - steps, obs)
+
+
+def hand_over(env, first, then):
+    """Act with ``first`` until the robot is in distribution, then with ``then`` for good
+    (a new one for every rollout: it remembers the hand-over)."""
+    handed = False
+
     def act(step: int, obs: np.ndarray) -> np.ndarray:
-        if then is None or step < steps:
-            return agent.act(obs, deterministic=True)
-        return then(step - steps, obs)
+        nonlocal handed
+        handed = handed or env.task.is_in_distribution(env.sim.qpos, env.sim.qvel)
+        return then(step, obs) if handed else first(step, obs)
     return act
 
 
 def probe(task: str, checkpoint: Path, policy: Path | None, args) -> dict:
     env = make_env(task, "ood")
+    spec = get_task(task).spec
     score = SeroReturn(task, checkpoint, args.seed)
     elites = max(4, args.population // 8)
     shape = (args.horizon // args.every, env.action_space.shape[0])
@@ -141,32 +159,40 @@ def probe(task: str, checkpoint: Path, policy: Path | None, args) -> dict:
     results = {"aux_coef": score.aux_coef, "checkpoint": str(checkpoint),
                "still": score.summary(rollout(env, args.seed, args.horizon, lambda step, obs: zero))}
     _, get_up_knots = search(task, args.horizon, args.every, args.population, elites, args.iterations, args.seed)
-    results["get_up"] = score.summary(rollout(env, args.seed, args.horizon, open_loop(get_up_knots, args.every)))
-    knots, _, history = cross_entropy(
-        lambda knots: -score(rollout(env, args.seed, args.horizon, open_loop(knots, args.every))),
-        shape, low, high, args.population, elites, args.iterations, np.random.default_rng(args.seed))
-    results["sero_search"] = {**score.summary(rollout(env, args.seed, args.horizon, open_loop(knots, args.every))),
-                              "best_return_per_iteration": [round(-key, 3) for key in history]}
+    get_up = open_loop(get_up_knots, args.every)
+    results["get_up"] = score.summary(rollout(env, args.seed, args.horizon, get_up))
+    # The same climb, and the best climb the search finds, with the trained policy taking over
+    # once up: what getting up is worth to a policy that can stay up, a value a learner can
+    # only know once it has been there.
+    trained = deterministic(Agent.load(checkpoint, task, spec.obs_size, spec.action_size, learning=False)[0])
+    results["get_up_then_trained"] = score.summary(
+        rollout(env, args.seed, args.horizon, hand_over(env, get_up, trained)))
+    for name, plan in (("sero_search", lambda knots: open_loop(knots, args.every)),
+                       ("sero_search_then_trained", lambda knots: hand_over(env, open_loop(knots, args.every), trained))):
+        knots, _, history = cross_entropy(
+            lambda knots: -score(rollout(env, args.seed, args.horizon, plan(knots))),
+            shape, low, high, args.population, elites, args.iterations, np.random.default_rng(args.seed))
+        results[name] = {**score.summary(rollout(env, args.seed, args.horizon, plan(knots))),
+                         "best_return_per_iteration": [round(-key, 3) for key in history]}
     if policy is None:
         return results
     # From where the policy has brought the robot after one horizon: go on with it, or the
     # open-loop plan the same search finds best from there (both counted from that step).
-    spec = get_task(task).spec
     agent, _ = Agent.load(policy, task, spec.obs_size, spec.action_size, learning=False)
     after = args.horizon
     results["policy"] = {"checkpoint": str(policy),
-                         **score.summary(rollout(env, args.seed, after, policy_then(agent, after)))}
-    continued = rollout(env, args.seed, 2 * after, policy_then(agent, after))
+                         **score.summary(rollout(env, args.seed, after, deterministic(agent)))}
+    continued = rollout(env, args.seed, 2 * after, deterministic(agent))
     if len(continued["inside"]) <= after:
         return results   # its episode ended within the first horizon: nothing to go on from
     results["policy_continued"] = score.summary(continued, start=after)
     knots, _, history = cross_entropy(
-        lambda knots: -score(rollout(env, args.seed, 2 * after, policy_then(agent, after, open_loop(knots, args.every))),
-                             start=after),
+        lambda knots: -score(rollout(env, args.seed, 2 * after, switch(deterministic(agent), after,
+                                                                       open_loop(knots, args.every))), start=after),
         shape, low, high, args.population, elites, args.iterations, np.random.default_rng(args.seed))
     results["sero_search_from_policy"] = {
-        **score.summary(rollout(env, args.seed, 2 * after, policy_then(agent, after, open_loop(knots, args.every))),
-                        start=after),
+        **score.summary(rollout(env, args.seed, 2 * after, switch(deterministic(agent), after,
+                                                                  open_loop(knots, args.every))), start=after),
         "best_return_per_iteration": [round(-key, 3) for key in history]}
     return results
 
@@ -199,7 +225,8 @@ def main() -> None:
         print(f"{task}: " + "; ".join(
             f"{name} {found[name]['sero_return']} (in distribution at {found[name]['first_in_distribution_step']}, "
             f"OOD d^u median {found[name]['ood_distance_median']})"
-            for name in ("still", "get_up", "sero_search", "policy", "policy_continued", "sero_search_from_policy")
+            for name in ("still", "get_up", "get_up_then_trained", "sero_search", "sero_search_then_trained",
+                         "policy", "policy_continued", "sero_search_from_policy")
             if name in found)
             + f" ({time.monotonic() - started:.0f} s)", flush=True)
     if args.json:
