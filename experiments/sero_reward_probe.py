@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -41,13 +40,13 @@ import torch
 from get_up_probe import cross_entropy, search
 from sero_ros.core.agent import Agent
 from sero_ros.core.learner import training_reward
-from sero_ros.core.methods import method_config
+from sero_ros.core.methods import LearnerConfig, method_config
 from sero_ros.core.replay import Batch
 from sero_ros.tasks import TASK_NAMES, get_task
 from sero_ros.tools.demo import cpu_model
 from sim_bridge.envs import make_env
 
-GAMMA = 0.99   # the study's discount: what the critic's values, Q at the OOD spawn, are in
+GAMMA = LearnerConfig().gamma   # the learner's discount: what its values, Q at the OOD spawn, are in
 
 
 def rollout(env, seed: int, horizon: int, act) -> dict[str, np.ndarray]:
