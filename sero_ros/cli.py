@@ -39,8 +39,8 @@ _dropout = _in_range(float, lambda v: 0 <= v < 1, "in [0, 1)")
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", required=True, choices=TASK_NAMES)
-    parser.add_argument("--seed", type=_seed, default=0)
+    parser.add_argument("--task", required=True, choices=TASK_NAMES, help="the robot")
+    parser.add_argument("--seed", type=_seed, default=0, help="seed of the env, the networks and the run (default 0)")
     parser.add_argument("--threads", type=_positive_int, default=None,
                         help="torch CPU threads (default: torch's choice)")
 
@@ -50,14 +50,17 @@ def _add_run_options(parser: argparse.ArgumentParser, steps: int, random_steps: 
     parser.add_argument("--out", type=Path, default=None,
                         help="run directory (default runs/<task>-<method>-seed<seed>); "
                              "a resume file there is continued")
-    parser.add_argument("--eval-every", type=_positive_int, default=5000)
-    parser.add_argument("--eval-episodes", type=_positive_int, default=5)
+    parser.add_argument("--eval-every", type=_positive_int, default=5000,
+                        help="steps between evaluations, a row of progress.csv each (default 5000)")
+    parser.add_argument("--eval-episodes", type=_positive_int, default=5,
+                        help="deterministic episodes per evaluation (default 5)")
     parser.add_argument("--save-every", type=_positive_int, default=50_000,
                         help="steps between resume files (default 50000)")
     parser.add_argument("--random-steps", type=_non_negative_int, default=random_steps,
                         help=f"uniform random actions before the policy acts (default {random_steps})")
-    parser.add_argument("--replay", type=_positive_int, default=1_000_000, help="replay capacity")
-    parser.add_argument("--batch-size", type=_positive_int, default=256)
+    parser.add_argument("--replay", type=_positive_int, default=1_000_000,
+                        help="replay capacity in transitions (default 1000000)")
+    parser.add_argument("--batch-size", type=_positive_int, default=256, help="minibatch size (default 256)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--bf16", action="store_true",
                         help="the learner's hidden-layer products in bfloat16 (output layers stay float32); "
@@ -71,14 +74,15 @@ def build_parser() -> argparse.ArgumentParser:
     train = commands.add_parser("train", help="training phase: SAC on the Normal task, records sigma_max")
     _add_common(train)
     _add_run_options(train, steps=1_000_000, random_steps=10_000)
-    train.add_argument("--hidden", type=_positive_int, default=256)
-    train.add_argument("--dropout", type=_dropout, default=0.1, help="dropout p, in [0, 1)")
-    train.add_argument("--mc-samples", type=_mc_samples, default=30, help="MC-dropout samples of d^u (>= 2)")
+    train.add_argument("--hidden", type=_positive_int, default=256, help="hidden layer width (default 256)")
+    train.add_argument("--dropout", type=_dropout, default=0.1, help="dropout p, in [0, 1) (default 0.1)")
+    train.add_argument("--mc-samples", type=_mc_samples, default=30, help="MC-dropout samples of d^u (>= 2; default 30)")
 
     retrain = commands.add_parser("retrain", help="retraining phase on the OOD task from a trained checkpoint")
     _add_common(retrain)
     _add_run_options(retrain, steps=200_000, random_steps=10_000)
-    retrain.add_argument("--method", choices=RETRAIN_METHODS, default="sero")
+    retrain.add_argument("--method", choices=RETRAIN_METHODS, default="sero",
+                         help="the study's method or ablation (default sero; docs/METHOD.md)")
     retrain.add_argument("--checkpoint", type=Path, default=None,
                          help="trained policy (default: the shipped checkpoints/<task>.safetensors)")
     retrain.add_argument("--divergence", choices=DIVERGENCES, default="sampled",
@@ -89,13 +93,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser("eval", help="mean and std of the return on Normal and OOD")
     _add_common(evaluate)
-    evaluate.add_argument("--checkpoint", type=Path, default=None)
-    evaluate.add_argument("--episodes", type=_positive_int, default=20)
+    evaluate.add_argument("--checkpoint", type=Path, default=None,
+                          help="policy (default: the shipped checkpoints/<task>.safetensors)")
+    evaluate.add_argument("--episodes", type=_positive_int, default=20,
+                          help="deterministic episodes of each task variant (default 20)")
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
     calibrate = commands.add_parser("calibrate", help="d^u of Normal running and of pushes with the shipped policy; "
                                                       "chooses the OOD decision rule's settings")
-    calibrate.add_argument("--task", required=True, choices=TASK_NAMES)
+    calibrate.add_argument("--task", required=True, choices=TASK_NAMES, help="the robot")
     calibrate.add_argument("--checkpoint", type=Path, default=None,
                            help="policy (default: the shipped checkpoints/<task>.safetensors)")
     calibrate.add_argument("--hours", type=_positive_float, default=1.0,
@@ -108,18 +114,21 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--criterion", choices=("own", "explicit"), default="own",
                            help="policy_node's criterion the rule is for (default own: the threshold is at "
                                 "least the task's epsilon, else the switch back would fight the rule)")
-    calibrate.add_argument("--seed", type=_seed, default=0)
+    calibrate.add_argument("--seed", type=_seed, default=0,
+                           help="seed of the recording chosen on; the one measured on is this + 100000 (default 0)")
     calibrate.add_argument("--json", action="store_true", help="print the result as JSON")
     calibrate.add_argument("--out", type=Path, default=None, help="also write the JSON to this file")
-    calibrate.add_argument("--no-progress", action="store_true")
+    calibrate.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     render = commands.add_parser("render", help="offscreen GIF of one deterministic episode")
     _add_common(render)
-    render.add_argument("--checkpoint", type=Path, default=None)
-    render.add_argument("--variant", choices=("normal", "ood"), default="ood")
+    render.add_argument("--checkpoint", type=Path, default=None,
+                        help="policy (default: the shipped checkpoints/<task>.safetensors)")
+    render.add_argument("--variant", choices=("normal", "ood"), default="ood",
+                        help="the task variant, i.e. where the episode starts (default ood)")
     render.add_argument("--out", type=Path, required=True, help="GIF file to write")
-    render.add_argument("--steps", type=_positive_int, default=300)
-    render.add_argument("--every", type=_positive_int, default=2, help="keep every n-th frame")
+    render.add_argument("--steps", type=_positive_int, default=300, help="control steps to render (default 300)")
+    render.add_argument("--every", type=_positive_int, default=2, help="keep every n-th frame (default 2)")
 
     report = commands.add_parser("report", help="rebuild the plots and tables of docs/RESULTS.md from the "
                                                 "committed results")
@@ -132,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="first copy each run's progress.csv from RUNS (e.g. runs) into --results")
 
     demo = commands.add_parser("demo", help="the whole ROS stack: run, flip the robot, watch it retrain")
-    demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
+    demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah", help="the robot (default half_cheetah)")
     demo.add_argument("--checkpoint", type=Path, default=None,
                       help="policy to run (default: the shipped checkpoints/<task>.safetensors)")
     demo.add_argument("--duration", type=_positive_float, default=90.0, help="seconds from the stack being up (the policy acting) to the stop (default 90)")
@@ -146,15 +155,16 @@ def build_parser() -> argparse.ArgumentParser:
                       help="the shipped retrained policy (checkpoints/<task>_retrained.safetensors) with "
                            "retraining off: it turns the flipped robot over by itself")
     demo.add_argument("--learner", choices=LEARNER_PLACES, default="local",
-                      help="where the learning runs: local (policy_node's thread) or remote (a learner_node process "
-                           "beside the stack, over DDS)")
+                      help="where the learning runs: local (policy_node's thread; the default) or remote (a "
+                           "learner_node process beside the stack, over DDS)")
     demo.add_argument("--out", type=Path, default=None,
                       help="log directory (default runs/demo-<task>-<time>, runs/recovery-<task>-<time>)")
     recovery = demo.add_argument_group(
         "until recovered", "--until-recovered: Normal episode, flip, and on until the policy has retrained "
                            "online, gone back to task mode by itself and scored 90 %% of the Normal return "
                            "on a whole task-mode episode")
-    recovery.add_argument("--until-recovered", action="store_true")
+    recovery.add_argument("--until-recovered", action="store_true",
+                          help="run until recovered or --max-steps (lock-step unless --real-time)")
     recovery.add_argument("--max-steps", type=_positive_int, default=1_000_000,
                           help="control steps after the flip before it gives up (default 1000000)")
     recovery.add_argument("--random-steps", type=_non_negative_int, default=10_000,
@@ -196,29 +206,32 @@ def build_parser() -> argparse.ArgumentParser:
     bench = commands.add_parser("bench", help="benchmarks")
     bench_kinds = bench.add_subparsers(dest="bench", required=True)
     learner = bench_kinds.add_parser("learner", help="SeRO update rate vs SB3 SAC; d^u latency")
-    learner.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
-    learner.add_argument("--rounds", type=_positive_int, default=7)
-    learner.add_argument("--updates", type=_positive_int, default=50, help="updates per round")
-    learner.add_argument("--threads", type=_positive_int, default=None)
-    learner.add_argument("--json", action="store_true")
+    learner.add_argument("--task", choices=TASK_NAMES, default="half_cheetah", help="the robot (default half_cheetah)")
+    learner.add_argument("--rounds", type=_positive_int, default=7,
+                         help="rounds, alternating the two sides; medians reported (default 7)")
+    learner.add_argument("--updates", type=_positive_int, default=50, help="updates per round (default 50)")
+    learner.add_argument("--threads", type=_positive_int, default=None, help="torch CPU threads (default: torch's choice)")
+    learner.add_argument("--json", action="store_true", help="print the result as JSON")
     ros = bench_kinds.add_parser("ros", help="ROS stack: lock-step steps/s vs the in-process loop; "
                                              "real-time control latency and missed periods",
                                  description="Phase (a): lock-step steps/s of the ROS stack against the in-process "
                                              "loop, in alternating rounds; phase (b): real-time control at the task's "
                                              "rate (1/dt: half_cheetah 20 Hz, hopper 125 Hz) with learning on. "
                                              "Details: sero_ros/tools/bench_ros.py.")
-    ros.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
+    ros.add_argument("--task", choices=TASK_NAMES, default="half_cheetah", help="the robot (default half_cheetah)")
     ros.add_argument("--checkpoint", type=Path, default=None,
                      help="policy (default: the shipped one; without it a tiny one is trained for the bench)")
     ros.add_argument("--seconds", type=_positive_float, default=30.0, help="measured seconds per phase (default 30)")
     ros.add_argument("--threads", type=_positive_int, default=1, help="torch threads of each side (default 1)")
-    ros.add_argument("--updates-per-step", type=_positive_float, default=1.0, help="policy_node's updates_per_step")
+    ros.add_argument("--updates-per-step", type=_positive_float, default=1.0, help="policy_node's updates_per_step (default 1)")
     ros.add_argument("--inprocess-updates", choices=("matched", "setting"), default="matched",
                      help="in-process updates per step: what the ROS learner achieved (default) or the setting")
     ros.add_argument("--no-sync-updates", action="store_true",
                      help="lock-step phase: let the learner (policy_node's, or learner_node) fall behind "
                           "instead of holding commands")
-    ros.add_argument("--phase", choices=("both", "lockstep", "latency"), default="both")
+    ros.add_argument("--phase", choices=("both", "lockstep", "latency"), default="both",
+                     help="lockstep: steps/s against the in-process loop; latency: real-time control latency "
+                          "and missed periods (default both)")
     ros.add_argument("--learner", choices=LEARNER_PLACES, default="local",
                      help="where policy_node's learner runs: local (its thread, default) or remote (a learner_node "
                           "process, over DDS). remote also measures the local stack in the same run: the top-level "
@@ -231,18 +244,18 @@ def build_parser() -> argparse.ArgumentParser:
     ros.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
     ros.add_argument("--domain-id", type=_domain_id, default=None,
                      help=f"ROS_DOMAIN_ID, 0-{MAX_ROS_DOMAIN_ID} (default: a quiet one)")
-    ros.add_argument("--json", action="store_true")
+    ros.add_argument("--json", action="store_true", help="print the result as JSON")
     soak = bench_kinds.add_parser("soak", help="real-time stack with retraining on for minutes: memory, "
                                                "missed periods, dropped messages, updates")
     soak.add_argument("--minutes", type=_positive_float, default=30.0, help="measured minutes (default 30)")
-    soak.add_argument("--task", choices=TASK_NAMES, default="half_cheetah")
+    soak.add_argument("--task", choices=TASK_NAMES, default="half_cheetah", help="the robot (default half_cheetah)")
     soak.add_argument("--checkpoint", type=Path, default=None,
                       help="policy (default: the shipped one; without it a tiny one is trained for the bench)")
     soak.add_argument("--threads", type=_positive_int, default=1, help="torch threads of each node (default 1)")
     soak.add_argument("--log-dir", type=Path, default=None, help="node logs (default: a new temporary directory)")
     soak.add_argument("--domain-id", type=_domain_id, default=None,
                       help=f"ROS_DOMAIN_ID, 0-{MAX_ROS_DOMAIN_ID} (default: a quiet one)")
-    soak.add_argument("--json", action="store_true")
+    soak.add_argument("--json", action="store_true", help="print the result as JSON")
     return parser
 
 

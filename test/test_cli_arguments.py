@@ -1,7 +1,9 @@
 """`sero` rejects out-of-range options with argparse's `error:` line and exit status 2 before
-anything runs, and `sero demo` reads ROS_DOMAIN_ID as ROS does."""
+anything runs, `sero demo` reads ROS_DOMAIN_ID as ROS does, and every option's help says what
+it is and its default."""
 from __future__ import annotations
 
+import argparse
 import os
 import subprocess
 import sys
@@ -106,3 +108,27 @@ def test_the_demo_command_runs_without_loading_torch(tmp_path: Path) -> None:
     result = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, ROS_DOMAIN_ID="abc"),
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def _options(parser, path: str = "sero"):
+    """Every option of every (sub)command, with the command it belongs to."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, command in action.choices.items():
+                yield from _options(command, f"{path} {name}")
+        elif not isinstance(action, argparse._HelpAction):
+            yield path, action
+
+
+def test_every_option_says_what_it_is_and_its_default() -> None:
+    """`sero <command> --help` is what a user reads first: no option without a text, and an
+    option whose default is a value names it."""
+    silent, no_default = [], []
+    for path, action in _options(cli.build_parser()):
+        name = f"{path} {'/'.join(action.option_strings) or action.dest}"
+        if not action.help:
+            silent.append(name)
+        elif action.default not in (None, False, argparse.SUPPRESS) and "default" not in action.help:
+            no_default.append(name)
+    assert not silent, f"options without help: {silent}"
+    assert not no_default, f"options whose help does not name the default: {no_default}"
