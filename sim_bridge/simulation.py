@@ -146,10 +146,6 @@ class Simulation:
         """Actuator force or torque at each joint in ``joints`` (0 where none acts)."""
         return self.data.qfrc_actuator[[j.qvel_index for j in self.joints]].copy()
 
-    def actuator_forces(self) -> np.ndarray:
-        """Scalar force of each actuator, in action order (before its gear ratio)."""
-        return self.data.actuator_force.copy()
-
     def floating_base(self) -> BaseState | None:
         """Pose and twist of the free joint's body, or None for a model without one."""
         if self._free_joint is None:

@@ -7,9 +7,15 @@ import pytest
 
 from sero_ros.tools.calibrate import (Recording, auroc, choose, flag_intervals, measure, normal_peak,
                                       rule_statistic, weakest_push)
-from sero_ros.core.detection import DetectionSettings, OodDetector, run_rule
+from sero_ros.core.detection import DetectionSettings, OodDetector
 
 RULE = DetectionSettings(threshold=0.5, confirm_states=3, smoothing_states=1, hysteresis=0.1)
+
+
+def run_rule(settings: DetectionSettings, distances) -> list[bool]:
+    """The flag after each of ``distances``, from a fresh detector."""
+    detector = OodDetector(settings)
+    return [detector.update(float(distance)) for distance in distances]
 
 
 def test_a_single_spike_never_raises_the_flag() -> None:

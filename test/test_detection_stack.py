@@ -14,7 +14,7 @@ from std_srvs.srv import Trigger
 
 from sero_helpers import wait_diagnostics
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
-from sero_ros.nodes.ros_conversions import LATCHED_QOS, stamp_seconds, state_from_msgs
+from sero_ros.nodes.ros_conversions import LATCHED_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.tasks import get_task
 
 PARAMS = Path(__file__).resolve().parent.parent / "params" / "half_cheetah.yaml"
@@ -53,7 +53,7 @@ def test_never_pushed_no_switch_while_upright(ros_domain, launch, tmp_path) -> N
     # (the lock-step run of session 21's machine did, 20 s into its third episode). A switch
     # there is a detection; one at a state the task itself calls in distribution is a false alarm.
     policy_log = stack["policy"].output()
-    state_at = {round(stamp_seconds(msg.header.stamp), 3): msg for msg in stack["states"].messages}
+    state_at = {round(stamp_nanoseconds(msg.header.stamp) / 1e9, 3): msg for msg in stack["states"].messages}
     switched = [float(stamp) for stamp in SWITCH.findall(policy_log)]
     upright = [stamp for stamp in switched
                if TASK.is_in_distribution(*state_from_msgs(TASK.spec, state_at[round(stamp, 3)]))]

@@ -242,7 +242,7 @@ def test_joint_table_and_efforts_for_the_bridge() -> None:
     efforts = dict(zip(sim.joint_names, sim.joint_efforts()))
     assert efforts["hip_4"] == pytest.approx(75.0)
     assert sum(abs(v) for k, v in efforts.items() if k != "hip_4") == 0.0
-    np.testing.assert_array_equal(sim.actuator_forces(), action)
+    np.testing.assert_array_equal(sim.data.actuator_force, action)
     np.testing.assert_array_equal(sim.joint_positions(), sim.qpos[7:])
     np.testing.assert_array_equal(sim.joint_velocities(), sim.qvel[6:])
 

@@ -13,7 +13,7 @@ from std_msgs.msg import Float64MultiArray
 
 from sero_ros.nodes.ros_conversions import (CLOCK_QOS, LATCHED_QOS, STATE_QOS, answered_stamp, command_msg, diagnostic_array,
                                             diagnostic_status, diagnostic_values, joint_state_msg, odometry_msg,
-                                            parse_command, rotate, stamp_nanoseconds, stamp_seconds,
+                                            parse_command, rotate, stamp_nanoseconds,
                                             state_from_msgs, to_stamp)
 from sero_ros.tasks import TASK_NAMES, get_task
 from sim_bridge.sim_bridge_node import state_messages
@@ -133,7 +133,7 @@ def test_joint_state_msg_fills_every_array() -> None:
     msg = _wire(joint_state_msg(["a", "b"], [1.0, 2.0], [3.0, 4.0], [5.0, 6.0], to_stamp(2.5)))
     assert (list(msg.name), list(msg.position), list(msg.velocity), list(msg.effort)) == (
         ["a", "b"], [1.0, 2.0], [3.0, 4.0], [5.0, 6.0])
-    assert stamp_seconds(msg.header.stamp) == 2.5
+    assert stamp_nanoseconds(msg.header.stamp) == 2_500_000_000
     assert list(joint_state_msg(["a"], [1.0], [2.0], None, to_stamp(0.0)).effort) == []
 
 
@@ -163,7 +163,7 @@ def test_a_command_names_the_state_it_answers() -> None:
 def test_stamps() -> None:
     stamp = to_stamp(1.25)
     assert (stamp.sec, stamp.nanosec) == (1, 250_000_000)
-    assert stamp_seconds(stamp) == 1.25 and stamp_nanoseconds(stamp) == 1_250_000_000
+    assert (stamp.sec, stamp.nanosec) == (1, 250_000_000) and stamp_nanoseconds(stamp) == 1_250_000_000
     # Sim times are multiples of dt: exact to the nanosecond.
     assert [stamp_nanoseconds(to_stamp(k * 0.05)) for k in (1, 3, 7)] == [50_000_000, 150_000_000, 350_000_000]
     assert stamp_nanoseconds(to_stamp(12345.999999999999)) == 12346 * 10**9
@@ -182,7 +182,7 @@ def test_diagnostics() -> None:
     with pytest.raises(ValueError, match="diagnostic level"):
         diagnostic_status("x", {}, level=4)
     array = _wire(diagnostic_array([status], to_stamp(3.0)))
-    assert stamp_seconds(array.header.stamp) == 3.0 and array.status[0].name == "sim: simulation"
+    assert stamp_nanoseconds(array.header.stamp) == 3_000_000_000 and array.status[0].name == "sim: simulation"
 
 
 def test_qos_profiles() -> None:

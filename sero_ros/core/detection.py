@@ -71,8 +71,3 @@ class OodDetector:
             self.is_ood = self._above >= settings.confirm_states
         return self.is_ood
 
-
-def run_rule(settings: DetectionSettings, distances) -> list[bool]:
-    """The flag after each of ``distances``, from a fresh detector."""
-    detector = OodDetector(settings)
-    return [detector.update(float(distance)) for distance in distances]

@@ -84,11 +84,6 @@ def to_stamp(seconds: float) -> Time:
     return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
 
 
-def stamp_seconds(stamp: Time) -> float:
-    """Seconds of a builtin_interfaces/Time."""
-    return stamp.sec + stamp.nanosec * 1e-9
-
-
 def stamp_nanoseconds(stamp: Time) -> int:
     """Exact integer nanoseconds of a stamp: use it to compare or pair stamps."""
     return stamp.sec * 1_000_000_000 + stamp.nanosec
