@@ -21,7 +21,8 @@ from sero_ros.cli import build_parser
 NODES = {"sim_bridge", "ood_monitor_node", "policy_node"}
 KEYS = ("minutes", "task", "rss_mb_start", "rss_mb_end", "rss_mb_peak", "rss_mb_samples", "missed_periods",
         "missed_periods_at_resets", "missed_periods_steady", "control_periods", "sim_steps", "sim_steps_expected",
-        "dropped_states", "dropped_states_by_sequence", "dropped_states_at_s", "dropped_states_monitor",
+        "dropped_states", "dropped_states_uncertainty", "dropped_states_by_sequence", "dropped_states_at_s",
+        "dropped_states_monitor",
         "dropped_commands", "updates", "updates_per_s", "episodes", "control_latency_p50_ms",
         "control_latency_p99_ms", "exit_codes", "interrupted")
 MINUTES = 0.2
@@ -140,7 +141,11 @@ def test_dropped_states_are_counted_once_and_agree_with_the_nodes_own_count(run)
     own = result["dropped_states_by_sequence"]
     stalled_states = round(STALL_S * 20)
     assert stalled_states - 10 - 3 <= own <= result["sim_steps"], own
-    assert abs(result["dropped_states"] - own) <= 2, (result["dropped_states"], own)
+    # Within the interpolation's error: 2 while the sim keeps its rate; more where its timer
+    # stalled near the stamps (seen in CI: the sim 73 steps behind in 12 s, 29 against 61).
+    assert result["dropped_states_uncertainty"] >= 2
+    assert abs(result["dropped_states"] - own) <= result["dropped_states_uncertainty"], (
+        result["dropped_states"], own, result["dropped_states_uncertainty"], result["sim_steps_behind"])
     at = result["dropped_states_at_s"]
     assert sum(count for _, count in at) == own and all(0 < seconds <= result["window_s"] + 1 for seconds, _ in at)
     # One stretch, after the stall began (the first progress line, 5 s in), not spread out.
@@ -179,6 +184,21 @@ def test_counters_interpolate_between_messages() -> None:
                  - counters.at(SIM_STATUS, soak_module._published, first[0]))
     received = soak_module._received(last[1]) - soak_module._received(first[1])
     assert published - received == pytest.approx(0.0)   # the reset's state is one state
+
+
+def test_the_interpolated_count_is_off_by_one_at_the_sims_rate_and_by_more_where_it_stalled() -> None:
+    counters = _counters()   # 20 states a second, dt 50 ms
+    dt_ns = 50_000_000
+    assert counters.published_uncertainty(10**9 // 2, dt_ns) == pytest.approx(1.0)
+    assert counters.published_uncertainty(10**9, dt_ns) == 1.0   # at a message: read, not interpolated
+    # 6 s to 7 s: only 4 states (the timer stalled): interpolated 2 at 6.5 s, truly 0 to 4.
+    counters.series[SIM_STATUS].append((7 * 10**9, {"steps": 124.0, "resets": 1.0, "ood_pushes": 0.0,
+                                                    "commands_received": 124.0}))
+    assert counters.at(SIM_STATUS, soak_module._published, 6 * 10**9 + 10**9 // 2) == pytest.approx(123.0)
+    assert counters.published_uncertainty(6 * 10**9 + 10**9 // 2, dt_ns) == pytest.approx(2.0)
+    # A reset in the interval (2 s to 3 s: 20 steps and the reset's state) may add a state
+    # beyond the timer's one a period: at 2.5 s interpolated 10.5, truly 9 to 12.
+    assert counters.published_uncertainty(2 * 10**9 + 10**9 // 2, dt_ns) == pytest.approx(1.5)
 
 
 def test_reset_intervals_cover_the_handshake() -> None:

@@ -43,7 +43,10 @@ JSON keys:
   ``dropped_states_monitor`` the same for ood_monitor_node; ``dropped_commands``: commands
   policy_node published minus commands the sim received. Two nodes' counters are read at
   different instants, so one of them is interpolated between its /diagnostics messages
-  (every DIAGNOSTICS_S) to the other's stamp: about +-1, not more.
+  (every DIAGNOSTICS_S) to the other's stamp: about +-1 while the sim keeps its rate;
+  ``dropped_states_uncertainty`` bounds that error for policy_node's figure from how the sim
+  stepped around the two stamps (at most one state a period, plus resets and pushes): it
+  grows when the sim's timer skipped calls (``sim_steps_behind``) near them.
   ``dropped_states_by_sequence``: policy_node's own count of the states its subscription
   dropped (gaps in the publisher's sequence numbers, its ``dropped_states``) over the same
   messages, a check on ``dropped_states``; ``dropped_states_at_s``: where in the window
@@ -183,6 +186,23 @@ class _Counters:
             return math.nan
         (t0, v0), (t1, v1) = series[index - 1], series[index]
         return value(v0) + (value(v1) - value(v0)) * (stamp_ns - t0) / (t1 - t0)
+
+    def published_uncertainty(self, stamp_ns: int, dt_ns: int) -> float:
+        """How far the sim's true count of published states at ``stamp_ns`` can lie from the
+        interpolated one (``at``): its timer publishes at most one state a period (a late
+        timer skips calls, it never catches up), plus one per reset and push. About 1 while
+        the sim keeps its rate; up to the count of the interval when the sim stalled in it."""
+        series = self.series[SIM_STATUS]
+        index = bisect.bisect_left([t for t, _ in series], stamp_ns)
+        if index == 0 or index >= len(series) or series[index][0] == stamp_ns:
+            return 1.0
+        (t0, v0), (t1, v1) = series[index - 1], series[index]
+        jumps = (v1["resets"] - v0["resets"]) + (v1["ood_pushes"] - v0["ood_pushes"])
+        count = _published(v1) - _published(v0)
+        interpolated = count * (stamp_ns - t0) / (t1 - t0)
+        highest = min(count, (stamp_ns - t0) / dt_ns + 1 + jumps)
+        lowest = max(0.0, count - (t1 - stamp_ns) / dt_ns - 1 - jumps)
+        return max(1.0, highest - interpolated, interpolated - lowest)
 
     def reset_intervals(self, margin_ns: int) -> list[tuple[int, int]]:
         """Time spans of policy_node's reset handshakes: between two consecutive messages
@@ -389,6 +409,8 @@ def _soak(options: SoakOptions, checkpoint: Path, graph: BenchGraph, log_dir: Pa
         "sim_steps": int(sim_steps), "sim_steps_expected": _int(seconds * rate_hz),
         "sim_steps_behind": _int(seconds * rate_hz - sim_steps),
         "dropped_states": dropped_states(policy0, policy1),
+        "dropped_states_uncertainty": math.ceil(counters.published_uncertainty(policy0[0], dt_ns)
+                                                + counters.published_uncertainty(policy1[0], dt_ns)),
         "dropped_states_by_sequence": int(policy1[1]["dropped_states"] - policy0[1]["dropped_states"]),
         "dropped_states_at_s": [[round((stamp - start) * 1e-9, 1), int(count)] for stamp, count
                                 in counters.increments(POLICY_STATUS, "dropped_states", policy0[0], policy1[0])],
