@@ -77,7 +77,6 @@ class SeroReturn:
         self.generator = torch.Generator()
         self.estimator = agent.uncertainty_estimator(self.generator)
         self.config = method_config("sero", spec.aux_coef, spec.upc_coef)
-        self.aux_coef = spec.aux_coef
         self.seed = seed
 
     def distances(self, record: dict[str, np.ndarray]) -> np.ndarray:
@@ -94,10 +93,14 @@ class SeroReturn:
                       uncertainty=torch.zeros(steps), next_uncertainty=torch.as_tensor(self.distances(record)))
         return training_reward(batch, self.config).double().numpy()
 
-    def __call__(self, record: dict[str, np.ndarray], start: int = 0) -> float:
-        """The discounted return of the transitions from ``start`` on, discounted from there."""
+    def discounted_rewards(self, record: dict[str, np.ndarray], start: int = 0) -> np.ndarray:
+        """gamma^k r_{start+k} for the transitions from ``start`` on, discounted from there."""
         reward = self.rewards(record)[start:]
-        return float(np.sum(reward * GAMMA ** np.arange(len(reward))))
+        return reward * GAMMA ** np.arange(len(reward))
+
+    def __call__(self, record: dict[str, np.ndarray], start: int = 0) -> float:
+        """The discounted return from ``start`` on."""
+        return float(np.sum(self.discounted_rewards(record, start)))
 
     def summary(self, record: dict[str, np.ndarray], start: int = 0) -> dict:
         """The return from ``start``, its two parts (out of distribution: -lambda d^u; in it:
@@ -105,20 +108,19 @@ class SeroReturn:
         inside = record["inside"][start:]
         next_inside = record["next_inside"][start:]
         distance = self.distances(record)[start:]   # d^u(s_{t+1})
-        discount = GAMMA ** np.arange(len(inside))
-        reward = self.rewards(record)[start:]
+        discounted = self.discounted_rewards(record, start)
         out_distance = distance[~next_inside]
         first = int(np.argmax(next_inside)) + 1 if next_inside.any() else None
         before = distance[: first - 1] if first is not None else distance   # the OOD states on the way
-        return {"sero_return": round(float(np.sum(reward * discount)), 3),
-                "ood_part": round(float(np.sum((reward * discount)[~inside])), 3),
-                "in_distribution_part": round(float(np.sum((reward * discount)[inside])), 3),
+        return {"sero_return": round(float(np.sum(discounted)), 3),
+                "ood_part": round(float(np.sum(discounted[~inside])), 3),
+                "in_distribution_part": round(float(np.sum(discounted[inside])), 3),
                 "steps": len(inside), "terminated": record["terminated"],
                 "first_in_distribution_step": first, "in_distribution_states": int(next_inside.sum()),
                 "ood_distance_median": round(float(np.median(out_distance)), 4) if len(out_distance) else None,
                 "ood_distance_at_1": round(float(np.mean(out_distance >= 1.0)), 4) if len(out_distance) else None,
                 "distance_max_before_in_distribution": round(float(before.max()), 4) if len(before) else None,
-                "lying_forever_at_median": (round(-self.aux_coef * float(np.median(out_distance)) / (1 - GAMMA), 3)
+                "lying_forever_at_median": (round(-self.config.aux_coef * float(np.median(out_distance)) / (1 - GAMMA), 3)
                                             if len(out_distance) else None)}
 
 
@@ -155,7 +157,7 @@ def probe(task: str, checkpoint: Path, policy: Path | None, args) -> dict:
     shape = (args.horizon // args.every, env.action_space.shape[0])
     low, high = env.action_space.low, env.action_space.high
     zero = np.zeros(env.action_space.shape)
-    results = {"aux_coef": score.aux_coef, "checkpoint": str(checkpoint),
+    results = {"aux_coef": score.config.aux_coef, "checkpoint": str(checkpoint),
                "still": score.summary(rollout(env, args.seed, args.horizon, lambda step, obs: zero))}
     _, get_up_knots = search(task, args.horizon, args.every, args.population, elites, args.iterations, args.seed)
     get_up = open_loop(get_up_knots, args.every)
