@@ -63,34 +63,39 @@ runs:
   # hopper: the rest of its grid
   - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sac-zero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
+  # SAC-env seed 0 of every robot next (session 27): each of these runs decides a finding by
+  # itself (SAC-env stays stuck, at least 1 seed), where the runs after them decide theirs
+  # two or three seeds at a time
+  - {task: hopper, method: sac-env, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  - {task: walker2d, method: sac-env, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
+  - {task: ant, method: sac-env, seed: 0, checkpoint: checkpoints/ant.safetensors}
+  - {task: half_cheetah, method: sac-env, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
+  # then HalfCheetah's SAC-zero seeds 1-2 (the study's sharpest finding: SAC-zero fails there)
+  # and Ant's SeRO seeds 1-2 (its SeRO verdict is open on 1 of 3 seeds)
+  - {task: half_cheetah, method: sac-zero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors}
+  - {task: half_cheetah, method: sac-zero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors}
+  - {task: ant, method: sero, seed: 1, checkpoint: checkpoints/ant.safetensors}
+  - {task: ant, method: sero, seed: 2, checkpoint: checkpoints/ant.safetensors}
   - {task: hopper, method: sac-zero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
   # SeRO+OC seed 0 finished in session 12 (docs/results/retrain_hopper_sero-oc_seed0.csv; its final
   # checkpoint is checkpoints/hopper_retrained.safetensors), before this machine lost runs/:
   #   {task: hopper, method: sero-oc, seed: 0, checkpoint: checkpoints/hopper.safetensors}
-  - {task: hopper, method: sac-env, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors, out: runs/check/hopper-sero-kept-seed0,
      options: {save_every: 10000, keep_learner_state: true}}
-  # walker2d: the grid from its 1M policy
+  # walker2d: the rest of its grid
   - {task: walker2d, method: sero, seed: 2, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sac-zero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sac-zero, seed: 2, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sero-oc, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
-  - {task: walker2d, method: sac-env, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
-  # ant: the grid from its 1M policy
-  - {task: ant, method: sero, seed: 1, checkpoint: checkpoints/ant.safetensors}
-  - {task: ant, method: sero, seed: 2, checkpoint: checkpoints/ant.safetensors}
+  # ant: the rest of its grid
   - {task: ant, method: sac-zero, seed: 0, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sac-zero, seed: 1, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sac-zero, seed: 2, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sero-oc, seed: 0, checkpoint: checkpoints/ant.safetensors}
-  - {task: ant, method: sac-env, seed: 0, checkpoint: checkpoints/ant.safetensors}
-  # half_cheetah: the grid from its 1M policy
+  # half_cheetah: the rest of its grid
   - {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors}
   - {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors}
-  - {task: half_cheetah, method: sac-zero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors}
-  - {task: half_cheetah, method: sac-zero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors}
   - {task: half_cheetah, method: sero-oc, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
-  - {task: half_cheetah, method: sac-env, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
   # last (since session 21, which lost its 205k steps with runs/; those are committed as
   # docs/results/online/half_cheetah-sero-oc-seed0-offline.csv): the other offline run beside
   # the online HalfCheetah recoveries
