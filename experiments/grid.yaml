@@ -92,10 +92,12 @@ runs:
   - {task: ant, method: sac-zero, seed: 1, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sac-zero, seed: 2, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sero-oc, seed: 0, checkpoint: checkpoints/ant.safetensors}
-  # half_cheetah: the rest of its grid
-  - {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors}
-  - {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors}
-  - {task: half_cheetah, method: sero-oc, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
+  # half_cheetah: the rest of its grid, its SeRO and SeRO+OC runs to 400k as seed 0's (session 27):
+  # seed 0 was at 53 % of the Normal return at 200k and still rising, and a finding is judged
+  # within the shortest of the runs it compares
+  - {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
+  - {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
+  - {task: half_cheetah, method: sero-oc, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
   # last (since session 21, which lost its 205k steps with runs/; those are committed as
   # docs/results/online/half_cheetah-sero-oc-seed0-offline.csv): the other offline run beside
   # the online HalfCheetah recoveries
