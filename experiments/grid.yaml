@@ -4,7 +4,7 @@
 # HalfCheetah's in session 25).
 #   nohup .venv/bin/sero sweep experiments/grid.yaml --max-parallel 2 --nice 19 >> runs/sweep-grid.log 2>&1 &
 # Per robot: SeRO seeds 0-2 and SAC-zero seeds 0-2, SeRO+OC and SAC-env seed 0, 200k steps
-# each; on Hopper also SeRO with the trained learner kept (--keep-learner-state: the start
+# each (longer where an entry says why: `steps`); on Hopper also SeRO with the trained learner kept (--keep-learner-state: the start
 # before the protocol fix). SeRO seed 0 then goes on to the study's 1M retraining steps in
 # experiments/grid_1m.yaml, swept after this file (same run directories: the sweep continues a
 # finished run asked for more steps).
