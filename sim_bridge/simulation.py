@@ -1,7 +1,7 @@
 """The MuJoCo simulation of a task's robot.
 
 One definition of the physics, used by the gymnasium envs and by the ROS sim_bridge node:
-it loads gymnasium's model of the robot, resets to given states and advances one control
+it loads the robot's model (gymnasium's, for the four robots here), resets to given states and advances one control
 step (``frame_skip`` physics steps) per action. It knows nothing of rewards or episodes;
 those belong to the task (``sero_ros.tasks``).
 """
@@ -40,7 +40,14 @@ class BaseState(NamedTuple):
 
 
 def model_path(model_file: str) -> Path:
-    """Path of one of gymnasium's MuJoCo models inside the installed gymnasium package."""
+    """Where a task's MuJoCo model is: a bare file name is one of gymnasium's models, inside
+    the installed gymnasium package (the four robots here); a name with a directory part is
+    a path to a model file of your own (a robot you add, docs/DESIGN.md "Adding a robot")."""
+    if Path(model_file).name != model_file:
+        path = Path(model_file)
+        if not path.is_file():
+            raise FileNotFoundError(f"MuJoCo model file {model_file!r} not found")
+        return path
     path = Path(str(importlib.resources.files("gymnasium"))) / "envs" / "mujoco" / "assets" / model_file
     if not path.is_file():
         raise FileNotFoundError(f"MuJoCo model {model_file!r} not found in the installed gymnasium ({path})")
@@ -48,7 +55,7 @@ def model_path(model_file: str) -> Path:
 
 
 def load_model(model_file: str) -> mujoco.MjModel:
-    """Compile one of gymnasium's models."""
+    """Compile a task's model (``model_path``)."""
     spec = mujoco.MjSpec.from_file(str(model_path(model_file)))
     # MuJoCo 4 deprecates <compiler settotalmass> (half_cheetah.xml) and logs a warning to
     # MUJOCO_LOG.TXT in the working directory on every load; apply it the recommended way.
@@ -88,6 +95,12 @@ class Simulation:
         self.actuator_names: tuple[str, ...] = tuple(
             m.actuator(a).name or m.joint(m.actuator_trnid[a, 0]).name for a in range(m.nu))
         """One name per actuator, in the order of the action vector."""
+        # The policy acts in the control range (its tanh is scaled to it), and ``step`` clips
+        # a command to it: an actuator without one would have every command clipped to 0.
+        unlimited = [name for name, limited in zip(self.actuator_names, m.actuator_ctrllimited) if not limited]
+        if unlimited:
+            raise ValueError(f"task {spec.name!r}: actuator(s) {', '.join(unlimited)} of {spec.model_file} have no "
+                             "control range; give each a ctrlrange (the policy's actions are bounded by it)")
         self._renderer: mujoco.Renderer | None = None
         self.reset(self.init_qpos, self.init_qvel)
 

@@ -46,7 +46,8 @@ class TaskSpec:
     env_prefix: str
     """Prefix of the gymnasium ids: ``SeRO/<env_prefix>Normal-v0``."""
     model_file: str
-    """Gymnasium's MuJoCo XML file for this robot (loaded from the installed package)."""
+    """The robot's MuJoCo model: a bare file name is gymnasium's (loaded from the installed
+    package, as for the four robots here); a path with a directory part is your own file."""
     frame_skip: int
     """MuJoCo steps per control step."""
     dt: float
