@@ -89,6 +89,14 @@ class Simulation:
             JointIndex(m.joint(j).name, int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j]))
             for j in range(m.njnt) if int(m.jnt_type[j]) in one_dof)
         """Every 1-DOF joint (hinge or slide, planar root joints included), in qpos order."""
+        # The nodes build qpos from a JointState by the task's joint names, in their order.
+        model_joints = tuple(joint.name for joint in self.joints)
+        if model_joints != tuple(spec.joint_names):
+            raise ValueError(f"task {spec.name!r}: joint_names {list(spec.joint_names)} are not the 1-DOF joints of "
+                             f"{spec.model_file} in qpos order, {list(model_joints)}")
+        if m.nu != spec.action_size:
+            raise ValueError(f"task {spec.name!r}: action_size {spec.action_size} but {spec.model_file} has "
+                             f"{m.nu} actuators")
         free = [j for j in range(m.njnt) if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE)]
         self._free_joint = free[0] if free else None
         # Hopper's and Walker2d's actuators are unnamed: name them by the joint they drive.

@@ -2,6 +2,7 @@
 own MJCF file, registered in the task registry, goes through both offline phases."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,11 @@ def test_a_task_model_given_as_a_path_is_a_model_of_ones_own(tmp_path: Path) -> 
     assert [joint.name for joint in sim.joints] == ["slide"]
     with pytest.raises(FileNotFoundError, match="no_such_dir/slider.xml"):
         model_path("no_such_dir/slider.xml")
+    # The nodes build qpos from the task's joint names: a list that is not the model's is refused.
+    with pytest.raises(ValueError, match=r"joint_names \['rail'\] are not the 1-DOF joints .*\['slide'\]"):
+        Simulation(dataclasses.replace(slider_spec(model_file), joint_names=("rail",)))
+    with pytest.raises(ValueError, match="action_size 2 but .* has 1 actuators"):
+        Simulation(dataclasses.replace(slider_spec(model_file), action_size=2))
     # An actuator without a control range would have every command clipped to 0: refused.
     model_file.write_text(SLIDER_XML.replace(' ctrlrange="-1 1"', ""))
     with pytest.raises(ValueError, match="actuator.* slide .*no control range"):
