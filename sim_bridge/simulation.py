@@ -1,9 +1,9 @@
 """The MuJoCo simulation of a task's robot.
 
 One definition of the physics, used by the gymnasium envs and by the ROS sim_bridge node:
-it loads the robot's model (gymnasium's, for the four robots here), resets to given states and advances one control
-step (``frame_skip`` physics steps) per action. It knows nothing of rewards or episodes;
-those belong to the task (``sero_ros.tasks``).
+it loads the robot's model (gymnasium's, for the four robots here), resets to given states
+and advances one control step (``frame_skip`` physics steps) per action. It knows nothing
+of rewards or episodes; those belong to the task (``sero_ros.tasks``).
 """
 from __future__ import annotations
 
