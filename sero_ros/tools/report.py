@@ -39,7 +39,8 @@ STUDY_TABLE1: dict[str, tuple[float, float]] = {
     "ant": (5555, 0.86),
 }
 
-TASK_TITLES = {"half_cheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d", "ant": "Ant"}
+TASK_TITLES = {"half_cheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d", "ant": "Ant",
+               "walker2d_study": "Walker2d, the study's model"}   # experiments/study_walker2d.py
 METHOD_ORDER = ("sero", "sero-oc", "sac-zero", "sac-env", "sero-aux", "sero-upc", "sero-bf16")
 METHOD_TITLES = {"sero": "SeRO", "sero-oc": "SeRO+OC", "sac-zero": "SAC-zero", "sac-env": "SAC-env",
                  "sero-aux": "SeRO-aux", "sero-upc": "SeRO-UPC", "sero-bf16": "SeRO, --bf16"}
