@@ -78,4 +78,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt as stopped:   # offline.RunInterrupted: where it stopped, resume file written
+        raise SystemExit(f"study_walker2d: {stopped or 'interrupted'}") from None
