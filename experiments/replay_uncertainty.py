@@ -5,8 +5,9 @@ predicate), so the resume file of a finished run holds the whole retraining phas
 window of retraining steps: the share of in-distribution states and the mean task reward
 r^e they paid, and among the OOD states the share with d^u below 1 and below 0.5 (where the
 auxiliary reward -lambda d^u(s') can tell states apart at all: at 1 it is a constant) and
-their median d^u. Where r^e in distribution is no better than -lambda d^u out of it,
-getting up pays nothing until the robot also does its task.
+their median d^u, and the mean r^e the OOD states paid (the reward SAC-env learns from there;
+the other methods replace it). Where r^e in distribution is no better than what the method
+pays out of it, getting up pays nothing until the robot also does its task.
 
     .venv/bin/python experiments/replay_uncertainty.py runs/half_cheetah-sero-seed0 ... \
         > docs/results/replay_uncertainty.json
@@ -42,6 +43,7 @@ def spread(run: Path) -> dict:
             "ood_below_1": float(np.mean(ood < 1.0)) if len(ood) else None,
             "ood_below_0.5": float(np.mean(ood < 0.5)) if len(ood) else None,
             "ood_median": float(np.median(ood)) if len(ood) else None,
+            "ood_task_reward": float(task_reward[window][~inside[window]].mean()) if len(ood) else None,
             "in_distribution_states": int(inside[window].sum()),
             "in_distribution_median": float(np.median(distances[window][inside[window]]))
             if inside[window].any() else None,
