@@ -70,18 +70,24 @@ runs:
   - {task: walker2d, method: sac-env, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   - {task: ant, method: sac-env, seed: 0, checkpoint: checkpoints/ant.safetensors}
   - {task: half_cheetah, method: sac-env, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
-  # then HalfCheetah's SAC-zero seeds 1-2 (the study's sharpest finding: SAC-zero fails there)
-  # and Ant's SeRO seeds 1-2 (its SeRO verdict is open on 1 of 3 seeds)
+  # then HalfCheetah's SAC-zero seeds 1-2 (the study's sharpest finding: SAC-zero fails there),
+  # its SeRO seeds 1-2 (session 28: the one robot whose SeRO comes back, seed 0 at 89 % at
+  # 400k; to 400k as seed 0, since a finding is judged within the shortest of the runs it
+  # compares) and Ant's SeRO seeds 1-2 (its SeRO verdict is open on 1 of 3 seeds)
   - {task: half_cheetah, method: sac-zero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors}
   - {task: half_cheetah, method: sac-zero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors}
+  - {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
+  - {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
   - {task: ant, method: sero, seed: 1, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sero, seed: 2, checkpoint: checkpoints/ant.safetensors}
-  - {task: hopper, method: sac-zero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
   # SeRO+OC seed 0 finished in session 12 (docs/results/retrain_hopper_sero-oc_seed0.csv; its final
   # checkpoint is checkpoints/hopper_retrained.safetensors), before this machine lost runs/:
   #   {task: hopper, method: sero-oc, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   - {task: hopper, method: sero, seed: 0, checkpoint: checkpoints/hopper.safetensors, out: runs/check/hopper-sero-kept-seed0,
      options: {save_every: 10000, keep_learner_state: true}}
+  # Hopper's last SAC-zero seed after them (session 28): with seeds 0 and 1 never at 90 % in
+  # 200k, its median is "never" whatever seed 2 does
+  - {task: hopper, method: sac-zero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
   # walker2d: the rest of its grid
   - {task: walker2d, method: sero, seed: 2, checkpoint: checkpoints/walker2d.safetensors}
   - {task: walker2d, method: sac-zero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
@@ -92,11 +98,7 @@ runs:
   - {task: ant, method: sac-zero, seed: 1, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sac-zero, seed: 2, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sero-oc, seed: 0, checkpoint: checkpoints/ant.safetensors}
-  # half_cheetah: the rest of its grid, its SeRO and SeRO+OC runs to 400k as seed 0's (session 27):
-  # seed 0 was at 53 % of the Normal return at 200k and still rising, and a finding is judged
-  # within the shortest of the runs it compares
-  - {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
-  - {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
+  # half_cheetah: the rest of its grid, SeRO+OC to 400k as its SeRO seeds (session 27)
   - {task: half_cheetah, method: sero-oc, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
   # last (since session 21, which lost its 205k steps with runs/; those are committed as
   # docs/results/online/half_cheetah-sero-oc-seed0-offline.csv): the other offline run beside
