@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from sero_ros.runtime.episode_log import FIELDS, EpisodeLog, EpisodeRecord, read_episode_log
-from sero_ros.tools.demo import (DemoError, Push, Resume, measure_recovery, needs_another_flip, parse_push_reply,
-                                 previous_run, stitched)
+from sero_ros.tools.demo import (DemoError, Push, Resume, measure_recovery, needs_another_flip, normal_episode,
+                                 parse_push_reply, previous_run, stitched)
 
 DT = 0.05
 NAN = math.nan
@@ -158,6 +158,20 @@ def test_the_demo_flips_again_only_when_task_mode_would_go_on_without_a_recovery
                                   floor)
     cut = runs[:-1] + [replace(good, end="switched", steps=400)]   # noticed and back in retraining
     assert not needs_another_flip(cut, measure_recovery(cut, PUSH, DT, 9000.0), floor)
+
+
+def test_the_normal_return_passes_over_a_stalled_episode_and_refuses_a_switch_or_a_fall(tmp_path: Path) -> None:
+    stalled = record(1, "task", "task", "dropped", 545, 4957.4, 545, 27.3)
+    whole = record(2, "task", "task", "truncated", 1000, 9100.0, 1545, 77.3)
+    assert normal_episode([], tmp_path) is None
+    assert normal_episode([stalled], tmp_path) is None   # a stall is not the rule firing: wait for the next
+    assert normal_episode([stalled, whole], tmp_path) == whole
+    switched = record(1, "task", "retraining", "switched", 300, 2700.0, 300, 15.0)
+    with pytest.raises(DemoError, match="decision rule fired"):
+        normal_episode([switched, whole], tmp_path)
+    fell = record(1, "task", "task", "terminated", 80, 90.0, 80, 4.0)
+    with pytest.raises(DemoError, match="fell on the Normal task"):
+        normal_episode([stalled, fell], tmp_path)
 
 
 def test_not_recovered_below_ninety_percent_nor_before_back_in_task_nor_on_a_cut_episode() -> None:

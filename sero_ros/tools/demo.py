@@ -819,19 +819,21 @@ def _flip_after_a_normal_episode(status: _Status, stack: Stack, out_dir: Path, l
                                  settings: dict, say) -> tuple[Push, float]:
     """Steps 1 and 2 of a run: the Normal return of a first whole episode, then the flip at
     the start of the next; the floor goes into ``settings``."""
-    records: list[EpisodeRecord] = []
     # 1. The Normal return: the first whole episode, the trained policy in task mode.
     say("sero demo: a first Normal episode gives the return to recover ...")
-    while not records:
+    first, announced = None, 0
+    while first is None:
         status.spin_for(0.05)
         if crashed := stack.crashed():
             raise _Crash(crashed)
         records = read_episode_log(log_path)
-    first = records[0]
-    if not (first.whole_task_mode and first.end == "truncated"):
-        raise DemoError(f"the policy left task mode before the robot was flipped (episode 1 ended "
-                        f"{first.end} after {first.steps} steps): the decision rule fired on normal "
-                        f"running; see {out_dir}/policy_node.log")
+        first = normal_episode(records, out_dir)
+        for cut in records[announced:]:
+            if cut.end == "dropped":
+                say(f"sero demo: episode {cut.episode} was cut after {cut.steps} steps: no valid state for "
+                    "policy_node's stale_timeout_s (a stalled simulator or an overloaded machine); "
+                    "the next whole one gives the return")
+        announced = len(records)
     normal_return = first.episode_return
     _wait_for_the_next_episode(status, stack, first, spec)
     # Upright is not yet back at the task: a whole task-mode episode below 90 % of this
@@ -848,6 +850,24 @@ def _flip_after_a_normal_episode(status: _Status, stack: Stack, out_dir: Path, l
     push = Push(parse_push_reply(reply), asked)
     say(f"sero demo: {reply}")
     return push, normal_return
+
+
+def normal_episode(records: list[EpisodeRecord], out_dir: Path) -> EpisodeRecord | None:
+    """The first whole task-mode episode that ran to the time limit, whose return is the one
+    to recover; None while there is none yet. A task-mode episode cut by a stall of the
+    states (``dropped``) is passed over; any other end before it stops the demo."""
+    for record in records:
+        if record.whole_task_mode and record.end == "truncated":
+            return record
+        if record.whole_task_mode and record.end == "dropped":
+            continue
+        if record.whole_task_mode and record.end == "terminated":
+            raise DemoError(f"the trained policy fell on the Normal task before the robot was flipped "
+                            f"(episode {record.episode} terminated after {record.steps} steps in task mode)")
+        raise DemoError(f"the policy left task mode before the robot was flipped (episode {record.episode} "
+                        f"ended {record.end} after {record.steps} steps): the decision rule fired on "
+                        f"normal running; see {out_dir}/policy_node.log")
+    return None
 
 
 def _wait_for_the_next_episode(status: _Status, stack: Stack, record: EpisodeRecord, spec) -> None:
