@@ -16,13 +16,16 @@
 # HalfCheetah grid. Then the rest of the grids.
 # Session 21's machine again came without runs/: the runs whose results are committed are
 # commented out below (their CSVs named), the rest start again, HalfCheetah's 1M training first.
+# Session 29's machine came without runs/ a third time: the runs finished since are commented out
+# as well (each one's CSV is docs/results/retrain_<task>_<method>_seed<s>.csv; the 1M HalfCheetah
+# training is shipped); HalfCheetah's SAC-env seed 0 (at 68k) and SAC-zero seed 1 (at 15k) start again.
 # `sero report --collect runs` copies them to docs/results/retrain_<task>_<method>_seed<s>.csv
 # (replacing the 300k-policy runs there); the ablation and the checks live under runs/check/.
 defaults:
   steps: 200000
   options: {save_every: 10000}
 runs:
-  - {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
+  #   {task: half_cheetah, method: sac, seed: 0, steps: 1000000}
   # finished before session 21 (docs/results/retrain_walker2d_sero_seed0.csv; Ant's 1M policy is
   # shipped as checkpoints/ant.safetensors, its curve docs/results/train_ant_seed0.csv):
   #   {task: walker2d, method: sero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
@@ -39,36 +42,36 @@ runs:
   # seed 1 was at 86-88 % of the Normal return from 170k to 195k and still rising when its 200k
   # ended (session 23): it goes on to 300k (the study retrains 1M; the report judges the grid's
   # findings within 200k either way)
-  - {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors, steps: 300000}
+  #   {task: hopper, method: sero, seed: 1, checkpoint: checkpoints/hopper.safetensors, steps: 300000}
   # Ant's first retraining run before Hopper's last SeRO seed (session 23): Ant had none, and
   # with two Hopper seeds short of 90 % at 200k the third cannot change Hopper's verdict
   # seed 0 was not back at 200k (session 24), but from 175k on it reached distribution in some
   # episodes and Q at the OOD spawn rose from -45 to 0: it goes on to 400k first
-  - {task: ant, method: sero, seed: 0, checkpoint: checkpoints/ant.safetensors, steps: 400000}
+  #   {task: ant, method: sero, seed: 0, checkpoint: checkpoints/ant.safetensors, steps: 400000}
   # Walker2d's second SeRO seed next (session 24): seed 0 never got up in 200k, and a second
   # seed tells whether that trap is the robot's or the seed's
-  - {task: walker2d, method: sero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
-  - {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
+  #   {task: walker2d, method: sero, seed: 1, checkpoint: checkpoints/walker2d.safetensors}
+  #   {task: hopper, method: sero, seed: 2, checkpoint: checkpoints/hopper.safetensors}
   # HalfCheetah's first runs from its 1M policy next (session 25): once that policy is shipped its
   # runs from the 300k one leave the findings table, and HalfCheetah is where the study's
   # sharpest finding lies (SAC-zero fails there, SeRO does not)
   # seed 0 was at 50 % of the Normal return at 135k and rising by about 1000 every 20k (session 26):
   # it goes on to 400k, as Ant's seed 0 did
-  - {task: half_cheetah, method: sero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
-  - {task: half_cheetah, method: sac-zero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
+  #   {task: half_cheetah, method: sero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
+  #   {task: half_cheetah, method: sac-zero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
   # Walker2d's SAC-zero seed 0 next (session 26): its reward is 0 out of distribution, so nothing
   # pulls it into the low-d^u lying pose in which both SeRO seeds stayed (sero_reward_probe.py):
   # does it get up where SeRO did not?
-  - {task: walker2d, method: sac-zero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
+  #   {task: walker2d, method: sac-zero, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   # hopper: the rest of its grid
-  - {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
-  - {task: hopper, method: sac-zero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
+  #   {task: hopper, method: sac-zero, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  #   {task: hopper, method: sac-zero, seed: 1, checkpoint: checkpoints/hopper.safetensors}
   # SAC-env seed 0 of every robot next (session 27): each of these runs decides a finding by
   # itself (SAC-env stays stuck, at least 1 seed), where the runs after them decide theirs
   # two or three seeds at a time
-  - {task: hopper, method: sac-env, seed: 0, checkpoint: checkpoints/hopper.safetensors}
-  - {task: walker2d, method: sac-env, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
-  - {task: ant, method: sac-env, seed: 0, checkpoint: checkpoints/ant.safetensors}
+  #   {task: hopper, method: sac-env, seed: 0, checkpoint: checkpoints/hopper.safetensors}
+  #   {task: walker2d, method: sac-env, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
+  #   {task: ant, method: sac-env, seed: 0, checkpoint: checkpoints/ant.safetensors}
   - {task: half_cheetah, method: sac-env, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
   # then HalfCheetah's SAC-zero seeds 1-2 (the study's sharpest finding: SAC-zero fails there),
   # its SeRO seeds 1-2 (session 28: the one robot whose SeRO comes back, seed 0 at 89 % at

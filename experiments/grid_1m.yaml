@@ -1,7 +1,7 @@
 # SeRO seed 0 for the study's 1,000,000 retraining steps, per robot: the grid's SeRO seed 0
 # runs (experiments/grid.yaml, 200k) continued from their resume files, after that grid.
 # Hopper's and Walker2d's finished on a machine that later lost runs/ (their 200k curves are
-# committed): these two start again from step 0.
+# committed): these two start again from step 0; since session 29 (runs/ lost again) all four do.
 #   nohup .venv/bin/sero sweep experiments/grid_1m.yaml --max-parallel 2 --nice 19 >> runs/sweep-grid.log 2>&1 &
 # `sero report --collect runs` copies each to docs/results/retrain_<task>_sero_seed0.csv.
 defaults:
