@@ -468,8 +468,15 @@ def test_findings_wait_for_the_grids_seeds_that_could_still_decide_them(docs: Pa
     assert judged({"sero": sero, "sac-zero": [[0, 950, 950, 950]] * 2}, "hopper")[slower] == "not reproduced"
     assert judged({"sero": sero, "sac-zero": [[0, 0, 950, 950]] * 2}, "hopper")[slower] == (
         "open: 2 of the grid's 3 SeRO seeds run, 2 of the grid's 3 SAC-zero seeds run")   # 15k: either way
+    # SeRO's median is never: whatever SAC-zero's seeds still to run do, none is slower
     assert judged({"sero": [[0, 0, 0, 0]] * 3, "sac-zero": [[0, 0, 0, 0]]}, "hopper")[slower] == (
-        "open: 1 of the grid's 3 SAC-zero seeds run")   # not reproduced, or neither if the rest fail too
+        "not shown: SeRO did not recover")
+    assert judged({"sero": [[0, 0, 0, 0]] * 2, "sac-zero": [[0, 0, 0, 0]]}, "hopper")[slower] == (
+        "not shown: SeRO did not recover")   # two of SeRO's three never: its median is never
+    assert judged({"sero": [[0, 0, 0, 0]], "sac-zero": [[0, 0, 0, 0]]}, "hopper")[slower] == (
+        "open: 1 of the grid's 3 SeRO seeds run, 1 of the grid's 3 SAC-zero seeds run")
+    assert judged({"sero": [[0, 0, 0, 0]] * 2, "sac-zero": [[0, 950, 950, 950]] * 2}, "hopper")[slower] == (
+        "not reproduced")   # SAC-zero's median is 10k whatever its third seed does: faster
     assert judged({"sero": [[0, 0, 0, 0]] * 3, "sac-zero": [[0, 0, 0, 0]] * 2}, "hopper")[slower] == (
         "not shown: neither recovered")   # two of three never: SAC-zero's median is never too
     assert judged({"sero": [[0, 0, 0, 0]] * 3, "sac-zero": [[0, 0, 0, 0]] * 3}, "hopper")[slower] == (

@@ -506,6 +506,9 @@ def _judge_sac_zero_slower(reach: Steps, back: Steps, within: str) -> tuple[str,
         return evidence, "not shown: neither recovered"
     if sero_low >= zero_high and not math.isinf(zero_high):
         return evidence, _verdict(False)
+    if math.isinf(sero_low):
+        # SeRO's median is never whatever its seeds still to run do: no SAC-zero can be slower
+        return evidence, "not shown: SeRO did not recover"
     return evidence, _open_while_to_run(reach, "sero", "sac-zero")
 
 
