@@ -1,9 +1,10 @@
 # ROS 2 parameters of the sero_ros stack for Ant (ant).
 #   ros2 run sero_ros policy_node --ros-args --params-file params/ant.yaml
-# One section per node (keys are node names). lambda (aux_coef) and c (upc_coef) are the
-# study's values for this robot (docs/METHOD.md). The checkpoint is left to the command
-# line ('-p checkpoint:=...'); empty means the shipped checkpoints/ant.safetensors.
-policy_node:
+# One section per node, keyed /**/<node name>: it applies in any namespace (-r __ns:=/robot1,
+# the launch file's namespace; a bare key would be the root's only). lambda (aux_coef) and
+# c (upc_coef) are the study's values for this robot (docs/METHOD.md). The checkpoint is left
+# to the command line ('-p checkpoint:=...'); empty means the shipped checkpoints/ant.safetensors.
+/**/policy_node:
   ros__parameters:
     task: ant
     uncertainty_threshold: 0.3      # decision rule (sero calibrate, docs/results/calibrate_ant.json): smoothed d^u above it ...
@@ -33,7 +34,7 @@ policy_node:
     save_every_updates: 10000       # periodic crash-safe save (full state, replay included); 0: only on request and shutdown
     seed: 0
 
-ood_monitor_node:
+/**/ood_monitor_node:
   ros__parameters:
     task: ant
     uncertainty_threshold: 0.3      # the decision rule: the same values as policy_node's
@@ -42,14 +43,14 @@ ood_monitor_node:
     hysteresis: 0.05
     mc_samples: 30
 
-sim_bridge:                         # the node name of sim_bridge_node
+/**/sim_bridge:                       # the node name of sim_bridge_node
   ros__parameters:
     task: ant
     spawn: normal
     lockstep: true
     seed: 0
 
-learner_node:                     # only with policy_node's learner: remote (README, "The learner on another machine")
+/**/learner_node:                   # only with policy_node's learner: remote (README, "The learner on another machine")
   ros__parameters:
     task: ant
     own_criterion_epsilon: 0.3

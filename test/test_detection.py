@@ -187,13 +187,11 @@ def test_the_shipped_params_take_the_rule_their_calibration_chose(task: str) -> 
     import json
     from pathlib import Path
 
-    import yaml
-
+    from sero_ros.nodes.parameters import node_parameters
     from sero_ros.resources import params_file
 
     chosen = json.loads((Path(__file__).parents[1] / "docs" / "results" / f"calibrate_{task}.json").read_text())
-    params = yaml.safe_load(params_file(task).read_text())
     for node in ("policy_node", "ood_monitor_node"):
-        values = params[node]["ros__parameters"]
+        values = node_parameters(params_file(task), f"/{node}")
         assert DetectionSettings(values["uncertainty_threshold"], values["ood_confirm_states"],
                                  values["ood_smoothing_states"], values["hysteresis"]).as_dict() == chosen["settings"], node

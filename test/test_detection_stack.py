@@ -6,7 +6,6 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
@@ -14,6 +13,7 @@ from std_srvs.srv import Trigger
 
 from sero_helpers import wait_diagnostics
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
+from sero_ros.nodes.parameters import node_parameters
 from sero_ros.nodes.ros_conversions import LATCHED_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.tasks import get_task
 
@@ -67,7 +67,7 @@ def test_a_push_is_detected_within_the_delay(ros_domain, launch, tmp_path) -> No
     client = ros_domain()
     stack = start_stack(client, launch, tmp_path)
     wait_policy(stack, lambda v: int(v["states"]) >= 100 and v["mode"] == "task")
-    rule = yaml.safe_load(PARAMS.read_text())["policy_node"]["ros__parameters"]
+    rule = node_parameters(PARAMS, "/policy_node")
     modes, flags = stack["modes"], stack["flags"]
     flagged_before, modes_before = len(flags), len(modes)
     pushed = client.call(Trigger, "/sim/push_ood")

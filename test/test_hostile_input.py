@@ -151,6 +151,20 @@ def test_a_misspelled_parameter_or_stray_argument_ends_the_node_at_start_naming_
     assert reason in output and "Traceback" not in output, output
 
 
+def test_a_params_file_keyed_for_the_root_is_refused_by_a_namespaced_node(ros_domain, launch, checkpoint,
+                                                                           tmp_path) -> None:
+    # rcl gives a bare 'policy_node' section to /policy_node only: /robot1/policy_node would
+    # run on its defaults without a word.
+    root_file = tmp_path / "root.yaml"
+    root_file.write_text("policy_node:\n  ros__parameters:\n    uncertainty_threshold: 0.9\n")
+    process = launch(POLICY, ros=ros_domain(), ros_arguments=("-r", "__ns:=/robot1", "--params-file", str(root_file)),
+                     task="half_cheetah", checkpoint=str(checkpoint))
+    assert process.wait(START_TIMEOUT) == 1, process.output()
+    output = process.output()
+    assert "section 'policy_node' does not apply to this node, /robot1/policy_node" in output, output
+    assert "Key it '/**/policy_node'" in output and "Traceback" not in output, output
+
+
 def test_a_params_file_section_for_an_unknown_node_is_a_warning(ros_domain, launch, checkpoint, tmp_path) -> None:
     client = ros_domain()
     typo_file = tmp_path / "typo.yaml"

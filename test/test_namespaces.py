@@ -1,5 +1,6 @@
-"""Two stacks side by side on one ROS domain, each in its own namespace (relative names):
-each policy answers only its own simulator, and nothing reaches the root namespace."""
+"""Two stacks side by side on one ROS domain, each in its own namespace (relative names) on its
+robot's shipped params file: each policy answers only its own simulator, and nothing reaches
+the root namespace."""
 from __future__ import annotations
 
 import pytest
@@ -10,6 +11,7 @@ from std_msgs.msg import Float32, Float64MultiArray, String
 from sero_helpers import tiny_checkpoint, untrained_checkpoint, wait_diagnostics
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
 from sero_ros.nodes.ros_conversions import LATCHED_QOS, answered_stamp, stamp_nanoseconds
+from sero_ros.resources import parameter_arguments, params_file
 from sero_ros.tasks import get_task
 
 START_TIMEOUT = 60.0
@@ -31,14 +33,18 @@ def test_two_namespaced_stacks_on_one_domain_do_not_cross(ros_domain, launch, ch
             commands=client.inbox(Float64MultiArray, f"/{robot}/effort_controller/commands", EVERY_STATE_QOS),
             distances=client.inbox(Float32, f"/{robot}/sero/uncertainty_distance", EVERY_STATE_QOS),
             mode=client.inbox(String, f"/{robot}/sero/mode", LATCHED_QOS))
-        namespace = ("-r", f"__ns:=/{robot}")
+        # Each stack on its robot's shipped params file, as a user runs one (the file names no
+        # namespace): the task, and with it the robot, comes from the file alone.
+
+        def ros_arguments(**params) -> tuple[str, ...]:
+            return ("-r", f"__ns:=/{robot}", "--params-file", str(params_file(task)), *parameter_arguments(params))
         processes += [
-            launch("sim_bridge.sim_bridge_node", ros=client, ros_arguments=namespace, task=task, lockstep=True),
-            launch("sero_ros.nodes.ood_monitor_node", ros=client, ros_arguments=namespace, task=task,
-                   checkpoint=str(checkpoints[task])),
-            launch("sero_ros.nodes.policy_node", ros=client, ros_arguments=namespace, task=task,
-                   checkpoint=str(checkpoints[task]), save_on_shutdown=False, diagnostics_period_s=0.25,
-                   retraining_enabled=False)]
+            launch("sim_bridge.sim_bridge_node", ros=client, ros_arguments=ros_arguments()),
+            launch("sero_ros.nodes.ood_monitor_node", ros=client, ros_arguments=ros_arguments(
+                checkpoint=str(checkpoints[task]))),
+            launch("sero_ros.nodes.policy_node", ros=client, ros_arguments=ros_arguments(
+                checkpoint=str(checkpoints[task]), save_on_shutdown=False, diagnostics_period_s=0.25,
+                retraining_enabled=False))]
     root_states = client.inbox(JointState, "/joint_states", EVERY_STATE_QOS)
     root_commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
     diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 200)

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32, Float64MultiArray
@@ -17,6 +16,7 @@ from sero_helpers import (ROS_OWN_PARAMETERS, YAML_PARAMETER_TYPE, declared_para
                           readme_parameters, set_parameter, tiny_checkpoint, wait_diagnostics)
 from sero_ros.core.detection import DetectionSettings, OodDetector
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
+from sero_ros.nodes.parameters import node_parameters
 from sero_ros.nodes.ros_conversions import STATE_QOS, command_msg, joint_state_msg, to_stamp
 from sero_ros.tasks import TASK_NAMES, get_task
 
@@ -164,8 +164,7 @@ def test_threshold_and_hysteresis_at_run_time(ros, stack) -> None:
 def test_params_files_name_declared_parameters_with_their_types(ros, stack) -> None:
     declared = declared_parameter_types(ros, MONITOR)
     for task in TASK_NAMES:
-        sections = yaml.safe_load((PARAMS_DIR / f"{task}.yaml").read_text())
-        monitor = sections[MONITOR]["ros__parameters"]
+        monitor = node_parameters(PARAMS_DIR / f"{task}.yaml", f"/{MONITOR}")
         assert monitor["task"] == task
         for name, value in monitor.items():
             assert name in declared and YAML_PARAMETER_TYPE[type(value)] == declared[name], (task, name, value)

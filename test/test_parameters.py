@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from sero_ros.nodes.parameters import NODE_PARAMETERS, ParameterSpec, by_name, check_choice
+from sero_ros.nodes.parameters import (NODE_PARAMETERS, ParameterSpec, by_name, check_choice, node_parameters,
+                                      section_applies)
 from sero_ros.tasks import TASK_NAMES, get_task
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -58,9 +59,11 @@ def test_the_readme_table_lists_each_parameter_with_its_default_and_run_time_mar
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_the_shipped_params_files_name_known_parameters_with_values_of_their_type(task: str) -> None:
     sections = yaml.safe_load((ROOT / "params" / f"{task}.yaml").read_text())
-    assert set(sections) == set(NODE_PARAMETERS)
+    # keyed /**/<node>: a namespaced stack (-r __ns:=/robot1) gets them too
+    assert set(sections) == {f"/**/{node}" for node in NODE_PARAMETERS}
     spec = get_task(task).spec
-    for node, section in sections.items():
+    for key, section in sections.items():
+        node = key.removeprefix("/**/")
         table = by_name(NODE_PARAMETERS[node])
         for name, value in section["ros__parameters"].items():
             assert name in table, f"params/{task}.yaml: {node} has no parameter {name!r}"
@@ -95,3 +98,28 @@ def test_a_choice_outside_the_list_is_refused_with_the_allowed_values() -> None:
     assert check_choice(table, "criterion", "own") is None
     assert check_choice(table, "criterion", "mine") == "criterion must be one of explicit, own, got 'mine'"
     assert check_choice(table, "batch_size", 3) is None   # no choices
+
+
+@pytest.mark.parametrize("section, node, applies", [
+    # as rcl (rclpy's parameter overrides) took them, measured with the PyPI wheels of Jazzy
+    ("policy_node", "/policy_node", True), ("policy_node", "/robot1/policy_node", False),
+    ("/**/policy_node", "/policy_node", True), ("/**/policy_node", "/robot1/policy_node", True),
+    ("/**/policy_node", "/a/b/policy_node", True), ("/*/policy_node", "/policy_node", False),
+    ("/*/policy_node", "/robot1/policy_node", True), ("/*/policy_node", "/a/b/policy_node", False),
+    ("robot1/policy_node", "/robot1/policy_node", True), ("/robot1/**", "/robot1/policy_node", True),
+    ("/robot1/**", "/a/b/policy_node", False), ("**", "/a/b/policy_node", True),
+    ("/**", "/policy_node", True), ("/**/policy_*", "/policy_node", False),
+    ("/robot1/policy_node/", "/robot1/policy_node", False), ("/**/policy_node", "/robot1/sim_bridge", False),
+])
+def test_a_params_file_section_applies_to_the_nodes_rcl_gives_it_to(section: str, node: str, applies: bool) -> None:
+    assert section_applies(section, node) is applies
+
+
+def test_node_parameters_reads_the_sections_that_apply_in_file_order(tmp_path: Path) -> None:
+    path = tmp_path / "p.yaml"
+    path.write_text("/**:\n  ros__parameters: {seed: 1, task: ant}\n"
+                    "/robot1/policy_node:\n  ros__parameters: {seed: 2}\n"
+                    "policy_node:\n  ros__parameters: {seed: 3}\n")
+    assert node_parameters(path, "/robot1/policy_node") == {"seed": 2, "task": "ant"}
+    assert node_parameters(path, "/policy_node") == {"seed": 3, "task": "ant"}
+    assert node_parameters(path, "/robot2/sim_bridge") == {"seed": 1, "task": "ant"}

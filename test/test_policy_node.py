@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32, Float64MultiArray, String
@@ -28,6 +27,7 @@ from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import load_checkpoint
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
+from sero_ros.nodes.parameters import node_parameters
 from sero_ros.nodes.ros_conversions import LATCHED_QOS, answered_stamp, diagnostic_values, to_stamp
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, get_task
@@ -260,15 +260,15 @@ def test_params_files_name_declared_parameters_with_their_types(ros, stack) -> N
     declared = declared_parameter_types(ros, POLICY)
     for task in TASK_NAMES:
         spec = get_task(task).spec
-        sections = yaml.safe_load((PARAMS_DIR / f"{task}.yaml").read_text())
-        policy = sections["policy_node"]["ros__parameters"]
+        path = PARAMS_DIR / f"{task}.yaml"
+        policy = node_parameters(path, "/robot1/policy_node")
         assert set(policy) <= set(declared), set(policy) - set(declared)
         for name, value in policy.items():   # a 3 where a double is declared would fail at start
             assert YAML_PARAMETER_TYPE[type(value)] == declared[name], (task, name, value)
         assert policy["task"] == task
         assert (policy["aux_coef"], policy["upc_coef"]) == (spec.aux_coef, spec.upc_coef)
-        assert sections["ood_monitor_node"]["ros__parameters"]["task"] == task
-        assert sections["sim_bridge"]["ros__parameters"]["task"] == task
+        assert node_parameters(path, "/robot1/ood_monitor_node")["task"] == task
+        assert node_parameters(path, "/robot1/sim_bridge")["task"] == task
 
 
 def test_readme_documents_every_declared_parameter(ros, stack) -> None:

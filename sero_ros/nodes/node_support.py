@@ -32,7 +32,7 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32
 
-from sero_ros.nodes.parameters import ParameterSpec, by_name, check_choice
+from sero_ros.nodes.parameters import ParameterSpec, by_name, check_choice, section_applies
 from sero_ros.nodes.ros_conversions import STATE_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.runtime.recovery import RobotState
 from sero_ros.tasks import TaskSpec, get_task
@@ -476,19 +476,33 @@ def check_parameter_overrides(node: Node, argv: list[str]) -> None:
             hints.append(f"'{name}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
         raise StartupError(f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(hints)}: "
                            f"{node.get_name()} declares no such parameter")
+    here = node.get_fully_qualified_name()
     for path in _params_files(argv):
         try:
             sections = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
         except (OSError, yaml.YAMLError):
             continue   # rcl has read it already, or failed at init with its own message
-        for section in sections if isinstance(sections, dict) else ():
-            node_name = str(section).rstrip("/").rsplit("/", 1)[-1]
+        sections = list(sections) if isinstance(sections, dict) else []
+        # A section for this node's name keyed for another namespace (a bare 'policy_node' is the
+        # root's): rcl would drop its parameters without a word, and the node run on defaults.
+        elsewhere = [s for s in sections if _section_node(s) == node.get_name() and not section_applies(s, here)]
+        if elsewhere and not any(section_applies(s, here) for s in sections):
+            raise StartupError(f"{path}: section '{elsewhere[0]}' does not apply to this node, {here}, and "
+                               f"none there does: its parameters would be ignored. Key it "
+                               f"'/**/{node.get_name()}' (this name in any namespace) or '{here}'")
+        for section in sections:
+            node_name = _section_node(section)
             if section in ("/**", "**") or node_name in STACK_NODE_NAMES or node_name == node.get_name():
                 continue
             close = difflib.get_close_matches(node_name, STACK_NODE_NAMES, n=1)
             node.get_logger().warning(
                 f"{path}: section '{section}' names no node of this stack ({', '.join(STACK_NODE_NAMES)})"
                 + (f"; did you mean '{close[0]}'?" if close else "") + " Its parameters are ignored.")
+
+
+def _section_node(section: object) -> str:
+    """The node name a params-file section's key ends in."""
+    return str(section).rstrip("/").rsplit("/", 1)[-1]
 
 
 def _params_files(argv: list[str]) -> list[str]:

@@ -5,6 +5,7 @@ run-time or not, description). The nodes declare their descriptors from it
 A default that depends on the robot is a function of its TaskSpec."""
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -285,10 +286,34 @@ def defaults(parameters: tuple[ParameterSpec, ...], spec: TaskSpec) -> dict[str,
     return {parameter.name: parameter.default_for(spec) for parameter in parameters}
 
 
-def policy_node_value(params: Path, name: str, spec: TaskSpec) -> Value:
-    """policy_node's parameter ``name`` as the params file ``params`` sets it, else its default."""
+def section_applies(section: object, node: str) -> bool:
+    """Whether a params-file section applies to the node of fully qualified name ``node``
+    (``/robot1/policy_node``), as rcl matches them: a key counts from the root with or without
+    its leading '/'; a name '*' stands for any one name, '**' for any number of them (so
+    ``/**/policy_node`` is policy_node in any namespace, and a bare ``policy_node`` only the
+    root's)."""
+    names = str(section).removeprefix("/").split("/")
+    pattern = "".join("(/[^/]+)*" if name == "**" else "/[^/]+" if name == "*" else "/" + re.escape(name)
+                      for name in names)
+    return re.fullmatch(pattern, node) is not None
+
+
+def node_parameters(params: Path, node: str) -> dict[str, object]:
+    """The parameters the params file ``params`` gives the node of fully qualified name
+    ``node`` (``/policy_node`` at the root): those of every section that applies to it, in the
+    file's order."""
     sections = yaml.safe_load(params.read_text(encoding="utf-8")) or {}
-    given = (sections.get("policy_node") or {}).get("ros__parameters") or {}
+    given: dict[str, object] = {}
+    for section, body in sections.items():
+        if section_applies(section, node):
+            given.update((body or {}).get("ros__parameters") or {})
+    return given
+
+
+def policy_node_value(params: Path, name: str, spec: TaskSpec) -> Value:
+    """policy_node's parameter ``name`` as the params file ``params`` sets it for the root
+    namespace's policy_node, else its default."""
+    given = node_parameters(params, "/policy_node")
     return given[name] if name in given else _POLICY[name].default_for(spec)
 
 
