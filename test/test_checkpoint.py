@@ -337,6 +337,17 @@ def test_damaged_tensor_table_is_a_checkpoint_error(tmp_path: Path, saved: Path,
         Agent.load(tmp_path / "damaged.safetensors", "half_cheetah", OBS, ACT, replay=ReplayBuffer(OBS, ACT, 100))
 
 
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_a_non_finite_weight_is_refused_naming_its_tensor(tmp_path: Path, saved: Path, value: float) -> None:
+    # Loaded, it made every command NaN, which a real effort controller need not refuse.
+    header, tensors = load_checkpoint(saved)
+    name = next(n for n in tensors if n.startswith("policy.") and n.endswith("weight"))
+    tensors[name][0, 0] = value
+    save_checkpoint(tmp_path / "diverged.safetensors", header, tensors)
+    with pytest.raises(CheckpointError, match=f"tensor '{name}' holds 1 non-finite values"):
+        Agent.load(tmp_path / "diverged.safetensors", "half_cheetah", OBS, ACT)
+
+
 def test_loading_never_unpickles(saved: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     def refuse(*args, **kwargs):
         raise AssertionError("a checkpoint load tried to unpickle")
