@@ -14,7 +14,7 @@ def _row(i: int) -> dict:
     """Transition number i, every field recognisable from i."""
     return dict(obs=np.full(OBS, i, np.float32), action=np.full(ACT, -i, np.float32),
                 next_obs=np.full(OBS, i + 0.5, np.float32), task_reward=float(i), terminated=i % 3 == 0,
-                in_distribution=i % 2 == 0, uncertainty=i / 100, next_uncertainty=(i + 1) / 100)
+                in_distribution=i % 2 == 0, uncertainty=i / 1000, next_uncertainty=(i + 1) / 1000)
 
 
 def _filled(capacity: int, count: int) -> ReplayBuffer:
@@ -50,7 +50,7 @@ def test_add_and_sample_shapes_and_types() -> None:
     assert torch.equal(batch.task_reward, i.float())
     assert torch.equal(batch.terminated, (i % 3 == 0).float())
     assert torch.equal(batch.in_distribution, (i % 2 == 0).float())
-    assert torch.allclose(batch.uncertainty, i / 100) and torch.allclose(batch.next_uncertainty, (i + 1) / 100)
+    assert torch.allclose(batch.uncertainty, i / 1000) and torch.allclose(batch.next_uncertainty, (i + 1) / 1000)
 
 
 def test_sampling_only_draws_filled_rows_and_covers_them() -> None:
@@ -145,6 +145,11 @@ BAD_ROWS = {
     "NaN d^u(s)": dict(uncertainty=float("nan")),
     "NaN d^u(s')": dict(next_uncertainty=float("nan")),
     "vector reward": dict(task_reward=np.zeros(2)),
+    # finite as float64, inf as the float32 stored (once stored with only a RuntimeWarning)
+    "float32-overflowing reward": dict(task_reward=1e39),
+    "float32-overflowing obs": dict(obs=np.array([0.0, -1e39, 0.0])),
+    "d^u(s) below 0": dict(uncertainty=-7.0),
+    "d^u(s') above 1": dict(next_uncertainty=42.0),
 }
 
 

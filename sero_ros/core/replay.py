@@ -51,19 +51,26 @@ class ReplayBuffer:
 
     def add(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, task_reward: float,
             terminated: bool, in_distribution: bool, uncertainty: float, next_uncertainty: float) -> None:
-        """Store one transition. Rejects wrong sizes and non-finite values before writing anything."""
-        row = {
-            "obs": np.asarray(obs, np.float32), "action": np.asarray(action, np.float32),
-            "next_obs": np.asarray(next_obs, np.float32), "task_reward": task_reward,
+        """Store one transition. Rejects wrong sizes, values that are not finite as float32
+        (what is stored: 1e39 is inf there) and a d^u outside [0, 1], before writing anything."""
+        given = {
+            "obs": obs, "action": action, "next_obs": next_obs, "task_reward": task_reward,
             "terminated": float(terminated), "in_distribution": float(in_distribution),
             "uncertainty": uncertainty, "next_uncertainty": next_uncertainty,
         }
-        for name, value in row.items():
+        row = {}
+        for name, value in given.items():
+            with np.errstate(over="ignore", invalid="ignore"):   # an overflow is refused below
+                stored = np.asarray(value, np.float32)
             expected = self.arrays[name].shape[1:]
-            if np.shape(value) != expected:
-                raise ValueError(f"replay: {name} has shape {np.shape(value)}, expected {expected}")
-            if not np.all(np.isfinite(value)):
-                raise ValueError(f"replay: {name} is not finite: {value}")
+            if stored.shape != expected:
+                raise ValueError(f"replay: {name} has shape {stored.shape}, expected {expected}")
+            if not np.all(np.isfinite(stored)):
+                raise ValueError(f"replay: {name} is not finite as float32: {value}")
+            row[name] = stored
+        for name in ("uncertainty", "next_uncertainty"):
+            if not 0.0 <= row[name] <= 1.0:
+                raise ValueError(f"replay: {name} {given[name]} is not a d^u in [0, 1]")
         for name, value in row.items():
             self.arrays[name][self.position] = value
         self.position = (self.position + 1) % self.capacity
