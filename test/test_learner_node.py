@@ -177,6 +177,13 @@ def test_what_does_not_fit_is_refused_and_counted_on_both_ends_and_a_silent_lear
     assert taken["policy_version"] == "7" and taken["weights_refused"] == "2", taken
 
 
+def test_a_namespace_listed_twice_in_two_spellings_is_refused_at_start(launch, checkpoint, tmp_path) -> None:
+    # 'robot1' and '/robot1/' are one namespace: two subscriptions would store each transition twice.
+    learner = _learner(launch, checkpoint, tmp_path, robots=["robot1", "/robot1/"])
+    assert learner.wait(START_TIMEOUT) == 1, learner.output()
+    assert "robots lists a namespace twice: ['robot1', '/robot1/']" in learner.output(), learner.output()
+
+
 def test_a_learner_killed_mid_retraining_resumes_from_its_last_save_and_the_policy_never_stops(
         ros_domain, launch, checkpoint, tmp_path) -> None:
     save_every = 100

@@ -68,12 +68,13 @@ class LearnerNode(Node):
         self._publish_cost = LatencyStats()
         self._weights_bytes = 0
         self._robots: list[_Robot] = []
-        names = values["robots"] or ("",)
+        # 'r1', '/r1' and 'r1/' are one namespace: listed twice, its transitions would be stored twice.
+        names = [name.strip("/") for name in values["robots"]] or [""]
         if len(set(names)) != len(names):
-            raise ValueError(f"robots lists a namespace twice: {list(names)}")
-        self._prefixes = [f"{name.strip('/')}/" if name else "" for name in names]
+            raise ValueError(f"robots lists a namespace twice: {list(values['robots'])}")
+        self._prefixes = [f"{name}/" if name else "" for name in names]
         for name, prefix in zip(names, self._prefixes):
-            robot = _Robot(name.strip("/") or "own",
+            robot = _Robot(name or "own",
                            self.create_publisher(UInt8MultiArray, prefix + WEIGHTS_TOPIC, LATCHED_QOS),
                            self.create_publisher(Float64MultiArray, prefix + PROGRESS_TOPIC, TRANSITIONS_QOS))
             self.create_subscription(Float64MultiArray, prefix + TRANSITIONS_TOPIC,
