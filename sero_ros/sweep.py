@@ -37,6 +37,8 @@ from sero_ros.tasks import TASK_NAMES
 RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
               "options": dict}
 REQUIRED_FIELDS = ("task", "method", "steps")
+SWEEP_SET = {"task", "method", "seed", "steps", "checkpoint", "out", "threads", "no_progress"}
+"""Options of ``sero train`` / ``sero retrain`` the sweep writes itself: not options of a run."""
 METHODS = ("sac", *RETRAIN_METHODS)
 STOP_TIMEOUT_S = 120.0
 """How long a stopped run may take to write its resume file before it is killed."""
@@ -148,6 +150,12 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
         if "checkpoint" in run:
             argv += ["--checkpoint", run["checkpoint"]]
     for option, value in options.items():
+        name = str(option).replace("-", "_")
+        if name in SWEEP_SET:
+            # given twice, argparse keeps the last: a run could write another run's directory
+            raise SpecError(f"{where}: option '{option}' is "
+                            + (f"the run's field '{name}': give it beside 'options'" if name in RUN_FIELDS
+                               else "set by the sweep (one thread per run, no progress bar)"))
         flag = "--" + str(option).replace("_", "-")
         if value is True:
             argv.append(flag)
