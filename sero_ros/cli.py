@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -33,9 +34,22 @@ _seed = _in_range(int, lambda v: 0 <= v < 2 ** 32, "in [0, 2^32)")
 _node_seed = _in_range(int, lambda v: 0 <= v < 2 ** 31, "in [0, 2^31)")
 _mc_samples = _in_range(int, lambda v: v >= 2, ">= 2 (a variance needs two samples)")
 _domain_id = _in_range(int, lambda v: 0 <= v <= MAX_ROS_DOMAIN_ID, f"a ROS domain id in [0, {MAX_ROS_DOMAIN_ID}]")
-_positive_float = _in_range(float, lambda v: v > 0, "> 0")
-_non_negative_float = _in_range(float, lambda v: v >= 0, ">= 0")
+_positive_float = _in_range(float, lambda v: math.isfinite(v) and v > 0, "finite and > 0")
+_non_negative_float = _in_range(float, lambda v: math.isfinite(v) and v >= 0, "finite and >= 0")
 _dropout = _in_range(float, lambda v: 0 <= v < 1, "in [0, 1)")
+
+
+def _unwritable(path: Path) -> str | None:
+    """Why ``path`` cannot be written as a file, else None: checked before a long run whose
+    result goes there. Missing folders are fine (they are made)."""
+    if path.is_dir():
+        return "is a directory"
+    existing = next(parent for parent in path.absolute().parents if parent.exists())
+    if not existing.is_dir():
+        return f"{existing} is not a directory"
+    if not os.access(path if path.exists() else existing, os.W_OK):
+        return f"{path if path.exists() else existing} is not writable"
+    return None
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
@@ -324,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "calibrate":
             from sero_ros.tools.calibrate import CalibrationError, calibrate as run_calibration
 
+            if args.out and (problem := _unwritable(args.out)):
+                print(f"sero: error: --out {args.out} {problem}", file=sys.stderr)
+                return 2
             _set_torch_threads(1)
             say = (lambda text: print(text, file=sys.stderr)) if args.json else print
             try:
@@ -335,8 +352,14 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             text = json.dumps(result, indent=2)
             if args.out:
-                args.out.parent.mkdir(parents=True, exist_ok=True)
-                args.out.write_text(text + "\n")
+                try:
+                    args.out.parent.mkdir(parents=True, exist_ok=True)
+                    args.out.write_text(text + "\n")
+                except OSError as error:   # the hours of measuring are printed, not lost
+                    print(text)
+                    print(f"sero: error: cannot write {args.out} ({error.strerror or error}); the result is above",
+                          file=sys.stderr)
+                    return 1
             if args.json:
                 print(text)
             else:
@@ -355,6 +378,9 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "render":
             from sero_ros.tools.render import render_episode
 
+            if problem := _unwritable(args.out):
+                print(f"sero: error: --out {args.out} {problem}", file=sys.stderr)
+                return 2
             result = render_episode(args.checkpoint or shipped_checkpoint(args.task), args.task, args.variant,
                                     args.out, args.steps, args.every, seed=args.seed)
             print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "

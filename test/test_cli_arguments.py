@@ -27,6 +27,8 @@ from sero_ros.tools.demo import DemoError, DemoOptions, _domain_id
     (["demo", "--duration", "0"], "--duration"),
     (["demo", "--duration", "nan"], "--duration"),
     (["demo", "--push-after", "-1"], "--push-after"),
+    (["demo", "--push-after", "inf"], "--push-after"),               # once: never pushed, without a word
+    (["calibrate", "--task", "hopper", "--hours", "inf"], "--hours"),  # once: an OverflowError traceback
     (["demo", "--resume", "--out", "runs/x"], "--resume"),          # continues an --until-recovered run
     (["demo", "--until-recovered", "--resume"], "--resume"),        # ... the one in --out
     (["demo", "--criterion", "explicit"], "--criterion"),           # a setting of an --until-recovered run
@@ -43,6 +45,19 @@ def test_out_of_range_options_exit_2_naming_the_option(argv: list[str], option: 
     assert caught.value.code == 2
     error = capsys.readouterr().err
     assert "error:" in error and option in error and "Traceback" not in error, error
+
+
+def test_calibrate_and_render_refuse_an_out_they_could_not_write_before_the_work(tmp_path: Path, capsys) -> None:
+    # The JSON is written after the hours of measuring: a directory there once lost them.
+    assert cli.main(["calibrate", "--task", "hopper", "--out", str(tmp_path)]) == 2
+    error = capsys.readouterr().err
+    assert f"--out {tmp_path} is a directory" in error and "Traceback" not in error, error
+    blocked = tmp_path / "file"
+    blocked.write_text("")
+    assert cli.main(["calibrate", "--task", "hopper", "--out", str(blocked / "calibrate.json")]) == 2
+    assert f"{blocked} is not a directory" in capsys.readouterr().err
+    assert cli.main(["render", "--task", "hopper", "--out", str(tmp_path)]) == 2   # sero render too
+    assert f"--out {tmp_path} is a directory" in capsys.readouterr().err
 
 
 def test_the_edges_of_the_ranges_are_accepted() -> None:
