@@ -103,6 +103,37 @@ def test_a_huge_finite_joint_value_is_refused_by_both_nodes_and_never_seen_as_in
     states.answer(1.2)   # and the next good state is answered as before
 
 
+def test_a_sensor_stuck_beyond_the_bounds_is_no_valid_state_so_the_nodes_go_stale(
+        ros_domain, launch, checkpoint) -> None:
+    # Refused states once counted as input: the node never went stale, and the actuators held
+    # the last command for as long as the sensor stayed stuck.
+    client = ros_domain()
+    commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
+    distances = client.inbox(Float32, "/sero/uncertainty_distance", EVERY_STATE_QOS)
+    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 200)
+    policy = launch(POLICY, ros=client, task="half_cheetah", checkpoint=str(checkpoint), reset_service="",
+                    retraining_enabled=False, save_on_shutdown=False, diagnostics_period_s=0.2, stale_timeout_s=0.5)
+    monitor = launch(MONITOR, ros=client, task="half_cheetah", checkpoint=str(checkpoint),
+                     diagnostics_period_s=0.2, stale_timeout_s=0.5)
+    states = StatePublisher(client, commands)
+    try:
+        states.answer(1.0)
+        distances.wait(timeout=START_TIMEOUT)   # the monitor has had a valid state too
+    except TimeoutError:
+        raise TimeoutError(f"{policy.output()}\n{monitor.output()}") from None
+    answered = len(commands)
+    for k in range(30):   # 1.5 s stuck at 1e19, three stale timeouts
+        client.publish(JointState, "/joint_states", states.message(1.05 + 0.05 * k, {3: 1e19}))
+        client.spin_for(0.05)
+    released = commands.wait(lambda msg: not any(msg.data), after=answered, timeout=5.0)
+    assert answered_stamp(released) is None   # the release answers no state
+    stale = wait_diagnostics(diagnostics, "policy_node", lambda v, _: v["stale"] == "True", after=0, timeout=5.0)
+    assert int(stale["bad_states"]) > 0, stale   # stale while the stuck states kept coming
+    client.spin_until(lambda: "no valid state for" in monitor.output(), 5.0, "the monitor's stale warning")
+    states.answer(3.0)   # a good state again: answered
+    client.spin_until(lambda: "states are back" in policy.output(), 10.0, "the policy's 'states are back'")
+
+
 def test_a_stamp_that_goes_back_is_a_jump_and_restarts_the_exit_timer(ros_domain, launch, checkpoint) -> None:
     client = ros_domain()
     commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)

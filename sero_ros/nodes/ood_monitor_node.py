@@ -167,15 +167,15 @@ class OodMonitorNode(LifecycleNode):
 
     def _on_state(self, state: RobotState) -> None:
         self._states += 1
+        try:
+            obs = self._task.checked_observation(state.qpos, state.qvel)
+        except ValueError as error:
+            self._reject(str(error))   # no valid state: a sensor stuck beyond the bounds goes stale
+            return
         self._last_state_wall = time.monotonic()
         if self._stale:
             self._stale = False
             self.get_logger().info("states are back")
-        try:
-            obs = self._task.checked_observation(state.qpos, state.qvel)
-        except ValueError as error:
-            self._reject(str(error))
-            return
         nonfinite = self._estimator.nonfinite_distances
         distance = self._estimator.state_distance(obs)
         if self._estimator.nonfinite_distances > nonfinite:

@@ -257,26 +257,32 @@ class PolicyNode(LifecycleNode):
             return
         if state is None:
             return
-        self._last_valid_wall = time.monotonic()
-        if self._stale:
-            self._stale = False
-            self.get_logger().info("states are back")
         self._counts["states"] += 1
         if not state.stamped:
             self._counts["unstamped_states"] += 1
             if self._counts["unstamped_states"] == 1:
                 self._warn("states arrive unstamped (header stamp 0): each is taken as a new state, "
                            "stamped with its receive time, and answered with an untagged command")
-        self._process(state, started)
-        # Input is stale when none comes, not while this node held a state for the learner.
+        # Input is stale when no valid state comes, not while this node held one for the learner;
+        # a state the loop refuses (beyond the task's bounds) is none: a sensor stuck there goes
+        # stale, and the actuators get the zero command.
+        previous, self._last_valid_wall = self._last_valid_wall, time.monotonic()
+        if not self._process(state, started):
+            self._last_valid_wall = previous
+            return
         self._last_valid_wall = time.monotonic()
+        if self._stale:
+            self._stale = False
+            self.get_logger().info("states are back")
 
-    def _process(self, state: RobotState, started: float) -> None:
+    def _process(self, state: RobotState, started: float) -> bool:
+        """Answer ``state``; False when it was refused or the control step failed."""
         try:
-            self._on_state(state, started)
+            return self._on_state(state, started)
         except Exception as error:  # noqa: BLE001 - a bug must not silence the robot for good
             self._last_warning = f"control step failed: {error!r}"
             self.get_logger().error(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
+            return False
 
     def _reject(self, reason: str) -> None:
         self._counts["bad_states"] += 1
@@ -285,7 +291,7 @@ class PolicyNode(LifecycleNode):
         self.get_logger().warning(f"bad state ignored (no command, nothing stored): {reason}",
                                   throttle_duration_sec=_WARN_THROTTLE_S)
 
-    def _on_state(self, state: RobotState, started: float) -> None:
+    def _on_state(self, state: RobotState, started: float) -> bool:
         last = self._loop.last_state
         if state.same_as(last):
             # A republication (lockstep sim waiting for a command): resend a lost answer.
@@ -293,11 +299,11 @@ class PolicyNode(LifecycleNode):
                 self._command_pub.publish(self._last_command)
                 self._answered_at = time.monotonic()
                 self._counts["resent"] += 1
-            return
+            return True
         if self._reset is not None and self._reset.awaiting:
             if not state.same_as(self._terminal):
                 self._buffered = state  # the reset's state, or one racing it: used once the reset answers
-            return
+            return True
         # (sim_bridge gives a reset or push state a stamp of its own; a command still in flight
         # for the old state is then ignored there, being tagged with the old stamp.)
         answers = state.stamp_ns if state.stamped else None
@@ -305,9 +311,11 @@ class PolicyNode(LifecycleNode):
                                                                   state, started))
         if result.rejected is not None:
             self._reject(result.rejected)
-        elif result.episode_over:
+            return False
+        if result.episode_over:
             self._terminal, self._buffered = state, None
             self._reset.start()
+        return True
 
     def _send(self, command: Float64MultiArray, state: RobotState, started: float) -> None:
         self._command_pub.publish(command)
