@@ -16,8 +16,8 @@ from sero_ros.core.methods import method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.runtime.episode_log import EpisodeLog, read_episode_log
-from sero_ros.runtime.recovery import (REARM_STATES, RETRAINING_MODE, TASK_MODE, LoopSettings, RecoveryLoop,
-                                       RobotState)
+from sero_ros.runtime.recovery import (REARM_STATES, REPEATED_STAMPS_WARN, RETRAINING_MODE, TASK_MODE, LoopSettings,
+                                       RecoveryLoop, RobotState)
 from sero_ros.tasks import get_task
 
 TASK = get_task("half_cheetah")
@@ -185,6 +185,22 @@ def test_a_jump_and_a_stamp_going_back_store_no_transition() -> None:
     assert len(driver.online.replay) == 1 and driver.loop.counts["stamps_back"] == 1
     driver.feed(FLIPPED, 1.0)
     assert len(driver.online.replay) == 2
+
+
+def test_a_run_of_states_with_one_stamp_is_a_stopped_clock_and_is_warned_of() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(FLIPPED, [1.0, 1.0])
+    moved = FLIPPED.copy()
+    for k in range(1, REPEATED_STAMPS_WARN + 1):
+        moved[0] = 3.0 + k
+        driver.feed(moved, 1.0, advance=False)   # the clock stands still, the robot moves
+        assert driver.loop.counts["stamps_repeated"] == k
+        assert any("stamps stopped advancing" in w for w in driver.warnings) == (k >= REPEATED_STAMPS_WARN)
+    assert f"{REPEATED_STAMPS_WARN} states in a row" in driver.warnings[-1]
+    assert len(driver.online.replay) == 1   # no transition across any of them
+    driver.feed(FLIPPED, 1.0)   # the clock goes on: transitions again, from the last moved state
+    assert len(driver.online.replay) == 2 and driver.loop.counts["stamps_repeated"] == REPEATED_STAMPS_WARN
 
 
 def test_a_bad_state_is_refused_gets_no_command_and_breaks_the_transition() -> None:

@@ -28,6 +28,9 @@ TASK_MODE, RETRAINING_MODE = "task", "retraining"
 MODES = (TASK_MODE, RETRAINING_MODE)
 REARM_STATES = 10
 """Consecutive states with d^u below the threshold that re-arm the automatic switch."""
+REPEATED_STAMPS_WARN = 3
+"""States in a row with the stamp of the state before (and other numbers) that are warned of:
+one is a robot moved without time passing, a run of them a clock that stopped."""
 RUN_TIME_SETTINGS = ("own_criterion_epsilon", "criterion", "retraining_enabled", "in_distribution_exit_s",
                      "min_retraining_steps", "task_return_floor")
 """LoopSettings fields that may change between states (policy_node's run-time parameters)."""
@@ -162,7 +165,8 @@ class RecoveryLoop:
         self.total_steps = 0
         self._retraining_steps = 0   # since the last switch to retraining
         self.counts = dict(transitions=0, episodes=0, terminations=0, truncations=0, switches=0,
-                           store_errors=0, held_states=0, stamps_back=0)
+                           store_errors=0, held_states=0, stamps_back=0, stamps_repeated=0)
+        self._repeated_in_a_row = 0   # states in a row with the stamp of the one before
 
     # --- modes ---------------------------------------------------------------------------
     def set_mode(self, mode: str, reason: str) -> None:
@@ -303,6 +307,14 @@ class RecoveryLoop:
         # state and this one are no transition. A stamp that goes back is a clock reset or a
         # replayed bag: no transition either, and the timers start again from the new stamp.
         jump = last is not None and state.stamp_ns <= last.stamp_ns
+        repeated = last is not None and state.stamp_ns == last.stamp_ns
+        self._repeated_in_a_row = self._repeated_in_a_row + 1 if repeated else 0
+        if self._repeated_in_a_row:
+            self.counts["stamps_repeated"] += 1
+            if self._repeated_in_a_row >= REPEATED_STAMPS_WARN:
+                self._warn(f"state stamps stopped advancing ({self._repeated_in_a_row} states in a row "
+                           f"stamped {state.stamp_ns * 1e-9:.3f} s, each moved): no transition is stored and "
+                           "the in-distribution timer stands still; is the robot's clock frozen?")
         if last is not None and state.stamp_ns < last.stamp_ns:
             self.counts["stamps_back"] += 1
             self._in_since_ns = None
