@@ -64,6 +64,16 @@ def test_odometry_of_another_stamp_is_not_used(ant_sim: Simulation) -> None:
     assert assembler.on_odom(old_odom) is None
     assert assembler.on_joint_state(joint_state) is None      # waits for its own odometry
     assert assembler.on_odom(odom) is not None
+    assert assembler.unpaired == 0
+
+
+def test_a_joint_state_whose_odometry_never_came_is_counted_when_passed_over(ant_sim: Simulation) -> None:
+    assembler = StateAssembler(ANT)
+    lost, _ = messages(ant_sim, 1.0)
+    joint_state, odom = messages(ant_sim, 1.05)
+    assert assembler.on_joint_state(lost) is None
+    assert assembler.on_joint_state(joint_state) is None and assembler.unpaired == 1
+    assert assembler.on_odom(odom).stamp_ns == 1_050_000_000 and assembler.unpaired == 1
 
 
 def test_planar_robot_needs_no_odometry() -> None:

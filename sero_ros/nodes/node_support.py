@@ -173,6 +173,8 @@ class StateAssembler:
         self.spec = spec
         self._odom: dict[int, Odometry] = {}
         self._waiting: tuple[JointState, int] | None = None  # a joint state without its odom yet
+        self.unpaired = 0
+        """Joint states passed over because the next came before their odometry (diagnostics)."""
 
     def on_joint_state(self, msg: JointState, received_ns: int = 0) -> RobotState | None:
         if not self.spec.floating_base:
@@ -181,6 +183,7 @@ class StateAssembler:
         stamp = stamp_nanoseconds(msg.header.stamp)
         odom = self._odom.get(stamp)
         if odom is None:
+            self.unpaired += self._waiting is not None
             self._waiting = (msg, received_ns)
             return None
         self._waiting = None

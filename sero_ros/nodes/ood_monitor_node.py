@@ -217,7 +217,8 @@ class OodMonitorNode(LifecycleNode):
                 "ood_states": self._ood_count, "threshold": self._flag.settings.threshold,
                 "hysteresis": self._flag.settings.hysteresis, "confirm_states": self._flag.settings.confirm_states,
                 "smoothing_states": self._flag.settings.smoothing_states, "mc_samples": self._estimator.n_samples,
-                "bad_states": self._bad, "nonfinite_distances": self._estimator.nonfinite_distances,
+                "bad_states": self._bad, "unpaired_states": self._assembler.unpaired,
+                "nonfinite_distances": self._estimator.nonfinite_distances,
                 "last_error": self._last_error, "stale": self._stale,
                 "state_age_s": "never" if age is None else round(age, 3)},
             level=level, message=message, hardware_id=self._task.spec.name)

@@ -416,7 +416,7 @@ class PolicyNode(LifecycleNode):
         now = time.monotonic()
         loop = self._loop
         values = {
-            **loop.status(), **self._counts,
+            **loop.status(), **self._counts, "unpaired_states": self._assembler.unpaired,
             "awaiting_reset": self._reset is not None and self._reset.awaiting,
             "resets": self._reset.resets if self._reset is not None else 0,
             "stale": self._stale, "state_age_s": round(now - self._last_valid_wall, 3),
