@@ -39,19 +39,6 @@ _non_negative_float = _in_range(float, lambda v: math.isfinite(v) and v >= 0, "f
 _dropout = _in_range(float, lambda v: 0 <= v < 1, "in [0, 1)")
 
 
-def _unwritable(path: Path) -> str | None:
-    """Why ``path`` cannot be written as a file, else None: checked before a long run whose
-    result goes there. Missing folders are fine (they are made)."""
-    if path.is_dir():
-        return "is a directory"
-    existing = next(parent for parent in path.absolute().parents if parent.exists())
-    if not existing.is_dir():
-        return f"{existing} is not a directory"
-    if not os.access(path if path.exists() else existing, os.W_OK):
-        return f"{path if path.exists() else existing} is not writable"
-    return None
-
-
 def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", required=True, choices=TASK_NAMES, help="the robot")
     parser.add_argument("--seed", type=_seed, default=0, help="seed of the env, the networks and the run (default 0)")
@@ -300,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     # compute here. torch takes seconds to import, so what does not compute never loads it.
     if getattr(args, "threads", None) and getattr(args, "bench", None) not in ("ros", "soak"):
         _set_torch_threads(args.threads)
-    from sero_ros.core.checkpoint import CheckpointError
+    from sero_ros.core.checkpoint import CheckpointError, unwritable
 
     try:
         if args.command == "train":
@@ -338,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "calibrate":
             from sero_ros.tools.calibrate import CalibrationError, calibrate as run_calibration
 
-            if args.out and (problem := _unwritable(args.out)):
+            if args.out and (problem := unwritable(args.out)):
                 print(f"sero: error: --out {args.out} {problem}", file=sys.stderr)
                 return 2
             _set_torch_threads(1)
@@ -378,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "render":
             from sero_ros.tools.render import render_episode
 
-            if problem := _unwritable(args.out):
+            if problem := unwritable(args.out):
                 print(f"sero: error: --out {args.out} {problem}", file=sys.stderr)
                 return 2
             result = render_episode(args.checkpoint or shipped_checkpoint(args.task), args.task, args.variant,

@@ -84,6 +84,10 @@ def test_an_invalid_learner_change_is_refused_and_changes_nothing(checkpoint: Pa
 
 def test_saves_resume_and_report_what_they_did(checkpoint: Path, tmp_path: Path) -> None:
     save_path = tmp_path / "retrained.safetensors"
+    with pytest.raises(ValueError, match=f"save_path {tmp_path} is a directory: the node could not save"):
+        _build(_values(checkpoint), save_path=tmp_path)   # refused at start, not at the first save
+    first = _build(_values(checkpoint, resume=True), save_path=save_path)   # no save yet: said so
+    assert f"resume asked, but there is no save at {save_path} yet: started from the checkpoint" in first.source
     recovery = _build(_values(checkpoint))
     saves = loop_saves(recovery.loop, save_path, save_replay=False)
     assert not saves.unsaved() and saves.last == "" and saves.failure is None

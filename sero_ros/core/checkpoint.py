@@ -117,6 +117,20 @@ def read_header(path: str | os.PathLike) -> CheckpointHeader:
     return _parse_header(_read_metadata(Path(path)), Path(path))
 
 
+def unwritable(path: Path) -> str | None:
+    """Why ``path`` cannot be written as a file, else None: checked before the work whose
+    result goes there (a calibration, a node's saves). Missing folders are fine (saves make them)."""
+    path = Path(path)
+    if path.is_dir():
+        return "is a directory"
+    existing = next(parent for parent in path.absolute().parents if parent.exists())
+    if not existing.is_dir():
+        return f"{existing} is not a directory"
+    if not os.access(path if path.exists() else existing, os.W_OK):
+        return f"{path if path.exists() else existing} is not writable"
+    return None
+
+
 def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> tuple[CheckpointHeader, dict[str, torch.Tensor]]:
     """Header and tensors of a checkpoint; ``task`` (if given) must match the header's."""
     path = Path(path)

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from sero_ros.core.agent import ACTING_ONLY, Agent
-from sero_ros.core.checkpoint import CheckpointHeader
+from sero_ros.core.checkpoint import CheckpointHeader, unwritable
 from sero_ros.core.detection import DetectionSettings, OodDetector
 from sero_ros.core.methods import LearnerConfig, method_config
 from sero_ros.core.networks import GaussianPolicy
@@ -47,6 +47,9 @@ def _load_agent(values: Mapping[str, object], replay: ReplayBuffer | None, save_
     torch.set_num_threads(values["torch_threads"])
     torch.manual_seed(values["seed"])
     spec = get_task(values["task"]).spec
+    if save_path is not None and (problem := unwritable(save_path)):
+        # found now, not at the first save (with save_every_updates 0: at shutdown, all learned lost)
+        raise ValueError(f"save_path {save_path} {problem}: the node could not save what it learns")
     if values["resume"] and save_path is not None and save_path.exists():
         agent, header = Agent.load(save_path, spec.name, spec.obs_size, spec.action_size,
                                    replay=replay, mc_samples=values.get("mc_samples"), learning=learning)
@@ -57,6 +60,8 @@ def _load_agent(values: Mapping[str, object], replay: ReplayBuffer | None, save_
         agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
                                    mc_samples=values.get("mc_samples"), learning=learning)
         source = f"{checkpoint} ({header.method}, {header.training_steps} training steps)"
+        if values["resume"]:   # asked to resume, and nothing to resume from: said, not silent
+            source += f"; resume asked, but there is no save at {save_path} yet: started from the checkpoint"
     if learning and header.extra.get(ACTING_ONLY):
         source += "; it holds the acting policy only (saved beside a remote learner): the learner starts fresh"
     if agent.sigma_max is None:
