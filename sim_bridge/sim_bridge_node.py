@@ -96,6 +96,7 @@ class SimBridgeNode(Node):
         self._push_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
         self._held_action = np.zeros(self._sim.model.nu)
         self._steps = self._received = self._rejected = self._ignored = self._resets = self._pushes = 0
+        self._saturated = 0   # commands applied clipped to the control range (a policy's never are)
         self._last_rejection = ""
         self._state_published_ns = 0
         self._state_stamp_ns = 0
@@ -166,7 +167,8 @@ class SimBridgeNode(Node):
         self._step(self._held_action)
 
     def _step(self, action: np.ndarray) -> None:
-        self._sim.step(action)
+        applied = self._sim.step(action)
+        self._saturated += not np.array_equal(applied, action)
         self._steps += 1
         self._publish_state()
 
@@ -238,6 +240,7 @@ class SimBridgeNode(Node):
             {"task": self._task.spec.name, "lockstep": self._lockstep, "sim_time": self._sim.time,
              "steps": self._steps, "step_rate_hz": round(rate, 3), "commands_received": self._received,
              "commands_rejected": self._rejected, "commands_ignored": self._ignored,
+             "commands_saturated": self._saturated,
              "resets": self._resets, "ood_pushes": self._pushes, "last_rejection": self._last_rejection},
             level=DiagnosticStatus.WARN if rejecting else DiagnosticStatus.OK,
             message=f"rejecting commands: {self._last_rejection}" if rejecting else "running",

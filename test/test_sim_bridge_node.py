@@ -248,6 +248,9 @@ def test_bad_commands_are_rejected_counted_and_never_applied(cheetah: Bridge) ->
                            3.0, "a warning naming the problem")
     cheetah.step([0.0] * 6)  # good commands still drive it
     assert cheetah.stamp == stamp + cheetah.dt_ns
+    assert int(cheetah.counters()["commands_saturated"]) == start["commands_saturated"]
+    cheetah.step([1e30] + [0.0] * 5)   # finite beyond the range: applied clipped, as a motor saturates
+    assert cheetah.counters(commands_saturated=start["commands_saturated"] + 1)["steps"] == start["steps"] + 2
 
 
 def test_reset_uses_the_spawn_parameter(cheetah: Bridge) -> None:
