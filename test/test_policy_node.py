@@ -473,18 +473,24 @@ def test_unstamped_states_are_answered_and_learned_from(ros_domain, launch, chec
 
 def test_a_failed_periodic_save_is_a_warning_and_retraining_goes_on(ros_domain, launch, checkpoint,
                                                                      tmp_path) -> None:
-    """The save path's parent is a regular file: every periodic save fails. The node warns
-    (log, /diagnostics) and keeps retraining; no file appears."""
+    """The save path's folder becomes a regular file once the node runs (a save path bad from
+    the start is refused at start): every periodic save fails. The node warns (log,
+    /diagnostics) and keeps retraining; no file appears."""
     client = ros_domain()
-    blocker = tmp_path / "a_file"
-    blocker.write_text("")
+    blocker = tmp_path / "saves"
+    blocker.mkdir()
     diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 50)
     launch("sim_bridge.sim_bridge_node", ros=client, task="half_cheetah", lockstep=True)
     policy = launch("sero_ros.nodes.policy_node", ros=client, task="half_cheetah", checkpoint=str(checkpoint),
-                    save_path=str(blocker / "online.safetensors"), save_every_updates=5, initial_mode="retraining",
+                    save_path=str(blocker / "online.safetensors"), save_every_updates=5, retraining_enabled=False,
                     batch_size=32, learning_starts=32, in_distribution_exit_s=0.0, save_on_shutdown=False,
                     diagnostics_period_s=0.25)
     try:
+        wait_diagnostics(diagnostics, POLICY, lambda v, _: v["mode"] == "task", timeout=START_TIMEOUT)
+        blocker.rmdir()   # task mode learns nothing, so nothing was saved there yet
+        blocker.write_text("")
+        response = client.call(SetBool, "/sero/set_retraining", SetBool.Request(data=True))
+        assert response.success, response.message
         failed = wait_diagnostics(diagnostics, POLICY, lambda v, _: int(v["save_failures"]) >= 2,
                                   timeout=START_TIMEOUT + 60.0)
     except TimeoutError:
