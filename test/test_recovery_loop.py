@@ -16,8 +16,8 @@ from sero_ros.core.methods import method_config
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.runtime.episode_log import EpisodeLog, read_episode_log
-from sero_ros.runtime.recovery import (REARM_STATES, REPEATED_STAMPS_WARN, RETRAINING_MODE, TASK_MODE, LoopSettings,
-                                       RecoveryLoop, RobotState)
+from sero_ros.runtime.recovery import (REARM_STATES, REPEATED_STAMPS_WARN, RETRAINING_MODE, STAMP_LEAP_PERIODS, TASK_MODE,
+                                       LoopSettings, RecoveryLoop, RobotState)
 from sero_ros.tasks import get_task
 
 TASK = get_task("half_cheetah")
@@ -201,6 +201,23 @@ def test_a_run_of_states_with_one_stamp_is_a_stopped_clock_and_is_warned_of() ->
     assert len(driver.online.replay) == 1   # no transition across any of them
     driver.feed(FLIPPED, 1.0)   # the clock goes on: transitions again, from the last moved state
     assert len(driver.online.replay) == 2 and driver.loop.counts["stamps_repeated"] == REPEATED_STAMPS_WARN
+
+
+def test_a_stamp_that_leaps_ahead_is_a_jump_and_no_time_in_distribution() -> None:
+    # Once stored as one transition, and counted as 1.5 s in distribution: back to task mode
+    # on the second in-distribution state.
+    driver = Driver()   # in_distribution_exit_s 0.5 s: 10 HalfCheetah states
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(UPRIGHT, [0.1, 0.1])
+    stored = len(driver.online.replay)
+    driver.stamp_ns += (STAMP_LEAP_PERIODS + 10) * DT_NS
+    driver.feed(UPRIGHT, 0.1)
+    assert driver.loop.counts["stamps_leapt"] == 1 and len(driver.online.replay) == stored
+    assert driver.loop.mode == RETRAINING_MODE and "leapt 1.550 s ahead (31 control periods" in driver.warnings[-1]
+    driver.stamp_ns += (STAMP_LEAP_PERIODS - 1) * DT_NS   # a gap of the bound itself: a transition
+    driver.feed(UPRIGHT, 0.1)
+    assert driver.loop.counts["stamps_leapt"] == 1 and len(driver.online.replay) == stored + 1
+    assert driver.loop.mode == TASK_MODE   # 1.0 s in distribution since the leap's state
 
 
 def test_a_bad_state_is_refused_gets_no_command_and_breaks_the_transition() -> None:

@@ -31,6 +31,9 @@ REARM_STATES = 10
 REPEATED_STAMPS_WARN = 3
 """States in a row with the stamp of the state before (and other numbers) that are warned of:
 one is a robot moved without time passing, a run of them a clock that stopped."""
+STAMP_LEAP_PERIODS = 20
+"""A stamp further ahead of the state before than this many of the task's control periods is a
+jump (HalfCheetah: 1 s): no physical transition, and no time in distribution."""
 RUN_TIME_SETTINGS = ("own_criterion_epsilon", "criterion", "retraining_enabled", "in_distribution_exit_s",
                      "min_retraining_steps", "task_return_floor")
 """LoopSettings fields that may change between states (policy_node's run-time parameters)."""
@@ -165,7 +168,7 @@ class RecoveryLoop:
         self.total_steps = 0
         self._retraining_steps = 0   # since the last switch to retraining
         self.counts = dict(transitions=0, episodes=0, terminations=0, truncations=0, switches=0,
-                           store_errors=0, held_states=0, stamps_back=0, stamps_repeated=0)
+                           store_errors=0, held_states=0, stamps_back=0, stamps_repeated=0, stamps_leapt=0)
         self._repeated_in_a_row = 0   # states in a row with the stamp of the one before
 
     # --- modes ---------------------------------------------------------------------------
@@ -303,23 +306,7 @@ class RecoveryLoop:
         except ValueError as error:
             self._pending = None   # no transition across a state that was never taken
             return StepResult(rejected=str(error))
-        # Same stamp, other numbers: the robot was moved without time passing, so the previous
-        # state and this one are no transition. A stamp that goes back is a clock reset or a
-        # replayed bag: no transition either, and the timers start again from the new stamp.
-        jump = last is not None and state.stamp_ns <= last.stamp_ns
-        repeated = last is not None and state.stamp_ns == last.stamp_ns
-        self._repeated_in_a_row = self._repeated_in_a_row + 1 if repeated else 0
-        if self._repeated_in_a_row:
-            self.counts["stamps_repeated"] += 1
-            if self._repeated_in_a_row >= REPEATED_STAMPS_WARN:
-                self._warn(f"state stamps stopped advancing ({self._repeated_in_a_row} states in a row "
-                           f"stamped {state.stamp_ns * 1e-9:.3f} s, each moved): no transition is stored and "
-                           "the in-distribution timer stands still; is the robot's clock frozen?")
-        if last is not None and state.stamp_ns < last.stamp_ns:
-            self.counts["stamps_back"] += 1
-            self._in_since_ns = None
-            self._warn(f"state stamp went back {(last.stamp_ns - state.stamp_ns) * 1e-9:.3f} s (a clock reset "
-                       "or a replayed bag?): taken as a jump, no transition across it, timers restarted")
+        jump = self._is_jump(state, last)
         self.last_state = state
 
         in_distribution = self.task.is_in_distribution(state.qpos, state.qvel)
@@ -415,6 +402,39 @@ class RecoveryLoop:
                 (state.stamp_ns - self._in_since_ns) * 1e-9 >= settings.in_distribution_exit_s):
             self.set_mode(TASK_MODE, f"in-distribution ({settings.criterion} criterion) for "
                                      f"{(state.stamp_ns - self._in_since_ns) * 1e-9:.1f} s")
+        return False
+
+    def _is_jump(self, state: RobotState, last: RobotState | None) -> bool:
+        """Whether ``last`` -> ``state`` is no physical transition, counted and warned of: the
+        same stamp with other numbers (the robot moved without time passing; a run of them is
+        a stopped clock), a stamp that goes back (a clock reset, a replayed bag) or one that
+        leaps ahead more than STAMP_LEAP_PERIODS control periods (a pause: the timers would
+        count it as time in distribution). After a jump in time the timers start again."""
+        if last is None:
+            self._repeated_in_a_row = 0
+            return False
+        gap_ns = state.stamp_ns - last.stamp_ns
+        self._repeated_in_a_row = self._repeated_in_a_row + 1 if gap_ns == 0 else 0
+        if gap_ns == 0:
+            self.counts["stamps_repeated"] += 1
+            if self._repeated_in_a_row >= REPEATED_STAMPS_WARN:
+                self._warn(f"state stamps stopped advancing ({self._repeated_in_a_row} states in a row "
+                           f"stamped {state.stamp_ns * 1e-9:.3f} s, each moved): no transition is stored and "
+                           "the in-distribution timer stands still; is the robot's clock frozen?")
+            return True
+        if gap_ns < 0:
+            self.counts["stamps_back"] += 1
+            self._in_since_ns = None
+            self._warn(f"state stamp went back {-gap_ns * 1e-9:.3f} s (a clock reset or a replayed bag?): "
+                       "taken as a jump, no transition across it, timers restarted")
+            return True
+        periods = gap_ns * 1e-9 / self.task.spec.dt
+        if periods > STAMP_LEAP_PERIODS:
+            self.counts["stamps_leapt"] += 1
+            self._in_since_ns = None
+            self._warn(f"state stamp leapt {gap_ns * 1e-9:.3f} s ahead ({periods:.0f} control periods; states "
+                       "lost or the clock stepped?): taken as a jump, no transition across it, timers restarted")
+            return True
         return False
 
     # --- episodes and transitions --------------------------------------------------------
