@@ -232,25 +232,46 @@ def joint_states(draw) -> JointState:
     return joint_state_msg(names, positions, velocities, None, to_stamp(1.0))
 
 
+def _agent(checkpoint) -> Agent:
+    if "agent" not in _AGENT_CACHE:
+        _AGENT_CACHE["agent"] = Agent.load(checkpoint, TASK.spec.name, TASK.spec.obs_size,
+                                           TASK.spec.action_size)[0]
+    return _AGENT_CACHE["agent"]
+
+
+def _d_u_and_command_are_sound(agent: Agent, obs: np.ndarray) -> None:
+    distance = agent.uncertainty_estimator().state_distance(obs)
+    assert 0.0 <= distance <= 1.0
+    action = agent.act(obs, deterministic=True)
+    assert action.shape == (TASK.spec.action_size,) and np.all(np.isfinite(action))
+
+
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(message=joint_states())
 def test_any_joint_state_is_refused_with_a_reason_or_gives_d_u_in_0_1_and_a_finite_command(
         checkpoint, message: JointState) -> None:
-    if "agent" not in _AGENT_CACHE:
-        _AGENT_CACHE["agent"] = Agent.load(checkpoint, TASK.spec.name, TASK.spec.obs_size,
-                                           TASK.spec.action_size)[0]
-    agent = _AGENT_CACHE["agent"]
-    estimator = agent.uncertainty_estimator()
     try:
         qpos, qvel = state_from_msgs(TASK.spec, message)
         obs = TASK.checked_observation(qpos, qvel)
     except ValueError as error:
         assert str(error), "a refusal names its reason"
         return
-    distance = estimator.state_distance(obs)
-    assert 0.0 <= distance <= 1.0
-    action = agent.act(obs, deterministic=True)
-    assert action.shape == (TASK.spec.action_size,) and np.all(np.isfinite(action))
+    _d_u_and_command_are_sound(_agent(checkpoint), obs)
+
+
+within_bounds = st.floats(-TASK.spec.state_bound, TASK.spec.state_bound)
+
+
+# Most messages above are refused (18 values each within the bound about half the time), so the
+# accepted side gets its own property: every well-formed state within the bounds, however odd.
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(positions=st.lists(within_bounds, min_size=len(TASK.spec.joint_names), max_size=len(TASK.spec.joint_names)),
+       velocities=st.lists(within_bounds, min_size=len(TASK.spec.joint_names), max_size=len(TASK.spec.joint_names)))
+def test_every_joint_state_within_the_bounds_is_taken_with_d_u_in_0_1_and_a_finite_command(
+        checkpoint, positions: list[float], velocities: list[float]) -> None:
+    message = joint_state_msg(list(TASK.spec.joint_names), positions, velocities, None, to_stamp(1.0))
+    qpos, qvel = state_from_msgs(TASK.spec, message)
+    _d_u_and_command_are_sound(_agent(checkpoint), TASK.checked_observation(qpos, qvel))
 
 
 def test_states_dropped_under_a_flood_are_counted(ros_domain, launch, checkpoint) -> None:

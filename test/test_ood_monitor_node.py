@@ -136,11 +136,11 @@ def test_bad_states_get_no_distance_and_an_error(ros, stack) -> None:
     values = wait_diagnostics(stack["diagnostics"], MONITOR,
                               lambda values, _: int(values["bad_states"]) >= 3, after=diagnostics_before)
     assert values["_level"] == "2", values                  # ERROR
-    assert "JointState" in values["last_error"], values
+    assert "JointState has 9 names but 7 velocity values" in values["last_error"], values   # the last one
     ros.spin_for(0.3)
     assert len(distances) == before, "a bad state must not get a d^u"
-    output = stack["monitor"].output()
-    assert "non-finite" in output or "lacks joints" in output or "values" in output
+    # the log names a refusal and its reason (throttled: not necessarily each of the three)
+    assert "bad state, no d^u published: JointState" in stack["monitor"].output()
     # A good state afterwards still gets its d^u.
     publisher.publish(joint_state_msg(names, good, good, None, to_stamp(1003.0)))
     distances.wait(after=before, timeout=5.0)

@@ -530,7 +530,9 @@ def test_retraining_starts_fresh_and_updates_only_after_the_random_steps(ros_dom
         raise TimeoutError(policy.output()) from None
     seen = [values for values in (diagnostic_values(status) for array in diagnostics.messages
                                   for status in array.status if status.name.startswith(POLICY))]
-    assert all(int(v["online_updates"]) == 0 for v in seen if int(v["transitions"]) < 300), seen
+    during_random_phase = [v for v in seen if 0 < int(v["transitions"]) < 300]
+    assert during_random_phase, seen   # reports every 0.1 s: some came while the 300 random steps ran
+    assert all(int(v["online_updates"]) == 0 for v in during_random_phase), seen
     assert int(learning["transitions"]) >= 300, learning
     assert policy.stop(signal.SIGINT, timeout=30.0) == 0
     header, tensors = load_checkpoint(save_path, "half_cheetah")

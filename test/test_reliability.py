@@ -53,6 +53,8 @@ JOINTS = ("rootx", "rootz", "rooty", "bthigh", "bshin", "bfoot", "fthigh", "fshi
 START_TIMEOUT = 60.0
 STALE_S = 0.5
 SHUTDOWN_S = 2.0
+STOP_TIMEOUT_S = 20.0
+"""How long a test that only needs the node stopped waits (the 2 s deadline is the serial test's)."""
 SMALL_LEARNER = dict(batch_size=32, learning_starts=32, diagnostics_period_s=0.2,
                      in_distribution_exit_s=0.0, max_episode_steps=100_000)
 """Small updates, no automatic return to task, no time-limit resets: learning runs steadily."""
@@ -253,7 +255,7 @@ def test_learner_exception_back_to_task_with_the_last_good_weights(ros_domain, l
     wait_output(client, policy, "learner failed, retraining stops, last good weights kept: ")
     wait_output(client, policy, "mode: retraining -> task (learner error")
     # The damaged learner state is not saved over the last good file.
-    assert policy.stop(signal.SIGINT, timeout=SHUTDOWN_S) == 0
+    assert policy.stop(signal.SIGINT, timeout=STOP_TIMEOUT_S) == 0
     assert "not saved on shutdown: the learner failed" in policy.output()
     assert hashlib.sha256(save.read_bytes()).hexdigest() == saved_bytes
     sim.stop(signal.SIGINT)
@@ -305,7 +307,7 @@ def test_kill_9_at_any_moment_leaves_the_last_save_loadable_and_resume_continues
         assert f"resumed: {updates} updates, {rows} transitions" in policy.output()
         assert not stale_temporaries(save), "the temporary file of a cut-off save is removed at start"
         if moment == "check only":
-            assert policy.stop(signal.SIGTERM, timeout=SHUTDOWN_S) == 0
+            assert policy.stop(signal.SIGTERM, timeout=STOP_TIMEOUT_S) == 0
             break
         if round_ == 0:
             responses = _two_saves_at_once(client)

@@ -322,6 +322,7 @@ def test_free_running_steps_on_a_timer_and_holds_the_last_command(
     assert all(applies_action(msg) for msg in bridge.states.messages[first:])
 
 
+@pytest.mark.serial
 def test_sigint_and_sigterm_end_the_node_cleanly(ros_domain: Callable[[], RosClient],
                                                  launch: Callable[..., NodeProcess]) -> None:
     clients = {signal.SIGINT: ros_domain(), signal.SIGTERM: ros_domain()}
