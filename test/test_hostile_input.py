@@ -59,31 +59,41 @@ class StatePublisher:
         raise TimeoutError(f"no command for the state stamped {stamp_s} s")
 
 
+class PolicyAndMonitor:
+    """policy_node and ood_monitor_node on HalfCheetah, fed by a StatePublisher: both have
+    answered the state stamped 1 s (the policy a command, the monitor a d^u)."""
+
+    def __init__(self, client, launch, checkpoint, **params) -> None:
+        self.commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
+        self.distances = client.inbox(Float32, "/sero/uncertainty_distance", EVERY_STATE_QOS)
+        self.diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 200)
+        self.policy = launch(POLICY, ros=client, task="half_cheetah", checkpoint=str(checkpoint), reset_service="",
+                             retraining_enabled=False, save_on_shutdown=False, diagnostics_period_s=0.2, **params)
+        self.monitor = launch(MONITOR, ros=client, task="half_cheetah", checkpoint=str(checkpoint),
+                              diagnostics_period_s=0.2, **params)
+        self.states = StatePublisher(client, self.commands)
+        try:
+            self.states.answer(1.0)
+            # The monitor may have matched the publisher after the policy: the same state again
+            # (a republication to the policy) until it has its d^u too.
+            for _ in range(int(START_TIMEOUT / 0.5)):
+                if self.distances.messages:
+                    break
+                client.publish(JointState, "/joint_states", self.states.message(1.0))
+                client.spin_for(0.5)
+            else:
+                raise TimeoutError("no d^u from the monitor")
+        except TimeoutError:
+            raise TimeoutError(f"{self.policy.output()}\n{self.monitor.output()}") from None
+        client.spin_for(0.5)   # the monitor's answers to the repeated first state
+
+
 def test_a_huge_finite_joint_value_is_refused_by_both_nodes_and_never_seen_as_in_distribution(
         ros_domain, launch, checkpoint) -> None:
     client = ros_domain()
-    commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
-    distances = client.inbox(Float32, "/sero/uncertainty_distance", EVERY_STATE_QOS)
-    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 100)
-    policy = launch(POLICY, ros=client, task="half_cheetah", checkpoint=str(checkpoint), reset_service="",
-                    retraining_enabled=False, save_on_shutdown=False, diagnostics_period_s=0.2)
-    monitor = launch(MONITOR, ros=client, task="half_cheetah", checkpoint=str(checkpoint),
-                     diagnostics_period_s=0.2)
-    states = StatePublisher(client, commands)
-    try:
-        states.answer(1.0)
-        # The monitor may have matched the publisher after the policy: the same state again
-        # (a republication to the policy) until it has its d^u too.
-        for _ in range(int(START_TIMEOUT / 0.5)):
-            if distances.messages:
-                break
-            client.publish(JointState, "/joint_states", states.message(1.0))
-            client.spin_for(0.5)
-        else:
-            raise TimeoutError("no d^u from the monitor")
-    except TimeoutError:
-        raise TimeoutError(f"{policy.output()}\n{monitor.output()}") from None
-    client.spin_for(0.5)   # the monitor's answers to the repeated first state
+    stack = PolicyAndMonitor(client, launch, checkpoint)
+    commands, distances, diagnostics, states = stack.commands, stack.distances, stack.diagnostics, stack.states
+    policy, monitor = stack.policy, stack.monitor
     answered, published = len(commands), len(distances)
     for stamp_s, value in ((1.05, 1e19), (1.10, 1e300), (1.15, -3e38)):
         client.publish(JointState, "/joint_states", states.message(stamp_s, {3: value}))   # bthigh
@@ -108,19 +118,9 @@ def test_a_sensor_stuck_beyond_the_bounds_is_no_valid_state_so_the_nodes_go_stal
     # Refused states once counted as input: the node never went stale, and the actuators held
     # the last command for as long as the sensor stayed stuck.
     client = ros_domain()
-    commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
-    distances = client.inbox(Float32, "/sero/uncertainty_distance", EVERY_STATE_QOS)
-    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 200)
-    policy = launch(POLICY, ros=client, task="half_cheetah", checkpoint=str(checkpoint), reset_service="",
-                    retraining_enabled=False, save_on_shutdown=False, diagnostics_period_s=0.2, stale_timeout_s=0.5)
-    monitor = launch(MONITOR, ros=client, task="half_cheetah", checkpoint=str(checkpoint),
-                     diagnostics_period_s=0.2, stale_timeout_s=0.5)
-    states = StatePublisher(client, commands)
-    try:
-        states.answer(1.0)
-        distances.wait(timeout=START_TIMEOUT)   # the monitor has had a valid state too
-    except TimeoutError:
-        raise TimeoutError(f"{policy.output()}\n{monitor.output()}") from None
+    stack = PolicyAndMonitor(client, launch, checkpoint, stale_timeout_s=0.5)
+    commands, diagnostics, states, policy, monitor = (stack.commands, stack.diagnostics, stack.states,
+                                                      stack.policy, stack.monitor)
     answered = len(commands)
     for k in range(30):   # 1.5 s stuck at 1e19, three stale timeouts
         client.publish(JointState, "/joint_states", states.message(1.05 + 0.05 * k, {3: 1e19}))
