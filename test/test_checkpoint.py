@@ -348,6 +348,25 @@ def test_a_non_finite_weight_is_refused_naming_its_tensor(tmp_path: Path, saved:
         Agent.load(tmp_path / "diverged.safetensors", "half_cheetah", OBS, ACT)
 
 
+def test_a_diverged_learning_state_loads_to_act_only(tmp_path: Path, saved: Path) -> None:
+    header, tensors = load_checkpoint(saved)
+    moment = next(n for n in tensors if n.startswith("optimizer.") and n.endswith(".exp_avg_sq"))
+    tensors[moment].view(-1)[:3] = float("inf")   # Adam's second moment overflowed
+    save_checkpoint(tmp_path / "diverged.safetensors", header, tensors)
+    with pytest.raises(CheckpointError, match=f"tensor '{moment}' holds 3 non-finite values.*learner had diverged"):
+        Agent.load(tmp_path / "diverged.safetensors", "half_cheetah", OBS, ACT)
+    agent, _ = Agent.load(tmp_path / "diverged.safetensors", "half_cheetah", OBS, ACT, learning=False)
+    assert np.isfinite(agent.act(torch.zeros(OBS), deterministic=True)).all()
+
+
+def test_a_non_finite_replay_row_in_a_file_is_refused(tmp_path: Path, saved: Path) -> None:
+    header, tensors = load_checkpoint(saved)
+    tensors["replay.task_reward"][0] = float("nan")
+    save_checkpoint(tmp_path / "bad-replay.safetensors", header, tensors)
+    with pytest.raises(CheckpointError, match="replay buffer does not fit.*task_reward holds non-finite values"):
+        Agent.load(tmp_path / "bad-replay.safetensors", "half_cheetah", OBS, ACT, replay=ReplayBuffer(OBS, ACT, 100))
+
+
 def test_loading_never_unpickles(saved: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     def refuse(*args, **kwargs):
         raise AssertionError("a checkpoint load tried to unpickle")

@@ -210,10 +210,11 @@ def test_save_while_the_control_thread_adds(tmp_path, capacity: int) -> None:
     online.set_enabled(True)
     stop = threading.Event()
     counter = iter(range(10**9))
+    scale = 1e-6   # transition k holds k * scale: numbered, and small enough for the learner not to diverge
 
     def numbered() -> None:
-        k = float(next(counter))
-        online.add_transition(np.full(OBS, k), np.zeros(ACT), np.full(OBS, k + 0.5), k, False, True, 0.1, 0.1)
+        k = float(next(counter)) * scale
+        online.add_transition(np.full(OBS, k), np.zeros(ACT), np.full(OBS, k + 0.5 * scale), k, False, True, 0.1, 0.1)
 
     for _ in range(200):
         numbered()
@@ -237,11 +238,12 @@ def test_save_while_the_control_thread_adds(tmp_path, capacity: int) -> None:
     assert header.updates == agent.learner.updates > 0
     assert agent.policy_org is not None and torch.equal(agent.sigma_max, torch.ones(HIDDEN))
     state = replay.state_dict()
-    ks = state["task_reward"]
+    ks = np.round(state["task_reward"].astype(np.float64) / scale)   # float32 keeps k * 1e-6 to 6e-8 of it
     assert len(ks) == min(capacity, int(ks[-1]) + 1)
     np.testing.assert_array_equal(np.diff(ks), 1.0)           # consecutive, oldest first
-    np.testing.assert_array_equal(state["obs"], np.repeat(ks[:, None], OBS, axis=1))
-    np.testing.assert_array_equal(state["next_obs"], state["obs"] + 0.5)
+    np.testing.assert_array_equal(state["obs"], np.repeat(state["task_reward"][:, None], OBS, axis=1))
+    np.testing.assert_array_equal(np.round(state["next_obs"].astype(np.float64) / scale * 2),
+                                  np.repeat(2 * ks[:, None] + 1, OBS, axis=1))
 
 
 def test_a_failed_periodic_save_is_reported_and_learning_goes_on(tmp_path) -> None:

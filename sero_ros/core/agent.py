@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import (CheckpointError, CheckpointHeader, check_sizes, load_checkpoint,
+from .checkpoint import (CheckpointError, CheckpointHeader, check_finite, check_sizes, load_checkpoint,
                          load_module_state, module_tensors, save_checkpoint)
 from .learner import Learner
 from .methods import LearnerConfig
@@ -215,6 +215,9 @@ class Agent:
     def load_learning_state(self, tensors: dict[str, torch.Tensor], path) -> None:
         """Policy, critic, target critic, alpha and optimiser state from ``tensors``, named as
         ``state_tensors`` names them; ``path`` names their source in errors."""
+        check_finite(path, {name: t for name, t in tensors.items()
+                            if name.startswith(("critic.", "target_critic.", "optimizer.")) or name == "log_alpha"},
+                     "the learner had diverged when it was saved (its policy still loads to act: learning=False)")
         load_module_state(self.policy, tensors, "policy", path)
         load_module_state(self.critic, tensors, "critic", path)
         load_module_state(self.learner.target_critic, tensors, "target_critic", path)

@@ -137,20 +137,27 @@ def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> tuple[C
     header = read_header(path)
     if task is not None and header.task != task:
         raise CheckpointError(f"{path}: checkpoint is for task '{header.task}', not '{task}'")
-    import torch
     from safetensors.torch import load_file
 
     try:
         tensors = load_file(path)
     except (SafetensorError, OSError, ValueError) as error:
         raise CheckpointError(f"{path}: damaged checkpoint ({error})") from error
-    # A NaN weight would reach the actuators as a NaN command; nothing a save writes is non-finite.
+    # What acting reads: a NaN weight would reach the actuators as a NaN command. (The learning
+    # state is checked where it is loaded: Agent.load_learning_state.)
+    acting = {name: t for name, t in tensors.items() if name.startswith(("policy.", "policy_org.")) or name == "sigma_max"}
+    check_finite(path, acting, "a diverged or damaged save")
+    return header, tensors
+
+
+def check_finite(path: str | os.PathLike, tensors: dict[str, torch.Tensor], cause: str) -> None:
+    """CheckpointError naming the first of ``tensors`` (of the file ``path``) that holds a NaN or inf."""
+    import torch
+
     for name, tensor in tensors.items():
         if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
             count = int((~torch.isfinite(tensor)).sum())
-            raise CheckpointError(f"{path}: tensor '{name}' holds {count} non-finite values (NaN or inf): "
-                                  f"a diverged or damaged save")
-    return header, tensors
+            raise CheckpointError(f"{path}: tensor '{name}' holds {count} non-finite values (NaN or inf): {cause}")
 
 
 def _read_metadata(path: Path) -> dict:

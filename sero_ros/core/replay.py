@@ -97,6 +97,8 @@ class ReplayBuffer:
         for name, array in self.arrays.items():
             if state[name].shape[1:] != array.shape[1:]:
                 raise ValueError(f"replay: {name} rows have shape {state[name].shape[1:]}, expected {array.shape[1:]}")
+            if not np.all(np.isfinite(state[name])):   # add() never stores one: a damaged file
+                raise ValueError(f"replay: {name} holds non-finite values")
         count = min(next(iter(sizes.values())), self.capacity)
         for name, array in self.arrays.items():
             array[:count] = state[name][len(state[name]) - count:]
