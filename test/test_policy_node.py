@@ -131,6 +131,11 @@ def test_service_switches_mode_and_learning_runs(ros, stack) -> None:
     for key in ("alpha", "critic_loss", "policy_loss"):
         assert np.isfinite(float(later[key])), later
 
+    # Asked for task mode, the robot stays where retraining left it, maybe lying over: the
+    # automatic switch, re-armed by a few states below the threshold, may rightly take it back
+    # to retraining before this episode ends (seen in CI within one diagnostics period). Off
+    # until the next episode starts at the normal spawn, so that task mode stays to be judged.
+    assert set_parameter(ros, POLICY, "retraining_enabled", False).successful
     mode_count = len(stack["mode"])
     response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
     assert response.success and response.message == "task"
@@ -145,6 +150,9 @@ def test_service_switches_mode_and_learning_runs(ros, stack) -> None:
     settled = policy_diagnostics(stack, same_as_the_one_before)
     ros.spin_for(1.0)
     assert policy_diagnostics(stack)["online_updates"] == settled["online_updates"], "task mode must not learn"
+    policy_diagnostics(stack, lambda v: int(v["episodes"]) > int(settled["episodes"]))
+    assert set_parameter(ros, POLICY, "retraining_enabled", True).successful
+    assert len(stack["mode"]) == mode_count + 1, "no switch while the automatic one was off"
 
 
 def test_push_ood_makes_the_policy_retrain_by_itself(ros, stack) -> None:
