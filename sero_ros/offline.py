@@ -77,11 +77,6 @@ class Evaluation:
     """d^u of every state the episodes visited, in order; empty unless asked for."""
 
 
-def _observation_distance(estimator: UncertaintyEstimator, clamp: bool = True) -> Callable[[np.ndarray], float]:
-    """d^u of an env observation, as a float (``clamp=False``: not clamped to 1)."""
-    return lambda obs: float(estimator(torch.as_tensor(obs), clamp))
-
-
 def q_at(agent: Agent, obs: np.ndarray) -> float:
     """min over the twin critic of Q(s, a) with a the policy's deterministic action at ``obs``."""
     with torch.no_grad():
@@ -211,11 +206,12 @@ def _seed_everything(seed: int) -> np.random.Generator:
 
 
 def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: ReplayBuffer,
-         start_step: int, uncertainty=None, extra: dict | None = None) -> Agent:
+         start_step: int, estimator: UncertaintyEstimator | None = None, extra: dict | None = None) -> Agent:
     """The interaction loop of both phases: act, store, update once per step, evaluate, save.
 
-    ``uncertainty`` gives the unclamped d^u of an observation (retraining); the replay
-    stores it clamped to 1, as the method defines it. SIGINT or SIGTERM ends the loop after
+    ``estimator`` gives d^u (retraining): the replay stores it as the nodes act on it
+    (``UncertaintyEstimator.acting_distance``: clamped to 1, a non-finite one as 1), the
+    progress rows how the unclamped values of the OOD states spread. SIGINT or SIGTERM ends the loop after
     the current step with a resume file (``RunInterrupted``)."""
     rng = _seed_everything(options.seed + start_step)
     env = make_env(options.task, variant)
@@ -223,8 +219,9 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
     env.action_space.seed(options.seed + start_step)
     options.out_dir.mkdir(parents=True, exist_ok=True)
     log = RunLog(options.out_dir, start_step)
-    distance = (lambda obs: min(uncertainty(obs), 1.0)) if uncertainty else (lambda obs: 0.0)
+    distance = estimator.state_distance if estimator is not None else (lambda obs: 0.0)
     ood_distances: list[float] = []   # unclamped d^u of the OOD states since the last evaluation
+    nonfinite_warned = 0
     obs, info = env.reset(seed=options.seed + start_step)
     in_distribution = info["in_distribution"]
     d_u = distance(obs)
@@ -242,11 +239,12 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
                 else:
                     action = agent.act(obs, deterministic=False)
                 next_obs, _, terminated, truncated, info = env.step(action)
-                if uncertainty:
-                    unclamped = uncertainty(next_obs)
-                    next_d_u = min(unclamped, 1.0)
+                if estimator is not None:
+                    unclamped = float(estimator(torch.as_tensor(next_obs), clamp=False))
+                    next_d_u = estimator.acting_distance(unclamped)
                     if not info["in_distribution"]:
-                        ood_distances.append(unclamped)
+                        # Non-finite: beyond any trained range (inf keeps the median meaningful).
+                        ood_distances.append(unclamped if math.isfinite(unclamped) else math.inf)
                 else:
                     next_d_u = 0.0
                 replay.add(obs, action, next_obs, info["task_reward"], terminated, in_distribution, d_u, next_d_u)
@@ -271,7 +269,12 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
                            "policy_loss": losses.get("policy_loss", float("nan")),
                            "steps_per_s": (done - start_step) / elapsed, "wall_s": elapsed,
                            "q_at_spawn": q_at(agent, eval_env.reset(seed=10_000 + done)[0])}
-                    if uncertainty:
+                    if estimator is not None:
+                        if estimator.nonfinite_distances > nonfinite_warned:
+                            tqdm.write(f"warning: step {done}: {estimator.nonfinite_distances - nonfinite_warned} "
+                                       "states since the last evaluation had a non-finite d^u, stored as 1",
+                                       file=sys.stderr)
+                            nonfinite_warned = estimator.nonfinite_distances
                         row.update(ood_states=len(ood_distances),
                                    ood_share_below_1=float(np.mean(np.less(ood_distances, 1.0)))
                                    if ood_distances else float("nan"),
@@ -460,7 +463,7 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
                                           started_from=checkpoint)
     with claim:
         agent = _run(agent, method, options, "ood", replay, start,
-                     _observation_distance(agent.uncertainty_estimator(), clamp=False),
+                     agent.uncertainty_estimator(),
                      extra={"learner_start": _learner_start(keep_learner_state)})
         return agent.save(options.out_dir / FINAL_FILE, method,
                           extra={"seed": options.seed, "checkpoint": str(checkpoint),
@@ -498,7 +501,7 @@ def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: i
               "training_steps": header.training_steps, "method": header.method}
     for variant in ("normal", "ood"):
         evaluation = evaluate(agent, make_env(task_name, variant), episodes, seed,
-                              _observation_distance(estimator) if estimator else None)
+                              estimator.state_distance if estimator is not None else None)
         result[variant] = {"mean": float(np.mean(evaluation.returns)), "std": float(np.std(evaluation.returns)),
                            "task_reward_mean": float(np.mean(evaluation.task_returns)),
                            "task_reward_std": float(np.std(evaluation.task_returns))}

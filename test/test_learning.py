@@ -15,6 +15,7 @@ from sero_ros import cli
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import load_checkpoint, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
+from sero_ros.core.uncertainty import UncertaintyEstimator
 from sero_ros.offline import FINAL_FILE, RESUME_FILE, RunLog, RunOptions, train
 from sero_ros.tasks import get_task
 from sim_bridge.envs import make_env
@@ -192,6 +193,29 @@ def test_retrain_each_method(trained: Path, tmp_path: Path, method: str) -> None
     # pi_org is the trained policy, unchanged; the policy itself has moved.
     assert torch.equal(tensors["policy_org.heads.weight"], original["policy.heads.weight"])
     assert not torch.equal(tensors["policy.heads.weight"], original["policy.heads.weight"])
+
+
+def test_a_non_finite_d_u_is_stored_as_1_with_a_warning_and_the_run_goes_on(
+        trained: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    """As the nodes act on it (UncertaintyEstimator.acting_distance): a glitch never looks
+    in-distribution, and it does not end a long run."""
+    real = UncertaintyEstimator.__call__
+    calls = iter(range(10**6))
+
+    def every_third_nan(self, obs, clamp=True):
+        return torch.tensor(math.nan) if next(calls) % 3 == 2 else real(self, obs, clamp)
+
+    monkeypatch.setattr(UncertaintyEstimator, "__call__", every_third_nan)
+    out = tmp_path / "run"
+    assert cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--steps", "30",
+                     "--random-steps", "30", "--eval-every", "30", "--out", str(out), *TINY]) == 0
+    _, resume = load_checkpoint(out / RESUME_FILE)
+    stored = np.concatenate([resume["replay.uncertainty"].numpy(), resume["replay.next_uncertainty"].numpy()])
+    assert np.isfinite(stored).all() and ((stored >= 0) & (stored <= 1)).all()
+    assert (stored == 1.0).sum() >= 10                     # about a third of 60 values were NaN
+    assert "non-finite d^u, stored as 1" in capsys.readouterr().err
+    (row,) = _rows(out / "progress.csv")
+    assert math.isfinite(float(row["ood_median_unclamped"]))
 
 
 def test_bf16_is_a_learner_setting_of_the_run(trained: Path, tmp_path: Path) -> None:

@@ -315,6 +315,14 @@ def test_estimator_is_the_distance_of_the_variance() -> None:
         UncertaintyEstimator(policy, torch.ones(1, 32))
 
 
+def test_the_distance_acted_on_is_clamped_and_a_non_finite_one_is_the_worst_counted() -> None:
+    estimator = UncertaintyEstimator(_policy(6), torch.rand(32) + 0.01, n_samples=8)
+    acted = [estimator.acting_distance(d) for d in (0.0, 0.25, 1.0, 2.5, 1e30)]
+    assert acted == [0.0, 0.25, 1.0, 1.0, 1.0] and estimator.nonfinite_distances == 0
+    assert [estimator.acting_distance(d) for d in (math.nan, math.inf)] == [1.0, 1.0]
+    assert estimator.nonfinite_distances == 2
+
+
 def test_retraining_d_u_is_pi_orgs_not_the_moving_policys() -> None:
     """After retraining updates the policy has moved; d^u still comes from the frozen pi_org."""
     torch.manual_seed(5)

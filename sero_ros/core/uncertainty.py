@@ -100,12 +100,16 @@ class UncertaintyEstimator:
         """States whose d^u came out non-finite and was taken as 1 (``state_distance``)."""
 
     def state_distance(self, obs: np.ndarray) -> float:
-        """d^u of one observation as a float, for acting on it: a non-finite d^u (which a finite
-        but absurd observation can still give) counts as the worst case, 1, so a glitch never
-        makes the robot look in-distribution; ``nonfinite_distances`` counts them."""
-        distance = float(self(torch.as_tensor(obs)))
+        """d^u of one observation as a float, for acting on it (``acting_distance``)."""
+        return self.acting_distance(float(self(torch.as_tensor(obs))))
+
+    def acting_distance(self, distance: float) -> float:
+        """The d^u to act on and to store from a computed one, clamped or not: clamped to 1,
+        and a non-finite d^u (which a finite but absurd observation can still give) counts
+        as the worst case, 1, so a glitch never makes the robot look in-distribution;
+        ``nonfinite_distances`` counts them."""
         if math.isfinite(distance):
-            return distance
+            return min(distance, 1.0)
         self.nonfinite_distances += 1
         return 1.0
 
