@@ -141,9 +141,11 @@ def test_dropped_states_are_counted_once_and_agree_with_the_nodes_own_count(run)
     own = result["dropped_states_by_sequence"]
     stalled_states = round(STALL_S * 20)
     assert stalled_states - 10 - 3 <= own <= result["sim_steps"], own
-    # Within the interpolation's error: 2 while the sim keeps its rate; more where its timer
-    # stalled near the stamps (seen in CI: the sim 73 steps behind in 12 s, 29 against 61).
-    assert result["dropped_states_uncertainty"] >= 2
+    # Within the interpolation's error and a state in flight at each end: 4 while the sim keeps
+    # its rate; more where its timer stalled near the stamps (seen in CI: the sim 73 steps
+    # behind in 12 s, 29 against 61; and 3 apart, under the load of the other worker, with only
+    # the interpolation's 2 allowed).
+    assert result["dropped_states_uncertainty"] >= 4
     assert abs(result["dropped_states"] - own) <= result["dropped_states_uncertainty"], (
         result["dropped_states"], own, result["dropped_states_uncertainty"], result["sim_steps_behind"])
     at = result["dropped_states_at_s"]

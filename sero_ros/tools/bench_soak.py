@@ -45,8 +45,9 @@ JSON keys:
   different instants, so one of them is interpolated between its /diagnostics messages
   (every DIAGNOSTICS_S) to the other's stamp: about +-1 while the sim keeps its rate;
   ``dropped_states_uncertainty`` bounds that error for policy_node's figure from how the sim
-  stepped around the two stamps (at most one state a period, plus resets and pushes): it
-  grows when the sim's timer skipped calls (``sim_steps_behind``) near them.
+  stepped around the two stamps (at most one state a period, plus resets and pushes; it
+  grows when the sim's timer skipped calls, ``sim_steps_behind``, near them), plus one state
+  in flight at each stamp (published, not yet taken from the node's queue).
   ``dropped_states_by_sequence``: policy_node's own count of the states its subscription
   dropped (gaps in the publisher's sequence numbers, its ``dropped_states``) over the same
   messages, a check on ``dropped_states``; ``dropped_states_at_s``: where in the window
@@ -409,8 +410,10 @@ def _soak(options: SoakOptions, checkpoint: Path, graph: BenchGraph, log_dir: Pa
         "sim_steps": int(sim_steps), "sim_steps_expected": _int(seconds * rate_hz),
         "sim_steps_behind": _int(seconds * rate_hz - sim_steps),
         "dropped_states": dropped_states(policy0, policy1),
+        # + one state in flight at each of policy_node's two reports (published, still in its
+        # subscription's queue while its executor ran the report: neither dropped nor received).
         "dropped_states_uncertainty": math.ceil(counters.published_uncertainty(policy0[0], dt_ns)
-                                                + counters.published_uncertainty(policy1[0], dt_ns)),
+                                                + counters.published_uncertainty(policy1[0], dt_ns)) + 2,
         "dropped_states_by_sequence": int(policy1[1]["dropped_states"] - policy0[1]["dropped_states"]),
         "dropped_states_at_s": [[round((stamp - start) * 1e-9, 1), int(count)] for stamp, count
                                 in counters.increments(POLICY_STATUS, "dropped_states", policy0[0], policy1[0])],
