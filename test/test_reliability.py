@@ -215,7 +215,10 @@ class TestFaults:
         kill_9(stack["monitor"])
         sent = len(commands)
         # 30 s: a CI run beside three busy processes once saw none within 10 s
-        values = diagnostics_of(diagnostics, POLICY, lambda v: "silent" in v["_message"], timeout=30.0)
+        try:
+            values = diagnostics_of(diagnostics, POLICY, lambda v: "silent" in v["_message"], timeout=30.0)
+        except TimeoutError as error:   # seen once in CI: say what the stack was doing
+            raise TimeoutError(f"{error}\n{explain(stack['sim'], stack['policy'])}") from None
         assert values["_level"] == "1" and "uses its own" in values["_message"], values    # WARN
         assert float(values["monitor_age_s"]) > STALE_S and values["stale"] == "False", values
         # The documented fallback: control and learning go on with the node's own d^u.
