@@ -139,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="page whose <!-- report:NAME --> blocks are rewritten (default docs/RESULTS.md)")
     report.add_argument("--media", type=Path, default=None, help="PNG directory (default: media/ beside --doc)")
     report.add_argument("--collect", type=Path, default=None, metavar="RUNS",
-                        help="first copy each run's progress.csv from RUNS (e.g. runs) into --results")
+                        help="first copy the progress.csv of each finished run in RUNS (e.g. runs) into --results")
 
     demo = commands.add_parser("demo", help="the whole ROS stack: run, flip the robot, watch it retrain")
     demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah", help="the robot (default half_cheetah)")

@@ -164,6 +164,25 @@ def last_progress(out_dir: Path) -> dict | None:
     return rows[-1] if rows else None
 
 
+def run_finished(out_dir: Path) -> bool:
+    """Whether the run in ``out_dir`` ended: its final checkpoint is there and the run was not
+    continued past it (asked for more steps, a run goes on from its resume file and logs
+    beyond the final's step, and its next resume file holds more updates than the final)."""
+    out_dir = Path(out_dir)
+    final, resume = out_dir / FINAL_FILE, out_dir / RESUME_FILE
+    if not final.is_file():
+        return False
+    try:
+        header = read_header(final)
+        if resume.is_file() and read_header(resume).updates > header.updates:
+            return False
+    except CheckpointError:
+        return False
+    row = last_progress(out_dir)
+    final_step = header.extra.get("run_step")   # older finals do not record it
+    return final_step is None or row is None or int(row["step"]) <= int(final_step)
+
+
 class RunInterrupted(KeyboardInterrupt):
     """SIGINT or SIGTERM stopped a run after its resume file was written (a KeyboardInterrupt,
     so code that handles Ctrl-C handles this too)."""
@@ -427,7 +446,7 @@ def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, m
         states = torch.from_numpy(replay.state_dict()["obs"])
         agent.sigma_max = sigma_max_over(agent.policy, states, agent.spec.mc_samples)
         return agent.save(options.out_dir / FINAL_FILE, "sac",
-                          extra={"sigma_max_states": len(states), "seed": options.seed})
+                          extra={"sigma_max_states": len(states), "seed": options.seed, "run_step": options.steps})
 
 
 def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str = "sampled",
@@ -459,18 +478,18 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
     agent, replay, start, claim = _resume_or_new(options, build, {"method": ("--method", method),
                                                            "UPC divergence": ("--divergence", divergence),
                                                            "learner start": ("--keep-learner-state",
-                                                                             _learner_start(keep_learner_state))},
+                                                                             learner_start(keep_learner_state))},
                                           started_from=checkpoint)
     with claim:
         agent = _run(agent, method, options, "ood", replay, start,
                      agent.uncertainty_estimator(),
-                     extra={"learner_start": _learner_start(keep_learner_state)})
+                     extra={"learner_start": learner_start(keep_learner_state)})
         return agent.save(options.out_dir / FINAL_FILE, method,
-                          extra={"seed": options.seed, "checkpoint": str(checkpoint),
-                                 "learner_start": _learner_start(keep_learner_state)})
+                          extra={"seed": options.seed, "checkpoint": str(checkpoint), "run_step": options.steps,
+                                 "learner_start": learner_start(keep_learner_state)})
 
 
-def _learner_start(keep_learner_state: bool) -> str:
+def learner_start(keep_learner_state: bool) -> str:
     """How a retraining run's learner started, as its resume file records it."""
     return "kept" if keep_learner_state else "fresh"
 

@@ -30,8 +30,10 @@ from pathlib import Path
 
 import yaml
 
+from sero_ros.core.checkpoint import CheckpointError, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
-from sero_ros.offline import FINAL_FILE, last_progress
+from sero_ros.offline import FINAL_FILE, last_progress, learner_start, run_finished
+from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES
 
 RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
@@ -65,10 +67,24 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        """Its final checkpoint is there and its log reached ``steps`` (a SPEC that asks a
+        """It ended (``offline.run_finished``) and its log reached ``steps`` (a SPEC that asks a
         finished run for more steps continues it from its resume file)."""
         row = last_progress(self.out)
-        return (self.out / FINAL_FILE).exists() and row is not None and int(row["step"]) >= self.steps
+        return run_finished(self.out) and row is not None and int(row["step"]) >= self.steps
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML that refuses a key given twice in one mapping (PyYAML keeps the last, silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        first_line: dict[object, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if key in first_line:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice (first on line {first_line[key]})", key_node.start_mark)
+            first_line[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep)
 
 
 def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
@@ -79,7 +95,7 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
     except OSError as error:
         raise SpecError(f"{path}: cannot read the SPEC ({error.strerror or error})") from error
     try:
-        document = yaml.safe_load(text)
+        document = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader
         root = yaml.compose(text)
     except yaml.YAMLError as error:
         raise SpecError(f"{path}: not YAML ({error})") from error
@@ -89,10 +105,13 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
     if unknown:
         raise SpecError(f"{path}: unknown top-level key(s) {sorted(unknown)}; a SPEC has 'defaults' and 'runs'")
     defaults = document.get("defaults") or {}
+    lines = _key_lines(root)
+    where = f"{path}:{lines.get('defaults', 1)}"
     if not isinstance(defaults, dict):
-        raise SpecError(f"{path}: 'defaults' must be a mapping")
-    lines = _run_lines(root)
-    runs = [_run(path, lines[index], defaults, entry, runs_dir) for index, entry in enumerate(document["runs"])]
+        raise SpecError(f"{where}: 'defaults' must be a mapping")
+    for name, value in defaults.items():
+        _check_field(where, f"defaults: unknown field '{name}'", name, value)
+    runs = [_run(path, line, defaults, entry, runs_dir) for line, entry in zip(lines["runs"], document["runs"])]
     outs: dict[Path, Run] = {}
     for run in runs:
         other = outs.setdefault(run.out.resolve(), run)
@@ -108,29 +127,53 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
             elif not checkpoint.is_file():
                 raise SpecError(f"{path}:{run.line}: checkpoint {checkpoint} does not exist, and no run of "
                                 "this SPEC writes it")
+    by_name = {run.name: run for run in runs}
+    for run in runs:
+        chain = _cycle(run, by_name, [])
+        if chain:
+            raise SpecError(f"{path}:{run.line}: starts from its own final checkpoint, through "
+                            + " -> ".join(chain) + "; no run of the cycle could start")
     return runs
 
 
-def _run_lines(root: yaml.Node) -> list[int]:
-    """1-based line of each entry of the 'runs' list."""
-    for key, value in root.value:
-        if key.value == "runs":
-            return [item.start_mark.line + 1 for item in value.value]
+def _cycle(run: Run, by_name: dict[str, Run], path: list[str]) -> list[str]:
+    """The names of a dependency cycle through ``run`` ([] when none)."""
+    if run.name in path:
+        return [*path[path.index(run.name):], run.name]
+    for need in run.needs:
+        found = _cycle(by_name[need], by_name, [*path, run.name])
+        if found:
+            return found
     return []
+
+
+def _key_lines(root: yaml.Node) -> dict:
+    """1-based line of the top-level 'defaults' key, and of each entry of the 'runs' list."""
+    lines: dict = {}
+    for key, value in root.value:
+        if key.value == "defaults":
+            lines["defaults"] = key.start_mark.line + 1
+        elif key.value == "runs":
+            lines["runs"] = [item.start_mark.line + 1 for item in value.value]
+    return lines
+
+
+def _check_field(where: str, unknown: str, name: object, value: object) -> None:
+    if name not in RUN_FIELDS:
+        raise SpecError(f"{where}: {unknown} (fields: {', '.join(RUN_FIELDS)})")
+    kind = RUN_FIELDS[name]
+    if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+        raise SpecError(f"{where}: '{name}' must be {kind.__name__}, got {value!r}")
 
 
 def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -> Run:
     where = f"{path}:{line}"
     if not isinstance(entry, dict):
         raise SpecError(f"{where}: a run is a mapping of {', '.join(RUN_FIELDS)}")
+    for name, value in entry.items():
+        _check_field(where, f"unknown field '{name}'", name, value)
     options = {**(defaults.get("options") or {}), **(entry.get("options") or {})}
     run = {**{k: v for k, v in defaults.items() if k != "options"}, **entry, "options": options}
-    for name, value in run.items():
-        if name not in RUN_FIELDS:
-            raise SpecError(f"{where}: unknown field '{name}' (fields: {', '.join(RUN_FIELDS)})")
-        kind = RUN_FIELDS[name]
-        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            raise SpecError(f"{where}: '{name}' must be {kind.__name__}, got {value!r}")
     for name in REQUIRED_FIELDS:
         if name not in run:
             raise SpecError(f"{where}: missing field '{name}'")
@@ -156,26 +199,76 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
             raise SpecError(f"{where}: option '{option}' is "
                             + (f"the run's field '{name}': give it beside 'options'" if name in RUN_FIELDS
                                else "set by the sweep (one thread per run, no progress bar)"))
+        if name == "help":
+            raise SpecError(f"{where}: 'help' is no option of a run (see sero {argv[0]} --help)")
         flag = "--" + str(option).replace("_", "-")
         if value is True:
             argv.append(flag)
-        elif value is not False:
+        elif value is False:
+            # a flag left off; an option that takes a value has no 'false'
+            if _parse(argv + [flag])[1] is not None:
+                raise SpecError(f"{where}: option '{option}' takes a value, got false")
+        else:
             argv += [flag, str(value)]
-    _check_arguments(where, argv)
-    return Run(name=str(out), argv=argv, out=out, steps=run["steps"], line=line)
+    parsed = _check_arguments(where, argv, set_by_sweep={
+        "task": run["task"], "seed": seed, "steps": run["steps"], "out": out, "threads": 1, "no_progress": True,
+        **({} if training else {"method": run["method"]}),
+        **({"checkpoint": Path(run["checkpoint"])} if "checkpoint" in run else {})})
+    result = Run(name=str(out), argv=argv, out=out, steps=run["steps"], line=line)
+    _check_final(where, result, parsed)
+    return result
 
 
-def _check_arguments(where: str, argv: list[str]) -> None:
-    """Refuse what ``sero train`` / ``sero retrain`` itself would refuse, with its reason."""
+def _parse(argv: list[str]):
+    """The CLI parser's namespace for ``argv``, or its reason for refusing it."""
     from sero_ros.cli import build_parser
 
     errors = io.StringIO()
     with contextlib.redirect_stderr(errors), contextlib.redirect_stdout(io.StringIO()):
         try:
-            build_parser().parse_args(argv)
+            return build_parser().parse_args(argv), None
         except SystemExit:
-            reason = errors.getvalue().strip().splitlines()[-1]
-            raise SpecError(f"{where}: {reason.split('error: ', 1)[-1]}") from None
+            lines = errors.getvalue().strip().splitlines()
+            return None, (lines[-1].split("error: ", 1)[-1] if lines else "it exits without running")
+
+
+def _check_arguments(where: str, argv: list[str], set_by_sweep: dict[str, object]):
+    """Refuse what ``sero train`` / ``sero retrain`` itself would refuse, with its reason, and
+    an option that argparse takes for one the sweep sets (an abbreviation: ``ou`` is --out)."""
+    parsed, reason = _parse(argv)
+    if reason is not None:
+        raise SpecError(f"{where}: {reason}")
+    for name, value in set_by_sweep.items():
+        if getattr(parsed, name) != value:
+            raise SpecError(f"{where}: an option of this run sets '{name}' to {getattr(parsed, name)!r} "
+                            f"(argparse takes abbreviations): the sweep sets it, as {value!r}")
+    return parsed
+
+
+def _check_final(where: str, run: Run, parsed) -> None:
+    """A final checkpoint already in the run's directory must be this run's, or the sweep would
+    skip the run and keep another's results."""
+    final = run.out / FINAL_FILE
+    if not final.exists():
+        return
+    try:
+        header = read_header(final)
+    except CheckpointError as error:
+        raise SpecError(f"{where}: {final} is there but is no checkpoint ({error}); move it away to run "
+                        "this run") from None
+    wanted = {"task": parsed.task, "method": "sac" if parsed.command == "train" else parsed.method,
+              "seed": parsed.seed}
+    found = {"task": header.task, "method": header.method, "seed": header.extra.get("seed")}
+    if parsed.command == "retrain":
+        wanted["learner start"] = learner_start(parsed.keep_learner_state)
+        found["learner start"] = header.extra.get("learner_start")
+        wanted["checkpoint"] = Path(parsed.checkpoint or shipped_checkpoint(parsed.task)).resolve()
+        found["checkpoint"] = Path(header.extra["checkpoint"]).resolve() if "checkpoint" in header.extra else None
+    differ = [f"{what} {found[what]!r} (this run: {wanted[what]!r})" for what in wanted
+              if found[what] is not None and found[what] != wanted[what]]
+    if differ:
+        raise SpecError(f"{where}: {final} is another run's: " + ", ".join(differ)
+                        + "; give this run another 'out', or move that directory away")
 
 
 class StopFlag:

@@ -239,35 +239,55 @@ def test_duplicate_steps_of_a_resumed_run_keep_the_last(tmp_path: Path) -> None:
     assert curve.steps == (5000, 10000) and curve.returns == (1.0, 3.0) and curve.episodes == 5
 
 
-def test_collect_copies_progress_under_the_scheme(tmp_path: Path) -> None:
+def _final(run: Path, training_steps: int = 0, updates: int = 100, **extra) -> None:
+    """A run's final checkpoint with only a header: what collect reads of it."""
+    from sero_ros.core.checkpoint import CheckpointHeader, save_checkpoint
+
+    run.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(run / "final.safetensors", CheckpointHeader(
+        task="hopper", obs_size=11, action_size=3, hidden_size=8, dropout_p=0.1, mc_samples=2,
+        training_steps=training_steps, updates=updates, extra=extra), {})
+
+
+def test_collect_copies_finished_runs_under_the_scheme(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    (runs / "half_cheetah-sac-seed0").mkdir(parents=True)
+    _final(runs / "half_cheetah-sac-seed0")
     write_csv(runs / "half_cheetah-sac-seed0" / "progress.csv", [(5000, 1.0)], "\r\n")
-    (runs / "half_cheetah-sac-seed0" / "final.safetensors").write_bytes(b"")
     running = runs / "hopper-sac-zero-seed2"
     running.mkdir()
-    # a run still writing: the partial last line is left out
     (running / "progress.csv").write_bytes((HEADER + "5000,7,1,5,1,1,1,1,1,1\n10000,8").encode())
     (runs / "ant-sero-seed0").mkdir()
     (runs / "ant-sero-seed0" / "progress.csv").write_text(HEADER)  # no evaluation yet
     (runs / "demo-half_cheetah-x").mkdir()  # not a run of the scheme
     results = tmp_path / "results"
     notes = report.collect(runs, results)
-    assert sorted(p.name for p in results.iterdir()) == ["retrain_hopper_sac-zero_seed2.csv",
-                                                          "train_half_cheetah_seed0.csv"]
+    assert sorted(p.name for p in results.iterdir()) == ["train_half_cheetah_seed0.csv"]
     assert (results / "train_half_cheetah_seed0.csv").read_bytes() == \
         (runs / "half_cheetah-sac-seed0" / "progress.csv").read_bytes()
+    assert f"skipped {running} (step 5,000): in progress (collected once it finishes)" in notes
+    assert any("(finished, step 5,000)" in n for n in notes)
+    assert any(n.startswith("skipped") and "ant-sero-seed0: no evaluation yet" in n for n in notes)
+    assert all(n.startswith(("unchanged", "skipped")) for n in report.collect(runs, results))
+    # Its partial last line left out, once it finishes.
+    _final(running)
+    report.collect(runs, results)
     assert (results / "retrain_hopper_sac-zero_seed2.csv").read_text() == HEADER + "5000,7,1,5,1,1,1,1,1,1\n"
-    assert any("(finished)" in n for n in notes) and any("(in progress)" in n for n in notes)
-    assert any(n.startswith("skipped") and "ant-sero-seed0" in n for n in notes)
-    assert all(n.startswith("unchanged") or n.startswith("skipped") for n in report.collect(runs, results))
     with pytest.raises(ReportError, match="runs directory .*absent does not exist"):
         report.collect(tmp_path / "absent", results)
 
 
-def test_collect_keeps_a_longer_log_until_the_run_in_progress_finishes(tmp_path: Path) -> None:
+def test_collect_leaves_a_run_continued_past_its_final_checkpoint(tmp_path: Path) -> None:
+    """A 200k run asked for 1M goes on in its directory, its 200k final still there: in progress."""
+    run = tmp_path / "runs" / "hopper-sero-seed0"
+    _final(run, run_step=10000)
+    write_csv(run / "progress.csv", [(5000, 1.0), (10000, 2.0), (15000, 3.0)])
+    notes = report.collect(tmp_path / "runs", tmp_path / "results")
+    assert notes == [f"skipped {run} (step 15,000): in progress (collected once it finishes)"]
+
+
+def test_collect_keeps_a_longer_log(tmp_path: Path) -> None:
     run = tmp_path / "runs" / "ant-sac-seed0"
-    run.mkdir(parents=True)
+    _final(run)
     results = tmp_path / "results"
     results.mkdir()
     shipped = write_csv(results / "train_ant_seed0.csv", [(5000, 1.0), (10000, 2.0), (15000, 3.0)], "\n")
@@ -275,33 +295,31 @@ def test_collect_keeps_a_longer_log_until_the_run_in_progress_finishes(tmp_path:
     write_csv(run / "progress.csv", [(5000, 4.0), (10000, 5.0)], "\n")
     notes = report.collect(tmp_path / "runs", results)
     assert shipped.read_bytes() == before
-    assert notes == [f"kept {shipped} (to step 15,000) over {run / 'progress.csv'} (in progress, step 10,000): "
-                     "it replaces a longer log when it finishes"]
-    (run / "final.safetensors").write_bytes(b"")
+    assert notes == [f"skipped {run} (step 10,000): {shipped} reaches further (step 15,000); remove it to replace it"]
+    write_csv(run / "progress.csv", [(5000, 4.0), (10000, 5.0), (15000, 6.0)], "\n")
     assert report.collect(tmp_path / "runs", results)[0].startswith("copied")
     assert shipped.read_bytes() == (run / "progress.csv").read_bytes()
 
 
-def test_collect_keeps_the_evaluated_policys_training_log_until_its_successor_finishes(tmp_path: Path) -> None:
-    """Ant's 1M training passing the shipped 300k policy's step: Table 1 still evaluates the
-    300k policy, so its log stays until the 1M run finishes (and is shipped)."""
-    run = tmp_path / "runs" / "ant-sac-seed0"
-    run.mkdir(parents=True)
+def test_collect_leaves_runs_from_another_policy_and_diverged_runs(tmp_path: Path) -> None:
     results = tmp_path / "results"
     results.mkdir()
-    shipped = write_csv(results / "train_ant_seed0.csv", [(5000, 1.0), (10000, 2.0)], "\n")
-    before = shipped.read_bytes()
-    write_csv(run / "progress.csv", [(5000, 4.0), (10000, 5.0), (15000, 6.0)], "\n")
-    evaluation = {"training_steps": 10000, "episodes": 20, "normal": {"mean": 2.0, "std": 0.1},
+    evaluation = {"training_steps": 1000000, "episodes": 20, "normal": {"mean": 2.0, "std": 0.1},
                   "ood": {"mean": 0.0, "std": 0.0, "task_reward_mean": 1.0, "task_reward_std": 0.0}}
-    (results / "eval_ant.json").write_text(json.dumps(evaluation))
+    (results / "eval_hopper.json").write_text(json.dumps(evaluation))
+    old = tmp_path / "runs" / "hopper-sero-seed0"
+    _final(old, training_steps=300000)
+    write_csv(old / "progress.csv", [(5000, 1.0)])
+    diverged = tmp_path / "runs" / "hopper-sero-seed1"
+    _final(diverged, training_steps=1000000)
+    write_csv(diverged / "progress.csv", [(5000, 1.0), (10000, math.nan)])
     notes = report.collect(tmp_path / "runs", results)
-    assert shipped.read_bytes() == before
-    assert notes == [f"kept {shipped} (to step 10,000) over {run / 'progress.csv'} (in progress, step 15,000): "
-                     "the log of the policy eval_ant.json evaluates; it replaces it when it finishes"]
-    (results / "eval_ant.json").write_text(json.dumps({**evaluation, "training_steps": 5000}))   # another policy's
-    assert report.collect(tmp_path / "runs", results)[0].startswith("copied")
-    assert shipped.read_bytes() == (run / "progress.csv").read_bytes()
+    assert notes == [f"skipped {old} (step 5,000): it retrained a 300k-step policy, eval_hopper.json evaluates "
+                     "the 1000k-step one",
+                     f"skipped {diverged} (step 10,000): eval_return_mean 'nan' at step 10000 (diverged?)"]
+    assert sorted(p.name for p in results.iterdir()) == ["eval_hopper.json"]
+    (results / "retrain_hopper_sero_seed0.csv.tmp").write_text("cut off")   # a write cut off: not a result
+    report.load_results(results)
 
 
 def test_cli_report(docs: Path, capsys) -> None:

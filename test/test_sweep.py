@@ -8,8 +8,12 @@ from pathlib import Path
 import pytest
 
 from sero_ros import cli
-from sero_ros.offline import FINAL_FILE
+from sero_ros.core.checkpoint import CheckpointHeader, save_checkpoint
+from sero_ros.offline import FINAL_FILE, RESUME_FILE
+from sero_ros.resources import shipped_checkpoint
 from sero_ros.sweep import SpecError, load_spec
+
+SHIPPED = shipped_checkpoint("hopper")
 
 TINY_OPTIONS = "{eval_every: 100, eval_episodes: 1, batch_size: 32, replay: 2000, random_steps: 50, save_every: 100}"
 
@@ -130,15 +134,81 @@ runs:
     assert not (tmp_path / "runs" / "hopper-sero-seed0").exists()
 
 
+def _checkpoint(path: Path, task: str = "hopper", method: str = "sac", updates: int = 50, **extra) -> None:
+    """A checkpoint file with only a header: what the sweep reads of a run's files."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, CheckpointHeader(task=task, obs_size=11, action_size=3, hidden_size=8, dropout_p=0.1,
+                                           mc_samples=2, updates=updates, method=method, extra=extra), {})
+
+
 def test_a_finished_run_asked_for_more_steps_is_not_finished(tmp_path: Path) -> None:
     from sero_ros.sweep import Run
 
     out = tmp_path / "run"
-    out.mkdir()
-    (out / FINAL_FILE).write_bytes(b"")
+    _checkpoint(out / FINAL_FILE, run_step=100)
+    _checkpoint(out / RESUME_FILE, run_step=100)
     (out / "progress.csv").write_text("step,eval_return_mean,wall_s\n100,1.0,2.0\n")
     assert Run("r", [], out, steps=100, line=1).finished
     assert not Run("r", [], out, steps=200, line=1).finished
+    # Continued to 200 since: its log goes past the final's step, then its resume file too.
+    (out / "progress.csv").write_text("step,eval_return_mean,wall_s\n100,1.0,2.0\n150,1.0,2.0\n")
+    assert not Run("r", [], out, steps=100, line=1).finished
+    _checkpoint(out / FINAL_FILE)                        # a final of before run_step was recorded
+    assert Run("r", [], out, steps=100, line=1).finished
+    _checkpoint(out / RESUME_FILE, updates=70, run_step=170)
+    assert not Run("r", [], out, steps=100, line=1).finished
+    (out / FINAL_FILE).write_bytes(b"")                  # not a checkpoint: not a finished run
+    (out / RESUME_FILE).unlink()
+    assert not Run("r", [], out, steps=100, line=1).finished
+
+
+@pytest.mark.parametrize("run, reason", [
+    # argparse takes abbreviations: these would set the sweep's own options
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {ou: runs/elsewhere}}",
+     r"spec.yaml:3: an option of this run sets 'out' to .*elsewhere.* the sweep sets it"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {ste: 5}}", r"spec.yaml:3: .*sets 'steps' to 5"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {help: true}}", r"spec.yaml:3: 'help' is no option"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: [save_every, 10]}",
+     r"spec.yaml:3: 'options' must be dict"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {save_every: false}}",
+     r"spec.yaml:3: option 'save_every' takes a value, got false"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, steps: 20}", r"key 'steps' given twice \(first on line 3\)"),
+    ("{task: hopper, method: sero, steps: 10, seed: 1, out: runs/loop, checkpoint: runs/loop/final.safetensors}",
+     r"spec.yaml:3: starts from its own final checkpoint, through runs/loop -> runs/loop"),
+])
+def test_more_bad_runs_are_refused_with_their_line_and_reason(tmp_path: Path, run: str, reason: str) -> None:
+    spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sac, steps: 10}}\n  - {run}\n")
+    with pytest.raises(SpecError, match=reason):
+        load_spec(spec)
+
+
+def test_spec_errors_in_defaults_and_twice_given_lists_name_their_line(tmp_path: Path) -> None:
+    with pytest.raises(SpecError, match=r"spec.yaml:2: defaults: unknown field 'stepz'"):
+        load_spec(_spec(tmp_path, "# a grid\ndefaults: {stepz: 5}\nruns:\n  - {task: hopper, method: sac, steps: 10}\n"))
+    with pytest.raises(SpecError, match=r"spec.yaml:1: 'options' must be dict, got 'fast'"):
+        load_spec(_spec(tmp_path, "defaults: {options: fast}\nruns:\n  - {task: hopper, method: sac, steps: 10}\n"))
+    with pytest.raises(SpecError, match=r"key 'runs' given twice \(first on line 1\)"):
+        load_spec(_spec(tmp_path, "runs:\n  - {task: hopper, method: sac, steps: 10}\n"
+                                  "runs:\n  - {task: ant, method: sac, steps: 10}\n"))
+
+
+def test_a_final_checkpoint_of_another_run_in_the_runs_directory_is_refused(tmp_path: Path) -> None:
+    """Else the sweep would skip the run as finished and keep the other run's results."""
+    out = tmp_path / "runs" / "hopper-sero-seed1"
+    spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sero, steps: 10, seed: 1, "
+                           f"checkpoint: {SHIPPED}}}\n")
+    _checkpoint(out / FINAL_FILE, method="sero", seed=1, checkpoint=str(SHIPPED), learner_start="fresh")
+    (run,) = load_spec(spec, tmp_path / "runs")                        # its own final: fine
+    _checkpoint(out / FINAL_FILE, method="sero", seed=1, checkpoint=str(SHIPPED), learner_start="kept")
+    with pytest.raises(SpecError, match=r"spec.yaml:2: .*final.safetensors is another run's: learner start "
+                                        r"'kept' \(this run: 'fresh'\)"):
+        load_spec(spec, tmp_path / "runs")
+    _checkpoint(out / FINAL_FILE, method="sero", seed=1, checkpoint="checkpoints/hopper_300k.safetensors")
+    with pytest.raises(SpecError, match=r"is another run's: checkpoint .*hopper_300k"):
+        load_spec(spec, tmp_path / "runs")
+    (out / FINAL_FILE).write_bytes(b"garbage")
+    with pytest.raises(SpecError, match=r"final.safetensors is there but is no checkpoint"):
+        load_spec(spec, tmp_path / "runs")
 
 
 def test_a_run_yields_by_its_nice_level_and_its_session_group() -> None:

@@ -278,7 +278,8 @@ def load_results(directory: Path) -> Results:
             results.calibrations[match["task"]] = read_calibration(path)
         elif match := _ONLINE_NAME.fullmatch(name):
             results.online.append((match["task"], read_online_recovery(path)))
-        elif name.startswith(("train_", "retrain_", "eval_", "calibrate_", "online_recovery_")):
+        elif name.startswith(("train_", "retrain_", "eval_", "calibrate_", "online_recovery_")) and not (
+                name.endswith(".tmp")):   # a write of this tool that was cut off, not a result
             raise ReportError(f"{path}: name does not follow the scheme train_<task>_seed<s>.csv, "
                               "retrain_<task>_<method>_seed<s>.csv, eval_<task>[_retrained].json, "
                               "calibrate_<task>.json or online_recovery_<task>[_<variant>].json")
@@ -288,12 +289,15 @@ def load_results(directory: Path) -> Results:
 
 
 def collect(runs: Path, results: Path) -> list[str]:
-    """Copies the complete lines of each run directory's progress.csv into ``results`` under
-    the naming scheme; runs without an evaluation yet are skipped, and a run in progress
-    replaces neither a log that reached further (the log of a run lost with its machine) nor
-    the training log of the policy Table 1 evaluates (``eval_<task>.json``'s training steps:
-    the shipped policy's, while its successor trains): it does once it finishes. Returns one
-    line per run."""
+    """Copies the complete lines of the progress.csv of each finished run (``run_finished``)
+    into ``results`` under the naming scheme. Left out, each with a line that says why: a run
+    still in progress (the findings judge a log as final), one whose log is shorter than the one
+    there already (the log of a run lost with its machine), one that retrained another policy
+    than the one Table 1 evaluates (``eval_<task>.json``'s training steps), and one whose log
+    holds a non-finite evaluation (a diverged run, for its own log to show). Returns one line
+    per run."""
+    from sero_ros.offline import run_finished   # torch and MuJoCo: only for --collect
+
     runs, results = Path(runs), Path(results)
     if not runs.is_dir():
         raise ReportError(f"runs directory {runs} does not exist")
@@ -306,29 +310,43 @@ def collect(runs: Path, results: Path) -> list[str]:
             continue
         data = progress.read_bytes()
         data = data[:data.rfind(b"\n") + 1]  # a run still writing may have a partial last line
-        if data.count(b"\n") < 2:
+        rows = list(csv.DictReader(io.StringIO(data.decode())))
+        if not rows:
             notes.append(f"skipped {run}: no evaluation yet")
             continue
         task, method, seed = match["task"], match["method"], int(match["seed"])
         name = f"train_{task}_seed{seed}.csv" if method == "sac" else f"retrain_{task}_{method}_seed{seed}.csv"
-        state = "finished" if (run / "final.safetensors").exists() else "in progress"
-        if state == "in progress" and (results / name).is_file():
-            kept = read_curve(results / name).steps[-1]
-            running = int(list(csv.DictReader(io.StringIO(data.decode())))[-1]["step"])
-            evaluated = results / f"eval_{task}.json"
-            if kept > running:
-                why = "it replaces a longer log when it finishes"
-            elif method == "sac" and evaluated.is_file() and read_eval(evaluated).training_steps == kept:
-                why = f"the log of the policy {evaluated.name} evaluates; it replaces it when it finishes"
-            else:
-                why = None
-            if why is not None:
-                notes.append(f"kept {results / name} (to step {kept:,}) over {progress} (in progress, "
-                             f"step {running:,}): {why}")
-                continue
+        last = int(rows[-1]["step"])
+        why = ("in progress (collected once it finishes)" if not run_finished(run)
+               else _not_collected(run, method, results / f"eval_{task}.json", rows))
+        if why is None and (results / name).is_file() and (kept := read_curve(results / name).steps[-1]) > last:
+            why = f"{results / name} reaches further (step {kept:,}); remove it to replace it"
+        if why is not None:
+            notes.append(f"skipped {run} (step {last:,}): {why}")
+            continue
         changed = _write_if_changed(results / name, data)
-        notes.append(f"{'copied' if changed else 'unchanged'} {progress} -> {results / name} ({state})")
+        notes.append(f"{'copied' if changed else 'unchanged'} {progress} -> {results / name} (finished, step {last:,})")
     return notes
+
+
+def _not_collected(run: Path, method: str, evaluated: Path, rows: list[dict]) -> str | None:
+    """Why the finished run in ``run`` is not collected, None when it is."""
+    from sero_ros.core.checkpoint import read_header
+
+    for row in rows:
+        try:
+            value = float(row["eval_return_mean"])
+        except (TypeError, ValueError):
+            value = math.nan
+        if not math.isfinite(value):
+            return f"eval_return_mean {row['eval_return_mean']!r} at step {row['step']} (diverged?)"
+    if method != "sac" and evaluated.is_file():
+        started_from = read_header(run / "final.safetensors").training_steps
+        evaluated_steps = read_eval(evaluated).training_steps
+        if started_from != evaluated_steps:
+            return (f"it retrained a {kilo(started_from)}-step policy, {evaluated.name} evaluates the "
+                    f"{kilo(evaluated_steps)}-step one")
+    return None
 
 
 # ---------------------------------------------------------------------------------------------
