@@ -162,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="log directory (default runs/demo-<task>-<time>, runs/recovery-<task>-<time>)")
     recovery = demo.add_argument_group(
         "until recovered", "--until-recovered: Normal episode, flip, and on until the policy has retrained "
-                           "online, gone back to task mode by itself and scored 90 %% of the Normal return "
+                           "online, gone back to task mode by itself and scored 90 % of the Normal return "
                            "on a whole task-mode episode")
     recovery.add_argument("--until-recovered", action="store_true",
                           help="run until recovered or --max-steps (lock-step unless --real-time)")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import yaml
@@ -199,7 +199,10 @@ LEARNER_NODE = (
                   "Namespaces of the policy nodes to learn from, all of this task, into one replay buffer; each "
                   "gets the weights; names resolve in this node's namespace (a leading '/' is dropped); []: the "
                   "policy node of this node's own namespace"),
-    *(_POLICY[name] for name in ("own_criterion_epsilon", "aux_coef", "upc_coef", "criterion", "divergence",
+    replace(_POLICY["own_criterion_epsilon"],
+            description="epsilon of the own criterion (criterion: own) in the reward: in-distribution while "
+                        "d^u < epsilon (the study: 0.4, 0.3 for Ant); the policy nodes' own decides their mode"),
+    *(_POLICY[name] for name in ("aux_coef", "upc_coef", "criterion", "divergence",
                                  "bf16_matmuls", "batch_size", "keep_learner_state")),
     ParameterSpec("random_steps", 0,
                   "No update before the buffer holds this many transitions (give the policy nodes the same "
@@ -211,9 +214,10 @@ LEARNER_NODE = (
                   "so a policy node with sync_updates keeps the study's one update per step"),
     ParameterSpec("save_path", "",
                   "Where the learner's full state goes ('': $ROS_HOME/sero/<task>_learner.safetensors)"),
-    *(_POLICY[name] for name in ("save_replay", "save_on_shutdown", "save_every_updates")),
+    *(_POLICY[name] for name in ("save_replay", "save_on_shutdown")),
+    replace(_POLICY["save_every_updates"], description="Also save every this many updates (0: only on shutdown)"),
     ParameterSpec("resume", False, "Start from save_path (learner state and replay buffer) when it exists"),
-    _POLICY["seed"],
+    replace(_POLICY["seed"], description="Seed of torch and of replay sampling"),
     ParameterSpec("progress_period_s", 0.5,
                   "Wall-clock seconds between two progress messages to each policy node, whether transitions "
                   "come or not (they tell a silent learner from an idle one); with sync_updates also one "
