@@ -320,6 +320,37 @@ def test_wait_until_caught_up_lets_a_lockstep_loop_keep_pace_with_the_learner() 
         online.stop()
 
 
+def test_a_lockstep_loop_waits_through_a_save_for_the_updates_owed(tmp_path) -> None:
+    """A save pauses the learner; the updates owed meanwhile are still owed: a loop that keeps
+    pace (sync_updates) waits for them, else each transition past the backlog lost its update."""
+    online = make_online()
+    gate, writing, write = threading.Event(), threading.Event(), online.agent.save
+
+    def held_write(*args, **kwargs):
+        writing.set()
+        assert gate.wait(10.0)
+        return write(*args, **kwargs)
+
+    online.agent.save = held_write
+    online.start()
+    save = threading.Thread(target=online.save, args=(tmp_path / "held.safetensors", "sero-oc"))
+    try:
+        online.set_enabled(True)
+        add(online, 16, np.random.default_rng(12))
+        assert online.wait_until_caught_up(10.0)
+        save.start()
+        assert writing.wait(10.0)
+        add(online, 1, np.random.default_rng(13))    # owed while the learner is paused
+        assert online.behind() and not online.wait_until_caught_up(0.2)
+        gate.set()
+        save.join(10.0)
+        assert online.wait_until_caught_up(10.0) and online.wait_until_idle(10.0)
+        assert online.stats().online_updates == 2
+    finally:
+        gate.set()
+        online.stop()
+
+
 def test_wait_until_idle_waits_for_the_update_still_running() -> None:
     """Caught up means the last update owed was taken, not done; idle means done, so a count
     read then includes it."""

@@ -172,6 +172,37 @@ def test_after_an_operator_task_the_switch_rearms_only_below_the_threshold() -> 
     assert driver.loop.mode == RETRAINING_MODE
 
 
+def test_rearming_never_switches_on_a_state_below_the_threshold() -> None:
+    """The flag raised while disarmed falls only below threshold - hysteresis (0.45): states
+    at 0.48 re-arm the switch but must not fire it; new OOD states do."""
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "service")
+    driver.loop.set_mode(TASK_MODE, "service")
+    driver.loop.disarm("asked for task mode")
+    driver.run(FLIPPED, [0.9] * 3)
+    driver.run(UPRIGHT, [0.48] * (REARM_STATES + 2))
+    assert driver.loop.auto_armed and driver.loop.mode == TASK_MODE, driver.switches
+    driver.run(FLIPPED, [0.9] * 3)
+    assert driver.loop.mode == RETRAINING_MODE
+
+
+def test_nothing_counts_across_a_break_in_the_states() -> None:
+    """After stale input (drop_episode) the time in distribution starts again: a gap of 5 s
+    is no time in distribution, and no state in a row for the rule."""
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(UPRIGHT, [0.1] * 3)
+    driver.loop.drop_episode()
+    driver.stamp_ns += 5 * 10**9
+    driver.feed(UPRIGHT, 0.1)
+    assert driver.loop.mode == RETRAINING_MODE, driver.switches
+    task = Driver()
+    task.run(FLIPPED, [0.9] * 2)
+    task.loop.drop_episode()
+    task.feed(FLIPPED, 0.9)
+    assert task.loop.mode == TASK_MODE          # two before the break and one after: not three in a row
+
+
 def test_a_jump_and_a_stamp_going_back_store_no_transition() -> None:
     driver = Driver()
     driver.loop.set_mode(RETRAINING_MODE, "test")

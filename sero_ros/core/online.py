@@ -26,7 +26,8 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
 - ``save`` writes the full learning state (networks, optimiser, alpha, replay buffer,
   counters, sigma_max, pi_org) atomically between two updates. It pauses the learner,
   never the control thread: the replay buffer is snapshotted without holding its lock
-  for the copy. After a failed update it refuses (the file keeps the last good state).
+  for the copy (a lock-step loop that waits for the updates owed waits through the pause,
+  as for any update, up to ``HOLD_LIMIT_S``). After a failed update it refuses (the file keeps the last good state).
 - ``on_publish(policy, version)`` (a callback) gets each publication, in the learner thread
   (learner_node sends the weights to its policy nodes from there).
 - ``periodic_save`` (a callback, every ``save_every_updates`` updates) runs in the learner
@@ -220,20 +221,21 @@ class OnlineLearner:
         return len(self.replay)
 
     def behind(self) -> bool:
-        """True while updates are owed for the transitions stored so far (one being done is not)."""
-        return self._ready()
+        """True while updates are owed for the transitions stored so far (one being done is
+        not), also while a save pauses the learner: they are still owed."""
+        return self._owed()
 
     def wait_until_caught_up(self, timeout_s: float = HOLD_LIMIT_S) -> bool:
         """Block (GIL released) until no update is owed or the thread stops: True, or False
         after ``timeout_s``."""
         with self._cond:
-            return self._cond.wait_for(lambda: self._stop or not self._ready(), timeout_s)
+            return self._cond.wait_for(lambda: self._stop or not self._owed(), timeout_s)
 
     def wait_until_idle(self, timeout_s: float) -> bool:
         """Block until no update is owed and none is running (or the thread stops): True, or
         False after ``timeout_s``. Updates counted after it include the last one taken."""
         with self._cond:
-            return self._cond.wait_for(lambda: self._stop or not (self._ready() or self._updating), timeout_s)
+            return self._cond.wait_for(lambda: self._stop or not (self._owed() or self._updating), timeout_s)
 
     @property
     def enabled(self) -> bool:
@@ -297,9 +299,13 @@ class OnlineLearner:
         except (AttributeError, OSError):
             pass  # not Linux, or not allowed: run at the process's priority
 
-    def _ready(self) -> bool:
+    def _owed(self) -> bool:
         return (self._enabled and self._error is None and self._credit >= 1.0
-                and self._pause_requests == 0 and len(self.replay) >= max(self.learning_starts, 1))
+                and len(self.replay) >= max(self.learning_starts, 1))
+
+    def _ready(self) -> bool:
+        """An update is owed and no save pauses the learner."""
+        return self._owed() and self._pause_requests == 0
 
     def _run(self) -> None:
         if self.nice:
@@ -318,7 +324,7 @@ class OnlineLearner:
                 if update:
                     self._credit -= 1.0
                     self._updating = True
-                    if not self._ready():
+                    if not self._owed():
                         self._cond.notify_all()   # a loop waiting in wait_until_caught_up goes on
             try:
                 if publish:

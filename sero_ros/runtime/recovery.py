@@ -220,6 +220,10 @@ class RecoveryLoop:
         self._pending = None
         self._new_episode = True
         self.last_state = None
+        # Nothing counts across the gap: not time in distribution, nor states in a row.
+        self._in_since_ns = None
+        self.detector.reset()
+        self._below_count = 0
 
     # --- run-time changes ------------------------------------------------------------------
     def check_changes(self, changes: dict[str, object]) -> None:
@@ -377,8 +381,11 @@ class RecoveryLoop:
             threshold = self.detector.settings.threshold
             if distance < threshold:
                 self._below_count += 1
-                if self._below_count >= REARM_STATES:
+                if self._below_count >= REARM_STATES and not self.auto_armed:
                     self.auto_armed = True
+                    # A flag raised while disarmed may still be up (it falls only below the
+                    # threshold minus the hysteresis): only OOD states from now on may switch.
+                    self.detector.reset()
             else:
                 self._below_count = 0
             if self.detector.update(distance) and self.auto_armed:
