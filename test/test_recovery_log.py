@@ -11,7 +11,7 @@ import pytest
 
 from sero_ros.runtime.episode_log import FIELDS, EpisodeLog, EpisodeRecord, read_episode_log
 from sero_ros.tools.demo import (DemoError, Push, Resume, measure_recovery, needs_another_flip, normal_episode,
-                                 parse_push_reply, previous_run, stitched)
+                                 parse_push_reply, previous_run, stitched, write_results)
 
 DT = 0.05
 NAN = math.nan
@@ -189,6 +189,29 @@ def test_not_recovered_below_ninety_percent_nor_before_back_in_task_nor_on_a_cut
     assert measure_recovery([NORMAL], PUSH, DT, 9000.0).steps_since_push == 0
 
 
+def test_a_switch_back_of_a_robot_never_up_by_the_tasks_test_is_not_kept() -> None:
+    """The own criterion switches back on d^u alone: a fallen robot whose d^u looks familiar is
+    not up, however well the next episode from the Normal spawn scores."""
+    never_up = record(3, "retraining", "task", "truncated", 1000, 0.0, 2012, 100.75, switch_to_task=600)
+    good = record(4, "task", "task", "truncated", 1000, 0.95 * 9000.0, 3012, 150.8, first_in=0)
+    result = measure_recovery([NORMAL, PUSHED, never_up, good], PUSH, DT, 9000.0)
+    assert not result.recovered and result.switch_backs_not_kept == 1 and result.steps_to_in_distribution is None
+    up_after = replace(never_up, first_in_distribution_step=700)     # up only after the switch
+    assert not measure_recovery([NORMAL, PUSHED, up_after, good], PUSH, DT, 9000.0).recovered
+    at_the_end = replace(never_up, switch_to_task_step=1000, left_distribution_step=None)
+    assert not measure_recovery([NORMAL, PUSHED, at_the_end, good], PUSH, DT, 9000.0).recovered
+
+
+def test_switches_at_an_episodes_end_by_the_return_floor_are_counted() -> None:
+    """task_return_floor switches after a whole task-mode episode's 'truncated' row: no
+    'switched' row says so, the next episode starting in retraining does."""
+    up = record(3, "retraining", "task", "truncated", 1000, 3000.0, 2012, 100.75, first_in=100, switch_to_task=400)
+    low = record(4, "task", "task", "truncated", 1000, 0.5 * 9000.0, 3012, 150.8, first_in=0)
+    retraining = record(5, "retraining", "retraining", "truncated", 1000, 0.0, 4012, 200.85, first_in=0)
+    result = measure_recovery([NORMAL, PUSHED, up, low, retraining], PUSH, DT, 9000.0)
+    assert result.switches_to_retraining == 2 and not result.recovered
+
+
 def test_after_a_relapse_the_milestones_stay_the_first_and_recovery_is_the_later_episode() -> None:
     up = record(3, "retraining", "task", "switched", 600, 3000.0, 1612, 80.75, first_in=100, switch_to_task=400)
     again = record(4, "retraining", "task", "truncated", 1000, 6000.0, 2612, 130.8, first_in=50, switch_to_task=300)
@@ -320,3 +343,24 @@ def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
     log.close()
     with pytest.raises(DemoError, match="recovered at 3005 steps"):
         previous_run(tmp_path, settings, 9000, "half_cheetah")
+
+
+def test_the_summary_is_written_whatever_becomes_of_the_figures(tmp_path: Path) -> None:
+    """Hours of a run end in summary.json: a figure that fails (no offscreen GL on the
+    machine, say) is a warning, not a traceback that loses it."""
+    said: list[str] = []
+
+    def no_gl(path: Path) -> None:
+        raise RuntimeError("no OpenGL context")
+
+    def gif(path: Path) -> int:
+        path.write_bytes(b"GIF89a")
+        return 5
+
+    summary = {"recovered": True}
+    written = write_results(tmp_path, summary, {"episodes.png": no_gl, "recovery.gif": gif}, said.append)
+    assert written == ["summary.json", "recovery.gif"]
+    assert json.loads((tmp_path / "summary.json").read_text()) == {"recovered": True, "gif_frames": 5}
+    assert said == ["sero demo: warning: episodes.png not drawn: RuntimeError: no OpenGL context"]
+    assert write_results(tmp_path, {"recovered": False}, {"recovery.gif": no_gl}, said.append) == ["summary.json"]
+    assert json.loads((tmp_path / "summary.json").read_text()) == {"recovered": False}

@@ -64,10 +64,14 @@ class EpisodeRecord:
     @property
     def stayed_in_after_switch(self) -> bool | None:
         """After this episode's switch back to task mode, the robot stayed in distribution to the
-        episode's end (True also when the switch came at its last step); None: no switch, or
-        not recorded."""
+        episode's end (True also when the switch came at its last step); False also when it was
+        never in distribution by the task's test before the switch (the own criterion goes by
+        d^u alone: a fallen robot d^u calls familiar is not up); None: no switch, or not
+        recorded."""
         if self.switch_to_task_step < 0:
             return None
+        if not 0 <= self.first_in_distribution_step <= self.switch_to_task_step:
+            return False
         if self.switch_to_task_step >= self.steps:
             return True
         if self.left_distribution_step is None:

@@ -309,7 +309,12 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
     result.retraining_steps = sum(r.switch_to_task_step if r.switch_to_task_step >= 0 else r.steps
                                   for r in after if r.start_mode == "retraining")
     back_in_task = kept = False   # kept: the last switch back was kept (the robot stayed in)
-    for record in after:
+    for previous, record in zip([None, *after], after):
+        if (previous is not None and previous.end_mode == "task" and previous.end != "switched"
+                and record.start_mode == "retraining"):
+            # A switch at an episode's end (task_return_floor): it logs no 'switched' row.
+            result.switches_to_retraining += 1
+            back_in_task = False
         if record.start_mode == "retraining" and result.steps_to_in_distribution is None:
             first_in = record.first_in_distribution_total_steps
             if first_in is not None:
@@ -599,28 +604,29 @@ def run_demo(options: DemoOptions) -> int:
     # Ctrl-C and SIGTERM stop the nodes; SIGINT explicitly: a shell starts a background job ignoring it.
     _STOP.clear()
     previous = {signum: signal.signal(signum, _interrupt) for signum in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        stack = Stack(arguments, domain_id, out_dir)
-        # The clock starts once the policy acts (loading torch and the checkpoint takes a while)
-        # and, with a remote learner, once the learner's first weights reached it: a push
-        # before then would leave the demo's time to start-up, not to retraining.
-        remote = learner is not None
-        while not status.up(remote) and time.monotonic() - started < STARTUP_TIMEOUT_S:
-            status.spin_for(0.25)
-            if stack.crashed():
-                break
-        if not status.up(remote):
-            waited_for, node = (("the policy", "policy_node") if status.mode == "?"
-                                else ("learner_node's weights", "learner_node"))
-            say(f"sero demo: {waited_for} did not come up within {STARTUP_TIMEOUT_S:.0f} s; "
-                f"see {out_dir}/{node}.log")
-        say(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
-    except KeyboardInterrupt:
-        say("\nsero demo: interrupted while starting; stopping the nodes")
-        if stack is not None:
-            _stop_and_report(stack, say)
-        return 130
-    try:
+    try:   # whatever happens from here on, the nodes are stopped (they run in sessions of their own)
+        try:
+            stack = Stack(arguments, domain_id, out_dir)
+            # The clock starts once the policy acts (loading torch and the checkpoint takes a while)
+            # and, with a remote learner, once the learner's first weights reached it: a push
+            # before then would leave the demo's time to start-up, not to retraining.
+            remote = learner is not None
+            while not status.up(remote) and time.monotonic() - started < STARTUP_TIMEOUT_S:
+                status.spin_for(0.25)
+                if stack.crashed():
+                    break
+            if status.up(remote):
+                say(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
+            else:
+                waited_for, node = (("the policy", "policy_node") if status.mode == "?"
+                                    else ("learner_node's weights", "learner_node"))
+                say(f"sero demo: {waited_for} did not come up within {STARTUP_TIMEOUT_S:.0f} s; "
+                    f"see {out_dir}/{node}.log; going on")
+        except KeyboardInterrupt:
+            say("\nsero demo: interrupted while starting; stopping the nodes")
+            if stack is not None:
+                _stop_and_report(stack, say)
+            return 130
         if options.until_recovered:
             return _until_recovered(options, status, stack, out_dir, say, checkpoint, cut_off_run)
         return _short_demo(options, status, stack, out_dir, say, saved_policy)
@@ -796,23 +802,44 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
     saved = out_dir / "policy.safetensors"
     # Nothing learned (no update yet): the policy is still the one the demo started from.
     summary["checkpoint"] = _relative(saved if saved.exists() else checkpoint)
-    plot_episodes(records, recovery, out_dir / "episodes.png")
+    figures = {"episodes.png": lambda path: plot_episodes(records, recovery, path)}
     # The GIF is rendered from the states this segment of the run kept.
     row = next((i for i, record in enumerate(records) if record is recovery.getting_up), None)
     if row is not None and row >= (resumes[-1].at_row if resumes else 0):
-        frames = render_states(options.task, _getting_up_states(status, raw[row], spec.dt), out_dir / "recovery.gif")
-        if frames:
-            summary["gif_frames"] = frames
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        figures["recovery.gif"] = lambda path: render_states(options.task, _getting_up_states(status, raw[row], spec.dt),
+                                                              path)
+    written = write_results(out_dir, summary, figures, say)
     for line in summary_lines(summary):
         say(line)
-    say(f"sero demo: {outcome}; in {out_dir}: episodes.csv, episodes.png, summary.json"
-        + (", recovery.gif" if "gif_frames" in summary else "") + f"; policy: {summary['checkpoint']}")
+    say(f"sero demo: {outcome}; in {out_dir}: episodes.csv, {', '.join(written)}; policy: {summary['checkpoint']}")
     if options.json:
         print(json.dumps(summary), flush=True)
     if outcome == "crashed" or failed:
         return 1
     return 0 if recovery.recovered or outcome == "interrupted" else 3
+
+
+def write_results(out_dir: Path, summary: dict, figures: dict, say) -> list[str]:
+    """summary.json first, then each figure (file name -> a function that draws it there and
+    returns its GIF frames or None), each best effort: a figure that fails (no offscreen GL,
+    say) is a warning, and costs neither the summary nor the other figures. ``gif_frames``
+    goes into the summary. Returns the names written."""
+    path = out_dir / "summary.json"
+    path.write_text(json.dumps(summary, indent=2) + "\n")
+    written = [path.name]
+    for name, draw in figures.items():
+        try:
+            frames = draw(out_dir / name)
+        except Exception as error:  # noqa: BLE001 - see above
+            say(f"sero demo: warning: {name} not drawn: {type(error).__name__}: {error}")
+            continue
+        if name.endswith(".gif"):
+            if not frames:
+                continue
+            summary["gif_frames"] = frames
+            path.write_text(json.dumps(summary, indent=2) + "\n")
+        written.append(name)
+    return written
 
 
 def _flip_after_a_normal_episode(status: _Status, stack: Stack, out_dir: Path, log_path: Path, spec,
