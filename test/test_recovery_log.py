@@ -11,7 +11,7 @@ import pytest
 
 from sero_ros.runtime.episode_log import FIELDS, EpisodeLog, EpisodeRecord, read_episode_log
 from sero_ros.tools.demo import (DemoError, Push, Resume, measure_recovery, needs_another_flip, normal_episode,
-                                 parse_push_reply, previous_run, stitched, write_results)
+                                 parse_push_reply, previous_run, stitched, write_results, start_over_advice)
 
 DT = 0.05
 NAN = math.nan
@@ -282,12 +282,22 @@ def test_a_run_is_continued_only_as_the_same_run(tmp_path: Path) -> None:
                 "task_return_floor": 900.0}
     summary = {"task": "half_cheetah", "recovered": False, "steps_since_push": 5000, "push_stamp_s": 8.0,
                "push_wall_time": 1.0, "settings": settings}
-    with pytest.raises(DemoError, match="summary.json does not exist: no run to continue there"):
+    with pytest.raises(DemoError, match="holds no run .episodes.csv. to continue: leave out --resume"):
         previous_run(tmp_path, settings, 9000, "half_cheetah")
+    (tmp_path / "episodes.csv").write_text(",".join(FIELDS) + "\n")
+    # Cut off before its summary (before the flip): neither continued nor started over in place,
+    # and both messages say so, neither sends the user to the other.
+    with pytest.raises(DemoError, match="nothing to continue: .*summary.json does not exist: it stopped before the "
+                                        "flip or before its summary; choose another --out, or remove its files"):
+        previous_run(tmp_path, settings, 9000, "half_cheetah")
+    assert start_over_advice(tmp_path).startswith("it cannot be continued (") and "--resume" not in \
+        start_over_advice(tmp_path)
     (tmp_path / "summary.json").write_text(json.dumps(summary))
-    with pytest.raises(DemoError, match="policy.safetensors does not exist"):
+    with pytest.raises(DemoError, match="policy.safetensors does not exist: the policy's learning was not saved"):
         previous_run(tmp_path, settings, 9000, "half_cheetah")
+    assert "random phase" in start_over_advice(tmp_path) and "--resume" not in start_over_advice(tmp_path)
     (tmp_path / "policy.safetensors").write_bytes(b"saved")
+    assert start_over_advice(tmp_path) == "choose another --out, or continue it with --resume"
     assert previous_run(tmp_path, {**settings, "max_steps": 9000}, 9000, "half_cheetah") == summary
     with pytest.raises(DemoError, match="holds a run of 'half_cheetah', not 'hopper'"):
         previous_run(tmp_path, settings, 9000, "hopper")

@@ -384,26 +384,48 @@ RECORDED_LATER = {"learner": "local", "criterion": "own"}
 """What a run from before a setting was recorded in its summary ran with."""
 
 
-def previous_run(out_dir: Path, settings: dict, max_steps: int, task: str) -> dict:
-    """The summary of the cut-off run in ``out_dir`` to continue, checked against the
-    ``settings`` of this command (``_run_settings``): only ``max_steps`` may differ."""
+def start_over_advice(out_dir: Path) -> str:
+    """What to do with an --out that holds a run, when the command starts one."""
+    try:
+        previous_run_state(out_dir)
+    except DemoError as error:
+        return (f"it cannot be continued ({error}); choose another --out, or remove its files to start "
+                "again there")
+    return "choose another --out, or continue it with --resume"
+
+
+def previous_run_state(out_dir: Path) -> dict:
+    """The summary of a run in ``out_dir`` that could be continued; DemoError saying why not."""
     path = out_dir / "summary.json"
     if not path.is_file():
-        raise DemoError(f"--resume: {path} does not exist: no run to continue there (leave out --resume to start one)")
+        raise DemoError(f"{path} does not exist: it stopped before the flip or before its summary")
     try:
         summary = json.loads(path.read_text())
     except (OSError, ValueError) as error:
-        raise DemoError(f"--resume: cannot read {path}: {error}") from None
+        raise DemoError(f"cannot read {path}: {error}") from None
+    if summary.get("push_stamp_s") is None or summary.get("push_wall_time") is None:
+        raise DemoError(f"the run in {out_dir} stopped before the flip")
+    if not (out_dir / "policy.safetensors").is_file():
+        raise DemoError(f"{out_dir / 'policy.safetensors'} does not exist: the policy's learning was not saved "
+                        "(stopped in the random phase, before any update?)")
+    return summary
+
+
+def previous_run(out_dir: Path, settings: dict, max_steps: int, task: str) -> dict:
+    """The summary of the cut-off run in ``out_dir`` to continue, checked against the
+    ``settings`` of this command (``_run_settings``): only ``max_steps`` may differ."""
+    if not (out_dir / "episodes.csv").is_file():
+        raise DemoError(f"--resume: {out_dir} holds no run (episodes.csv) to continue: leave out --resume to start one")
+    try:
+        summary = previous_run_state(out_dir)
+    except DemoError as error:
+        raise DemoError(f"--resume: nothing to continue: {error}; choose another --out, or remove its files to "
+                        "start again there") from None
     if summary.get("task") != task:
         raise DemoError(f"--resume: {out_dir} holds a run of {summary.get('task')!r}, not {task!r}")
-    if summary.get("push_stamp_s") is None or summary.get("push_wall_time") is None:
-        raise DemoError(f"--resume: the run in {out_dir} stopped before the flip: start it again without --resume")
     if summary.get("recovered") and _recovered_by_todays_criterion(out_dir, summary, task):
         raise DemoError(f"--resume: the run in {out_dir} recovered at {summary.get('steps_to_recovered')} steps "
                         "after the flip: nothing to continue")
-    if not (out_dir / "policy.safetensors").is_file():
-        raise DemoError(f"--resume: {out_dir / 'policy.safetensors'} does not exist: the policy's learning was "
-                        "not saved, nothing to continue from")
     theirs = summary.get("settings", {})
     for key in RESUME_MUST_MATCH:
         value = theirs.get(key, RECORDED_LATER.get(key))
@@ -582,8 +604,7 @@ def run_demo(options: DemoOptions) -> int:
                           task_return_floor=cut_off_run["settings"]["task_return_floor"])
             sim["spawn"] = "ood"
         elif (out_dir / "episodes.csv").exists():
-            raise DemoError(f"{out_dir} already holds a run (episodes.csv); choose another --out, or continue "
-                            "it with --resume")
+            raise DemoError(f"{out_dir} already holds a run (episodes.csv): {start_over_advice(out_dir)}")
         policy.update(episode_log=out_dir / "episodes.csv", random_steps=options.random_steps,
                       updates_per_step=options.updates_per_step, seed=seed,
                       min_retraining_steps=options.min_retraining_steps,
@@ -591,6 +612,7 @@ def run_demo(options: DemoOptions) -> int:
         if options.criterion is not None:
             policy["criterion"] = options.criterion
         sim.update(lockstep=not options.real_time, seed=seed)
+    rows_before = read_episode_log(out_dir / "episodes.csv") if cut_off_run is not None else []
     common = ["--params-file", str(params)]
     policy, learner = with_learner(options.learner, policy, save_path=out_dir / "learner.safetensors")
     parameters = {"sim_bridge": sim, "ood_monitor_node": {"checkpoint": checkpoint}, "policy_node": policy}
@@ -628,7 +650,7 @@ def run_demo(options: DemoOptions) -> int:
                 _stop_and_report(stack, say)
             return 130
         if options.until_recovered:
-            return _until_recovered(options, status, stack, out_dir, say, checkpoint, cut_off_run)
+            return _until_recovered(options, status, stack, out_dir, say, checkpoint, cut_off_run, rows_before)
         return _short_demo(options, status, stack, out_dir, say, saved_policy)
     finally:
         for signum, handler in previous.items():
@@ -715,7 +737,9 @@ def _sha256(path: Path) -> str:
 
 
 def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_dir: Path, say,
-                     checkpoint: Path, previous: dict | None) -> int:
+                     checkpoint: Path, previous: dict | None, before: list[EpisodeRecord]) -> int:
+    """``before``: the episode log of the cut-off run ``previous``, read before the nodes
+    started (a row the continued nodes log is none of its)."""
     spec = get_task(options.task).spec
     log_path = out_dir / "episodes.csv"
     started = time.monotonic()
@@ -733,7 +757,6 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
         normal_return = previous["normal_return"]
         settings = {**previous["settings"], "learner": options.learner, "max_steps": options.max_steps,
                     "checkpoint_sha256": settings["checkpoint_sha256"]}
-        before = read_episode_log(log_path)
         resumes = [Resume(**r) for r in previous.get("resumes", [])]
         resumes.append(Resume(at_row=len(before), gap_s=round(time.time() - (before[-1].wall_time if before
                                                                               else push.wall_time), 3)))
