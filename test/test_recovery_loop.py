@@ -267,12 +267,17 @@ def test_random_steps_act_uniformly_from_the_seed_then_the_policy() -> None:
     driver = Driver(random_steps=3)
     driver.loop.set_mode(RETRAINING_MODE, "test")
     driver.run(FLIPPED, [1.0] * 5)
-    expected = np.random.default_rng(7).uniform(-np.ones(SPEC.action_size), np.ones(SPEC.action_size), (4, 6))
+    expected = np.random.default_rng(7).uniform(-np.ones(SPEC.action_size), np.ones(SPEC.action_size), (3, 6))
     # Real time (no sync_updates): a command goes out before the transition that ended in its
-    # state is stored, so the state after the 3rd random transition still finds 2 in the buffer.
-    assert np.allclose(np.stack(driver.sent[:4]), expected)
+    # state is stored; the random phase counts that one already: exactly 3 random actions.
+    assert np.allclose(np.stack(driver.sent[:3]), expected)
     assert len(driver.online.replay) == 4
-    assert not np.allclose(driver.sent[4], np.random.default_rng(7).uniform(-1, 1, (5, 6))[4])
+    assert not np.allclose(driver.sent[3], np.random.default_rng(7).uniform(-1, 1, (4, 6))[3])
+    lockstep = Driver(random_steps=3, sync_updates=True)
+    lockstep.loop.set_mode(RETRAINING_MODE, "test")
+    lockstep.run(FLIPPED, [1.0] * 5)
+    assert np.allclose(np.stack(lockstep.sent[:3]), expected)
+    assert not np.allclose(lockstep.sent[3], np.random.default_rng(7).uniform(-1, 1, (4, 6))[3])
 
 
 def test_the_episode_log_records_the_cut_episode_and_the_switch_back(tmp_path) -> None:

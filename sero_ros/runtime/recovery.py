@@ -345,7 +345,7 @@ class RecoveryLoop:
             # Real time: the command goes out first; this state's d^u, which takes about as
             # long as everything else, follows. The learner's update of the transition then
             # overlaps the wait for the next state.
-            self._act(state, obs, in_distribution, math.nan, send)
+            self._act(state, obs, in_distribution, math.nan, send, storing=completed is not None)
             distance = self._pending.uncertainty = self._distance(obs)
             self._store(completed, obs, terminated, distance)
         # The command went out in the mode the states before chose: a switch this d^u
@@ -364,10 +364,11 @@ class RecoveryLoop:
         return distance
 
     def _act(self, state: RobotState, obs: np.ndarray, in_distribution: bool, distance: float,
-             send: Callable[[np.ndarray], None]) -> None:
+             send: Callable[[np.ndarray], None], storing: bool = False) -> None:
         """Send the command for ``state``; its step waits in ``_pending`` (``distance``: its
-        d^u, NaN until known)."""
-        if self.mode == RETRAINING_MODE and self.online.buffer_size < self.settings.random_steps:
+        d^u, NaN until known). ``storing``: the transition that ended in ``state`` is stored
+        after the command (real time), so the random phase counts it already."""
+        if self.mode == RETRAINING_MODE and self.online.buffer_size + storing < self.settings.random_steps:
             action = self._random_actions.uniform(self._action_low, self._action_high)
         else:
             action = self.online.act(obs, deterministic=self.mode == TASK_MODE).astype(np.float64)
