@@ -94,6 +94,37 @@ def test_measure_counts_false_switches_detections_and_delays() -> None:
     assert result["falls"] == 3 and result["falls_detected"] == 1
 
 
+def test_normal_hours_count_the_running_before_pushes_and_knocks() -> None:
+    """Their false switches count: so does their time (else the rate came out too high)."""
+    recording = Recording(dt=0.05)
+    recording.normal = [np.full(600, 0.1)]
+    recording.pushes = [(np.full(50, 0.1), 40)]
+    recording.falls = [(np.full(50, 0.1), 20, 30)]
+    assert recording.normal_hours == pytest.approx((600 + 40 + 20) * 0.05 / 3600)
+
+
+def test_with_no_push_detected_the_fallback_takes_the_highest_threshold() -> None:
+    """Every rule misses (no delay, NaN): the tie-break goes on to the threshold, highest first,
+    instead of stopping at the NaNs with the grid's first, most trigger-happy rule."""
+    recording = Recording(dt=0.05)
+    recording.normal = [np.full(400, 0.05)]
+    recording.pushes = [(np.full(60, 0.05), 20)]
+    settings, result = choose(recording)
+    assert result["missed"] == 1 and settings.threshold == 0.95
+
+
+def test_targets_are_met_only_over_at_least_an_hour_of_running(tmp_path, capsys) -> None:
+    import json
+
+    from sero_ros import cli
+    from sero_ros.resources import shipped_checkpoint
+
+    assert cli.main(["calibrate", "--task", "half_cheetah", "--checkpoint", str(shipped_checkpoint("half_cheetah")),
+                     "--hours", "0.002", "--pushes", "2", "--falls", "0", "--json", "--no-progress"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["normal_hours"] < 1.0 and result["targets_met"] is False
+
+
 def test_choose_keeps_the_threshold_at_least_the_given_minimum() -> None:
     """Normal at d^u 0.05, pushes that only reach 0.28: the grid's threshold nearest the
     midpoint 0.165 is 0.15 (0.10 above Normal, 0.13 below the pushes); with the own criterion's epsilon 0.4 as

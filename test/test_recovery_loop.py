@@ -186,6 +186,17 @@ def test_rearming_never_switches_on_a_state_below_the_threshold() -> None:
     assert driver.loop.mode == RETRAINING_MODE
 
 
+def test_the_rule_starts_afresh_with_each_episode() -> None:
+    """A reset puts the robot elsewhere: two OOD states at one episode's end and one at the
+    next one's start are not three in a row (sero calibrate measures the rule per episode)."""
+    driver = Driver(max_episode_steps=5)
+    driver.run(UPRIGHT, [0.1, 0.1, 0.1, 0.1, 0.9])
+    assert driver.feed(UPRIGHT, 0.9).episode_over        # the time limit; the sim resets
+    driver.feed(UPRIGHT, 0.9)                            # the reset's state: a new episode
+    driver.feed(UPRIGHT, 0.1)
+    assert driver.loop.mode == TASK_MODE, driver.switches
+
+
 def test_nothing_counts_across_a_break_in_the_states() -> None:
     """After stale input (drop_episode) the time in distribution starts again: a gap of 5 s
     is no time in distribution, and no state in a row for the rule."""

@@ -447,6 +447,9 @@ class RecoveryLoop:
 
     # --- episodes and transitions --------------------------------------------------------
     def _start_episode(self, in_distribution: bool) -> None:
+        # A new episode starts from a reset: the states before it are another situation's, and
+        # the rule starts afresh (as sero calibrate measures it, episode by episode).
+        self.detector.reset()
         self._new_episode = False
         self._pending = None
         self.episode_steps = 0

@@ -34,6 +34,8 @@ KNOCKS_PER_FALL = 20
 """Knocks tried per fall asked for before giving up (a robot that random actions cannot topple)."""
 DELAY_TARGET_S = 0.25
 """Median detection delay the issue asks for (sim seconds)."""
+TARGET_HOURS = 1.0
+"""Normal running the targets are stated over: 0 false switches in at least this many sim hours."""
 GRID = dict(threshold=(0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
             confirm_states=(1, 2, 3, 4, 6, 8, 12, 16),
             smoothing_states=(1, 2, 4, 8, 16))
@@ -63,7 +65,11 @@ class Recording:
 
     @property
     def normal_hours(self) -> float:
-        return sum(len(episode) for episode in self.normal) * self.dt / 3600.0
+        """Sim hours of Normal running: the Normal episodes, and the running before each push
+        and knock (its false switches count too)."""
+        states = sum(len(episode) for episode in self.normal)
+        states += sum(pushed_at for _, pushed_at in self.pushes) + sum(knocked_at for _, knocked_at, _ in self.falls)
+        return states * self.dt / 3600.0
 
 
 def record(agent: Agent, task_name: str, hours: float, pushes: int, seed: int,
@@ -307,8 +313,10 @@ def choose(recording: Recording, min_threshold: float = 0.0) -> tuple[DetectionS
     if feasible:
         return max(feasible, key=lambda sr: (round(margin(*sr), 9), sr[1]["falls_detected"],
                                              -sr[1]["detection_delay_median_s"]))
+    # No push detected: no delay (NaN, which no comparison orders): the last, as the slowest.
     return min(results, key=lambda sr: (sr[1]["false_switches"], sr[1]["missed"], -sr[1]["falls_detected"],
-                                        sr[1]["detection_delay_median_s"], -sr[0].threshold))
+                                        np.nan_to_num(sr[1]["detection_delay_median_s"], nan=np.inf),
+                                        -sr[0].threshold))
 
 
 def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
@@ -339,7 +347,8 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
         "detection_delay_median_s": result["detection_delay_median_s"],
         "detection_delay_max_s": result["detection_delay_max_s"],
         "falls": result["falls"], "falls_detected": result["falls_detected"],
-        "settings": settings.as_dict(), "targets_met": meets_targets(result),
+        "settings": settings.as_dict(),
+        "targets_met": meets_targets(result) and held_out.normal_hours >= TARGET_HOURS,
         # Where the rule's Normal peak and weakest push fell on these states (chosen on: "selection").
         "normal_peak": result["normal_peak"], "weakest_push": result["weakest_push"],
         "criterion": criterion, "min_threshold": min_threshold,
