@@ -131,9 +131,12 @@ def test_what_does_not_fit_is_refused_and_counted_on_both_ends_and_a_silent_lear
     nan[5] = math.nan
     old_version = good.copy()
     old_version[0] = TRANSITION_VERSION + 1
+    huge = good.copy()
+    huge[5] = 1e30                                                                # finite, no physical state
     hopper = get_task("hopper").spec
     bad = [array_msg(good[:-1], label),                                           # wrong length
            array_msg(nan, label),                                                 # NaN in obs
+           array_msg(huge, label),                                                # beyond the state bound
            array_msg(old_version, label),                                         # another format version
            array_msg(good, f"sero_transition/{TRANSITION_VERSION + 1}/half_cheetah"),   # another version's label
            array_msg(encode_transition(1, np.zeros(hopper.obs_size), np.zeros(hopper.action_size),

@@ -235,15 +235,25 @@ def test_a_managed_monitor_publishes_only_while_active(ros_domain, launch, check
         except TimeoutError:
             return False
 
+    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 50)
+
+    def threshold_in_use() -> str:
+        return wait_diagnostics(diagnostics, MONITOR, after=len(diagnostics), timeout=10.0)["threshold"]
+
     assert state() == "unconfigured"
+    # A value set while unconfigured is the one configure builds with (it kept the start's).
+    assert set_parameter(client, MONITOR, "uncertainty_threshold", 0.9).successful
     change(Transition.TRANSITION_CONFIGURE)
     assert state() == "inactive" and not published_after_a_state()
     change(Transition.TRANSITION_ACTIVATE)
     assert state() == "active" and published_after_a_state()
+    assert threshold_in_use() == "0.9"
+    assert set_parameter(client, MONITOR, "uncertainty_threshold", 0.7).successful
     change(Transition.TRANSITION_DEACTIVATE)
     assert state() == "inactive" and not published_after_a_state()
     change(Transition.TRANSITION_CLEANUP)
     assert state() == "unconfigured"
-    change(Transition.TRANSITION_CONFIGURE)   # and again, from scratch
+    change(Transition.TRANSITION_CONFIGURE)   # and again, from scratch, with the value set since
     change(Transition.TRANSITION_ACTIVATE)
     assert published_after_a_state()
+    assert threshold_in_use() == "0.7"

@@ -52,6 +52,13 @@ def test_the_defaults_build_the_studys_retraining_start_in_task_mode(checkpoint:
     assert recovery.loop.status()["method"] == "sero-oc"   # the own criterion is SeRO+OC
 
 
+@pytest.mark.parametrize("name", ["random_steps", "learning_starts"])
+def test_a_start_the_replay_buffer_can_never_reach_is_refused(checkpoint: Path, name: str) -> None:
+    """Each within its own range, together no update would ever run (random actions for good)."""
+    with pytest.raises(ValueError, match=f"{name} 5000 is more than replay_capacity 1000: no update would ever run"):
+        _build(_values(checkpoint, replay_capacity=1000, **{name: 5000}))
+
+
 def test_initial_mode_retraining_starts_there(checkpoint: Path) -> None:
     switches = []
     recovery = _build(_values(checkpoint, initial_mode=RETRAINING_MODE),

@@ -132,6 +132,15 @@ def test_a_transition_holding_a_non_finite_value_is_refused_naming_where(index: 
         _decode(_with(index, value))
 
 
+@pytest.mark.parametrize("index", [4, 6, 8, REWARD])   # obs[0], the action, next_obs[1], the reward
+def test_a_transition_beyond_the_value_bound_is_refused_naming_where(index: int) -> None:
+    """Finite in float32 but no physical step: stored, it made every update that sampled it
+    overflow, and learning stopped for good."""
+    with pytest.raises(WireError, match=f"transition 7 holds 1e\\+30 at index {index}, beyond the bound 1e\\+06"):
+        decode_transition(_with(index, 1e30), transition_label(TASK), TASK, OBS, ACT, value_bound=1e6)
+    assert decode_transition(_with(index, -1e6), transition_label(TASK), TASK, OBS, ACT, value_bound=1e6)
+
+
 @pytest.mark.parametrize("sequence", [0.0, -3.0, 2.5])
 def test_a_transition_whose_sequence_is_not_a_positive_integer_is_refused(sequence: float) -> None:
     with pytest.raises(WireError, match=f"sequence number {sequence:g} is not a positive integer"):
@@ -228,6 +237,21 @@ def test_weights_holding_a_non_finite_value_are_refused(value: float) -> None:
         policy.heads.bias[1] = value
     with pytest.raises(WireError, match="weights tensor heads.bias holds non-finite values"):
         decode_weights(encode_weights(policy, _header()), _policy(), TASK)
+
+
+def test_weights_of_another_dtype_are_refused() -> None:
+    """float64 1e300 is finite; copied into the float32 policy it is inf, and every command NaN."""
+    tensors = {name: t.double() for name, t in _policy().state_dict().items()}
+    tensors["heads.bias"][0] = 1e300
+    with pytest.raises(WireError, match="weights tensor .* is torch.float64, the policy holds torch.float32"):
+        decode_weights(_payload(tensors, _fields()), _policy(), TASK)
+
+
+@pytest.mark.parametrize("field, value", [("policy_version", "not-a-number"), ("updates", 2.5),
+                                          ("obs_size", True), ("task", 3)])
+def test_a_header_field_of_the_wrong_type_is_refused(field: str, value) -> None:
+    with pytest.raises(WireError, match=f"weights header's {field} is"):
+        decode_weights(_payload(_policy().state_dict(), _fields(**{field: value})), _policy(), TASK)
 
 
 def test_the_hand_made_payload_is_a_valid_one() -> None:

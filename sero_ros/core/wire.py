@@ -78,8 +78,12 @@ def encode_transition(sequence: int, obs: np.ndarray, action: np.ndarray, next_o
     )).astype(np.float64)
 
 
-def decode_transition(data: np.ndarray, label: str, task: str, obs_size: int, action_size: int) -> Transition:
-    """The transition in ``data`` (with its layout ``label``) for ``task``; WireError otherwise."""
+def decode_transition(data: np.ndarray, label: str, task: str, obs_size: int, action_size: int,
+                      value_bound: float = math.inf) -> Transition:
+    """The transition in ``data`` (with its layout ``label``) for ``task``; WireError otherwise,
+    also for a state, action or reward beyond ``value_bound`` (the task's state bound: finite
+    in float32 but no physical step, and one such row makes every update that samples it
+    overflow)."""
     expected_label = transition_label(task)
     if label != expected_label:
         raise WireError(f"transition labelled {label!r}, expected {expected_label!r}")
@@ -103,6 +107,11 @@ def decode_transition(data: np.ndarray, label: str, task: str, obs_size: int, ac
     obs_end, action_end = _TRANSITION_HEADER + obs_size, _TRANSITION_HEADER + obs_size + action_size
     next_end = action_end + obs_size
     reward, terminated, in_distribution, uncertainty, next_uncertainty = data[next_end:]
+    beyond = np.flatnonzero(np.abs(data[_TRANSITION_HEADER:next_end + 1]) > value_bound)
+    if beyond.size:
+        index = int(beyond[0]) + _TRANSITION_HEADER
+        raise WireError(f"transition {sequence:g} holds {data[index]:g} at index {index}, beyond the bound "
+                        f"{value_bound:g}")
     for name, flag in (("terminated", terminated), ("in_distribution", in_distribution)):
         if flag not in (0.0, 1.0):
             raise WireError(f"transition {sequence:g}: {name} is {flag:g}, not 0 or 1")
@@ -151,6 +160,9 @@ def decode_weights(payload: bytes, reference: GaussianPolicy,
         if tensor.shape != expected[name].shape:
             raise WireError(f"weights tensor {name} has shape {tuple(tensor.shape)}, "
                             f"the policy needs {tuple(expected[name].shape)}")
+        if tensor.dtype != expected[name].dtype:
+            # Cast into the policy, a float64 1e300 would turn into inf.
+            raise WireError(f"weights tensor {name} is {tensor.dtype}, the policy holds {expected[name].dtype}")
         if not bool(torch.isfinite(tensor).all()):
             raise WireError(f"weights tensor {name} holds non-finite values")
     return tensors, header
@@ -169,9 +181,15 @@ def _weights_header(payload: bytes) -> WeightsHeader:
     if fields.pop("format", None) != WEIGHTS_FORMAT:
         raise WireError(f"weights payload is not {WEIGHTS_FORMAT}")
     try:
-        return WeightsHeader(**fields)
+        header = WeightsHeader(**fields)
     except TypeError as error:
         raise WireError(f"weights header does not fit: {error}") from error
+    for name, kind in (("task", str), ("obs_size", int), ("action_size", int), ("hidden_size", int),
+                       ("policy_version", int), ("updates", int)):
+        value = getattr(header, name)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise WireError(f"weights header's {name} is {value!r}, not {kind.__name__}")
+    return header
 
 
 PROGRESS_LABEL = "sero_learner_progress/1"

@@ -106,7 +106,7 @@ class LearnerNode(Node):
     def _on_transition(self, robot: _Robot, msg: Float64MultiArray) -> None:
         try:
             transition = decode_transition(msg.data, array_label(msg), self._spec.name, self._spec.obs_size,
-                                           self._spec.action_size)
+                                           self._spec.action_size, value_bound=self._spec.state_bound)
             if transition.sequence <= robot.last_sequence:
                 # Numbering from the start again: the policy node restarted.
                 robot.counts["restarts"] += 1

@@ -97,6 +97,16 @@ def declare_parameters(node: Node, parameters: tuple[ParameterSpec, ...]) -> dic
     return values
 
 
+def parameter_values(node: Node, parameters: tuple[ParameterSpec, ...]) -> dict[str, object]:
+    """The node's parameters as they stand now (after ``ros2 param set`` too), as
+    ``declare_parameters`` returns them: what a (re)configure builds from."""
+    values: dict[str, object] = {}
+    for parameter in parameters:
+        value = node.get_parameter(parameter.name).value
+        values[parameter.name] = tuple(value) if isinstance(value, (list, tuple)) else value
+    return values
+
+
 def default_save_path(task: str, kind: str = "retrained") -> Path:
     """$ROS_HOME/sero/<task>_<kind>.safetensors (ROS_HOME defaults to ~/.ros): policy_node's
     saves are ``retrained``, learner_node's ``learner``."""

@@ -36,7 +36,7 @@ from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
 from sero_ros.nodes.node_support import (EVERY_STATE_QOS, StartupError, StateAssembler, configure_and_activate,
                                          configure_or_refuse, declare_parameters, destroy_entities,
-                                         run_node)
+                                         parameter_values, run_node)
 from sero_ros.nodes.parameters import (OOD_MONITOR_NODE, by_name, refused_choice, detection_settings,
                                        detection_settings_with)
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
@@ -82,6 +82,8 @@ class OodMonitorNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _configure(self) -> None:
+        # As the parameters stand now: a value set while unconfigured (or since a cleanup) counts.
+        self._values = parameter_values(self, OOD_MONITOR_NODE)
         settings = detection_settings(self._values)
         value = self._values.__getitem__
         torch.set_num_threads(value("torch_threads"))

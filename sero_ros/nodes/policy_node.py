@@ -30,7 +30,7 @@ from sero_ros.core.checkpoint import remove_stale_temporaries
 from sero_ros.nodes.learner_link import LearnerLink
 from sero_ros.nodes.node_support import (LatencyStats, ResetHandshake, StartupError, StateAssembler, TopicWatch,
                                          configure_and_activate, configure_or_refuse, declare_parameters,
-                                         default_save_path, destroy_entities, run_node)
+                                         default_save_path, destroy_entities, parameter_values, run_node)
 from sero_ros.nodes.parameters import (POLICY_NODE, by_name, refused_choice, detection_settings,
                                        detection_settings_with)
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
@@ -105,7 +105,8 @@ class PolicyNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _configure(self) -> None:
-        values = self._values
+        # As the parameters stand now: a value set while unconfigured (or since a cleanup) counts.
+        values = self._values = parameter_values(self, POLICY_NODE)
         p = values.__getitem__
         detection = detection_settings(values)
         self._task = get_task(p("task"))

@@ -79,6 +79,12 @@ def build_learner(values: Mapping[str, object], save_path: Path | None = None, *
     from (for the log). ``save_path``: the node's own checkpoint, loaded instead when
     ``resume`` is set and it exists."""
     spec = get_task(values["task"]).spec
+    for name in ("learning_starts", "random_steps"):
+        if values[name] > values["replay_capacity"]:
+            # The buffer never holds that many: no update would ever run (and random actions
+            # never end).
+            raise ValueError(f"{name} {values[name]} is more than replay_capacity {values['replay_capacity']}: "
+                             "no update would ever run")
     replay = ReplayBuffer(spec.obs_size, spec.action_size, values["replay_capacity"])
     agent, _, source = _load_agent(values, replay, save_path)
     _begin_retraining(agent, values)
