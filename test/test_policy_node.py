@@ -339,6 +339,19 @@ def test_bad_checkpoints_exit_nonzero_with_the_reason(ros, checkpoint, tmp_path)
         assert "Traceback" not in output, output
 
 
+def test_a_misspelled_parameter_ends_the_node_before_it_sends_anything(ros_domain, checkpoint) -> None:
+    """With autostart the node would configure, activate and publish its mode first (a domain
+    of its own: this module's stack publishes a mode too)."""
+    client = ros_domain()
+    modes = client.inbox(String, "/sero/mode", LATCHED_QOS)
+    process = _run_once(client.domain_id, "-p", f"checkpoint:={checkpoint}", "-p", "uncertainty_treshold:=0.5")
+    output, _ = process.communicate(timeout=START_TIMEOUT)
+    assert process.returncode == 1 and "unknown parameter 'uncertainty_treshold'" in output, output
+    client.spin_for(1.0)
+    assert len(modes) == 0, [msg.data for msg in modes.messages]
+    assert "active (task)" not in output, output
+
+
 def test_invalid_service_names_end_the_node_with_a_one_line_reason(ros) -> None:
     cases = {"reset_service": "bad name", "sim_node": "/bad name"}
     processes = {name: _run_once(ros.domain_id, "-p", f"{name}:={value}") for name, value in cases.items()}

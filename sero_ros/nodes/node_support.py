@@ -94,6 +94,9 @@ def declare_parameters(node: Node, parameters: tuple[ParameterSpec, ...]) -> dic
             if reason is not None:
                 raise StartupError(reason)
             spec = get_task(values["task"]).spec
+    # Before the node does anything (an autostart publishes, a learner_node its weights):
+    # a misspelled name ends it with nothing sent.
+    refuse_unknown_parameters(node)
     return values
 
 
@@ -474,10 +477,9 @@ def _refuse_positional_arguments(argv: list[str]) -> None:
                            "go after --ros-args (e.g. --ros-args -p name:=value)")
 
 
-def check_parameter_overrides(node: Node, argv: list[str]) -> None:
+def refuse_unknown_parameters(node: Node) -> None:
     """Refuse a parameter given to ``node`` (by -p or a params file) that it does not
-    declare: rclpy would drop it without a word, and the node would run on the default.
-    Warn of a params-file section that names no node of this stack (rcl ignores it)."""
+    declare: rclpy would drop it without a word, and the node would run on the default."""
     # rclpy keeps the overrides meant for this node here, and has no public accessor for them.
     given = getattr(node, "_parameter_overrides", {})
     unknown = sorted(name for name in given if not node.has_parameter(name) and not name.startswith("qos_overrides."))
@@ -489,6 +491,12 @@ def check_parameter_overrides(node: Node, argv: list[str]) -> None:
             hints.append(f"'{name}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
         raise StartupError(f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(hints)}: "
                            f"{node.get_name()} declares no such parameter")
+
+
+def check_parameter_overrides(node: Node, argv: list[str]) -> None:
+    """``refuse_unknown_parameters`` (for a node that declares its own later), and warn of a
+    params-file section that names no node of this stack (rcl ignores it)."""
+    refuse_unknown_parameters(node)
     here = node.get_fully_qualified_name()
     for path in _params_files(argv):
         try:
