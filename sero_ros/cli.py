@@ -373,9 +373,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "
                   f"in-distribution at the end: {result['in_distribution_at_end']}")
         elif args.command == "report":
-            from sero_ros.tools.report import ReportError, build_report, collect
+            from sero_ros.tools.report import ReportError, build_report, check_page, collect
 
             try:
+                check_page(args.doc)   # before --collect writes anything
                 notes = collect(args.collect, args.results) if args.collect else []
                 notes += build_report(args.results, args.doc, args.media)
             except ReportError as error:

@@ -329,6 +329,15 @@ def test_cli_report(docs: Path, capsys) -> None:
     assert "rewrote" in capsys.readouterr().out
     assert main(["report", "--results", str(docs / "nope"), "--doc", str(docs / "RESULTS.md")]) == 2
     assert "sero: error: results directory" in capsys.readouterr().err
+    # A page the report cannot rebuild is refused before --collect copies anything.
+    runs = docs / "runs"
+    _final(runs / "hopper-sac-seed0")
+    write_csv(runs / "hopper-sac-seed0" / "progress.csv", [(5000, 1.0)])
+    before = sorted(p.name for p in (docs / "results").iterdir())
+    assert main(["report", "--collect", str(runs), "--results", str(docs / "results"),
+                 "--doc", str(docs / "MISSING.md")]) == 2
+    assert "results page" in capsys.readouterr().err
+    assert sorted(p.name for p in (docs / "results").iterdir()) == before
 
 
 def test_the_committed_results_page_is_what_the_committed_data_gives(tmp_path: Path) -> None:

@@ -1021,16 +1021,23 @@ def _link(target: Path, base: Path) -> str:
     return Path(os.path.relpath(target.resolve(), base.resolve())).as_posix()
 
 
+def check_page(doc: Path) -> None:
+    """ReportError unless ``doc`` exists with every block's markers, checked before anything is
+    written (``--collect`` included)."""
+    doc = Path(doc)
+    if not doc.is_file():
+        raise ReportError(f"results page {doc} does not exist")
+    rewrite_blocks(doc.read_text(), {name: "" for name in BLOCKS}, str(doc))
+
+
 def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> list[str]:
     """Figures into ``media`` (default: ``media/`` beside ``doc``) and the generated blocks of
     ``doc``. Returns notes (what was written, blocks the page lacks)."""
     results_dir, doc = Path(results_dir), Path(doc)
     media = Path(media) if media is not None else doc.parent / "media"
-    if not doc.is_file():
-        raise ReportError(f"results page {doc} does not exist")
+    check_page(doc)
     results = load_results(results_dir)
     text = doc.read_text()
-    rewrite_blocks(text, {name: "" for name in BLOCKS}, str(doc))  # check the markers before writing
     drawn = figures(results, media)
     media_link, results_link = _link(media, doc.parent), _link(results_dir, doc.parent)
     blocks = {
