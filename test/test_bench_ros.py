@@ -12,7 +12,7 @@ import torch
 from ros_helpers import free_domain_id
 import sero_ros.tools.bench_ros as bench_ros_module
 from sero_ros.nodes.parameters import LEARNER_NODE, by_name, with_learner
-from sero_ros.tools.bench_ros import (BenchError, BenchRosOptions, bench_ros, control_periods, learner_cpus,
+from sero_ros.tools.bench_ros import (BenchError, BenchRosOptions, bench_ros, control_periods, learner_cpus, targets_met,
                                       learner_params, stack_arguments)
 from sero_ros.tools.processes import Stack
 from sero_ros.cli import build_parser
@@ -133,6 +133,31 @@ def test_a_period_without_a_command_is_missed_and_a_late_answer_is_no_sample() -
     assert periods["missed_periods"] == 1          # period 2: nothing published in it
     assert periods["extra_commands"] == 1          # period 3: the late answer and its own
     assert len(periods["latencies_ms"]) == 3       # periods 0, 1, 4
+
+
+def test_tagged_answers_time_every_state_the_late_ones_too() -> None:
+    """Paired by the stamp a command answers, a late answer is a sample (the slowest one, which
+    pairing by period lost), and a steady lag over a period is timed against its own state."""
+    states = _states(6)
+    late_ms = DT_NS / 1e6 + 9.0                                # state 1's answer after state 2
+    latencies_ms = [2.0, late_ms, 2.0, 2.0, 2.0, 2.0]
+    answers = {stamp: t + round(ms * 1_000_000) for (t, stamp), ms in zip(states, latencies_ms)}
+    periods = control_periods(states, sorted(answers.values()), DT_NS, answers=answers)
+    assert periods["missed_periods"] == 1 and periods["extra_commands"] == 1   # as before, by period
+    assert periods["latencies_ms"] == pytest.approx(latencies_ms[:5])
+    lagging = {stamp: t + DT_NS + 2_000_000 for t, stamp in states}             # a period and 2 ms late
+    periods = control_periods(states, sorted(lagging.values()), DT_NS, answers=lagging)
+    assert periods["latencies_ms"] == pytest.approx([DT_NS / 1e6 + 2.0] * 5)
+
+
+def test_a_stack_whose_learner_failed_or_whose_nodes_did_not_exit_cleanly_meets_no_target_of_it() -> None:
+    """Control goes on when the learner fails: its latency figures are then no learning stack's."""
+    good = {"control_latency_p99_ms": 5.0, "missed_periods": 0, "latency_learner_error": "",
+            "latency_learner_updates": 500, "latency_exit_codes": {"policy_node": 0, "sim_bridge": 0}}
+    assert all(targets_met(good).values())
+    assert not targets_met({**good, "latency_learner_error": "LearnerFailure: critic_loss=inf"})["learning_ran"]
+    assert not targets_met({**good, "latency_learner_updates": 0})["learning_ran"]
+    assert not targets_met({**good, "latency_exit_codes": {"policy_node": 1, "sim_bridge": 0}})["nodes_exited_cleanly"]
 
 
 def test_a_state_the_bench_did_not_see_leaves_its_period_unjudged() -> None:

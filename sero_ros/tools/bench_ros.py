@@ -197,6 +197,7 @@ class BenchGraph(GraphProbe):
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, 50)
         self.states: list[tuple[int, int]] = []      # (source timestamp ns, state stamp ns)
         self.commands: list[int] = []                # source timestamp ns
+        self.answers: dict[int, int] = {}            # stamp of the state a command answers -> the first one's
         self.late_deliveries = 0
         """States and commands that reached the bench more than LATE_DELIVERY_NS after they were sent."""
         self._timing_subscriptions: list = []
@@ -222,7 +223,7 @@ class BenchGraph(GraphProbe):
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
 
-        from sero_ros.nodes.ros_conversions import COMMAND_TOPIC, JOINT_STATES_TOPIC, stamp_nanoseconds
+        from sero_ros.nodes.ros_conversions import COMMAND_TOPIC, JOINT_STATES_TOPIC, answered_stamp, stamp_nanoseconds
 
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -236,7 +237,14 @@ class BenchGraph(GraphProbe):
             self.states.append((late(info), stamp_nanoseconds(msg.header.stamp)))
 
         def on_command(msg, info) -> None:
-            self.commands.append(late(info))
+            published = late(info)
+            self.commands.append(published)
+            try:
+                answers = answered_stamp(msg)
+            except ValueError:
+                answers = None   # a malformed tag: the sim refuses it, the bench pairs it by period
+            if answers is not None:
+                self.answers.setdefault(answers, published)
 
         self._timing_subscriptions = [
             self.node.create_subscription(JointState, JOINT_STATES_TOPIC, on_state, qos),
@@ -246,7 +254,7 @@ class BenchGraph(GraphProbe):
         for subscription in self._timing_subscriptions:
             self.node.destroy_subscription(subscription)
         self._timing_subscriptions = []
-        self.states, self.commands, self.late_deliveries = [], [], 0
+        self.states, self.commands, self.answers, self.late_deliveries = [], [], {}, 0
 
     def count(self, name: str) -> int:
         return len(self.status.get(name, ()))
@@ -301,6 +309,9 @@ def learner_params(options: BenchRosOptions, checkpoint: Path) -> dict:
             "updates_per_step": float(options.updates_per_step), "batch_size": options.batch_size,
             "replay_capacity": options.replay_capacity, "publish_every_updates": options.publish_every,
             "learner_nice": _POLICY["learner_nice"].default,
+            # No periodic save (the params file's): the in-process loop has none, and with
+            # sync_updates a save holds the lock-step loop.
+            "save_every_updates": 0,
             "torch_threads": options.torch_threads, "diagnostics_period_s": 0.2}
 
 
@@ -490,17 +501,19 @@ def rounded(value: float, digits: int = 3) -> float | None:
 
 
 def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: int,
-                    missed_at: list[int] | None = None) -> dict:
+                    missed_at: list[int] | None = None, answers: dict[int, int] | None = None) -> dict:
     """Missed control periods and state-to-command times from source timestamps.
 
     ``states``: (publication time, stamp) of every state the sim published in the window, in
     order; ``commands``: publication times of the policy's commands. Period k runs from the
     k-th state's publication to the (k+1)-th's; it is missed when no command was published in
-    it. ``latencies_ms``: publication of a state to that of the one command in its period
-    (periods with two or more, ``extra_commands``, are ambiguous and give none). A stamp step
-    other than one ``dt`` means the bench did not see a state: the period across the gap is
-    not judged (``unobserved_states`` counts the missing states). ``missed_at``, when given,
-    gets the start (publication time of its state) of every missed period appended.
+    it. ``latencies_ms``: publication of a state to that of the command that answers it, by
+    the stamp the command carries (``answers``: stamp -> publication time), late ones
+    included; without tags, the one command in its period (periods with two or more,
+    ``extra_commands``, are then ambiguous and give none). A stamp step other than one ``dt``
+    means the bench did not see a state: the period across the gap is not judged
+    (``unobserved_states`` counts the missing states). ``missed_at``, when given, gets the
+    start (publication time of its state) of every missed period appended.
     """
     commands = sorted(commands)
     index = np.searchsorted(np.asarray(commands, dtype=np.int64),
@@ -522,10 +535,13 @@ def control_periods(states: list[tuple[int, int]], commands: list[int], dt_ns: i
             missed += 1
             if missed_at is not None:
                 missed_at.append(start)
-        elif published == 1:   # then it answers this state: the node answers in order
-            latencies.append((commands[first] - start) * 1e-6)
-        else:                  # a late answer and this state's: which is which is unknown
+        elif published > 1:    # a late answer and this state's
             extra += published - 1
+        if answers:
+            if stamp in answers and answers[stamp] >= start:
+                latencies.append((answers[stamp] - start) * 1e-6)
+        elif published == 1:   # untagged: it answers this state, the node answers in order
+            latencies.append((commands[first] - start) * 1e-6)
     return {"control_periods": periods, "missed_periods": missed, "extra_commands": extra,
             "unobserved_states": unobserved, "latencies_ms": latencies}
 
@@ -779,14 +795,14 @@ def _latency_phase(options: BenchRosOptions, learner: str, checkpoint: Path, sav
         wall = time.monotonic() - wall
         learner_final = graph.latest(LEARNER_STATUS) if learner_values is not None else None
         states, commands = timed_window(graph, stack, sim0[0], sim1[0])
-        late = graph.late_deliveries
+        late, answers = graph.late_deliveries, dict(graph.answers)
         graph.unwatch_timing()
         _write_timing(log_dir / f"{label}_timing.csv", states, commands)
     finally:
         codes = stack.stop()
 
     window_s = (sim1[0] - sim0[0]) * 1e-9
-    periods = control_periods(states, commands, round(spec.dt * 1e9))
+    periods = control_periods(states, commands, round(spec.dt * 1e9), answers=answers)
     latencies = periods.pop("latencies_ms")
     window = percentiles(latencies)
     values = policy1[1]
@@ -797,8 +813,9 @@ def _latency_phase(options: BenchRosOptions, learner: str, checkpoint: Path, sav
         "control_latency_p99_ms": window["p99"],
         "control_latency_max_ms": window["max"],
         "control_latency_samples": len(latencies),
-        "control_latency_definition": "sim publishes state -> policy_node publishes its command "
-                                      "(DDS source timestamps), measurement window only",
+        "control_latency_definition": "sim publishes state -> policy_node publishes the command that "
+                                      "answers it (by its stamp tag; DDS source timestamps), late ones "
+                                      "included, measurement window only",
         "control_latency_p99_target_ms": P99_TARGET_MS,
         "policy_reported_latency_p50_ms": reported["p50"],
         "policy_reported_latency_p99_ms": reported["p99"],
@@ -818,6 +835,9 @@ def _latency_phase(options: BenchRosOptions, learner: str, checkpoint: Path, sav
         "latency_learner_updates_per_s": rounded(updates / window_s if window_s > 0 else math.nan),
         "latency_learner_resumed": resume,
         "latency_exit_codes": codes,
+        # A learner that failed: control went on, learning did not (its figures are no stack's).
+        "latency_learner_error": values.get("last_error", "") or (
+            learner_final[1].get("last_error", "") if learner_final is not None else ""),
         **weights_cost(learner_final[1] if learner_final is not None else None, "latency"),
     }
 
@@ -896,6 +916,8 @@ def targets_met(figures: dict) -> dict[str, bool]:
         p99 = figures["control_latency_p99_ms"]
         met["control_latency_p99"] = p99 is not None and p99 <= P99_TARGET_MS
         met["missed_periods"] = figures["missed_periods"] <= MISSED_TARGET
+        met["learning_ran"] = not figures["latency_learner_error"] and figures["latency_learner_updates"] > 0
+        met["nodes_exited_cleanly"] = all(code == 0 for code in figures["latency_exit_codes"].values())
     return met
 
 

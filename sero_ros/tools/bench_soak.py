@@ -376,7 +376,7 @@ def _soak(options: SoakOptions, checkpoint: Path, graph: BenchGraph, log_dir: Pa
     start, end = sim0[0], sim1[0]
     seconds = (end - start) * 1e-9
     missed_at: list[int] = []
-    periods = control_periods(states, commands, dt_ns, missed_at)
+    periods = control_periods(states, commands, dt_ns, missed_at, answers=graph.answers)
     latency = percentiles(periods.pop("latencies_ms"))
     spans = counters.reset_intervals(dt_ns)
     at_resets = sum(_in_spans(t, spans) for t in missed_at)
@@ -455,7 +455,7 @@ def _progress(elapsed: float, window_s: float, rss: dict[str, float], counters: 
     horizon = time.time_ns() - ANSWER_GRACE_NS
     states = sorted(s for s in graph.states if start_ns <= s[0] <= horizon)
     missed_at: list[int] = []
-    periods = control_periods(states, graph.commands, dt_ns, missed_at)
+    periods = control_periods(states, graph.commands, dt_ns, missed_at, answers=graph.answers)
     at_resets = sum(_in_spans(t, counters.reset_intervals(dt_ns)) for t in missed_at)
     return (f"{elapsed / 60:.1f}/{window_s / 60:g} min: RSS MiB {_rss_text(rss)}; "
             f"updates {latest.get('online_updates', math.nan):.0f}, episodes {latest.get('episodes', math.nan):.0f}, "
