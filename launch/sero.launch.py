@@ -8,7 +8,7 @@ the installed params/<robot>.yaml.
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
 from launch.conditions import IfCondition
-from launch.substitutions import AndSubstitution, EqualsSubstitution, LaunchConfiguration, PathJoinSubstitution
+from launch.substitutions import AndSubstitution, EqualsSubstitution, LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 from launch_ros.substitutions import FindPackageShare
@@ -18,7 +18,9 @@ def generate_launch_description() -> LaunchDescription:
     robot = LaunchConfiguration("robot")
     namespace = LaunchConfiguration("namespace")
     lockstep = ParameterValue(LaunchConfiguration("lockstep"), value_type=bool)
-    params = PathJoinSubstitution([FindPackageShare("sero_ros"), "params", [robot, ".yaml"]])
+    # A path as concatenated substitutions: a nested list inside PathJoinSubstitution needs
+    # launch >= 3.4.5 (Jazzy's first releases refuse it).
+    params = [FindPackageShare("sero_ros"), "/params/", robot, ".yaml"]
     checkpoint = {"checkpoint": LaunchConfiguration("checkpoint")}
     learner = LaunchConfiguration("learner")
     return LaunchDescription([

@@ -1,5 +1,5 @@
 # ROS 2 parameters of the sero_ros stack for Ant (ant).
-#   ros2 run sero_ros policy_node --ros-args --params-file params/ant.yaml
+#   ros2 run sero_ros policy_node --ros-args --params-file $(ros2 pkg prefix --share sero_ros)/params/ant.yaml
 # One section per node, keyed /**/<node name>: it applies in any namespace (-r __ns:=/robot1,
 # the launch file's namespace; a bare key would be the root's only). lambda (aux_coef) and
 # c (upc_coef) are the study's values for this robot (docs/METHOD.md). The checkpoint is left

@@ -5,6 +5,7 @@ share directory of a colcon workspace (``share/sero_ros/...`` via the ament inde
 """
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 _SOURCE_ROOT = Path(__file__).resolve().parent.parent
@@ -50,7 +51,9 @@ def _shipped(folder: str, filename: str) -> Path:
 
         return Path(get_package_share_directory("sero_ros")) / folder / filename
     except (ImportError, LookupError, OSError):  # OSError: AMENT_PREFIX_PATH unset (pip install)
-        return here  # the caller's error then names the expected source-tree path
+        pass
+    installed = Path(sys.prefix) / "share" / "sero_ros" / folder / filename   # a plain `pip install .`
+    return installed if installed.exists() else here  # else the caller's error names the source path
 
 
 def shipped_checkpoint(task: str, retrained: bool = False) -> Path:

@@ -43,7 +43,7 @@ def test_the_launch_file_declares_the_documented_arguments() -> None:
 
 def test_the_params_file_it_joins_exists_for_every_robot() -> None:
     source = LAUNCH.read_text()
-    assert 'PathJoinSubstitution([FindPackageShare("sero_ros"), "params", [robot, ".yaml"]])' in source
+    assert 'params = [FindPackageShare("sero_ros"), "/params/", robot, ".yaml"]' in source
     for task in TASK_NAMES:
         assert (ROOT / "params" / f"{task}.yaml").is_file()
     assert 'glob("launch/*.launch.py")' in (ROOT / "setup.py").read_text()   # installed to share/sero_ros/launch

@@ -22,6 +22,18 @@ def test_missing_file_without_ament_environment_gives_the_source_path(monkeypatc
     assert not path.exists()
 
 
+def test_a_plain_pip_install_finds_the_files_under_its_prefix(monkeypatch, tmp_path) -> None:
+    """A wheel installs the data files to <prefix>/share/sero_ros, and there is no ament index."""
+    monkeypatch.delenv("AMENT_PREFIX_PATH", raising=False)
+    monkeypatch.setattr(resources, "_SOURCE_ROOT", tmp_path / "site-packages")
+    monkeypatch.setattr(sys, "prefix", str(tmp_path / "prefix"))
+    installed = tmp_path / "prefix" / "share" / "sero_ros" / "checkpoints" / "hopper.safetensors"
+    installed.parent.mkdir(parents=True)
+    installed.write_bytes(b"")
+    assert resources.shipped_checkpoint("hopper") == installed
+    assert resources.shipped_checkpoint("ant") == tmp_path / "site-packages" / "checkpoints" / "ant.safetensors"
+
+
 def test_parameter_arguments_are_written_as_yaml_reads_them() -> None:
     assert resources.parameter_arguments({"reset_service": "", "lockstep": False, "rate_hz": 20.0, "seed": 3}) == [
         "-p", "reset_service:=''", "-p", "lockstep:=false", "-p", "rate_hz:=20.0", "-p", "seed:=3"]
