@@ -210,6 +210,18 @@ def test_reset_intervals_cover_the_handshake() -> None:
     assert soak_module._in_spans(3 * 10**9, spans) and not soak_module._in_spans(10**9, spans)
 
 
+def test_a_reset_handshake_over_several_messages_is_one_span() -> None:
+    """The episode ends between the messages at 0 and 200 ms, its reset is answered between
+    400 and 600 ms: the whole handshake is the span, the message in between included."""
+    counters = soak_module._Counters()
+    ms = 1_000_000
+    for t, episodes, resets in ((0, 0, 0), (200, 1, 0), (400, 1, 0), (600, 1, 1), (800, 1, 1)):
+        counters.series[POLICY_STATUS].append((t * ms, {"episodes": float(episodes), "resets": float(resets)}))
+    spans = counters.reset_intervals(margin_ns=50 * ms)
+    assert spans == [(-50 * ms, 650 * ms)]
+    assert soak_module._in_spans(300 * ms, spans) and not soak_module._in_spans(700 * ms, spans)
+
+
 def test_cli_arguments() -> None:
     args = build_parser().parse_args(["bench", "soak", "--minutes", "0.3", "--json"])
     assert (args.bench, args.minutes, args.json, args.task, args.threads) == ("soak", 0.3, True, "half_cheetah", 1)

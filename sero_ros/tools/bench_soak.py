@@ -206,18 +206,25 @@ class _Counters:
         return max(1.0, highest - interpolated, interpolated - lowest)
 
     def reset_intervals(self, margin_ns: int) -> list[tuple[int, int]]:
-        """Time spans of policy_node's reset handshakes: between two consecutive messages
-        where an episode ended or a reset was answered (``episodes``/``resets`` moved), with
+        """Time spans of policy_node's reset handshakes: from the message before an episode
+        ended (``episodes`` moved) to the first one by which every reset was answered
+        (``resets`` caught up; a handshake under load can span several messages), with
         ``margin_ns`` more each side, overlapping spans merged."""
         spans: list[tuple[int, int]] = []
         series = self.series[POLICY_STATUS]
+        opened: int | None = None   # the message before an episode ended whose reset is not answered yet
         for (t0, v0), (t1, v1) in zip(series, series[1:]):
-            if v1["episodes"] != v0["episodes"] or v1["resets"] != v0["resets"]:
-                start, end = t0 - margin_ns, t1 + margin_ns
+            if v1["episodes"] == v0["episodes"] and v1["resets"] == v0["resets"] and opened is None:
+                continue
+            if opened is None:
+                opened = t0
+            if v1["resets"] >= v1["episodes"]:   # every episode's reset answered: the handshake is over
+                start, end = opened - margin_ns, t1 + margin_ns
                 if spans and start <= spans[-1][1]:
                     spans[-1] = (spans[-1][0], max(end, spans[-1][1]))
                 else:
                     spans.append((start, end))
+                opened = None
         return spans
 
     def increments(self, name: str, key: str, start_ns: int, end_ns: int) -> list[tuple[int, float]]:
