@@ -445,8 +445,11 @@ def main(argv: list[str] | None = None) -> int:
 
             return run_soak(args)
         elif args.command == "bench" and args.bench == "learner":
-            from sero_ros.tools.bench_learner import bench_learner
+            from sero_ros.tools.bench_learner import UNCERTAINTY_STATES, bench_learner
 
+            if args.rounds > UNCERTAINTY_STATES:
+                parser.error(f"--rounds {args.rounds}: at most {UNCERTAINTY_STATES}, the states the d^u side "
+                             "times in its rounds")
             result = bench_learner(args.task, args.rounds, args.updates)
             if args.json:
                 print(json.dumps(result))

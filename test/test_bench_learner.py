@@ -49,3 +49,13 @@ def test_reference_distance_is_the_same_quantity_as_the_estimator() -> None:
 def test_reference_distance_without_dropout_is_zero() -> None:
     policy = GaussianPolicy(5, 2, dropout_p=0.0)
     assert _reference_distance(policy, torch.randn(5), torch.ones(256)) == 0.0
+
+
+def test_more_rounds_than_timed_states_are_refused() -> None:
+    """Each round times a chunk of the states: with more rounds than states a chunk is empty."""
+    from sero_ros.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["bench", "learner", "--rounds", "2001"])
+    with pytest.raises(ValueError, match="--rounds 2001: at most 2000"):
+        bench_learner(rounds=2001)

@@ -66,12 +66,18 @@ def _reference_distance(policy: GaussianPolicy, obs: torch.Tensor, sigma_max: to
     return float(uncertainty_distance(torch.stack(samples).var(dim=0), sigma_max))
 
 
+UNCERTAINTY_STATES = 2000
+"""States the d^u side times, split over the rounds."""
+
+
 def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_round: int = 50,
-                  batch_size: int = 256, states: int = 2000) -> dict:
+                  batch_size: int = 256, states: int = UNCERTAINTY_STATES) -> dict:
     """SeRO retraining updates/s (sampling, all losses, UPC with pi_org), in float32 and with
     bf16 hidden products, against SB3's SAC update on the same sizes, alternating in rounds;
     and d^u time per single state against the straightforward per-sample loop, also in
     alternating rounds."""
+    if rounds > states:
+        raise ValueError(f"--rounds {rounds}: at most {states}, the states the d^u side times in its rounds")
     spec = get_task(task_name).spec
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
