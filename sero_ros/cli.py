@@ -460,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sero: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as stopped:  # train/retrain say where they stopped (offline.RunInterrupted)
-        print(f"sero: {stopped or 'interrupted'}", file=sys.stderr)
+        print(f"sero: {str(stopped) or 'interrupted'}", file=sys.stderr)
         return 130
     return 0
 

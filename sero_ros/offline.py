@@ -225,13 +225,15 @@ def _seed_everything(seed: int) -> np.random.Generator:
 
 
 def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: ReplayBuffer,
-         start_step: int, estimator: UncertaintyEstimator | None = None, extra: dict | None = None) -> Agent:
+         start_step: int, stop_requested: threading.Event, estimator: UncertaintyEstimator | None = None,
+         extra: dict | None = None) -> Agent:
     """The interaction loop of both phases: act, store, update once per step, evaluate, save.
 
     ``estimator`` gives d^u (retraining): the replay stores it as the nodes act on it
     (``UncertaintyEstimator.acting_distance``: clamped to 1, a non-finite one as 1), the
-    progress rows how the unclamped values of the OOD states spread. SIGINT or SIGTERM ends the loop after
-    the current step with a resume file (``RunInterrupted``)."""
+    progress rows how the unclamped values of the OOD states spread. ``stop_requested``
+    (``_stop_requests``, open around the whole run, its last saves included): set by SIGINT or
+    SIGTERM, it ends the loop after the current step with a resume file (``RunInterrupted``)."""
     rng = _seed_everything(options.seed + start_step)
     env = make_env(options.task, variant)
     eval_env = make_env(options.task, variant)
@@ -250,65 +252,64 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
                desc=f"{method} {options.task}", unit="step", smoothing=0.05,
                mininterval=1.0 if sys.stderr.isatty() else 60.0)
     resume_file = options.out_dir / RESUME_FILE
-    with _stop_requests() as stop_requested:
-        try:
-            for step in range(start_step, options.steps):
-                if step < options.random_steps:
-                    action = env.action_space.sample()
-                else:
-                    action = agent.act(obs, deterministic=False)
-                next_obs, _, terminated, truncated, info = env.step(action)
+    try:
+        for step in range(start_step, options.steps):
+            if step < options.random_steps:
+                action = env.action_space.sample()
+            else:
+                action = agent.act(obs, deterministic=False)
+            next_obs, _, terminated, truncated, info = env.step(action)
+            if estimator is not None:
+                unclamped = float(estimator(torch.as_tensor(next_obs), clamp=False))
+                next_d_u = estimator.acting_distance(unclamped)
+                if not info["in_distribution"]:
+                    # Non-finite: beyond any trained range (inf keeps the median meaningful).
+                    ood_distances.append(unclamped if math.isfinite(unclamped) else math.inf)
+            else:
+                next_d_u = 0.0
+            replay.add(obs, action, next_obs, info["task_reward"], terminated, in_distribution, d_u, next_d_u)
+            obs, in_distribution, d_u = next_obs, info["in_distribution"], next_d_u
+            if terminated or truncated:
+                obs, info = env.reset()
+                in_distribution = info["in_distribution"]
+                d_u = distance(obs)
+            # The study's start: no update during the random phase (the first comes at step
+            # random_steps + 1).
+            if step >= options.random_steps and len(replay) >= options.batch_size:
+                losses = agent.learner.update(replay.sample(options.batch_size, rng))
+            done = step + 1
+            bar.update(1)
+            if done % options.eval_every == 0 or done == options.steps:
+                returns = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done).returns
+                elapsed = time.perf_counter() - started
+                row = {"step": done, "eval_return_mean": float(np.mean(returns)),
+                       "eval_return_std": float(np.std(returns)), "episodes": len(returns),
+                       "updates": agent.learner.updates, "alpha": agent.learner.alpha,
+                       "critic_loss": losses.get("critic_loss", float("nan")),
+                       "policy_loss": losses.get("policy_loss", float("nan")),
+                       "steps_per_s": (done - start_step) / elapsed, "wall_s": elapsed,
+                       "q_at_spawn": q_at(agent, eval_env.reset(seed=10_000 + done)[0])}
                 if estimator is not None:
-                    unclamped = float(estimator(torch.as_tensor(next_obs), clamp=False))
-                    next_d_u = estimator.acting_distance(unclamped)
-                    if not info["in_distribution"]:
-                        # Non-finite: beyond any trained range (inf keeps the median meaningful).
-                        ood_distances.append(unclamped if math.isfinite(unclamped) else math.inf)
-                else:
-                    next_d_u = 0.0
-                replay.add(obs, action, next_obs, info["task_reward"], terminated, in_distribution, d_u, next_d_u)
-                obs, in_distribution, d_u = next_obs, info["in_distribution"], next_d_u
-                if terminated or truncated:
-                    obs, info = env.reset()
-                    in_distribution = info["in_distribution"]
-                    d_u = distance(obs)
-                # The study's start: no update during the random phase (the first comes at step
-                # random_steps + 1).
-                if step >= options.random_steps and len(replay) >= options.batch_size:
-                    losses = agent.learner.update(replay.sample(options.batch_size, rng))
-                done = step + 1
-                bar.update(1)
-                if done % options.eval_every == 0 or done == options.steps:
-                    returns = evaluate(agent, eval_env, options.eval_episodes, seed=10_000 + done).returns
-                    elapsed = time.perf_counter() - started
-                    row = {"step": done, "eval_return_mean": float(np.mean(returns)),
-                           "eval_return_std": float(np.std(returns)), "episodes": len(returns),
-                           "updates": agent.learner.updates, "alpha": agent.learner.alpha,
-                           "critic_loss": losses.get("critic_loss", float("nan")),
-                           "policy_loss": losses.get("policy_loss", float("nan")),
-                           "steps_per_s": (done - start_step) / elapsed, "wall_s": elapsed,
-                           "q_at_spawn": q_at(agent, eval_env.reset(seed=10_000 + done)[0])}
-                    if estimator is not None:
-                        if estimator.nonfinite_distances > nonfinite_warned:
-                            tqdm.write(f"warning: step {done}: {estimator.nonfinite_distances - nonfinite_warned} "
-                                       "states since the last evaluation had a non-finite d^u, stored as 1",
-                                       file=sys.stderr)
-                            nonfinite_warned = estimator.nonfinite_distances
-                        row.update(ood_states=len(ood_distances),
-                                   ood_share_below_1=float(np.mean(np.less(ood_distances, 1.0)))
-                                   if ood_distances else float("nan"),
-                                   ood_median_unclamped=float(np.median(ood_distances))
-                                   if ood_distances else float("nan"))
-                        ood_distances.clear()
-                    log.write(row)
-                    bar.set_postfix(eval_return=f"{np.mean(returns):.1f}", alpha=f"{agent.learner.alpha:.3f}")
-                if done < options.steps and (done % options.save_every == 0 or stop_requested.is_set()):
-                    agent.save(resume_file, method, replay, extra={**_resume_extra(options, done), **(extra or {})})
-                    if stop_requested.is_set():
-                        raise RunInterrupted(resume_file, done)
-        finally:
-            bar.close()
-            log.close()
+                    if estimator.nonfinite_distances > nonfinite_warned:
+                        tqdm.write(f"warning: step {done}: {estimator.nonfinite_distances - nonfinite_warned} "
+                                   "states since the last evaluation had a non-finite d^u, stored as 1",
+                                   file=sys.stderr)
+                        nonfinite_warned = estimator.nonfinite_distances
+                    row.update(ood_states=len(ood_distances),
+                               ood_share_below_1=float(np.mean(np.less(ood_distances, 1.0)))
+                               if ood_distances else float("nan"),
+                               ood_median_unclamped=float(np.median(ood_distances))
+                               if ood_distances else float("nan"))
+                    ood_distances.clear()
+                log.write(row)
+                bar.set_postfix(eval_return=f"{np.mean(returns):.1f}", alpha=f"{agent.learner.alpha:.3f}")
+            if done < options.steps and (done % options.save_every == 0 or stop_requested.is_set()):
+                agent.save(resume_file, method, replay, extra={**_resume_extra(options, done), **(extra or {})})
+                if stop_requested.is_set():
+                    raise RunInterrupted(resume_file, done)
+    finally:
+        bar.close()
+        log.close()
     agent.save(resume_file, method, replay, extra={**_resume_extra(options, options.steps), **(extra or {})})
     return agent
 
@@ -388,7 +389,10 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
     another run's log. Nothing of the run is changed before these checks (``run.lock``, which
     holds the directory for this process, aside).
     """
-    resume = options.out_dir / RESUME_FILE
+    resume, final = options.out_dir / RESUME_FILE, options.out_dir / FINAL_FILE
+    if started_from is not None and Path(started_from).resolve() == final.resolve():
+        raise FileExistsError(f"--checkpoint {started_from} is the final file of the run in {options.out_dir}, "
+                              "which the run would overwrite: give the run another --out")
     task = get_task(options.task).spec
     replay = ReplayBuffer(task.obs_size, task.action_size, options.replay_capacity)
     if resume.exists():
@@ -402,6 +406,9 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
     if _read_rows(progress):
         raise FileExistsError(f"{progress} logs a run that has no {RESUME_FILE} to continue from; use a new "
                               "--out, or remove that file to start over there")
+    if final.exists():
+        raise FileExistsError(f"{final} is there without a run's {RESUME_FILE}: a new run would overwrite it; "
+                              "use a new --out")
     agent = build()
     return agent, replay, 0, _claim(options.out_dir)
 
@@ -412,6 +419,13 @@ def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], start
     resume = options.out_dir / RESUME_FILE
     task = get_task(options.task).spec
     header = read_header(resume)
+    step = int(header.extra.get("run_step", 0))
+    if step > options.steps:
+        raise CheckpointError(f"{resume} is at step {step}, beyond --steps {options.steps}: give --steps {step} "
+                              "or more to continue the run")
+    if step == options.steps and (options.out_dir / FINAL_FILE).exists():
+        raise FileExistsError(f"the run in {options.out_dir} finished at step {step} "
+                              f"({options.out_dir / FINAL_FILE}); give more --steps to continue it")
     _check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
                                    "replay capacity": ("--replay", options.replay_capacity),
                                    "random steps": ("--random-steps", options.random_steps),
@@ -420,7 +434,6 @@ def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], start
     agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
     if started_from is not None:
         _check_started_from(resume, agent, started_from, options.task)
-    step = int(header.extra.get("run_step", 0))
     print(f"resuming {resume} at step {step} ({len(replay)} transitions, {agent.learner.updates} updates)")
     return agent, replay, step
 
@@ -439,8 +452,9 @@ def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, m
     agent, replay, start, claim = _resume_or_new(options, build, {
         "method": ("sero train", "sac"), "hidden size": ("--hidden", hidden_size),
         "dropout p": ("--dropout", dropout_p), "MC samples": ("--mc-samples", mc_samples)})
-    with claim:
-        agent = _run(agent, "sac", options, "normal", replay, start)
+    # The signals wait from the loop to the final file: a stop during the last saves loses nothing.
+    with claim, _stop_requests() as stop_requested:
+        agent = _run(agent, "sac", options, "normal", replay, start, stop_requested)
         agent.training_steps = options.steps
         # The replay buffer holds every visited state while steps <= capacity (1e6 by default).
         states = torch.from_numpy(replay.state_dict()["obs"])
@@ -480,8 +494,8 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
                                                            "learner start": ("--keep-learner-state",
                                                                              learner_start(keep_learner_state))},
                                           started_from=checkpoint)
-    with claim:
-        agent = _run(agent, method, options, "ood", replay, start,
+    with claim, _stop_requests() as stop_requested:
+        agent = _run(agent, method, options, "ood", replay, start, stop_requested,
                      agent.uncertainty_estimator(),
                      extra={"learner_start": learner_start(keep_learner_state)})
         return agent.save(options.out_dir / FINAL_FILE, method,

@@ -536,6 +536,59 @@ def test_a_new_run_where_another_run_logged_exits_2_and_leaves_it(trained: Path,
     assert _snapshot(out) == before
 
 
+@pytest.mark.parametrize("steps, said", [
+    ("300", "finished at step 300"),                     # the same command again: its final stays as it is
+    ("200", "is at step 300, beyond --steps 200"),       # it would have written a step-300 state as step 200
+])
+def test_a_run_asked_for_no_more_steps_than_it_has_exits_2_and_leaves_it(
+        trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture, steps: str, said: str) -> None:
+    out = _copy_run(trained, tmp_path)
+    before = _snapshot(out)
+    run = [*TRAIN_RUN]
+    run[run.index("--steps") + 1] = steps
+    assert cli.main(["train", "--task", "hopper", "--out", str(out), *run]) == 2
+    assert said in capsys.readouterr().err
+    assert _snapshot(out) == before
+
+
+def test_a_final_checkpoint_is_never_overwritten_by_a_new_run(trained: Path, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture) -> None:
+    """Not by a new run into its directory, nor by retraining it into its own directory."""
+    best = tmp_path / "best"
+    best.mkdir()
+    (best / FINAL_FILE).write_bytes((trained / FINAL_FILE).read_bytes())
+    before = _snapshot(best)
+    assert cli.main(["retrain", "--task", "hopper", "--checkpoint", str(best / FINAL_FILE), "--steps", "40",
+                     "--out", str(best), *TINY]) == 2
+    assert "is the final file of the run in" in capsys.readouterr().err
+    assert cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--steps", "40",
+                     "--out", str(best), *TINY]) == 2
+    assert "without a run's resume.safetensors: a new run would overwrite it" in capsys.readouterr().err
+    assert _snapshot(best) == before
+
+
+def test_a_stop_during_the_last_saves_loses_nothing(trained: Path, tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """SIGINT while the final file is written: the run still ends with both files (it was not
+    interrupted mid-write, leaving the tail of the run unsaved)."""
+    import os
+    import signal
+
+    real = Agent.save
+
+    def signalled_save(self, path, *args, **kwargs):
+        if Path(path).name == FINAL_FILE:
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(self, path, *args, **kwargs)
+
+    monkeypatch.setattr(Agent, "save", signalled_save)
+    out = tmp_path / "run"
+    assert cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--steps", "40",
+                     "--random-steps", "20", "--eval-every", "40", "--out", str(out), *TINY]) == 0
+    assert read_header(out / FINAL_FILE).extra["run_step"] == 40
+    assert read_header(out / RESUME_FILE).extra["run_step"] == 40
+
+
 def test_a_run_directory_in_use_by_another_process_is_refused(trained: Path, tmp_path: Path) -> None:
     import subprocess
     import sys
