@@ -368,6 +368,9 @@ def main(argv: list[str] | None = None) -> int:
             if problem := unwritable(args.out):
                 print(f"sero: error: --out {args.out} {problem}", file=sys.stderr)
                 return 2
+            if args.out.suffix.lower() != ".gif":   # found out after the episode otherwise
+                print(f"sero: error: --out {args.out}: a GIF file is written, name it *.gif", file=sys.stderr)
+                return 2
             result = render_episode(args.checkpoint or shipped_checkpoint(args.task), args.task, args.variant,
                                     args.out, args.steps, args.every, seed=args.seed)
             print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "
@@ -456,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 for key, value in result.items():
                     print(f"{key:>28}: {value}")
-    except (CheckpointError, FileNotFoundError, FileExistsError) as error:
+    except (CheckpointError, OSError) as error:   # OSError: a missing file, a read-only or full disk, ...
         print(f"sero: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as stopped:  # train/retrain say where they stopped (offline.RunInterrupted)

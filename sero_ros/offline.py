@@ -252,6 +252,10 @@ def _run(agent: Agent, method: str, options: RunOptions, variant: str, replay: R
                desc=f"{method} {options.task}", unit="step", smoothing=0.05,
                mininterval=1.0 if sys.stderr.isatty() else 60.0)
     resume_file = options.out_dir / RESUME_FILE
+    if options.steps <= max(options.random_steps, options.batch_size - 1):
+        print(f"sero: warning: --steps {options.steps} ends before the first update (random actions for "
+              f"--random-steps {options.random_steps}, a batch needs {options.batch_size} transitions): no update "
+              "happens", file=sys.stderr)
     try:
         for step in range(start_step, options.steps):
             if step < options.random_steps:

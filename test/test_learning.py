@@ -589,6 +589,24 @@ def test_a_stop_during_the_last_saves_loses_nothing(trained: Path, tmp_path: Pat
     assert read_header(out / RESUME_FILE).extra["run_step"] == 40
 
 
+def test_quieter_bad_input_gets_one_line_and_exit_2(trained: Path, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture) -> None:
+    (tmp_path / "file").write_text("not a directory")
+    assert cli.main(["train", "--task", "hopper", "--steps", "40", "--random-steps", "10",
+                     "--out", str(tmp_path / "file" / "run"), *TINY]) == 2   # an OSError, not a traceback
+    assert capsys.readouterr().err.startswith("sero: error: [Errno 20] Not a directory")
+    assert cli.main(["calibrate", "--task", "hopper", "--checkpoint", str(trained / RESUME_FILE),
+                     "--hours", "0.001", "--pushes", "1", "--falls", "0", "--no-progress"]) == 2
+    assert "has no sigma_max, so it is no finished training checkpoint" in capsys.readouterr().err
+    assert cli.main(["render", "--task", "hopper", "--out", str(tmp_path / "episode.txt")]) == 2
+    assert "name it *.gif" in capsys.readouterr().err
+    # No update in the whole run: said, not silent.
+    assert cli.main(["retrain", "--task", "hopper", "--checkpoint", str(trained / FINAL_FILE), "--steps", "30",
+                     "--eval-every", "30", "--out", str(tmp_path / "short"), *TINY]) == 0
+    assert "--steps 30 ends before the first update (random actions for --random-steps 10000" in \
+        capsys.readouterr().err
+
+
 def test_a_run_directory_in_use_by_another_process_is_refused(trained: Path, tmp_path: Path) -> None:
     import subprocess
     import sys

@@ -329,7 +329,8 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
     min_threshold = task.spec.own_criterion_epsilon if criterion == "own" else 0.0
     agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size, learning=False)
     if agent.sigma_max is None:
-        raise ValueError(f"{checkpoint}: has no sigma_max (train it with `sero train`)")
+        raise CalibrationError(f"{checkpoint}: has no sigma_max, so it is no finished training checkpoint "
+                               "(a resume.safetensors, say): calibrate the run's final.safetensors")
     say(f"calibrate {task_name}: choosing on {hours:g} h of Normal running, {pushes} pushes and {falls} falls "
         f"(seed {seed})")
     selection = record(agent, task_name, hours, pushes, seed, progress, falls)
