@@ -60,6 +60,18 @@ runs:
     ("{task: hopper, method: sac, steps: 20}", r"spec.yaml:3: writes to runs/hopper-sac-seed0 like the run on line 2"),
     ("{task: hopper, method: sero, steps: 10, checkpoint: runs/hopper-sac-seed9/final.safetensors}",
      r"spec.yaml:3: checkpoint .*hopper-sac-seed9/final.safetensors does not exist, and no run of this SPEC writes it"),
+    # argparse takes abbreviations: these would set the sweep's own options
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {ou: runs/elsewhere}}",
+     r"spec.yaml:3: an option of this run sets 'out' to .*elsewhere.* the sweep sets it"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {ste: 5}}", r"spec.yaml:3: .*sets 'steps' to 5"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {help: true}}", r"spec.yaml:3: 'help' is no option"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: [save_every, 10]}",
+     r"spec.yaml:3: 'options' must be dict"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {save_every: false}}",
+     r"spec.yaml:3: option 'save_every' takes a value, got false"),
+    ("{task: hopper, method: sac, steps: 10, seed: 1, steps: 20}", r"key 'steps' given twice \(first on line 3\)"),
+    ("{task: hopper, method: sero, steps: 10, seed: 1, out: runs/loop, checkpoint: runs/loop/final.safetensors}",
+     r"spec.yaml:3: starts from its own final checkpoint, through runs/loop -> runs/loop"),
 ])
 def test_a_bad_run_is_refused_with_its_line_and_reason(tmp_path: Path, run: str, reason: str) -> None:
     spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sac, steps: 10}}\n  - {run}\n")
@@ -160,26 +172,6 @@ def test_a_finished_run_asked_for_more_steps_is_not_finished(tmp_path: Path) -> 
     (out / FINAL_FILE).write_bytes(b"")                  # not a checkpoint: not a finished run
     (out / RESUME_FILE).unlink()
     assert not Run("r", [], out, steps=100, line=1).finished
-
-
-@pytest.mark.parametrize("run, reason", [
-    # argparse takes abbreviations: these would set the sweep's own options
-    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {ou: runs/elsewhere}}",
-     r"spec.yaml:3: an option of this run sets 'out' to .*elsewhere.* the sweep sets it"),
-    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {ste: 5}}", r"spec.yaml:3: .*sets 'steps' to 5"),
-    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {help: true}}", r"spec.yaml:3: 'help' is no option"),
-    ("{task: hopper, method: sac, steps: 10, seed: 1, options: [save_every, 10]}",
-     r"spec.yaml:3: 'options' must be dict"),
-    ("{task: hopper, method: sac, steps: 10, seed: 1, options: {save_every: false}}",
-     r"spec.yaml:3: option 'save_every' takes a value, got false"),
-    ("{task: hopper, method: sac, steps: 10, seed: 1, steps: 20}", r"key 'steps' given twice \(first on line 3\)"),
-    ("{task: hopper, method: sero, steps: 10, seed: 1, out: runs/loop, checkpoint: runs/loop/final.safetensors}",
-     r"spec.yaml:3: starts from its own final checkpoint, through runs/loop -> runs/loop"),
-])
-def test_more_bad_runs_are_refused_with_their_line_and_reason(tmp_path: Path, run: str, reason: str) -> None:
-    spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sac, steps: 10}}\n  - {run}\n")
-    with pytest.raises(SpecError, match=reason):
-        load_spec(spec)
 
 
 def test_spec_errors_in_defaults_and_twice_given_lists_name_their_line(tmp_path: Path) -> None:
