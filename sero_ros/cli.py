@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     # compute here. torch takes seconds to import, so what does not compute never loads it.
     if getattr(args, "threads", None) and getattr(args, "bench", None) not in ("ros", "soak"):
         _set_torch_threads(args.threads)
-    from sero_ros.core.checkpoint import CheckpointError, unwritable
+    from sero_ros.core.checkpoint import CheckpointError, unwritable, write_atomically
 
     try:
         if args.command == "train":
@@ -341,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.out:
                 try:
                     args.out.parent.mkdir(parents=True, exist_ok=True)
-                    args.out.write_text(text + "\n")
+                    write_atomically(args.out, (text + "\n").encode())   # a committed JSON is never left cut
                 except OSError as error:   # the hours of measuring are printed, not lost
                     print(text)
                     print(f"sero: error: cannot write {args.out} ({error.strerror or error}); the result is above",

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -284,6 +285,33 @@ def test_newer_format_version_is_named(tmp_path: Path, saved: Path) -> None:
     save_checkpoint(tmp_path / "v99.safetensors", header, tensors)
     with pytest.raises(CheckpointError, match="format 99"):
         Agent.load(tmp_path / "v99.safetensors", "half_cheetah", OBS, ACT)
+
+
+@pytest.mark.parametrize("field, value, said", [
+    ("extra", [], "header field extra is [], not dict"),
+    ("hidden_size", "32", "header field hidden_size is '32', not int"),
+    ("obs_size", True, "header field obs_size is True, not int"),
+    ("mc_samples", 1, "header field mc_samples is 1, below 2"),
+    ("dropout_p", 1.5, "header field dropout_p is 1.5, not in"),
+    ("updates", -3, "header field updates is -3, below 0"),
+])
+def test_a_header_field_of_the_wrong_type_or_range_is_refused_naming_it(tmp_path: Path, saved: Path, field: str,
+                                                                        value, said: str) -> None:
+    """A hand-edited or foreign header: one named error, not a traceback from deep inside."""
+    header, tensors = load_checkpoint(saved)
+    setattr(header, field, value)
+    save_checkpoint(tmp_path / "edited.safetensors", header, tensors)
+    with pytest.raises(CheckpointError, match=re.escape(said)):
+        read_header(tmp_path / "edited.safetensors")
+
+
+def test_a_checkpoint_is_readable_as_any_file_the_user_writes(tmp_path: Path, saved: Path) -> None:
+    """mkstemp creates 0600: a shipped or shared checkpoint would be unreadable to others."""
+    header, tensors = load_checkpoint(saved)
+    path = save_checkpoint(tmp_path / "shared.safetensors", header, tensors)
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask
 
 
 def test_wrong_sizes_are_named(saved: Path) -> None:

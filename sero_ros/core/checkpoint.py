@@ -60,6 +60,16 @@ def _library_versions() -> dict:
     return {"torch": torch.__version__, "numpy": np.__version__, "safetensors": safetensors.__version__}
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+"""The process's umask, read once at import (reading it means setting it, not thread-safe)."""
+
+
 def save_checkpoint(path: str | os.PathLike, header: CheckpointHeader,
                     tensors: dict[str, torch.Tensor]) -> Path:
     """Write ``tensors`` and ``header`` to ``path`` atomically."""
@@ -70,8 +80,17 @@ def save_checkpoint(path: str | os.PathLike, header: CheckpointHeader,
     header.versions = _library_versions()
     data = save({name: t.detach().contiguous().cpu() for name, t in tensors.items()},
                 metadata={_HEADER_KEY: json.dumps(asdict(header))})
+    return write_atomically(path, data)
+
+
+def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
+    """``data`` into ``path``: whole or not at all (a temporary file beside it, renamed over
+    it once on disk), so a crash or a full disk never leaves a truncated file where the last
+    good one was. The file gets the mode of any file the user writes (umask)."""
+    path = Path(path)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)   # mkstemp's 0600 would hide a shipped checkpoint from others
         with os.fdopen(fd, "wb") as tmp:
             tmp.write(data)
             tmp.flush()
@@ -207,7 +226,24 @@ def _parse_header(metadata: dict, path: Path) -> CheckpointHeader:
         raise CheckpointError(f"{path}: unreadable sero_ros header ({error})") from error
     if header.format_version != FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format {header.format_version}, this sero_ros reads {FORMAT_VERSION}")
+    for name, kinds in _HEADER_TYPES.items():
+        value = getattr(header, name)
+        if not isinstance(value, kinds) or isinstance(value, bool):
+            raise CheckpointError(f"{path}: header field {name} is {value!r}, not "
+                                  f"{' or '.join(kind.__name__ for kind in kinds)}")
+    for name, low in (("obs_size", 1), ("action_size", 1), ("hidden_size", 1), ("mc_samples", 2),
+                      ("training_steps", 0), ("updates", 0)):
+        if getattr(header, name) < low:
+            raise CheckpointError(f"{path}: header field {name} is {getattr(header, name)}, below {low}")
+    if not 0.0 <= header.dropout_p < 1.0:
+        raise CheckpointError(f"{path}: header field dropout_p is {header.dropout_p}, not in [0, 1)")
     return header
+
+
+_HEADER_TYPES = {"task": (str,), "obs_size": (int,), "action_size": (int,), "hidden_size": (int,),
+                 "dropout_p": (int, float), "mc_samples": (int,), "training_steps": (int,), "updates": (int,),
+                 "method": (str,), "learner_config": (dict,), "extra": (dict,), "versions": (dict,)}
+"""What a header's fields must hold: a hand-edited or foreign one is refused naming the field."""
 
 
 def check_sizes(path: str | os.PathLike, header: CheckpointHeader, obs_size: int, action_size: int) -> None:

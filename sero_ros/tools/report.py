@@ -894,12 +894,12 @@ def _curve_csv(rows: list[tuple[str, Point]]) -> bytes:
 
 
 def _write_if_changed(path: Path, data: bytes) -> bool:
+    from sero_ros.core.checkpoint import write_atomically
+
     if path.exists() and path.read_bytes() == data:
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    write_atomically(path, data)
     return True
 
 
