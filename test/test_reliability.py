@@ -146,8 +146,15 @@ class TestFaults:
         assert stale["_level"] == "1" and "no valid state" in stale["_message"], stale   # WARN
         monitor_stale = diagnostics_of(diagnostics, MONITOR, lambda v: v["stale"] == "True", timeout=10.0)
         assert monitor_stale["_level"] == "1" and "no valid state" in monitor_stale["_message"], monitor_stale
-        # Learning pauses: once the learner's credit is spent, no update and no transition.
-        paused = diagnostics_of(diagnostics, POLICY, lambda v: float(v["state_age_s"]) > STALE_S + 0.5)
+        # Learning pauses: once the learner's credit is spent (on a loaded machine it may take
+        # a while: CI saw 2 updates left 0.5 s after stale), no update and no transition.
+        reports = [diagnostics_of(diagnostics, POLICY)]
+
+        def settled(values: dict[str, str]) -> bool:   # the same count for 1 s (5 reports)
+            reports.append(values)
+            return len(reports) >= 6 and len({v["online_updates"] for v in reports[-6:]}) == 1
+
+        paused = diagnostics_of(diagnostics, POLICY, settled, timeout=30.0)
         ros.spin_for(1.0)
         later = diagnostics_of(diagnostics, POLICY)
         assert later["stale"] == "True" and later["mode"] == "retraining", later

@@ -42,8 +42,9 @@ GIF_BEFORE_S, GIF_AFTER_S = 3.0, 4.0
 """The recovery GIF: robot time before and after the first in-distribution state of the
 episode that went back to task mode."""
 GIF_FRAME_S = 0.05
-KEEP_STATES_S = 60.0
-"""``until_recovered`` keeps this much robot time of states, to render the robot getting up."""
+KEEP_STATES_S = 180.0
+"""``until_recovered`` keeps this much robot time of states, to render the robot getting up
+(the switch back to task, when they are read, can come a minute or more after it got up)."""
 RECENT_QUEUE_DEPTH = 2000
 SNAPSHOT_DELAY_S = 1.0
 """Wall time from the mode message of a switch to task to the snapshot of the recent states:
@@ -557,9 +558,11 @@ def _getting_up_states(status: _Status, record: EpisodeRecord, dt: float) -> lis
     kept = status.states_at_task_switch()
     start_s = record.stamp_s - record.steps * dt   # no reset inside an episode: one dt a step
     up_s = start_s + record.first_in_distribution_step * dt
-    around = [s for s in kept if max(start_s, up_s - GIF_BEFORE_S) - dt / 2 <= s[0] <= up_s + GIF_AFTER_S]
-    if around or not kept:
+    begin = max(start_s, up_s - GIF_BEFORE_S)
+    around = [s for s in kept if begin - dt / 2 <= s[0] <= up_s + GIF_AFTER_S]
+    if not kept or (around and around[0][0] <= begin + dt / 2):
         return around
+    # The moment fell (partly) out of the states kept: the last seconds before the switch instead.
     return [s for s in kept if s[0] >= kept[-1][0] - GIF_BEFORE_S - GIF_AFTER_S]
 
 
