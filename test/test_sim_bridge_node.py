@@ -6,6 +6,7 @@ bridges of this module never hear each other.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -201,8 +202,16 @@ def test_commands_before_the_next_state_are_counted_not_applied(cheetah: Bridge)
     stamp = cheetah.stamp
     start = cheetah.counters(since_stamp_ns=stamp)   # the step counted
     publisher = cheetah.ros.publisher(Float64MultiArray, COMMAND_TOPIC)
-    for _ in range(10):  # a burst, all answering the same state
-        publisher.publish(command_msg([0.1] * 6))
+    # A burst, all answering the same state. The bridge is paused while it is sent: on a busy
+    # machine the test could otherwise be descheduled between two commands, each then
+    # arriving after the previous one's state, rightly applied (CI once saw 10 steps, 0 ignored).
+    os.kill(cheetah.process.pid, signal.SIGSTOP)
+    try:
+        for _ in range(10):  # the commands' QoS keeps 10
+            publisher.publish(command_msg([0.1] * 6))
+        cheetah.ros.spin_for(0.2)
+    finally:
+        os.kill(cheetah.process.pid, signal.SIGCONT)
     end = cheetah.counters(commands_received=start["commands_received"] + 10)
     steps, ignored = end["steps"] - start["steps"], end["commands_ignored"] - start["commands_ignored"]
     assert steps + ignored == 10 and steps >= 1 and ignored >= 1, (steps, ignored)
