@@ -124,9 +124,21 @@ def test_floating_base_needs_a_finite_odometry() -> None:
     odom.twist.twist.angular.y = math.nan
     with pytest.raises(ValueError, match="twist has non-finite values: angular.y=nan"):
         state_from_msgs(ANT, joint_state, odom)
-    zero = odometry_msg([0.0, 0.0, 0.5], [0.0] * 4, [1.0, 0.0, 0.0], [0.0] * 3, to_stamp(0.0))
-    with pytest.raises(ValueError, match="no direction"):
-        state_from_msgs(ANT, joint_state, zero)
+    for bad, norm in (([0.0] * 4, "0"), ([2.0, 0.0, 0.0, 0.0], "2"), ([0.5, 0.5, 0.5, 0.0], "0.866025")):
+        odom = odometry_msg([0.0, 0.0, 0.5], bad, [1.0, 0.0, 0.0], [0.0] * 3, to_stamp(0.0))
+        with pytest.raises(ValueError, match=rf"not a unit quaternion: norm {norm}, allowed 1 \+- 0.01"):
+            state_from_msgs(ANT, joint_state, odom)
+
+
+def test_an_almost_unit_odometry_quaternion_is_normalised() -> None:
+    # A 90-degree turn about z, its quaternion 0.5 % long (an estimator's rounding): the
+    # state carries the unit quaternion, and the body-frame velocity (1, 0, 0) points along y.
+    joint_state, _ = state_messages(Simulation(ANT), to_stamp(0.0))
+    half = math.sqrt(0.5) * 1.005
+    odom = odometry_msg([0.0, 0.0, 0.5], [half, 0.0, 0.0, half], [1.0, 0.0, 0.0], [0.0] * 3, to_stamp(0.0))
+    qpos, qvel = state_from_msgs(ANT, joint_state, odom)
+    np.testing.assert_allclose(qpos[3:7], [math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(qvel[0:3], [0.0, 1.0, 0.0], rtol=0, atol=1e-15)
 
 
 def test_joint_state_msg_fills_every_array() -> None:

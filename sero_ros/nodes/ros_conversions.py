@@ -145,8 +145,8 @@ def state_from_msgs(spec: TaskSpec, joint_state: JointState,
     orientation (w, x, y, z); its twist is in the body frame, so the linear part is
     rotated to the world frame (MuJoCo's qvel[0:3]) and the angular part is kept
     (MuJoCo stores it in the body frame, qvel[3:6]). ValueError naming the problem for a
-    missing or duplicated joint, mismatched array lengths, a missing odom, or a non-finite
-    value.
+    missing or duplicated joint, mismatched array lengths, a missing odom, a non-finite
+    value, or an orientation that is not a unit quaternion (within 1 % it is normalised).
     """
     names = list(joint_state.name)
     for field in ("position", "velocity"):
@@ -177,8 +177,23 @@ def state_from_msgs(spec: TaskSpec, joint_state: JointState,
     _check_finite("Odometry pose", base_qpos, ("x", "y", "z", "qw", "qx", "qy", "qz"))
     _check_finite("Odometry twist", np.concatenate([linear_body, angular_body]),
                   ("linear.x", "linear.y", "linear.z", "angular.x", "angular.y", "angular.z"))
+    base_qpos[3:] = _unit_quaternion(base_qpos[3:])
     base_qvel = np.concatenate([rotate(base_qpos[3:], linear_body), angular_body])
     return np.concatenate([base_qpos, joint_qpos]), np.concatenate([base_qvel, joint_qvel])
+
+
+QUATERNION_NORM_TOLERANCE = 0.01
+"""How far from 1 an odometry quaternion's norm may be (tf2 warns from about there): within
+it the quaternion is normalised, as every orientation the policy was trained on is; beyond
+it the estimate is not a rotation and the state is refused."""
+
+
+def _unit_quaternion(quaternion: np.ndarray) -> np.ndarray:
+    norm = float(np.linalg.norm(quaternion))
+    if not abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE:
+        raise ValueError(f"Odometry orientation {quaternion.tolist()} (w, x, y, z) is not a unit quaternion: "
+                         f"norm {norm:.6g}, allowed 1 +- {QUATERNION_NORM_TOLERANCE}")
+    return quaternion / norm
 
 
 def _check_finite(what: str, values: np.ndarray, names: Sequence[str]) -> None:
