@@ -30,6 +30,7 @@ from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_che
 from sero_ros.core.methods import method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, sigma_max_over
+from sero_ros.stop_signals import stop_signals
 from sero_ros.tasks import get_task
 from sim_bridge.envs import SeROEnv, make_env
 
@@ -196,7 +197,8 @@ class RunInterrupted(KeyboardInterrupt):
 
 @contextmanager
 def _stop_requests() -> Iterator[threading.Event]:
-    """While open, SIGINT and SIGTERM set the event instead of killing the process, so the
+    """While open, the stop signals (SIGINT, SIGTERM, SIGHUP unless ignored: ``stop_signals``)
+    set the event instead of killing the process, so the
     loop can finish its step and save; a second signal stops at once (KeyboardInterrupt).
     Off the main thread, where Python cannot take signals, the event is never set."""
     requested = threading.Event()
@@ -211,7 +213,7 @@ def _stop_requests() -> Iterator[threading.Event]:
         print(f"sero: {signal.Signals(signum).name}: stopping after this step (again to stop at once)",
               file=sys.stderr, flush=True)
 
-    previous = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
+    previous = {signum: signal.signal(signum, on_signal) for signum in stop_signals()}
     try:
         yield requested
     finally:

@@ -34,6 +34,7 @@ from sero_ros.core.checkpoint import CheckpointError, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
 from sero_ros.offline import FINAL_FILE, last_progress, learner_start, run_finished
 from sero_ros.resources import shipped_checkpoint
+from sero_ros.stop_signals import stop_signals
 from sero_ros.tasks import TASK_NAMES
 
 RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
@@ -333,7 +334,7 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
               report_every_s: float = 60.0, nice: int = 0, say=print) -> dict[str, str]:
     """Run ``runs`` on Ray, at most ``max_parallel`` at once; returns each run's outcome
     (finished, skipped, failed (exit N), stopped, not started). Ctrl-C stops the running
-    ones with their resume files written (SIGTERM too), and returns."""
+    ones with their resume files written (SIGTERM and SIGHUP too), and returns."""
     import ray
 
     outcome = {run.name: "skipped (finished before)" for run in runs if run.finished}
@@ -346,8 +347,10 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
              log_to_driver=False, configure_logging=False)
     task = ray.remote(num_cpus=1, max_retries=0)(_run_command)
     stop_flag = ray.remote(num_cpus=0)(StopFlag).remote()
-    # SIGTERM (a `kill`, a job scheduler) stops the sweep as Ctrl-C does: resume files written.
-    previous_term = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    # SIGTERM (a `kill`, a job scheduler) and SIGHUP (a closed terminal, unless under nohup) stop
+    # the sweep as Ctrl-C does: resume files written.
+    previous = {signum: signal.signal(signum, signal.default_int_handler)
+                for signum in stop_signals() if signum != signal.SIGINT}
     running: dict[object, Run] = {}
     last_report = time.monotonic()
     try:
@@ -387,7 +390,8 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
                                  "continues it")
             say(f"sweep: {run.name}: {outcome[run.name]}")
     finally:
-        signal.signal(signal.SIGTERM, previous_term)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
         for run in waiting:
             outcome.setdefault(run.name, "not started")
         ray.shutdown()

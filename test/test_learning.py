@@ -4,6 +4,10 @@ from __future__ import annotations
 import csv
 import json
 import math
+import signal
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -475,29 +479,32 @@ def test_retrain_from_a_checkpoint_without_sigma_max_exits_2_saying_so(trained: 
 
 # -- stopping and restarting ------------------------------------------------------------------
 
-def test_sigterm_stops_a_run_with_a_resume_file_and_the_same_command_continues(tmp_path: Path) -> None:
-    """A real `sero train` process: SIGTERM ends it after the step it is in, exit 130, with a
-    resume file at that step; the same command then continues from there."""
-    import signal
-    import subprocess
-    import sys
-    import time
+def _wait_for_rows(process: subprocess.Popen, progress: Path, rows: int) -> None:
+    deadline = time.monotonic() + 120
+    while not progress.exists() or len(_rows(progress)) < rows:
+        assert process.poll() is None and time.monotonic() < deadline, process.communicate()
+        time.sleep(0.2)
 
+
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGHUP])
+def test_a_stop_signal_ends_a_run_with_a_resume_file_and_the_same_command_continues(
+        tmp_path: Path, stop: signal.Signals) -> None:
+    """A real `sero train` process: SIGTERM, or SIGHUP (its terminal closed), ends it after the
+    step it is in, exit 130, with a resume file at that step; the same command then continues
+    from there."""
     out = tmp_path / "run"
     argv = ["train", "--task", "hopper", "--random-steps", "100", "--eval-every", "100", "--hidden", "32",
             "--mc-samples", "5", "--out", str(out), *TINY]
     process = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", *argv, "--steps", "1000000"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while not (out / "progress.csv").exists() or len(_rows(out / "progress.csv")) < 2:
-            assert process.poll() is None and time.monotonic() < deadline, process.communicate()
-            time.sleep(0.2)
-        process.send_signal(signal.SIGTERM)
+        _wait_for_rows(process, out / "progress.csv", 2)
+        process.send_signal(stop)
         _, stderr = process.communicate(timeout=60)
     finally:
         process.kill()
     assert process.returncode == 130, stderr
+    assert f"sero: {stop.name}: stopping after this step" in stderr
     step = read_header(out / RESUME_FILE).extra["run_step"]
     assert 200 <= step < 1_000_000
     assert f"interrupted at step {step}; {out / RESUME_FILE} written" in stderr
@@ -507,6 +514,25 @@ def test_sigterm_stops_a_run_with_a_resume_file_and_the_same_command_continues(t
     assert read_header(out / FINAL_FILE).training_steps == step + 50
     steps = [int(r["step"]) for r in _rows(out / "progress.csv")]
     assert steps == sorted({*range(100, step + 51, 100), step + 50})   # every 100 steps and the last
+
+
+def test_under_nohup_a_hangup_does_not_stop_a_run(tmp_path: Path) -> None:
+    """SIGHUP ignored when the run starts (``nohup``): a closed terminal leaves it running."""
+    out = tmp_path / "run"
+    argv = ["train", "--task", "hopper", "--random-steps", "100", "--eval-every", "100", "--hidden", "32",
+            "--mc-samples", "5", "--out", str(out), *TINY, "--steps", "1000000"]
+    process = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", *argv], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    try:
+        _wait_for_rows(process, out / "progress.csv", 2)
+        process.send_signal(signal.SIGHUP)
+        _wait_for_rows(process, out / "progress.csv", 4)   # two evaluations later: still running
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 130 and "SIGHUP" not in stderr, stderr
 
 
 def test_a_resumed_run_drops_the_rows_logged_after_its_resume_file(trained: Path, tmp_path: Path) -> None:

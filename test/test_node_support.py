@@ -187,3 +187,16 @@ def test_a_side_node_is_not_destroyed_while_its_thread_still_spins_it(ros, monke
         side.node.get_topic_names_and_types()
     assert not capfd.readouterr().err
     owner.destroy_node()
+
+
+def test_the_stop_signals_leave_a_hangup_ignored_as_nohup_does() -> None:
+    import signal
+
+    from sero_ros.stop_signals import stop_signals
+    previous = signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    try:
+        assert stop_signals() == (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+        assert stop_signals() == (signal.SIGINT, signal.SIGTERM)
+    finally:
+        signal.signal(signal.SIGHUP, previous)

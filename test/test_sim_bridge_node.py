@@ -332,9 +332,9 @@ def test_free_running_steps_on_a_timer_and_holds_the_last_command(
 
 
 @pytest.mark.serial
-def test_sigint_and_sigterm_end_the_node_cleanly(ros_domain: Callable[[], RosClient],
-                                                 launch: Callable[..., NodeProcess]) -> None:
-    clients = {signal.SIGINT: ros_domain(), signal.SIGTERM: ros_domain()}
+def test_sigint_sigterm_and_sighup_end_the_node_cleanly(ros_domain: Callable[[], RosClient],
+                                                        launch: Callable[..., NodeProcess]) -> None:
+    clients = {sig: ros_domain() for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     # Free running fast, so the signal most likely comes while a step is being published.
     processes = {sig: launch(NODE, ros=client, task="ant", lockstep=False, rate_hz=500.0)
                  for sig, client in clients.items()}

@@ -35,6 +35,7 @@ from std_msgs.msg import Float32
 from sero_ros.nodes.parameters import ParameterSpec, by_name, check_choice, section_applies
 from sero_ros.nodes.ros_conversions import STATE_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.runtime.recovery import RobotState
+from sero_ros.stop_signals import stop_signals
 from sero_ros.tasks import TaskSpec, get_task
 
 _RCLError = rclpy_implementation.RCLError
@@ -405,14 +406,15 @@ class TopicWatch:
 
 def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThreadedExecutor,
              args: list[str] | None = None) -> None:
-    """``main`` of a node: init, build, spin until Ctrl-C / SIGTERM, clean up, exit.
+    """``main`` of a node: init, build, spin until Ctrl-C / SIGTERM / SIGHUP, clean up, exit.
 
     Exits 0 after a signal (no traceback) and non-zero with the reason, on one line, when
     the node cannot start (``StartupError``, a bad checkpoint, an invalid parameter, topic or
     service name, a malformed or unknown ROS argument).
-    Ctrl-C and SIGTERM only set a flag, seen between callbacks: rclpy's own handlers shut
-    the context down at once, and a callback still taking a message then failed (exit code
-    1 with a traceback, seen now and then in CI).
+    The stop signals (``stop_signals``: SIGHUP unless ignored, as under nohup) only set a
+    flag, seen between callbacks: rclpy's own handlers shut the context down at once, and a
+    callback still taking a message then failed (exit code 1 with a traceback, seen now and
+    then in CI).
     """
     stop = threading.Event()
     try:
@@ -421,7 +423,7 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
         sys.exit(f"{name}: {one_line(error)}")
     except _UnknownROSArgsError as error:   # e.g. an unquoted space in a -p value
         sys.exit(f"{name}: unknown ROS arguments {error}")
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in stop_signals():
         signal.signal(sig, lambda *_: stop.set())
     node = None
     failure: str | None = None

@@ -30,6 +30,7 @@ from pathlib import Path
 from sero_ros.core.checkpoint import read_header
 from sero_ros.runtime.episode_log import EpisodeRecord, read_episode_log
 from sero_ros.resources import params_file, shipped_checkpoint
+from sero_ros.stop_signals import stop_signals
 from sero_ros.tasks import EPISODE_STEPS, get_task
 from sero_ros.tools.graph import GraphProbe, parameter_service
 from sero_ros.tools.processes import DEMO_DOMAIN_IDS, Stack, domain_from_environment
@@ -57,7 +58,7 @@ class DemoError(Exception):
 
 
 _STOP = threading.Event()
-"""Set by SIGINT or SIGTERM. The demo's own loops turn it into KeyboardInterrupt between two
+"""Set by a stop signal (``stop_signals``). The demo's own loops turn it into KeyboardInterrupt between two
 callbacks: raised inside rclpy's C++ code, a KeyboardInterrupt comes out as another error."""
 
 
@@ -626,9 +627,10 @@ def run_demo(options: DemoOptions) -> int:
     status = _Status(domain_id, options.task, keep_s=KEEP_STATES_S if options.until_recovered else 0.0)
     stack: Stack | None = None
     started = time.monotonic()
-    # Ctrl-C and SIGTERM stop the nodes; SIGINT explicitly: a shell starts a background job ignoring it.
+    # Ctrl-C, SIGTERM and SIGHUP (a closed terminal: the nodes run in sessions of their own and
+    # would be left running) stop the nodes; SIGINT explicitly: a shell starts a background job ignoring it.
     _STOP.clear()
-    previous = {signum: signal.signal(signum, _interrupt) for signum in (signal.SIGINT, signal.SIGTERM)}
+    previous = {signum: signal.signal(signum, _interrupt) for signum in stop_signals()}
     try:   # whatever happens from here on, the nodes are stopped (they run in sessions of their own)
         try:
             stack = Stack(arguments, domain_id, out_dir)
