@@ -347,6 +347,25 @@ def test_retraining_d_u_is_pi_orgs_not_the_moving_policys() -> None:
     assert distance(agent.policy) != distance(agent.policy_org)
 
 
+def test_retraining_a_retrained_agent_keeps_its_pi_org(tmp_path) -> None:
+    """sigma_max belongs to pi_org's encoder: a second retraining start (``sero retrain`` from a
+    retrained checkpoint) keeps the pi_org saved with it, not the moved policy."""
+    torch.manual_seed(5)
+    spec = AgentSpec("half_cheetah", 5, 2, hidden_size=32, mc_samples=10)
+    agent = Agent(spec, method_config("sac", 0.0, 0.0, batch_size=16), sigma_max=torch.rand(32) + 0.01)
+    agent.begin_retraining(method_config("sero", 3.0, 0.5, batch_size=16))
+    original = {name: tensor.clone() for name, tensor in agent.policy_org.state_dict().items()}
+    with torch.no_grad():
+        for parameter in agent.policy.parameters():   # retraining moved the policy
+            parameter.add_(0.5)
+    agent.save(tmp_path / "retrained.safetensors", method="sero")
+    loaded, _ = Agent.load(tmp_path / "retrained.safetensors", "half_cheetah", 5, 2)
+    loaded.begin_retraining(method_config("sero", 3.0, 0.5, batch_size=16))
+    for name, tensor in loaded.policy_org.state_dict().items():
+        assert torch.equal(tensor, original[name]), name
+    assert not torch.equal(loaded.policy.state_dict()["encoder.fc1.weight"], original["encoder.fc1.weight"])
+
+
 def test_unclamped_distance_tells_how_far_beyond_the_trained_range() -> None:
     # u = (2, 0): d^u = (4 + 0) / (2 + 0) = 2 before the clamp, 1 after it.
     variance, sigma_max = torch.tensor([2.0, 0.0]), torch.tensor([1.0, 1.0])

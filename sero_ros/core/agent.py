@@ -87,13 +87,16 @@ class Agent:
     # -- uncertainty --------------------------------------------------------------------
     def begin_retraining(self, config: LearnerConfig, keep_learner_state: bool = False) -> None:
         """Start the retraining phase: pi_org becomes a frozen copy of the current policy and
-        the learner switches to ``config`` (a retraining method).
+        the learner switches to ``config`` (a retraining method). An agent already retrained
+        keeps its pi_org: sigma_max was measured on that policy's encoder, and d^u under
+        another one is no distance the method defines (about 1 everywhere).
 
         By default only the actor carries over, as in the study (docs/METHOD.md, "How
         retraining starts"): a new critic and target critic, new optimisers, and log alpha
         from ``config.initial_alpha`` (alpha = 1). ``keep_learner_state`` keeps the trained
         critic, target, alpha and Adam state instead (an ablation)."""
-        self.freeze_policy_org()
+        if self.policy_org is None:
+            self.freeze_policy_org()
         if keep_learner_state:
             self.learner.policy_org = self.policy_org
             self.learner.set_config(**config.as_dict())
