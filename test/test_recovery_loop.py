@@ -274,6 +274,24 @@ def test_a_bad_state_is_refused_gets_no_command_and_breaks_the_transition() -> N
     assert len(driver.online.replay) == 0   # nothing across the refused state
 
 
+@pytest.mark.parametrize("sync_updates", [True, False])
+def test_a_non_finite_action_is_never_sent_and_ends_retraining(sync_updates: bool) -> None:
+    driver = Driver(sync_updates=sync_updates)
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.feed(FLIPPED, 1.0)
+    with torch.no_grad():   # weights gone bad: every action is NaN (clipping would keep it)
+        for parameter in driver.online.acting_policy.parameters():
+            parameter.fill_(math.nan)
+    driver.feed(FLIPPED, 1.0)
+    assert len(driver.sent) == 1 and driver.loop.counts["nonfinite_actions"] == 1
+    assert any("action came out non-finite" in warning for warning in driver.warnings), driver.warnings
+    driver.feed(FLIPPED, 1.0)
+    assert driver.loop.mode == TASK_MODE and "learner error: the policy's action came out non-finite" in \
+        driver.switches[-1][2]
+    # Task mode acts on the learner's latest weights (published at the switch), finite here.
+    assert len(driver.sent) == 2 and all(np.isfinite(action).all() for action in driver.sent)
+
+
 def test_random_steps_act_uniformly_from_the_seed_then_the_policy() -> None:
     driver = Driver(random_steps=3)
     driver.loop.set_mode(RETRAINING_MODE, "test")

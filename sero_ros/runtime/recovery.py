@@ -168,7 +168,8 @@ class RecoveryLoop:
         self.total_steps = 0
         self._retraining_steps = 0   # since the last switch to retraining
         self.counts = dict(transitions=0, episodes=0, terminations=0, truncations=0, switches=0,
-                           store_errors=0, held_states=0, stamps_back=0, stamps_repeated=0, stamps_leapt=0)
+                           store_errors=0, held_states=0, stamps_back=0, stamps_repeated=0, stamps_leapt=0,
+                           nonfinite_actions=0)
         self._repeated_in_a_row = 0   # states in a row with the stamp of the one before
 
     # --- modes ---------------------------------------------------------------------------
@@ -346,7 +347,9 @@ class RecoveryLoop:
             # long as everything else, follows. The learner's update of the transition then
             # overlaps the wait for the next state.
             self._act(state, obs, in_distribution, math.nan, send, storing=completed is not None)
-            distance = self._pending.uncertainty = self._distance(obs)
+            distance = self._distance(obs)
+            if self._pending is not None:   # None: no command went out
+                self._pending.uncertainty = distance
             self._store(completed, obs, terminated, distance)
         # The command went out in the mode the states before chose: a switch this d^u
         # triggers applies from the next state (after the rule's confirm states anyway).
@@ -372,6 +375,16 @@ class RecoveryLoop:
             action = self._random_actions.uniform(self._action_low, self._action_high)
         else:
             action = self.online.act(obs, deterministic=self.mode == TASK_MODE).astype(np.float64)
+            if not np.isfinite(action).all():
+                # Broken weights (clipping keeps NaN): no command goes out, the actuators hold
+                # the last one, as for a refused state, and retraining ends at the next state.
+                self._pending = None
+                self.counts["nonfinite_actions"] += 1
+                why = f"the policy's action came out non-finite ({action.tolist()}): no command sent"
+                self._warn(why)
+                if self.mode == RETRAINING_MODE and self.learner_failure is None:
+                    self.learner_failure = why
+                return
             np.clip(action, self._action_low, self._action_high, out=action)
         self._pending = _Pending(state, obs, action, in_distribution, distance, self.mode)
         send(action)
