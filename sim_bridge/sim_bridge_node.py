@@ -48,7 +48,7 @@ from sero_ros.nodes.parameters import SIM_BRIDGE, by_name, check_choice
 from sero_ros.nodes.ros_conversions import (CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC,
                                             JOINT_STATES_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE,
                                             RESET_SERVICE, STATE_QOS, diagnostic_array,
-                                            diagnostic_status, joint_state_msg, odometry_msg,
+                                            diagnostic_status, status_name, joint_state_msg, odometry_msg,
                                             answered_stamp, parse_command, stamp_nanoseconds,
                                             to_stamp)
 from sero_ros.tasks import get_task
@@ -236,7 +236,7 @@ class SimBridgeNode(Node):
         rate = (self._steps - last_steps) / max(now - last_time, 1e-9)
         rejecting = self._rejected > last_rejected
         status = diagnostic_status(
-            f"{self.get_name()}: simulation",
+            status_name(self.get_fully_qualified_name(), "simulation"),
             {"task": self._task.spec.name, "lockstep": self._lockstep, "sim_time": self._sim.time,
              "steps": self._steps, "step_rate_hz": round(rate, 3), "commands_received": self._received,
              "commands_rejected": self._rejected, "commands_ignored": self._ignored,

@@ -62,7 +62,8 @@ def test_two_namespaced_stacks_on_one_domain_do_not_cross(ros_domain, launch, ch
         answered = {answered_stamp(msg) for msg in commands} - {None}
         assert answered and answered <= own_stamps, robot      # each answers its own simulator's states
         assert inboxes[robot]["mode"].messages[-1].data == "task"
-        # /diagnostics is absolute: both policies report there, told apart by their task
-        values = wait_diagnostics(diagnostics, "policy_node", lambda v, _, t=task: v["task"] == t, after=0)
+        # /diagnostics is absolute: both policies report there, each status named with its namespace
+        values = wait_diagnostics(diagnostics, f"{robot}/policy_node", lambda v, _: True, after=0)
+        assert values["task"] == task, values
         assert values["bad_states"] == "0", values               # no state of the other robot arrived
     assert not root_states.messages and not root_commands.messages

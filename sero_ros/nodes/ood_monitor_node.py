@@ -41,7 +41,7 @@ from sero_ros.nodes.parameters import (OOD_MONITOR_NODE, by_name, refused_choice
                                        detection_settings_with)
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
-                                            diagnostic_status)
+                                            diagnostic_status, status_name)
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.runtime.recovery import RobotState
 from sero_ros.tasks import get_task
@@ -212,7 +212,7 @@ class OodMonitorNode(LifecycleNode):
         else:
             level, message = DiagnosticStatus.OK, "in distribution" if self._published else "waiting for states"
         status = diagnostic_status(
-            f"{self.get_name()}: uncertainty", {
+            status_name(self.get_fully_qualified_name(), "uncertainty"), {
                 "task": self._task.spec.name, "states": self._states, "published": self._published,
                 "rate_hz": round(rate, 3), "uncertainty_distance": round(self._last_distance, 6),
                 "max_uncertainty_distance": round(self._max_distance, 6), "is_ood": self._flag.is_ood,

@@ -36,7 +36,7 @@ from sero_ros.nodes.parameters import (POLICY_NODE, by_name, refused_choice, det
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
                                             MODE_TOPIC, ODOM_TOPIC, SAVE_SERVICE, SET_RETRAINING_SERVICE,
                                             STATE_QOS, UNCERTAINTY_TOPIC, command_msg, diagnostic_array,
-                                            diagnostic_status)
+                                            diagnostic_status, status_name)
 from sero_ros.runtime.assembly import build_recovery
 from sero_ros.runtime.episode_log import EpisodeLog
 from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE, RobotState, method_name
@@ -449,7 +449,7 @@ class PolicyNode(LifecycleNode):
                 f"(the monitor's d^u is stale; this node uses its own)")
         else:
             level, message = DiagnosticStatus.OK, loop.mode
-        status = diagnostic_status(f"{self.get_name()}: control", values, level=level, message=message,
+        status = diagnostic_status(status_name(self.get_fully_qualified_name(), "control"), values, level=level, message=message,
                                    hardware_id=self._task.spec.name)
         self._diagnostics_pub.publish(diagnostic_array([status], self.get_clock().now().to_msg()))
 

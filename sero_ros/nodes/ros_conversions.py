@@ -262,6 +262,13 @@ def diagnostic_status(name: str, values: Mapping[str, object], level: int | byte
                             values=[KeyValue(key=str(key), value=str(value)) for key, value in values.items()])
 
 
+def status_name(fully_qualified_node_name: str, part: str) -> str:
+    """A node's DiagnosticStatus name, ``<node>: <part>``, the node with its namespace (one
+    /diagnostics for every robot: ``robot2/policy_node: control``; at the root namespace
+    ``policy_node: control``), so that aggregators and rqt keep the robots apart."""
+    return f"{fully_qualified_node_name.lstrip('/')}: {part}"
+
+
 def diagnostic_array(statuses: Sequence[DiagnosticStatus], stamp: Time) -> DiagnosticArray:
     msg = DiagnosticArray(status=list(statuses))
     msg.header.stamp = stamp
