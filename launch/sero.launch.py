@@ -23,6 +23,9 @@ def generate_launch_description() -> LaunchDescription:
     params = [FindPackageShare("sero_ros"), "/params/", robot, ".yaml"]
     checkpoint = {"checkpoint": LaunchConfiguration("checkpoint")}
     learner = LaunchConfiguration("learner")
+    # rclpy's sim time listens on /clock; the simulator of a namespace publishes its own
+    # (/robot1/clock): each node of the stack takes its namespace's (the same /clock at the root).
+    clock = [("/clock", "clock")]
     return LaunchDescription([
         DeclareLaunchArgument("robot", default_value="half_cheetah",
                               description="the task: half_cheetah, hopper, walker2d or ant"),
@@ -39,16 +42,16 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("start_learner", default_value="true",
                               description="with learner:=remote, start learner_node here too (false: it runs "
                                           "on another machine of the same ROS domain)"),
-        Node(package="sero_ros", executable="sim_bridge_node", namespace=namespace,
+        Node(package="sero_ros", executable="sim_bridge_node", namespace=namespace, remappings=clock,
              parameters=[params, {"lockstep": lockstep}]),
-        Node(package="sero_ros", executable="ood_monitor_node", namespace=namespace,
+        Node(package="sero_ros", executable="ood_monitor_node", namespace=namespace, remappings=clock,
              parameters=[params, checkpoint]),
-        Node(package="sero_ros", executable="policy_node", namespace=namespace,
+        Node(package="sero_ros", executable="policy_node", namespace=namespace, remappings=clock,
              parameters=[params, checkpoint, {
                  # the learner sets the pace only where the simulator waits for it
                  "sync_updates": lockstep, "learner": learner,
                  "retraining_enabled": ParameterValue(LaunchConfiguration("retraining_enabled"), value_type=bool)}]),
-        Node(package="sero_ros", executable="learner_node", namespace=namespace,
+        Node(package="sero_ros", executable="learner_node", namespace=namespace, remappings=clock,
              parameters=[params, checkpoint, {"sync_updates": lockstep}],
              condition=IfCondition(AndSubstitution(EqualsSubstitution(learner, "remote"),
                                                    LaunchConfiguration("start_learner")))),

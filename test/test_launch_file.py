@@ -47,3 +47,32 @@ def test_the_params_file_it_joins_exists_for_every_robot() -> None:
     for task in TASK_NAMES:
         assert (ROOT / "params" / f"{task}.yaml").is_file()
     assert 'glob("launch/*.launch.py")' in (ROOT / "setup.py").read_text()   # installed to share/sero_ros/launch
+
+
+def test_every_node_takes_the_clock_of_its_namespace() -> None:
+    """The remapping the launch file gives each node, applied by rcl to a node in a namespace:
+    sim time's /clock is that namespace's simulator clock; at the root it stays /clock."""
+    import rclpy
+    from rclpy.context import Context
+
+    tree = ast.parse(LAUNCH.read_text())
+    assignment = next(node for node in ast.walk(tree) if isinstance(node, ast.Assign)
+                      and getattr(node.targets[0], "id", None) == "clock")
+    rules = ast.literal_eval(assignment.value)
+    nodes = _calls(tree, "Node")
+    assert all(getattr(_keyword_node(node, "remappings"), "id", None) == "clock" for node in nodes)
+    arguments = ["--ros-args", *(part for old, new in rules for part in ("-r", f"{old}:={new}"))]
+    for namespace, expected in (("/robot1", "/robot1/clock"), ("/", "/clock")):
+        context = Context()
+        rclpy.init(args=arguments, context=context)
+        try:
+            node = rclpy.create_node("probe", namespace=namespace, context=context)
+            assert node.resolve_topic_name("/clock") == expected
+            assert node.resolve_topic_name("clock") == expected   # what the simulator publishes
+            node.destroy_node()
+        finally:
+            rclpy.shutdown(context=context)
+
+
+def _keyword_node(call: ast.Call, name: str) -> ast.AST | None:
+    return next((k.value for k in call.keywords if k.arg == name), None)
