@@ -119,12 +119,42 @@ class PolicyNode(LifecycleNode):
             self._episode_log = EpisodeLog(Path(p("episode_log"))) if p("episode_log") else None
         except (OSError, ValueError) as error:
             raise StartupError(f"episode_log: {error}") from error
+        self._entities, self._link, self._monitor = [], None, None
+        try:
+            self._build(values, detection, spec)
+        except BaseException:
+            # A refused configure leaves the node as it found it (unconfigured, nothing on the
+            # graph), so that the next configure does not add a second set of everything.
+            destroy_entities(self, self._entities)
+            for side in (self._link, self._monitor):
+                if side is not None:
+                    side.close()
+            if self._episode_log is not None:
+                self._episode_log.close()
+            raise
+        self._ready = True
+        # Everything built so far (torch, the networks, the node) lives as long as the process:
+        # out of the collector's sight, a full collection no longer walks it (milliseconds
+        # with the GIL held, in whichever thread it strikes).
+        gc.freeze()
+        self.get_logger().info(
+            f"{spec.name}: policy from {self._source}, method {method_name(p('criterion'))} (lambda "
+            f"{p('aux_coef')}, c {p('upc_coef')}), rule {detection}, epsilon {p('own_criterion_epsilon')}, "
+            f"N={self._loop.estimator.n_samples}, "
+            f"{'episodic via ' + p('reset_service') if self._episodic else 'non-episodic'}; "
+            f"checkpoints go to {self._save_path}")
+
+    def _build(self, values: dict[str, object], detection, spec) -> None:
+        """What ``_configure`` makes: each ROS entity goes into ``_entities`` as it is made."""
+        p = values.__getitem__
+        entities = self._entities
         self._command_pub = self.create_publisher(Float64MultiArray, COMMAND_TOPIC, STATE_QOS)
         self._mode_pub = self.create_publisher(String, MODE_TOPIC, LATCHED_QOS)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        entities += [self._command_pub, self._mode_pub, self._diagnostics_pub]
         self._last_warning = ""
         self._link = LearnerLink(self, spec.name) if p("learner") == "remote" else None
-        self._loop, source = build_recovery(values, detection, save_path=self._save_path, episodic=self._episodic,
+        self._loop, self._source = build_recovery(values, detection, save_path=self._save_path, episodic=self._episodic,
                                   episode_log=self._episode_log, on_switch=self._on_switch,
                                   on_learner_error=self._on_learner_error, periodic_save=lambda: self._saves.save("periodic"),
                                   on_save_error=self._on_periodic_save_error,
@@ -154,7 +184,6 @@ class PolicyNode(LifecycleNode):
         self._latency = LatencyStats()
         self._compute = LatencyStats()
 
-        entities = self._entities = [self._command_pub, self._mode_pub, self._diagnostics_pub]
         entities.append(self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state, STATE_QOS))
         if spec.floating_base:
             entities.append(self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS))
@@ -178,17 +207,6 @@ class PolicyNode(LifecycleNode):
         entities += [self._wake, self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall),
                      self.create_timer(0.1, self._housekeeping, clock=wall)]
         self._learner_started = False
-        self._ready = True
-        # Everything built so far (torch, the networks, the node) lives as long as the process:
-        # out of the collector's sight, a full collection no longer walks it (milliseconds
-        # with the GIL held, in whichever thread it strikes).
-        gc.freeze()
-        self.get_logger().info(
-            f"{spec.name}: policy from {source}, method {method_name(p('criterion'))} (lambda {p('aux_coef')}, "
-            f"c {p('upc_coef')}), rule {detection}, epsilon {p('own_criterion_epsilon')}, "
-            f"N={self._loop.estimator.n_samples}, "
-            f"{'episodic via ' + p('reset_service') if self._episodic else 'non-episodic'}; "
-            f"checkpoints go to {self._save_path}")
 
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
