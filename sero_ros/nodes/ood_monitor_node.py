@@ -12,9 +12,10 @@ floating base) with the task definition and publishes, for every state received:
 
 A state that cannot be used (missing joints, wrong lengths, NaN/inf) gets no d^u: it is
 counted, named in a throttled warning and reported as ERROR on /diagnostics.
-No valid state for ``stale_timeout_s`` (the robot or the simulator is gone): logged once,
-reported as WARN on /diagnostics (``stale``, ``state_age_s``) until states return; nothing
-is published meanwhile, since there is nothing to measure.
+No valid state for ``stale_timeout_s`` while active (the robot or the simulator is gone, or
+never came): logged once, reported as WARN on /diagnostics (``stale``, ``state_age_s``)
+until states return; nothing is published meanwhile, since there is nothing to measure.
+Inactive, the node takes no state and reports OK "inactive".
 The rule's parameters and ``mc_samples`` can be changed at run time (``ros2 param set``).
 """
 from __future__ import annotations
@@ -70,6 +71,8 @@ class OodMonitorNode(LifecycleNode):
 
     def on_activate(self, state) -> TransitionCallbackReturn:
         self._active = True
+        # Staleness counts from here: a monitor that never gets a state is stale too.
+        self._last_state_wall = time.monotonic()
         return TransitionCallbackReturn.SUCCESS
 
     def on_deactivate(self, state) -> TransitionCallbackReturn:
@@ -106,7 +109,7 @@ class OodMonitorNode(LifecycleNode):
         self._ood_count = 0
         self._report = (time.monotonic(), 0)
         self._stale_timeout_s: float = value("stale_timeout_s")
-        self._last_state_wall: float | None = None   # None: no state yet
+        self._last_state_wall = 0.0   # set at activation, then at each valid state
         self._stale = False
 
         self._distance_pub = self.create_publisher(Float32, UNCERTAINTY_TOPIC, EVERY_STATE_QOS)
@@ -199,11 +202,13 @@ class OodMonitorNode(LifecycleNode):
         self._report = (now, self._published)
         rate = (self._published - last_published) / max(now - last_time, 1e-9)
         recent_error = self._bad and now - self._last_bad_wall < 2.0 * _WARN_THROTTLE_S
-        age = None if self._last_state_wall is None else now - self._last_state_wall
-        if age is not None and age > self._stale_timeout_s and not self._stale:
+        age = now - self._last_state_wall
+        if self._active and age > self._stale_timeout_s and not self._stale:
             self._stale = True
             self.get_logger().warning(f"no valid state for {age:.1f} s: no d^u until states return")
-        if recent_error:
+        if not self._active:   # states are not taken while inactive: none is missed
+            level, message = DiagnosticStatus.OK, "inactive"
+        elif recent_error:
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_error}"
         elif self._stale:
             level, message = DiagnosticStatus.WARN, f"no valid state for {age:.1f} s"
@@ -222,7 +227,7 @@ class OodMonitorNode(LifecycleNode):
                 "bad_states": self._bad, "unpaired_states": self._assembler.unpaired,
                 "nonfinite_distances": self._estimator.nonfinite_distances,
                 "last_error": self._last_error, "stale": self._stale,
-                "state_age_s": "never" if age is None else round(age, 3)},
+                "state_age_s": round(age, 3) if self._active else "inactive"},
             level=level, message=message, hardware_id=self._task.spec.name)
         self._diagnostics_pub.publish(diagnostic_array([status], self.get_clock().now().to_msg()))
 
