@@ -200,3 +200,28 @@ def test_the_stop_signals_leave_a_hangup_ignored_as_nohup_does() -> None:
         assert stop_signals() == (signal.SIGINT, signal.SIGTERM)
     finally:
         signal.signal(signal.SIGHUP, previous)
+
+
+def test_a_misspelled_parameter_set_at_run_time_is_refused_naming_the_closest(ros) -> None:
+    """Through the node's parameter service, as `ros2 param set` calls it."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    from sero_helpers import set_parameter
+    from sero_ros.nodes.parameters import SIM_BRIDGE
+
+    owner = Node("misspelled_probe", context=ros.context)
+    node_support.declare_parameters(owner, SIM_BRIDGE)
+    executor = SingleThreadedExecutor(context=ros.context)
+    executor.add_node(owner)
+    spinning = threading.Thread(target=executor.spin, daemon=True)
+    spinning.start()
+    try:
+        refused = set_parameter(ros, "misspelled_probe", "spwan", "ood")
+        assert not refused.successful
+        assert "unknown parameter 'spwan' (did you mean 'spawn'?)" in refused.reason, refused.reason
+        assert set_parameter(ros, "misspelled_probe", "spawn", "ood").successful   # a declared name still goes
+        assert owner.get_parameter("spawn").value == "ood"
+    finally:
+        executor.shutdown()
+        spinning.join(5.0)
+        owner.destroy_node()

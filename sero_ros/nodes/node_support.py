@@ -21,7 +21,7 @@ import rclpy.utilities
 import yaml
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
-from rclpy.exceptions import NameValidationException, ParameterException
+from rclpy.exceptions import NameValidationException, ParameterException, ParameterNotDeclaredException
 from rclpy.experimental import EventsExecutor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
@@ -98,6 +98,7 @@ def declare_parameters(node: Node, parameters: tuple[ParameterSpec, ...]) -> dic
     # Before the node does anything (an autostart publishes, a learner_node its weights):
     # a misspelled name ends it with nothing sent.
     refuse_unknown_parameters(node)
+    _refuse_unknown_names_at_run_time(node)
     return values
 
 
@@ -484,15 +485,34 @@ def refuse_unknown_parameters(node: Node) -> None:
     declare: rclpy would drop it without a word, and the node would run on the default."""
     # rclpy keeps the overrides meant for this node here, and has no public accessor for them.
     given = getattr(node, "_parameter_overrides", {})
-    unknown = sorted(name for name in given if not node.has_parameter(name) and not name.startswith("qos_overrides."))
+    unknown = [name for name in given if not node.has_parameter(name) and not name.startswith("qos_overrides.")]
     if unknown:
-        declared = [name for name in node._parameters]   # noqa: SLF001 - see above
-        hints = []
-        for name in unknown:
-            close = difflib.get_close_matches(name, declared, n=1)
-            hints.append(f"'{name}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
-        raise StartupError(f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(hints)}: "
-                           f"{node.get_name()} declares no such parameter")
+        raise StartupError(_unknown_parameters(node, unknown))
+
+
+def _refuse_unknown_names_at_run_time(node: Node) -> None:
+    """A ``ros2 param set`` of a name ``node`` does not declare is refused naming it and the
+    closest declared one (rclpy's own refusal names neither)."""
+    def refuse(parameters: list[Parameter]) -> list[Parameter]:
+        unknown = [q.name for q in parameters if not node.has_parameter(q.name)]
+        if unknown:
+            reason = _unknown_parameters(node, unknown)
+            node.get_logger().warning(f"parameter change refused: {reason}")
+            raise ParameterNotDeclaredException(reason)   # the parameter service replies with it
+        return parameters
+
+    node.add_pre_set_parameters_callback(refuse)
+
+
+def _unknown_parameters(node: Node, unknown: list[str]) -> str:
+    """Names ``node`` does not declare, each with the closest one it does."""
+    declared = list(node._parameters)   # noqa: SLF001 - rclpy has no public list of them
+    hints = []
+    for name in sorted(unknown):
+        close = difflib.get_close_matches(name, declared, n=1)
+        hints.append(f"'{name}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+    return (f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(hints)}: "
+            f"{node.get_name()} declares no such parameter")
 
 
 def check_parameter_overrides(node: Node, argv: list[str]) -> None:
