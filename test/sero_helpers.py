@@ -87,6 +87,26 @@ def wait_diagnostics(inbox: Inbox[DiagnosticArray], node: str, predicate=lambda 
     return found[-1]
 
 
+def wait_settled(inbox: Inbox[DiagnosticArray], node: str, keys: tuple[str, ...] = ("online_updates",),
+                 period_s: float = 0.2, quiet_s: float = 1.0, predicate=lambda values: True,
+                 timeout: float = 30.0) -> dict[str, str]:
+    """The values of ``node``'s first report from now on that ends a run of reports, ``quiet_s``
+    of them (at the node's ``period_s``), that satisfy ``predicate`` and agree on ``keys``:
+    e.g. learning has stopped once the update in flight (on a loaded machine, seconds) is
+    done. Two reports 0.25 s apart were not enough (CI saw an update land after them)."""
+    count = round(quiet_s / period_s) + 1
+    run: list[tuple[str, ...]] = []
+
+    def settled(values: dict[str, str], _) -> bool:
+        if not predicate(values):
+            run.clear()
+            return False
+        run.append(tuple(values[key] for key in keys))
+        return len(run) >= count and len(set(run[-count:])) == 1
+
+    return wait_diagnostics(inbox, node, settled, timeout=timeout, after=len(inbox))
+
+
 def untrained_checkpoint(path: Path, task: str) -> Path:
     """A checkpoint of freshly initialised networks with a made-up sigma_max: for tests of
     the plumbing (message pairing, command sizes), not of d^u's meaning."""

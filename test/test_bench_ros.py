@@ -84,10 +84,12 @@ def test_both_sides_learned_like_for_like(result: dict) -> None:
     # sync_updates (the default): the ROS learner does the setting, 1 per step (window edges
     # between two /diagnostics messages may catch an update of the step before)
     assert result["sync_updates"] is True and result["updates_per_step_setting"] == 1.0
-    assert result["ros_updates_per_step"] == pytest.approx(1.0, abs=0.1)
+    # (one per round either side: a short run on a busy machine has few steps to spread it over)
+    rounds = len(result["ratio_per_round"])
+    ros_transitions = max(sum(d["ros_transitions"] for d in result["lockstep_rounds_detail"]), 1)
+    assert result["ros_updates_per_step"] == pytest.approx(1.0, abs=max(0.1, 2 * rounds / ros_transitions))
     # matched (the default): the in-process loop does what the ROS learner achieved, up to the
     # update still in flight when a round ends, one per round either side
-    rounds = len(result["ratio_per_round"])
     edge = 2 * rounds / result["inprocess_steps"]
     assert result["inprocess_updates_per_step"] == pytest.approx(result["ros_updates_per_step"],
                                                                  abs=max(0.02, edge))

@@ -37,8 +37,9 @@ RSS_COUNTER_SLACK_MB = 3 * max(32, 2 * CPUS) * CPUS * 4096 / 2**20
 
 
 STALL_S = 1.5
-"""policy_node is stopped (SIGSTOP) this long once in the window: 30 states at 20 Hz, of which
-the reliable KEEP_LAST-10 link can deliver only the last 10 afterwards, so states do drop."""
+"""policy_node is stopped (SIGSTOP) this long once in the window: 30 states at 20 Hz (fewer
+where the sim's wall-clock timer lagged: the test counts the sim's own), of which the reliable
+KEEP_LAST-10 link can deliver only the last 10 afterwards, so states do drop."""
 
 
 def _pid_with(text: str) -> int:
@@ -52,10 +53,21 @@ def _pid_with(text: str) -> int:
     raise LookupError(text)
 
 
-def _stall(pid: int) -> None:
+def _stall(pid: int, span_ns: list[int]) -> None:
     os.kill(pid, signal.SIGSTOP)
+    span_ns.append(time.time_ns())   # the nodes' diagnostics stamps are the system clock
     time.sleep(STALL_S)
+    span_ns.append(time.time_ns())
     os.kill(pid, signal.SIGCONT)
+
+
+class _RecordedCounters(soak_module._Counters):
+    """The soak's counters, kept for the test: the sim's steps during the stall."""
+    made: list[soak_module._Counters] = []
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.made.append(self)
 
 
 @pytest.fixture(scope="module")
@@ -63,21 +75,31 @@ def run(tmp_path_factory) -> tuple[dict, list[str]]:
     lines: list[str] = []
     log_dir = tmp_path_factory.mktemp("soak")
     stalls: list[threading.Thread] = []
+    stall_ns: list[int] = []
 
     def progress(line: str) -> None:
         lines.append(line)
         if " min: RSS MiB " in line and not stalls:   # the first progress line: 5 s into the window
             policy = _pid_with(str(log_dir / "soak_policy.safetensors"))
-            stalls.append(threading.Thread(target=_stall, args=(policy,)))
+            stalls.append(threading.Thread(target=_stall, args=(policy, stall_ns)))
             stalls[0].start()
 
+    _RecordedCounters.made.clear()
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(soak_module, "PROGRESS_S", 5.0)   # "once a minute", in a 12 s run
+        patch.setattr(soak_module, "_Counters", _RecordedCounters)
         result = bench_soak(SoakOptions(minutes=MINUTES, batch_size=64, learning_starts=64, warmup_s=1.0,
                                         max_episode_steps=60, log_dir=log_dir, domain_id=free_domain_id(),
                                         progress=progress))
     assert len(stalls) == 1
     stalls[0].join()
+    (counters,) = _RecordedCounters.made
+    # The states the sim published while policy_node was stopped, at the least: its counters
+    # interpolated to the two instants, less how far the interpolation can be off at each.
+    published = [counters.at(SIM_STATUS, soak_module._published, t) for t in stall_ns]
+    slack = sum(counters.published_uncertainty(t, round(1e9 / result["control_rate_hz"])) for t in stall_ns)
+    assert all(math.isfinite(value) for value in published), (stall_ns, published)
+    result["test_stalled_states"] = max(0, math.floor(published[1] - published[0] - slack))
     return result, lines
 
 
@@ -118,8 +140,15 @@ def test_control_periods_and_the_sim_clock(run) -> None:
     result, _ = run
     expected = MINUTES * 60 * 20
     assert result["sim_steps_expected"] == pytest.approx(expected, rel=0.05)
-    assert result["sim_steps"] > 0.8 * expected          # the sim's timer kept (about) its rate
-    assert 0.8 * expected < result["control_periods"] <= result["sim_steps_expected"] + result["episodes"] + 5
+    # How many steps a wall-clock timer makes on a loaded machine is the benchmark's figure
+    # (CI: 73 of 240 behind); what must hold is the bookkeeping, and that the timer, late or
+    # not, never steps faster than its rate (it skips missed calls, it does not catch up).
+    assert result["sim_steps"] + result["sim_steps_behind"] == result["sim_steps_expected"]
+    assert 0 < result["sim_steps"] <= result["sim_steps_expected"] + 2
+    # A period per pair of consecutive states the bench saw (every state, reset or not, one dt
+    # on): about the sim's steps; a state the bench missed costs at most 2 periods.
+    assert result["control_periods"] <= result["sim_steps"] + result["resets"] + 5
+    assert result["control_periods"] + 2 * result["unobserved_states"] >= result["sim_steps"] - 5, result
     assert 0 <= result["missed_periods"] <= result["control_periods"]
     assert result["missed_periods"] == result["missed_periods_at_resets"] + result["missed_periods_steady"]
     assert 0 < result["control_latency_p50_ms"] <= result["control_latency_p99_ms"] < 1000
@@ -139,8 +168,8 @@ def test_dropped_states_are_counted_once_and_agree_with_the_nodes_own_count(run)
     # The sim's counters minus the node's, against the gaps the node saw in the publisher's
     # sequence numbers: two independent counts of the same losses.
     own = result["dropped_states_by_sequence"]
-    stalled_states = round(STALL_S * 20)
-    assert stalled_states - 10 - 3 <= own <= result["sim_steps"], own
+    stalled_states = result["test_stalled_states"]   # 30 at the sim's rate
+    assert stalled_states - 10 - 3 <= own <= result["sim_steps"], (own, stalled_states)
     # Within the interpolation's error and a state in flight at each end: 4 while the sim keeps
     # its rate; more where its timer stalled near the stamps (seen in CI: the sim 73 steps
     # behind in 12 s, 29 against 61; and 3 apart, under the load of the other worker, with only
@@ -150,8 +179,10 @@ def test_dropped_states_are_counted_once_and_agree_with_the_nodes_own_count(run)
         result["dropped_states"], own, result["dropped_states_uncertainty"], result["sim_steps_behind"])
     at = result["dropped_states_at_s"]
     assert sum(count for _, count in at) == own and all(0 < seconds <= result["window_s"] + 1 for seconds, _ in at)
-    # One stretch, after the stall began (the first progress line, 5 s in), not spread out.
-    assert any(seconds >= 4.0 and count >= stalled_states - 13 for seconds, count in at), at
+    # One stretch, after the stall began (the first progress line, 5 s in), not spread out
+    # (none where the sim, far behind, published no more states in the stall than the link keeps).
+    assert stalled_states <= 13 or any(seconds >= 4.0 and count >= stalled_states - 13
+                                       for seconds, count in at), (at, stalled_states)
 
 
 def test_progress_lines_and_a_clean_stop(run) -> None:

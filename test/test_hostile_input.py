@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float64MultiArray, String
 
-from sero_helpers import set_parameter, tiny_checkpoint, wait_diagnostics
+from sero_helpers import set_parameter, tiny_checkpoint, wait_diagnostics, wait_settled
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import CheckpointError, load_checkpoint
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
@@ -94,6 +94,10 @@ def test_a_huge_finite_joint_value_is_refused_by_both_nodes_and_never_seen_as_in
     stack = PolicyAndMonitor(client, launch, checkpoint)
     commands, distances, diagnostics, states = stack.commands, stack.distances, stack.diagnostics, stack.states
     policy, monitor = stack.policy, stack.monitor
+    # The node's own counts before the glitches (once the answers to the start's repeated
+    # state are in); a command sent before this client's reader matched counts there only.
+    before = wait_settled(diagnostics, "policy_node", keys=("states", "commands", "resent"),
+                          quiet_s=0.4, timeout=20.0)
     answered, published = len(commands), len(distances)
     for stamp_s, value in ((1.05, 1e19), (1.10, 1e300), (1.15, -3e38)):
         client.publish(JointState, "/joint_states", states.message(stamp_s, {3: value}))   # bthigh
@@ -101,11 +105,12 @@ def test_a_huge_finite_joint_value_is_refused_by_both_nodes_and_never_seen_as_in
     assert len(commands) == answered, "a command answered a glitched state"
     assert len(distances) == published, [msg.data for msg in distances.messages[published:]]
     assert all(math.isfinite(msg.data) and 0.0 <= msg.data <= 1.0 for msg in distances.messages)
-    values = wait_diagnostics(diagnostics, "policy_node", lambda v, _: int(v["bad_states"]) >= 3,
-                              after=0, timeout=10.0)
+    values = wait_diagnostics(diagnostics, "policy_node",
+                              lambda v, _: int(v["bad_states"]) >= int(before["bad_states"]) + 3, timeout=10.0)
     assert "beyond the bound 1e+06" in values["last_bad_state"] and values["_level"] == "2", values
     assert values["nonfinite_distances"] == "0", values
-    assert int(values["commands"]) + int(values["resent"]) == answered, values   # none for the glitches
+    for key in ("commands", "resent"):   # none for the glitches
+        assert values[key] == before[key], (key, before, values)
     watched = wait_diagnostics(diagnostics, "ood_monitor_node", lambda v, _: int(v["bad_states"]) >= 3,
                                after=0, timeout=10.0)
     assert "beyond the bound" in watched["last_error"] and watched["_level"] == "2", watched
@@ -293,8 +298,16 @@ def test_states_dropped_under_a_flood_are_counted(ros_domain, launch, checkpoint
     publisher = client.publisher(JointState, "/joint_states")
     for k in range(burst):
         publisher.publish(states.message(2.0 + 0.001 * k))
-    client.spin_for(2.0)
-    after = wait_diagnostics(diagnostics, "policy_node", after=len(diagnostics), timeout=10.0)
+
+    def accounted(values: dict[str, str]) -> int:
+        """States of the burst taken or counted as dropped, by ``values``."""
+        return sum(int(values[key]) - int(before[key]) for key in ("states", "dropped_states"))
+
+    # Until the burst's last state (which the queue keeps) is taken: then every one is accounted for.
+    after = wait_diagnostics(diagnostics, "policy_node", lambda v, _: accounted(v) >= burst,
+                             after=len(diagnostics), timeout=30.0)
     taken = int(after["states"]) - int(before["states"])
     dropped = int(after["dropped_states"]) - int(before["dropped_states"])
     assert dropped > 0 and taken + dropped == burst, (taken, dropped, after)
+    later = wait_diagnostics(diagnostics, "policy_node", after=len(diagnostics), timeout=10.0)
+    assert accounted(later) == burst, (later, before)   # and no more (none counted twice)

@@ -94,9 +94,10 @@ def test_backlog_is_bounded(online: OnlineLearner) -> None:
     finally:
         online._learn_lock.release()
     wait_for(lambda: online.stats().online_updates >= 10)
-    time.sleep(0.3)
-    # One update was already waiting on the lock when the rest of the credit was capped.
-    assert online.stats().online_updates <= 11
+    wait_for(lambda: _settled(online))    # no update owed any more: all the credit there was is spent
+    # The credit is capped at max_backlog (10); one update may have taken its credit and been
+    # waiting on the lock before the cap was reached.
+    assert 10 <= online.stats().online_updates <= 11
 
 
 def test_published_weights_are_a_copy_swapped_every_k_updates() -> None:
@@ -166,9 +167,12 @@ def test_learner_exception_stops_learning_and_keeps_the_last_good_weights() -> N
         wait_for(lambda: online.error is not None)
         assert "non-finite losses" in online.error and errors == [online.error]
         assert online.acting_policy is good and torch.equal(weights(good), good_weights)
+        wait_for(lambda: _settled(online))
+        failed_at = online.stats().online_updates
         add(online, 5, rng)
-        time.sleep(0.2)
-        assert online.stats().error is not None    # no more updates while failed
+        wait_for(lambda: _settled(online))
+        assert online.stats().error is not None
+        assert online.stats().online_updates == failed_at, "no more updates while failed"
 
         # Re-enabling restores the whole learning state of the last good copy and carries on
         # (with the critic or alpha left damaged, the next update would fail again).

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import shutil
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -99,6 +100,9 @@ def test_one_distance_per_state_low_in_distribution(ros, stack) -> None:
 def test_flipped_robot_has_high_distance_and_is_ood(ros, stack) -> None:
     states, distances, flags = stack["states"], stack["distance"], stack["ood"]
     first_distance, first_flag = len(distances), len(flags)
+    # ood_states counts since the start: an earlier test may have flagged a state or two.
+    flagged_before = int(wait_diagnostics(stack["diagnostics"], MONITOR, after=len(stack["diagnostics"]))["ood_states"])
+    reports = len(stack["diagnostics"])
     count = len(states)
     response = ros.call(Trigger, "/sim/push_ood")
     assert response.success, response.message
@@ -111,7 +115,7 @@ def test_flipped_robot_has_high_distance_and_is_ood(ros, stack) -> None:
     assert values.mean() > 0.4, values
     assert any(msg.data for msg in flags.messages[first_flag:])
     diagnostics = wait_diagnostics(stack["diagnostics"], MONITOR,
-                                   lambda values, _: int(values["ood_states"]) > 0, after=0)
+                                   lambda values, _: int(values["ood_states"]) > flagged_before, after=reports)
     assert float(diagnostics["max_uncertainty_distance"]) > 0.4
     count = len(distances)
     ros.call(Trigger, "/sim/reset")
@@ -225,15 +229,25 @@ def test_a_managed_monitor_publishes_only_while_active(ros_domain, launch, check
     names = list(SPEC.joint_names)
     stamp = iter(range(1, 10_000))
 
-    def published_after_a_state() -> bool:
+    def published_after_a_state(timeout: float = 2.0) -> bool:
+        """One new state: a d^u for it within ``timeout``? (The check that none comes.)"""
         before = len(distances)
         client.publish(JointState, "/joint_states", joint_state_msg(names, np.zeros(9), np.zeros(9), None,
                                                                     to_stamp(float(next(stamp)))))
         try:
-            distances.wait(after=before, timeout=2.0)
+            distances.wait(after=before, timeout=timeout)
             return True
         except TimeoutError:
             return False
+
+    def publishes_again(within: float = 30.0) -> bool:
+        """A new state every 0.5 s until one gets its d^u: just after a transition the test's
+        publisher may still count a subscription that is gone, and a single state go there."""
+        deadline = time.monotonic() + within
+        while time.monotonic() < deadline:
+            if published_after_a_state(timeout=0.5):
+                return True
+        return False
 
     diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 50)
 
@@ -246,7 +260,7 @@ def test_a_managed_monitor_publishes_only_while_active(ros_domain, launch, check
     change(Transition.TRANSITION_CONFIGURE)
     assert state() == "inactive" and not published_after_a_state()
     change(Transition.TRANSITION_ACTIVATE)
-    assert state() == "active" and published_after_a_state()
+    assert state() == "active" and publishes_again()
     assert threshold_in_use() == "0.9"
     assert set_parameter(client, MONITOR, "uncertainty_threshold", 0.7).successful
     change(Transition.TRANSITION_DEACTIVATE)
@@ -255,5 +269,26 @@ def test_a_managed_monitor_publishes_only_while_active(ros_domain, launch, check
     assert state() == "unconfigured"
     change(Transition.TRANSITION_CONFIGURE)   # and again, from scratch, with the value set since
     change(Transition.TRANSITION_ACTIVATE)
-    assert published_after_a_state()
+    assert publishes_again()
     assert threshold_in_use() == "0.7"
+
+
+def test_a_monitor_that_never_gets_a_state_goes_stale_and_an_inactive_one_does_not(
+        ros_domain, launch, checkpoint) -> None:
+    """Active with no simulator: WARN "no valid state" once stale_timeout_s has passed, as
+    policy_node does; deactivated (states not taken) it reports OK "inactive" instead."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    client = ros_domain()
+    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 50)
+    monitor = launch("sero_ros.nodes.ood_monitor_node", ros=client, task="half_cheetah",
+                     checkpoint=str(checkpoint), stale_timeout_s=0.5, diagnostics_period_s=0.2)
+    values = wait_diagnostics(diagnostics, MONITOR, lambda v, _: v["stale"] == "True", timeout=START_TIMEOUT)
+    assert values["_level"] == "1" and values["_message"].startswith("no valid state for"), values
+    assert "no valid state for" in monitor.output()
+    assert client.call(ChangeState, f"/{MONITOR}/change_state", ChangeState.Request(
+        transition=Transition(id=Transition.TRANSITION_DEACTIVATE))).success, monitor.output()
+    values = wait_diagnostics(diagnostics, MONITOR, lambda v, _: v["_message"] == "inactive",
+                              after=len(diagnostics), timeout=10.0)
+    assert values["_level"] == "0" and values["state_age_s"] == "inactive", values

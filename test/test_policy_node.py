@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from sero_helpers import (ROS_OWN_PARAMETERS, YAML_PARAMETER_TYPE, declared_parameter_types, get_parameter,
                           readme_parameters, set_parameter, tiny_checkpoint, untrained_checkpoint,
-                          wait_diagnostics)
+                          wait_diagnostics, wait_settled)
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import load_checkpoint
 from sero_ros.core.replay import ReplayBuffer
@@ -37,6 +38,8 @@ from sim_bridge.simulation import Simulation
 POLICY = "policy_node"
 TASK = get_task("half_cheetah")
 START_TIMEOUT = 60.0
+DIAGNOSTICS_S = 0.25
+"""policy_node's /diagnostics period in the module's stack."""
 PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
 
 
@@ -62,7 +65,7 @@ def stack(ros, launch, checkpoint, save_path):
     monitor = launch("sero_ros.nodes.ood_monitor_node", task="half_cheetah", checkpoint=str(checkpoint))
     policy = launch("sero_ros.nodes.policy_node", task="half_cheetah", checkpoint=str(checkpoint),
                     save_path=str(save_path), batch_size=64, learning_starts=64, in_distribution_exit_s=0.0,
-                    max_episode_steps=300, diagnostics_period_s=0.25, seed=1)
+                    max_episode_steps=300, diagnostics_period_s=DIAGNOSTICS_S, seed=1)
     processes = dict(sim=sim, monitor=monitor, policy=policy)
     try:
         inboxes["mode"].wait(timeout=START_TIMEOUT)
@@ -140,14 +143,9 @@ def test_service_switches_mode_and_learning_runs(ros, stack) -> None:
     response = ros.call(SetBool, "/sero/set_retraining", SetBool.Request(data=False))
     assert response.success and response.message == "task"
     wait_mode(stack, "task", mode_count)
-    # The update in flight at the switch may still finish: settled once two reports in a row agree.
-    reports = [policy_diagnostics(stack, lambda v: v["mode"] == "task")]
-
-    def same_as_the_one_before(values: dict[str, str]) -> bool:
-        reports.append(values)
-        return values["online_updates"] == reports[-2]["online_updates"]
-
-    settled = policy_diagnostics(stack, same_as_the_one_before)
+    # The update in flight at the switch may still finish: settled once the count stays for 1 s.
+    settled = wait_settled(stack["diagnostics"], POLICY, period_s=DIAGNOSTICS_S,
+                           predicate=lambda v: v["mode"] == "task")
     ros.spin_for(1.0)
     assert policy_diagnostics(stack)["online_updates"] == settled["online_updates"], "task mode must not learn"
     policy_diagnostics(stack, lambda v: int(v["episodes"]) > int(settled["episodes"]))
@@ -414,25 +412,32 @@ def test_the_automatic_switch_waits_for_ood_confirm_states_in_a_row(ros_domain, 
     modes = client.inbox(String, "/sero/mode", LATCHED_QOS)
     commands = client.inbox(Float64MultiArray, "/effort_controller/commands", EVERY_STATE_QOS)
     flags = client.inbox(Bool, "/sero/is_ood", EVERY_STATE_QOS)
+    diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 50)
     policy = launch("sero_ros.nodes.policy_node", ros=client, task="half_cheetah", checkpoint=str(checkpoint),
-                    reset_service="", ood_confirm_states=3, save_on_shutdown=False)
+                    reset_service="", ood_confirm_states=3, save_on_shutdown=False, diagnostics_period_s=0.2)
     # The monitor runs the same rule with the same settings: its flag rises on the same state.
     monitor = launch("sero_ros.nodes.ood_monitor_node", ros=client, task="half_cheetah",
-                     checkpoint=str(checkpoint), ood_confirm_states=3)
+                     checkpoint=str(checkpoint), ood_confirm_states=3, diagnostics_period_s=0.2)
+    publisher = client.publisher(JointState, "/joint_states", timeout=START_TIMEOUT)
     try:
         modes.wait(lambda msg: msg.data == "task", timeout=START_TIMEOUT)
         client.spin_until(lambda: "monitoring" in monitor.output(), START_TIMEOUT, "the monitor's start")
+        # Both matched: every state published from now on reaches both (their counts are judged).
+        client.spin_until(lambda: publisher.get_subscription_count() >= 2, START_TIMEOUT,
+                          "the policy's and the monitor's subscriptions")
     except TimeoutError:
         raise TimeoutError(policy.output() + monitor.output()) from None
     stamps = iter(range(1, 1000))
+    published = [0]
 
     def answer(state) -> None:
         """Publish one state and wait for the command that answers it."""
         sim.reset(*state)
         stamp = next(stamps) * 50_000_000
         joint_state, _ = state_messages(sim, to_stamp(stamp * 1e-9))
-        for _ in range(int(START_TIMEOUT / 0.5)):   # the first states may go out before matching
-            client.publish(JointState, "/joint_states", joint_state)
+        for _ in range(int(START_TIMEOUT / 0.5)):   # a retry, should the answer be slow
+            publisher.publish(joint_state)
+            published[0] += 1
             try:
                 commands.wait(lambda msg: answered_stamp(msg) == stamp, timeout=0.5, after=0)
                 return
@@ -440,16 +445,25 @@ def test_the_automatic_switch_waits_for_ood_confirm_states_in_a_row(ros_domain, 
                 continue
         raise TimeoutError(f"no command for the state stamped {stamp}")
 
+    def nothing_switched_yet() -> None:
+        """Each node's report once it has taken every state published so far (a repeat counts
+        as one more): no switch, no state flagged."""
+        count = published[0]
+        values = wait_diagnostics(diagnostics, POLICY, lambda v, _: int(v["states"]) >= count, timeout=10.0)
+        assert values["switches"] == "0" and values["mode"] == "task", values
+        watched = wait_diagnostics(diagnostics, "ood_monitor_node", lambda v, _: int(v["states"]) >= count,
+                                   timeout=10.0)
+        assert watched["ood_states"] == "0" and watched["is_ood"] == "False", watched
+        assert [msg.data for msg in modes.messages] == ["task"]
+        assert not any(msg.data for msg in flags.messages), "the monitor's flag rose early"
+
     for sequence in ([normal] * 3, [far_ood] * 2, [normal], [far_ood] * 2, [normal]):
         for state in sequence:
             answer(state)
-    client.spin_for(0.3)
-    assert [msg.data for msg in modes.messages] == ["task"]
+    nothing_switched_yet()
     answer(far_ood)
     answer(far_ood)
-    client.spin_for(0.3)
-    assert [msg.data for msg in modes.messages] == ["task"]
-    assert not any(msg.data for msg in flags.messages), "the monitor's flag rose early"
+    nothing_switched_yet()
     answer(far_ood)   # the third in a row
     modes.wait(lambda msg: msg.data == "retraining", timeout=5.0)
     flags.wait(lambda msg: msg.data, timeout=5.0)
@@ -586,22 +600,36 @@ def test_a_managed_policy_controls_only_while_active(ros_domain, launch, checkpo
     sim = Simulation(TASK.spec)
     stamps = iter(range(1, 100_000))
 
-    def answered() -> bool:
+    def answered(timeout: float = 2.0, sent: set[int] | None = None) -> bool:
+        """A new state published: answered (it, or one of ``sent``) within ``timeout``?"""
         stamp = to_stamp(next(stamps) * 0.05)
+        sent = set() if sent is None else sent
+        sent.add(stamp.sec * 10**9 + stamp.nanosec)
         msg, _ = state_messages(sim, stamp)
         client.publish(JointState, "/joint_states", msg)
         try:
-            commands.wait(lambda m: answered_stamp(m) == stamp.sec * 10**9 + stamp.nanosec, timeout=2.0, after=0)
+            commands.wait(lambda m: answered_stamp(m) in sent, timeout=timeout, after=0)
             return True
         except TimeoutError:
             return False
+
+    def answers_again(within: float = 30.0) -> bool:
+        """A new state every 0.5 s until one is answered (the check that it answers; that it
+        does not is ``answered``'s one try): just after a transition the test's publisher may
+        still count a subscription that is gone, and its one message go there."""
+        sent: set[int] = set()
+        deadline = time.monotonic() + within
+        while time.monotonic() < deadline:
+            if answered(timeout=0.5, sent=sent):
+                return True
+        return False
 
     assert state() == "unconfigured"
     change(Transition.TRANSITION_CONFIGURE)
     assert state() == "inactive" and not answered()
     assert len(modes) == 0   # a mode message means "acting" (sero demo's clock starts on it)
     change(Transition.TRANSITION_ACTIVATE)
-    assert state() == "active" and answered()
+    assert state() == "active" and answers_again()
     assert modes.wait(timeout=5.0).data == "retraining"
     for _ in range(40):   # transitions to learn from (16 before updates start)
         answered()
@@ -616,4 +644,25 @@ def test_a_managed_policy_controls_only_while_active(ros_domain, launch, checkpo
     assert load_checkpoint(save)[0].updates > 0
     change(Transition.TRANSITION_CONFIGURE)
     change(Transition.TRANSITION_ACTIVATE)
-    assert answered()
+    assert answers_again()
+
+
+def test_a_refused_configure_leaves_nothing_on_the_graph(ros_domain, launch, tmp_path) -> None:
+    """A configure that fails (here: a missing checkpoint) leaves the managed node unconfigured
+    with none of its publishers or side nodes, however often it is tried."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    client = ros_domain()
+    policy = launch("sero_ros.nodes.policy_node", ros=client, task="half_cheetah", autostart=False,
+                    learner="remote", checkpoint=str(tmp_path / "missing.safetensors"))
+    for _ in range(2):
+        assert not client.call(ChangeState, "/policy_node/change_state", ChangeState.Request(
+            transition=Transition(id=Transition.TRANSITION_CONFIGURE)), timeout=START_TIMEOUT).success
+    assert "configure failed" in policy.output() and "missing.safetensors" in policy.output(), policy.output()
+    client.spin_for(0.5)   # the graph's view of destroyed entities
+    publishers = {topic: client.node.count_publishers(topic)
+                  for topic in ("/effort_controller/commands", "/sero/mode", "/sero/transitions")}
+    assert publishers == dict.fromkeys(publishers, 0), publishers
+    assert not [name for name in client.node.get_node_names() if name.startswith("policy_node_")]
+    assert "Traceback" not in policy.output()

@@ -34,7 +34,7 @@ from std_msgs.msg import Float32, Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from ros_helpers import Inbox, RosClient
-from sero_helpers import tiny_checkpoint, wait_diagnostics
+from sero_helpers import tiny_checkpoint, wait_diagnostics, wait_settled
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import read_header, stale_temporaries
 from sero_ros.core.methods import method_config
@@ -148,13 +148,7 @@ class TestFaults:
         assert monitor_stale["_level"] == "1" and "no valid state" in monitor_stale["_message"], monitor_stale
         # Learning pauses: once the learner's credit is spent (on a loaded machine it may take
         # a while: CI saw 2 updates left 0.5 s after stale), no update and no transition.
-        reports = [diagnostics_of(diagnostics, POLICY)]
-
-        def settled(values: dict[str, str]) -> bool:   # the same count for 1 s (5 reports)
-            reports.append(values)
-            return len(reports) >= 6 and len({v["online_updates"] for v in reports[-6:]}) == 1
-
-        paused = diagnostics_of(diagnostics, POLICY, settled, timeout=30.0)
+        paused = wait_settled(diagnostics, POLICY, period_s=SMALL_LEARNER["diagnostics_period_s"])
         ros.spin_for(1.0)
         later = diagnostics_of(diagnostics, POLICY)
         assert later["stale"] == "True" and later["mode"] == "retraining", later
@@ -303,7 +297,6 @@ def test_kill_9_at_any_moment_leaves_the_last_save_loadable_and_resume_continues
     rng = random.Random(seed)
     moments = ["mid-save", "random", "after a save", "random", "mid-save"]
     _, updates, rows = load_save(save)
-    killed_mid_save = 0
     for round_, moment in enumerate([*moments, "check only"]):
         policy = launch(MODULES[POLICY], ros=client, task=TASK, checkpoint=str(checkpoint), save_path=str(save),
                         resume=True, save_every_updates=5, retraining_enabled=False, **SMALL_LEARNER)
@@ -336,13 +329,11 @@ def test_kill_9_at_any_moment_leaves_the_last_save_loadable_and_resume_continues
             time.sleep(rng.uniform(0.0, 1.0))   # the moment of the kill, not a wait for something
         in_progress = bool(stale_temporaries(save))
         kill_9(policy)
-        killed_mid_save += in_progress
         if moment == "mid-save":
             assert in_progress, "killed while the save's temporary file existed"
         _, saved_updates, saved_rows = load_save(save)      # the last complete save loads
         assert saved_updates > updates and saved_rows >= rows, (moment, seed)
         updates, rows = saved_updates, saved_rows
-    assert killed_mid_save >= 2
     sim.stop(signal.SIGINT)
 
 

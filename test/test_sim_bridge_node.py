@@ -181,9 +181,10 @@ def test_joint_states_carry_every_joint_stamped_with_sim_time(cheetah: Bridge, a
 def test_lockstep_steps_once_per_command_and_waits_otherwise(cheetah: Bridge) -> None:
     sim = Simulation(cheetah.spec)
     after, stamp = len(cheetah.states), cheetah.stamp
-    cheetah.ros.spin_for(0.5)
+    # Every republish_period_s (0.2 s) while no command comes: wait for two.
+    cheetah.ros.spin_until(lambda: len(cheetah.states) >= after + 2, 10.0,
+                           "republications of the state while the bridge waits for a command")
     idle = cheetah.states.messages[after:]
-    assert idle, "the bridge republishes its state while waiting for a command"
     assert {stamp_nanoseconds(msg.header.stamp) for msg in idle} == {stamp}
     action = np.linspace(-0.8, 0.8, len(sim.actuator_names))
     for _ in range(5):
@@ -215,16 +216,21 @@ def test_commands_before_the_next_state_are_counted_not_applied(cheetah: Bridge)
     end = cheetah.counters(commands_received=start["commands_received"] + 10)
     steps, ignored = end["steps"] - start["steps"], end["commands_ignored"] - start["commands_ignored"]
     assert steps + ignored == 10 and steps >= 1 and ignored >= 1, (steps, ignored)
+
+    def latest() -> int:
+        return max(stamp_nanoseconds(msg.header.stamp) for msg in cheetah.states.messages)
+
+    # The state of the last step: once it is in, no later one (a step not counted) follows.
+    cheetah.ros.spin_until(lambda: latest() >= stamp + steps * cheetah.dt_ns, 10.0, f"the state of step {steps}")
     cheetah.ros.spin_for(0.3)
-    latest = max(stamp_nanoseconds(msg.header.stamp) for msg in cheetah.states.messages)
-    assert latest - stamp == steps * cheetah.dt_ns
+    assert latest() - stamp == steps * cheetah.dt_ns
 
 
 def test_a_tagged_command_is_applied_to_its_own_state_only(cheetah: Bridge) -> None:
     cheetah.step([0.0] * 6)
     before_push = cheetah.stamp
     cheetah.trigger(PUSH_OOD_SERVICE)  # a command computed for the state before is still in flight
-    start = cheetah.counters()
+    start = cheetah.counters(since_stamp_ns=cheetah.stamp)   # the step and the push counted
     publisher = cheetah.ros.publisher(Float64MultiArray, COMMAND_TOPIC)
     publisher.publish(command_msg([0.1] * 6, answers_stamp_ns=before_push))
     end = cheetah.counters(commands_ignored=start["commands_ignored"] + 1)
@@ -238,7 +244,7 @@ def test_a_tagged_command_is_applied_to_its_own_state_only(cheetah: Bridge) -> N
 
 def test_bad_commands_are_rejected_counted_and_never_applied(cheetah: Bridge) -> None:
     cheetah.step([0.0] * 6)
-    start = cheetah.counters()
+    start = cheetah.counters(since_stamp_ns=cheetah.stamp)   # the step counted
     stamp, after = cheetah.stamp, len(cheetah.states)
     for bad in ([0.0] * 5, [], [math.nan] * 6):
         cheetah.command(bad)
@@ -292,6 +298,7 @@ def test_push_ood_puts_the_robot_out_of_distribution(name: str, request: pytest.
     for _ in range(3):
         qpos, qvel = bridge.step([0.0] * bridge.spec.action_size)
     assert bridge.task.is_in_distribution(qpos, qvel)
+    pushes = bridge.counters(since_stamp_ns=bridge.stamp)["ood_pushes"]   # cheetah: pushed in an earlier test
     response = bridge.trigger(PUSH_OOD_SERVICE)
     assert response.message.startswith(f"pushed {bridge.spec.name} into its OOD spawn state (out of distribution) "
                                        "at sim time ")
@@ -301,7 +308,7 @@ def test_push_ood_puts_the_robot_out_of_distribution(name: str, request: pytest.
         odom = bridge.odoms.wait(lambda msg: stamp_nanoseconds(msg.header.stamp) == bridge.stamp)
         assert odom.pose.pose.position.z == 0.25
         assert abs(odom.pose.pose.orientation.x) == pytest.approx(1.0)  # rotated pi about x: upside down
-    bridge.counters(ood_pushes=1)
+    assert bridge.counters(ood_pushes=pushes + 1)["ood_pushes"] == pushes + 1
 
 
 def test_free_running_steps_on_a_timer_and_holds_the_last_command(
@@ -310,10 +317,20 @@ def test_free_running_steps_on_a_timer_and_holds_the_last_command(
     bridge = Bridge(client, launch(NODE, ros=client, task="half_cheetah", lockstep=False, rate_hz=50.0, **FAST),
                     "half_cheetah")
     sim = Simulation(bridge.spec)
-    first, started = bridge.stamp, time.monotonic()
-    client.spin_for(0.8)
-    steps = (stamp_nanoseconds(bridge.states.messages[-1].header.stamp) - first) / bridge.dt_ns
-    assert 15 <= steps / (time.monotonic() - started) <= 60  # about 50 Hz without any command
+
+    def report(after: int, since_ns: int = 0) -> tuple[int, int]:
+        """(wall stamp ns, steps) of a status of the bridge stamped since ``since_ns``."""
+        msg = bridge.diagnostics.wait(lambda msg: stamp_nanoseconds(msg.header.stamp) >= since_ns,
+                                      after=after, timeout=10.0)
+        return stamp_nanoseconds(msg.header.stamp), int(diagnostic_values(msg.status[0])["steps"])
+
+    # Steps without any command, on a wall-clock timer, over the node's own reports a second or
+    # more apart: never faster than 50 Hz (a late timer skips calls), and not at a crawl. How
+    # far below 50 Hz a loaded machine brings it is not this test's question.
+    t0, steps0 = report(len(bridge.diagnostics))
+    t1, steps1 = report(len(bridge.diagnostics), since_ns=t0 + 10**9)
+    seconds = (t1 - t0) * 1e-9
+    assert 10 * seconds <= steps1 - steps0 <= 50 * seconds + 2, (steps1 - steps0, seconds)
     assert not any(any(msg.effort) for msg in bridge.states.messages)  # zero held before the first command
 
     action = [0.5, -0.5, 0.25, -0.25, 0.1, -0.1]
