@@ -15,7 +15,7 @@ from safetensors.torch import save_file
 
 from sero_ros.core.agent import Agent, AgentSpec
 from sero_ros.core.checkpoint import (CheckpointError, CheckpointHeader, load_checkpoint, read_header,
-                                      save_checkpoint)
+                                      save_checkpoint, unwritable)
 from sero_ros.core.methods import LearnerConfig, method_config
 from sero_ros.core.replay import ReplayBuffer
 
@@ -445,3 +445,19 @@ def test_save_into_a_new_directory(tmp_path: Path) -> None:
     agent, _ = _trained_agent()
     path = agent.save(tmp_path / "a" / "b" / "agent.safetensors", "sac")
     assert path.is_file() and _load(path).training_steps == 1234
+
+
+def test_a_file_in_a_folder_that_takes_no_new_entry_is_unwritable(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """A save is a temporary file beside the file, renamed over it: a writable file in a
+    read-only folder cannot be saved. (os.access is simulated: root, as the test machine
+    runs, may write anywhere.)"""
+    folder = tmp_path / "saves"
+    folder.mkdir()
+    path = folder / "learner.safetensors"
+    path.write_bytes(b"")
+    assert unwritable(path) is None
+    access = os.access
+    monkeypatch.setattr(os, "access", lambda where, mode: Path(where) != folder and access(where, mode))
+    assert unwritable(path) == f"{folder} is not writable"
+    assert unwritable(folder / "new.safetensors") == f"{folder} is not writable"

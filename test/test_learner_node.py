@@ -17,9 +17,12 @@ from sero_helpers import (ROS_OWN_PARAMETERS, declared_parameter_types, readme_p
                           untrained_checkpoint, wait_diagnostics)
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import load_checkpoint
-from sero_ros.core.wire import TRANSITION_VERSION, WeightsHeader, encode_transition, encode_weights, transition_label
+from sero_ros.core.methods import method_config
+from sero_ros.core.replay import ReplayBuffer
+from sero_ros.core.wire import (TRANSITION_VERSION, WeightsHeader, decode_progress, encode_transition, encode_weights,
+                                transition_label)
 from sero_ros.nodes.node_support import EVERY_STATE_QOS
-from sero_ros.nodes.ros_conversions import LATCHED_QOS, TRANSITIONS_QOS, array_msg
+from sero_ros.nodes.ros_conversions import LATCHED_QOS, TRANSITIONS_QOS, array_label, array_msg
 from sero_ros.tasks import get_task
 
 START_TIMEOUT = 90.0
@@ -119,41 +122,57 @@ def _weights_for(task: str, tmp_path, version: int, poison: bool = False) -> UIn
     return msg
 
 
+def _transition(sequence: int) -> np.ndarray:
+    return encode_transition(sequence, np.zeros(SPEC.obs_size), np.zeros(SPEC.action_size), np.zeros(SPEC.obs_size),
+                             1.0, False, True, 0.1, 0.2)
+
+
+def _progress(msg: Float64MultiArray):
+    return decode_progress(msg.data, array_label(msg))
+
+
 def test_what_does_not_fit_is_refused_and_counted_on_both_ends_and_a_silent_learner_is_reported(
         ros_domain, launch, checkpoint, tmp_path) -> None:
     client = ros_domain()
     diagnostics = client.inbox(DiagnosticArray, "/diagnostics", 400)
+    progress = client.inbox(Float64MultiArray, "/sero/learner_progress", TRANSITIONS_QOS)
     learner = _learner(launch, checkpoint, tmp_path, ros=client, save_every_updates=0)
-    good = encode_transition(1, np.zeros(SPEC.obs_size), np.zeros(SPEC.action_size), np.zeros(SPEC.obs_size),
-                             1.0, False, True, 0.1, 0.2)
     label = transition_label("half_cheetah")
-    nan = good.copy()
+    nan, huge, beyond_range, old_version = _transition(2), _transition(3), _transition(4), _transition(5)
     nan[5] = math.nan
-    old_version = good.copy()
-    old_version[0] = TRANSITION_VERSION + 1
-    huge = good.copy()
     huge[5] = 1e30                                                                # finite, no physical state
+    beyond_range[4 + SPEC.obs_size] = 2.0                                         # the first action, range [-1, 1]
+    old_version[0] = TRANSITION_VERSION + 1
     hopper = get_task("hopper").spec
-    bad = [array_msg(good[:-1], label),                                           # wrong length
+    bad = [array_msg(_transition(2)[:-1], label),                                 # wrong length
            array_msg(nan, label),                                                 # NaN in obs
            array_msg(huge, label),                                                # beyond the state bound
+           array_msg(beyond_range, label),                                        # beyond the action range
            array_msg(old_version, label),                                         # another format version
-           array_msg(good, f"sero_transition/{TRANSITION_VERSION + 1}/half_cheetah"),   # another version's label
-           array_msg(encode_transition(1, np.zeros(hopper.obs_size), np.zeros(hopper.action_size),
+           array_msg(_transition(5), f"sero_transition/{TRANSITION_VERSION + 1}/half_cheetah"),   # another label
+           array_msg(encode_transition(5, np.zeros(hopper.obs_size), np.zeros(hopper.action_size),
                                        np.zeros(hopper.obs_size), 1.0, False, True, 0.1, 0.2),
                      transition_label("hopper"))]                                 # another robot
+    client.publish(Float64MultiArray, "/sero/transitions", array_msg(_transition(1), label), TRANSITIONS_QOS)
     for msg in bad:
         client.publish(Float64MultiArray, "/sero/transitions", msg, TRANSITIONS_QOS)
-    client.publish(Float64MultiArray, "/sero/transitions", array_msg(good, label), TRANSITIONS_QOS)
     try:
-        values = wait_diagnostics(diagnostics, "learner_node", lambda v, _: v["buffer_size"] == "1"
+        # Refused ones of this stream are acknowledged too (a lock-step policy waits for them)...
+        progress.wait(lambda msg: _progress(msg).acknowledged_sequence == 4, timeout=START_TIMEOUT)
+        client.publish(Float64MultiArray, "/sero/transitions", array_msg(_transition(5), label), TRANSITIONS_QOS)
+        values = wait_diagnostics(diagnostics, "learner_node", lambda v, _: v["buffer_size"] == "2"
                                   and v["refused"] == str(len(bad)), timeout=START_TIMEOUT)
     except TimeoutError:
         raise TimeoutError(_explain([learner])) from None
     assert "hopper" in values["last_refusal"], values
+    # ... and none of them counts as lost or as a restart of the policy node.
+    assert (values["own.lost"], values["own.restarts"], values["own.transitions"]) == ("0", "0", "2"), values
     # What it declares is what the README's table lists.
     assert readme_parameters("learner_node") == set(declared_parameter_types(client, "learner_node")) - ROS_OWN_PARAMETERS
     assert learner.stop(signal.SIGINT) == 0
+    # Stopped before its first update (learning_starts not reached): its transitions are saved all the same.
+    header, tensors = load_checkpoint(tmp_path / "learner.safetensors", "half_cheetah")
+    assert header.updates == 0 and tensors["replay.obs"].shape[0] == 2, header
 
     # The policy end, with no learner at all (a learner's latched weights would race ours).
     policy = _remote_policy(launch, checkpoint, tmp_path, ros=client, learner_timeout_s=1.0,
@@ -178,6 +197,40 @@ def test_what_does_not_fit_is_refused_and_counted_on_both_ends_and_a_silent_lear
     except TimeoutError:
         raise TimeoutError(_explain([policy])) from None
     assert taken["policy_version"] == "7" and taken["weights_refused"] == "2", taken
+
+
+def _failing_save(path, checkpoint) -> None:
+    """A save to resume from whose made-up rewards (1e30, beyond what the wire takes) overflow
+    the first update's squared TD error."""
+    agent, _ = Agent.load(checkpoint, "half_cheetah", SPEC.obs_size, SPEC.action_size)
+    agent.begin_retraining(method_config("sero-oc", SPEC.aux_coef, SPEC.upc_coef))
+    replay = ReplayBuffer(SPEC.obs_size, SPEC.action_size, LEARNING_STARTS)
+    for _ in range(LEARNING_STARTS):
+        replay.add(np.zeros(SPEC.obs_size), np.zeros(SPEC.action_size), np.zeros(SPEC.obs_size), 1e30, False, True,
+                   0.1, 0.1)
+    agent.save(path, "sero-oc", replay, extra={"online": True})
+
+
+def test_a_failed_learner_says_so_in_every_progress_message(ros_domain, launch, checkpoint, tmp_path) -> None:
+    """What ends a remote policy node's retraining (its RemoteLearner reports it as a local
+    learner's failure)."""
+    client = ros_domain()
+    progress = client.inbox(Float64MultiArray, "/sero/learner_progress", TRANSITIONS_QOS)
+    _failing_save(tmp_path / "learner.safetensors", checkpoint)
+    learner = _learner(launch, checkpoint, tmp_path, ros=client, resume=True, save_every_updates=0)
+    try:
+        progress.wait(lambda msg: _progress(msg).buffer_size == LEARNING_STARTS, timeout=START_TIMEOUT)
+        assert not any(_progress(msg).failed for msg in progress.messages)
+        client.publish(Float64MultiArray, "/sero/transitions", array_msg(_transition(1), transition_label("half_cheetah")),
+                       TRANSITIONS_QOS)   # the credit for the first update
+        failed = progress.wait(lambda msg: _progress(msg).failed, timeout=30.0)
+        later = progress.wait(after=len(progress), timeout=5.0)   # a heartbeat since
+    except TimeoutError:
+        raise TimeoutError(_explain([learner])) from None
+    assert _progress(failed).acknowledged_sequence == 1, _progress(failed)
+    assert _progress(later).failed, _progress(later)
+    assert learner.stop(signal.SIGINT) == 0
+    assert "learner failed, learning stops" in learner.output()
 
 
 def test_a_namespace_listed_twice_in_two_spellings_is_refused_at_start(launch, checkpoint, tmp_path) -> None:

@@ -225,3 +225,12 @@ def test_a_misspelled_parameter_set_at_run_time_is_refused_naming_the_closest(ro
         executor.shutdown()
         spinning.join(5.0)
         owner.destroy_node()
+
+
+def test_the_default_save_path_keeps_each_namespace_apart(monkeypatch, tmp_path) -> None:
+    monkeypatch.setenv("ROS_HOME", str(tmp_path))
+    assert node_support.default_save_path("hopper") == tmp_path / "sero" / "hopper_retrained.safetensors"
+    assert node_support.default_save_path("hopper", "learner", "/robot1") == \
+        tmp_path / "sero" / "robot1" / "hopper_learner.safetensors"
+    assert node_support.default_save_path("hopper", namespace="/fleet/robot2/") == \
+        tmp_path / "sero" / "fleet" / "robot2" / "hopper_retrained.safetensors"

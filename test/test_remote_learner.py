@@ -40,7 +40,8 @@ class Sent(list):
     """What ``send`` got: the encoded arrays, decoded on demand."""
 
     def transitions(self):
-        return [decode_transition(values, transition_label(TASK), TASK, OBS, ACT) for values in self]
+        return [decode_transition(values, transition_label(TASK), TASK, OBS, ACT, action_low=np.array([-1.0]),
+                                  action_high=np.array([1.0])) for values in self]
 
 
 def make_remote(silence_s: float = 5.0, **options) -> tuple[RemoteLearner, Sent]:
@@ -52,8 +53,9 @@ def add(remote: RemoteLearner, reward: float = 0.0, obs=(0.1, 0.2)) -> None:
     remote.add_transition(np.array(obs), np.array([0.5]), np.array([0.3, 0.4]), reward, False, True, 0.25, 0.5)
 
 
-def progress(acknowledged: int, buffer_size: int = 0, updates: int = 0, alpha: float = 1.0) -> LearnerProgress:
-    return LearnerProgress(acknowledged, buffer_size, updates, policy_version=0, alpha=alpha)
+def progress(acknowledged: int, buffer_size: int = 0, updates: int = 0, alpha: float = 1.0,
+             failed: bool = False) -> LearnerProgress:
+    return LearnerProgress(acknowledged, buffer_size, updates, policy_version=0, alpha=alpha, failed=failed)
 
 
 def new_policy() -> GaussianPolicy:
@@ -183,6 +185,34 @@ def test_good_weights_count_as_hearing_from_the_learner() -> None:
     assert not remote.silent()
 
 
+def test_an_acknowledgement_above_what_was_sent_is_not_taken_for_this_runs() -> None:
+    """A learner that served an earlier run of this policy node says 500 until it has taken
+    this run's first transition: the lock-step loop still waits for its own."""
+    remote, _ = make_remote()
+    remote.set_enabled(True)
+    add(remote)
+    add(remote)
+    remote.on_progress(progress(500, buffer_size=600))
+    assert remote.behind() and remote.wait_until_caught_up(timeout_s=0.0) is False
+    assert remote.buffer_size == 602   # the two are still on their way
+    remote.on_progress(progress(2, buffer_size=602))
+    assert not remote.behind() and remote.buffer_size == 602
+
+
+def test_an_acknowledgement_that_comes_before_send_returns_counts() -> None:
+    # The transport's thread may deliver it while the control thread is still in send.
+    sent = []
+
+    def send(values: np.ndarray) -> None:
+        sent.append(values)
+        remote.on_progress(progress(len(sent)))
+
+    remote = RemoteLearner(make_agent(), send, CONFIG)
+    remote.set_enabled(True)
+    add(remote)
+    assert not remote.behind() and remote.buffer_size == 0
+
+
 def test_progress_acknowledging_0_a_restarted_learner_counts_as_caught_up() -> None:
     remote, _ = make_remote()
     remote.set_enabled(True)
@@ -207,6 +237,45 @@ def test_buffer_size_is_the_reported_size_plus_the_unacknowledged_sends() -> Non
     assert remote.updates == 40                                    # the learner's count, mirrored
     remote.on_progress(progress(3, buffer_size=102))
     assert remote.buffer_size == 102
+
+
+# --- the learner's failure ---------------------------------------------------------------
+def test_a_failed_learner_sets_error_and_is_reported_once_as_a_local_learner_would() -> None:
+    failures: list[str] = []
+    remote, _ = make_remote(on_error=failures.append)
+    remote.set_enabled(True)
+    remote.on_progress(progress(0, alpha=1.0))
+    assert remote.error is None and failures == []
+    remote.on_progress(progress(0, alpha=float("nan"), failed=True))
+    remote.on_progress(progress(0, alpha=float("nan"), failed=True))   # the heartbeat says it again
+    assert len(failures) == 1 and "learner_node's learner failed" in failures[0]
+    assert "/diagnostics" in failures[0]
+    assert remote.error == failures[0] and remote.stats().error == failures[0]
+
+
+def test_retraining_again_on_a_learner_still_failed_is_reported_again() -> None:
+    """The loop forgets a failure when it switches to retraining (a local learner retries):
+    the next progress of a learner still failed ends that retraining too."""
+    failures: list[str] = []
+    remote, _ = make_remote(on_error=failures.append)
+    remote.set_enabled(True)
+    remote.on_progress(progress(0, failed=True))
+    remote.set_enabled(False)   # task mode
+    remote.on_progress(progress(0, failed=True))
+    assert len(failures) == 1
+    remote.set_enabled(True)    # retraining again
+    remote.on_progress(progress(0, failed=True))
+    assert len(failures) == 2
+
+
+def test_a_learner_that_reports_no_failure_again_clears_error_and_a_new_one_is_reported() -> None:
+    failures: list[str] = []
+    remote, _ = make_remote(on_error=failures.append)
+    remote.on_progress(progress(0, failed=True))
+    remote.on_progress(progress(0, failed=False))   # restarted (resume) and learning
+    assert remote.error is None and remote.stats().error is None
+    remote.on_progress(progress(0, failed=True))
+    assert len(failures) == 2 and remote.error is not None
 
 
 # --- weights in --------------------------------------------------------------------------
@@ -263,6 +332,60 @@ def test_weights_holding_nan_are_refused() -> None:
         remote.on_weights(weights_payload(policy))
     assert torch.isfinite(remote.acting_policy.encoder.fc1.weight).all()
     assert remote.counts["weights_refused"] == 1 and remote.policy_version == 0
+
+
+def _scaled(policy: GaussianPolicy, scale: float, *names: str) -> GaussianPolicy:
+    with torch.no_grad():
+        for name in names:
+            policy.get_parameter(name).mul_(scale)
+    return policy
+
+
+def _acts_finite(policy: GaussianPolicy, obs) -> bool:
+    obs = torch.as_tensor(obs, dtype=torch.float32)
+    return all(bool(torch.isfinite(policy.act(obs, deterministic)).all()) for deterministic in (True, False))
+
+
+def test_finite_weights_that_act_nan_are_refused() -> None:
+    """1e30 weights are finite, but their float32 products overflow: every command NaN."""
+    remote, _ = make_remote()
+    remote.on_weights(weights_payload(new_policy(), policy_version=4))
+    acting, action = remote.acting_policy, remote.act(OBSERVATION, deterministic=True)
+    huge = _scaled(new_policy(), 1e30, *(name for name, _ in new_policy().named_parameters()))
+    assert not _acts_finite(huge, np.zeros(OBS))   # what taking them would do
+    with pytest.raises(WireError, match=r"weights of version 5 give the mean action \[nan\] on the zero "
+                                        r"observation: not finite"):
+        remote.on_weights(weights_payload(huge, policy_version=5))
+    assert remote.acting_policy is acting and np.array_equal(remote.act(OBSERVATION, deterministic=True), action)
+    assert remote.policy_version == 4 and remote.counts["weights_refused"] == 1
+    assert "zero observation" in remote.last_refusal
+
+
+def test_weights_that_act_nan_only_where_the_robot_is_are_refused() -> None:
+    remote, _ = make_remote()
+    remote.act(OBSERVATION, deterministic=False)
+    policy = _scaled(new_policy(), 1e30, "encoder.fc1.weight", "encoder.fc2.weight")
+    with torch.no_grad():
+        policy.encoder.fc1.bias.zero_()   # the zero observation then never meets the huge weights
+    assert _acts_finite(policy, np.zeros(OBS)) and not _acts_finite(policy, OBSERVATION)
+    with pytest.raises(WireError, match="on the last observation acted on: not finite"):
+        remote.on_weights(weights_payload(policy))
+    assert remote.counts["weights_refused"] == 1 and remote.policy_version == 0
+    assert _acts_finite(remote.acting_policy, OBSERVATION)
+
+
+def test_older_weights_of_a_restarted_learner_are_taken_with_one_warning() -> None:
+    warnings: list[str] = []
+    remote, _ = make_remote(warn=warnings.append)
+    remote.on_weights(weights_payload(new_policy(), policy_version=7))
+    restarted = make_agent(seed=2).policy
+    remote.on_weights(weights_payload(restarted, policy_version=0))   # its first publication
+    assert warnings == ["learner_node restarted: acting on its weights of version 0 (was 7)"]
+    assert remote.policy_version == 0
+    assert_same_tensors(remote.acting_policy.state_dict(), restarted.state_dict())
+    remote.on_weights(weights_payload(restarted, policy_version=0))   # the latched copy again
+    remote.on_weights(weights_payload(new_policy(), policy_version=1))
+    assert len(warnings) == 1 and remote.policy_version == 1 and remote.counts["weights_taken"] == 4
 
 
 # --- saves and settings ------------------------------------------------------------------

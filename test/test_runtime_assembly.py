@@ -3,6 +3,7 @@ values (runtime.assembly), the loop's run-time changes and status, and the learn
 (runtime.saves): ROS-free, on a real tiny checkpoint."""
 from __future__ import annotations
 
+import math
 import threading
 from pathlib import Path
 from types import SimpleNamespace
@@ -11,6 +12,7 @@ import pytest
 
 from sero_helpers import tiny_checkpoint
 from sero_ros.core.agent import Agent
+from sero_ros.core.wire import LearnerProgress
 from sero_ros.nodes.parameters import POLICY_NODE, defaults, detection_settings
 from sero_ros.runtime.assembly import build_recovery
 from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE
@@ -127,6 +129,20 @@ def test_a_remote_learner_loop_acts_without_learning_state_and_saves_the_acting_
     assert "resumed" in resumed.source
     local = _build(_values(checkpoint, resume=True), save_path=saves.path)   # the same save, learned here
     assert "the learner starts fresh" in local.source and local.online.updates == 0
+
+
+def test_a_remote_learners_failure_ends_retraining_as_a_local_ones_does(checkpoint: Path) -> None:
+    """learner_node's progress says its learner failed: the loop gets it through the same
+    callback as a failure of its own learner thread (policy_node sets ``learner_failure``)."""
+    failures: list[str] = []
+    recovery = _build(_values(checkpoint, learner="remote", initial_mode="retraining"), send_transition=[].append,
+                      on_learner_error=failures.append)
+    recovery.online.on_progress(LearnerProgress(0, 0, 5, 0, math.nan, failed=True))
+    recovery.online.on_progress(LearnerProgress(0, 0, 5, 0, math.nan, failed=True))   # said once
+    assert failures == [recovery.online.error] and "learner_node's learner failed" in failures[0]
+    recovery.loop.learner_failure = failures[0]
+    recovery.loop.check_learner()
+    assert recovery.loop.mode == TASK_MODE and not recovery.loop.auto_armed
 
 
 def test_a_background_save_refuses_a_second_one_meanwhile(checkpoint: Path, tmp_path: Path) -> None:

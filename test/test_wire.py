@@ -30,6 +30,7 @@ EXPECTED = [1.0, 2.0, 1.0, 7.0,      # version, obs_size, action_size, sequence
             -0.75, 1.0, 0.0,         # task_reward, terminated, in_distribution
             0.125, 0.375]            # uncertainty, next_uncertainty
 REWARD, TERMINATED, IN_DISTRIBUTION = 9, 10, 11   # indices in EXPECTED
+ACTION_RANGE = dict(action_low=np.array([-1.0]), action_high=np.array([1.0]))
 
 
 def _encoded(**changes) -> np.ndarray:
@@ -37,7 +38,7 @@ def _encoded(**changes) -> np.ndarray:
 
 
 def _decode(data, label: str = transition_label(TASK), obs_size: int = OBS, action_size: int = ACT):
-    return decode_transition(data, label, TASK, obs_size, action_size)
+    return decode_transition(data, label, TASK, obs_size, action_size, **ACTION_RANGE)
 
 
 def _with(index: int, value: float) -> np.ndarray:
@@ -137,11 +138,57 @@ def test_a_transition_beyond_the_value_bound_is_refused_naming_where(index: int)
     """Finite in float32 but no physical step: stored, it made every update that sampled it
     overflow, and learning stopped for good."""
     with pytest.raises(WireError, match=f"transition 7 holds 1e\\+30 at index {index}, beyond the bound 1e\\+06"):
-        decode_transition(_with(index, 1e30), transition_label(TASK), TASK, OBS, ACT, value_bound=1e6)
-    assert decode_transition(_with(index, -1e6), transition_label(TASK), TASK, OBS, ACT, value_bound=1e6)
+        decode_transition(_with(index, 1e30), transition_label(TASK), TASK, OBS, ACT, value_bound=1e6,
+                          **ACTION_RANGE)
+    within = -1.0 if index == 6 else -1e6   # the action's own range is narrower
+    assert decode_transition(_with(index, within), transition_label(TASK), TASK, OBS, ACT, value_bound=1e6,
+                             **ACTION_RANGE)
 
 
-@pytest.mark.parametrize("sequence", [0.0, -3.0, 2.5])
+@pytest.mark.parametrize("value", [1.5, -1.01, 1.0 + 1e-5])
+def test_an_action_outside_the_action_range_is_refused_naming_it(value: float) -> None:
+    """No policy node sends one (it clips to the range): stored, it would teach the critic a
+    step that never happened."""
+    with pytest.raises(WireError, match=rf"transition 7 holds action {value:g} at index 6 \(action 0\), "
+                                        r"outside the action range \[-1, 1\]"):
+        _decode(_with(6, value))
+
+
+def test_an_action_at_the_range_or_a_rounding_beyond_it_is_taken() -> None:
+    for value in (-1.0, 1.0, 1.0 + 1e-9, -1.0 - 1e-9):
+        assert _decode(_with(6, value)).action.tolist() == [value]
+
+
+def test_the_action_range_is_checked_per_action() -> None:
+    low, high = np.array([-1.0, 0.0]), np.array([1.0, 0.5])
+    data = encode_transition(**{**FIELDS, "action": np.array([0.75, 0.75])})
+    with pytest.raises(WireError, match=r"action 0.75 at index 7 \(action 1\), outside the action range \[0, 0.5\]"):
+        decode_transition(data, transition_label(TASK), TASK, OBS, 2, action_low=low, action_high=high)
+
+
+@pytest.mark.parametrize("index, value", [(4, math.nan), (6, 2.0), (REWARD, 1e30), (TERMINATED, 0.5)],
+                         ids=["nan obs", "action out of range", "beyond the bound", "flag"])
+def test_a_refused_transition_of_this_stream_carries_its_sequence_number(index: int, value: float) -> None:
+    """The learner acknowledges it, so that a lock-step sender does not wait for it."""
+    with pytest.raises(WireError) as refused:
+        decode_transition(_with(index, value), transition_label(TASK), TASK, OBS, ACT, value_bound=1e6,
+                          **ACTION_RANGE)
+    assert refused.value.sequence == 7
+
+
+@pytest.mark.parametrize("data, label", [
+    (_with(0, 2.0), transition_label(TASK)),   # another format version
+    (_encoded(), transition_label("ant")),     # another robot's stream
+    (np.array(EXPECTED[:-1]), transition_label(TASK)),
+    (_with(3, 2.5), transition_label(TASK)),
+], ids=["version", "label", "length", "sequence"])
+def test_a_transition_not_readable_as_this_streams_carries_no_sequence_number(data, label: str) -> None:
+    with pytest.raises(WireError) as refused:
+        _decode(data, label=label)
+    assert refused.value.sequence is None
+
+
+@pytest.mark.parametrize("sequence", [0.0, -3.0, 2.5, math.nan, math.inf])
 def test_a_transition_whose_sequence_is_not_a_positive_integer_is_refused(sequence: float) -> None:
     with pytest.raises(WireError, match=f"sequence number {sequence:g} is not a positive integer"):
         _decode(_with(3, sequence))
@@ -254,6 +301,14 @@ def test_a_header_field_of_the_wrong_type_is_refused(field: str, value) -> None:
         decode_weights(_payload(_policy().state_dict(), _fields(**{field: value})), _policy(), TASK)
 
 
+@pytest.mark.parametrize("field", ["policy_version", "updates"])
+def test_a_negative_count_in_the_header_is_refused(field: str) -> None:
+    with pytest.raises(WireError, match=f"weights header's {field} is -1, negative"):
+        decode_weights(_payload(_policy().state_dict(), _fields(**{field: -1})), _policy(), TASK)
+    _, header = decode_weights(_payload(_policy().state_dict(), _fields(**{field: 0})), _policy(), TASK)
+    assert getattr(header, field) == 0
+
+
 def test_the_hand_made_payload_is_a_valid_one() -> None:
     # The control of the refusals below: built by hand, with everything in place, it decodes.
     tensors, header = decode_weights(_payload(_policy().state_dict(), _fields()), _policy(), TASK)
@@ -303,13 +358,14 @@ def test_weights_with_a_tensor_missing_or_one_too_many_are_refused() -> None:
 
 
 # --- progress ----------------------------------------------------------------------------
-PROGRESS = LearnerProgress(acknowledged_sequence=12, buffer_size=340, updates=56, policy_version=3, alpha=0.5)
+PROGRESS = LearnerProgress(acknowledged_sequence=12, buffer_size=340, updates=56, policy_version=3, alpha=0.5,
+                           failed=False)
 
 
-def test_progress_is_five_values_in_the_documented_order_and_round_trips() -> None:
-    assert PROGRESS_LABEL == "sero_learner_progress/1"
+def test_progress_is_six_values_in_the_documented_order_and_round_trips() -> None:
+    assert PROGRESS_LABEL == "sero_learner_progress/2"
     data = encode_progress(PROGRESS)
-    assert data == [12.0, 340.0, 56.0, 3.0, 0.5]
+    assert data == [12.0, 340.0, 56.0, 3.0, 0.5, 0.0]
     decoded = decode_progress(data, PROGRESS_LABEL)
     assert decoded == PROGRESS
     assert all(isinstance(value, int) for value in (decoded.acknowledged_sequence, decoded.buffer_size,
@@ -317,29 +373,40 @@ def test_progress_is_five_values_in_the_documented_order_and_round_trips() -> No
 
 
 def test_progress_of_a_learner_that_took_nothing_yet_decodes() -> None:
-    assert decode_progress([0.0, 0.0, 0.0, 0.0, 1.0], PROGRESS_LABEL) == LearnerProgress(0, 0, 0, 0, 1.0)
+    assert decode_progress([0.0, 0.0, 0.0, 0.0, 1.0, 0.0], PROGRESS_LABEL) == LearnerProgress(0, 0, 0, 0, 1.0, False)
 
 
-@pytest.mark.parametrize("label", ["sero_learner_progress/2", transition_label(TASK), ""])
+@pytest.mark.parametrize("alpha", [0.5, math.nan, math.inf])
+def test_progress_of_a_failed_learner_decodes_with_whatever_alpha_it_was_left_with(alpha: float) -> None:
+    failed = LearnerProgress(12, 340, 56, 3, alpha, failed=True)
+    data = encode_progress(failed)
+    assert data[5] == 1.0
+    decoded = decode_progress(data, PROGRESS_LABEL)
+    assert decoded.failed is True and decoded.updates == 56
+    assert decoded.alpha == alpha or (math.isnan(alpha) and math.isnan(decoded.alpha))
+
+
+@pytest.mark.parametrize("label", ["sero_learner_progress/1", transition_label(TASK), ""])
 def test_progress_with_another_label_is_refused(label: str) -> None:
-    with pytest.raises(WireError, match=f"progress labelled {label!r}, expected 'sero_learner_progress/1'"):
+    with pytest.raises(WireError, match=f"progress labelled {label!r}, expected 'sero_learner_progress/2'"):
         decode_progress(encode_progress(PROGRESS), label)
 
 
 @pytest.mark.parametrize("data", [
-    [12.0, 340.0, 56.0, 3.0],             # one short
-    [12.0, 340.0, 56.0, 3.0, 0.5, 1.0],   # one too many
+    [12.0, 340.0, 56.0, 3.0, 0.5],             # one short (the format before the failure flag)
+    [12.0, 340.0, 56.0, 3.0, 0.5, 0.0, 1.0],   # one too many
     [],
-    [-1.0, 340.0, 56.0, 3.0, 0.5],        # negative sequence
-    [12.0, -1.0, 56.0, 3.0, 0.5],         # negative buffer size
-    [12.0, 340.0, -1.0, 3.0, 0.5],        # negative updates
-    [12.0, 340.0, 56.0, -1.0, 0.5],       # negative policy version
-    [math.nan, 340.0, 56.0, 3.0, 0.5],
-    [12.0, 340.0, 56.0, 3.0, math.nan],   # alpha
-    [12.0, math.inf, 56.0, 3.0, 0.5],
-    [2.5, 340.0, 56.0, 3.0, 0.5],         # a count that is no integer
-], ids=["4 values", "6 values", "empty", "sequence -1", "buffer -1", "updates -1", "version -1",
-        "sequence nan", "alpha nan", "buffer inf", "sequence 2.5"])
+    [-1.0, 340.0, 56.0, 3.0, 0.5, 0.0],        # negative sequence
+    [12.0, -1.0, 56.0, 3.0, 0.5, 0.0],         # negative buffer size
+    [12.0, 340.0, -1.0, 3.0, 0.5, 0.0],        # negative updates
+    [12.0, 340.0, 56.0, -1.0, 0.5, 0.0],       # negative policy version
+    [math.nan, 340.0, 56.0, 3.0, 0.5, 0.0],
+    [12.0, math.inf, 56.0, 3.0, 0.5, 0.0],
+    [2.5, 340.0, 56.0, 3.0, 0.5, 0.0],         # a count that is no integer
+    [12.0, 340.0, 56.0, 3.0, 0.5, 0.5],        # failed neither 0 nor 1
+    [12.0, 340.0, 56.0, 3.0, 0.5, math.nan],
+], ids=["5 values", "7 values", "empty", "sequence -1", "buffer -1", "updates -1", "version -1",
+        "sequence nan", "buffer inf", "sequence 2.5", "failed 0.5", "failed nan"])
 def test_malformed_progress_is_refused(data: list[float]) -> None:
-    with pytest.raises(WireError, match=r"is not \[sequence, buffer_size, updates, policy_version, alpha\]"):
+    with pytest.raises(WireError, match=r"is not \[sequence, buffer_size, updates, policy_version, alpha, failed\]"):
         decode_progress(data, PROGRESS_LABEL)

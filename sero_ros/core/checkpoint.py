@@ -145,8 +145,11 @@ def unwritable(path: Path) -> str | None:
     existing = next(parent for parent in path.absolute().parents if parent.exists())
     if not existing.is_dir():
         return f"{existing} is not a directory"
-    if not os.access(path if path.exists() else existing, os.W_OK):
-        return f"{path if path.exists() else existing} is not writable"
+    if path.exists() and not os.access(path, os.W_OK):   # written over in place (render)
+        return f"{path} is not writable"
+    # A save is a temporary file in the folder, renamed over the file (write_atomically).
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
     return None
 
 

@@ -38,10 +38,18 @@ WEIGHTS_FORMAT = "sero_policy_weights/1"
 _TRANSITION_HEADER = 4   # version, obs_size, action_size, sequence
 _TRANSITION_TAIL = 5     # task_reward, terminated, in_distribution, uncertainty, next_uncertainty
 _METADATA_KEY = "sero_weights"
+_ACTION_TOLERANCE = 1e-6
+"""Of the action range: how far outside it an action may be and still count as in it."""
 
 
 class WireError(ValueError):
     """A transition or a weights payload that is malformed or meant for something else."""
+
+    def __init__(self, message: str, sequence: int | None = None):
+        super().__init__(message)
+        self.sequence = sequence
+        """A refused transition's sequence number where it was readable (the task's layout, a
+        positive integer): the learner acknowledges it, so that its sender waits for nothing."""
 
 
 def transition_label(task: str) -> str:
@@ -78,12 +86,13 @@ def encode_transition(sequence: int, obs: np.ndarray, action: np.ndarray, next_o
     )).astype(np.float64)
 
 
-def decode_transition(data: np.ndarray, label: str, task: str, obs_size: int, action_size: int,
-                      value_bound: float = math.inf) -> Transition:
+def decode_transition(data: np.ndarray, label: str, task: str, obs_size: int, action_size: int, *,
+                      action_low: np.ndarray, action_high: np.ndarray, value_bound: float = math.inf) -> Transition:
     """The transition in ``data`` (with its layout ``label``) for ``task``; WireError otherwise,
     also for a state, action or reward beyond ``value_bound`` (the task's state bound: finite
     in float32 but no physical step, and one such row makes every update that samples it
-    overflow)."""
+    overflow) and for an action outside [``action_low``, ``action_high``] (the policy's range,
+    which its sender clips to: no such step happened)."""
     expected_label = transition_label(task)
     if label != expected_label:
         raise WireError(f"transition labelled {label!r}, expected {expected_label!r}")
@@ -99,25 +108,33 @@ def decode_transition(data: np.ndarray, label: str, task: str, obs_size: int, ac
     expected = transition_length(obs_size, action_size)
     if len(data) != expected:
         raise WireError(f"transition of {len(data)} values, {task} needs {expected}")
+    if not math.isfinite(sequence) or sequence < 1 or sequence != math.floor(sequence):
+        raise WireError(f"transition sequence number {sequence:g} is not a positive integer")
+    number = int(sequence)   # readable from here on: a refusal carries it, to be acknowledged
     if not np.isfinite(data).all():
         bad = int(np.flatnonzero(~np.isfinite(data))[0])
-        raise WireError(f"transition {sequence:g} holds {data[bad]} at index {bad}")
-    if sequence < 1 or sequence != math.floor(sequence):
-        raise WireError(f"transition sequence number {sequence:g} is not a positive integer")
+        raise WireError(f"transition {number} holds {data[bad]} at index {bad}", number)
     obs_end, action_end = _TRANSITION_HEADER + obs_size, _TRANSITION_HEADER + obs_size + action_size
     next_end = action_end + obs_size
     reward, terminated, in_distribution, uncertainty, next_uncertainty = data[next_end:]
     beyond = np.flatnonzero(np.abs(data[_TRANSITION_HEADER:next_end + 1]) > value_bound)
     if beyond.size:
         index = int(beyond[0]) + _TRANSITION_HEADER
-        raise WireError(f"transition {sequence:g} holds {data[index]:g} at index {index}, beyond the bound "
-                        f"{value_bound:g}")
+        raise WireError(f"transition {number} holds {data[index]:g} at index {index}, beyond the bound "
+                        f"{value_bound:g}", number)
+    action = data[obs_end:action_end]
+    low, high = np.asarray(action_low, dtype=np.float64), np.asarray(action_high, dtype=np.float64)
+    slack = _ACTION_TOLERANCE * (high - low)   # rounding: the policy's bounds are float32
+    outside = np.flatnonzero((action < low - slack) | (action > high + slack))
+    if outside.size:
+        i = int(outside[0])
+        raise WireError(f"transition {number} holds action {action[i]:g} at index {obs_end + i} (action {i}), "
+                        f"outside the action range [{low[i]:g}, {high[i]:g}]", number)
     for name, flag in (("terminated", terminated), ("in_distribution", in_distribution)):
         if flag not in (0.0, 1.0):
-            raise WireError(f"transition {sequence:g}: {name} is {flag:g}, not 0 or 1")
-    return Transition(int(sequence), data[_TRANSITION_HEADER:obs_end], data[obs_end:action_end],
-                      data[action_end:next_end], float(reward), bool(terminated), bool(in_distribution),
-                      float(uncertainty), float(next_uncertainty))
+            raise WireError(f"transition {number}: {name} is {flag:g}, not 0 or 1", number)
+    return Transition(number, data[_TRANSITION_HEADER:obs_end], action, data[action_end:next_end], float(reward),
+                      bool(terminated), bool(in_distribution), float(uncertainty), float(next_uncertainty))
 
 
 @dataclass(frozen=True)
@@ -189,17 +206,22 @@ def _weights_header(payload: bytes) -> WeightsHeader:
         value = getattr(header, name)
         if not isinstance(value, kind) or isinstance(value, bool):
             raise WireError(f"weights header's {name} is {value!r}, not {kind.__name__}")
+    for name in ("policy_version", "updates"):   # the learner's counts
+        if getattr(header, name) < 0:
+            raise WireError(f"weights header's {name} is {getattr(header, name)}, negative")
     return header
 
 
-PROGRESS_LABEL = "sero_learner_progress/1"
+PROGRESS_LABEL = "sero_learner_progress/2"
 """Label of a progress array (std_msgs/Float64MultiArray): what the learner took from one robot,
 every ``progress_period_s`` and, with ``sync_updates``, after each transition::
 
-    [acknowledged_sequence, buffer_size, updates, policy_version, alpha]
+    [acknowledged_sequence, buffer_size, updates, policy_version, alpha, failed]
 
-``acknowledged_sequence``: the last of that robot's transitions the learner stored (0: none
-since it started); with ``sync_updates`` sent once the updates owed for it have begun."""
+``acknowledged_sequence``: the last of that robot's transitions the learner took, stored or
+refused (0: none since it started); with ``sync_updates`` sent once the updates owed for it
+have begun. ``failed``: 1 once the learner failed (it learns no more; its alpha may then be
+NaN), else 0."""
 
 
 @dataclass(frozen=True)
@@ -209,19 +231,22 @@ class LearnerProgress:
     updates: int
     policy_version: int
     alpha: float
+    failed: bool
 
 
 def encode_progress(progress: LearnerProgress) -> list[float]:
     return [float(progress.acknowledged_sequence), float(progress.buffer_size), float(progress.updates),
-            float(progress.policy_version), float(progress.alpha)]
+            float(progress.policy_version), float(progress.alpha), float(progress.failed)]
 
 
 def decode_progress(data, label: str) -> LearnerProgress:
     if label != PROGRESS_LABEL:
         raise WireError(f"progress labelled {label!r}, expected {PROGRESS_LABEL!r}")
     values = np.asarray(data, dtype=np.float64)
-    if (len(values) != 5 or not np.isfinite(values).all() or (values[:4] < 0).any()
-            or (values[:4] != np.floor(values[:4])).any()):
-        raise WireError(f"progress {list(values)} is not [sequence, buffer_size, updates, policy_version, alpha]")
-    sequence, buffer_size, updates, version, alpha = values
-    return LearnerProgress(int(sequence), int(buffer_size), int(updates), int(version), float(alpha))
+    counts = values[:4]
+    if (len(values) != 6 or not np.isfinite(counts).all() or (counts < 0).any()
+            or (counts != np.floor(counts)).any() or values[5] not in (0.0, 1.0)):
+        raise WireError(f"progress {list(values)} is not "
+                        "[sequence, buffer_size, updates, policy_version, alpha, failed]")
+    sequence, buffer_size, updates, version, alpha, failed = values
+    return LearnerProgress(int(sequence), int(buffer_size), int(updates), int(version), float(alpha), bool(failed))

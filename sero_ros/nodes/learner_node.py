@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -27,7 +28,7 @@ from sero_ros.nodes.node_support import LatencyStats, declare_parameters, defaul
 from sero_ros.nodes.parameters import LEARNER_NODE, by_name, refused_choice
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, LATCHED_QOS, PROGRESS_TOPIC, TRANSITIONS_QOS,
                                             TRANSITIONS_TOPIC, WEIGHTS_TOPIC, array_label, array_msg,
-                                            diagnostic_array, diagnostic_status)
+                                            diagnostic_array, diagnostic_status, status_name)
 from sero_ros.runtime.assembly import build_learner
 from sero_ros.runtime.recovery import learner_changes, method_name
 from sero_ros.runtime.saves import CheckpointSaves
@@ -60,7 +61,8 @@ class LearnerNode(Node):
         spec = get_task(values["task"]).spec
         self._spec = spec
         self._sync: bool = values["sync_updates"]
-        self._save_path = Path(values["save_path"]) if values["save_path"] else default_save_path(spec.name, "learner")
+        self._save_path = (Path(values["save_path"]) if values["save_path"]
+                           else default_save_path(spec.name, "learner", self.get_namespace()))
         for stale in remove_stale_temporaries(self._save_path):
             self.get_logger().warning(f"removed {stale}: a save that did not finish (the process died)")
         self._counts = dict(refused=0, save_failures=0, weights_published=0)
@@ -84,6 +86,10 @@ class LearnerNode(Node):
             values, self._save_path, on_learner_error=self._on_learner_error,
             periodic_save=lambda: self._saves.save("periodic"), on_save_error=self._on_periodic_save_error,
             on_publish=self._publish_weights)
+        # The policy nodes clip their actions to the checkpoint's range (runtime.assembly.build_recovery).
+        agent_spec = self._online.agent.spec
+        self._action_low = np.asarray(agent_spec.action_low or [-1.0] * spec.action_size)
+        self._action_high = np.asarray(agent_spec.action_high or [1.0] * spec.action_size)
         self._saves = CheckpointSaves(self._online, self._save_path, values["save_replay"], lambda: (
             method_name(self._values["criterion"]), {"online": True, "learner_node": True,
                                                      "robots": [robot.name for robot in self._robots]}))
@@ -106,35 +112,51 @@ class LearnerNode(Node):
     def _on_transition(self, robot: _Robot, msg: Float64MultiArray) -> None:
         try:
             transition = decode_transition(msg.data, array_label(msg), self._spec.name, self._spec.obs_size,
-                                           self._spec.action_size, value_bound=self._spec.state_bound)
-            if transition.sequence <= robot.last_sequence:
-                # Numbering from the start again: the policy node restarted.
-                robot.counts["restarts"] += 1
-            elif robot.last_sequence:
-                robot.counts["lost"] += transition.sequence - robot.last_sequence - 1
-            self._online.add_transition(transition.obs, transition.action, transition.next_obs,
-                                        transition.task_reward, transition.terminated, transition.in_distribution,
-                                        transition.uncertainty, transition.next_uncertainty)
-        except (WireError, ValueError) as error:   # ValueError: the replay buffer refused it
-            robot.counts["refused"] += 1
-            self._counts["refused"] += 1
-            self._last_refusal = f"{robot.name}: {error}"
-            self.get_logger().warning(f"transition refused, not stored: {self._last_refusal}",
-                                      throttle_duration_sec=_WARN_THROTTLE_S)
-            return
-        robot.last_sequence = transition.sequence
-        robot.counts["transitions"] += 1
+                                           self._spec.action_size, action_low=self._action_low,
+                                           action_high=self._action_high, value_bound=self._spec.state_bound)
+        except WireError as error:
+            self._refuse(robot, error)
+            if error.sequence is None:   # not readable as this robot's transition: nothing to acknowledge
+                return
+            self._follow(robot, error.sequence)
+        else:
+            self._follow(robot, transition.sequence)
+            try:
+                self._online.add_transition(transition.obs, transition.action, transition.next_obs,
+                                            transition.task_reward, transition.terminated,
+                                            transition.in_distribution, transition.uncertainty,
+                                            transition.next_uncertainty)
+                robot.counts["transitions"] += 1
+            except ValueError as error:   # the replay buffer refused it
+                self._refuse(robot, error)
         if self._sync:
-            # Acknowledged once the update owed for it has begun (or the wait timed out): the
-            # lock-step policy waits for that. Otherwise progress goes out with the heartbeat only.
+            # Acknowledged (stored or refused) once the update owed for it has begun (or the wait
+            # timed out): the lock-step policy waits for that. Otherwise progress goes out with
+            # the heartbeat only.
             self._online.wait_until_caught_up()
             self._send_progress(robot)
+
+    def _follow(self, robot: _Robot, sequence: int) -> None:
+        """Take ``sequence`` as the robot's last, a refused one's too (the next is then no loss)."""
+        if sequence <= robot.last_sequence:
+            # Numbering from the start again: the policy node restarted.
+            robot.counts["restarts"] += 1
+        elif robot.last_sequence:
+            robot.counts["lost"] += sequence - robot.last_sequence - 1
+        robot.last_sequence = sequence
+
+    def _refuse(self, robot: _Robot, error: ValueError) -> None:
+        robot.counts["refused"] += 1
+        self._counts["refused"] += 1
+        self._last_refusal = f"{robot.name}: {error}"
+        self.get_logger().warning(f"transition refused, not stored: {self._last_refusal}",
+                                  throttle_duration_sec=_WARN_THROTTLE_S)
 
     def _send_progress(self, robot: _Robot) -> None:
         online = self._online
         robot.progress_pub.publish(array_msg(encode_progress(LearnerProgress(
             robot.last_sequence, online.buffer_size, online.updates, online.policy_version,
-            online.agent.learner.alpha)), PROGRESS_LABEL))
+            online.agent.learner.alpha, online.error is not None)), PROGRESS_LABEL))
 
     def _heartbeat(self) -> None:
         for robot in self._robots:
@@ -189,6 +211,7 @@ class LearnerNode(Node):
     def _on_learner_error(self, detail: str) -> None:
         # The learner thread: learning stops, the last good weights stay published (and saved:
         # a failed learner's state is never written); a restart with resume goes on from there.
+        # The progress messages say so from now on (the policy nodes end retraining).
         self.get_logger().error(f"learner failed, learning stops, last good weights kept: {detail}")
 
     def _on_periodic_save_error(self, detail: str) -> None:
@@ -215,8 +238,8 @@ class LearnerNode(Node):
             level, message = DiagnosticStatus.WARN, self._saves.failure
         else:
             level, message = DiagnosticStatus.OK, f"{stats.buffer_size} transitions, {stats.updates} updates"
-        status = diagnostic_status(f"{self.get_name()}: learner", values, level=level, message=message,
-                                   hardware_id=self._spec.name)
+        status = diagnostic_status(status_name(self.get_fully_qualified_name(), "learner"), values, level=level,
+                                   message=message, hardware_id=self._spec.name)
         self._diagnostics_pub.publish(diagnostic_array([status], self.get_clock().now().to_msg()))
 
     def close(self) -> None:

@@ -112,11 +112,12 @@ def parameter_values(node: Node, parameters: tuple[ParameterSpec, ...]) -> dict[
     return values
 
 
-def default_save_path(task: str, kind: str = "retrained") -> Path:
-    """$ROS_HOME/sero/<task>_<kind>.safetensors (ROS_HOME defaults to ~/.ros): policy_node's
-    saves are ``retrained``, learner_node's ``learner``."""
+def default_save_path(task: str, kind: str = "retrained", namespace: str = "/") -> Path:
+    """$ROS_HOME/sero/[<namespace>/]<task>_<kind>.safetensors (ROS_HOME defaults to ~/.ros):
+    policy_node's saves are ``retrained``, learner_node's ``learner``. A namespaced node's go
+    under its namespace: two robots of one task on one machine never share a file."""
     ros_home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
-    return Path(ros_home) / "sero" / f"{task}_{kind}.safetensors"
+    return Path(ros_home, "sero", *namespace.strip("/").split("/")) / f"{task}_{kind}.safetensors"
 
 
 class StartupError(Exception):

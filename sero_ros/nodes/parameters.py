@@ -162,12 +162,14 @@ POLICY_NODE = (
                   "No valid state for this long: zero command, transition dropped, learning pauses",
                   value_range=(0.05, 600.0)),
     ParameterSpec("save_path", "",
-                  "Where /sero/save_checkpoint writes ('': $ROS_HOME/sero/<task>_retrained.safetensors)"),
+                  "Where saves go: /sero/save_checkpoint's, the periodic ones and the one at shutdown ('': "
+                  "$ROS_HOME/sero/[<namespace>/]<task>_retrained.safetensors)"),
     ParameterSpec("episode_log", "",
                   "CSV file that gets one row per episode (mode, steps, return, first in-distribution state, "
                   "switch to task, left distribution again; runtime.episode_log), appended to; '': none"),
     ParameterSpec("save_replay", True, "Include the replay buffer in saved checkpoints"),
-    ParameterSpec("save_on_shutdown", True, "Save on shutdown when learning happened since the last save"),
+    ParameterSpec("save_on_shutdown", True, "Save on shutdown when learning happened (updates, or transitions "
+                                             "stored) since the last save"),
     ParameterSpec("save_every_updates", SAVE_EVERY_UPDATES,
                   "Also save every this many updates (0: only on request and shutdown); a save of a full "
                   "1e6-transition buffer takes 0.5-2 s, about 1 % of the learner's time at the default",
@@ -213,7 +215,7 @@ LEARNER_NODE = (
                   "Lock-step simulation only: acknowledge a transition once the updates owed for it have begun, "
                   "so a policy node with sync_updates keeps the study's one update per step"),
     ParameterSpec("save_path", "",
-                  "Where the learner's full state goes ('': $ROS_HOME/sero/<task>_learner.safetensors)"),
+                  "Where the learner's full state goes ('': $ROS_HOME/sero/[<namespace>/]<task>_learner.safetensors)"),
     *(_POLICY[name] for name in ("save_replay", "save_on_shutdown")),
     replace(_POLICY["save_every_updates"], description="Also save every this many updates (0: only on shutdown)"),
     ParameterSpec("resume", False, "Start from save_path (learner state and replay buffer) when it exists"),

@@ -111,7 +111,7 @@ class PolicyNode(LifecycleNode):
         detection = detection_settings(values)
         self._task = get_task(p("task"))
         spec = self._task.spec
-        self._save_path = Path(p("save_path")) if p("save_path") else default_save_path(spec.name)
+        self._save_path = Path(p("save_path")) if p("save_path") else default_save_path(spec.name, namespace=self.get_namespace())
         for stale in remove_stale_temporaries(self._save_path):   # a save cut off by a crash
             self.get_logger().warning(f"removed {stale}: a save that did not finish (the process died)")
         self._episodic = bool(p("reset_service"))
@@ -423,7 +423,9 @@ class PolicyNode(LifecycleNode):
             self._episode_log.close()
         self._saves.join(10.0)
         if self._save_on_shutdown and self._saves.unsaved():
-            if self._online.error is not None:
+            # A failed local learner's state is never written; beside a remote one the save is
+            # the acting policy, last good weights that acted finite.
+            if self._online.error is not None and self._link is None:
                 print(f"{NODE_NAME}: not saved on shutdown: the learner failed ({self._online.error}); "
                       f"{self._save_path} keeps the last good state", flush=True)
                 return

@@ -135,7 +135,7 @@ def build_recovery(values: Mapping[str, object], detection: DetectionSettings, *
             agent.freeze_policy_org()
         online = RemoteLearner(agent, send_transition, learner_config(values), updates=header.updates,
                                silence_s=values["learner_timeout_s"], updates_per_step=values["updates_per_step"],
-                               warn=warn)
+                               warn=warn, on_error=on_learner_error)
     else:
         online, source = build_learner(values, save_path, on_learner_error=on_learner_error,
                                        periodic_save=periodic_save, on_save_error=on_save_error)

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from sero_ros.runtime.recovery import RecoveryLoop, method_name
+from sero_ros.runtime.remote import RemoteLearner
 
 
 class CheckpointSaves:
@@ -17,21 +18,31 @@ class CheckpointSaves:
 
     def __init__(self, online, path: Path, save_replay: bool, describe: Callable[[], tuple[str, dict]]):
         self._online, self.path, self._save_replay, self._describe = online, path, save_replay, describe
-        self._saved_updates = online.updates
+        # A RemoteLearner's saves hold its acting policy only: the transitions are learner_node's.
+        self._holds_replay = save_replay and not isinstance(online, RemoteLearner)
+        self._saved = self._progress()
         self._thread: threading.Thread | None = None
         self.last = ""
         """Where and at how many updates the last good save went, and why."""
         self.failure: str | None = None
         """Why the last save failed; None after a good one."""
 
+    def _progress(self) -> tuple[int, int]:
+        """What a save holds that changes: the updates, and (with the replay) the buffer's write
+        position, which moves with every transition stored."""
+        return self._online.updates, self._online.replay.position if self._holds_replay else 0
+
     def unsaved(self) -> bool:
-        """Updates since the last save (or since the checkpoint was loaded)."""
-        return self._online.updates != self._saved_updates
+        """Updates, or transitions stored (a learner stopped before its first update has some),
+        since the last save (or since the checkpoint was loaded)."""
+        return self._progress() != self._saved
 
     def save(self, why: str) -> Path:
         """Save now, in this thread (``why``: service, periodic, shutdown, ...)."""
         online = self._online
         method, extra = self._describe()
+        # Taken before: what comes during the save may not be in it, and counts as unsaved.
+        progress = self._progress()
         try:
             # At shutdown the control loop and the learner have stopped: nothing adds transitions.
             path = online.save(self.path, method, {**extra, "saved_because": why}, self._save_replay,
@@ -40,8 +51,8 @@ class CheckpointSaves:
             self.failure = f"{why} save failed: {error}"
             raise
         self.failure = None
-        self._saved_updates = online.updates
-        self.last = f"{path} at {self._saved_updates} updates ({why})"
+        self._saved = progress
+        self.last = f"{path} at {progress[0]} updates ({why})"
         return path
 
     def in_background(self, why: str, done: Callable[[Path | None, Exception | None], None]) -> bool:
