@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.srv import GetParameters
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
 from sero_helpers import (ROS_OWN_PARAMETERS, declared_parameter_types, readme_parameters, tiny_checkpoint,
@@ -169,6 +170,11 @@ def test_what_does_not_fit_is_refused_and_counted_on_both_ends_and_a_silent_lear
     assert (values["own.lost"], values["own.restarts"], values["own.transitions"]) == ("0", "0", "2"), values
     # What it declares is what the README's table lists.
     assert readme_parameters("learner_node") == set(declared_parameter_types(client, "learner_node")) - ROS_OWN_PARAMETERS
+    # Every parameter has a value (`ros2 param dump` fails on one left unset): robots its default.
+    names = sorted(declared_parameter_types(client, "learner_node"))
+    response = client.call(GetParameters, "/learner_node/get_parameters", GetParameters.Request(names=names))
+    assert len(response.values) == len(names), "a parameter without a value fails the whole request"
+    assert list(dict(zip(names, response.values))["robots"].string_array_value) == [""]
     assert learner.stop(signal.SIGINT) == 0
     # Stopped before its first update (learning_starts not reached): its transitions are saved all the same.
     header, tensors = load_checkpoint(tmp_path / "learner.safetensors", "half_cheetah")

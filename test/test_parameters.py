@@ -38,7 +38,8 @@ def readme_default(value: object) -> str:
     if isinstance(value, str):
         return f"`{value}`" if value else "`''`"
     if isinstance(value, tuple):
-        return f"`[{', '.join(value)}]`"
+        items = (item or "''" for item in value)
+        return f"`[{', '.join(items)}]`"
     return str(value)
 
 

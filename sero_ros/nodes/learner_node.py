@@ -71,7 +71,7 @@ class LearnerNode(Node):
         self._weights_bytes = 0
         self._robots: list[_Robot] = []
         # 'r1', '/r1' and 'r1/' are one namespace: listed twice, its transitions would be stored twice.
-        names = [name.strip("/") for name in values["robots"]] or [""]
+        names = [name.strip("/") for name in values["robots"]]
         if len(set(names)) != len(names):
             raise ValueError(f"robots lists a namespace twice: {list(values['robots'])}")
         self._prefixes = [f"{name}/" if name else "" for name in names]

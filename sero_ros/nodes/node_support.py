@@ -82,14 +82,17 @@ def declare_parameters(node: Node, parameters: tuple[ParameterSpec, ...]) -> dic
         default = parameter.default_for(spec) if spec is not None else parameter.default
         kind = type(default)
         value_range = parameter.value_range
-        # A list: declared by its type, as rclpy cannot tell an empty list's (unset: the default).
-        value = node.declare_parameter(parameter.name, Parameter.Type.STRING_ARRAY if kind is tuple else default,
+        if kind is tuple and not default:
+            # rclpy types an empty list as bytes, and a list declared by its type alone stays
+            # unset, which fails every `ros2 param get` and `dump` that names it.
+            raise ValueError(f"{parameter.name}: a list parameter needs a non-empty default")
+        value = node.declare_parameter(parameter.name, list(default) if kind is tuple else default,
                                        descriptor(
             _PARAMETER_TYPES[kind], parameter.description, read_only=not parameter.run_time,
             constraints=f"one of: {', '.join(parameter.choices)}" if parameter.choices else "",
             floating_range=value_range if kind is float else None,
             integer_range=value_range if kind is int else None)).value
-        values[parameter.name] = (tuple(value) if value is not None else default) if kind is tuple else value
+        values[parameter.name] = tuple(value) if kind is tuple else value
         if parameter.name == "task":
             reason = check_choice(by_name(parameters), "task", values["task"])
             if reason is not None:

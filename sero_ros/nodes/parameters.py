@@ -197,10 +197,10 @@ LEARNER_NODE = (
     TASK,
     ParameterSpec("checkpoint", "", "Trained policy the learning starts from ('': the shipped "
                                     "checkpoints/<task>.safetensors); the policy nodes' own"),
-    ParameterSpec("robots", (),
+    ParameterSpec("robots", ("",),
                   "Namespaces of the policy nodes to learn from, all of this task, into one replay buffer; each "
-                  "gets the weights; names resolve in this node's namespace (a leading '/' is dropped); []: the "
-                  "policy node of this node's own namespace"),
+                  "gets the weights; names resolve in this node's namespace (a leading '/' is dropped); '' (the "
+                  "default, ['']): the policy node of this node's own namespace"),
     replace(_POLICY["own_criterion_epsilon"],
             description="epsilon of the own criterion (criterion: own) in the reward: in-distribution while "
                         "d^u < epsilon (the study: 0.4, 0.3 for Ant); the policy nodes' own decides their mode"),
