@@ -399,3 +399,9 @@ def test_a_rule_threshold_below_the_own_criterion_epsilon_is_a_warning() -> None
     assert len(driver.warnings) == 1                                    # explicit: no conflict
     driver.loop.apply_changes({"criterion": "own"})                     # ... or the criterion
     assert len(driver.warnings) == 2 and "below own_criterion_epsilon 0.5" in driver.warnings[1]
+
+
+def test_the_status_reports_the_whole_rule_as_the_monitor_does() -> None:
+    status = Driver(detection=DetectionSettings(0.55, 4, 2, 0.07)).loop.status()
+    rule = {key: status[key] for key in ("threshold", "hysteresis", "confirm_states", "smoothing_states")}
+    assert rule == {"threshold": 0.55, "hysteresis": 0.07, "confirm_states": 4, "smoothing_states": 2}
