@@ -46,7 +46,10 @@ def test_the_defaults_build_the_studys_retraining_start_in_task_mode(checkpoint:
     assert recovery.loop.mode == TASK_MODE
     assert learner.updates == 0 and learner.alpha == pytest.approx(1.0)   # fresh learner, alpha = 1
     assert recovery.agent.policy_org is not None                          # pi_org: the trained actor
-    assert recovery.online.learning_starts == 500                          # no update during random steps
+    # No update during the random steps: the first comes with transition 501, the policy's
+    # first, as offline (`sero retrain`: the first update at step random_steps + 1).
+    assert recovery.online.learning_starts == 501
+    assert _build(_values(checkpoint, random_steps=0, learning_starts=256)).online.learning_starts == 256
     settings = recovery.loop.settings
     assert settings.random_steps == 500 and settings.own_criterion_epsilon == SPEC.own_criterion_epsilon
     assert learner.config.aux_coef == SPEC.aux_coef and learner.config.upc_coef == SPEC.upc_coef

@@ -89,8 +89,10 @@ def build_learner(values: Mapping[str, object], save_path: Path | None = None, *
     agent, _, source = _load_agent(values, replay, save_path)
     _begin_retraining(agent, values)
     online = OnlineLearner(
-        # No update while the actions are random (the study's start).
-        agent, replay, learning_starts=max(values["learning_starts"], values["random_steps"]),
+        # No update while the actions are random (the study's start): as offline, the first
+        # comes with the first transition of the policy's own, number random_steps + 1.
+        agent, replay, learning_starts=max(values["learning_starts"],
+                                           values["random_steps"] + 1 if values["random_steps"] else 0),
         updates_per_step=values["updates_per_step"], publish_every=values["publish_every_updates"],
         seed=values["seed"], on_error=on_learner_error, save_every_updates=values["save_every_updates"],
         periodic_save=periodic_save, on_save_error=on_save_error, on_publish=on_publish,
