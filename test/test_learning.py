@@ -495,8 +495,10 @@ def test_a_stop_signal_ends_a_run_with_a_resume_file_and_the_same_command_contin
     out = tmp_path / "run"
     argv = ["train", "--task", "hopper", "--random-steps", "100", "--eval-every", "100", "--hidden", "32",
             "--mc-samples", "5", "--out", str(out), *TINY]
+    # As from a terminal: SIGHUP not ignored, whatever this test runs under (nohup, a CI runner).
     process = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", *argv, "--steps", "1000000"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL))
     try:
         _wait_for_rows(process, out / "progress.csv", 2)
         process.send_signal(stop)

@@ -410,3 +410,61 @@ def test_stopping_the_learner_ends_a_wait_for_it() -> None:
     online.stop()
     waiter.join(5.0)
     assert results == [True] and time.monotonic() - started < 1.0
+
+
+def test_a_save_that_waited_for_an_update_that_failed_writes_nothing(tmp_path) -> None:
+    """The save asks while the update runs; the update fails (non-finite losses) and lets go of
+    the lock just before its failure is set: the save must not write the damaged networks."""
+    from sero_ros.core.online import LearnerFailure
+
+    online = make_online(nice=0)
+    learn = online.agent.learner.update
+    inside, release = threading.Event(), threading.Event()
+
+    def failing_update(batch):
+        losses = learn(batch)
+        with torch.no_grad():
+            for parameter in online.agent.policy.parameters():
+                parameter.fill_(math.nan)
+        inside.set()
+        release.wait(10.0)
+        return {**losses, "critic_loss": math.nan}
+
+    online.agent.learner.update = failing_update
+    online.start()
+    online.set_enabled(True)
+    try:
+        add(online, 17, np.random.default_rng(0))   # one update owed
+        assert inside.wait(10.0)
+        outcome: dict[str, object] = {}
+
+        def save() -> None:
+            try:
+                outcome["path"] = online.save(tmp_path / "save.safetensors", "sero-oc")
+            except LearnerFailure as error:
+                outcome["refused"] = str(error)
+
+        saving = threading.Thread(target=save)
+        saving.start()
+        wait_for(lambda: online.saving)   # queued behind the update
+        release.set()
+        saving.join(10.0)
+        assert "refused" in outcome and "keeps the last good state" in outcome["refused"], outcome
+        assert not (tmp_path / "save.safetensors").exists()
+    finally:
+        release.set()
+        online.stop()
+
+
+def test_a_save_refuses_non_finite_weights_behind_finite_losses(tmp_path) -> None:
+    """An optimiser step can blow the weights up after the losses were computed (finite): the
+    failure shows at the next update or publication, but a save in between must not write them."""
+    from sero_ros.core.online import LearnerFailure
+
+    online = make_online(publish_every=1000)
+    with torch.no_grad():
+        online.agent.policy.heads.weight.fill_(math.inf)
+    assert online.error is None
+    with pytest.raises(LearnerFailure, match=r"non-finite values in policy\.heads\.weight"):
+        online.save(tmp_path / "save.safetensors", "sero-oc")
+    assert not (tmp_path / "save.safetensors").exists()

@@ -352,9 +352,14 @@ def test_free_running_steps_on_a_timer_and_holds_the_last_command(
 def test_sigint_sigterm_and_sighup_end_the_node_cleanly(ros_domain: Callable[[], RosClient],
                                                         launch: Callable[..., NodeProcess]) -> None:
     clients = {sig: ros_domain() for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    # Free running fast, so the signal most likely comes while a step is being published.
-    processes = {sig: launch(NODE, ros=client, task="ant", lockstep=False, rate_hz=500.0)
-                 for sig, client in clients.items()}
+    # Free running fast, so the signal most likely comes while a step is being published. The
+    # nodes start as from a terminal, SIGHUP not ignored, whatever the suite runs under (nohup).
+    hangup = signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    try:
+        processes = {sig: launch(NODE, ros=client, task="ant", lockstep=False, rate_hz=500.0)
+                     for sig, client in clients.items()}
+    finally:
+        signal.signal(signal.SIGHUP, hangup)
     for sig, client in clients.items():
         Bridge(client, processes[sig], "ant")  # up and spinning (or its output in the error)
     for sig, process in processes.items():

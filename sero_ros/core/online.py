@@ -469,6 +469,13 @@ class OnlineLearner:
             self._pause_requests += 1
         try:
             with self._learn_lock:
+                # Again, now that no update runs: the one this save waited for may have failed
+                # (its failure is set just after it lets go of the lock), or left non-finite
+                # weights behind finite losses (they are computed before the optimiser's step).
+                bad = _non_finite(self.agent.state_tensors())
+                if self._error is not None or bad:
+                    why = self._error or f"non-finite values in {', '.join(bad[:5])}"
+                    raise LearnerFailure(f"not saved: the learner failed ({why}); {path} keeps the last good state")
                 return self._save_locked(path, method, extra, include_replay, quiescent)
         finally:
             with self._cond:
