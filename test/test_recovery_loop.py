@@ -405,3 +405,14 @@ def test_the_status_reports_the_whole_rule_as_the_monitor_does() -> None:
     status = Driver(detection=DetectionSettings(0.55, 4, 2, 0.07)).loop.status()
     rule = {key: status[key] for key in ("threshold", "hysteresis", "confirm_states", "smoothing_states")}
     assert rule == {"threshold": 0.55, "hysteresis": 0.07, "confirm_states": 4, "smoothing_states": 2}
+
+
+def test_a_learner_failure_reported_after_the_learner_recovered_counts_for_nothing() -> None:
+    """The learner thread reports a failure just after setting it; a switch to task and back
+    (which recovers the learner) may come in between: the late report must not end retraining."""
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    assert driver.online.error is None
+    driver.loop.learner_failure = "non-finite losses after update 7"   # late, already recovered from
+    driver.feed(FLIPPED, 1.0)
+    assert driver.loop.mode == RETRAINING_MODE and driver.loop.learner_failure is None

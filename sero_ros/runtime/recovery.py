@@ -154,6 +154,7 @@ class RecoveryLoop:
         self._below_count = 0
         self._in_since_ns: int | None = None
         self.learner_failure: str | None = None
+        self._acting_failure: str | None = None   # the policy's action came out non-finite
         self._pending: _Pending | None = None
         self._new_episode = True
         self.episode_steps = 0
@@ -188,7 +189,7 @@ class RecoveryLoop:
         self.counts["switches"] += 1
         if mode == RETRAINING_MODE:
             self._retraining_steps = 0
-            self.learner_failure = None
+            self.learner_failure = self._acting_failure = None
             self.auto_armed = True
             self.online.set_enabled(True)
             self._new_episode = True  # a retraining episode starts at the next state
@@ -207,9 +208,14 @@ class RecoveryLoop:
         self._below_count = 0
 
     def check_learner(self) -> None:
-        """A failed learner (``learner_failure`` set from its thread) ends retraining here."""
-        if self.learner_failure is not None and self.mode == RETRAINING_MODE:
-            self.set_mode(TASK_MODE, f"learner error: {self.learner_failure}")
+        """A failed learner (``learner_failure`` set from its thread) or a policy that acted
+        non-finite ends retraining here. A learner failure counts only while the learner still
+        says so: its report may come late, after a switch back to retraining recovered it."""
+        if self.learner_failure is not None and self.online.error is None:
+            self.learner_failure = None
+        failure = self._acting_failure or self.learner_failure
+        if failure is not None and self.mode == RETRAINING_MODE:
+            self.set_mode(TASK_MODE, f"learner error: {failure}")
             self.disarm("the learner failed")
 
     def drop_episode(self, end: str = "dropped") -> None:
@@ -383,8 +389,8 @@ class RecoveryLoop:
                 self.counts["nonfinite_actions"] += 1
                 why = f"the policy's action came out non-finite ({action.tolist()}): no command sent"
                 self._warn(why)
-                if self.mode == RETRAINING_MODE and self.learner_failure is None:
-                    self.learner_failure = why
+                if self.mode == RETRAINING_MODE:
+                    self._acting_failure = why
                 return
             np.clip(action, self._action_low, self._action_high, out=action)
         self._pending = _Pending(state, obs, action, in_distribution, distance, self.mode)
