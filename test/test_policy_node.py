@@ -625,6 +625,8 @@ def test_a_managed_policy_controls_only_while_active(ros_domain, launch, checkpo
         return False
 
     assert state() == "unconfigured"
+    refused = client.call(Trigger, "/sero/save_checkpoint", timeout=START_TIMEOUT)
+    assert not refused.success and refused.message.startswith("not configured"), refused
     change(Transition.TRANSITION_CONFIGURE)
     assert state() == "inactive" and not answered()
     assert len(modes) == 0   # a mode message means "acting" (sero demo's clock starts on it)

@@ -63,6 +63,15 @@ class PolicyNode(LifecycleNode):
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self._values = declare_parameters(self, POLICY_NODE)
+        # The save service awaits its worker thread: its own callback group keeps the default
+        # one (states, timers, the other services) free meanwhile, and the guard condition
+        # the worker triggers wakes the executor to finish the reply. Reentrant, so that a
+        # second request is answered (refused) while the first save runs, not queued. Both
+        # live as long as the node: a request still awaiting its save when a cleanup comes is
+        # answered all the same, and one while unconfigured is refused with the reason.
+        save_group = ReentrantCallbackGroup()
+        self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=save_group)
+        self._wake = self.create_guard_condition(lambda: None, callback_group=save_group)
         if self._values["autostart"]:
             configure_and_activate(self, lambda: self._configure_error)
 
@@ -189,12 +198,6 @@ class PolicyNode(LifecycleNode):
             entities.append(self.create_subscription(Odometry, ODOM_TOPIC, self._on_odom, STATE_QOS))
         self._monitor = TopicWatch(self, UNCERTAINTY_TOPIC)
         entities.append(self.create_service(SetBool, SET_RETRAINING_SERVICE, self._on_set_retraining))
-        # The save service awaits its worker thread: its own callback group keeps the default
-        # one (states, timers, the other services) free meanwhile, and the guard condition
-        # the worker triggers wakes the executor to finish the reply. Reentrant, so that a
-        # second request is answered (refused) while the first save runs, not queued.
-        save_group = ReentrantCallbackGroup()
-        entities.append(self.create_service(Trigger, SAVE_SERVICE, self._on_save, callback_group=save_group))
         self._terminal: RobotState | None = None   # the state that ended the episode
         self._buffered: RobotState | None = None   # the state that came during the reset
         spawn = lambda: "ood" if self._loop.mode == RETRAINING_MODE else "normal"  # noqa: E731
@@ -202,9 +205,8 @@ class PolicyNode(LifecycleNode):
                                       on_done=self._on_reset_done, warn=self._warn) if self._episodic else None)
         if self._reset is not None:
             entities += self._reset.entities
-        self._wake = self.create_guard_condition(lambda: None, callback_group=save_group)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
-        entities += [self._wake, self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall),
+        entities += [self.create_timer(p("diagnostics_period_s"), self._publish_diagnostics, clock=wall),
                      self.create_timer(0.1, self._housekeeping, clock=wall)]
         self._learner_started = False
 
@@ -383,6 +385,10 @@ class PolicyNode(LifecycleNode):
 
     # --- checkpoints -------------------------------------------------------------------
     async def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if not self._ready:
+            response.success = False
+            response.message = "not configured: nothing to save (configure the node first)"
+            return response
         done = Future()
 
         def finished(path: Path | None, error: Exception | None) -> None:   # in the save's thread
