@@ -91,7 +91,8 @@ class PolicyAndMonitor:
 def test_a_huge_finite_joint_value_is_refused_by_both_nodes_and_never_seen_as_in_distribution(
         ros_domain, launch, checkpoint) -> None:
     client = ros_domain()
-    stack = PolicyAndMonitor(client, launch, checkpoint)
+    # No valid state comes after the first: a stale policy would send its zero command meanwhile.
+    stack = PolicyAndMonitor(client, launch, checkpoint, stale_timeout_s=60.0)
     commands, distances, diagnostics, states = stack.commands, stack.distances, stack.diagnostics, stack.states
     policy, monitor = stack.policy, stack.monitor
     # The node's own counts before the glitches (once the answers to the start's repeated
