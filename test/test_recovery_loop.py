@@ -275,21 +275,33 @@ def test_a_bad_state_is_refused_gets_no_command_and_breaks_the_transition() -> N
 
 
 @pytest.mark.parametrize("sync_updates", [True, False])
-def test_a_non_finite_action_is_never_sent_and_ends_retraining(sync_updates: bool) -> None:
+def test_a_non_finite_action_is_never_sent_the_trained_policy_acts_and_retraining_ends(sync_updates: bool) -> None:
     driver = Driver(sync_updates=sync_updates)
     driver.loop.set_mode(RETRAINING_MODE, "test")
     driver.feed(FLIPPED, 1.0)
-    with torch.no_grad():   # weights gone bad: every action is NaN (clipping would keep it)
-        for parameter in driver.online.acting_policy.parameters():
-            parameter.fill_(math.nan)
+    def spoil() -> None:   # the acting weights gone bad: every action NaN (clipping keeps it)
+        with torch.no_grad():
+            for parameter in driver.online.acting_policy.parameters():
+                parameter.fill_(math.nan)
+
+    spoil()
+    obs = TASK.observation(FLIPPED, np.zeros(9))
+    torch.manual_seed(3)   # the loop's draws: the bad policy's sample, then the fallback's masks
+    driver.online.act(obs, deterministic=False)
+    trained = driver.online.agent.act_trained(obs)
+    torch.manual_seed(3)
     driver.feed(FLIPPED, 1.0)
-    assert len(driver.sent) == 1 and driver.loop.counts["nonfinite_actions"] == 1
-    assert any("action came out non-finite" in warning for warning in driver.warnings), driver.warnings
+    assert driver.loop.counts["nonfinite_actions"] == 1 and len(driver.sent) == 2
+    np.testing.assert_allclose(driver.sent[-1], np.clip(trained, -1.0, 1.0))
+    assert any("the trained policy acts instead" in warning for warning in driver.warnings), driver.warnings
     driver.feed(FLIPPED, 1.0)
     assert driver.loop.mode == TASK_MODE and "learner error: the policy's action came out non-finite" in \
         driver.switches[-1][2]
-    # Task mode acts on the learner's latest weights (published at the switch), finite here.
-    assert len(driver.sent) == 2 and all(np.isfinite(action).all() for action in driver.sent)
+    # Task mode with weights still bad: the trained policy goes on acting, a command every state.
+    spoil()
+    driver.feed(FLIPPED, 1.0)
+    assert len(driver.sent) == 4 and all(np.isfinite(action).all() for action in driver.sent)
+    assert driver.loop.counts["nonfinite_actions"] >= 2
 
 
 def test_random_steps_act_uniformly_from_the_seed_then_the_policy() -> None:

@@ -84,6 +84,12 @@ class Agent:
         """Action for one observation (float32 array)."""
         return self.policy.act(torch.as_tensor(obs, dtype=torch.float32), deterministic).numpy()
 
+    def act_trained(self, obs: np.ndarray) -> np.ndarray:
+        """The trained policy's (pi_org's, else the policy's) deterministic action: what acts
+        when learned weights have gone bad."""
+        policy = self.policy_org if self.policy_org is not None else self.policy
+        return policy.act(torch.as_tensor(obs, dtype=torch.float32), True).numpy()
+
     # -- uncertainty --------------------------------------------------------------------
     def begin_retraining(self, config: LearnerConfig, keep_learner_state: bool = False) -> None:
         """Start the retraining phase: pi_org becomes a frozen copy of the current policy and

@@ -171,6 +171,7 @@ class PolicyNode(LifecycleNode):
                                   info=self.get_logger().info, warn=self._warn)
         self._online = self._loop.online
         self._learner_silent = False
+        self._nonfinite_reported = 0   # nonfinite_actions at the last diagnostics report
         if self._link is not None:
             self._link.learner = self._online
             self._link.start()
@@ -458,8 +459,13 @@ class PolicyNode(LifecycleNode):
             values.update(self._online.counts, learner_silent=self._learner_silent,
                           last_weights_refusal=self._online.last_refusal)
         error = values["last_error"]
+        fell_back = values["nonfinite_actions"] > self._nonfinite_reported   # since the last report
+        self._nonfinite_reported = values["nonfinite_actions"]
         if error:
             level, message = DiagnosticStatus.ERROR, f"learner failed: {error}"
+        elif fell_back:
+            level, message = DiagnosticStatus.ERROR, (f"{loop.mode}; the learned policy's actions come out "
+                                                      "non-finite: the trained policy acts instead")
         elif self._counts["bad_states"] and now - self._last_bad_wall < 2 * _WARN_THROTTLE_S:
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_bad}"
         elif self._saves.failure is not None:

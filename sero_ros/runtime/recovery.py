@@ -354,9 +354,7 @@ class RecoveryLoop:
             # long as everything else, follows. The learner's update of the transition then
             # overlaps the wait for the next state.
             self._act(state, obs, in_distribution, math.nan, send, storing=completed is not None)
-            distance = self._distance(obs)
-            if self._pending is not None:   # None: no command went out
-                self._pending.uncertainty = distance
+            distance = self._pending.uncertainty = self._distance(obs)
             self._store(completed, obs, terminated, distance)
         # The command went out in the mode the states before chose: a switch this d^u
         # triggers applies from the next state (after the rule's confirm states anyway).
@@ -383,15 +381,15 @@ class RecoveryLoop:
         else:
             action = self.online.act(obs, deterministic=self.mode == TASK_MODE).astype(np.float64)
             if not np.isfinite(action).all():
-                # Broken weights (clipping keeps NaN): no command goes out, the actuators hold
-                # the last one, as for a refused state, and retraining ends at the next state.
-                self._pending = None
+                # Weights gone bad (clipping keeps NaN): the trained policy, pi_org, acts
+                # instead, so the robot is never left without a command, and retraining ends
+                # at the next state.
                 self.counts["nonfinite_actions"] += 1
-                why = f"the policy's action came out non-finite ({action.tolist()}): no command sent"
+                why = f"the policy's action came out non-finite ({action.tolist()}): the trained policy acts instead"
                 self._warn(why)
                 if self.mode == RETRAINING_MODE:
                     self._acting_failure = why
-                return
+                action = self.online.agent.act_trained(obs).astype(np.float64)
             np.clip(action, self._action_low, self._action_high, out=action)
         self._pending = _Pending(state, obs, action, in_distribution, distance, self.mode)
         send(action)
