@@ -461,10 +461,13 @@ def test_a_save_refuses_non_finite_weights_behind_finite_losses(tmp_path) -> Non
     failure shows at the next update or publication, but a save in between must not write them."""
     from sero_ros.core.online import LearnerFailure
 
-    online = make_online(publish_every=1000)
+    errors: list[str] = []
+    online = make_online(publish_every=1000, on_error=errors.append)
     with torch.no_grad():
         online.agent.policy.heads.weight.fill_(math.inf)
     assert online.error is None
     with pytest.raises(LearnerFailure, match=r"non-finite values in policy\.heads\.weight"):
         online.save(tmp_path / "save.safetensors", "sero-oc")
     assert not (tmp_path / "save.safetensors").exists()
+    # Found by the save, it is a learner failure as after an update: learning stops, it is reported.
+    assert online.error is not None and errors == [online.error]

@@ -473,14 +473,17 @@ class OnlineLearner:
                 # (its failure is set just after it lets go of the lock), or left non-finite
                 # weights behind finite losses (they are computed before the optimiser's step).
                 bad = _non_finite(self.agent.state_tensors())
-                if self._error is not None or bad:
-                    why = self._error or f"non-finite values in {', '.join(bad[:5])}"
-                    raise LearnerFailure(f"not saved: the learner failed ({why}); {path} keeps the last good state")
-                return self._save_locked(path, method, extra, include_replay, quiescent)
+                failure = self._error
+                if failure is None and not bad:
+                    return self._save_locked(path, method, extra, include_replay, quiescent)
         finally:
             with self._cond:
                 self._pause_requests -= 1
                 self._cond.notify_all()
+        if failure is None:   # found here first: learning stops as after a failed update
+            failure = f"non-finite values in {', '.join(bad[:5])}"
+            self._fail(LearnerFailure(failure))
+        raise LearnerFailure(f"not saved: the learner failed ({failure}); {path} keeps the last good state")
 
     def _save_locked(self, path: str | Path, method: str, extra: dict | None,
                      include_replay: bool, quiescent: bool = False) -> Path:

@@ -22,6 +22,7 @@ from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
 from sero_ros.core.checkpoint import remove_stale_temporaries
 from sero_ros.core.networks import GaussianPolicy
+from sero_ros.core.online import LearnerFailure
 from sero_ros.core.wire import (LearnerProgress, PROGRESS_LABEL, WeightsHeader, WireError, decode_transition,
                                 encode_progress, encode_weights)
 from sero_ros.nodes.node_support import LatencyStats, declare_parameters, default_save_path, run_node
@@ -250,11 +251,12 @@ class LearnerNode(Node):
         self._online.stop()
         self._saves.join(10.0)
         if self._values["save_on_shutdown"] and self._saves.unsaved():
-            if self._online.error is not None:
-                print(f"{NODE_NAME}: not saved on shutdown: the learner failed ({self._online.error}); "
-                      f"{self._save_path} keeps the last good state", flush=True)
+            try:
+                path = self._saves.save("shutdown")
+            except LearnerFailure as error:   # a failed learner's state is never written
+                print(f"{NODE_NAME}: not saved on shutdown: {str(error).removeprefix('not saved: ')}", flush=True)
                 return
-            print(f"{NODE_NAME}: saved {self._saves.save('shutdown')}", flush=True)
+            print(f"{NODE_NAME}: saved {path}", flush=True)
 
 
 def main(args: list[str] | None = None) -> None:

@@ -27,6 +27,7 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from sero_ros.core.checkpoint import remove_stale_temporaries
+from sero_ros.core.online import LearnerFailure
 from sero_ros.nodes.learner_link import LearnerLink
 from sero_ros.nodes.node_support import (LatencyStats, ResetHandshake, StartupError, StateAssembler, TopicWatch,
                                          configure_and_activate, configure_or_refuse, declare_parameters,
@@ -430,13 +431,13 @@ class PolicyNode(LifecycleNode):
             self._episode_log.close()
         self._saves.join(10.0)
         if self._save_on_shutdown and self._saves.unsaved():
-            # A failed local learner's state is never written; beside a remote one the save is
-            # the acting policy, last good weights that acted finite.
-            if self._online.error is not None and self._link is None:
-                print(f"{NODE_NAME}: not saved on shutdown: the learner failed ({self._online.error}); "
-                      f"{self._save_path} keeps the last good state", flush=True)
+            # A failed local learner's state is never written (the save refuses it); beside a
+            # remote one the save is the acting policy, last good weights that acted finite.
+            try:
+                path = self._saves.save("shutdown")
+            except LearnerFailure as error:
+                print(f"{NODE_NAME}: not saved on shutdown: {str(error).removeprefix('not saved: ')}", flush=True)
                 return
-            path = self._saves.save("shutdown")
             print(f"{NODE_NAME}: saved {path}", flush=True)
 
     # --- diagnostics -------------------------------------------------------------------

@@ -211,9 +211,8 @@ class RecoveryLoop:
         """A failed learner (``learner_failure`` set from its thread) or a policy that acted
         non-finite ends retraining here. A learner failure counts only while the learner still
         says so: its report may come late, after a switch back to retraining recovered it."""
-        if self.learner_failure is not None and self.online.error is None:
-            self.learner_failure = None
-        failure = self._acting_failure or self.learner_failure
+        # Read, never cleared here: a new failure may be reported meanwhile from the learner's thread.
+        failure = self._acting_failure or (self.learner_failure if self.online.error is not None else None)
         if failure is not None and self.mode == RETRAINING_MODE:
             self.set_mode(TASK_MODE, f"learner error: {failure}")
             self.disarm("the learner failed")
