@@ -30,7 +30,7 @@ from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_che
 from sero_ros.core.methods import method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, sigma_max_over
-from sero_ros.stop_signals import stop_signals
+from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import get_task
 from sim_bridge.envs import SeROEnv, make_env
 
@@ -207,6 +207,7 @@ def _stop_requests() -> Iterator[threading.Event]:
         return
 
     def on_signal(signum, frame) -> None:
+        after_hangup(signum)
         if requested.is_set():
             raise KeyboardInterrupt
         requested.set()

@@ -34,7 +34,7 @@ from sero_ros.core.checkpoint import CheckpointError, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
 from sero_ros.offline import FINAL_FILE, last_progress, learner_start, run_finished
 from sero_ros.resources import shipped_checkpoint
-from sero_ros.stop_signals import stop_signals
+from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import TASK_NAMES
 
 RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
@@ -330,6 +330,11 @@ def _run_command(argv: list[str], log: str, cwd: str, stop_flag, nice: int = 0) 
         return child.returncode
 
 
+def _interrupt(signum, frame) -> None:
+    after_hangup(signum)
+    raise KeyboardInterrupt
+
+
 def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
               report_every_s: float = 60.0, nice: int = 0, say=print) -> dict[str, str]:
     """Run ``runs`` on Ray, at most ``max_parallel`` at once; returns each run's outcome
@@ -349,8 +354,7 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
     stop_flag = ray.remote(num_cpus=0)(StopFlag).remote()
     # SIGTERM (a `kill`, a job scheduler) and SIGHUP (a closed terminal, unless under nohup) stop
     # the sweep as Ctrl-C does: resume files written.
-    previous = {signum: signal.signal(signum, signal.default_int_handler)
-                for signum in stop_signals() if signum != signal.SIGINT}
+    previous = {signum: signal.signal(signum, _interrupt) for signum in stop_signals() if signum != signal.SIGINT}
     running: dict[object, Run] = {}
     last_report = time.monotonic()
     try:
@@ -379,8 +383,8 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
                 for run in running.values():
                     say(f"sweep: {run.name}: {progress_line(run) or f'step 0 of {run.steps}'}")
     except KeyboardInterrupt:
+        ray.get(stop_flag.set.remote())   # first: a message could fail (a terminal gone)
         say(f"sweep: stopping {len(running)} run(s); each writes its resume file (up to {STOP_TIMEOUT_S:.0f} s)")
-        ray.get(stop_flag.set.remote())
         for ref, run in running.items():
             try:
                 code = ray.get(ref, timeout=STOP_TIMEOUT_S + 10 * POLL_S)

@@ -1,9 +1,11 @@
 """End to end: a short SAC run that has to learn, and the `sero` CLI on tiny step counts."""
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -516,6 +518,39 @@ def test_a_stop_signal_ends_a_run_with_a_resume_file_and_the_same_command_contin
     assert read_header(out / FINAL_FILE).training_steps == step + 50
     steps = [int(r["step"]) for r in _rows(out / "progress.csv")]
     assert steps == sorted({*range(100, step + 51, 100), step + 50})   # every 100 steps and the last
+
+
+def test_a_closed_terminal_stops_a_run_with_its_resume_file(tmp_path: Path) -> None:
+    """`sero train` in a terminal (a pty, its controlling one) that closes: SIGHUP, and every
+    write to the terminal fails from then on; the run still ends after its step with its
+    resume file (its stop message would have raised EIO in the middle of the stop)."""
+    import pty
+
+    out = tmp_path / "run"
+    argv = ["train", "--task", "hopper", "--random-steps", "100", "--eval-every", "100", "--hidden", "32",
+            "--mc-samples", "5", "--out", str(out), *TINY, "--steps", "1000000"]
+    pid, terminal = pty.fork()
+    if pid == 0:   # the child: a session of its own with the pty as its controlling terminal
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)
+        os.execv(sys.executable, [sys.executable, "-m", "sero_ros.cli", *argv])
+    os.set_blocking(terminal, False)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "progress.csv").exists() or len(_rows(out / "progress.csv")) < 2:
+            assert time.monotonic() < deadline and os.waitpid(pid, os.WNOHANG) == (0, 0), "the run ended early"
+            with contextlib.suppress(OSError):
+                os.read(terminal, 65536)   # what it prints, so that it never blocks on a full terminal
+            time.sleep(0.2)
+    finally:
+        os.close(terminal)   # the terminal closes: the kernel hangs up its session
+    deadline = time.monotonic() + 60
+    while (status := os.waitpid(pid, os.WNOHANG)) == (0, 0):
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGKILL)
+            raise AssertionError("the run did not stop within 60 s of its terminal closing")
+        time.sleep(0.2)
+    assert os.waitstatus_to_exitcode(status[1]) == 130
+    assert read_header(out / RESUME_FILE).extra["run_step"] >= 200
 
 
 def test_under_nohup_a_hangup_does_not_stop_a_run(tmp_path: Path) -> None:

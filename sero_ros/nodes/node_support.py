@@ -35,7 +35,7 @@ from std_msgs.msg import Float32
 from sero_ros.nodes.parameters import ParameterSpec, by_name, check_choice, section_applies
 from sero_ros.nodes.ros_conversions import STATE_QOS, stamp_nanoseconds, state_from_msgs
 from sero_ros.runtime.recovery import RobotState
-from sero_ros.stop_signals import stop_signals
+from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import TaskSpec, get_task
 
 _RCLError = rclpy_implementation.RCLError
@@ -429,7 +429,7 @@ def run_node(name: str, build: Callable[[], Node], executor_factory=SingleThread
     except _UnknownROSArgsError as error:   # e.g. an unquoted space in a -p value
         sys.exit(f"{name}: unknown ROS arguments {error}")
     for sig in stop_signals():
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda signum, _: (stop.set(), after_hangup(signum)))
     node = None
     failure: str | None = None
     try:

@@ -83,7 +83,7 @@ from sero_ros.tools.processes import use_fast_discovery
 from sero_ros.nodes.parameters import POLICY_NODE, by_name
 from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.resources import STACK_NODES
-from sero_ros.stop_signals import stop_signals
+from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import get_task
 
 MONITOR_STATUS = "ood_monitor_node: uncertainty"
@@ -475,6 +475,7 @@ def _progress(elapsed: float, window_s: float, rss: dict[str, float], counters: 
 def _stop_on_signals() -> None:
     """SIGTERM and SIGHUP end the window as Ctrl-C does (the nodes run in sessions of their own)."""
     def interrupt(signum, frame) -> None:
+        after_hangup(signum)
         raise KeyboardInterrupt
 
     for signum in stop_signals():

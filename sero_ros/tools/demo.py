@@ -30,7 +30,7 @@ from pathlib import Path
 from sero_ros.core.checkpoint import read_header
 from sero_ros.runtime.episode_log import EpisodeRecord, read_episode_log
 from sero_ros.resources import params_file, shipped_checkpoint
-from sero_ros.stop_signals import stop_signals
+from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import EPISODE_STEPS, get_task
 from sero_ros.tools.graph import GraphProbe, parameter_service
 from sero_ros.tools.processes import DEMO_DOMAIN_IDS, Stack, domain_from_environment
@@ -667,6 +667,7 @@ def run_demo(options: DemoOptions) -> int:
 
 def _interrupt(signum, frame) -> None:
     _STOP.set()
+    after_hangup(signum)
 
 
 def _say_to(stream):
