@@ -386,10 +386,18 @@ def test_progress_of_a_failed_learner_decodes_with_whatever_alpha_it_was_left_wi
     assert decoded.alpha == alpha or (math.isnan(alpha) and math.isnan(decoded.alpha))
 
 
-@pytest.mark.parametrize("label", ["sero_learner_progress/1", transition_label(TASK), ""])
+@pytest.mark.parametrize("label", ["sero_learner_progress/3", transition_label(TASK), ""])
 def test_progress_with_another_label_is_refused(label: str) -> None:
     with pytest.raises(WireError, match=f"progress labelled {label!r}, expected 'sero_learner_progress/2'"):
         decode_progress(encode_progress(PROGRESS), label)
+
+
+def test_an_older_learners_progress_reads_as_not_failed() -> None:
+    """Format 1 (before the failure flag), from a learner_node on a machine not updated yet."""
+    decoded = decode_progress([12.0, 340.0, 56.0, 3.0, 0.5], "sero_learner_progress/1")
+    assert decoded == LearnerProgress(12, 340, 56, 3, 0.5, failed=False)
+    with pytest.raises(WireError, match="labelled 'sero_learner_progress/1'"):   # its own length only
+        decode_progress([12.0, 340.0, 56.0, 3.0, 0.5, 1.0], "sero_learner_progress/1")
 
 
 @pytest.mark.parametrize("data", [

@@ -239,10 +239,17 @@ def encode_progress(progress: LearnerProgress) -> list[float]:
             float(progress.policy_version), float(progress.alpha), float(progress.failed)]
 
 
+_PROGRESS_LABEL_1 = "sero_learner_progress/1"
+"""An older learner_node's progress (5 values, no failure flag), read as not failed: the two
+ends of a remote learner are often on different machines, updated at different times."""
+
+
 def decode_progress(data, label: str) -> LearnerProgress:
-    if label != PROGRESS_LABEL:
-        raise WireError(f"progress labelled {label!r}, expected {PROGRESS_LABEL!r}")
     values = np.asarray(data, dtype=np.float64)
+    if label == _PROGRESS_LABEL_1 and len(values) == 5:
+        values = np.append(values, 0.0)
+    elif label != PROGRESS_LABEL:
+        raise WireError(f"progress labelled {label!r}, expected {PROGRESS_LABEL!r}")
     counts = values[:4]
     if (len(values) != 6 or not np.isfinite(counts).all() or (counts < 0).any()
             or (counts != np.floor(counts)).any() or values[5] not in (0.0, 1.0)):

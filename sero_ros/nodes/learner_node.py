@@ -45,7 +45,7 @@ class _Robot:
     """One policy node this learner serves."""
 
     name: str
-    """Its namespace as given in ``robots``; ``own`` for this node's own (``robots: []``)."""
+    """Its namespace as given in ``robots``; ``own`` for this node's own (``''``, the default)."""
     weights_pub: object
     progress_pub: object
     last_sequence: int = 0

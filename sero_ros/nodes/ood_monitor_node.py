@@ -73,6 +73,7 @@ class OodMonitorNode(LifecycleNode):
         self._active = True
         # Staleness counts from here: a monitor that never gets a state is stale too.
         self._last_state_wall = time.monotonic()
+        self._stale = False
         return TransitionCallbackReturn.SUCCESS
 
     def on_deactivate(self, state) -> TransitionCallbackReturn:
