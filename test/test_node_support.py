@@ -234,3 +234,21 @@ def test_the_default_save_path_keeps_each_namespace_apart(monkeypatch, tmp_path)
         tmp_path / "sero" / "robot1" / "hopper_learner.safetensors"
     assert node_support.default_save_path("hopper", namespace="/fleet/robot2/") == \
         tmp_path / "sero" / "fleet" / "robot2" / "hopper_retrained.safetensors"
+
+
+def test_a_namespaced_node_warns_of_a_save_left_at_the_root_default(ros, monkeypatch, tmp_path, capfd) -> None:
+    monkeypatch.setenv("ROS_HOME", str(tmp_path))
+    root = node_support.default_save_path("hopper")
+    root.parent.mkdir(parents=True)
+    root.write_bytes(b"a save from before namespaces had their own")
+    node = Node("saver", namespace="/robot1", context=ros.context)
+    try:
+        path = node_support.node_save_path(node, "", "hopper", "retrained")
+        assert path == tmp_path / "sero" / "robot1" / "hopper_retrained.safetensors"
+        logged = capfd.readouterr().err
+        assert f"{root} exists, but this node's saves go to {path}" in logged, logged
+        mine = tmp_path / "mine.safetensors"
+        assert node_support.node_save_path(node, str(mine), "hopper", "retrained") == mine
+        assert "exists, but" not in capfd.readouterr().err   # a path of its own: nothing to say
+    finally:
+        node.destroy_node()

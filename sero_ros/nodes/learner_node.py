@@ -25,7 +25,7 @@ from sero_ros.core.networks import GaussianPolicy
 from sero_ros.core.online import LearnerFailure
 from sero_ros.core.wire import (LearnerProgress, PROGRESS_LABEL, WeightsHeader, WireError, decode_transition,
                                 encode_progress, encode_weights)
-from sero_ros.nodes.node_support import LatencyStats, declare_parameters, default_save_path, run_node
+from sero_ros.nodes.node_support import LatencyStats, declare_parameters, node_save_path, run_node
 from sero_ros.nodes.parameters import LEARNER_NODE, by_name, refused_choice
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, LATCHED_QOS, PROGRESS_TOPIC, TRANSITIONS_QOS,
                                             TRANSITIONS_TOPIC, WEIGHTS_TOPIC, array_label, array_msg,
@@ -62,8 +62,7 @@ class LearnerNode(Node):
         spec = get_task(values["task"]).spec
         self._spec = spec
         self._sync: bool = values["sync_updates"]
-        self._save_path = (Path(values["save_path"]) if values["save_path"]
-                           else default_save_path(spec.name, "learner", self.get_namespace()))
+        self._save_path = node_save_path(self, values["save_path"], spec.name, "learner")
         for stale in remove_stale_temporaries(self._save_path):
             self.get_logger().warning(f"removed {stale}: a save that did not finish (the process died)")
         self._counts = dict(refused=0, save_failures=0, weights_published=0)

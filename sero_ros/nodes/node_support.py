@@ -123,6 +123,20 @@ def default_save_path(task: str, kind: str = "retrained", namespace: str = "/") 
     return Path(ros_home, "sero", *namespace.strip("/").split("/")) / f"{task}_{kind}.safetensors"
 
 
+def node_save_path(node: Node, given: str, task: str, kind: str) -> Path:
+    """``given`` (the node's ``save_path``) or the default for the node's namespace, warning of
+    a save at the root namespace's default that this namespaced node no longer looks at
+    (before namespaces had their own, every robot saved there)."""
+    if given:
+        return Path(given)
+    path = default_save_path(task, kind, node.get_namespace())
+    root = default_save_path(task, kind)
+    if path != root and root.exists() and not path.exists():
+        node.get_logger().warning(f"{root} exists, but this node's saves go to {path} (one file per namespace): "
+                                  "move it there to resume from it")
+    return path
+
+
 class StartupError(Exception):
     """A node cannot start (bad checkpoint, bad parameters): main exits non-zero with it."""
 

@@ -31,7 +31,7 @@ from sero_ros.core.online import LearnerFailure
 from sero_ros.nodes.learner_link import LearnerLink
 from sero_ros.nodes.node_support import (LatencyStats, ResetHandshake, StartupError, StateAssembler, TopicWatch,
                                          configure_and_activate, configure_or_refuse, declare_parameters,
-                                         default_save_path, destroy_entities, parameter_values, run_node)
+                                         destroy_entities, node_save_path, parameter_values, run_node)
 from sero_ros.nodes.parameters import (POLICY_NODE, by_name, refused_choice, detection_settings,
                                        detection_settings_with)
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
@@ -121,7 +121,7 @@ class PolicyNode(LifecycleNode):
         detection = detection_settings(values)
         self._task = get_task(p("task"))
         spec = self._task.spec
-        self._save_path = Path(p("save_path")) if p("save_path") else default_save_path(spec.name, namespace=self.get_namespace())
+        self._save_path = node_save_path(self, p("save_path"), spec.name, "retrained")
         for stale in remove_stale_temporaries(self._save_path):   # a save cut off by a crash
             self.get_logger().warning(f"removed {stale}: a save that did not finish (the process died)")
         self._episodic = bool(p("reset_service"))
