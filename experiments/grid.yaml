@@ -72,15 +72,17 @@ runs:
   #   {task: hopper, method: sac-env, seed: 0, checkpoint: checkpoints/hopper.safetensors}
   #   {task: walker2d, method: sac-env, seed: 0, checkpoint: checkpoints/walker2d.safetensors}
   #   {task: ant, method: sac-env, seed: 0, checkpoint: checkpoints/ant.safetensors}
-  - {task: half_cheetah, method: sac-env, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
+  # finished (docs/results/retrain_half_cheetah_sac-env_seed0.csv):
+  #   {task: half_cheetah, method: sac-env, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors}
   # then HalfCheetah's SAC-zero seeds 1-2 (the study's sharpest finding: SAC-zero fails there),
   # its SeRO seeds 1-2 (session 28: the one robot whose SeRO comes back, seed 0 at 89 % at
   # 400k; to 400k as seed 0, since a finding is judged within the shortest of the runs it
   # compares) and Ant's SeRO seeds 1-2 (its SeRO verdict is open on 1 of 3 seeds)
-  - {task: half_cheetah, method: sac-zero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors}
-  - {task: half_cheetah, method: sac-zero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors}
-  - {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
-  - {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
+  # finished (docs/results/retrain_half_cheetah_<method>_seed<s>.csv; SeRO's in session 31):
+  #   {task: half_cheetah, method: sac-zero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors}
+  #   {task: half_cheetah, method: sac-zero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors}
+  #   {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
+  #   {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
   - {task: ant, method: sero, seed: 1, checkpoint: checkpoints/ant.safetensors}
   - {task: ant, method: sero, seed: 2, checkpoint: checkpoints/ant.safetensors}
   # SeRO+OC seed 0 finished in session 12 (docs/results/retrain_hopper_sero-oc_seed0.csv; its final
