@@ -23,7 +23,8 @@ KEYS = ("minutes", "task", "rss_mb_start", "rss_mb_end", "rss_mb_peak", "rss_mb_
         "missed_periods_at_resets", "missed_periods_steady", "control_periods", "sim_steps", "sim_steps_expected",
         "dropped_states", "dropped_states_uncertainty", "dropped_states_by_sequence", "dropped_states_at_s",
         "dropped_states_monitor",
-        "dropped_commands", "updates", "updates_per_s", "episodes", "control_latency_p50_ms",
+        "dropped_commands", "dropped_commands_uncertainty", "updates", "updates_per_s", "episodes",
+        "control_latency_p50_ms",
         "control_latency_p99_ms", "exit_codes", "interrupted")
 MINUTES = 0.2
 
@@ -164,7 +165,12 @@ def test_dropped_states_are_counted_once_and_agree_with_the_nodes_own_count(run)
     # the resets.
     for key in ("dropped_states", "dropped_states_monitor", "dropped_commands"):
         assert isinstance(result[key], int), key
-        assert -2 <= result[key] <= result["sim_steps"], (key, result[key])
+        assert -2 <= result[key] <= result["sim_steps"] or (
+            # policy_node's commands come in bursts after the stall: where one straddles a stamp
+            # the linear interpolation of its count is off by up to that interval's increment
+            # (CI: -4). A command counted twice would go below that.
+            key == "dropped_commands" and -result["dropped_commands_uncertainty"] - 2 <= result[key]), (
+            key, result[key], result["dropped_commands_uncertainty"])
     # The sim's counters minus the node's, against the gaps the node saw in the publisher's
     # sequence numbers: two independent counts of the same losses.
     own = result["dropped_states_by_sequence"]

@@ -41,7 +41,8 @@ JSON keys:
 - ``dropped_states``: states the sim published (steps + resets + pushes, its counters)
   minus states policy_node received (``states`` + ``bad_states``), over the window;
   ``dropped_states_monitor`` the same for ood_monitor_node; ``dropped_commands``: commands
-  policy_node published minus commands the sim received. Two nodes' counters are read at
+  policy_node published minus commands the sim received (``dropped_commands_uncertainty``:
+  how far the interpolation below can put it off). Two nodes' counters are read at
   different instants, so one of them is interpolated between its /diagnostics messages
   (every DIAGNOSTICS_S) to the other's stamp: about +-1 while the sim keeps its rate;
   ``dropped_states_uncertainty`` bounds that error for policy_node's figure from how the sim
@@ -188,6 +189,16 @@ class _Counters:
             return math.nan
         (t0, v0), (t1, v1) = series[index - 1], series[index]
         return value(v0) + (value(v1) - value(v0)) * (stamp_ns - t0) / (t1 - t0)
+
+    def increment_around(self, name: str, key: str, stamp_ns: int) -> float:
+        """How much ``key`` of ``name`` grew over the interval of its messages around
+        ``stamp_ns``: the most its interpolated value (``at``) can be off there, for a count
+        that only grows (0 at a message's own stamp)."""
+        series = self.series[name]
+        index = bisect.bisect_left([t for t, _ in series], stamp_ns)
+        if index == 0 or index >= len(series) or series[index][0] == stamp_ns:
+            return 0.0
+        return series[index][1][key] - series[index - 1][1][key]
 
     def published_uncertainty(self, stamp_ns: int, dt_ns: int) -> float:
         """How far the sim's true count of published states at ``stamp_ns`` can lie from the
@@ -428,6 +439,10 @@ def _soak(options: SoakOptions, checkpoint: Path, graph: BenchGraph, log_dir: Pa
         "dropped_states_monitor": dropped_states(monitor0, monitor1),
         "dropped_commands": _int(commands_sent - (sim_values1["commands_received"]
                                                   - sim_values0["commands_received"])),
+        # policy_node's count is interpolated to the sim's two stamps: off by up to what it
+        # sent in the interval of its reports around each (a burst after a stall, say).
+        "dropped_commands_uncertainty": _int(counters.increment_around(POLICY_STATUS, "commands", start)
+                                             + counters.increment_around(POLICY_STATUS, "commands", end)),
         "commands_rejected": int(sim_values1["commands_rejected"] - sim_values0["commands_rejected"]),
         "policy_bad_states": int(policy1[1]["bad_states"] - policy0[1]["bad_states"]),
         "updates": int(updates),
