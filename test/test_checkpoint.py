@@ -185,6 +185,16 @@ def test_policy_only_checkpoint_leaves_the_replay_alone(tmp_path: Path) -> None:
     _assert_same_state(loaded.policy, agent.policy)
 
 
+def test_the_action_range_is_the_checkpoints_or_minus_one_to_one(tmp_path: Path) -> None:
+    low, high = AgentSpec("t", 3, 2).action_bounds()
+    assert low.tolist() == [-1.0, -1.0] and high.tolist() == [1.0, 1.0]
+    spec = AgentSpec("t", 3, 2, hidden_size=8, action_low=(-0.4, -2.0), action_high=(0.4, 3.0))
+    agent = Agent(spec, LearnerConfig(batch_size=4))
+    loaded, _ = Agent.load(agent.save(tmp_path / "ranged.safetensors", "sac"), "t", 3, 2)
+    low, high = loaded.spec.action_bounds()
+    assert low.tolist() == [-0.4, -2.0] and high.tolist() == [0.4, 3.0]
+
+
 def test_header_contents(tmp_path: Path) -> None:
     agent, _ = _trained_agent()
     path = agent.save(tmp_path / "a.safetensors", "sac")

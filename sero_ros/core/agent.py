@@ -46,6 +46,12 @@ class AgentSpec:
             if bounds and len(bounds) != self.action_size:
                 raise ValueError(f"{name} has {len(bounds)} values, action_size is {self.action_size}")
 
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The policy's action range, per joint: the checkpoint's, or [-1, 1] where it names none."""
+        low = self.action_low or (-1.0,) * self.action_size
+        high = self.action_high or (1.0,) * self.action_size
+        return np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+
 
 class Agent:
     """Policy, twin critic and learner; sigma_max and pi_org once training has produced them.
@@ -59,8 +65,7 @@ class Agent:
     def __init__(self, spec: AgentSpec, config: LearnerConfig, sigma_max: torch.Tensor | None = None,
                  policy_org: GaussianPolicy | None = None, learning: bool = True):
         self.spec = spec
-        low = spec.action_low or -1.0
-        high = spec.action_high or 1.0
+        low, high = spec.action_bounds()
         self.policy = GaussianPolicy(spec.obs_size, spec.action_size, spec.hidden_size, spec.dropout_p,
                                      torch.as_tensor(low, dtype=torch.float32),
                                      torch.as_tensor(high, dtype=torch.float32))

@@ -13,7 +13,6 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -87,9 +86,7 @@ class LearnerNode(Node):
             periodic_save=lambda: self._saves.save("periodic"), on_save_error=self._on_periodic_save_error,
             on_publish=self._publish_weights)
         # The policy nodes clip their actions to the checkpoint's range (runtime.assembly.build_recovery).
-        agent_spec = self._online.agent.spec
-        self._action_low = np.asarray(agent_spec.action_low or [-1.0] * spec.action_size)
-        self._action_high = np.asarray(agent_spec.action_high or [1.0] * spec.action_size)
+        self._action_low, self._action_high = self._online.agent.spec.action_bounds()
         self._saves = CheckpointSaves(self._online, self._save_path, values["save_replay"], lambda: (
             method_name(self._values["criterion"]), {"online": True, "learner_node": True,
                                                      "robots": [robot.name for robot in self._robots]}))

@@ -144,9 +144,9 @@ def build_recovery(values: Mapping[str, object], detection: DetectionSettings, *
     task = get_task(values["task"])
     agent = online.agent
     settings = LoopSettings(episodic=episodic, **{name: values[name] for name in LOOP_SETTINGS})
+    action_low, action_high = agent.spec.action_bounds()
     loop = RecoveryLoop(task, online, agent.uncertainty_estimator(), OodDetector(detection), settings,
-                        action_low=np.asarray(agent.spec.action_low or [-1.0] * task.spec.action_size),
-                        action_high=np.asarray(agent.spec.action_high or [1.0] * task.spec.action_size),
+                        action_low=action_low, action_high=action_high,
                         seed=values["seed"], episode_log=episode_log, on_switch=on_switch, info=info, warn=warn)
     if values["initial_mode"] == RETRAINING_MODE:
         loop.set_mode(RETRAINING_MODE, "initial_mode parameter")
