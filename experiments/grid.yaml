@@ -89,8 +89,8 @@ runs:
   # 1 were at 89 % and 87 % of the Normal return and still rising, seed 2 had just left its
   # d^u = 1 plateau; the study retrains 1M. A finding is judged within the shortest run, so
   # seed 0 (its resume file was lost with runs/ in session 29) runs again from step 0; its
-  # 400k CSV stays committed until this run replaces it. With Ant's seeds 0 and 1 never back,
-  # seed 2 cannot change Ant's SeRO verdict.
+  # 400k CSV stays committed until this run replaces it. Ant's seed 0 was never back in 400k and
+  # seed 1 not by 135k: if seed 1 stays down, seed 2 cannot change Ant's SeRO verdict.
   - {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors, steps: 600000}
   - {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors, steps: 600000}
   - {task: half_cheetah, method: sero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors, steps: 600000}
