@@ -102,8 +102,8 @@ class Agent:
         keeps its pi_org: sigma_max was measured on that policy's encoder, and d^u under
         another one is no distance the method defines (about 1 everywhere).
 
-        By default only the actor carries over, as in the study (docs/METHOD.md, "How
-        retraining starts"): a new critic and target critic, new optimisers, and log alpha
+        By default only the actor carries over, as in the study (docs/METHOD.md, "How a
+        phase starts"): a new critic and target critic, new optimisers, and log alpha
         from ``config.initial_alpha`` (alpha = 1). ``keep_learner_state`` keeps the trained
         critic, target, alpha and Adam state instead (an ablation)."""
         if self.policy_org is None:
