@@ -338,8 +338,8 @@ def test_the_episode_log_records_the_cut_episode_and_the_switch_back(tmp_path) -
     assert cut.left_distribution_step == 4   # the first flipped state
     assert (back.start_mode, back.end_mode, back.end) == (RETRAINING_MODE, TASK_MODE, "truncated")
     assert back.first_in_distribution_step == 3 and back.switch_to_task_step == 13
-    # 14: the state at the switch completes no step (its action was retraining's, dropped)
-    assert back.left_distribution_step == 14 == back.steps - 2 and back.stayed_in_after_switch is False
+    # 15: the step in flight at the switch back counts in the episode (its action was retraining's)
+    assert back.left_distribution_step == 15 == back.steps - 2 and back.stayed_in_after_switch is False
     assert back.total_steps == 6 + back.steps and back.stamp_s == pytest.approx(driver.stamp_ns * 1e-9)
 
 
@@ -428,3 +428,48 @@ def test_a_learner_failure_reported_after_the_learner_recovered_counts_for_nothi
     driver.loop.learner_failure = "non-finite losses after update 7"   # late, already recovered from
     driver.feed(FLIPPED, 1.0)
     assert driver.loop.mode == RETRAINING_MODE
+
+def test_the_step_in_flight_at_the_switch_back_to_task_counts_in_the_episode() -> None:
+    driver = Driver(criterion="explicit")   # back to task after 0.5 s in distribution
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    fed = 0
+    while driver.loop.mode == RETRAINING_MODE:
+        driver.feed(UPRIGHT, 0.1)
+        fed += 1
+    stored = len(driver.online.replay)
+    driver.run(UPRIGHT, [0.1] * 5)
+    assert driver.loop.episode_steps == fed + 5 - 1          # every state after the first ends a step
+    assert len(driver.online.replay) == stored                # the task-mode steps are not stored
+
+
+def test_an_operator_switch_to_task_keeps_the_step_in_flight_in_the_episode() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(FLIPPED, [0.9] * 4)
+    driver.loop.set_mode(TASK_MODE, "service")
+    driver.loop.disarm("service")
+    driver.run(FLIPPED, [0.9] * 3)
+    assert driver.loop.episode_steps == 6
+
+
+def test_leaving_the_distribution_across_a_jump_ends_the_episode_and_stores_nothing() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.feed(FLIPPED, 0.9)
+    driver.run(UPRIGHT, [0.1, 0.1])   # came back
+    stored = len(driver.online.replay)
+    driver.distance.script.append(0.9)
+    # The same stamp with other numbers: a jump, out of distribution.
+    result = driver.loop.step(RobotState(FLIPPED.copy(), np.zeros(9), driver.stamp_ns), driver.sent.append)
+    assert result.episode_over and result.terminated
+    assert len(driver.online.replay) == stored
+
+
+def test_a_jump_into_the_distribution_counts_as_having_been_in() -> None:
+    driver = Driver()
+    driver.loop.set_mode(RETRAINING_MODE, "test")
+    driver.run(FLIPPED, [0.9, 0.9])
+    driver.distance.script.append(0.1)
+    driver.loop.step(RobotState(UPRIGHT.copy(), np.zeros(9), driver.stamp_ns), driver.sent.append)   # jump in
+    result = driver.feed(FLIPPED, 0.9)
+    assert result.episode_over and result.terminated

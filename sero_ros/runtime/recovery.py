@@ -184,7 +184,6 @@ class RecoveryLoop:
             elif self._switch_to_task is None:
                 self._switch_to_task = (self.episode_steps, time.time())
         previous, self.mode = self.mode, mode
-        self._pending = None          # the action in flight belongs to the other mode
         self._in_since_ns = None
         self.counts["switches"] += 1
         if mode == RETRAINING_MODE:
@@ -329,6 +328,10 @@ class RecoveryLoop:
             self._start_episode(in_distribution)
         elif jump:
             self._pending = None   # s -> this state is no physical transition
+            # The OOD task's rule still sees the state (no step, so no reward): out again after
+            # having been in ends a retraining episode, with nothing stored (no transition leads here).
+            _, leaves_again = self._ood_episode.step(0.0, in_distribution)
+            terminated = self.settings.episodic and self.mode == RETRAINING_MODE and leaves_again
         elif self._pending is not None:
             terminated, truncated, completed = self._complete_step(state, in_distribution)
 
