@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
 from safetensors.torch import save_file
 
 from sero_ros.core.agent import Agent, AgentSpec
@@ -193,6 +194,22 @@ def test_the_action_range_is_the_checkpoints_or_minus_one_to_one(tmp_path: Path)
     loaded, _ = Agent.load(agent.save(tmp_path / "ranged.safetensors", "sac"), "t", 3, 2)
     low, high = loaded.spec.action_bounds()
     assert low.tolist() == [-0.4, -2.0] and high.tolist() == [0.4, 3.0]
+
+
+@pytest.mark.parametrize("learning", [True, False])
+def test_a_header_action_range_other_than_the_policys_is_refused(tmp_path: Path, learning: bool) -> None:
+    spec = AgentSpec("t", 3, 2, hidden_size=8, action_low=(-0.4, -2.0), action_high=(0.4, 3.0))
+    agent = Agent(spec, LearnerConfig(batch_size=4))
+    agent.sigma_max = torch.ones(8)
+    agent.begin_retraining(method_config("sero", 3.0, 0.5, batch_size=4))   # a pi_org too
+    path = agent.save(tmp_path / "ranged.safetensors", "sero")
+    with safe_open(path, "pt") as stored:
+        metadata, tensors = stored.metadata(), {name: stored.get_tensor(name) for name in stored.keys()}
+    header = json.loads(metadata["sero"])
+    header["extra"]["action_high"] = [0.4, 1.0]   # the policy acts up to 3.0 on its second joint
+    save_file(tensors, tmp_path / "edited.safetensors", metadata={**metadata, "sero": json.dumps(header)})
+    with pytest.raises(CheckpointError, match=r"policy acts in .*the header's action range"):
+        Agent.load(tmp_path / "edited.safetensors", "t", 3, 2, learning=learning)
 
 
 def test_header_contents(tmp_path: Path) -> None:

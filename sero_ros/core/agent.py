@@ -208,15 +208,18 @@ class Agent:
                                   f"expected ({spec.hidden_size},)")
         policy_org = None
         if any(name.startswith("policy_org.") for name in tensors):
-            policy_org = GaussianPolicy(obs_size, action_size, spec.hidden_size, spec.dropout_p)
+            low, high = (torch.as_tensor(bound, dtype=torch.float32) for bound in spec.action_bounds())
+            policy_org = GaussianPolicy(obs_size, action_size, spec.hidden_size, spec.dropout_p, low, high)
             load_module_state(policy_org, tensors, "policy_org", path)
             policy_org.requires_grad_(False)
         agent = cls(spec, config, sigma_max, policy_org, learning)
         agent.training_steps = header.training_steps
         if not learning or extra.get(ACTING_ONLY):
             load_module_state(agent.policy, tensors, "policy", path)
+            agent._check_action_range(path)
             return agent, header
         agent.load_learning_state(tensors, path)
+        agent._check_action_range(path)
         agent.learner.updates = header.updates
         if replay is not None and "replay.obs" in tensors:
             columns = {name[len("replay."):]: t.numpy() for name, t in tensors.items() if name.startswith("replay.")}
@@ -225,6 +228,21 @@ class Agent:
             except (KeyError, ValueError) as error:
                 raise CheckpointError(f"{path}: replay buffer does not fit ({error!r})") from error
         return agent, header
+
+    def _check_action_range(self, path: str | os.PathLike) -> None:
+        """CheckpointError unless the policies' stored action scale and offset (what they act
+        with) are the header's action range (what actions are clipped and checked against)."""
+        low, high = self.spec.action_bounds()
+        scale, bias = (high - low) / 2.0, (high + low) / 2.0
+        for name, policy in (("policy", self.policy), ("policy_org", self.policy_org)):
+            if policy is None:
+                continue
+            if not (np.allclose(policy.action_scale.numpy(), scale, rtol=1e-6, atol=1e-6)
+                    and np.allclose(policy.action_bias.numpy(), bias, rtol=1e-6, atol=1e-6)):
+                stored_low = (policy.action_bias - policy.action_scale).tolist()
+                stored_high = (policy.action_bias + policy.action_scale).tolist()
+                raise CheckpointError(f"{path}: {name} acts in [{stored_low}, {stored_high}], the header's "
+                                      f"action range is [{low.tolist()}, {high.tolist()}]")
 
     def load_learning_state(self, tensors: dict[str, torch.Tensor], path) -> None:
         """Policy, critic, target critic, alpha and optimiser state from ``tensors``, named as
