@@ -10,16 +10,16 @@ import re
 import sys
 from pathlib import Path
 
+from sero_ros.nodes.parameters import DETECTION_FIELDS
+
 ROOT = Path(__file__).resolve().parent.parent
-KEYS = {"uncertainty_threshold": "threshold", "ood_confirm_states": "confirm_states",
-        "ood_smoothing_states": "smoothing_states", "hysteresis": "hysteresis"}
 
 
 def apply(task: str) -> None:
     settings = json.loads((ROOT / "docs" / "results" / f"calibrate_{task}.json").read_text())["settings"]
     path = ROOT / "params" / f"{task}.yaml"
     text = path.read_text()
-    for key, field in KEYS.items():
+    for key, field in DETECTION_FIELDS.items():
         value = settings[field]
         shown = f"{value:g}" if isinstance(value, float) else str(value)
         text, count = re.subn(rf"(\n    {key}: )[0-9.]+", lambda m: m.group(1) + shown, text)
