@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from sero_ros.tools.bench_learner import filled_replay, sb3_sac
-from sero_ros.core.learner import Learner, training_reward, upc_divergence
+from sero_ros.core.learner import Learner, training_reward
 from sero_ros.core.methods import method_config
 from sero_ros.core.networks import GaussianPolicy, TwinCritic
 from sero_ros.core.replay import Batch
@@ -37,21 +37,10 @@ class SplitLearner(Learner):
         self.worker = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(1,))
 
     def critic_half(self, batch: Batch, reward: torch.Tensor, alpha: torch.Tensor) -> None:
-        cfg = self.config
-        with torch.no_grad():
-            next_action, next_log_prob, *_ = self.policy.sample(batch.next_obs)
-            next_q = self.target_critic(batch.next_obs, next_action).min(dim=0).values
-            q_target = reward + cfg.gamma * (1.0 - batch.terminated) * (next_q - alpha * next_log_prob)
-        q = self.critic(batch.obs, batch.action)
-        (q - q_target).square().mean(dim=1).sum().backward()
+        self.critic_loss(batch, reward, alpha).backward()
 
     def policy_half(self, batch: Batch, alpha: torch.Tensor) -> None:
-        cfg = self.config
-        action, log_prob, _, mean, log_std = self.policy.sample(batch.obs)
-        q_pi = self.critic(batch.obs, action, frozen=True).min(dim=0).values
-        divergence = upc_divergence(self.policy, self.policy_org, batch.obs, mean, log_std, cfg.divergence)
-        policy_loss = (alpha * log_prob - q_pi + cfg.upc_coef * (1.0 - batch.uncertainty) * divergence).mean()
-        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+        policy_loss, alpha_loss, _ = self.policy_and_alpha_losses(batch, alpha)
         (policy_loss + alpha_loss).backward()
 
     def update(self, batch: Batch) -> dict[str, float]:

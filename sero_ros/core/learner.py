@@ -106,29 +106,10 @@ class Learner:
         cfg = self.config
         alpha = self.log_alpha.detach().exp()
         reward = training_reward(batch, cfg)
-
         # bf16_matmuls: the forward passes' hidden products in bfloat16, all else float32.
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16_matmuls):
-            # Critic: soft Bellman target from the target critic; truncations bootstrap.
-            with torch.no_grad():
-                next_action, next_log_prob, *_ = self.policy.sample(batch.next_obs)
-                next_q = self.target_critic(batch.next_obs, next_action).min(dim=0).values
-                q_target = reward + cfg.gamma * (1.0 - batch.terminated) * (next_q - alpha * next_log_prob)
-            q = self.critic(batch.obs, batch.action)
-            critic_loss = (q - q_target).square().mean(dim=1).sum()
-
-            # Policy: maximise min Q + entropy, held near pi_org where the state is familiar.
-            action, log_prob, _, mean, log_std = self.policy.sample(batch.obs)
-            q_pi = self.critic(batch.obs, action, frozen=True).min(dim=0).values
-            policy_loss_per_state = alpha * log_prob - q_pi
-            divergence = None
-            if cfg.upc_coef > 0:
-                divergence = upc_divergence(self.policy, self.policy_org, batch.obs, mean, log_std, cfg.divergence)
-                policy_loss_per_state = policy_loss_per_state + cfg.upc_coef * (1.0 - batch.uncertainty) * divergence
-            policy_loss = policy_loss_per_state.mean()
-
-            # Temperature: keep the policy's entropy near the target.
-            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+            critic_loss = self.critic_loss(batch, reward, alpha)
+            policy_loss, alpha_loss, divergence = self.policy_and_alpha_losses(batch, alpha)
 
         self.optimizer.zero_grad(set_to_none=True)
         (critic_loss + policy_loss + alpha_loss).backward()
@@ -142,3 +123,30 @@ class Learner:
             "upc_divergence": divergence.mean().item() if divergence is not None else 0.0,
             "reward_mean": reward.mean().item(),
         }
+
+    def critic_loss(self, batch: Batch, reward: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        """Twin-critic TD loss against the soft Bellman target of the target critic; a
+        truncation bootstraps, only a termination cuts the target."""
+        cfg = self.config
+        with torch.no_grad():
+            next_action, next_log_prob, *_ = self.policy.sample(batch.next_obs)
+            next_q = self.target_critic(batch.next_obs, next_action).min(dim=0).values
+            q_target = reward + cfg.gamma * (1.0 - batch.terminated) * (next_q - alpha * next_log_prob)
+        q = self.critic(batch.obs, batch.action)
+        return (q - q_target).square().mean(dim=1).sum()
+
+    def policy_and_alpha_losses(self, batch: Batch, alpha: torch.Tensor
+                                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The policy loss (maximise min Q + entropy, held near pi_org where the state is
+        familiar: UPC), the temperature loss (entropy near its target) and the UPC divergence
+        per state (None without UPC)."""
+        cfg = self.config
+        action, log_prob, _, mean, log_std = self.policy.sample(batch.obs)
+        q_pi = self.critic(batch.obs, action, frozen=True).min(dim=0).values
+        policy_loss_per_state = alpha * log_prob - q_pi
+        divergence = None
+        if cfg.upc_coef > 0:
+            divergence = upc_divergence(self.policy, self.policy_org, batch.obs, mean, log_std, cfg.divergence)
+            policy_loss_per_state = policy_loss_per_state + cfg.upc_coef * (1.0 - batch.uncertainty) * divergence
+        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+        return policy_loss_per_state.mean(), alpha_loss, divergence
