@@ -95,6 +95,8 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
         text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise SpecError(f"{path}: cannot read the SPEC ({error.strerror or error})") from error
+    except UnicodeDecodeError as error:
+        raise SpecError(f"{path}: not a SPEC: not UTF-8 text (byte {error.start}: {error.reason})") from None
     try:
         document = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader
         root = yaml.compose(text)

@@ -105,6 +105,13 @@ def test_the_cli_refuses_a_bad_spec_before_starting_anything(tmp_path: Path, cap
     assert "cannot read the SPEC" in capsys.readouterr().err
 
 
+def test_a_spec_that_is_not_utf8_is_refused_with_the_byte(tmp_path: Path, capsys) -> None:
+    spec = tmp_path / "spec.yaml"
+    spec.write_bytes(b"runs:\n  - {task: hopper, method: sac, steps: 10}  # caf\xe9\n")
+    assert cli.main(["sweep", str(spec), "--dry-run"]) == 2
+    assert capsys.readouterr().err == f"sero: error: {spec}: not a SPEC: not UTF-8 text (byte 55: invalid continuation byte)\n"
+
+
 def test_a_tiny_grid_runs_through_ray_and_a_rerun_skips_it(tmp_path: Path, capsys, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)   # relative paths of the SPEC are the sweep's working directory's
     _spec(tmp_path, f"""\
