@@ -42,7 +42,8 @@ RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint
 REQUIRED_FIELDS = ("task", "method", "steps")
 SWEEP_SET = {"task", "method", "seed", "steps", "checkpoint", "out", "threads", "no_progress"}
 """Options of ``sero train`` / ``sero retrain`` the sweep writes itself: not options of a run."""
-METHODS = ("sac", *RETRAIN_METHODS)
+SWEEP_METHODS = ("sac", *RETRAIN_METHODS)
+"""What a run's ``method`` may be: ``sac`` (``sero train``) or a retraining method."""
 STOP_TIMEOUT_S = 120.0
 """How long a stopped run may take to write its resume file before it is killed."""
 POLL_S = 1.0
@@ -182,8 +183,8 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
             raise SpecError(f"{where}: missing field '{name}'")
     if run["task"] not in TASK_NAMES:
         raise SpecError(f"{where}: unknown task {run['task']!r} (tasks: {', '.join(TASK_NAMES)})")
-    if run["method"] not in METHODS:
-        raise SpecError(f"{where}: unknown method {run['method']!r} (methods: {', '.join(METHODS)})")
+    if run["method"] not in SWEEP_METHODS:
+        raise SpecError(f"{where}: unknown method {run['method']!r} (methods: {', '.join(SWEEP_METHODS)})")
     training = run["method"] == "sac"
     if training and "checkpoint" in run:
         raise SpecError(f"{where}: 'checkpoint' is for retraining runs; method sac trains from scratch")
