@@ -30,12 +30,13 @@ from pathlib import Path
 
 import yaml
 
+from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import CheckpointError, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
 from sero_ros.offline import FINAL_FILE, last_progress, learner_start, run_finished
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.stop_signals import after_hangup, stop_signals
-from sero_ros.tasks import TASK_NAMES
+from sero_ros.tasks import TASK_NAMES, get_task
 
 RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
               "options": dict}
@@ -125,12 +126,16 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
     finals = {(run.out / FINAL_FILE).resolve(): run.name for run in runs}
     for run in runs:
         if "--checkpoint" in run.argv:
-            checkpoint = Path(run.argv[run.argv.index("--checkpoint") + 1]).resolve()
+            checkpoint = Path(_argument(run, "--checkpoint")).resolve()
             if checkpoint in finals:
                 run.needs.append(finals[checkpoint])
+            elif checkpoint.is_dir():
+                raise SpecError(f"{path}:{run.line}: checkpoint {checkpoint} is a directory, not a checkpoint file")
             elif not checkpoint.is_file():
                 raise SpecError(f"{path}:{run.line}: checkpoint {checkpoint} does not exist, and no run of "
                                 "this SPEC writes it")
+            else:
+                _check_trained(f"{path}:{run.line}", checkpoint, _argument(run, "--task"))
     by_name = {run.name: run for run in runs}
     for run in runs:
         chain = _cycle(run, by_name, [])
@@ -138,6 +143,26 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
             raise SpecError(f"{path}:{run.line}: starts from its own final checkpoint, through "
                             + " -> ".join(chain) + "; no run of the cycle could start")
     return runs
+
+
+def _argument(run: Run, flag: str) -> str:
+    """The value ``run.argv`` gives ``flag``."""
+    return run.argv[run.argv.index(flag) + 1]
+
+
+def _check_trained(where: str, checkpoint: Path, task: str) -> None:
+    """A retraining run's checkpoint must be a finished training checkpoint of its task, which
+    ``sero retrain`` checks only once the run has started (offline.retrain): loaded as it
+    loads it, with the same reasons."""
+    spec = get_task(task).spec
+    try:
+        agent, _ = Agent.load(checkpoint, task, spec.obs_size, spec.action_size, learning=False)
+    except CheckpointError as error:
+        raise SpecError(f"{where}: {error}") from None
+    if agent.sigma_max is None:
+        raise SpecError(f"{where}: {checkpoint}: checkpoint has no sigma_max, so it is not a finished training "
+                        "checkpoint (a mid-training resume.safetensors, for instance); retrain from the "
+                        "final.safetensors of sero train")
 
 
 def _cycle(run: Run, by_name: dict[str, Run], path: list[str]) -> list[str]:

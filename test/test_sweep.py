@@ -1,6 +1,7 @@
 """sero sweep: SPEC checks (no Ray), and a tiny grid through Ray with skip-on-rerun."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -208,6 +209,41 @@ def test_a_final_checkpoint_of_another_run_in_the_runs_directory_is_refused(tmp_
     (out / FINAL_FILE).write_bytes(b"garbage")
     with pytest.raises(SpecError, match=r"final.safetensors is there but is no checkpoint"):
         load_spec(spec, tmp_path / "runs")
+
+
+@pytest.mark.parametrize("make, reason", [
+    (lambda tmp: shipped_checkpoint("ant"), "ant.safetensors: checkpoint is for task 'ant', not 'hopper'"),
+    (lambda tmp: _written(tmp / "three.safetensors", b"abc"), "three.safetensors: truncated checkpoint (3 bytes)"),
+    (lambda tmp: _without_sigma_max(tmp / "resume.safetensors"), "resume.safetensors: checkpoint has no sigma_max"),
+    (lambda tmp: _made_dir(tmp / "adir"), "checkpoint " + "{tmp}/adir is a directory, not a checkpoint file"),
+])
+def test_a_checkpoint_no_run_could_start_from_is_refused_at_load(tmp_path: Path, make, reason: str) -> None:
+    """What `sero retrain` would refuse the moment the run starts: a checkpoint of another robot,
+    a file that is no checkpoint, one without sigma_max (a resume file), a directory."""
+    checkpoint = make(tmp_path)
+    spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sero, steps: 10, checkpoint: {checkpoint}}}\n")
+    with pytest.raises(SpecError, match=r"spec.yaml:2: .*" + re.escape(reason.format(tmp=tmp_path))):
+        load_spec(spec, tmp_path / "runs")
+    assert load_spec(_spec(tmp_path, f"runs:\n  - {{task: hopper, method: sero, steps: 10, checkpoint: {SHIPPED}}}\n"),
+                     tmp_path / "runs")
+
+
+def _written(path: Path, data: bytes) -> Path:
+    path.write_bytes(data)
+    return path
+
+
+def _made_dir(path: Path) -> Path:
+    path.mkdir()
+    return path
+
+
+def _without_sigma_max(path: Path) -> Path:
+    from sero_ros.core.checkpoint import load_checkpoint
+
+    header, tensors = load_checkpoint(SHIPPED)
+    save_checkpoint(path, header, {name: t for name, t in tensors.items() if name != "sigma_max"})
+    return path
 
 
 def test_a_run_yields_by_its_nice_level_and_its_session_group() -> None:
