@@ -244,6 +244,7 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
         **({} if training else {"method": run["method"]}),
         **({"checkpoint": Path(run["checkpoint"])} if "checkpoint" in run else {})})
     result = Run(name=str(out), argv=argv, out=out, steps=run["steps"], line=line)
+    _check_out(where, out)
     _check_final(where, result, parsed)
     return result
 
@@ -272,6 +273,16 @@ def _check_arguments(where: str, argv: list[str], set_by_sweep: dict[str, object
             raise SpecError(f"{where}: an option of this run sets '{name}' to {getattr(parsed, name)!r} "
                             f"(argparse takes abbreviations): the sweep sets it, as {value!r}")
     return parsed
+
+
+def _check_out(where: str, out: Path) -> None:
+    """A run's directory is a directory, or can be made: a file there would fail the run as it starts."""
+    existing = next(p for p in (out.absolute(), *out.absolute().parents) if p.exists())
+    if existing.is_dir():
+        return
+    if existing == out.absolute():
+        raise SpecError(f"{where}: out {out} is a file, not a run directory")
+    raise SpecError(f"{where}: out {out} lies in {existing}, which is a file, not a directory")
 
 
 def _check_final(where: str, run: Run, parsed) -> None:
@@ -403,7 +414,13 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
             done, _ = ray.wait(list(running), num_returns=1, timeout=5.0)
             for ref in done:
                 run = running.pop(ref)
-                code = ray.get(ref)
+                try:
+                    code = ray.get(ref)
+                except Exception as error:  # noqa: BLE001 - the task itself failed: that run only, the others go on
+                    cause = getattr(error, "cause", None) or error   # a RayTaskError carries the task's exception
+                    outcome[run.name] = f"failed (error {type(cause).__name__}: {cause})"
+                    say(f"sweep: {run.name}: {outcome[run.name]}")
+                    continue
                 outcome[run.name] = "finished" if code == 0 and run.finished else f"failed (exit {code})"
                 say(f"sweep: {run.name}: {outcome[run.name]}; log {run.out / 'sweep.log'}")
             if time.monotonic() - last_report >= report_every_s:

@@ -137,6 +137,31 @@ runs:
     assert (tmp_path / "runs" / "hopper-sero-seed0" / FINAL_FILE).stat().st_mtime_ns == stamp
 
 
+def test_an_out_that_is_a_file_is_refused_at_load(tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("not a run\n")
+    for out, reason in ((tmp_path / "afile", "is a file, not a run directory"),
+                        (tmp_path / "afile" / "run", f"lies in {tmp_path / 'afile'}, which is a file")):
+        with pytest.raises(SpecError, match=r"spec.yaml:2: out .* " + re.escape(reason)):
+            load_spec(_spec(tmp_path, f"runs:\n  - {{task: hopper, method: sac, steps: 10, out: {out}}}\n"))
+
+
+def test_a_run_whose_task_fails_is_failed_and_the_others_go_on(tmp_path: Path, monkeypatch) -> None:
+    """A Ray task that raises (here: its log's directory is a file, as when the directory is
+    replaced after the SPEC was loaded) fails its run only; the other run finishes."""
+    from sero_ros.sweep import Run, run_sweep
+
+    monkeypatch.chdir(tmp_path)
+    (good,) = load_spec(_spec(tmp_path, f"runs:\n  - {{task: hopper, method: sac, steps: 100, options: {TINY_OPTIONS}}}\n"),
+                        tmp_path / "runs")
+    (tmp_path / "afile").write_text("not a run\n")
+    bad = Run(str(tmp_path / "afile"), good.argv, tmp_path / "afile", steps=100, line=3)
+    said: list[str] = []
+    outcome = run_sweep([bad, good], max_parallel=2, say=said.append)
+    assert outcome[good.name] == "finished", (outcome, said)
+    assert outcome[bad.name].startswith("failed (error FileExistsError: "), outcome
+    assert (good.out / FINAL_FILE).exists() and (tmp_path / "afile").read_text() == "not a run\n"
+
+
 def test_a_dry_run_lists_each_run_where_it_stands_and_starts_nothing(tmp_path: Path, capsys) -> None:
     spec = _spec(tmp_path, f"""\
 runs:
