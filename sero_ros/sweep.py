@@ -22,6 +22,7 @@ import io
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -49,6 +50,8 @@ STOP_TIMEOUT_S = 120.0
 """How long a stopped run may take to write its resume file before it is killed."""
 POLL_S = 1.0
 """How often a task looks at its child and at the stop flag."""
+ADDRESS_TIMEOUT_S = 5.0
+"""How long the sweep waits for the head of a Ray cluster (``--address host:port``) to answer."""
 
 
 class SpecError(ValueError):
@@ -387,6 +390,7 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
     waiting = [run for run in runs if run.name not in outcome]
     if not waiting:
         return outcome
+    _check_address(address)
     ray.init(address=address, num_cpus=None if address else max_parallel, include_dashboard=False,
              log_to_driver=False, configure_logging=False)
     task = ray.remote(num_cpus=1, max_retries=0)(_run_command)
@@ -445,6 +449,21 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
             outcome.setdefault(run.name, "not started")
         ray.shutdown()
     return outcome
+
+
+def _check_address(address: str | None) -> None:
+    """ConnectionError unless something answers at a ``host:port`` address: Ray retries an
+    address with no cluster for minutes, saying only that it cannot reach it. ``auto`` and
+    ``ray://`` addresses are left to Ray."""
+    if address is None or address == "auto" or address.startswith("ray://"):
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConnectionError(f"no Ray cluster at {address}: give its head's host:port, 'auto' or ray://host:port")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=ADDRESS_TIMEOUT_S).close()
+    except OSError as error:
+        raise ConnectionError(f"no Ray cluster at {address} ({error.strerror or error})") from None
 
 
 def progress_line(run: Run) -> str:

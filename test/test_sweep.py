@@ -162,6 +162,17 @@ def test_a_run_whose_task_fails_is_failed_and_the_others_go_on(tmp_path: Path, m
     assert (good.out / FINAL_FILE).exists() and (tmp_path / "afile").read_text() == "not a run\n"
 
 
+@pytest.mark.parametrize("address, reason", [("127.0.0.1:1", " (Connection refused)"),
+                                             ("localhost", ": give its head's host:port, 'auto' or ray://host:port")])
+def test_an_address_with_no_ray_cluster_is_refused_at_once(tmp_path: Path, address: str, reason: str) -> None:
+    """Ray itself would retry it for minutes."""
+    _spec(tmp_path, "runs:\n  - {task: hopper, method: sac, steps: 10}\n")
+    child = subprocess.run([sys.executable, "-m", "sero_ros.cli", "sweep", "spec.yaml", "--address", address],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert (child.returncode, child.stderr) == (2, f"sero: error: no Ray cluster at {address}{reason}\n")
+    assert not (tmp_path / "runs").exists()
+
+
 def test_a_dry_run_lists_each_run_where_it_stands_and_starts_nothing(tmp_path: Path, capsys) -> None:
     spec = _spec(tmp_path, f"""\
 runs:
