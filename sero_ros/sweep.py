@@ -18,6 +18,7 @@ off (or is asked for more steps) continues from its resume file, and a run whose
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import io
 import math
 import os
@@ -34,7 +35,8 @@ import yaml
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import CheckpointError, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
-from sero_ros.offline import FINAL_FILE, last_progress, learner_start, run_finished
+from sero_ros.offline import (FINAL_FILE, LOCK_FILE, RESUME_FILE, _check_resume, last_progress, learner_start,
+                              run_finished)
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import TASK_NAMES, get_task
@@ -77,6 +79,29 @@ class Run:
         finished run for more steps continues it from its resume file)."""
         row = last_progress(self.out)
         return run_finished(self.out) and row is not None and int(row["step"]) >= self.steps
+
+    @property
+    def holder(self) -> str | None:
+        """The process that holds the run's directory (``run.lock``, as ``sero train`` /
+        ``retrain`` take it), None when no process does."""
+        try:
+            lock = (self.out / LOCK_FILE).open()
+        except OSError:
+            return None
+        with lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_SH | fcntl.LOCK_NB)   # released as the file closes
+            except BlockingIOError:
+                return lock.read().strip() or "?"
+        return None
+
+    @property
+    def state(self) -> str:
+        """Where the run stands before a sweep: finished, running (process N) or to run."""
+        if self.finished:
+            return "finished"
+        holder = self.holder
+        return f"running (process {holder})" if holder else "to run"
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -249,6 +274,7 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
     result = Run(name=str(out), argv=argv, out=out, steps=run["steps"], line=line)
     _check_out(where, out)
     _check_final(where, result, parsed)
+    _check_resume_file(where, result, parsed)
     return result
 
 
@@ -312,6 +338,37 @@ def _check_final(where: str, run: Run, parsed) -> None:
     if differ:
         raise SpecError(f"{where}: {final} is another run's: " + ", ".join(differ)
                         + "; give this run another 'out', or move that directory away")
+
+
+def _check_resume_file(where: str, run: Run, parsed) -> None:
+    """A resume file in the run's directory must be this run's, at a step within its ``steps``,
+    or ``sero train`` / ``retrain`` refuses it as the run starts (offline._resume): the same
+    refusal, before anything starts."""
+    resume = run.out / RESUME_FILE
+    if not resume.exists():
+        return
+    try:
+        header = read_header(resume)
+        step = int(header.extra.get("run_step", 0))
+        if step > run.steps:
+            raise CheckpointError(f"{resume} is at step {step}, beyond --steps {run.steps}: give steps: {step} "
+                                  "or more to continue the run")
+        _check_resume(resume, header, _asked_of_resume(parsed))
+    except CheckpointError as error:
+        raise SpecError(f"{where}: {error}") from None
+
+
+def _asked_of_resume(parsed) -> dict[str, tuple[str, object]]:
+    """What ``sero train`` / ``retrain`` with the arguments ``parsed`` ask of a resume file,
+    as offline._resume, train and retrain ask it (``offline._check_resume``'s ``requested``)."""
+    asked = {"task": ("--task", parsed.task), "seed": ("--seed", parsed.seed),
+             "replay capacity": ("--replay", parsed.replay), "random steps": ("--random-steps", parsed.random_steps),
+             "batch size": ("--batch-size", parsed.batch_size), "bf16 matmuls": ("--bf16", parsed.bf16)}
+    if parsed.command == "train":
+        return {**asked, "method": ("sero train", "sac"), "hidden size": ("--hidden", parsed.hidden),
+                "dropout p": ("--dropout", parsed.dropout), "MC samples": ("--mc-samples", parsed.mc_samples)}
+    return {**asked, "method": ("--method", parsed.method), "UPC divergence": ("--divergence", parsed.divergence),
+            "learner start": ("--keep-learner-state", learner_start(parsed.keep_learner_state))}
 
 
 class StopFlag:
@@ -384,9 +441,15 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
     ones with their resume files written (SIGTERM and SIGHUP too), and returns."""
     import ray
 
-    outcome = {run.name: "skipped (finished before)" for run in runs if run.finished}
-    for name in outcome:
-        say(f"sweep: {name}: skipped, {FINAL_FILE} exists")
+    outcome = {}
+    for run in runs:
+        state = run.state
+        if state == "finished":
+            outcome[run.name] = "skipped (finished before)"
+            say(f"sweep: {run.name}: skipped, {FINAL_FILE} exists")
+        elif state != "to run":
+            outcome[run.name] = f"not started ({state})"
+            say(f"sweep: {run.name}: {outcome[run.name]}")
     waiting = [run for run in runs if run.name not in outcome]
     if not waiting:
         return outcome
@@ -409,10 +472,11 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
                 waiting.remove(run)
                 say(f"sweep: {run.name}: started (sero {' '.join(run.argv)})")
                 running[task.remote(run.argv, str(run.out / "sweep.log"), os.getcwd(), stop_flag, nice)] = run
-            blocked = [r for r in waiting if any(outcome.get(n, "").startswith("failed") for n in r.needs)]
+            blocked = [r for r in waiting if any(outcome.get(n, "").startswith(("failed", "not started"))
+                                                 for n in r.needs)]
             for run in blocked:
                 waiting.remove(run)
-                outcome[run.name] = "not started (a run it starts from failed)"
+                outcome[run.name] = "not started (a run it starts from failed or did not start)"
             if not running:
                 break
             done, _ = ray.wait(list(running), num_returns=1, timeout=5.0)

@@ -282,6 +282,39 @@ def _without_sigma_max(path: Path) -> Path:
     return path
 
 
+def test_a_resume_file_the_run_would_refuse_is_refused_at_load(tmp_path: Path) -> None:
+    """`sero retrain` refuses it the moment the run starts: the same refusal, before anything starts."""
+    out = tmp_path / "runs" / "hopper-sero-seed0"
+    spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sero, steps: 100, checkpoint: {SHIPPED}}}\n")
+    _checkpoint(out / RESUME_FILE, method="sero", seed=0, run_step=50)
+    (run,) = load_spec(spec, tmp_path / "runs")                        # its own, within its steps
+    _checkpoint(out / RESUME_FILE, method="sero", seed=0, run_step=500)
+    with pytest.raises(SpecError, match=r"spec.yaml:2: .*resume.safetensors is at step 500, beyond --steps 100"):
+        load_spec(spec, tmp_path / "runs")
+    _checkpoint(out / RESUME_FILE, method="sac-env", seed=3, run_step=50)
+    with pytest.raises(SpecError, match=r"spec.yaml:2: .*resume.safetensors holds another run \(seed 3 where --seed asks "
+                                        r"for 0; method 'sac-env' where --method asks for 'sero'\)"):
+        load_spec(spec, tmp_path / "runs")
+
+
+def test_a_run_another_process_runs_is_not_started_and_says_by_whom(tmp_path: Path) -> None:
+    import fcntl
+
+    from sero_ros.sweep import run_sweep
+
+    (run,) = load_spec(_spec(tmp_path, "runs:\n  - {task: hopper, method: sac, steps: 10}\n"), tmp_path / "runs")
+    assert run.state == "to run"
+    run.out.mkdir(parents=True)
+    (run.out / "run.lock").write_text("4242")
+    assert run.state == "to run"                                       # a lock file no process holds
+    with (run.out / "run.lock").open() as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert run.state == "running (process 4242)"
+        assert run_sweep([run], max_parallel=1, say=lambda line: None) == {
+            run.name: "not started (running (process 4242))"}
+    assert run.state == "to run"
+
+
 def test_a_run_yields_by_its_nice_level_and_its_session_group() -> None:
     """--nice lowers the run's priority, and with autogroup scheduling its session's group too
     (a run is a session of its own, and nice alone ranks only within a session's group)."""
