@@ -322,6 +322,25 @@ def test_collect_leaves_runs_from_another_policy_and_diverged_runs(tmp_path: Pat
     report.load_results(results)
 
 
+def test_collect_skips_a_malformed_log_naming_the_file_and_goes_on(tmp_path: Path) -> None:
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    for name in ("hopper-sac-seed0", "hopper-sac-seed1", "hopper-sac-seed2"):
+        _final(runs / name)
+    (runs / "hopper-sac-seed0" / "progress.csv").write_bytes(HEADER.encode() + b"5000,1.0,1,5,1,1,1,1,1,\xff\n")
+    write_csv(runs / "hopper-sac-seed1" / "progress.csv", [(5000, 1.0)])
+    with (runs / "hopper-sac-seed1" / "progress.csv").open("a") as log:
+        log.write("abc,2.0,1,5,1,1,1,1,1,1\n")
+    write_csv(runs / "hopper-sac-seed2" / "progress.csv", [(5000, 1.0)])
+    notes = report.collect(runs, results)
+    assert notes[:2] == [
+        f"skipped {runs / 'hopper-sac-seed0'}: {runs / 'hopper-sac-seed0' / 'progress.csv'}: not UTF-8 text (byte {len(HEADER) + 23})",
+        f"skipped {runs / 'hopper-sac-seed1'}: {runs / 'hopper-sac-seed1' / 'progress.csv'}, line 3: step 'abc' is not an integer"]
+    assert notes[2].startswith("copied") and sorted(p.name for p in results.iterdir()) == ["train_hopper_seed2.csv"]
+    (results / "train_hopper_seed2.csv").write_bytes(b"\xff" + HEADER.encode())
+    with pytest.raises(ReportError, match=r"train_hopper_seed2.csv: not UTF-8 text \(byte 0\)"):
+        report.read_curve(results / "train_hopper_seed2.csv")
+
+
 def test_cli_report(docs: Path, capsys) -> None:
     from sero_ros.cli import main
 

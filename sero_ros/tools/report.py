@@ -157,9 +157,17 @@ def _title(task: str) -> str:
 def read_curve(path: Path) -> Curve:
     """A progress.csv: ReportError naming the file, and the line, for anything malformed."""
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise ReportError(f"{path}: cannot read: {error.strerror or error}") from None
+    except UnicodeDecodeError as error:
+        raise ReportError(f"{path}: not UTF-8 text (byte {error.start})") from None
+    return parse_curve(path, text)
+
+
+def parse_curve(path: Path, text: str, finite: bool = True) -> Curve:
+    """The progress.csv ``text`` of ``path``: ReportError naming the file, and the line, for
+    anything malformed; ``finite=False`` keeps a NaN or inf return (a diverged run's log)."""
     rows = csv.DictReader(io.StringIO(text))
     if not rows.fieldnames:
         raise ReportError(f"{path}: empty file (no header line)")
@@ -184,7 +192,7 @@ def read_curve(path: Path) -> Curve:
         except ValueError:
             raise ReportError(f"{path}, line {line}: eval_return_mean {row['eval_return_mean']!r} "
                               "is not a number") from None
-        if not math.isfinite(value) or step < 0:
+        if (finite and not math.isfinite(value)) or step < 0:
             raise ReportError(f"{path}, line {line}: step {step} / eval_return_mean {value} out of range")
         by_step[step] = value
         learner_by_step[step] = {}
@@ -294,8 +302,9 @@ def collect(runs: Path, results: Path) -> list[str]:
     still in progress (the findings judge a log as final), one whose log is shorter than the one
     there already (the log of a run lost with its machine), one that retrained another policy
     than the one Table 1 evaluates (``eval_<task>.json``'s training steps), and one whose log
-    holds a non-finite evaluation (a diverged run, for its own log to show). Returns one line
-    per run."""
+    holds a non-finite evaluation (a diverged run, for its own log to show), and one whose log is
+    malformed (not UTF-8, a step that is no integer, ...: the note names the file and line).
+    Returns one line per run."""
     from sero_ros.offline import run_finished   # torch and MuJoCo: only for --collect
 
     runs, results = Path(runs), Path(results)
@@ -310,9 +319,19 @@ def collect(runs: Path, results: Path) -> list[str]:
             continue
         data = progress.read_bytes()
         data = data[:data.rfind(b"\n") + 1]  # a run still writing may have a partial last line
-        rows = list(csv.DictReader(io.StringIO(data.decode())))
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as error:
+            notes.append(f"skipped {run}: {progress}: not UTF-8 text (byte {error.start})")
+            continue
+        rows = list(csv.DictReader(io.StringIO(text)))
         if not rows:
             notes.append(f"skipped {run}: no evaluation yet")
+            continue
+        try:
+            parse_curve(progress, text, finite=False)   # a diverged run is left out below, saying so
+        except ReportError as error:
+            notes.append(f"skipped {run}: {error}")
             continue
         task, method, seed = match["task"], match["method"], int(match["seed"])
         name = f"train_{task}_seed{seed}.csv" if method == "sac" else f"retrain_{task}_{method}_seed{seed}.csv"
