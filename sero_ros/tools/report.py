@@ -30,6 +30,8 @@ matplotlib.use("Agg")
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from sero_ros.tasks import TASK_NAMES, get_task  # noqa: E402 - numpy only, no torch
+
 # The study's Table 1 (average return after 1M training steps of SAC, 100 episodes x 5 seeds),
 # as docs/METHOD.md quotes them, "What the study reported". (Normal, OOD)
 STUDY_TABLE1: dict[str, tuple[float, float]] = {
@@ -39,7 +41,7 @@ STUDY_TABLE1: dict[str, tuple[float, float]] = {
     "ant": (5555, 0.86),
 }
 
-TASK_TITLES = {"half_cheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d", "ant": "Ant",
+TASK_TITLES = {**{name: get_task(name).spec.env_prefix for name in TASK_NAMES},
                "walker2d_study": "Walker2d, the study's model"}   # experiments/study_walker2d.py
 METHOD_ORDER = ("sero", "sero-oc", "sac-zero", "sac-env", "sero-aux", "sero-upc", "sero-bf16")
 METHOD_TITLES = {"sero": "SeRO", "sero-oc": "SeRO+OC", "sac-zero": "SAC-zero", "sac-env": "SAC-env",
@@ -71,7 +73,7 @@ _EVAL_NAME = re.compile(r"eval_(?P<task>[a-z0-9_]+?)(?P<retrained>_retrained)?\.
 _CALIBRATE_NAME = re.compile(r"calibrate_(?P<task>[a-z0-9_]+)\.json")
 CALIBRATE_KEYS = ("auroc", "false_switches_per_hour", "normal_hours", "pushes", "pushes_detected",
                   "detection_delay_median_s", "detection_delay_max_s", "settings")
-_ONLINE_NAME = re.compile(r"online_recovery_(?P<task>half_cheetah|hopper|walker2d|ant)(?:_(?P<variant>[a-z0-9_]+))?\.json")
+_ONLINE_NAME = re.compile(rf"online_recovery_(?P<task>{'|'.join(TASK_NAMES)})(?:_(?P<variant>[a-z0-9_]+))?\.json")
 ONLINE_KEYS = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "steps_since_push",
                "wall_s", "final_task_return", "normal_return", "settings")
 _RUN_DIR = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<method>[a-z0-9-]+)-seed(?P<seed>\d+)")
