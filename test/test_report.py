@@ -239,14 +239,17 @@ def test_duplicate_steps_of_a_resumed_run_keep_the_last(tmp_path: Path) -> None:
     assert curve.steps == (5000, 10000) and curve.returns == (1.0, 3.0) and curve.episodes == 5
 
 
-def _final(run: Path, training_steps: int = 0, updates: int = 100, **extra) -> None:
-    """A run's final checkpoint with only a header: what collect reads of it."""
+def _final(run: Path, training_steps: int = 0, updates: int = 100, task: str | None = None, **extra) -> None:
+    """A run's final checkpoint with only a header, of the run its directory's name says
+    unless ``task`` or ``extra`` say otherwise: what collect reads of it."""
     from sero_ros.core.checkpoint import CheckpointHeader, save_checkpoint
 
+    named = report._RUN_DIR.fullmatch(run.name)
     run.mkdir(parents=True, exist_ok=True)
     save_checkpoint(run / "final.safetensors", CheckpointHeader(
-        task="hopper", obs_size=11, action_size=3, hidden_size=8, dropout_p=0.1, mc_samples=2,
-        training_steps=training_steps, updates=updates, extra=extra), {})
+        task=task or named["task"], obs_size=11, action_size=3, hidden_size=8, dropout_p=0.1, mc_samples=2,
+        training_steps=training_steps, updates=updates, method=report.RUN_METHODS.get(named["method"], "sac"),
+        extra={"seed": int(named["seed"]), **extra}), {})
 
 
 def test_collect_copies_finished_runs_under_the_scheme(tmp_path: Path) -> None:
@@ -320,6 +323,30 @@ def test_collect_leaves_runs_from_another_policy_and_diverged_runs(tmp_path: Pat
     assert sorted(p.name for p in results.iterdir()) == ["eval_hopper.json"]
     (results / "retrain_hopper_sero_seed0.csv.tmp").write_text("cut off")   # a write cut off: not a result
     report.load_results(results)
+
+
+def test_collect_leaves_a_run_its_directory_name_misnames(tmp_path: Path) -> None:
+    """A Hopper run in a directory named cheetah-... or walker2d-... is not filed under that name."""
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    named_so = {"cheetah-sac-seed0": {}, "hopper-foo-seed0": {}, "walker2d-sac-seed0": {"task": "hopper"},
+                "hopper-sac-seed1": {"seed": 0}, "hopper-sero-bf16-seed0": {}, "hopper-sac-seed2": {}}
+    for name, recorded in named_so.items():
+        _final(runs / name, **({"task": "hopper"} if name.startswith(("cheetah", "hopper-foo")) else recorded))
+        write_csv(runs / name / "progress.csv", [(5000, 1.0)])
+    notes = report.collect(runs, results)
+    known = ("known tasks: half_cheetah, hopper, walker2d, ant, walker2d_study; methods: sac, sero, sero-oc, "
+             "sac-zero, sac-env, sero-aux, sero-upc, sero-bf16")
+    assert notes == [
+        f"skipped {runs / 'cheetah-sac-seed0'}: its name says task 'cheetah', method 'sac'; {known}",
+        f"skipped {runs / 'hopper-foo-seed0'}: its name says task 'hopper', method 'foo'; {known}",
+        f"skipped {runs / 'hopper-sac-seed1'} (step 5,000): its final.safetensors is of another run (seed 0) than "
+        "its name says (task 'hopper', method 'sac', seed 1); rename the directory",
+        f"copied {runs / 'hopper-sac-seed2' / 'progress.csv'} -> {results / 'train_hopper_seed2.csv'} (finished, step 5,000)",
+        f"copied {runs / 'hopper-sero-bf16-seed0' / 'progress.csv'} -> {results / 'retrain_hopper_sero-bf16_seed0.csv'} "
+        "(finished, step 5,000)",
+        f"skipped {runs / 'walker2d-sac-seed0'} (step 5,000): its final.safetensors is of another run (task 'hopper') "
+        "than its name says (task 'walker2d', method 'sac', seed 0); rename the directory"]
+    assert sorted(p.name for p in results.iterdir()) == ["retrain_hopper_sero-bf16_seed0.csv", "train_hopper_seed2.csv"]
 
 
 def test_collect_skips_a_malformed_log_naming_the_file_and_goes_on(tmp_path: Path) -> None:

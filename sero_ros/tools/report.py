@@ -47,6 +47,9 @@ METHOD_ORDER = ("sero", "sero-oc", "sac-zero", "sac-env", "sero-aux", "sero-upc"
 METHOD_TITLES = {"sero": "SeRO", "sero-oc": "SeRO+OC", "sac-zero": "SAC-zero", "sac-env": "SAC-env",
                  "sero-aux": "SeRO-aux", "sero-upc": "SeRO-UPC", "sero-bf16": "SeRO, --bf16"}
 """``sero-bf16``: not one of the study's methods; SeRO run with ``--bf16`` (out dir so named)."""
+RUN_METHODS = {"sac": "sac", **{method: method for method in METHOD_ORDER}, "sero-bf16": "sero"}
+"""The method of a run directory's name (``sac``: a training run), and the method its final
+checkpoint records."""
 REACH_FRACTION = 0.9
 """A retraining run has recovered once its evaluation return reaches this share of the
 trained policy's Normal-task return."""
@@ -304,7 +307,9 @@ def collect(runs: Path, results: Path) -> list[str]:
     still in progress (the findings judge a log as final), one whose log is shorter than the one
     there already (the log of a run lost with its machine), one that retrained another policy
     than the one Table 1 evaluates (``eval_<task>.json``'s training steps), and one whose log
-    holds a non-finite evaluation (a diverged run, for its own log to show), and one whose log is
+    holds a non-finite evaluation (a diverged run, for its own log to show), one whose name has
+    an unknown task or method, or whose final checkpoint records another task, method or seed
+    than its name (it would be filed under the wrong name), and one whose log is
     malformed (not UTF-8, a step that is no integer, ...: the note names the file and line).
     Returns one line per run."""
     from sero_ros.offline import run_finished   # torch and MuJoCo: only for --collect
@@ -318,6 +323,11 @@ def collect(runs: Path, results: Path) -> list[str]:
         match = _RUN_DIR.fullmatch(run.name)
         progress = run / "progress.csv"
         if not match or not progress.is_file():
+            continue
+        task, method, seed = match["task"], match["method"], int(match["seed"])
+        if task not in TASK_TITLES or method not in RUN_METHODS:
+            notes.append(f"skipped {run}: its name says task {task!r}, method {method!r}; known tasks: "
+                         f"{', '.join(TASK_TITLES)}; methods: {', '.join(RUN_METHODS)}")
             continue
         data = progress.read_bytes()
         data = data[:data.rfind(b"\n") + 1]  # a run still writing may have a partial last line
@@ -335,11 +345,10 @@ def collect(runs: Path, results: Path) -> list[str]:
         except ReportError as error:
             notes.append(f"skipped {run}: {error}")
             continue
-        task, method, seed = match["task"], match["method"], int(match["seed"])
         name = f"train_{task}_seed{seed}.csv" if method == "sac" else f"retrain_{task}_{method}_seed{seed}.csv"
         last = int(rows[-1]["step"])
         why = ("in progress (collected once it finishes)" if not run_finished(run)
-               else _not_collected(run, method, results / f"eval_{task}.json", rows))
+               else _not_collected(run, (task, method, seed), results / f"eval_{task}.json", rows))
         if why is None and (results / name).is_file() and (kept := read_curve(results / name).steps[-1]) > last:
             why = f"{results / name} reaches further (step {kept:,}); remove it to replace it"
         if why is not None:
@@ -350,10 +359,20 @@ def collect(runs: Path, results: Path) -> list[str]:
     return notes
 
 
-def _not_collected(run: Path, method: str, evaluated: Path, rows: list[dict]) -> str | None:
-    """Why the finished run in ``run`` is not collected, None when it is."""
+def _not_collected(run: Path, named: tuple[str, str, int], evaluated: Path, rows: list[dict]) -> str | None:
+    """Why the finished run in ``run`` is not collected, None when it is; ``named``: the task,
+    method and seed of its directory's name."""
     from sero_ros.core.checkpoint import read_header
+    from sero_ros.offline import FINAL_FILE
 
+    final = read_header(run / FINAL_FILE)
+    task, method, seed = named
+    recorded = {"task": (final.task, task), "method": (final.method, RUN_METHODS[method]),
+                "seed": (final.extra.get("seed"), seed)}   # finals of before the seed was recorded: None
+    differ = [f"{what} {found!r}" for what, (found, wanted) in recorded.items() if found not in (None, wanted)]
+    if differ:
+        return (f"its {FINAL_FILE} is of another run ({', '.join(differ)}) than its name says "
+                f"(task {task!r}, method {method!r}, seed {seed}); rename the directory")
     for row in rows:
         try:
             value = float(row["eval_return_mean"])
@@ -362,7 +381,7 @@ def _not_collected(run: Path, method: str, evaluated: Path, rows: list[dict]) ->
         if not math.isfinite(value):
             return f"eval_return_mean {row['eval_return_mean']!r} at step {row['step']} (diverged?)"
     if method != "sac" and evaluated.is_file():
-        started_from = read_header(run / "final.safetensors").training_steps
+        started_from = final.training_steps
         evaluated_steps = read_eval(evaluated).training_steps
         if started_from != evaluated_steps:
             return (f"it retrained a {kilo(started_from)}-step policy, {evaluated.name} evaluates the "
