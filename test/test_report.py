@@ -386,6 +386,20 @@ def test_cli_report(docs: Path, capsys) -> None:
     assert sorted(p.name for p in (docs / "results").iterdir()) == before
 
 
+def test_a_page_with_none_of_the_blocks_is_refused_before_anything_is_written(docs: Path, capsys) -> None:
+    from sero_ros.cli import main
+
+    page = docs / "other" / "page.md"
+    page.parent.mkdir()
+    page.write_text("# Notes\n\nNo report blocks here.\n")
+    assert main(["report", "--results", str(docs / "results"), "--doc", str(page)]) == 2
+    assert capsys.readouterr().err.startswith(f"sero: error: results page {page} has none of the report's blocks")
+    assert sorted(p.name for p in page.parent.iterdir()) == ["page.md"]       # no media/ beside it
+    page.write_bytes(b"<!-- report:table1 -->\xff")
+    assert main(["report", "--results", str(docs / "results"), "--doc", str(page)]) == 2
+    assert capsys.readouterr().err == f"sero: error: results page {page}: not UTF-8 text (byte 22)\n"
+
+
 def test_the_committed_results_page_is_what_the_committed_data_gives(tmp_path: Path) -> None:
     """docs/RESULTS.md's generated tables come from docs/results as committed (issue 4:
     `sero report` rebuilds them), so a collect without a rebuild, or a hand edit inside a

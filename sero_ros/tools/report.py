@@ -1062,12 +1062,20 @@ def _link(target: Path, base: Path) -> str:
 
 
 def check_page(doc: Path) -> None:
-    """ReportError unless ``doc`` exists with every block's markers, checked before anything is
-    written (``--collect`` included)."""
+    """ReportError unless ``doc`` exists with well-formed markers of at least one block (a block
+    it lacks is a note of ``build_report``), checked before anything is written (``--collect``
+    and the figures included)."""
     doc = Path(doc)
     if not doc.is_file():
         raise ReportError(f"results page {doc} does not exist")
-    rewrite_blocks(doc.read_text(), {name: "" for name in BLOCKS}, str(doc))
+    try:
+        text = doc.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        raise ReportError(f"results page {doc}: not UTF-8 text (byte {error.start})") from None
+    _, missing = rewrite_blocks(text, {name: "" for name in BLOCKS}, str(doc))
+    if len(missing) == len(BLOCKS):
+        raise ReportError(f"results page {doc} has none of the report's blocks (<!-- report:NAME --> ... "
+                          f"<!-- /report:NAME -->, NAME one of {', '.join(BLOCKS)}): nothing there to rebuild")
 
 
 def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> list[str]:
