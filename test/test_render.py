@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # read when mujoco is first imported
 
@@ -32,3 +34,19 @@ def test_render_writes_the_episode(tmp_path: Path, checkpoint: Path, capsys) -> 
     # The robot moves: consecutive frames differ.
     assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 0
     assert "in-distribution at the end: False" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("gl, reason", [("bogus", "RuntimeError: invalid value for environment variable MUJOCO_GL"),
+                                        ("glfw", "(65550) b'X11: ")])
+def test_render_without_offscreen_rendering_names_mujoco_gl(tmp_path: Path, gl: str, reason: str) -> None:
+    """A bogus MUJOCO_GL, or glfw with no display: a clear error, no traceback, nothing written."""
+    env = {**os.environ, "MUJOCO_GL": gl}
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    child = subprocess.run([sys.executable, "-m", "sero_ros.cli", "render", "--task", "hopper", "--out",
+                            str(tmp_path / "r.gif"), "--steps", "2"], env=env, capture_output=True, text=True,
+                           timeout=120)
+    assert child.returncode == 2, child.stderr
+    assert child.stderr.startswith(f"sero: error: offscreen rendering does not work with MUJOCO_GL='{gl}' ({reason}")
+    assert "set MUJOCO_GL=egl (a GPU's or Mesa's EGL) or MUJOCO_GL=osmesa" in child.stderr
+    assert "Traceback" not in child.stderr and not (tmp_path / "r.gif").exists()

@@ -5,12 +5,37 @@ imported; the ``sero`` command sets it by default.
 """
 from __future__ import annotations
 
+import os
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from sero_ros.core.agent import Agent
 from sero_ros.tasks import get_task
+
+
+class RenderError(OSError):
+    """Offscreen rendering does not work in this environment (MUJOCO_GL, its GL library): an
+    OSError, which the ``sero`` command reports as ``sero: error: ...`` with exit status 2."""
+
+
+def check_offscreen() -> None:
+    """RenderError naming MUJOCO_GL unless MuJoCo can make an offscreen renderer here: checked
+    before the checkpoint and the episode, which a failing first frame would otherwise follow."""
+    with warnings.catch_warnings(record=True) as warned:   # glfw says why only in warnings
+        warnings.simplefilter("always")
+        try:
+            import mujoco   # reads MUJOCO_GL, and refuses a value it does not know
+
+            mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), height=8, width=8).close()
+            return
+        except Exception as error:  # noqa: BLE001 - each GL backend fails in its own way (RuntimeError, FatalError, ...)
+            failure = error
+    why = str(warned[0].message) if warned else f"{type(failure).__name__}: {failure}"
+    raise RenderError(f"offscreen rendering does not work with MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} "
+                      f"({why.strip()}); set MUJOCO_GL=egl (a GPU's or Mesa's EGL) or MUJOCO_GL=osmesa "
+                      "(software, needs libOSMesa)")
 
 
 def render_episode(checkpoint: Path, task_name: str, variant: str, out: Path, steps: int = 300,
@@ -22,6 +47,7 @@ def render_episode(checkpoint: Path, task_name: str, variant: str, out: Path, st
     """
     import imageio.v2 as imageio
 
+    check_offscreen()
     from sim_bridge.envs import make_env
 
     task = get_task(task_name)
