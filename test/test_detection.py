@@ -205,10 +205,36 @@ def test_sero_calibrate_gives_up_with_a_clear_error_on_a_robot_that_never_falls(
 
     monkeypatch.setattr(calibrate, "KNOCK_MAX_S", 0.0)   # no random action at all: nothing ever falls
     monkeypatch.setattr(calibrate, "KNOCKS_PER_FALL", 2)
+    recordings, real_record = [], calibrate.record
+
+    def counted(*args, **kwargs):
+        recordings.append(args)
+        return real_record(*args, **kwargs)
+
+    monkeypatch.setattr(calibrate, "record", counted)
     assert cli.main(["calibrate", "--task", "half_cheetah", "--checkpoint", str(shipped_checkpoint("half_cheetah")),
                      "--hours", "0.001", "--pushes", "1", "--falls", "3", "--json", "--no-progress"]) == 2
     error = capsys.readouterr().err
-    assert "only 0 of 3 falls in 6 knocks" in error and "--falls" in error
+    assert "no fall in 2 knocks of 0 s of random actions, tried before the recording" in error and "--falls 0" in error
+    # found out before the Normal running and the pushes were recorded, not after them
+    assert "choosing on" not in error and [args[2:4] for args in recordings] == [(0.0, 0)]
+
+
+def test_sero_calibrate_stops_on_sigterm_as_on_ctrl_c(tmp_path) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", "calibrate", "--task", "half_cheetah",
+                              "--hours", "1", "--pushes", "1", "--falls", "0", "--no-progress"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        assert "choosing on" in child.stdout.readline()   # recording
+        child.send_signal(signal.SIGTERM)
+        _, error = child.communicate(timeout=60)
+    finally:
+        child.kill()
+    assert (child.returncode, error) == (130, "sero: interrupted\n")
 
 
 @pytest.mark.parametrize("task", ["half_cheetah", "hopper", "walker2d", "ant"])

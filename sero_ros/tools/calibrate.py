@@ -10,8 +10,11 @@ choice was made on.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
+import signal
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +24,7 @@ from tqdm import tqdm
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import DetectionSettings
+from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import get_task
 from sim_bridge.envs import make_env, spawn
 
@@ -32,6 +36,9 @@ KNOCK_MAX_S = 3.0
 """A knock is random actions for at most this long; a robot still up after it is no fall."""
 KNOCKS_PER_FALL = 20
 """Knocks tried per fall asked for before giving up (a robot that random actions cannot topple)."""
+FALL_CHECK_SEED = 200_000
+"""Offset of the seed of the knocks tried before the recordings (``check_falls``): episodes of
+their own, apart from the recordings' (``seed``, ``seed + 100000``)."""
 DELAY_TARGET_S = 0.25
 """Median detection delay the issue asks for (sim seconds)."""
 TARGET_HOURS = 1.0
@@ -319,8 +326,45 @@ def choose(recording: Recording, min_threshold: float = 0.0) -> tuple[DetectionS
                                         -sr[0].threshold))
 
 
+def check_falls(agent: Agent, task_name: str, seed: int) -> None:
+    """CalibrationError unless a knock topples the robot within ``KNOCKS_PER_FALL`` knocks:
+    checked before the hours of recording, which a robot that random actions cannot topple
+    would otherwise throw away at the first recording's end. The knocks are ``record``'s, on
+    episodes of their own (``FALL_CHECK_SEED``), so the recordings are what they were without."""
+    try:
+        record(agent, task_name, 0.0, 0, seed + FALL_CHECK_SEED, progress=False, falls=1)
+    except CalibrationError:
+        raise CalibrationError(f"calibrate {task_name}: no fall in {KNOCKS_PER_FALL} knocks of {KNOCK_MAX_S:g} s of "
+                               "random actions, tried before the recording; this robot rarely falls from them: ask "
+                               "for none (--falls 0)") from None
+
+
+def _interrupt(signum, frame) -> None:
+    after_hangup(signum)
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _stopped_as_by_ctrl_c() -> Iterator[None]:
+    """While open, SIGTERM (and SIGHUP unless ignored: ``stop_signals``) stop the calibration as
+    Ctrl-C does (a KeyboardInterrupt: ``sero: interrupted``, exit 130), not silently."""
+    previous = {signum: signal.signal(signum, _interrupt) for signum in stop_signals() if signum != signal.SIGINT}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
 def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
               progress: bool = True, say=print, *, falls: int, criterion: str = "own") -> dict:
+    """``_calibrate`` (see there), stopped by SIGTERM as by Ctrl-C."""
+    with _stopped_as_by_ctrl_c():
+        return _calibrate(checkpoint, task_name, hours, pushes, seed, progress, say, falls=falls, criterion=criterion)
+
+
+def _calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
+               progress: bool = True, say=print, *, falls: int, criterion: str = "own") -> dict:
     """Choose the rule on one recording (seed ``seed``) and measure it on another (seed
     ``seed + 100000``); the JSON of ``sero calibrate --json``. With the own ``criterion``
     (policy_node's default) the threshold is at least the task's epsilon: a lower one would
@@ -331,6 +375,8 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
     if agent.sigma_max is None:
         raise CalibrationError(f"{checkpoint}: has no sigma_max, so it is no finished training checkpoint "
                                "(a resume.safetensors, say): calibrate the run's final.safetensors")
+    if falls:
+        check_falls(agent, task_name, seed)
     say(f"calibrate {task_name}: choosing on {hours:g} h of Normal running, {pushes} pushes and {falls} falls "
         f"(seed {seed})")
     selection = record(agent, task_name, hours, pushes, seed, progress, falls)
