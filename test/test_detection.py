@@ -220,6 +220,20 @@ def test_sero_calibrate_gives_up_with_a_clear_error_on_a_robot_that_never_falls(
     assert "choosing on" not in error and [args[2:4] for args in recordings] == [(0.0, 0)]
 
 
+def test_the_former_default_is_pinned_whatever_the_defaults_become(monkeypatch) -> None:
+    from sero_ros.core import detection
+    from sero_ros.tools import calibrate
+
+    from sero_ros.resources import shipped_checkpoint
+
+    monkeypatch.setattr(detection.DetectionSettings.__init__, "__defaults__", (0.3, 2, 2, 0.05))
+    assert detection.DetectionSettings().as_dict()["threshold"] == 0.3
+    result = calibrate.calibrate(shipped_checkpoint("half_cheetah"), "half_cheetah", 0.001, 1, 0, progress=False,
+                                 say=lambda text: None, falls=0)
+    assert result["former_default"]["settings"] == {"threshold": 0.4, "confirm_states": 3, "smoothing_states": 1,
+                                                    "hysteresis": 0.05}
+
+
 def test_sero_calibrate_stops_on_sigterm_as_on_ctrl_c(tmp_path) -> None:
     import signal
     import subprocess

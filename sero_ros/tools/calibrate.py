@@ -47,6 +47,9 @@ GRID = dict(threshold=(0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 
             confirm_states=(1, 2, 3, 4, 6, 8, 12, 16),
             smoothing_states=(1, 2, 4, 8, 16))
 HYSTERESIS = 0.05
+FORMER_DEFAULT = DetectionSettings(threshold=0.4, confirm_states=3, smoothing_states=1, hysteresis=0.05)
+"""The rule the nodes shipped with before calibration (docs/results/calibrate_*.json, ``former_default``):
+pinned, so the comparison stays with that rule whatever DetectionSettings() becomes."""
 
 
 class CalibrationError(Exception):
@@ -408,6 +411,6 @@ def _calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed
                             "auroc": auroc(normal, np.asarray(held_out.fallen))},
         "selection": {"normal_hours": selection.normal_hours, "seed": seed, **chosen_on},
         # What the former default rule (0.4, 3 states in a row, no smoothing) does on the same states.
-        "former_default": {"settings": DetectionSettings().as_dict(), **measure(DetectionSettings(), held_out)},
+        "former_default": {"settings": FORMER_DEFAULT.as_dict(), **measure(FORMER_DEFAULT, held_out)},
         "seed": seed + 100_000,
     }
