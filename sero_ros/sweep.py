@@ -18,10 +18,12 @@ off (or is asked for more steps) continues from its resume file, and a run whose
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import io
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -30,23 +32,28 @@ from pathlib import Path
 
 import yaml
 
+from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import CheckpointError, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
-from sero_ros.offline import FINAL_FILE, last_progress, learner_start, run_finished
+from sero_ros.offline import (FINAL_FILE, LOCK_FILE, RESUME_FILE, _check_resume, last_progress, learner_start,
+                              run_finished)
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.stop_signals import after_hangup, stop_signals
-from sero_ros.tasks import TASK_NAMES
+from sero_ros.tasks import TASK_NAMES, get_task
 
 RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
               "options": dict}
 REQUIRED_FIELDS = ("task", "method", "steps")
 SWEEP_SET = {"task", "method", "seed", "steps", "checkpoint", "out", "threads", "no_progress"}
 """Options of ``sero train`` / ``sero retrain`` the sweep writes itself: not options of a run."""
-METHODS = ("sac", *RETRAIN_METHODS)
+SWEEP_METHODS = ("sac", *RETRAIN_METHODS)
+"""What a run's ``method`` may be: ``sac`` (``sero train``) or a retraining method."""
 STOP_TIMEOUT_S = 120.0
 """How long a stopped run may take to write its resume file before it is killed."""
 POLL_S = 1.0
 """How often a task looks at its child and at the stop flag."""
+ADDRESS_TIMEOUT_S = 5.0
+"""How long the sweep waits for the head of a Ray cluster (``--address host:port``) to answer."""
 
 
 class SpecError(ValueError):
@@ -73,6 +80,29 @@ class Run:
         row = last_progress(self.out)
         return run_finished(self.out) and row is not None and int(row["step"]) >= self.steps
 
+    @property
+    def holder(self) -> str | None:
+        """The process that holds the run's directory (``run.lock``, as ``sero train`` /
+        ``retrain`` take it), None when no process does."""
+        try:
+            lock = (self.out / LOCK_FILE).open()
+        except OSError:
+            return None
+        with lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_SH | fcntl.LOCK_NB)   # released as the file closes
+            except BlockingIOError:
+                return lock.read().strip() or "?"
+        return None
+
+    @property
+    def state(self) -> str:
+        """Where the run stands before a sweep: finished, running (process N) or to run."""
+        if self.finished:
+            return "finished"
+        holder = self.holder
+        return f"running (process {holder})" if holder else "to run"
+
 
 class _UniqueKeyLoader(yaml.SafeLoader):
     """YAML that refuses a key given twice in one mapping (PyYAML keeps the last, silently)."""
@@ -95,6 +125,8 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
         text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise SpecError(f"{path}: cannot read the SPEC ({error.strerror or error})") from error
+    except UnicodeDecodeError as error:
+        raise SpecError(f"{path}: not a SPEC: not UTF-8 text (byte {error.start}: {error.reason})") from None
     try:
         document = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader
         root = yaml.compose(text)
@@ -122,12 +154,16 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
     finals = {(run.out / FINAL_FILE).resolve(): run.name for run in runs}
     for run in runs:
         if "--checkpoint" in run.argv:
-            checkpoint = Path(run.argv[run.argv.index("--checkpoint") + 1]).resolve()
+            checkpoint = Path(_argument(run, "--checkpoint")).resolve()
             if checkpoint in finals:
                 run.needs.append(finals[checkpoint])
+            elif checkpoint.is_dir():
+                raise SpecError(f"{path}:{run.line}: checkpoint {checkpoint} is a directory, not a checkpoint file")
             elif not checkpoint.is_file():
                 raise SpecError(f"{path}:{run.line}: checkpoint {checkpoint} does not exist, and no run of "
                                 "this SPEC writes it")
+            else:
+                _check_trained(f"{path}:{run.line}", checkpoint, _argument(run, "--task"))
     by_name = {run.name: run for run in runs}
     for run in runs:
         chain = _cycle(run, by_name, [])
@@ -135,6 +171,26 @@ def load_spec(path: Path, runs_dir: Path = Path("runs")) -> list[Run]:
             raise SpecError(f"{path}:{run.line}: starts from its own final checkpoint, through "
                             + " -> ".join(chain) + "; no run of the cycle could start")
     return runs
+
+
+def _argument(run: Run, flag: str) -> str:
+    """The value ``run.argv`` gives ``flag``."""
+    return run.argv[run.argv.index(flag) + 1]
+
+
+def _check_trained(where: str, checkpoint: Path, task: str) -> None:
+    """A retraining run's checkpoint must be a finished training checkpoint of its task, which
+    ``sero retrain`` checks only once the run has started (offline.retrain): loaded as it
+    loads it, with the same reasons."""
+    spec = get_task(task).spec
+    try:
+        agent, _ = Agent.load(checkpoint, task, spec.obs_size, spec.action_size, learning=False)
+    except CheckpointError as error:
+        raise SpecError(f"{where}: {error}") from None
+    if agent.sigma_max is None:
+        raise SpecError(f"{where}: {checkpoint}: checkpoint has no sigma_max, so it is not a finished training "
+                        "checkpoint (a mid-training resume.safetensors, for instance); retrain from the "
+                        "final.safetensors of sero train")
 
 
 def _cycle(run: Run, by_name: dict[str, Run], path: list[str]) -> list[str]:
@@ -180,8 +236,8 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
             raise SpecError(f"{where}: missing field '{name}'")
     if run["task"] not in TASK_NAMES:
         raise SpecError(f"{where}: unknown task {run['task']!r} (tasks: {', '.join(TASK_NAMES)})")
-    if run["method"] not in METHODS:
-        raise SpecError(f"{where}: unknown method {run['method']!r} (methods: {', '.join(METHODS)})")
+    if run["method"] not in SWEEP_METHODS:
+        raise SpecError(f"{where}: unknown method {run['method']!r} (methods: {', '.join(SWEEP_METHODS)})")
     training = run["method"] == "sac"
     if training and "checkpoint" in run:
         raise SpecError(f"{where}: 'checkpoint' is for retraining runs; method sac trains from scratch")
@@ -216,7 +272,9 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
         **({} if training else {"method": run["method"]}),
         **({"checkpoint": Path(run["checkpoint"])} if "checkpoint" in run else {})})
     result = Run(name=str(out), argv=argv, out=out, steps=run["steps"], line=line)
+    _check_out(where, out)
     _check_final(where, result, parsed)
+    _check_resume_file(where, result, parsed)
     return result
 
 
@@ -246,6 +304,16 @@ def _check_arguments(where: str, argv: list[str], set_by_sweep: dict[str, object
     return parsed
 
 
+def _check_out(where: str, out: Path) -> None:
+    """A run's directory is a directory, or can be made: a file there would fail the run as it starts."""
+    existing = next(p for p in (out.absolute(), *out.absolute().parents) if p.exists())
+    if existing.is_dir():
+        return
+    if existing == out.absolute():
+        raise SpecError(f"{where}: out {out} is a file, not a run directory")
+    raise SpecError(f"{where}: out {out} lies in {existing}, which is a file, not a directory")
+
+
 def _check_final(where: str, run: Run, parsed) -> None:
     """A final checkpoint already in the run's directory must be this run's, or the sweep would
     skip the run and keep another's results."""
@@ -270,6 +338,37 @@ def _check_final(where: str, run: Run, parsed) -> None:
     if differ:
         raise SpecError(f"{where}: {final} is another run's: " + ", ".join(differ)
                         + "; give this run another 'out', or move that directory away")
+
+
+def _check_resume_file(where: str, run: Run, parsed) -> None:
+    """A resume file in the run's directory must be this run's, at a step within its ``steps``,
+    or ``sero train`` / ``retrain`` refuses it as the run starts (offline._resume): the same
+    refusal, before anything starts."""
+    resume = run.out / RESUME_FILE
+    if not resume.exists():
+        return
+    try:
+        header = read_header(resume)
+        step = int(header.extra.get("run_step", 0))
+        if step > run.steps:
+            raise CheckpointError(f"{resume} is at step {step}, beyond --steps {run.steps}: give steps: {step} "
+                                  "or more to continue the run")
+        _check_resume(resume, header, _asked_of_resume(parsed))
+    except CheckpointError as error:
+        raise SpecError(f"{where}: {error}") from None
+
+
+def _asked_of_resume(parsed) -> dict[str, tuple[str, object]]:
+    """What ``sero train`` / ``retrain`` with the arguments ``parsed`` ask of a resume file,
+    as offline._resume, train and retrain ask it (``offline._check_resume``'s ``requested``)."""
+    asked = {"task": ("--task", parsed.task), "seed": ("--seed", parsed.seed),
+             "replay capacity": ("--replay", parsed.replay), "random steps": ("--random-steps", parsed.random_steps),
+             "batch size": ("--batch-size", parsed.batch_size), "bf16 matmuls": ("--bf16", parsed.bf16)}
+    if parsed.command == "train":
+        return {**asked, "method": ("sero train", "sac"), "hidden size": ("--hidden", parsed.hidden),
+                "dropout p": ("--dropout", parsed.dropout), "MC samples": ("--mc-samples", parsed.mc_samples)}
+    return {**asked, "method": ("--method", parsed.method), "UPC divergence": ("--divergence", parsed.divergence),
+            "learner start": ("--keep-learner-state", learner_start(parsed.keep_learner_state))}
 
 
 class StopFlag:
@@ -342,12 +441,19 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
     ones with their resume files written (SIGTERM and SIGHUP too), and returns."""
     import ray
 
-    outcome = {run.name: "skipped (finished before)" for run in runs if run.finished}
-    for name in outcome:
-        say(f"sweep: {name}: skipped, {FINAL_FILE} exists")
+    outcome = {}
+    for run in runs:
+        state = run.state
+        if state == "finished":
+            outcome[run.name] = "skipped (finished before)"
+            say(f"sweep: {run.name}: skipped, {FINAL_FILE} exists")
+        elif state != "to run":
+            outcome[run.name] = f"not started ({state})"
+            say(f"sweep: {run.name}: {outcome[run.name]}")
     waiting = [run for run in runs if run.name not in outcome]
     if not waiting:
         return outcome
+    _check_address(address)
     ray.init(address=address, num_cpus=None if address else max_parallel, include_dashboard=False,
              log_to_driver=False, configure_logging=False)
     task = ray.remote(num_cpus=1, max_retries=0)(_run_command)
@@ -366,16 +472,23 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
                 waiting.remove(run)
                 say(f"sweep: {run.name}: started (sero {' '.join(run.argv)})")
                 running[task.remote(run.argv, str(run.out / "sweep.log"), os.getcwd(), stop_flag, nice)] = run
-            blocked = [r for r in waiting if any(outcome.get(n, "").startswith("failed") for n in r.needs)]
+            blocked = [r for r in waiting if any(outcome.get(n, "").startswith(("failed", "not started"))
+                                                 for n in r.needs)]
             for run in blocked:
                 waiting.remove(run)
-                outcome[run.name] = "not started (a run it starts from failed)"
+                outcome[run.name] = "not started (a run it starts from failed or did not start)"
             if not running:
                 break
             done, _ = ray.wait(list(running), num_returns=1, timeout=5.0)
             for ref in done:
                 run = running.pop(ref)
-                code = ray.get(ref)
+                try:
+                    code = ray.get(ref)
+                except Exception as error:  # noqa: BLE001 - the task itself failed: that run only, the others go on
+                    cause = getattr(error, "cause", None) or error   # a RayTaskError carries the task's exception
+                    outcome[run.name] = f"failed (error {type(cause).__name__}: {cause})"
+                    say(f"sweep: {run.name}: {outcome[run.name]}")
+                    continue
                 outcome[run.name] = "finished" if code == 0 and run.finished else f"failed (exit {code})"
                 say(f"sweep: {run.name}: {outcome[run.name]}; log {run.out / 'sweep.log'}")
             if time.monotonic() - last_report >= report_every_s:
@@ -400,6 +513,21 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
             outcome.setdefault(run.name, "not started")
         ray.shutdown()
     return outcome
+
+
+def _check_address(address: str | None) -> None:
+    """ConnectionError unless something answers at a ``host:port`` address: Ray retries an
+    address with no cluster for minutes, saying only that it cannot reach it. ``auto`` and
+    ``ray://`` addresses are left to Ray."""
+    if address is None or address == "auto" or address.startswith("ray://"):
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConnectionError(f"no Ray cluster at {address}: give its head's host:port, 'auto' or ray://host:port")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=ADDRESS_TIMEOUT_S).close()
+    except OSError as error:
+        raise ConnectionError(f"no Ray cluster at {address} ({error.strerror or error})") from None
 
 
 def progress_line(run: Run) -> str:

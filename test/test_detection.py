@@ -205,10 +205,50 @@ def test_sero_calibrate_gives_up_with_a_clear_error_on_a_robot_that_never_falls(
 
     monkeypatch.setattr(calibrate, "KNOCK_MAX_S", 0.0)   # no random action at all: nothing ever falls
     monkeypatch.setattr(calibrate, "KNOCKS_PER_FALL", 2)
+    recordings, real_record = [], calibrate.record
+
+    def counted(*args, **kwargs):
+        recordings.append(args)
+        return real_record(*args, **kwargs)
+
+    monkeypatch.setattr(calibrate, "record", counted)
     assert cli.main(["calibrate", "--task", "half_cheetah", "--checkpoint", str(shipped_checkpoint("half_cheetah")),
                      "--hours", "0.001", "--pushes", "1", "--falls", "3", "--json", "--no-progress"]) == 2
     error = capsys.readouterr().err
-    assert "only 0 of 3 falls in 6 knocks" in error and "--falls" in error
+    assert "no fall in 2 knocks of 0 s of random actions, tried before the recording" in error and "--falls 0" in error
+    # found out before the Normal running and the pushes were recorded, not after them
+    assert "choosing on" not in error and [args[2:4] for args in recordings] == [(0.0, 0)]
+
+
+def test_the_former_default_is_pinned_whatever_the_defaults_become(monkeypatch) -> None:
+    from sero_ros.core import detection
+    from sero_ros.tools import calibrate
+
+    from sero_ros.resources import shipped_checkpoint
+
+    monkeypatch.setattr(detection.DetectionSettings.__init__, "__defaults__", (0.3, 2, 2, 0.05))
+    assert detection.DetectionSettings().as_dict()["threshold"] == 0.3
+    result = calibrate.calibrate(shipped_checkpoint("half_cheetah"), "half_cheetah", 0.001, 1, 0, progress=False,
+                                 say=lambda text: None, falls=0)
+    assert result["former_default"]["settings"] == {"threshold": 0.4, "confirm_states": 3, "smoothing_states": 1,
+                                                    "hysteresis": 0.05}
+
+
+def test_sero_calibrate_stops_on_sigterm_as_on_ctrl_c(tmp_path) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-m", "sero_ros.cli", "calibrate", "--task", "half_cheetah",
+                              "--hours", "1", "--pushes", "1", "--falls", "0", "--no-progress"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        assert "choosing on" in child.stdout.readline()   # recording
+        child.send_signal(signal.SIGTERM)
+        _, error = child.communicate(timeout=60)
+    finally:
+        child.kill()
+    assert (child.returncode, error) == (130, "sero: interrupted\n")
 
 
 @pytest.mark.parametrize("task", ["half_cheetah", "hopper", "walker2d", "ant"])

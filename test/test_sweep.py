@@ -1,6 +1,7 @@
 """sero sweep: SPEC checks (no Ray), and a tiny grid through Ray with skip-on-rerun."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -105,6 +106,13 @@ def test_the_cli_refuses_a_bad_spec_before_starting_anything(tmp_path: Path, cap
     assert "cannot read the SPEC" in capsys.readouterr().err
 
 
+def test_a_spec_that_is_not_utf8_is_refused_with_the_byte(tmp_path: Path, capsys) -> None:
+    spec = tmp_path / "spec.yaml"
+    spec.write_bytes(b"runs:\n  - {task: hopper, method: sac, steps: 10}  # caf\xe9\n")
+    assert cli.main(["sweep", str(spec), "--dry-run"]) == 2
+    assert capsys.readouterr().err == f"sero: error: {spec}: not a SPEC: not UTF-8 text (byte 55: invalid continuation byte)\n"
+
+
 def test_a_tiny_grid_runs_through_ray_and_a_rerun_skips_it(tmp_path: Path, capsys, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)   # relative paths of the SPEC are the sweep's working directory's
     _spec(tmp_path, f"""\
@@ -127,6 +135,42 @@ runs:
     output = capsys.readouterr().out
     assert output.count("skipped") >= 2 and "started" not in output, output
     assert (tmp_path / "runs" / "hopper-sero-seed0" / FINAL_FILE).stat().st_mtime_ns == stamp
+
+
+def test_an_out_that_is_a_file_is_refused_at_load(tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("not a run\n")
+    for out, reason in ((tmp_path / "afile", "is a file, not a run directory"),
+                        (tmp_path / "afile" / "run", f"lies in {tmp_path / 'afile'}, which is a file")):
+        with pytest.raises(SpecError, match=r"spec.yaml:2: out .* " + re.escape(reason)):
+            load_spec(_spec(tmp_path, f"runs:\n  - {{task: hopper, method: sac, steps: 10, out: {out}}}\n"))
+
+
+def test_a_run_whose_task_fails_is_failed_and_the_others_go_on(tmp_path: Path, monkeypatch) -> None:
+    """A Ray task that raises (here: its log's directory is a file, as when the directory is
+    replaced after the SPEC was loaded) fails its run only; the other run finishes."""
+    from sero_ros.sweep import Run, run_sweep
+
+    monkeypatch.chdir(tmp_path)
+    (good,) = load_spec(_spec(tmp_path, f"runs:\n  - {{task: hopper, method: sac, steps: 100, options: {TINY_OPTIONS}}}\n"),
+                        tmp_path / "runs")
+    (tmp_path / "afile").write_text("not a run\n")
+    bad = Run(str(tmp_path / "afile"), good.argv, tmp_path / "afile", steps=100, line=3)
+    said: list[str] = []
+    outcome = run_sweep([bad, good], max_parallel=2, say=said.append)
+    assert outcome[good.name] == "finished", (outcome, said)
+    assert outcome[bad.name].startswith("failed (error FileExistsError: "), outcome
+    assert (good.out / FINAL_FILE).exists() and (tmp_path / "afile").read_text() == "not a run\n"
+
+
+@pytest.mark.parametrize("address, reason", [("127.0.0.1:1", " (Connection refused)"),
+                                             ("localhost", ": give its head's host:port, 'auto' or ray://host:port")])
+def test_an_address_with_no_ray_cluster_is_refused_at_once(tmp_path: Path, address: str, reason: str) -> None:
+    """Ray itself would retry it for minutes."""
+    _spec(tmp_path, "runs:\n  - {task: hopper, method: sac, steps: 10}\n")
+    child = subprocess.run([sys.executable, "-m", "sero_ros.cli", "sweep", "spec.yaml", "--address", address],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert (child.returncode, child.stderr) == (2, f"sero: error: no Ray cluster at {address}{reason}\n")
+    assert not (tmp_path / "runs").exists()
 
 
 def test_a_dry_run_lists_each_run_where_it_stands_and_starts_nothing(tmp_path: Path, capsys) -> None:
@@ -201,6 +245,74 @@ def test_a_final_checkpoint_of_another_run_in_the_runs_directory_is_refused(tmp_
     (out / FINAL_FILE).write_bytes(b"garbage")
     with pytest.raises(SpecError, match=r"final.safetensors is there but is no checkpoint"):
         load_spec(spec, tmp_path / "runs")
+
+
+@pytest.mark.parametrize("make, reason", [
+    (lambda tmp: shipped_checkpoint("ant"), "ant.safetensors: checkpoint is for task 'ant', not 'hopper'"),
+    (lambda tmp: _written(tmp / "three.safetensors", b"abc"), "three.safetensors: truncated checkpoint (3 bytes)"),
+    (lambda tmp: _without_sigma_max(tmp / "resume.safetensors"), "resume.safetensors: checkpoint has no sigma_max"),
+    (lambda tmp: _made_dir(tmp / "adir"), "checkpoint " + "{tmp}/adir is a directory, not a checkpoint file"),
+])
+def test_a_checkpoint_no_run_could_start_from_is_refused_at_load(tmp_path: Path, make, reason: str) -> None:
+    """What `sero retrain` would refuse the moment the run starts: a checkpoint of another robot,
+    a file that is no checkpoint, one without sigma_max (a resume file), a directory."""
+    checkpoint = make(tmp_path)
+    spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sero, steps: 10, checkpoint: {checkpoint}}}\n")
+    with pytest.raises(SpecError, match=r"spec.yaml:2: .*" + re.escape(reason.format(tmp=tmp_path))):
+        load_spec(spec, tmp_path / "runs")
+    assert load_spec(_spec(tmp_path, f"runs:\n  - {{task: hopper, method: sero, steps: 10, checkpoint: {SHIPPED}}}\n"),
+                     tmp_path / "runs")
+
+
+def _written(path: Path, data: bytes) -> Path:
+    path.write_bytes(data)
+    return path
+
+
+def _made_dir(path: Path) -> Path:
+    path.mkdir()
+    return path
+
+
+def _without_sigma_max(path: Path) -> Path:
+    from sero_ros.core.checkpoint import load_checkpoint
+
+    header, tensors = load_checkpoint(SHIPPED)
+    save_checkpoint(path, header, {name: t for name, t in tensors.items() if name != "sigma_max"})
+    return path
+
+
+def test_a_resume_file_the_run_would_refuse_is_refused_at_load(tmp_path: Path) -> None:
+    """`sero retrain` refuses it the moment the run starts: the same refusal, before anything starts."""
+    out = tmp_path / "runs" / "hopper-sero-seed0"
+    spec = _spec(tmp_path, f"runs:\n  - {{task: hopper, method: sero, steps: 100, checkpoint: {SHIPPED}}}\n")
+    _checkpoint(out / RESUME_FILE, method="sero", seed=0, run_step=50)
+    (run,) = load_spec(spec, tmp_path / "runs")                        # its own, within its steps
+    _checkpoint(out / RESUME_FILE, method="sero", seed=0, run_step=500)
+    with pytest.raises(SpecError, match=r"spec.yaml:2: .*resume.safetensors is at step 500, beyond --steps 100"):
+        load_spec(spec, tmp_path / "runs")
+    _checkpoint(out / RESUME_FILE, method="sac-env", seed=3, run_step=50)
+    with pytest.raises(SpecError, match=r"spec.yaml:2: .*resume.safetensors holds another run \(seed 3 where --seed asks "
+                                        r"for 0; method 'sac-env' where --method asks for 'sero'\)"):
+        load_spec(spec, tmp_path / "runs")
+
+
+def test_a_run_another_process_runs_is_not_started_and_says_by_whom(tmp_path: Path) -> None:
+    import fcntl
+
+    from sero_ros.sweep import run_sweep
+
+    (run,) = load_spec(_spec(tmp_path, "runs:\n  - {task: hopper, method: sac, steps: 10}\n"), tmp_path / "runs")
+    assert run.state == "to run"
+    run.out.mkdir(parents=True)
+    (run.out / "run.lock").write_text("4242")
+    assert run.state == "to run"                                       # a lock file no process holds
+    with (run.out / "run.lock").open() as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert run.state == "running (process 4242)"
+        assert run_sweep([run], max_parallel=1, say=lambda line: None) == {
+            run.name: "not started (running (process 4242))"}
+    assert run.state == "to run"
 
 
 def test_a_run_yields_by_its_nice_level_and_its_session_group() -> None:

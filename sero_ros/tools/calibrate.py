@@ -10,8 +10,11 @@ choice was made on.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
+import signal
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +24,7 @@ from tqdm import tqdm
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import DetectionSettings
+from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import get_task
 from sim_bridge.envs import make_env, spawn
 
@@ -32,6 +36,9 @@ KNOCK_MAX_S = 3.0
 """A knock is random actions for at most this long; a robot still up after it is no fall."""
 KNOCKS_PER_FALL = 20
 """Knocks tried per fall asked for before giving up (a robot that random actions cannot topple)."""
+FALL_CHECK_SEED = 200_000
+"""Offset of the seed of the knocks tried before the recordings (``check_falls``): episodes of
+their own, apart from the recordings' (``seed``, ``seed + 100000``)."""
 DELAY_TARGET_S = 0.25
 """Median detection delay the issue asks for (sim seconds)."""
 TARGET_HOURS = 1.0
@@ -40,6 +47,9 @@ GRID = dict(threshold=(0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 
             confirm_states=(1, 2, 3, 4, 6, 8, 12, 16),
             smoothing_states=(1, 2, 4, 8, 16))
 HYSTERESIS = 0.05
+FORMER_DEFAULT = DetectionSettings(threshold=0.4, confirm_states=3, smoothing_states=1, hysteresis=0.05)
+"""The rule the nodes shipped with before calibration (docs/results/calibrate_*.json, ``former_default``):
+pinned, so the comparison stays with that rule whatever DetectionSettings() becomes."""
 
 
 class CalibrationError(Exception):
@@ -319,8 +329,45 @@ def choose(recording: Recording, min_threshold: float = 0.0) -> tuple[DetectionS
                                         -sr[0].threshold))
 
 
+def check_falls(agent: Agent, task_name: str, seed: int) -> None:
+    """CalibrationError unless a knock topples the robot within ``KNOCKS_PER_FALL`` knocks:
+    checked before the hours of recording, which a robot that random actions cannot topple
+    would otherwise throw away at the first recording's end. The knocks are ``record``'s, on
+    episodes of their own (``FALL_CHECK_SEED``), so the recordings are what they were without."""
+    try:
+        record(agent, task_name, 0.0, 0, seed + FALL_CHECK_SEED, progress=False, falls=1)
+    except CalibrationError:
+        raise CalibrationError(f"calibrate {task_name}: no fall in {KNOCKS_PER_FALL} knocks of {KNOCK_MAX_S:g} s of "
+                               "random actions, tried before the recording; this robot rarely falls from them: ask "
+                               "for none (--falls 0)") from None
+
+
+def _interrupt(signum, frame) -> None:
+    after_hangup(signum)
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _stopped_as_by_ctrl_c() -> Iterator[None]:
+    """While open, SIGTERM (and SIGHUP unless ignored: ``stop_signals``) stop the calibration as
+    Ctrl-C does (a KeyboardInterrupt: ``sero: interrupted``, exit 130), not silently."""
+    previous = {signum: signal.signal(signum, _interrupt) for signum in stop_signals() if signum != signal.SIGINT}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
 def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
               progress: bool = True, say=print, *, falls: int, criterion: str = "own") -> dict:
+    """``_calibrate`` (see there), stopped by SIGTERM as by Ctrl-C."""
+    with _stopped_as_by_ctrl_c():
+        return _calibrate(checkpoint, task_name, hours, pushes, seed, progress, say, falls=falls, criterion=criterion)
+
+
+def _calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
+               progress: bool = True, say=print, *, falls: int, criterion: str = "own") -> dict:
     """Choose the rule on one recording (seed ``seed``) and measure it on another (seed
     ``seed + 100000``); the JSON of ``sero calibrate --json``. With the own ``criterion``
     (policy_node's default) the threshold is at least the task's epsilon: a lower one would
@@ -331,6 +378,8 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
     if agent.sigma_max is None:
         raise CalibrationError(f"{checkpoint}: has no sigma_max, so it is no finished training checkpoint "
                                "(a resume.safetensors, say): calibrate the run's final.safetensors")
+    if falls:
+        check_falls(agent, task_name, seed)
     say(f"calibrate {task_name}: choosing on {hours:g} h of Normal running, {pushes} pushes and {falls} falls "
         f"(seed {seed})")
     selection = record(agent, task_name, hours, pushes, seed, progress, falls)
@@ -362,6 +411,6 @@ def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed:
                             "auroc": auroc(normal, np.asarray(held_out.fallen))},
         "selection": {"normal_hours": selection.normal_hours, "seed": seed, **chosen_on},
         # What the former default rule (0.4, 3 states in a row, no smoothing) does on the same states.
-        "former_default": {"settings": DetectionSettings().as_dict(), **measure(DetectionSettings(), held_out)},
+        "former_default": {"settings": FORMER_DEFAULT.as_dict(), **measure(FORMER_DEFAULT, held_out)},
         "seed": seed + 100_000,
     }

@@ -30,6 +30,8 @@ matplotlib.use("Agg")
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from sero_ros.tasks import TASK_NAMES, get_task  # noqa: E402 - numpy only, no torch
+
 # The study's Table 1 (average return after 1M training steps of SAC, 100 episodes x 5 seeds),
 # as docs/METHOD.md quotes them, "What the study reported". (Normal, OOD)
 STUDY_TABLE1: dict[str, tuple[float, float]] = {
@@ -39,12 +41,15 @@ STUDY_TABLE1: dict[str, tuple[float, float]] = {
     "ant": (5555, 0.86),
 }
 
-TASK_TITLES = {"half_cheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d", "ant": "Ant",
+TASK_TITLES = {**{name: get_task(name).spec.env_prefix for name in TASK_NAMES},
                "walker2d_study": "Walker2d, the study's model"}   # experiments/study_walker2d.py
 METHOD_ORDER = ("sero", "sero-oc", "sac-zero", "sac-env", "sero-aux", "sero-upc", "sero-bf16")
 METHOD_TITLES = {"sero": "SeRO", "sero-oc": "SeRO+OC", "sac-zero": "SAC-zero", "sac-env": "SAC-env",
                  "sero-aux": "SeRO-aux", "sero-upc": "SeRO-UPC", "sero-bf16": "SeRO, --bf16"}
 """``sero-bf16``: not one of the study's methods; SeRO run with ``--bf16`` (out dir so named)."""
+RUN_METHODS = {"sac": "sac", **{method: method for method in METHOD_ORDER}, "sero-bf16": "sero"}
+"""The method of a run directory's name (``sac``: a training run), and the method its final
+checkpoint records."""
 REACH_FRACTION = 0.9
 """A retraining run has recovered once its evaluation return reaches this share of the
 trained policy's Normal-task return."""
@@ -71,7 +76,7 @@ _EVAL_NAME = re.compile(r"eval_(?P<task>[a-z0-9_]+?)(?P<retrained>_retrained)?\.
 _CALIBRATE_NAME = re.compile(r"calibrate_(?P<task>[a-z0-9_]+)\.json")
 CALIBRATE_KEYS = ("auroc", "false_switches_per_hour", "normal_hours", "pushes", "pushes_detected",
                   "detection_delay_median_s", "detection_delay_max_s", "settings")
-_ONLINE_NAME = re.compile(r"online_recovery_(?P<task>half_cheetah|hopper|walker2d|ant)(?:_(?P<variant>[a-z0-9_]+))?\.json")
+_ONLINE_NAME = re.compile(rf"online_recovery_(?P<task>{'|'.join(TASK_NAMES)})(?:_(?P<variant>[a-z0-9_]+))?\.json")
 ONLINE_KEYS = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "steps_since_push",
                "wall_s", "final_task_return", "normal_return", "settings")
 _RUN_DIR = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<method>[a-z0-9-]+)-seed(?P<seed>\d+)")
@@ -157,9 +162,17 @@ def _title(task: str) -> str:
 def read_curve(path: Path) -> Curve:
     """A progress.csv: ReportError naming the file, and the line, for anything malformed."""
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise ReportError(f"{path}: cannot read: {error.strerror or error}") from None
+    except UnicodeDecodeError as error:
+        raise ReportError(f"{path}: not UTF-8 text (byte {error.start})") from None
+    return parse_curve(path, text)
+
+
+def parse_curve(path: Path, text: str, finite: bool = True) -> Curve:
+    """The progress.csv ``text`` of ``path``: ReportError naming the file, and the line, for
+    anything malformed; ``finite=False`` keeps a NaN or inf return (a diverged run's log)."""
     rows = csv.DictReader(io.StringIO(text))
     if not rows.fieldnames:
         raise ReportError(f"{path}: empty file (no header line)")
@@ -184,7 +197,7 @@ def read_curve(path: Path) -> Curve:
         except ValueError:
             raise ReportError(f"{path}, line {line}: eval_return_mean {row['eval_return_mean']!r} "
                               "is not a number") from None
-        if not math.isfinite(value) or step < 0:
+        if (finite and not math.isfinite(value)) or step < 0:
             raise ReportError(f"{path}, line {line}: step {step} / eval_return_mean {value} out of range")
         by_step[step] = value
         learner_by_step[step] = {}
@@ -294,8 +307,11 @@ def collect(runs: Path, results: Path) -> list[str]:
     still in progress (the findings judge a log as final), one whose log is shorter than the one
     there already (the log of a run lost with its machine), one that retrained another policy
     than the one Table 1 evaluates (``eval_<task>.json``'s training steps), and one whose log
-    holds a non-finite evaluation (a diverged run, for its own log to show). Returns one line
-    per run."""
+    holds a non-finite evaluation (a diverged run, for its own log to show), one whose name has
+    an unknown task or method, or whose final checkpoint records another task, method or seed
+    than its name (it would be filed under the wrong name), and one whose log is
+    malformed (not UTF-8, a step that is no integer, ...: the note names the file and line).
+    Returns one line per run."""
     from sero_ros.offline import run_finished   # torch and MuJoCo: only for --collect
 
     runs, results = Path(runs), Path(results)
@@ -308,17 +324,31 @@ def collect(runs: Path, results: Path) -> list[str]:
         progress = run / "progress.csv"
         if not match or not progress.is_file():
             continue
+        task, method, seed = match["task"], match["method"], int(match["seed"])
+        if task not in TASK_TITLES or method not in RUN_METHODS:
+            notes.append(f"skipped {run}: its name says task {task!r}, method {method!r}; known tasks: "
+                         f"{', '.join(TASK_TITLES)}; methods: {', '.join(RUN_METHODS)}")
+            continue
         data = progress.read_bytes()
         data = data[:data.rfind(b"\n") + 1]  # a run still writing may have a partial last line
-        rows = list(csv.DictReader(io.StringIO(data.decode())))
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as error:
+            notes.append(f"skipped {run}: {progress}: not UTF-8 text (byte {error.start})")
+            continue
+        rows = list(csv.DictReader(io.StringIO(text)))
         if not rows:
             notes.append(f"skipped {run}: no evaluation yet")
             continue
-        task, method, seed = match["task"], match["method"], int(match["seed"])
+        try:
+            parse_curve(progress, text, finite=False)   # a diverged run is left out below, saying so
+        except ReportError as error:
+            notes.append(f"skipped {run}: {error}")
+            continue
         name = f"train_{task}_seed{seed}.csv" if method == "sac" else f"retrain_{task}_{method}_seed{seed}.csv"
         last = int(rows[-1]["step"])
         why = ("in progress (collected once it finishes)" if not run_finished(run)
-               else _not_collected(run, method, results / f"eval_{task}.json", rows))
+               else _not_collected(run, (task, method, seed), results / f"eval_{task}.json", rows))
         if why is None and (results / name).is_file() and (kept := read_curve(results / name).steps[-1]) > last:
             why = f"{results / name} reaches further (step {kept:,}); remove it to replace it"
         if why is not None:
@@ -329,10 +359,20 @@ def collect(runs: Path, results: Path) -> list[str]:
     return notes
 
 
-def _not_collected(run: Path, method: str, evaluated: Path, rows: list[dict]) -> str | None:
-    """Why the finished run in ``run`` is not collected, None when it is."""
+def _not_collected(run: Path, named: tuple[str, str, int], evaluated: Path, rows: list[dict]) -> str | None:
+    """Why the finished run in ``run`` is not collected, None when it is; ``named``: the task,
+    method and seed of its directory's name."""
     from sero_ros.core.checkpoint import read_header
+    from sero_ros.offline import FINAL_FILE
 
+    final = read_header(run / FINAL_FILE)
+    task, method, seed = named
+    recorded = {"task": (final.task, task), "method": (final.method, RUN_METHODS[method]),
+                "seed": (final.extra.get("seed"), seed)}   # finals of before the seed was recorded: None
+    differ = [f"{what} {found!r}" for what, (found, wanted) in recorded.items() if found not in (None, wanted)]
+    if differ:
+        return (f"its {FINAL_FILE} is of another run ({', '.join(differ)}) than its name says "
+                f"(task {task!r}, method {method!r}, seed {seed}); rename the directory")
     for row in rows:
         try:
             value = float(row["eval_return_mean"])
@@ -341,7 +381,7 @@ def _not_collected(run: Path, method: str, evaluated: Path, rows: list[dict]) ->
         if not math.isfinite(value):
             return f"eval_return_mean {row['eval_return_mean']!r} at step {row['step']} (diverged?)"
     if method != "sac" and evaluated.is_file():
-        started_from = read_header(run / "final.safetensors").training_steps
+        started_from = final.training_steps
         evaluated_steps = read_eval(evaluated).training_steps
         if started_from != evaluated_steps:
             return (f"it retrained a {kilo(started_from)}-step policy, {evaluated.name} evaluates the "
@@ -1022,12 +1062,20 @@ def _link(target: Path, base: Path) -> str:
 
 
 def check_page(doc: Path) -> None:
-    """ReportError unless ``doc`` exists with every block's markers, checked before anything is
-    written (``--collect`` included)."""
+    """ReportError unless ``doc`` exists with well-formed markers of at least one block (a block
+    it lacks is a note of ``build_report``), checked before anything is written (``--collect``
+    and the figures included)."""
     doc = Path(doc)
     if not doc.is_file():
         raise ReportError(f"results page {doc} does not exist")
-    rewrite_blocks(doc.read_text(), {name: "" for name in BLOCKS}, str(doc))
+    try:
+        text = doc.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        raise ReportError(f"results page {doc}: not UTF-8 text (byte {error.start})") from None
+    _, missing = rewrite_blocks(text, {name: "" for name in BLOCKS}, str(doc))
+    if len(missing) == len(BLOCKS):
+        raise ReportError(f"results page {doc} has none of the report's blocks (<!-- report:NAME --> ... "
+                          f"<!-- /report:NAME -->, NAME one of {', '.join(BLOCKS)}): nothing there to rebuild")
 
 
 def build_report(results_dir: Path, doc: Path, media: Path | None = None) -> list[str]:
