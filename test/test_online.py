@@ -5,6 +5,7 @@ import math
 import queue
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ import torch
 
 from sero_ros.core.agent import Agent, AgentSpec
 from sero_ros.core.methods import method_config
-from sero_ros.core.online import OnlineLearner
+from sero_ros.core.online import OnlineLearner, OnlineStats
 from sero_ros.core.replay import ReplayBuffer
 
 OBS, ACT, HIDDEN = 5, 2, 32
@@ -471,3 +472,14 @@ def test_a_save_refuses_non_finite_weights_behind_finite_losses(tmp_path) -> Non
     assert not (tmp_path / "save.safetensors").exists()
     # Found by the save, it is a learner failure as after an update: learning stops, it is reported.
     assert online.error is not None and errors == [online.error]
+
+
+def test_the_stats_go_to_diagnostics_rounded() -> None:
+    stats = OnlineStats(enabled=True, updates=12, online_updates=2, updates_per_s=1.23456, stored=4, buffer_size=300,
+                        update_to_data=0.123456, alpha=0.1234567, policy_version=1, losses={"critic": 0.12345678},
+                        error="LearnerFailure: boom", saving=True)
+    assert stats.as_values() == {
+        "updates": 12, "online_updates": 2, "updates_per_s": 1.235, "update_to_data": 0.1235, "buffer_size": 300,
+        "alpha": 0.123457, "policy_version": 1, "critic": 0.123457, "saving": True,
+        "last_error": "LearnerFailure: boom"}
+    assert replace(stats, error=None).as_values()["last_error"] == ""

@@ -14,8 +14,8 @@ from sero_ros.core.agent import Agent, AgentSpec
 from sero_ros.core.methods import method_config
 from sero_ros.core.networks import DropoutEncoder, GaussianPolicy, keep_mask
 from sero_ros.core.replay import ReplayBuffer
-from sero_ros.core.uncertainty import (SigmaMax, UncertaintyEstimator, mc_dropout_variance, sigma_max_over,
-                                       uncertainty_distance)
+from sero_ros.core.uncertainty import (NONFINITE_DISTANCE, SigmaMax, UncertaintyEstimator, mc_dropout_variance,
+                                       sigma_max_over, uncertainty_distance)
 
 
 def _t(values) -> torch.Tensor:
@@ -321,6 +321,16 @@ def test_the_distance_acted_on_is_clamped_and_a_non_finite_one_is_the_worst_coun
     assert acted == [0.0, 0.25, 1.0, 1.0, 1.0] and estimator.nonfinite_distances == 0
     assert [estimator.acting_distance(d) for d in (math.nan, math.inf)] == [1.0, 1.0]
     assert estimator.nonfinite_distances == 2
+
+
+def test_a_non_finite_state_distance_is_reported_to_the_caller() -> None:
+    estimator = UncertaintyEstimator(_policy(6), torch.full((32,), math.nan), n_samples=8)   # d^u NaN
+    told: list[str] = []
+    assert estimator.state_distance(np.ones(5, dtype=np.float32), on_nonfinite=told.append) == 1.0
+    assert told == [NONFINITE_DISTANCE] and estimator.nonfinite_distances == 1
+    fine = UncertaintyEstimator(_policy(6), torch.rand(32) + 0.01, n_samples=8)
+    fine.state_distance(np.ones(5, dtype=np.float32), on_nonfinite=told.append)
+    assert told == [NONFINITE_DISTANCE] and fine.nonfinite_distances == 0
 
 
 def test_retraining_d_u_is_pi_orgs_not_the_moving_policys() -> None:

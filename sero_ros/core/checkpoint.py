@@ -172,14 +172,22 @@ def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> tuple[C
     return header, tensors
 
 
+def non_finite_names(tensors: dict[str, torch.Tensor]) -> list[str]:
+    """The names of the floating-point ``tensors`` that hold a NaN or inf, in their order."""
+    import torch
+
+    return [name for name, tensor in tensors.items()
+            if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())]
+
+
 def check_finite(path: str | os.PathLike, tensors: dict[str, torch.Tensor], cause: str) -> None:
     """CheckpointError naming the first of ``tensors`` (of the file ``path``) that holds a NaN or inf."""
     import torch
 
-    for name, tensor in tensors.items():
-        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
-            count = int((~torch.isfinite(tensor)).sum())
-            raise CheckpointError(f"{path}: tensor '{name}' holds {count} non-finite values (NaN or inf): {cause}")
+    bad = non_finite_names(tensors)
+    if bad:
+        count = int((~torch.isfinite(tensors[bad[0]])).sum())
+        raise CheckpointError(f"{path}: tensor '{bad[0]}' holds {count} non-finite values (NaN or inf): {cause}")
 
 
 def _read_metadata(path: Path) -> dict:

@@ -34,6 +34,9 @@ The policy node (and any other online loop) owns one ``OnlineLearner``. Its cont
   thread between two updates. Its failure (disk full, no permission) is no learner
   failure: it goes to ``on_save_error`` and learning goes on.
 
+``LoopLearner`` lists what the recovery loop uses of it; runtime.remote.RemoteLearner, the
+policy's side of a learner in another process, provides the same.
+
 ROS-free: torch and numpy only.
 """
 from __future__ import annotations
@@ -47,13 +50,16 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from .agent import Agent
+from .checkpoint import non_finite_names
 from .methods import LearnerConfig
 from .networks import GaussianPolicy
+from .rates import RateMeter
 from .replay import ReplayBuffer
 
 
@@ -77,8 +83,21 @@ class OnlineStats:
     policy_version: int
     """How many times improved weights were published to the acting policy."""
     losses: dict[str, float] = field(default_factory=dict)
+    """The last update's losses by name."""
     error: str | None = None
+    """Why learning stopped (an update failed); None while it works."""
     saving: bool = False
+    """A save is in progress."""
+
+    def as_values(self) -> dict[str, object]:
+        """The learner's figures as /diagnostics reports them (rounded), by key."""
+        return {
+            "updates": self.updates, "online_updates": self.online_updates,
+            "updates_per_s": round(self.updates_per_s, 3), "update_to_data": round(self.update_to_data, 4),
+            "buffer_size": self.buffer_size, "alpha": round(self.alpha, 6), "policy_version": self.policy_version,
+            **{name: round(value, 6) for name, value in self.losses.items()},
+            "saving": self.saving, "last_error": self.error or "",
+        }
 
 
 class _ReplaySnapshot:
@@ -107,11 +126,6 @@ def _learning_state_copy(agent: Agent) -> dict[str, torch.Tensor]:
     return {name: tensor.detach().clone() for name, tensor in agent.state_tensors().items()}
 
 
-def _non_finite(tensors: dict[str, torch.Tensor]) -> list[str]:
-    return [name for name, tensor in tensors.items()
-            if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())]
-
-
 HOLD_LIMIT_S = 1.0
 """How long a lock-step loop waits for the learner at most (``wait_until_caught_up``): a
 periodic save of a full buffer pauses it for 1-2 s; the step then goes on anyway."""
@@ -124,6 +138,48 @@ class LearnerFailure(RuntimeError):
 def _detail(error: Exception) -> str:
     """``Type: message`` of an exception, for logs and diagnostics."""
     return "".join(traceback.format_exception_only(type(error), error)).strip()
+
+
+class LoopLearner(Protocol):
+    """What a recovery loop (runtime.recovery.RecoveryLoop), its node and its saves
+    (runtime.saves.CheckpointSaves) use of a learner: ``OnlineLearner`` here, or
+    runtime.remote.RemoteLearner beside a learner in another process. Annotations only."""
+
+    agent: Agent
+    """Acts as the trained policy when learned weights go bad; holds pi_org and sigma_max."""
+    updates_per_step: float
+
+    @property
+    def acting_policy(self) -> GaussianPolicy: ...
+    @property
+    def policy_version(self) -> int: ...
+    @property
+    def config(self) -> LearnerConfig: ...
+    @property
+    def updates(self) -> int: ...
+    @property
+    def buffer_size(self) -> int: ...
+    @property
+    def error(self) -> str | None: ...
+    @property
+    def enabled(self) -> bool: ...
+    @property
+    def saving(self) -> bool: ...
+
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray: ...
+    def add_transition(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, task_reward: float,
+                       terminated: bool, in_distribution: bool, uncertainty: float,
+                       next_uncertainty: float) -> None: ...
+    def behind(self) -> bool: ...
+    def wait_until_caught_up(self, timeout_s: float = ...) -> bool: ...
+    def set_enabled(self, enabled: bool) -> None: ...
+    def set_config(self, **changes: object) -> None: ...
+    def publish_now(self, wait: bool = False) -> None: ...
+    def start(self) -> None: ...
+    def stop(self, timeout: float = ...) -> None: ...
+    def stats(self) -> OnlineStats: ...
+    def save(self, path: str | Path, method: str, extra: dict | None = None, include_replay: bool = True,
+             quiescent: bool = False) -> Path: ...
 
 
 class OnlineLearner:
@@ -182,7 +238,7 @@ class OnlineLearner:
         self._error: str | None = None
         self._pause_requests = 0    # saves waiting for the learner to step aside
         self._publish_requested = False
-        self._rate_mark = (time.monotonic(), 0)
+        self._update_rate = RateMeter()
         self._thread: threading.Thread | None = None
 
     # -- the control thread's side ------------------------------------------------------
@@ -301,7 +357,7 @@ class OnlineLearner:
 
     def _owed(self) -> bool:
         return (self._enabled and self._error is None and self._credit >= 1.0
-                and len(self.replay) >= max(self.learning_starts, 1))
+                and len(self.replay) >= self.learning_starts)
 
     def _ready(self) -> bool:
         """An update is owed and no save pauses the learner."""
@@ -332,7 +388,7 @@ class OnlineLearner:
                         if self._error is None:
                             self._publish()
                 if update:
-                    self.update_once()
+                    self._update_once()
             except Exception as error:  # noqa: BLE001 - any failure stops learning, not control
                 self._fail(error)
             if update:
@@ -340,8 +396,8 @@ class OnlineLearner:
                     self._updating = False
                     self._cond.notify_all()   # a wait_until_idle goes on
 
-    def update_once(self) -> dict[str, float]:
-        """One update (the thread's body; callable directly in tests)."""
+    def _update_once(self) -> dict[str, float]:
+        """One update: the thread's body."""
         batch_size = self.agent.learner.config.batch_size
         with self._replay_lock:
             batch = self.replay.sample(batch_size, self._rng)
@@ -365,7 +421,7 @@ class OnlineLearner:
 
     def _publish(self) -> None:
         state = _learning_state_copy(self.agent)
-        bad = _non_finite(state)
+        bad = non_finite_names(state)
         if bad:
             raise LearnerFailure(f"non-finite values after update {self.agent.learner.updates} in "
                                  + ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else ""))
@@ -472,7 +528,7 @@ class OnlineLearner:
                 # Again, now that no update runs: the one this save waited for may have failed
                 # (its failure is set just after it lets go of the lock), or left non-finite
                 # weights behind finite losses (they are computed before the optimiser's step).
-                bad = _non_finite(self.agent.state_tensors())
+                bad = non_finite_names(self.agent.state_tensors())
                 failure = self._error
                 if failure is None and not bad:
                     return self._save_locked(path, method, extra, include_replay, quiescent)
@@ -496,11 +552,9 @@ class OnlineLearner:
 
     # -- diagnostics --------------------------------------------------------------------
     def stats(self) -> OnlineStats:
-        now = time.monotonic()
+        """A consistent view for diagnostics; ``updates_per_s`` is the rate since the previous call."""
         with self._cond:
-            last_time, last_updates = self._rate_mark
-            self._rate_mark = (now, self._online_updates)
-            rate = (self._online_updates - last_updates) / max(now - last_time, 1e-9)
+            rate = self._update_rate.per_second(self._online_updates)
             return OnlineStats(
                 enabled=self._enabled, updates=self.agent.learner.updates,
                 online_updates=self._online_updates, updates_per_s=rate, stored=self._stored,

@@ -15,14 +15,22 @@ import torch
 
 @dataclass
 class Batch:
-    obs: torch.Tensor               # (B, obs)
-    action: torch.Tensor            # (B, act)
-    next_obs: torch.Tensor          # (B, obs)
-    task_reward: torch.Tensor       # (B,) r^e of the step
-    terminated: torch.Tensor        # (B,) 1.0 when s' is terminal (no bootstrap); truncations are 0
-    in_distribution: torch.Tensor   # (B,) 1.0 when s is in-distribution by the task's predicate
-    uncertainty: torch.Tensor       # (B,) d^u(s)
-    next_uncertainty: torch.Tensor  # (B,) d^u(s')
+    obs: torch.Tensor
+    """(B, obs_size): the states s."""
+    action: torch.Tensor
+    """(B, action_size): the actions taken in them."""
+    next_obs: torch.Tensor
+    """(B, obs_size): the states s' they led to."""
+    task_reward: torch.Tensor
+    """(B,): r^e of the step."""
+    terminated: torch.Tensor
+    """(B,): 1.0 when s' is terminal (no bootstrap); truncations are 0."""
+    in_distribution: torch.Tensor
+    """(B,): 1.0 when s is in-distribution by the task's predicate."""
+    uncertainty: torch.Tensor
+    """(B,): d^u(s)."""
+    next_uncertainty: torch.Tensor
+    """(B,): d^u(s')."""
 
 
 _SCALAR_FIELDS = ("task_reward", "terminated", "in_distribution", "uncertainty", "next_uncertainty")

@@ -7,6 +7,7 @@ clamped to [0, 1].
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -84,6 +85,10 @@ def sigma_max_over(policy: GaussianPolicy, states: torch.Tensor, n_samples: int 
     return running.value
 
 
+NONFINITE_DISTANCE = "d^u came out non-finite: taken as 1, the worst case"
+"""What ``UncertaintyEstimator.state_distance`` reports of a non-finite d^u."""
+
+
 class UncertaintyEstimator:
     """d^u of states under a frozen policy pi_org and a frozen sigma_max."""
 
@@ -99,9 +104,13 @@ class UncertaintyEstimator:
         self.nonfinite_distances = 0
         """States whose d^u came out non-finite and was taken as 1 (``state_distance``)."""
 
-    def state_distance(self, obs: np.ndarray) -> float:
-        """d^u of one observation as a float, for acting on it (``acting_distance``)."""
-        return self.acting_distance(float(self(torch.as_tensor(obs))))
+    def state_distance(self, obs: np.ndarray, on_nonfinite: Callable[[str], None] | None = None) -> float:
+        """d^u of one observation as a float, for acting on it (``acting_distance``);
+        ``on_nonfinite`` gets NONFINITE_DISTANCE when d^u came out non-finite (taken as 1)."""
+        distance = float(self(torch.as_tensor(obs)))
+        if on_nonfinite is not None and not math.isfinite(distance):
+            on_nonfinite(NONFINITE_DISTANCE)
+        return self.acting_distance(distance)
 
     def acting_distance(self, distance: float) -> float:
         """The d^u to act on and to store from a computed one, clamped or not: clamped to 1,

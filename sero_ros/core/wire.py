@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,8 @@ class Transition:
 def encode_transition(sequence: int, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray,
                       task_reward: float, terminated: bool, in_distribution: bool, uncertainty: float,
                       next_uncertainty: float) -> np.ndarray:
+    """One transition as the flat float64 array of the module docstring (sizes from ``obs`` and
+    ``action``); unchecked: ``decode_transition`` checks at the receiving end."""
     obs_size, action_size = len(obs), len(action)
     return np.concatenate((
         [TRANSITION_VERSION, obs_size, action_size, sequence], obs, action, next_obs,
@@ -150,6 +153,7 @@ class WeightsHeader:
 
 
 def encode_weights(policy: GaussianPolicy, header: WeightsHeader) -> bytes:
+    """The safetensors payload of ``policy``'s tensors, ``header`` in its metadata."""
     metadata = {"format": WEIGHTS_FORMAT, **header.__dict__}
     tensors = {name: tensor.detach().contiguous() for name, tensor in policy.state_dict().items()}
     return save(tensors, metadata={_METADATA_KEY: json.dumps(metadata)})
@@ -235,6 +239,7 @@ class LearnerProgress:
 
 
 def encode_progress(progress: LearnerProgress) -> list[float]:
+    """The values of a progress array (PROGRESS_LABEL's layout)."""
     return [float(progress.acknowledged_sequence), float(progress.buffer_size), float(progress.updates),
             float(progress.policy_version), float(progress.alpha), float(progress.failed)]
 
@@ -244,7 +249,10 @@ _PROGRESS_LABEL_1 = "sero_learner_progress/1"
 ends of a remote learner are often on different machines, updated at different times."""
 
 
-def decode_progress(data, label: str) -> LearnerProgress:
+def decode_progress(data: Sequence[float] | np.ndarray, label: str) -> LearnerProgress:
+    """The progress in ``data`` (with its layout ``label``; an older learner's too); WireError
+    for another label, or unless the four counts are non-negative integers and ``failed`` is 0
+    or 1 (alpha may be anything: NaN once the learner failed)."""
     values = np.asarray(data, dtype=np.float64)
     if label == _PROGRESS_LABEL_1 and len(values) == 5:
         values = np.append(values, 0.0)
