@@ -36,9 +36,16 @@ class ScriptedDistance:
         self.nonfinite_distances = 0
         self.seen: list[np.ndarray] = []
 
-    def state_distance(self, obs: np.ndarray) -> float:
+    def state_distance(self, obs: np.ndarray, on_nonfinite=None) -> float:
         self.seen.append(obs.copy())
-        return self.script.pop(0)
+        distance = self.script.pop(0)
+        if math.isfinite(distance):
+            return distance
+        # As UncertaintyEstimator: counted, told and taken as the worst case.
+        self.nonfinite_distances += 1
+        if on_nonfinite is not None:
+            on_nonfinite("d^u came out non-finite: taken as 1, the worst case")
+        return 1.0
 
 
 class Driver:
@@ -473,3 +480,10 @@ def test_a_jump_into_the_distribution_counts_as_having_been_in() -> None:
     driver.loop.step(RobotState(UPRIGHT.copy(), np.zeros(9), driver.stamp_ns), driver.sent.append)   # jump in
     result = driver.feed(FLIPPED, 0.9)
     assert result.episode_over and result.terminated
+
+
+def test_a_non_finite_d_u_is_warned_of_and_counted() -> None:
+    driver = Driver()
+    driver.run(UPRIGHT, [0.1, math.nan, 0.1])
+    assert driver.warnings == ["d^u came out non-finite: taken as 1, the worst case"]
+    assert driver.loop.status()["nonfinite_distances"] == 1 and len(driver.sent) == 3

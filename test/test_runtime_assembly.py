@@ -12,12 +12,13 @@ import pytest
 
 from sero_helpers import tiny_checkpoint
 from sero_ros.core.agent import Agent
+from sero_ros.core.online import LearnerFailure
 from sero_ros.core.wire import LearnerProgress
-from sero_ros.nodes.parameters import POLICY_NODE, defaults, detection_settings
-from sero_ros.runtime.assembly import build_recovery
+from sero_ros.nodes.parameters import POLICY_NODE, by_name, defaults, detection_settings
+from sero_ros.runtime.assembly import LOOP_SETTINGS, build_recovery
 from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE
 from sero_ros.runtime.remote import RemoteLearner
-from sero_ros.runtime.saves import loop_saves
+from sero_ros.runtime.saves import loop_saves, remove_unfinished_saves
 from sero_ros.tasks import get_task
 
 SPEC = get_task("half_cheetah").spec
@@ -168,3 +169,35 @@ def test_a_background_save_refuses_a_second_one_meanwhile(checkpoint: Path, tmp_
     assert saves.in_background("service", lambda path, error: done.append((path, error)))
     saves.join(10.0)
     assert isinstance(done[-1][1], OSError) and saves.failure == "service save failed: disk full"
+
+
+def test_every_loop_setting_but_episodic_is_a_policy_node_parameter() -> None:
+    assert "episodic" not in LOOP_SETTINGS and set(LOOP_SETTINGS) <= set(by_name(POLICY_NODE))
+
+
+def test_the_save_at_shutdown_saves_what_is_unsaved_and_says_what_it_did(checkpoint: Path, tmp_path: Path) -> None:
+    recovery = _build(_values(checkpoint))
+    saves = loop_saves(recovery.loop, tmp_path / "p.safetensors", save_replay=True)
+    assert saves.save_at_shutdown(True) is None   # nothing learned: nothing to save
+    obs = [0.0] * SPEC.obs_size
+    recovery.online.add_transition(obs, [0.0] * SPEC.action_size, obs, 0.0, False, True, 0.1, 0.1)
+    assert saves.save_at_shutdown(False) is None and saves.unsaved()   # not asked to
+    assert saves.save_at_shutdown(True) == f"saved {saves.path}" and not saves.unsaved()
+    recovery.online.add_transition(obs, [0.0] * SPEC.action_size, obs, 0.0, False, True, 0.1, 0.1)
+    recovery.online._fail(LearnerFailure("boom"))   # noqa: SLF001 - as a failed update does
+    said = saves.save_at_shutdown(True)
+    assert said.startswith("not saved on shutdown: the learner failed (") and "boom" in said, said
+    assert f"{saves.path} keeps the last good state" in said
+
+
+def test_a_failed_periodic_save_is_counted_and_unfinished_saves_are_removed(checkpoint: Path,
+                                                                            tmp_path: Path) -> None:
+    saves = loop_saves(_build(_values(checkpoint)).loop, tmp_path / "p.safetensors", save_replay=False)
+    assert saves.periodic_failed("OSError: disk full") == (f"periodic save to {saves.path} failed, learning goes "
+                                                           "on: OSError: disk full")
+    assert saves.periodic_failures == 1
+    stale = tmp_path / ".p.safetensors.x1y2.tmp"   # as core.checkpoint.write_atomically names them
+    stale.write_bytes(b"half")
+    told: list[str] = []
+    remove_unfinished_saves(saves.path, told.append)
+    assert not stale.exists() and told == [f"removed {stale}: a save that did not finish (the process died)"]

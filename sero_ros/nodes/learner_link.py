@@ -13,7 +13,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
 from sero_ros.core.wire import WireError, decode_progress, transition_label
-from sero_ros.nodes.node_support import SideNode
+from sero_ros.nodes.node_support import WARN_THROTTLE_S, SideNode
 from sero_ros.nodes.ros_conversions import (LATCHED_QOS, PROGRESS_TOPIC, TRANSITIONS_QOS, TRANSITIONS_TOPIC,
                                             WEIGHTS_TOPIC, array_label, array_msg)
 from sero_ros.runtime.remote import RemoteLearner
@@ -48,7 +48,7 @@ class LearnerLink:
             self.learner.on_weights(msg.data.tobytes() if hasattr(msg.data, "tobytes") else bytes(msg.data))
         except WireError as error:
             self._owner.get_logger().warning(f"weights refused, the acting policy kept: {error}",
-                                             throttle_duration_sec=2.0)
+                                             throttle_duration_sec=WARN_THROTTLE_S)
 
     def _on_progress(self, msg: Float64MultiArray) -> None:
         if self.learner is None:
@@ -57,7 +57,7 @@ class LearnerLink:
             self.learner.on_progress(decode_progress(msg.data, array_label(msg)))
         except WireError as error:
             self.learner.counts["progress_refused"] += 1
-            self._owner.get_logger().warning(f"learner progress refused: {error}", throttle_duration_sec=2.0)
+            self._owner.get_logger().warning(f"learner progress refused: {error}", throttle_duration_sec=WARN_THROTTLE_S)
 
     def close(self) -> None:
         self._side.close()

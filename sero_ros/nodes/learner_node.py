@@ -10,8 +10,7 @@ docs/DESIGN.md, "The learner over DDS"; its parameters: the README.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
@@ -19,24 +18,22 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, UInt8MultiArray
 
-from sero_ros.core.checkpoint import remove_stale_temporaries
 from sero_ros.core.networks import GaussianPolicy
-from sero_ros.core.online import LearnerFailure
 from sero_ros.core.wire import (LearnerProgress, PROGRESS_LABEL, WeightsHeader, WireError, decode_transition,
                                 encode_progress, encode_weights)
-from sero_ros.nodes.node_support import LatencyStats, declare_parameters, node_save_path, run_node
+from sero_ros.nodes.node_support import (WARN_THROTTLE_S, LatencyStats, NodeWarnings, declare_parameters,
+                                         node_save_path, run_node)
 from sero_ros.nodes.parameters import LEARNER_NODE, by_name, refused_choice
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, LATCHED_QOS, PROGRESS_TOPIC, TRANSITIONS_QOS,
                                             TRANSITIONS_TOPIC, WEIGHTS_TOPIC, array_label, array_msg,
                                             diagnostic_array, diagnostic_status, status_name)
 from sero_ros.runtime.assembly import build_learner
-from sero_ros.runtime.recovery import learner_changes, method_name
-from sero_ros.runtime.saves import CheckpointSaves
+from sero_ros.runtime.recovery import apply_learner_changes, check_learner_changes, method_name
+from sero_ros.runtime.saves import CheckpointSaves, remove_unfinished_saves
 from sero_ros.tasks import get_task
 
 NODE_NAME = "learner_node"
 _PARAMETERS = by_name(LEARNER_NODE)
-_WARN_THROTTLE_S = 2.0
 
 
 @dataclass
@@ -62,10 +59,10 @@ class LearnerNode(Node):
         self._spec = spec
         self._sync: bool = values["sync_updates"]
         self._save_path = node_save_path(self, values["save_path"], spec.name, "learner")
-        for stale in remove_stale_temporaries(self._save_path):
-            self.get_logger().warning(f"removed {stale}: a save that did not finish (the process died)")
-        self._counts = dict(refused=0, save_failures=0, weights_published=0)
-        self._last_refusal = self._last_warning = ""
+        remove_unfinished_saves(self._save_path, self.get_logger().warning)
+        self._counts = dict(refused=0, weights_published=0)
+        self._last_refusal = ""
+        self._warnings = NodeWarnings(self)
         self._publish_cost = LatencyStats()
         self._weights_bytes = 0
         self._robots: list[_Robot] = []
@@ -83,7 +80,8 @@ class LearnerNode(Node):
             self._robots.append(robot)
         self._online, source = build_learner(
             values, self._save_path, on_learner_error=self._on_learner_error,
-            periodic_save=lambda: self._saves.save("periodic"), on_save_error=self._on_periodic_save_error,
+            periodic_save=lambda: self._saves.save("periodic"),
+            on_save_error=lambda detail: self._warnings.warn(self._saves.periodic_failed(detail)),
             on_publish=self._publish_weights)
         # The policy nodes clip their actions to the checkpoint's range (runtime.assembly.build_recovery).
         self._action_low, self._action_high = self._online.agent.spec.action_bounds()
@@ -147,7 +145,7 @@ class LearnerNode(Node):
         self._counts["refused"] += 1
         self._last_refusal = f"{robot.name}: {error}"
         self.get_logger().warning(f"transition refused, not stored: {self._last_refusal}",
-                                  throttle_duration_sec=_WARN_THROTTLE_S)
+                                  throttle_duration_sec=WARN_THROTTLE_S)
 
     def _send_progress(self, robot: _Robot) -> None:
         online = self._online
@@ -171,7 +169,7 @@ class LearnerNode(Node):
             for robot in self._robots:
                 robot.weights_pub.publish(msg)
         except Exception as error:  # noqa: BLE001 - a failed send is no learner failure; the next one may go
-            self._warn(f"weights of version {version} not sent: {error!r}")
+            self._warnings.warn(f"weights of version {version} not sent: {error!r}")
             return
         self._publish_cost.add((time.perf_counter() - started) * 1e3)
         self._weights_bytes = len(payload)
@@ -184,7 +182,7 @@ class LearnerNode(Node):
             return SetParametersResult(successful=False, reason=reason)
         if self._ready:
             try:
-                replace(self._online.config, **learner_changes({q.name: q.value for q in parameters}))
+                check_learner_changes(self._online, {q.name: q.value for q in parameters})
             except (TypeError, ValueError) as error:
                 return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
@@ -194,40 +192,24 @@ class LearnerNode(Node):
             return
         changes = {q.name: q.value for q in parameters}
         self._values.update(changes)
-        if "updates_per_step" in changes:
-            self._online.updates_per_step = changes["updates_per_step"]
-        if learner := learner_changes(changes):
-            self._online.set_config(**learner)
+        apply_learner_changes(self._online, changes)
         self.get_logger().info("parameters set: " + ", ".join(f"{q.name}={q.value}" for q in parameters))
 
     # --- failures, saves, diagnostics ----------------------------------------------------
-    def _warn(self, message: str) -> None:
-        self._last_warning = message
-        self.get_logger().warning(message, throttle_duration_sec=_WARN_THROTTLE_S)
-
     def _on_learner_error(self, detail: str) -> None:
         # The learner thread: learning stops, the last good weights stay published (and saved:
         # a failed learner's state is never written); a restart with resume goes on from there.
         # The progress messages say so from now on (the policy nodes end retraining).
         self.get_logger().error(f"learner failed, learning stops, last good weights kept: {detail}")
 
-    def _on_periodic_save_error(self, detail: str) -> None:
-        self._counts["save_failures"] += 1
-        self._warn(f"periodic save to {self._save_path} failed, learning goes on: {detail}")
-
     def _publish_diagnostics(self) -> None:
         stats = self._online.stats()
         values = {
-            "task": self._spec.name, "method": method_name(self._values["criterion"]), "updates": stats.updates,
-            "online_updates": stats.online_updates, "updates_per_s": round(stats.updates_per_s, 3),
-            "update_to_data": round(stats.update_to_data, 4), "buffer_size": stats.buffer_size,
-            "alpha": round(stats.alpha, 6), "policy_version": stats.policy_version,
-            **{k: round(v, 6) for k, v in stats.losses.items()}, **self._counts,
-            "weights_bytes": self._weights_bytes,
+            "task": self._spec.name, "method": method_name(self._values["criterion"]), **stats.as_values(),
+            **self._counts, "save_failures": self._saves.periodic_failures, "weights_bytes": self._weights_bytes,
             **{f"weights_publish_ms_{k}": v for k, v in self._publish_cost.percentiles().items()},
             **{f"{robot.name}.{key}": value for robot in self._robots for key, value in robot.counts.items()},
-            "last_save": self._saves.last, "last_refusal": self._last_refusal, "last_warning": self._last_warning,
-            "saving": stats.saving, "last_error": stats.error or "",
+            "last_save": self._saves.last, "last_refusal": self._last_refusal, "last_warning": self._warnings.last,
         }
         if stats.error:
             level, message = DiagnosticStatus.ERROR, f"learner failed: {stats.error}"
@@ -245,14 +227,8 @@ class LearnerNode(Node):
             return
         self._ready = False
         self._online.stop()
-        self._saves.join(10.0)
-        if self._values["save_on_shutdown"] and self._saves.unsaved():
-            try:
-                path = self._saves.save("shutdown")
-            except LearnerFailure as error:   # a failed learner's state is never written
-                print(f"{NODE_NAME}: not saved on shutdown: {str(error).removeprefix('not saved: ')}", flush=True)
-                return
-            print(f"{NODE_NAME}: saved {path}", flush=True)
+        if said := self._saves.save_at_shutdown(self._values["save_on_shutdown"]):
+            print(f"{NODE_NAME}: {said}", flush=True)
 
 
 def main(args: list[str] | None = None) -> None:

@@ -1,6 +1,8 @@
-"""Pieces shared by the nodes: parameter descriptors and the ``main`` boilerplate (also
-sim_bridge_node's), rebuilding the robot state from /joint_states (+ /odom), latency
-statistics (policy_node and ood_monitor_node) and policy_node's reset handshake.
+"""Pieces shared by the nodes: parameter declaration and checks, the ``main`` boilerplate
+(also sim_bridge_node's), the save paths, managed-node configure/cleanup helpers, rebuilding
+the robot state from /joint_states (+ /odom), throttled warnings, latency statistics
+(policy_node and learner_node), policy_node's reset handshake, and side nodes spun in a
+thread of their own (``SideNode``, ``TopicWatch``).
 """
 from __future__ import annotations
 
@@ -46,6 +48,8 @@ DOUBLE = ParameterType.PARAMETER_DOUBLE
 INTEGER = ParameterType.PARAMETER_INTEGER
 BOOL = ParameterType.PARAMETER_BOOL
 
+WARN_THROTTLE_S = 2.0
+"""The least time between two logs of one throttled warning (rclpy's ``throttle_duration_sec``)."""
 
 EVERY_STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
                              reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
@@ -328,6 +332,19 @@ class ResetHandshake:
         self.resets += 1
         self.awaiting = False
         self._on_done()
+
+
+class NodeWarnings:
+    """A node's throttled warnings, the latest kept (``last``) for its /diagnostics."""
+
+    def __init__(self, node: Node):
+        self._logger = node.get_logger()
+        self.last = ""
+
+    def warn(self, message: str) -> None:
+        """Log ``message`` as a warning (throttled: WARN_THROTTLE_S) and keep it as the last."""
+        self.last = message
+        self._logger.warning(message, throttle_duration_sec=WARN_THROTTLE_S)
 
 
 class LatencyStats:

@@ -26,12 +26,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from sero_ros.core.checkpoint import remove_stale_temporaries
-from sero_ros.core.online import LearnerFailure
 from sero_ros.nodes.learner_link import LearnerLink
-from sero_ros.nodes.node_support import (LatencyStats, ResetHandshake, StartupError, StateAssembler, TopicWatch,
-                                         configure_and_activate, configure_or_refuse, declare_parameters,
-                                         destroy_entities, node_save_path, parameter_values, run_node)
+from sero_ros.nodes.node_support import (WARN_THROTTLE_S, LatencyStats, NodeWarnings, ResetHandshake, StartupError,
+                                         StateAssembler, TopicWatch, configure_and_activate, configure_or_refuse,
+                                         declare_parameters, destroy_entities, node_save_path, parameter_values,
+                                         run_node)
 from sero_ros.nodes.parameters import (POLICY_NODE, by_name, refused_choice, detection_settings,
                                        detection_settings_with)
 from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, LATCHED_QOS,
@@ -41,12 +40,11 @@ from sero_ros.nodes.ros_conversions import (COMMAND_TOPIC, DIAGNOSTICS_TOPIC, JO
 from sero_ros.runtime.assembly import build_recovery
 from sero_ros.runtime.episode_log import EpisodeLog
 from sero_ros.runtime.recovery import RETRAINING_MODE, TASK_MODE, RobotState, method_name
-from sero_ros.runtime.saves import loop_saves
+from sero_ros.runtime.saves import loop_saves, remove_unfinished_saves
 from sero_ros.tasks import get_task
 
 NODE_NAME = "policy_node"
 _PARAMETERS = by_name(POLICY_NODE)
-_WARN_THROTTLE_S = 2.0
 _RESEND_AFTER_S = 0.2
 """A republished state we already answered gets its command again only if that command went
 out this long ago (it was lost); a republication crossing a fresh command is left alone."""
@@ -122,8 +120,7 @@ class PolicyNode(LifecycleNode):
         self._task = get_task(p("task"))
         spec = self._task.spec
         self._save_path = node_save_path(self, p("save_path"), spec.name, "retrained")
-        for stale in remove_stale_temporaries(self._save_path):   # a save cut off by a crash
-            self.get_logger().warning(f"removed {stale}: a save that did not finish (the process died)")
+        remove_unfinished_saves(self._save_path, self.get_logger().warning)
         self._episodic = bool(p("reset_service"))
         try:
             self._episode_log = EpisodeLog(Path(p("episode_log"))) if p("episode_log") else None
@@ -162,14 +159,14 @@ class PolicyNode(LifecycleNode):
         self._mode_pub = self.create_publisher(String, MODE_TOPIC, LATCHED_QOS)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         entities += [self._command_pub, self._mode_pub, self._diagnostics_pub]
-        self._last_warning = ""
+        self._warnings = NodeWarnings(self)
         self._link = LearnerLink(self, spec.name) if p("learner") == "remote" else None
         self._loop, self._source = build_recovery(values, detection, save_path=self._save_path, episodic=self._episodic,
                                   episode_log=self._episode_log, on_switch=self._on_switch,
                                   on_learner_error=self._on_learner_error, periodic_save=lambda: self._saves.save("periodic"),
-                                  on_save_error=self._on_periodic_save_error,
+                                  on_save_error=lambda detail: self._warnings.warn(self._saves.periodic_failed(detail)),
                                   send_transition=self._link.send if self._link is not None else None,
-                                  info=self.get_logger().info, warn=self._warn)
+                                  info=self.get_logger().info, warn=self._warnings.warn)
         self._online = self._loop.online
         self._learner_silent = False
         self._nonfinite_reported = 0   # nonfinite_actions at the last diagnostics report
@@ -188,8 +185,7 @@ class PolicyNode(LifecycleNode):
         self._last_command: Float64MultiArray | None = None
         self._last_valid_wall = time.monotonic()
         self._stale = False
-        self._counts = dict(states=0, bad_states=0, commands=0, resent=0, unstamped_states=0,
-                            save_failures=0, dropped_states=0)
+        self._counts = dict(states=0, bad_states=0, commands=0, resent=0, unstamped_states=0, dropped_states=0)
         self._last_bad = ""
         self._last_bad_wall = 0.0
         self._latency = LatencyStats()
@@ -204,7 +200,7 @@ class PolicyNode(LifecycleNode):
         self._buffered: RobotState | None = None   # the state that came during the reset
         spawn = lambda: "ood" if self._loop.mode == RETRAINING_MODE else "normal"  # noqa: E731
         self._reset = (ResetHandshake(self, p("reset_service"), p("sim_node"), p("reset_timeout_s"), spawn,
-                                      on_done=self._on_reset_done, warn=self._warn) if self._episodic else None)
+                                      on_done=self._on_reset_done, warn=self._warnings.warn) if self._episodic else None)
         if self._reset is not None:
             entities += self._reset.entities
         wall = Clock(clock_type=ClockType.STEADY_TIME)
@@ -284,7 +280,7 @@ class PolicyNode(LifecycleNode):
         if not state.stamped:
             self._counts["unstamped_states"] += 1
             if self._counts["unstamped_states"] == 1:
-                self._warn("states arrive unstamped (header stamp 0): each is taken as a new state, "
+                self._warnings.warn("states arrive unstamped (header stamp 0): each is taken as a new state, "
                            "stamped with its receive time, and answered with an untagged command")
         # Input is stale when no valid state comes, not while this node held one for the learner;
         # a state the loop refuses (beyond the task's bounds) is none: a sensor stuck there goes
@@ -303,8 +299,8 @@ class PolicyNode(LifecycleNode):
         try:
             return self._on_state(state, started)
         except Exception as error:  # noqa: BLE001 - a bug must not silence the robot for good
-            self._last_warning = f"control step failed: {error!r}"
-            self.get_logger().error(self._last_warning, throttle_duration_sec=_WARN_THROTTLE_S)
+            self._warnings.last = f"control step failed: {error!r}"
+            self.get_logger().error(self._warnings.last, throttle_duration_sec=WARN_THROTTLE_S)
             return False
 
     def _reject(self, reason: str) -> None:
@@ -312,7 +308,7 @@ class PolicyNode(LifecycleNode):
         self._last_bad = reason
         self._last_bad_wall = time.monotonic()
         self.get_logger().warning(f"bad state ignored (no command, nothing stored): {reason}",
-                                  throttle_duration_sec=_WARN_THROTTLE_S)
+                                  throttle_duration_sec=WARN_THROTTLE_S)
 
     def _on_state(self, state: RobotState, started: float) -> bool:
         last = self._loop.last_state
@@ -356,10 +352,6 @@ class PolicyNode(LifecycleNode):
         if buffered is not None:   # counted and checked when it came
             self._process(buffered, time.perf_counter())
 
-    def _warn(self, message: str) -> None:
-        self._last_warning = message
-        self.get_logger().warning(message, throttle_duration_sec=_WARN_THROTTLE_S)
-
     def _housekeeping(self) -> None:
         if not self._active:
             return
@@ -368,7 +360,7 @@ class PolicyNode(LifecycleNode):
         if self._link is not None and self._online.silent() != self._learner_silent:
             self._learner_silent = not self._learner_silent
             if self._learner_silent:
-                self._warn(f"learner_node silent for {self._online.silence_s:g} s: control goes on with the last "
+                self._warnings.warn(f"learner_node silent for {self._online.silence_s:g} s: control goes on with the last "
                            f"good weights (version {self._online.policy_version})")
             else:
                 self.get_logger().info("learner_node is back")
@@ -382,7 +374,7 @@ class PolicyNode(LifecycleNode):
                 # The actuators would hold the last command with no feedback: release them.
                 self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))
                 self._last_command = None
-            self._warn(f"no valid state for {self._stale_timeout_s} s: zero command, transition "
+            self._warnings.warn(f"no valid state for {self._stale_timeout_s} s: zero command, transition "
                        f"in progress dropped, learning pauses until states return")
 
     # --- checkpoints -------------------------------------------------------------------
@@ -411,11 +403,6 @@ class PolicyNode(LifecycleNode):
         self.get_logger().info(response.message)
         return response
 
-    def _on_periodic_save_error(self, detail: str) -> None:
-        # Learner thread: retraining goes on; the file keeps the last complete save (atomic).
-        self._counts["save_failures"] += 1
-        self._warn(f"periodic save to {self._save_path} failed, retraining goes on: {detail}")
-
     def close(self) -> None:
         """Stop the learner and save what it learned (cleanup, shutdown, and main at exit);
         nothing when not configured."""
@@ -429,16 +416,9 @@ class PolicyNode(LifecycleNode):
         self._loop.drop_episode("stopped")   # the steps of a cut episode count (sero demo --resume)
         if self._episode_log is not None:
             self._episode_log.close()
-        self._saves.join(10.0)
-        if self._save_on_shutdown and self._saves.unsaved():
-            # A failed local learner's state is never written (the save refuses it); beside a
-            # remote one the save is the acting policy, last good weights that acted finite.
-            try:
-                path = self._saves.save("shutdown")
-            except LearnerFailure as error:
-                print(f"{NODE_NAME}: not saved on shutdown: {str(error).removeprefix('not saved: ')}", flush=True)
-                return
-            print(f"{NODE_NAME}: saved {path}", flush=True)
+        # Beside a remote learner the save is the acting policy: last good weights that acted finite.
+        if said := self._saves.save_at_shutdown(self._save_on_shutdown):
+            print(f"{NODE_NAME}: {said}", flush=True)
 
     # --- diagnostics -------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
@@ -453,7 +433,8 @@ class PolicyNode(LifecycleNode):
             "monitor_age_s": round(now - self._monitor.wall, 3) if self._monitor.wall else "never",
             **{f"latency_{k}": v for k, v in self._latency.percentiles().items()},
             **{f"compute_{k}": v for k, v in self._compute.percentiles().items()},
-            "last_save": self._saves.last, "last_bad_state": self._last_bad, "last_warning": self._last_warning,
+            "save_failures": self._saves.periodic_failures, "last_save": self._saves.last,
+            "last_bad_state": self._last_bad, "last_warning": self._warnings.last,
             "learner": "remote" if self._link is not None else "local",
         }
         if self._link is not None:
@@ -467,7 +448,7 @@ class PolicyNode(LifecycleNode):
         elif fell_back:
             level, message = DiagnosticStatus.ERROR, (f"{loop.mode}; the learned policy's actions come out "
                                                       "non-finite: the trained policy acts instead")
-        elif self._counts["bad_states"] and now - self._last_bad_wall < 2 * _WARN_THROTTLE_S:
+        elif self._counts["bad_states"] and now - self._last_bad_wall < 2 * WARN_THROTTLE_S:
             level, message = DiagnosticStatus.ERROR, f"bad states: {self._last_bad}"
         elif self._saves.failure is not None:
             level, message = DiagnosticStatus.WARN, f"{loop.mode}; {self._saves.failure}"

@@ -7,6 +7,7 @@ run the same thing.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +26,9 @@ from sero_ros.runtime.recovery import RETRAINING_MODE, LoopSettings, RecoveryLoo
 from sero_ros.runtime.remote import RemoteLearner
 from sero_ros.tasks import get_task
 
-LOOP_SETTINGS = ("own_criterion_epsilon", "criterion", "retraining_enabled", "in_distribution_exit_s",
-                 "task_return_floor", "min_retraining_steps", "max_episode_steps", "random_steps",
-                 "sync_updates")
-"""policy_node's parameters that are fields of LoopSettings under the same name."""
+LOOP_SETTINGS = tuple(field.name for field in fields(LoopSettings) if field.name != "episodic")
+"""policy_node's parameters that are fields of LoopSettings under the same name: every field
+but ``episodic``, which follows from ``reset_service``."""
 
 
 def learner_config(values: Mapping[str, object]) -> LearnerConfig:

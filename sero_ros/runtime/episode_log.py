@@ -6,9 +6,12 @@ anyone watching a robot recover (``tail -f``). The columns are ``EpisodeRecord``
 from __future__ import annotations
 
 import csv
+import io
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import IO
+
+from sero_ros.core.checkpoint import write_atomically
 
 ENDS = ("terminated", "truncated", "switched", "dropped", "stopped")
 """How an episode ended: the task's termination, the time limit, a switch to retraining
@@ -124,16 +127,15 @@ class EpisodeLog:
 
 def _add_the_new_columns(path: Path) -> None:
     """Rewrite a log from before ``left_distribution_step`` with today's header, its rows
-    as they were (the new column empty: not recorded), so a continued run records it. The
-    rewrite goes to a temporary file first: a crash leaves the old log whole."""
+    as they were (the new column empty: not recorded), so a continued run records it.
+    Atomically: a crash leaves the old log whole."""
     with path.open(newline="") as file:
         rows = list(csv.DictReader(file))
-    temporary = path.with_name(path.name + ".tmp")
-    with temporary.open("w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=FIELDS, restval="")
-        writer.writeheader()
-        writer.writerows(rows)
-    temporary.replace(path)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=FIELDS, restval="")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomically(path, text.getvalue().encode())
 
 
 def read_episode_log(path: Path) -> list[EpisodeRecord]:

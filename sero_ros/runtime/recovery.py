@@ -21,7 +21,7 @@ from sero_ros.runtime.episode_log import EpisodeLog, EpisodeRecord
 from sero_ros.tasks.base import OodEpisode, Task
 
 if TYPE_CHECKING:   # the loop is handed them; sim_bridge's imports of this module stay without torch
-    from sero_ros.core.online import OnlineLearner
+    from sero_ros.core.online import LoopLearner
     from sero_ros.core.uncertainty import UncertaintyEstimator
 
 TASK_MODE, RETRAINING_MODE = "task", "retraining"
@@ -120,16 +120,31 @@ def method_name(criterion: str) -> str:
     return "sero-oc" if criterion == "own" else "sero"
 
 
-def learner_changes(changes: dict[str, object]) -> dict[str, object]:
+def _learner_changes(changes: dict[str, object]) -> dict[str, object]:
     """The learner's part of run-time changes, by LearnerConfig's names."""
     return {_LEARNER_FIELDS[name]: value for name, value in changes.items() if name in _LEARNER_FIELDS}
+
+
+def check_learner_changes(online: LoopLearner, changes: dict[str, object]) -> None:
+    """ValueError or TypeError when ``changes`` (run-time parameter name -> value) would make
+    ``online``'s configuration invalid; changes nothing."""
+    replace(online.config, **_learner_changes(changes))
+
+
+def apply_learner_changes(online: LoopLearner, changes: dict[str, object]) -> None:
+    """Give ``online`` the ``updates_per_step`` and learner settings (``aux_coef``, ``upc_coef``,
+    ``criterion``, ``own_criterion_epsilon``) among ``changes``; it takes them between two updates."""
+    if "updates_per_step" in changes:
+        online.updates_per_step = changes["updates_per_step"]
+    if learner := _learner_changes(changes):
+        online.set_config(**learner)
 
 
 class RecoveryLoop:
     """The online loop of one robot. ``step`` takes each new state; ``send`` gets its action
     (as soon as it is known: in real time before this state's d^u is computed)."""
 
-    def __init__(self, task: Task, online: OnlineLearner, estimator: UncertaintyEstimator,
+    def __init__(self, task: Task, online: LoopLearner, estimator: UncertaintyEstimator,
                  detector: OodDetector, settings: LoopSettings, *, action_low: np.ndarray,
                  action_high: np.ndarray, seed: int = 0, episode_log: EpisodeLog | None = None,
                  on_switch: Callable[[str, str, str], None] | None = None,
@@ -175,6 +190,8 @@ class RecoveryLoop:
 
     # --- modes ---------------------------------------------------------------------------
     def set_mode(self, mode: str, reason: str) -> None:
+        """Switch to ``mode`` (TASK_MODE or RETRAINING_MODE; nothing when already there): learning
+        starts or stops, and ``on_switch`` is told with ``reason``."""
         if mode == self.mode:
             return
         self.detector.reset()
@@ -234,7 +251,7 @@ class RecoveryLoop:
     def check_changes(self, changes: dict[str, object]) -> None:
         """ValueError or TypeError when ``changes`` (setting name -> value) would make the
         learner's configuration invalid; changes nothing."""
-        replace(self.online.config, **learner_changes(changes))
+        check_learner_changes(self.online, changes)
 
     def apply_changes(self, changes: dict[str, object]) -> None:
         """Apply run-time changes (names of RUN_TIME_SETTINGS, ``updates_per_step``, ``aux_coef``,
@@ -246,10 +263,7 @@ class RecoveryLoop:
             self._warn_if_exit_outlasts_an_episode()
         if {"own_criterion_epsilon", "criterion"} & changes.keys():
             self._warn_if_the_rule_fights_the_criterion()
-        if "updates_per_step" in changes:
-            self.online.updates_per_step = changes["updates_per_step"]
-        if learner := learner_changes(changes):
-            self.online.set_config(**learner)
+        apply_learner_changes(self.online, changes)
 
     def set_detection(self, settings: DetectionSettings) -> None:
         """New decision-rule settings (a run-time parameter change); the detector starts over."""
@@ -280,14 +294,10 @@ class RecoveryLoop:
 
     def status(self) -> dict[str, object]:
         """The loop's figures for diagnostics: mode, learner, d^u and the rule, the episode, counts."""
-        stats = self.online.stats()
         config, rule = self.online.config, self.detector.settings
         return {
             "mode": self.mode, "task": self.task.spec.name, "method": method_name(self.settings.criterion),
-            "updates": stats.updates, "online_updates": stats.online_updates,
-            "updates_per_s": round(stats.updates_per_s, 3), "update_to_data": round(stats.update_to_data, 4),
-            "buffer_size": stats.buffer_size, "alpha": round(stats.alpha, 6), "policy_version": stats.policy_version,
-            **{k: round(v, 6) for k, v in stats.losses.items()},
+            **self.online.stats().as_values(),
             "uncertainty_distance": round(self.uncertainty, 6), "threshold": rule.threshold,
             "hysteresis": rule.hysteresis, "confirm_states": rule.confirm_states,
             "smoothing_states": rule.smoothing_states,
@@ -297,7 +307,6 @@ class RecoveryLoop:
             "total_steps": self.total_steps, "episode_steps": self.episode_steps,
             "episode_return": round(self.episode_return, 3),
             "last_episode_return": round(self.last_episode_return, 3), **self.counts,
-            "saving": stats.saving, "last_error": stats.error or "",
         }
 
     # --- states --------------------------------------------------------------------------
@@ -366,10 +375,7 @@ class RecoveryLoop:
         return StepResult()
 
     def _distance(self, obs: np.ndarray) -> float:
-        nonfinite = self.estimator.nonfinite_distances
-        distance = self.estimator.state_distance(obs)
-        if self.estimator.nonfinite_distances > nonfinite:
-            self._warn("d^u came out non-finite: taken as 1, the worst case")
+        distance = self.estimator.state_distance(obs, on_nonfinite=self._warn)
         self.uncertainty = distance
         return distance
 

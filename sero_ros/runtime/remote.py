@@ -1,7 +1,7 @@
 """A policy node's side of a learner in another process (``learner: remote``), ROS-free.
 
-``RemoteLearner`` answers the calls ``RecoveryLoop`` makes on ``core.online.OnlineLearner``,
-so the loop runs the same either way: it acts with the last good weights, sends each
+``RemoteLearner`` answers the calls ``RecoveryLoop`` makes on ``core.online.OnlineLearner``
+(``core.online.LoopLearner``), so the loop runs the same either way: it acts with the last good weights, sends each
 transition through ``send`` (core.wire's layout) instead of storing it, and takes what the
 learner sends back: progress (``on_progress``) and improved weights (``on_weights``, checked
 before they are swapped in with one reference swap). The ROS transport is the policy node's
@@ -23,6 +23,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -31,6 +32,7 @@ from sero_ros.core.agent import Agent
 from sero_ros.core.methods import LearnerConfig
 from sero_ros.core.networks import GaussianPolicy
 from sero_ros.core.online import HOLD_LIMIT_S, OnlineStats
+from sero_ros.core.rates import RateMeter
 from sero_ros.core.wire import LearnerProgress, WireError, decode_weights, encode_transition
 
 
@@ -72,7 +74,7 @@ class RemoteLearner:
         self._buffer_size = 0
         self._alpha = math.nan
         self._heard = time.monotonic()   # a learner gets silence_s to show up
-        self._rate_mark = (time.monotonic(), updates)
+        self._update_rate = RateMeter(updates)
         self.counts = dict(transitions_sent=0, weights_taken=0, weights_refused=0, progress_refused=0)
         self.last_refusal = ""
         self.error: str | None = None
@@ -81,7 +83,7 @@ class RemoteLearner:
 
     # --- what RecoveryLoop calls ---------------------------------------------------------
     @property
-    def acting_policy(self):
+    def acting_policy(self) -> GaussianPolicy:
         """The acting weights; unchanged until the swap after next (``act`` is always safe)."""
         return self._acting
 
@@ -179,8 +181,8 @@ class RemoteLearner:
     def saving(self) -> bool:
         return False
 
-    def save(self, path, method: str, extra: dict | None = None, include_replay: bool = True,
-             quiescent: bool = False):
+    def save(self, path: str | Path, method: str, extra: dict | None = None, include_replay: bool = True,
+             quiescent: bool = False) -> Path:
         """The acting policy (with pi_org and sigma_max) as an acting-only checkpoint: the learning
         state and the replay buffer are learner_node's, in its own saves."""
         with self._act_lock:
@@ -189,13 +191,10 @@ class RemoteLearner:
                                       extra={"learner": "remote", "policy_version": self._version, **(extra or {})})
 
     def stats(self) -> OnlineStats:
-        now = time.monotonic()
         updates = self._updates
-        last_time, last_updates = self._rate_mark
-        self._rate_mark = (now, updates)
+        rate = self._update_rate.per_second(updates)
         with self._cond:
-            return OnlineStats(enabled=self._enabled, updates=updates, online_updates=updates,
-                               updates_per_s=(updates - last_updates) / max(now - last_time, 1e-9),
+            return OnlineStats(enabled=self._enabled, updates=updates, online_updates=updates, updates_per_s=rate,
                                stored=self._sent, buffer_size=self._buffer_size + self._unacknowledged(),
                                update_to_data=math.nan, alpha=self._alpha, policy_version=self._version,
                                error=self.error)

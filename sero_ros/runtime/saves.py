@@ -8,15 +8,28 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+from sero_ros.core.checkpoint import remove_stale_temporaries
+from sero_ros.core.online import LearnerFailure, LoopLearner
 from sero_ros.runtime.recovery import RecoveryLoop, method_name
 from sero_ros.runtime.remote import RemoteLearner
+
+SHUTDOWN_JOIN_S = 10.0
+"""How long the save at shutdown waits for a save still running in the background."""
+
+
+def remove_unfinished_saves(path: Path, warn: Callable[[str], None]) -> None:
+    """Remove the temporary files that saves cut off by a crash left beside ``path`` (before
+    anyone saves there again), telling ``warn`` of each."""
+    for stale in remove_stale_temporaries(path):
+        warn(f"removed {stale}: a save that did not finish (the process died)")
 
 
 class CheckpointSaves:
     """Saves of ``online`` (an OnlineLearner, or a RemoteLearner: its policy only) to ``path``;
     ``describe()`` gives the method and the header's extra fields at each save."""
 
-    def __init__(self, online, path: Path, save_replay: bool, describe: Callable[[], tuple[str, dict]]):
+    def __init__(self, online: LoopLearner, path: Path, save_replay: bool,
+                 describe: Callable[[], tuple[str, dict]]):
         self._online, self.path, self._save_replay, self._describe = online, path, save_replay, describe
         # A RemoteLearner's saves hold its acting policy only: the transitions are learner_node's.
         self._holds_replay = save_replay and not isinstance(online, RemoteLearner)
@@ -26,6 +39,8 @@ class CheckpointSaves:
         """Where and at how many updates the last good save went, and why."""
         self.failure: str | None = None
         """Why the last save failed; None after a good one."""
+        self.periodic_failures = 0
+        """Periodic saves that failed (``periodic_failed``)."""
 
     def _progress(self) -> tuple[int, int]:
         """What a save holds that changes: the updates, and (with the replay) the buffer's write
@@ -78,6 +93,25 @@ class CheckpointSaves:
         thread = self._thread
         if thread is not None:
             thread.join(timeout_s)
+
+    def periodic_failed(self, detail: str) -> str:
+        """Count a failed periodic save (the learner's ``on_save_error``, in its thread: learning
+        goes on, and the file keeps the last complete save); the warning to give."""
+        self.periodic_failures += 1
+        return f"periodic save to {self.path} failed, learning goes on: {detail}"
+
+    def save_at_shutdown(self, enabled: bool) -> str | None:
+        """Once the learner has stopped: wait for a save in the background (SHUTDOWN_JOIN_S), then
+        save when ``enabled`` and something is unsaved. What to tell (``saved <path>``, or why
+        not: a failed local learner's state is never written), None when nothing was to save."""
+        self.join(SHUTDOWN_JOIN_S)
+        if not (enabled and self.unsaved()):
+            return None
+        try:
+            path = self.save("shutdown")
+        except LearnerFailure as error:
+            return f"not saved on shutdown: {str(error).removeprefix('not saved: ')}"
+        return f"saved {path}"
 
 
 def loop_saves(loop: RecoveryLoop, path: Path, save_replay: bool) -> CheckpointSaves:
