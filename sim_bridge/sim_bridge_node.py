@@ -43,21 +43,20 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from sero_ros.nodes.node_support import declare_parameters, run_node
-from sero_ros.nodes.parameters import SIM_BRIDGE, by_name, check_choice
+from sero_ros.core.rates import RateMeter
+from sero_ros.nodes.node_support import WARN_THROTTLE_S, declare_parameters, run_node
+from sero_ros.nodes.parameters import SIM_BRIDGE, by_name, refused_choice
 from sero_ros.nodes.ros_conversions import (CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC,
                                             JOINT_STATES_TOPIC, ODOM_TOPIC, PUSH_OOD_SERVICE,
                                             RESET_SERVICE, STATE_QOS, diagnostic_array,
                                             diagnostic_status, status_name, joint_state_msg, odometry_msg,
-                                            answered_stamp, parse_command, stamp_nanoseconds,
-                                            to_stamp)
+                                            answered_stamp, stamp_nanoseconds, to_stamp)
 from sero_ros.tasks import get_task
 from sim_bridge.envs import spawn
 from sim_bridge.simulation import Simulation
 
 NODE_NAME = "sim_bridge_node"
 _PARAMETERS = by_name(SIM_BRIDGE)
-_WARN_THROTTLE_S = 1.0
 
 
 def state_messages(sim: Simulation, stamp: Time) -> tuple[JointState, Odometry | None]:
@@ -103,7 +102,8 @@ class SimBridgeNode(Node):
         self._republish_period_s = republish_period_s
         self._last_state: tuple[JointState, Odometry | None] = (JointState(), None)  # set by _publish_state
         self._last_publish = time.monotonic()
-        self._report = (time.monotonic(), 0, 0)  # wall time, steps, rejections at the last report
+        self._step_rate = RateMeter()
+        self._rejected_reported = 0   # commands rejected at the last diagnostics report
 
         self._joint_state_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, STATE_QOS)
         self._odom_pub = self.create_publisher(Odometry, ODOM_TOPIC, STATE_QOS) if publish_odom else None
@@ -131,22 +131,19 @@ class SimBridgeNode(Node):
 
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        for parameter in parameters:
-            reason = check_choice(_PARAMETERS, parameter.name, parameter.value)
-            if reason is not None:
-                return SetParametersResult(successful=False, reason=reason)
-        return SetParametersResult(successful=True)
+        reason = refused_choice(_PARAMETERS, parameters)
+        return SetParametersResult(successful=reason is None, reason=reason or "")
 
     # --- commands and stepping ---------------------------------------------------------
     def _on_command(self, msg: Float64MultiArray, info: dict[str, int]) -> None:
         self._received += 1
         try:
-            action = parse_command(msg, self._sim.model.nu)
+            action = self._sim.checked("command", msg.data, self._sim.model.nu)
             answers = answered_stamp(msg)
         except ValueError as error:
             self._rejected += 1
             self._last_rejection = str(error)
-            self.get_logger().warning(f"rejected command: {error}", throttle_duration_sec=_WARN_THROTTLE_S)
+            self.get_logger().warning(f"rejected command: {error}", throttle_duration_sec=WARN_THROTTLE_S)
             return
         if not self._lockstep:
             self._held_action = action
@@ -230,11 +227,9 @@ class SimBridgeNode(Node):
             self._send(*self._last_state)
 
     def _publish_diagnostics(self) -> None:
-        now = time.monotonic()
-        last_time, last_steps, last_rejected = self._report
-        self._report = (now, self._steps, self._rejected)
-        rate = (self._steps - last_steps) / max(now - last_time, 1e-9)
-        rejecting = self._rejected > last_rejected
+        rate = self._step_rate.per_second(self._steps)
+        rejecting = self._rejected > self._rejected_reported
+        self._rejected_reported = self._rejected
         status = diagnostic_status(
             status_name(self.get_fully_qualified_name(), "simulation"),
             {"task": self._task.spec.name, "lockstep": self._lockstep, "sim_time": self._sim.time,

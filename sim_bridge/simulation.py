@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.resources
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -185,8 +186,8 @@ class Simulation:
     # --- dynamics --------------------------------------------------------------------
     def reset(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Put the robot in state (qpos, qvel) with zero control; sim time keeps running."""
-        qpos = self._checked("qpos", qpos, self.model.nq)
-        qvel = self._checked("qvel", qvel, self.model.nv)
+        qpos = self.checked("qpos", qpos, self.model.nq)
+        qvel = self.checked("qvel", qvel, self.model.nv)
         time = self.data.time
         mujoco.mj_resetData(self.model, self.data)
         self.data.time = time
@@ -200,13 +201,15 @@ class Simulation:
         Returns the action actually applied. ValueError for a wrong length or a
         non-finite value: a bad command must not reach the physics.
         """
-        action = self._checked("action", action, self.model.nu)
+        action = self.checked("action", action, self.model.nu)
         applied = np.clip(action, self.model.actuator_ctrlrange[:, 0], self.model.actuator_ctrlrange[:, 1])
         self.data.ctrl[:] = applied
         mujoco.mj_step(self.model, self.data, nstep=self.spec.frame_skip)
         return applied
 
-    def _checked(self, what: str, values: np.ndarray, size: int) -> np.ndarray:
+    def checked(self, what: str, values: Sequence[float], size: int) -> np.ndarray:
+        """``values`` as a float64 vector; ValueError, naming ``what`` and the problem, unless it
+        has ``size`` values, all finite (a bad command or state must not reach the physics)."""
         array = np.asarray(values, dtype=np.float64)
         if array.shape != (size,):
             raise ValueError(f"{what} for {self.spec.name!r} must have shape ({size},), "

@@ -13,7 +13,7 @@ from std_msgs.msg import Float64MultiArray
 
 from sero_ros.nodes.ros_conversions import (CLOCK_QOS, LATCHED_QOS, STATE_QOS, answered_stamp, command_msg, diagnostic_array,
                                             diagnostic_status, diagnostic_values, joint_state_msg, odometry_msg,
-                                            parse_command, rotate, stamp_nanoseconds,
+                                            rotate, stamp_nanoseconds,
                                             state_from_msgs, to_stamp)
 from sero_ros.tasks import TASK_NAMES, get_task
 from sim_bridge.sim_bridge_node import state_messages
@@ -149,21 +149,19 @@ def test_joint_state_msg_fills_every_array() -> None:
     assert list(joint_state_msg(["a"], [1.0], [2.0], None, to_stamp(0.0)).effort) == []
 
 
-def test_commands_round_trip_and_are_validated() -> None:
+def test_commands_round_trip() -> None:
+    # Checked where they are applied: sim_bridge's Simulation.checked (test_sim_bridge_node).
     action = np.array([0.5, -1.0, 0.25])
     msg = _wire(command_msg(action))
     assert isinstance(msg, Float64MultiArray)
-    np.testing.assert_array_equal(parse_command(msg, 3), action)
-    with pytest.raises(ValueError, match="command has 2 values, expected 3"):
-        parse_command(command_msg([0.0, 0.0]), 3)
-    with pytest.raises(ValueError, match=r"non-finite values at indices \[1, 2\]: \[nan, -inf\]"):
-        parse_command(command_msg([0.0, math.nan, -math.inf]), 3)
+    np.testing.assert_array_equal(msg.data, action)
+    assert list(msg.layout.dim) == []   # untagged: a plain forward command
 
 
 def test_a_command_names_the_state_it_answers() -> None:
     msg = _wire(command_msg([0.5, -1.0], answers_stamp_ns=1_250_000_000))
     assert answered_stamp(msg) == 1_250_000_000
-    np.testing.assert_array_equal(parse_command(msg, 2), [0.5, -1.0])  # data is untouched
+    np.testing.assert_array_equal(msg.data, [0.5, -1.0])  # data is untouched
     assert [(d.size, d.stride) for d in msg.layout.dim] == [(2, 2)]
     assert answered_stamp(_wire(command_msg([0.5, -1.0]))) is None  # e.g. a plain forward command
     malformed = command_msg([0.0], answers_stamp_ns=0)

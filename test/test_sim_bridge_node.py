@@ -259,7 +259,8 @@ def test_bad_commands_are_rejected_counted_and_never_applied(cheetah: Bridge) ->
     assert status.level == DiagnosticStatus.WARN and "rejecting commands" in status.message
     assert values["last_rejection"] == "command has non-finite values at indices [2]: [inf]"
     assert {stamp_nanoseconds(msg.header.stamp) for msg in cheetah.states.messages[after:]} <= {stamp}
-    cheetah.ros.spin_until(lambda: "rejected command: command has 5 values, expected 6" in cheetah.process.output(),
+    cheetah.ros.spin_until(lambda: "rejected command: command for 'half_cheetah' must have shape (6,), got shape (5,)"
+                           in cheetah.process.output(),
                            3.0, "a warning naming the problem")
     cheetah.step([0.0] * 6)  # good commands still drive it
     assert cheetah.stamp == stamp + cheetah.dt_ns

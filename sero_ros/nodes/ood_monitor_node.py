@@ -35,9 +35,10 @@ from std_msgs.msg import Bool, Float32
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import OodDetector
-from sero_ros.nodes.node_support import (EVERY_STATE_QOS, StartupError, StateAssembler, configure_and_activate,
-                                         configure_or_refuse, declare_parameters, destroy_entities,
-                                         parameter_values, run_node)
+from sero_ros.core.rates import RateMeter
+from sero_ros.nodes.node_support import (EVERY_STATE_QOS, WARN_THROTTLE_S, StartupError, StateAssembler,
+                                         configure_and_activate, configure_or_refuse, declare_parameters,
+                                         destroy_entities, parameter_values, run_node)
 from sero_ros.nodes.parameters import (OOD_MONITOR_NODE, by_name, refused_choice, detection_settings,
                                        detection_settings_with)
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
@@ -49,7 +50,6 @@ from sero_ros.tasks import get_task
 
 NODE_NAME = "ood_monitor_node"
 _PARAMETERS = by_name(OOD_MONITOR_NODE)
-_WARN_THROTTLE_S = 2.0
 
 
 class OodMonitorNode(LifecycleNode):
@@ -58,7 +58,9 @@ class OodMonitorNode(LifecycleNode):
 
     def __init__(self) -> None:
         super().__init__(NODE_NAME)
+        self._ready = False   # configured: the rule and the estimator exist
         self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
         self._values = declare_parameters(self, OOD_MONITOR_NODE)
         self._active = False
         self._configure_error: str | None = None
@@ -81,8 +83,9 @@ class OodMonitorNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self._ready = False
         destroy_entities(self, self._entities)
-        del self._flag, self._estimator
+        del self._flag, self._estimator   # the checkpoint goes
         return TransitionCallbackReturn.SUCCESS
 
     def _configure(self) -> None:
@@ -108,7 +111,7 @@ class OodMonitorNode(LifecycleNode):
         self._last_distance = float("nan")
         self._max_distance = 0.0
         self._ood_count = 0
-        self._report = (time.monotonic(), 0)
+        self._publish_rate = RateMeter()
         self._stale_timeout_s: float = value("stale_timeout_s")
         self._last_state_wall = 0.0   # set at activation, then at each valid state
         self._stale = False
@@ -126,25 +129,31 @@ class OodMonitorNode(LifecycleNode):
         self.get_logger().info(
             f"monitoring {spec.name} with {checkpoint} ({header.method}, {header.training_steps} training "
             f"steps), N={self._estimator.n_samples}, rule {self._flag.settings}")
+        self._ready = True
 
     # --- parameters --------------------------------------------------------------------
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """Validation beyond the descriptors' types and ranges; changes nothing."""
         reason = refused_choice(_PARAMETERS, parameters)
         if reason is not None:
             return SetParametersResult(successful=False, reason=reason)
-        # Called for the startup values too: apply only once the node is built.
-        if not hasattr(self, "_flag"):
-            return SetParametersResult(successful=True)
-        try:
-            settings = detection_settings_with(self._flag.settings, parameters)
-        except ValueError as error:
-            return SetParametersResult(successful=False, reason=str(error))
+        if self._ready:
+            try:
+                detection_settings_with(self._flag.settings, parameters)
+            except ValueError as error:
+                return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        # Unconfigured (the startup values too): the next configure reads the parameters.
+        if not self._ready:
+            return
+        settings = detection_settings_with(self._flag.settings, parameters)
         if settings is not None:
             self._flag.configure(settings)
         for parameter in parameters:
             if parameter.name == "mc_samples":
                 self._estimator.n_samples = parameter.value
-        return SetParametersResult(successful=True)
 
     # --- states ------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
@@ -169,7 +178,7 @@ class OodMonitorNode(LifecycleNode):
         self._last_error = reason
         self._last_bad_wall = time.monotonic()
         self.get_logger().warning(f"bad state, no d^u published: {reason}",
-                                  throttle_duration_sec=_WARN_THROTTLE_S)
+                                  throttle_duration_sec=WARN_THROTTLE_S)
 
     def _on_state(self, state: RobotState) -> None:
         self._states += 1
@@ -182,11 +191,7 @@ class OodMonitorNode(LifecycleNode):
         if self._stale:
             self._stale = False
             self.get_logger().info("states are back")
-        nonfinite = self._estimator.nonfinite_distances
-        distance = self._estimator.state_distance(obs)
-        if self._estimator.nonfinite_distances > nonfinite:
-            self.get_logger().error("d^u came out non-finite: taken as 1, the worst case",
-                                    throttle_duration_sec=_WARN_THROTTLE_S)
+        distance = self._estimator.state_distance(obs, on_nonfinite=self._on_nonfinite)
         self._last_distance = distance
         self._max_distance = max(self._max_distance, distance)
         self._distance_pub.publish(Float32(data=distance))
@@ -196,13 +201,14 @@ class OodMonitorNode(LifecycleNode):
             self._ood_pub.publish(Bool(data=ood))
         self._published += 1
 
+    def _on_nonfinite(self, message: str) -> None:
+        self.get_logger().error(message, throttle_duration_sec=WARN_THROTTLE_S)
+
     # --- diagnostics -------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()
-        last_time, last_published = self._report
-        self._report = (now, self._published)
-        rate = (self._published - last_published) / max(now - last_time, 1e-9)
-        recent_error = self._bad and now - self._last_bad_wall < 2.0 * _WARN_THROTTLE_S
+        rate = self._publish_rate.per_second(self._published)
+        recent_error = self._bad and now - self._last_bad_wall < 2.0 * WARN_THROTTLE_S
         age = now - self._last_state_wall
         if self._active and age > self._stale_timeout_s and not self._stale:
             self._stale = True

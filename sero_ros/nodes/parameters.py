@@ -1,14 +1,15 @@
-"""The ROS parameters of the three nodes: one typed table each (name, default, range, choices,
-run-time or not, description). The nodes declare their descriptors from it
+"""The ROS parameters of the four nodes (policy_node, learner_node, ood_monitor_node,
+sim_bridge): one typed table each (name, default, range, choices, run-time or not, description). The nodes declare their descriptors from it
 (``node_support.declare_parameters``), the README's parameter tables are checked against it
 (test/test_parameters.py), and tools that start nodes check their overrides against it.
 A default that depends on the robot is a function of its TaskSpec."""
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import yaml
 
@@ -18,6 +19,9 @@ from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.resources import LEARNER_PLACES
 from sero_ros.runtime.recovery import MODES, TASK_MODE
 from sero_ros.tasks import EPISODE_STEPS, TASK_NAMES, VARIANTS, TaskSpec
+
+if TYPE_CHECKING:
+    from rclpy.parameter import Parameter
 
 Value = bool | int | float | str | tuple[str, ...]
 
@@ -30,19 +34,27 @@ the learner's time, and a crash loses at most those minutes."""
 
 @dataclass(frozen=True)
 class ParameterSpec:
+    """One row of a node's parameter table."""
+
     name: str
     default: Value | Callable[[TaskSpec], Value]
+    """The value, or a function of the robot's TaskSpec giving it (``default_for``)."""
     description: str
+    """The descriptor's description (and the README's)."""
     run_time: bool = False
     """Changeable with ``ros2 param set`` (else read-only after start)."""
     value_range: tuple[float, float] | None = None
+    """Inclusive (low, high) of a number, which rclpy enforces; None: any."""
     choices: tuple[str, ...] = ()
+    """The values a string may take (checked by ``check_choice``); (): any."""
 
     def default_for(self, spec: TaskSpec) -> Value:
+        """The default for the robot of ``spec``."""
         return self.default(spec) if callable(self.default) else self.default
 
 
 def by_name(parameters: tuple[ParameterSpec, ...]) -> dict[str, ParameterSpec]:
+    """A table by parameter name."""
     return {parameter.name: parameter for parameter in parameters}
 
 
@@ -54,7 +66,7 @@ def check_choice(parameters: dict[str, ParameterSpec], name: str, value: object)
     return None
 
 
-def refused_choice(parameters: dict[str, ParameterSpec], changes) -> str | None:
+def refused_choice(parameters: dict[str, ParameterSpec], changes: Iterable[Parameter]) -> str | None:
     """Why one of ``changes`` (rclpy Parameters being set) is not among its choices; None: all are."""
     for change in changes:
         reason = check_choice(parameters, change.name, change.value)
@@ -328,7 +340,8 @@ def detection_settings(values: dict[str, object]) -> DetectionSettings:
     return DetectionSettings(**{field: values[name] for name, field in DETECTION_FIELDS.items()})
 
 
-def detection_settings_with(settings: DetectionSettings, parameters) -> DetectionSettings | None:
+def detection_settings_with(settings: DetectionSettings,
+                            parameters: Iterable[Parameter]) -> DetectionSettings | None:
     """``settings`` with the decision-rule parameters among ``parameters`` changed; None when
     none of them is; ValueError when the result is not a valid rule."""
     changes = {DETECTION_FIELDS[p.name]: p.value for p in parameters if p.name in DETECTION_FIELDS}

@@ -71,10 +71,6 @@ TRANSITIONS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
 """Every transition counts: reliable, and deep enough for 8 s of a 125 Hz robot while the
 learner is descheduled."""
 
-_FREE_QPOS = 7  # x y z qw qx qy qz
-_FREE_QVEL = 6  # vx vy vz (world) wx wy wz (body)
-
-
 # --- time ------------------------------------------------------------------------------
 def to_stamp(seconds: float) -> Time:
     """builtin_interfaces/Time of ``seconds``, rounded to the nanosecond."""
@@ -215,11 +211,10 @@ def command_msg(action: Sequence[float], answers_stamp_ns: int | None = None) ->
     or a push is never applied to the new state. The tag is the label of the array's one
     layout dimension: a forward-command controller, which reads ``data`` only, is unaffected.
     """
-    msg = Float64MultiArray(data=[float(v) for v in action])
-    if answers_stamp_ns is not None:
-        msg.layout.dim = [MultiArrayDimension(label=f"{ANSWERS_LABEL_PREFIX}{answers_stamp_ns}",
-                                              size=len(msg.data), stride=len(msg.data))]
-    return msg
+    values = [float(v) for v in action]
+    if answers_stamp_ns is None:
+        return Float64MultiArray(data=values)
+    return array_msg(values, f"{ANSWERS_LABEL_PREFIX}{answers_stamp_ns}")
 
 
 def answered_stamp(msg: Float64MultiArray) -> int | None:
@@ -233,17 +228,6 @@ def answered_stamp(msg: Float64MultiArray) -> int | None:
                                  f"{ANSWERS_LABEL_PREFIX}<non-negative integer nanoseconds>")
             return int(value)
     return None
-
-
-def parse_command(msg: Float64MultiArray, size: int) -> np.ndarray:
-    """The action in a command, checked: ValueError naming a wrong length or non-finite values."""
-    action = np.asarray(msg.data, dtype=np.float64)
-    if action.shape != (size,):
-        raise ValueError(f"command has {action.size} values, expected {size} (one per actuator)")
-    bad = np.flatnonzero(~np.isfinite(action))
-    if bad.size:
-        raise ValueError(f"command has non-finite values at indices {bad.tolist()}: {action[bad].tolist()}")
-    return action
 
 
 # --- diagnostics -----------------------------------------------------------------------
@@ -280,7 +264,7 @@ def diagnostic_values(status: DiagnosticStatus) -> dict[str, str]:
     return {kv.key: kv.value for kv in status.values}
 
 
-def array_msg(values: np.ndarray, label: str) -> Float64MultiArray:
+def array_msg(values: np.ndarray | Sequence[float], label: str) -> Float64MultiArray:
     """A float64 array with one layout dimension labelled ``label`` (core.wire's formats)."""
     msg = Float64MultiArray()
     msg.data = values.tolist() if isinstance(values, np.ndarray) else list(values)
