@@ -195,7 +195,8 @@ def test_a_failed_periodic_save_is_counted_and_unfinished_saves_are_removed(chec
     saves = loop_saves(_build(_values(checkpoint)).loop, tmp_path / "p.safetensors", save_replay=False)
     assert saves.periodic_failed("OSError: disk full") == (f"periodic save to {saves.path} failed, learning goes "
                                                            "on: OSError: disk full")
-    assert saves.periodic_failures == 1
+    assert saves.periodic_failed("x", goes_on="retraining").endswith("failed, retraining goes on: x")
+    assert saves.periodic_failures == 2
     stale = tmp_path / ".p.safetensors.x1y2.tmp"   # as core.checkpoint.write_atomically names them
     stale.write_bytes(b"half")
     told: list[str] = []

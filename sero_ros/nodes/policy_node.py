@@ -164,7 +164,8 @@ class PolicyNode(LifecycleNode):
         self._loop, self._source = build_recovery(values, detection, save_path=self._save_path, episodic=self._episodic,
                                   episode_log=self._episode_log, on_switch=self._on_switch,
                                   on_learner_error=self._on_learner_error, periodic_save=lambda: self._saves.save("periodic"),
-                                  on_save_error=lambda detail: self._warnings.warn(self._saves.periodic_failed(detail)),
+                                  on_save_error=lambda detail: self._warnings.warn(
+                                      self._saves.periodic_failed(detail, goes_on="retraining")),
                                   send_transition=self._link.send if self._link is not None else None,
                                   info=self.get_logger().info, warn=self._warnings.warn)
         self._online = self._loop.online
@@ -281,7 +282,7 @@ class PolicyNode(LifecycleNode):
             self._counts["unstamped_states"] += 1
             if self._counts["unstamped_states"] == 1:
                 self._warnings.warn("states arrive unstamped (header stamp 0): each is taken as a new state, "
-                           "stamped with its receive time, and answered with an untagged command")
+                                    "stamped with its receive time, and answered with an untagged command")
         # Input is stale when no valid state comes, not while this node held one for the learner;
         # a state the loop refuses (beyond the task's bounds) is none: a sensor stuck there goes
         # stale, and the actuators get the zero command.
@@ -360,8 +361,8 @@ class PolicyNode(LifecycleNode):
         if self._link is not None and self._online.silent() != self._learner_silent:
             self._learner_silent = not self._learner_silent
             if self._learner_silent:
-                self._warnings.warn(f"learner_node silent for {self._online.silence_s:g} s: control goes on with the last "
-                           f"good weights (version {self._online.policy_version})")
+                self._warnings.warn(f"learner_node silent for {self._online.silence_s:g} s: control goes on with "
+                                    f"the last good weights (version {self._online.policy_version})")
             else:
                 self.get_logger().info("learner_node is back")
         if self._reset is not None:
@@ -375,7 +376,7 @@ class PolicyNode(LifecycleNode):
                 self._command_pub.publish(command_msg(np.zeros(self._task.spec.action_size)))
                 self._last_command = None
             self._warnings.warn(f"no valid state for {self._stale_timeout_s} s: zero command, transition "
-                       f"in progress dropped, learning pauses until states return")
+                                f"in progress dropped, learning pauses until states return")
 
     # --- checkpoints -------------------------------------------------------------------
     async def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:

@@ -9,9 +9,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from sero_ros.core.checkpoint import remove_stale_temporaries
-from sero_ros.core.online import LearnerFailure, LoopLearner
+from sero_ros.core.online import LearnerFailure, LoopLearner, OnlineLearner
 from sero_ros.runtime.recovery import RecoveryLoop, method_name
-from sero_ros.runtime.remote import RemoteLearner
 
 SHUTDOWN_JOIN_S = 10.0
 """How long the save at shutdown waits for a save still running in the background."""
@@ -32,7 +31,7 @@ class CheckpointSaves:
                  describe: Callable[[], tuple[str, dict]]):
         self._online, self.path, self._save_replay, self._describe = online, path, save_replay, describe
         # A RemoteLearner's saves hold its acting policy only: the transitions are learner_node's.
-        self._holds_replay = save_replay and not isinstance(online, RemoteLearner)
+        self._saved_replay = online.replay if save_replay and isinstance(online, OnlineLearner) else None
         self._saved = self._progress()
         self._thread: threading.Thread | None = None
         self.last = ""
@@ -45,7 +44,7 @@ class CheckpointSaves:
     def _progress(self) -> tuple[int, int]:
         """What a save holds that changes: the updates, and (with the replay) the buffer's write
         position, which moves with every transition stored."""
-        return self._online.updates, self._online.replay.position if self._holds_replay else 0
+        return self._online.updates, self._saved_replay.position if self._saved_replay is not None else 0
 
     def unsaved(self) -> bool:
         """Updates, or transitions stored (a learner stopped before its first update has some),
@@ -94,11 +93,11 @@ class CheckpointSaves:
         if thread is not None:
             thread.join(timeout_s)
 
-    def periodic_failed(self, detail: str) -> str:
-        """Count a failed periodic save (the learner's ``on_save_error``, in its thread: learning
-        goes on, and the file keeps the last complete save); the warning to give."""
+    def periodic_failed(self, detail: str, goes_on: str = "learning") -> str:
+        """Count a failed periodic save (the learner's ``on_save_error``, in its thread: ``goes_on``,
+        the learning, goes on, and the file keeps the last complete save); the warning to give."""
         self.periodic_failures += 1
-        return f"periodic save to {self.path} failed, learning goes on: {detail}"
+        return f"periodic save to {self.path} failed, {goes_on} goes on: {detail}"
 
     def save_at_shutdown(self, enabled: bool) -> str | None:
         """Once the learner has stopped: wait for a save in the background (SHUTDOWN_JOIN_S), then
