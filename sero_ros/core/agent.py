@@ -16,7 +16,7 @@ import torch
 from .checkpoint import (CheckpointError, CheckpointHeader, check_finite, check_sizes, load_checkpoint,
                          load_module_state, module_tensors, save_checkpoint)
 from .learner import Learner
-from .methods import LearnerConfig
+from .methods import DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES, LearnerConfig
 from .networks import GaussianPolicy, TwinCritic
 from .replay import ReplayBuffer
 from .uncertainty import UncertaintyEstimator
@@ -32,9 +32,9 @@ class AgentSpec:
     task: str
     obs_size: int
     action_size: int
-    hidden_size: int = 256
-    dropout_p: float = 0.1
-    mc_samples: int = 30
+    hidden_size: int = HIDDEN_SIZE
+    dropout_p: float = DROPOUT_P
+    mc_samples: int = MC_SAMPLES
     action_low: tuple[float, ...] = field(default=())
     action_high: tuple[float, ...] = field(default=())
 

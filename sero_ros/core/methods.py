@@ -16,6 +16,13 @@ REWARD_MODES: tuple[str, ...] = get_args(RewardMode)
 CRITERIA: tuple[str, ...] = get_args(Criterion)
 DIVERGENCES: tuple[str, ...] = get_args(Divergence)
 
+# The study's network and uncertainty sizes (docs/METHOD.md, "Networks", "Hyperparameters").
+HIDDEN_SIZE = 256
+DROPOUT_P = 0.1
+MC_SAMPLES = 30
+"""N: MC-dropout passes per state for d^u."""
+BATCH_SIZE = 256
+
 
 @dataclass(frozen=True)
 class LearnerConfig:
@@ -26,7 +33,7 @@ class LearnerConfig:
     policy_lr: float = 3e-4
     critic_lr: float = 3e-4
     alpha_lr: float = 3e-5
-    batch_size: int = 256
+    batch_size: int = BATCH_SIZE
     initial_alpha: float = 1.0
     target_entropy: float | None = None
     """None: -|A|."""

@@ -11,6 +11,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .methods import DROPOUT_P, HIDDEN_SIZE
+
 LOG_STD_MIN = -20.0
 LOG_STD_MAX = 2.0
 
@@ -82,8 +84,8 @@ class DropoutEncoder(nn.Module):
 class GaussianPolicy(nn.Module):
     """Tanh-squashed Gaussian policy on top of the dropout encoder, scaled to the action bounds."""
 
-    def __init__(self, obs_size: int, action_size: int, hidden_size: int = 256,
-                 dropout_p: float = 0.1, action_low: float | torch.Tensor = -1.0,
+    def __init__(self, obs_size: int, action_size: int, hidden_size: int = HIDDEN_SIZE,
+                 dropout_p: float = DROPOUT_P, action_low: float | torch.Tensor = -1.0,
                  action_high: float | torch.Tensor = 1.0):
         super().__init__()
         self.obs_size = obs_size
@@ -140,7 +142,7 @@ class TwinCritic(nn.Module):
     two plain MLPs: torch's bmm backward copies its operands.)
     """
 
-    def __init__(self, obs_size: int, action_size: int, hidden_size: int = 256, n_critics: int = 2):
+    def __init__(self, obs_size: int, action_size: int, hidden_size: int = HIDDEN_SIZE, n_critics: int = 2):
         super().__init__()
         self.obs_size = obs_size
         self.action_size = action_size

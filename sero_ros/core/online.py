@@ -57,7 +57,7 @@ import torch
 
 from .agent import Agent
 from .checkpoint import non_finite_names
-from .methods import LearnerConfig
+from .methods import BATCH_SIZE, LearnerConfig
 from .networks import GaussianPolicy
 from .rates import RateMeter
 from .replay import ReplayBuffer
@@ -185,7 +185,7 @@ class LoopLearner(Protocol):
 class OnlineLearner:
     """Thread-safe replay buffer + learner thread + atomic weight publishing (module docstring)."""
 
-    def __init__(self, agent: Agent, replay: ReplayBuffer, *, learning_starts: int = 256,
+    def __init__(self, agent: Agent, replay: ReplayBuffer, *, learning_starts: int = BATCH_SIZE,
                  updates_per_step: float = 1.0, publish_every: int = 10, max_backlog: float = 10.0,
                  seed: int = 0, on_error: Callable[[str], None] | None = None,
                  save_every_updates: int = 0, nice: int = 10,

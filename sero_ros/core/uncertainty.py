@@ -12,11 +12,12 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from .methods import MC_SAMPLES
 from .networks import GaussianPolicy
 
 
 @torch.inference_mode()  # cheaper per op than no_grad: these tensors never meet autograd
-def mc_dropout_variance(policy: GaussianPolicy, obs: torch.Tensor, n_samples: int = 30,
+def mc_dropout_variance(policy: GaussianPolicy, obs: torch.Tensor, n_samples: int = MC_SAMPLES,
                         generator: torch.Generator | None = None) -> torch.Tensor:
     """Unbiased variance over ``n_samples`` dropout passes of the policy's encoder output.
 
@@ -74,7 +75,7 @@ class SigmaMax:
         self.value = torch.maximum(self.value, batch_max)
 
 
-def sigma_max_over(policy: GaussianPolicy, states: torch.Tensor, n_samples: int = 30,
+def sigma_max_over(policy: GaussianPolicy, states: torch.Tensor, n_samples: int = MC_SAMPLES,
                    chunk_size: int = 1024) -> torch.Tensor:
     """sigma_max of ``policy``: the element-wise maximum MC-dropout variance over ``states``."""
     if len(states) == 0:
@@ -92,7 +93,7 @@ NONFINITE_DISTANCE = "d^u came out non-finite: taken as 1, the worst case"
 class UncertaintyEstimator:
     """d^u of states under a frozen policy pi_org and a frozen sigma_max."""
 
-    def __init__(self, policy_org: GaussianPolicy, sigma_max: torch.Tensor, n_samples: int = 30,
+    def __init__(self, policy_org: GaussianPolicy, sigma_max: torch.Tensor, n_samples: int = MC_SAMPLES,
                  generator: torch.Generator | None = None):
         if sigma_max.shape != (policy_org.hidden_size,):
             raise ValueError(f"sigma_max must have shape ({policy_org.hidden_size},), got {tuple(sigma_max.shape)}")

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import yaml
 
 from sero_ros.core.detection import DetectionSettings
-from sero_ros.core.methods import CRITERIA, DIVERGENCES
+from sero_ros.core.methods import BATCH_SIZE, CRITERIA, DIVERGENCES, MC_SAMPLES
 from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.resources import LEARNER_PLACES
 from sero_ros.runtime.recovery import MODES, TASK_MODE
@@ -138,8 +138,8 @@ POLICY_NODE = (
                   "UPC divergence: sampled (-log pi(a_org|s), the study's code) or kl", choices=DIVERGENCES),
     ParameterSpec("bf16_matmuls", False,
                   "The learner's hidden-layer products in bfloat16 (output layers stay float32)"),
-    ParameterSpec("mc_samples", 30, "MC-dropout passes per state for d^u (N)", value_range=(2, 1000)),
-    ParameterSpec("batch_size", 256, "Minibatch size of an update", value_range=(1, 65536)),
+    ParameterSpec("mc_samples", MC_SAMPLES, "MC-dropout passes per state for d^u (N)", value_range=(2, 1000)),
+    ParameterSpec("batch_size", BATCH_SIZE, "Minibatch size of an update", value_range=(1, 65536)),
     ParameterSpec("keep_learner_state", False,
                   "Retrain with the trained critic, target critic, alpha and optimiser state; false: only the "
                   "actor carries over and the rest starts fresh (alpha 1), as in the study"),
@@ -147,7 +147,7 @@ POLICY_NODE = (
                   "Retraining's first transitions (counted in the replay buffer) act uniformly at random and "
                   "no update runs before they are in (the study: 10000 in simulation; on a real robot random "
                   "commands are the user's choice)", value_range=(0, 10_000_000)),
-    ParameterSpec("learning_starts", 256, "Transitions in the buffer before updates start",
+    ParameterSpec("learning_starts", BATCH_SIZE, "Transitions in the buffer before updates start",
                   value_range=(1, 10_000_000)),
     ParameterSpec("updates_per_step", 1.0,
                   "Updates per stored transition at most (the study: 1); the learner never slows the control "
@@ -244,7 +244,7 @@ LEARNER_NODE = (
 
 OOD_MONITOR_NODE = (
     TASK, CHECKPOINT, *DETECTION,
-    ParameterSpec("mc_samples", 30, "MC-dropout passes per state (N)", run_time=True, value_range=(2, 1000)),
+    ParameterSpec("mc_samples", MC_SAMPLES, "MC-dropout passes per state (N)", run_time=True, value_range=(2, 1000)),
     DIAGNOSTICS_PERIOD,
     ParameterSpec("stale_timeout_s", 2.0, "No valid state for this long: the input is reported stale",
                   value_range=(0.05, 600.0)),

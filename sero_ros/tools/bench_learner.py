@@ -10,7 +10,7 @@ import torch
 from torch.nn import functional as F
 
 from sero_ros.core.learner import Learner
-from sero_ros.core.methods import method_config
+from sero_ros.core.methods import BATCH_SIZE, MC_SAMPLES, method_config
 from sero_ros.core.networks import GaussianPolicy, TwinCritic
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, uncertainty_distance
@@ -51,9 +51,6 @@ def sb3_sac(obs_size: int, action_size: int, rows: int, batch_size: int, rng: np
     return model
 
 
-MC_SAMPLES = 30
-
-
 @torch.no_grad()
 def _reference_distance(policy: GaussianPolicy, obs: torch.Tensor, sigma_max: torch.Tensor) -> float:
     """d^u the straightforward way (as in the study's code): a Python loop of N encoder
@@ -71,7 +68,7 @@ UNCERTAINTY_STATES = 2000
 
 
 def bench_learner(task_name: str = "half_cheetah", rounds: int = 7, updates_per_round: int = 50,
-                  batch_size: int = 256, states: int = UNCERTAINTY_STATES) -> dict:
+                  batch_size: int = BATCH_SIZE, states: int = UNCERTAINTY_STATES) -> dict:
     """SeRO retraining updates/s (sampling, all losses, UPC with pi_org), in float32 and with
     bf16 hidden products, against SB3's SAC update on the same sizes, alternating in rounds;
     and d^u time per single state against the straightforward per-sample loop, also in
