@@ -36,7 +36,8 @@ _mc_samples = _in_range(int, lambda v: v >= 2, ">= 2 (a variance needs two sampl
 _domain_id = _in_range(int, lambda v: 0 <= v <= MAX_ROS_DOMAIN_ID, f"a ROS domain id in [0, {MAX_ROS_DOMAIN_ID}]")
 _positive_float = _in_range(float, lambda v: math.isfinite(v) and v > 0, "finite and > 0")
 _non_negative_float = _in_range(float, lambda v: math.isfinite(v) and v >= 0, "finite and >= 0")
-_dropout = _in_range(float, lambda v: 0 <= v < 1, "in [0, 1)")
+_dropout = _in_range(float, lambda v: 0 < v < 1, "in (0, 1): d^u is the variance over dropout masks, "
+                                                "so without dropout it never flags a state")
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
@@ -76,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(train)
     _add_run_options(train, steps=1_000_000, random_steps=10_000)
     train.add_argument("--hidden", type=_positive_int, default=256, help="hidden layer width (default 256)")
-    train.add_argument("--dropout", type=_dropout, default=0.1, help="dropout p, in [0, 1) (default 0.1)")
+    train.add_argument("--dropout", type=_dropout, default=0.1, help="dropout p, in (0, 1): d^u needs it (default 0.1)")
     train.add_argument("--mc-samples", type=_mc_samples, default=30, help="MC-dropout samples of d^u (>= 2; default 30)")
 
     retrain = commands.add_parser("retrain", help="retraining phase on the OOD task from a trained checkpoint")

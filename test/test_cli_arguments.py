@@ -22,6 +22,7 @@ from sero_ros.tools.demo import DemoError, DemoOptions, _domain_id
     (["train", "--task", "hopper", "--dropout", "1.5"], "--dropout"),
     (["train", "--task", "hopper", "--dropout", "1"], "--dropout"),
     (["train", "--task", "hopper", "--dropout", "-0.1"], "--dropout"),
+    (["train", "--task", "hopper", "--dropout", "0"], "d^u is the variance over dropout masks"),   # never flags
     (["train", "--task", "hopper", "--batch-size", "300", "--replay", "200"], "--batch-size 300"),
     (["retrain", "--task", "hopper", "--batch-size", "256", "--replay", "100"], "--batch-size 256"),
     (["demo", "--duration", "0"], "--duration"),
@@ -62,9 +63,9 @@ def test_calibrate_and_render_refuse_an_out_they_could_not_write_before_the_work
 
 def test_the_edges_of_the_ranges_are_accepted() -> None:
     parser = cli.build_parser()
-    args = parser.parse_args(["train", "--task", "hopper", "--seed", "0", "--mc-samples", "2", "--dropout", "0",
+    args = parser.parse_args(["train", "--task", "hopper", "--seed", "0", "--mc-samples", "2", "--dropout", "0.001",
                               "--batch-size", "200", "--replay", "200"])
-    assert (args.seed, args.mc_samples, args.dropout, args.batch_size, args.replay) == (0, 2, 0.0, 200, 200)
+    assert (args.seed, args.mc_samples, args.dropout, args.batch_size, args.replay) == (0, 2, 0.001, 200, 200)
     args = parser.parse_args(["demo", "--push-after", "0", "--duration", "0.5"])
     assert (args.push_after, args.duration, args.no_push) == (0.0, 0.5, False)
     assert parser.parse_args(["demo", "--no-push"]).no_push
