@@ -284,6 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in ("train", "retrain") and args.batch_size > args.replay:
         parser.error(f"--batch-size {args.batch_size} is larger than --replay {args.replay}: "
                      "the buffer would never hold a batch, so no update would happen")
+    if getattr(args, "bench", None) == "ros" and args.pin_learner and args.learner != "remote":
+        parser.error("--pin-learner pins learner_node, which runs only with --learner remote")
     # bench ros and soak hand --threads to the nodes they start; the other commands that take it
     # compute here. torch takes seconds to import, so what does not compute never loads it.
     if getattr(args, "threads", None) and getattr(args, "bench", None) not in ("ros", "soak"):

@@ -37,6 +37,7 @@ from sero_ros.tools.demo import DemoError, DemoOptions, _domain_id
     (["bench", "ros", "--seconds", "0"], "--seconds"),
     (["bench", "ros", "--updates-per-step", "0"], "--updates-per-step"),
     (["bench", "ros", "--domain-id", "233"], "--domain-id"),
+    (["bench", "ros", "--pin-learner"], "--pin-learner pins learner_node, which runs only with --learner remote"),
     (["bench", "soak", "--domain-id", "-1"], "--domain-id"),
 ])
 def test_out_of_range_options_exit_2_naming_the_option(argv: list[str], option: str,
