@@ -146,8 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah", help="the robot (default half_cheetah)")
     demo.add_argument("--checkpoint", type=Path, default=None,
                       help="policy to run (default: the shipped checkpoints/<task>.safetensors)")
-    demo.add_argument("--duration", type=_positive_float, default=90.0, help="seconds from the stack being up (the policy acting) to the stop (default 90)")
-    demo.add_argument("--push-after", type=_non_negative_float, default=8.0,
+    # The options of one kind of demo default to None (or False), so that one given to the other
+    # kind is told from one left out (main refuses it: it would have no effect); DemoOptions
+    # holds the defaults.
+    demo.add_argument("--duration", type=_positive_float, default=None,
+                      help="seconds from the stack being up (the policy acting) to the stop (default 90)")
+    demo.add_argument("--push-after", type=_non_negative_float, default=None,
                       help="seconds of normal running, from the stack being up, before the robot is flipped "
                            "(default 8)")
     demo.add_argument("--no-push", action="store_true", help="never flip the robot")
@@ -167,14 +171,14 @@ def build_parser() -> argparse.ArgumentParser:
                            "on a whole task-mode episode")
     recovery.add_argument("--until-recovered", action="store_true",
                           help="run until recovered or --max-steps (lock-step unless --real-time)")
-    recovery.add_argument("--max-steps", type=_positive_int, default=1_000_000,
+    recovery.add_argument("--max-steps", type=_positive_int, default=None,
                           help="control steps after the flip before it gives up (default 1000000)")
-    recovery.add_argument("--random-steps", type=_non_negative_int, default=10_000,
+    recovery.add_argument("--random-steps", type=_non_negative_int, default=None,
                           help="retraining's random-action warm-up, no update before it ends (default 10000, "
                                "the study's start)")
-    recovery.add_argument("--updates-per-step", type=_positive_float, default=1.0,
+    recovery.add_argument("--updates-per-step", type=_positive_float, default=None,
                           help="learner updates per stored transition (default 1, the study's)")
-    recovery.add_argument("--min-retraining-steps", type=_non_negative_int, default=0,
+    recovery.add_argument("--min-retraining-steps", type=_non_negative_int, default=None,
                           help="retraining lasts at least this many steps before going back to task mode "
                                "(policy_node's min_retraining_steps; default 0)")
     recovery.add_argument("--criterion", choices=("own", "explicit"), default=None,
@@ -182,7 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
                                "(d^u < epsilon) or explicit (the task's predicate); default: the params file's")
     recovery.add_argument("--real-time", action="store_true",
                           help="the simulator at the robot's rate (lockstep false) instead of lock-step")
-    recovery.add_argument("--seed", type=_node_seed, default=0, help="seed of the nodes (spawn noise, learner)")
+    recovery.add_argument("--seed", type=_node_seed, default=None,
+                          help="seed of the nodes (spawn noise, learner; default 0)")
     recovery.add_argument("--json", action="store_true", help="print the summary as JSON (the last line)")
     recovery.add_argument("--resume", action="store_true",
                           help="continue the cut-off run in --out (the command that started it, plus --resume; "
@@ -259,6 +264,22 @@ def build_parser() -> argparse.ArgumentParser:
                       help=f"ROS_DOMAIN_ID, 0-{MAX_ROS_DOMAIN_ID} (default: a quiet one)")
     soak.add_argument("--json", action="store_true", help="print the result as JSON")
     return parser
+
+
+_SHORT_DEMO_ONLY = ("duration", "push_after", "no_push", "no_retraining", "recovered")
+_UNTIL_RECOVERED_ONLY = ("max_steps", "random_steps", "updates_per_step", "min_retraining_steps", "criterion",
+                         "real_time", "seed", "json")
+"""The demo options (argparse dests) of one kind of demo only; each defaults to None or False."""
+_DEMO_VALUES = {"duration": "duration_s", "push_after": "push_after_s", "max_steps": "max_steps",
+                "random_steps": "random_steps", "updates_per_step": "updates_per_step",
+                "min_retraining_steps": "min_retraining_steps", "seed": "seed", "criterion": "criterion"}
+"""The demo's value options (default None: left out, DemoOptions's default) -> DemoOptions's field."""
+
+
+def _given(args: argparse.Namespace, dests: tuple[str, ...]) -> list[str]:
+    """The options among ``dests`` given on the command line (not None or False: a given 0 counts)."""
+    return ["--" + dest.replace("_", "-") for dest in dests
+            if getattr(args, dest) is not None and getattr(args, dest) is not False]
 
 
 def _run_options(args, method: str):
@@ -394,30 +415,35 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.recovered and args.checkpoint is not None:
                 parser.error("--recovered runs the shipped retrained checkpoint: leave out --checkpoint")
-            short_only = [flag for flag, given in (("--recovered", args.recovered), ("--no-push", args.no_push),
-                                                   ("--no-retraining", args.no_retraining)) if given]
-            if args.until_recovered and short_only:
-                parser.error(f"--until-recovered flips the robot and retrains: {short_only[0]} does not go with it")
-            if args.criterion is not None and not args.until_recovered:
-                parser.error("--criterion is a setting of an --until-recovered run")
             if args.resume and not (args.until_recovered and args.out):
                 parser.error("--resume continues an --until-recovered run: give --until-recovered and its --out")
+            if args.until_recovered and (misplaced := _given(args, _SHORT_DEMO_ONLY)):
+                parser.error(f"--until-recovered flips the robot and retrains until recovered or --max-steps: "
+                             f"{misplaced[0]} does not go with it")
+            if not args.until_recovered and (misplaced := _given(args, _UNTIL_RECOVERED_ONLY)):
+                parser.error(f"{misplaced[0]} is a setting of an --until-recovered run")
+            if args.no_push and args.push_after is not None:
+                parser.error("--push-after is when the robot is flipped: it does not go with --no-push")
             checkpoint = shipped_checkpoint(args.task, retrained=True) if args.recovered else args.checkpoint
             if args.recovered and not checkpoint.exists():
                 shipped = [task for task in TASK_NAMES if shipped_checkpoint(task, retrained=True).exists()]
                 parser.error(f"--recovered: no retrained policy is shipped for {args.task} (its retraining has "
                              f"not recovered yet: docs/RESULTS.md); shipped for: {', '.join(shipped) or 'none'}")
+            given = {field: getattr(args, dest) for dest, field in _DEMO_VALUES.items()
+                     if getattr(args, dest) is not None}
+            options = DemoOptions(task=args.task, checkpoint=checkpoint,
+                                  retraining=not (args.no_retraining or args.recovered), out_dir=args.out,
+                                  until_recovered=args.until_recovered, real_time=args.real_time,
+                                  learner=args.learner, json=args.json, resume=args.resume, **given)
+            if args.no_push:
+                options.push_after_s = None
+            if (not options.until_recovered and options.push_after_s is not None
+                    and options.push_after_s >= options.duration_s):
+                parser.error(f"--push-after {options.push_after_s:g} is not before the end (--duration "
+                             f"{options.duration_s:g}): the robot would never be flipped; give a shorter "
+                             "--push-after or a longer --duration, or --no-push")
             try:
-                return run_demo(DemoOptions(task=args.task, checkpoint=checkpoint, duration_s=args.duration,
-                                            push_after_s=None if args.no_push else args.push_after,
-                                            retraining=not (args.no_retraining or args.recovered),
-                                            out_dir=args.out, until_recovered=args.until_recovered,
-                                            max_steps=args.max_steps, random_steps=args.random_steps,
-                                            updates_per_step=args.updates_per_step, real_time=args.real_time,
-                                            min_retraining_steps=args.min_retraining_steps,
-                                            seed=args.seed, learner=args.learner, criterion=args.criterion,
-                                            json=args.json,
-                                            resume=args.resume))
+                return run_demo(options)
             except DemoError as error:
                 print(f"sero: error: {error}", file=sys.stderr)
                 return 2

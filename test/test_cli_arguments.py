@@ -12,7 +12,16 @@ from pathlib import Path
 import pytest
 
 from sero_ros import cli
+from sero_ros.tools import demo
 from sero_ros.tools.demo import DemoError, DemoOptions, _domain_id
+
+
+@pytest.fixture(autouse=True)
+def no_demo_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A command these tests expect to be refused never starts the ROS stack."""
+    def started(options: DemoOptions) -> int:
+        raise AssertionError(f"the demo started: {options}")
+    monkeypatch.setattr(demo, "run_demo", started)
 
 
 @pytest.mark.parametrize("argv, option", [
@@ -22,7 +31,6 @@ from sero_ros.tools.demo import DemoError, DemoOptions, _domain_id
     (["train", "--task", "hopper", "--dropout", "1.5"], "--dropout"),
     (["train", "--task", "hopper", "--dropout", "1"], "--dropout"),
     (["train", "--task", "hopper", "--dropout", "-0.1"], "--dropout"),
-    (["train", "--task", "hopper", "--dropout", "0"], "d^u is the variance over dropout masks"),   # never flags
     (["train", "--task", "hopper", "--batch-size", "300", "--replay", "200"], "--batch-size 300"),
     (["retrain", "--task", "hopper", "--batch-size", "256", "--replay", "100"], "--batch-size 256"),
     (["demo", "--duration", "0"], "--duration"),
@@ -34,6 +42,21 @@ from sero_ros.tools.demo import DemoError, DemoOptions, _domain_id
     (["demo", "--until-recovered", "--resume"], "--resume"),        # ... the one in --out
     (["demo", "--criterion", "explicit"], "--criterion"),           # a setting of an --until-recovered run
     (["demo", "--until-recovered", "--criterion", "oc"], "--criterion"),
+    # An option that would have no effect on the kind of demo asked for, given with any value.
+    (["demo", "--seed", "0"], "--seed is a setting of an --until-recovered run"),
+    (["demo", "--min-retraining-steps", "0"], "--min-retraining-steps is a setting of an --until-recovered run"),
+    (["demo", "--max-steps", "5"], "--max-steps is a setting"),
+    (["demo", "--random-steps", "10000"], "--random-steps is a setting"),
+    (["demo", "--updates-per-step", "2"], "--updates-per-step is a setting"),
+    (["demo", "--real-time"], "--real-time is a setting"),
+    (["demo", "--json"], "--json is a setting"),
+    (["demo", "--until-recovered", "--duration", "90"], "--duration does not go with it"),
+    (["demo", "--until-recovered", "--push-after", "0"], "--push-after does not go with it"),
+    (["demo", "--until-recovered", "--no-push"], "--no-push does not go with it"),
+    # A flip at or after the end never comes.
+    (["demo", "--push-after", "8", "--duration", "8"], "--push-after 8 is not before the end (--duration 8)"),
+    (["demo", "--duration", "5"], "--push-after 8 is not before the end (--duration 5)"),   # the default flip
+    (["demo", "--no-push", "--push-after", "3"], "--push-after is when the robot is flipped"),
     (["bench", "ros", "--seconds", "0"], "--seconds"),
     (["bench", "ros", "--updates-per-step", "0"], "--updates-per-step"),
     (["bench", "ros", "--domain-id", "233"], "--domain-id"),
@@ -47,6 +70,15 @@ def test_out_of_range_options_exit_2_naming_the_option(argv: list[str], option: 
     assert caught.value.code == 2
     error = capsys.readouterr().err
     assert "error:" in error and option in error and "Traceback" not in error, error
+
+
+def test_train_refuses_no_dropout_which_d_u_needs(capsys: pytest.CaptureFixture) -> None:
+    """Without dropout every MC pass is the same, d^u is 0 everywhere and never flags a state.
+    (Parsed only: accepted, the command would train.)"""
+    with pytest.raises(SystemExit) as caught:
+        cli.build_parser().parse_args(["train", "--task", "hopper", "--dropout", "0"])
+    assert caught.value.code == 2
+    assert "--dropout: must be in (0, 1): d^u is the variance over dropout masks" in capsys.readouterr().err
 
 
 def test_calibrate_and_render_refuse_an_out_they_could_not_write_before_the_work(tmp_path: Path, capsys) -> None:
@@ -72,6 +104,23 @@ def test_the_edges_of_the_ranges_are_accepted() -> None:
     assert parser.parse_args(["demo", "--no-push"]).no_push
     assert parser.parse_args(["bench", "ros", "--domain-id", "0", "--updates-per-step", "0.5"]).domain_id == 0
     assert parser.parse_args(["bench", "soak", "--domain-id", "232"]).domain_id == 232
+
+
+def test_the_demo_gets_the_options_given_and_its_defaults_for_the_rest(monkeypatch: pytest.MonkeyPatch) -> None:
+    asked: list[DemoOptions] = []
+    monkeypatch.setattr(demo, "run_demo", lambda options: asked.append(options) or 0)
+    assert cli.main(["demo"]) == 0
+    assert asked.pop() == DemoOptions()
+    assert cli.main(["demo", "--no-push", "--duration", "5"]) == 0   # no flip to come before the end
+    assert (asked[-1].push_after_s, asked.pop().duration_s) == (None, 5.0)
+    assert cli.main(["demo", "--push-after", "0", "--duration", "0.5"]) == 0
+    assert (asked[-1].push_after_s, asked.pop().duration_s) == (0.0, 0.5)
+    assert cli.main(["demo", "--until-recovered", "--seed", "3", "--max-steps", "7", "--json"]) == 0
+    assert asked.pop() == DemoOptions(until_recovered=True, seed=3, max_steps=7, json=True)
+    assert cli.main(["demo", "--until-recovered", "--random-steps", "0", "--min-retraining-steps", "5",
+                     "--updates-per-step", "2", "--criterion", "explicit", "--real-time"]) == 0
+    assert asked.pop() == DemoOptions(until_recovered=True, random_steps=0, min_retraining_steps=5,
+                                      updates_per_step=2.0, criterion="explicit", real_time=True)
 
 
 def test_an_empty_ros_domain_id_is_the_default_as_in_ros(monkeypatch: pytest.MonkeyPatch) -> None:
