@@ -276,6 +276,12 @@ _DEMO_VALUES = {"duration": "duration_s", "push_after": "push_after_s", "max_ste
 """The demo's value options (default None: left out, DemoOptions's default) -> DemoOptions's field."""
 
 
+def _refused(message: str) -> int:
+    """Says why the command is refused (bad input: one line, no traceback); its exit status, 2."""
+    print(f"sero: error: {message}", file=sys.stderr)
+    return 2
+
+
 def _given(args: argparse.Namespace, dests: tuple[str, ...]) -> list[str]:
     """The options among ``dests`` given on the command line (not None or False: a given 0 counts)."""
     return ["--" + dest.replace("_", "-") for dest in dests
@@ -350,8 +356,7 @@ def main(argv: list[str] | None = None) -> int:
             from sero_ros.tools.calibrate import CalibrationError, calibrate as run_calibration
 
             if args.out and (problem := unwritable(args.out)):
-                print(f"sero: error: --out {args.out} {problem}", file=sys.stderr)
-                return 2
+                return _refused(f"--out {args.out} {problem}")
             _set_torch_threads(1)
             say = (lambda text: print(text, file=sys.stderr)) if args.json else print
             try:
@@ -359,8 +364,7 @@ def main(argv: list[str] | None = None) -> int:
                                          args.pushes, args.seed, progress=not args.no_progress, say=say,
                                          falls=args.falls, criterion=args.criterion)
             except CalibrationError as error:
-                print(f"sero: error: {error}", file=sys.stderr)
-                return 2
+                return _refused(str(error))
             text = json.dumps(result, indent=2)
             if args.out:
                 try:
@@ -390,11 +394,9 @@ def main(argv: list[str] | None = None) -> int:
             from sero_ros.tools.render import render_episode
 
             if problem := unwritable(args.out):
-                print(f"sero: error: --out {args.out} {problem}", file=sys.stderr)
-                return 2
+                return _refused(f"--out {args.out} {problem}")
             if args.out.suffix.lower() != ".gif":   # found out after the episode otherwise
-                print(f"sero: error: --out {args.out}: a GIF file is written, name it *.gif", file=sys.stderr)
-                return 2
+                return _refused(f"--out {args.out}: a GIF file is written, name it *.gif")
             result = render_episode(args.checkpoint or shipped_checkpoint(args.task), args.task, args.variant,
                                     args.out, args.steps, args.every, seed=args.seed)
             print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "
@@ -407,8 +409,7 @@ def main(argv: list[str] | None = None) -> int:
                 notes = collect(args.collect, args.results) if args.collect else []
                 notes += build_report(args.results, args.doc, args.media)
             except ReportError as error:
-                print(f"sero: error: {error}", file=sys.stderr)
-                return 2
+                return _refused(str(error))
             print("\n".join(notes))
         elif args.command == "demo":
             from sero_ros.tools.demo import DemoError, DemoOptions, run_demo
@@ -445,16 +446,14 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 return run_demo(options)
             except DemoError as error:
-                print(f"sero: error: {error}", file=sys.stderr)
-                return 2
+                return _refused(str(error))
         elif args.command == "sweep":
             from sero_ros.sweep import SpecError, load_spec, progress_line, run_sweep
 
             try:
                 runs = load_spec(args.spec, args.runs_dir)
             except SpecError as error:
-                print(f"sero: error: {error}", file=sys.stderr)
-                return 2
+                return _refused(str(error))
             if args.dry_run:
                 for run in runs:
                     state = "finished" if run.finished else "to run"
@@ -489,8 +488,7 @@ def main(argv: list[str] | None = None) -> int:
                 for key, value in result.items():
                     print(f"{key:>28}: {value}")
     except (CheckpointError, OSError) as error:   # OSError: a missing file, a read-only or full disk, ...
-        print(f"sero: error: {error}", file=sys.stderr)
-        return 2
+        return _refused(str(error))
     except KeyboardInterrupt as stopped:  # train/retrain say where they stopped (offline.RunInterrupted)
         print(f"sero: {str(stopped) or 'interrupted'}", file=sys.stderr)
         return 130
