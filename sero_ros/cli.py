@@ -282,6 +282,21 @@ def _refused(message: str) -> int:
     return 2
 
 
+DIRECTORY_OPTIONS = {"train": ("--out", "out", "a run directory"), "retrain": ("--out", "out", "a run directory"),
+                     "demo": ("--out", "out", "a run directory"),
+                     "bench": ("--log-dir", "log_dir", "a directory for the node logs")}
+"""The option (with its dest) of each command that writes a directory of files, and what it names."""
+
+
+def _not_a_directory(path: Path) -> str | None:
+    """Why no directory can be (made) at ``path``, else None: a file is there or above it."""
+    path = path.absolute()
+    existing = next(folder for folder in (path, *path.parents) if folder.exists())
+    if existing.is_dir():
+        return None
+    return "is a file" if existing == path else f"lies in {existing}, a file"
+
+
 def _given(args: argparse.Namespace, dests: tuple[str, ...]) -> list[str]:
     """The options among ``dests`` given on the command line (not None or False: a given 0 counts)."""
     return ["--" + dest.replace("_", "-") for dest in dests
@@ -313,6 +328,12 @@ def main(argv: list[str] | None = None) -> int:
                      "the buffer would never hold a batch, so no update would happen")
     if getattr(args, "bench", None) == "ros" and args.pin_learner and args.learner != "remote":
         parser.error("--pin-learner pins learner_node, which runs only with --learner remote")
+    if args.command in DIRECTORY_OPTIONS:
+        # Checked before anything runs: the mkdir that fails later says only "[Errno 17] File exists".
+        option, dest, needed = DIRECTORY_OPTIONS[args.command]
+        folder = getattr(args, dest, None)   # None: the default (or bench learner, which writes none)
+        if folder is not None and (problem := _not_a_directory(folder)):
+            return _refused(f"{option} {folder} {problem}; {needed} is needed")
     # bench ros and soak hand --threads to the nodes they start; the other commands that take it
     # compute here. torch takes seconds to import, so what does not compute never loads it.
     if getattr(args, "threads", None) and getattr(args, "bench", None) not in ("ros", "soak"):

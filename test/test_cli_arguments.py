@@ -94,6 +94,25 @@ def test_calibrate_and_render_refuse_an_out_they_could_not_write_before_the_work
     assert f"--out {tmp_path} is a directory" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, needed", [
+    (["train", "--task", "hopper", "--out"], "a run directory"),
+    (["retrain", "--task", "hopper", "--out"], "a run directory"),
+    (["demo", "--out"], "a run directory"),
+    (["bench", "ros", "--log-dir"], "a directory for the node logs"),
+    (["bench", "soak", "--log-dir"], "a directory for the node logs"),
+])
+def test_a_directory_option_that_names_a_file_is_refused_naming_it(argv: list[str], needed: str, tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture) -> None:
+    """Once "[Errno 17] File exists: 'afile'", from a mkdir after the command had started."""
+    option, blocked = argv[-1], tmp_path / "afile"
+    blocked.write_text("kept")
+    assert cli.main([*argv, str(blocked)]) == 2
+    assert capsys.readouterr().err == f"sero: error: {option} {blocked} is a file; {needed} is needed\n"
+    assert cli.main([*argv, str(blocked / "run")]) == 2
+    assert f"{option} {blocked / 'run'} lies in {blocked}, a file; {needed}" in capsys.readouterr().err
+    assert blocked.read_text() == "kept" and os.listdir(tmp_path) == ["afile"]
+
+
 def test_the_edges_of_the_ranges_are_accepted() -> None:
     parser = cli.build_parser()
     args = parser.parse_args(["train", "--task", "hopper", "--seed", "0", "--mc-samples", "2", "--dropout", "0.001",

@@ -656,8 +656,8 @@ def test_quieter_bad_input_gets_one_line_and_exit_2(trained: Path, tmp_path: Pat
                                                     capsys: pytest.CaptureFixture) -> None:
     (tmp_path / "file").write_text("not a directory")
     assert cli.main(["train", "--task", "hopper", "--steps", "40", "--random-steps", "10",
-                     "--out", str(tmp_path / "file" / "run"), *TINY]) == 2   # an OSError, not a traceback
-    assert capsys.readouterr().err.startswith("sero: error: [Errno 20] Not a directory")
+                     "--out", str(tmp_path / "file" / "run"), *TINY]) == 2   # an error, not a traceback
+    assert capsys.readouterr().err.startswith(f"sero: error: --out {tmp_path / 'file' / 'run'} lies in ")
     assert cli.main(["calibrate", "--task", "hopper", "--checkpoint", str(trained / RESUME_FILE),
                      "--hours", "0.001", "--pushes", "1", "--falls", "0", "--no-progress"]) == 2
     assert "has no sigma_max, so it is no finished training checkpoint" in capsys.readouterr().err
