@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -14,10 +15,13 @@ from pathlib import Path
 
 import pytest
 
+from sero_ros import cli
 from sero_ros.core.agent import Agent
 from sero_ros.runtime.episode_log import read_episode_log
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.tasks import get_task
+from sero_ros.tools import demo as demo_tool
+from sero_ros.tools.demo import DemoOptions
 
 
 @pytest.mark.parametrize("learner", ["local", "remote"])
@@ -32,7 +36,7 @@ def test_demo_flips_the_robot_and_the_policy_starts_retraining(tmp_path: Path, r
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     output = _interrupt_when(demo, lambda line: "mode=retraining" in line
                              and int(line.split("updates=")[1].split()[0]) > 0)
-    assert demo.returncode == 0, output
+    assert demo.returncode == 130, output   # interrupted before its --duration
     assert "flipping the robot: pushed" in output, output
     # The switch comes from the policy's own d^u after the push, not from a spike before it.
     switches = [line for line in output.splitlines() if line.strip().startswith("mode ->")]
@@ -65,7 +69,7 @@ def test_recovered_demo_turns_the_flipped_robot_over_without_learning(tmp_path: 
         time.sleep(0.5)
     demo.send_signal(signal.SIGINT)
     output, _ = demo.communicate(timeout=60)
-    assert demo.returncode == 0, output
+    assert demo.returncode == 130, output
     assert "half_cheetah_retrained.safetensors" in output and "flipping the robot: pushed" in output, output
     assert not any(line.strip().startswith("mode -> retraining") for line in output.splitlines()), output
     returns = [float(line.rsplit("return ", 1)[1]) for line in log.read_text().splitlines()
@@ -184,3 +188,142 @@ def test_until_recovered_stopped_with_ctrl_c_leaves_a_checkpoint_and_a_summary(t
     _, header_after = Agent.load(saved, "half_cheetah", spec.obs_size, spec.action_size)
     assert header_after.updates > header.updates
     assert "Traceback" not in output
+
+
+# -- the demo's flow around its nodes, with the stack and the graph scripted (no ROS) ------------------
+class _ScriptedStatus:
+    """The demo's view of the graph: the policy acts once ``up`` is set; ``spin_for`` runs ``on_spin``."""
+
+    def __init__(self, domain_id: int, task: str, keep_s: float = 0.0):
+        self.mode, self.policy, self.switches = "?", {}, []
+        self.on_spin: Callable[[], None] = lambda: None
+
+    def up(self, remote: bool) -> bool:
+        return self.mode != "?"
+
+    def spin_for(self, seconds: float) -> None:
+        time.sleep(0.01)
+        self.on_spin()
+
+    def line(self, elapsed: float) -> str:
+        return f"t={elapsed:.1f}s  mode={self.mode}"
+
+    def push_ood(self) -> str:
+        return "pushed"
+
+    def close(self) -> None:
+        pass
+
+
+class _ScriptedStack:
+    def __init__(self, arguments: dict, domain_id: int, log_dir: Path):
+        self.nodes, self.crashes = list(arguments), []
+
+    def crashed(self) -> list[str]:
+        return self.crashes
+
+    def stop(self) -> dict[str, int]:
+        return dict.fromkeys(self.nodes, 0)
+
+
+@pytest.fixture
+def scripted(monkeypatch: pytest.MonkeyPatch) -> Callable[..., tuple[_ScriptedStatus, _ScriptedStack]]:
+    """``scripted(stack=..., status=...)``: what the next run_demo gets, each set up by a function
+    of it; without the fixture's call a run_demo that starts the nodes fails its test."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("the demo started the nodes")
+    monkeypatch.setattr(demo_tool, "Stack", refuse)
+    monkeypatch.setattr(demo_tool, "_Status", _ScriptedStatus)
+    monkeypatch.setenv("ROS_DOMAIN_ID", "0")
+
+    def script(stack: Callable[[_ScriptedStack], None] = lambda stack: None,
+               status: Callable[[_ScriptedStatus], None] = lambda status: None) -> None:
+        def started(*args) -> _ScriptedStack:
+            made = _ScriptedStack(*args)
+            stack(made)
+            return made
+
+        def watching(*args, **kwargs) -> _ScriptedStatus:
+            made = _ScriptedStatus(*args, **kwargs)
+            status(made)
+            return made
+        monkeypatch.setattr(demo_tool, "Stack", started)
+        monkeypatch.setattr(demo_tool, "_Status", watching)
+    return script
+
+
+def _interrupt_after(spins: int) -> Callable[[], None]:
+    """An ``on_spin`` that stops the demo as Ctrl-C does (its loops raise KeyboardInterrupt)
+    once ``spins`` spins are done."""
+    done = 0
+
+    def spin() -> None:
+        nonlocal done
+        done += 1
+        if done > spins:
+            raise KeyboardInterrupt
+    return spin
+
+
+def test_a_stack_that_crashes_while_starting_is_said_so(tmp_path: Path, scripted, capsys) -> None:
+    """Not "the policy did not come up within 60 s" (it had stopped), then "stopped unexpectedly"."""
+    scripted(stack=lambda stack: stack.crashes.append("policy_node"))
+    assert demo_tool.run_demo(DemoOptions(out_dir=tmp_path)) == 1
+    output = capsys.readouterr().out
+    assert f"policy_node stopped while starting; see {tmp_path}/<node>.log" in output, output
+    assert "did not come up" not in output and "nodes stopped" in output, output
+
+
+@pytest.mark.parametrize("until_recovered", [False, True])
+def test_a_demo_interrupted_while_starting_exits_130(tmp_path: Path, scripted, until_recovered: bool,
+                                                     capsys) -> None:
+    scripted(status=lambda status: setattr(status, "on_spin", _interrupt_after(3)))
+    assert demo_tool.run_demo(DemoOptions(out_dir=tmp_path, until_recovered=until_recovered)) == 130
+    assert "interrupted while starting" in capsys.readouterr().out
+
+
+def test_a_short_demo_exits_0_after_its_duration_and_130_when_interrupted_before(tmp_path: Path, scripted,
+                                                                                capsys) -> None:
+    """Once 0 either way (and 130 while starting): an interrupted demo is 130 at any moment."""
+    def acting(status: _ScriptedStatus) -> None:
+        status.mode = "task"
+    scripted(status=acting)
+    assert demo_tool.run_demo(DemoOptions(out_dir=tmp_path / "whole", duration_s=0.2, push_after_s=0.1)) == 0
+    assert "flipping the robot: pushed" in capsys.readouterr().out
+
+    def acting_then_interrupted(status: _ScriptedStatus) -> None:
+        status.mode = "task"
+        status.on_spin = _interrupt_after(3)
+    scripted(status=acting_then_interrupted)
+    assert demo_tool.run_demo(DemoOptions(out_dir=tmp_path / "cut", duration_s=60.0)) == 130
+    output = capsys.readouterr().out
+    assert "interrupted, stopping the nodes" in output and "nodes stopped (all cleanly)" in output, output
+
+
+@pytest.mark.parametrize("until_recovered", [False, True])
+@pytest.mark.parametrize("held", ["episodes.csv", "summary.json", "policy.safetensors", "learner.safetensors"])
+def test_a_new_demo_refuses_an_out_that_holds_a_run(tmp_path: Path, scripted, held: str,
+                                                    until_recovered: bool) -> None:
+    """A plain demo once overwrote an --until-recovered run's learner (which --resume then went on
+    from) and its logs; the files are left as they were."""
+    (tmp_path / held).write_text("the run's")
+    refusal = rf"{re.escape(str(tmp_path))} already holds a run \({held}\), which a new one would overwrite: .*--out"
+    with pytest.raises(demo_tool.DemoError, match=refusal):
+        demo_tool.run_demo(DemoOptions(out_dir=tmp_path, until_recovered=until_recovered))
+    assert os.listdir(tmp_path) == [held] and (tmp_path / held).read_text() == "the run's"
+
+
+def test_resume_of_a_directory_that_does_not_exist_is_refused_without_making_it(tmp_path: Path, scripted) -> None:
+    out = tmp_path / "no_run_here"
+    with pytest.raises(demo_tool.DemoError, match="holds no run"):
+        demo_tool.run_demo(DemoOptions(out_dir=out, until_recovered=True, resume=True))
+    assert not out.exists()
+
+
+def test_a_checkpoint_of_another_task_is_refused_naming_both(tmp_path: Path, scripted, capsys) -> None:
+    """Once found out by policy_node, which stopped: "did not come up within 60 s", exit 1."""
+    ant = shipped_checkpoint("ant")
+    assert cli.main(["demo", "--task", "hopper", "--checkpoint", str(ant), "--out", str(tmp_path / "run")]) == 2
+    assert capsys.readouterr().err == (f"sero: error: {ant.resolve()}: checkpoint is for task 'ant', "
+                                       "not 'hopper'\n")
+    assert not (tmp_path / "run").exists()

@@ -53,6 +53,12 @@ the mode comes on a topic of its own, and states published before the switch may
 in the demo's queue (a lock-step simulator runs hundreds of states a second)."""
 
 
+INTERRUPTED = 130
+"""Exit status of a demo stopped (Ctrl-C, SIGTERM, SIGHUP) before it had run its course: the short
+demo before ``duration_s``, ``until_recovered`` before the flip (after it, the summary of what was
+reached is the run's result: 0)."""
+
+
 class DemoError(Exception):
     """A demo that cannot start; the message says why."""
 
@@ -386,6 +392,21 @@ RECORDED_LATER = {"learner": "local", "criterion": "own"}
 """What a run from before a setting was recorded in its summary ran with."""
 
 
+RUN_FILES = ("episodes.csv", "summary.json", "policy.safetensors", "learner.safetensors")
+"""What a demo leaves in its run directory that another run there would overwrite (the
+learner's saves, an --until-recovered run's log and summary)."""
+
+
+def refuse_a_run_there(out_dir: Path) -> None:
+    """DemoError when ``out_dir`` holds a run (``RUN_FILES``) that a new one would overwrite."""
+    held = [name for name in RUN_FILES if (out_dir / name).exists()]
+    if held:
+        advice = (start_over_advice(out_dir) if "episodes.csv" in held   # an --until-recovered run's
+                  else "choose another --out, or remove those files to start again there")
+        raise DemoError(f"{out_dir} already holds a run ({', '.join(held)}), which a new one would overwrite: "
+                        f"{advice}")
+
+
 def start_over_advice(out_dir: Path) -> str:
     """What to do with an --out that holds a run, when the command starts one."""
     try:
@@ -583,12 +604,20 @@ def run_demo(options: DemoOptions) -> int:
 
     checkpoint = (options.checkpoint or shipped_checkpoint(options.task)).resolve()
     header = read_header(checkpoint)  # fails early, with the reason, on a bad checkpoint
+    if header.task != options.task:   # else the policy node refuses it, and the demo waits for it
+        raise DemoError(f"{checkpoint}: checkpoint is for task '{header.task}', not '{options.task}'")
     params = params_file(options.task)
     if not params.is_file():
         raise FileNotFoundError(f"parameter file not found: {params}")
     domain_id = _domain_id(options)
     name = "recovery" if options.until_recovered else "demo"
     out_dir = (options.out_dir or Path("runs") / f"{name}-{options.task}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+    # Checked before the directory is made: a refused command leaves nothing behind.
+    cut_off_run = None
+    if options.until_recovered and options.resume:
+        cut_off_run = previous_run(out_dir, _run_settings(options, checkpoint), options.max_steps, options.task)
+    else:
+        refuse_a_run_there(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     saved_policy = out_dir / "policy.safetensors"
     say = _say_to(sys.stderr if options.json else sys.stdout)
@@ -596,19 +625,15 @@ def run_demo(options: DemoOptions) -> int:
         f"ROS_DOMAIN_ID={domain_id}, logs in {out_dir}")
     policy = {"checkpoint": checkpoint, "save_path": saved_policy, "retraining_enabled": options.retraining}
     sim = {"spawn": "normal", "lockstep": True}
-    cut_off_run = None
     if options.until_recovered:
         seed = options.seed
-        if options.resume:
-            cut_off_run = previous_run(out_dir, _run_settings(options, checkpoint), options.max_steps, options.task)
+        if cut_off_run is not None:
             # Back where a cut-off run always goes on: a retraining episode from the OOD spawn,
             # the learner and its replay as saved (so no second random phase), the same floor.
             seed = continued_seed(options.seed, cut_off_run["steps_since_push"])
             policy.update(resume=True, initial_mode="retraining",
                           task_return_floor=cut_off_run["settings"]["task_return_floor"])
             sim["spawn"] = "ood"
-        elif (out_dir / "episodes.csv").exists():
-            raise DemoError(f"{out_dir} already holds a run (episodes.csv): {start_over_advice(out_dir)}")
         policy.update(episode_log=out_dir / "episodes.csv", random_steps=options.random_steps,
                       updates_per_step=options.updates_per_step, seed=seed,
                       min_retraining_steps=options.min_retraining_steps,
@@ -644,6 +669,10 @@ def run_demo(options: DemoOptions) -> int:
                     break
             if status.up(remote):
                 say(f"sero demo: stack up after {time.monotonic() - started:.1f} s")
+            elif crashed := stack.crashed():
+                say(f"sero demo: {', '.join(crashed)} stopped while starting; see {out_dir}/<node>.log")
+                _stop_and_report(stack, say)
+                return 1
             else:
                 waited_for, node = (("the policy", "policy_node") if status.mode == "?"
                                     else ("learner_node's weights", "learner_node"))
@@ -653,7 +682,7 @@ def run_demo(options: DemoOptions) -> int:
             say("\nsero demo: interrupted while starting; stopping the nodes")
             if stack is not None:
                 _stop_and_report(stack, say)
-            return 130
+            return INTERRUPTED
         if options.until_recovered:
             return _until_recovered(options, status, stack, out_dir, say, checkpoint, cut_off_run, rows_before)
         return _short_demo(options, status, stack, out_dir, say, saved_policy)
@@ -688,6 +717,7 @@ def _short_demo(options: DemoOptions, status: _Status, stack: Stack, out_dir: Pa
     started = time.monotonic()
     pushed = options.push_after_s is None
     last_print = 0.0
+    interrupted = False
     try:
         while (elapsed := time.monotonic() - started) < options.duration_s:
             status.spin_for(0.25)
@@ -705,6 +735,7 @@ def _short_demo(options: DemoOptions, status: _Status, stack: Stack, out_dir: Pa
         say()
     except KeyboardInterrupt:
         say("\nsero demo: interrupted, stopping the nodes")
+        interrupted = True
     failed = _stop_and_report(stack, say)
     for when, mode in status.switches:
         say(f"  mode -> {mode} at t={when - started:.1f}s")
@@ -716,7 +747,7 @@ def _short_demo(options: DemoOptions, status: _Status, stack: Stack, out_dir: Pa
     written = saved_policy if saved_policy.exists() else (
         "none" if not options.retraining else "not written (see policy_node.log)")
     say(f"sero demo: logs: {out_dir}; policy checkpoint: {written}")
-    return 0 if not failed else 1
+    return 1 if failed else INTERRUPTED if interrupted else 0
 
 
 def _run_settings(options: DemoOptions, checkpoint: Path) -> dict:
@@ -818,9 +849,9 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
     wall_s = wall_before + time.monotonic() - started
     failed = _stop_and_report(stack, say)
     raw = read_episode_log(log_path)
-    if push is None:
+    if push is None:   # nothing measured yet: no summary
         say(f"sero demo: stopped before the flip ({outcome}); logs: {out_dir}")
-        return 1
+        return INTERRUPTED if outcome == "interrupted" and not failed else 1
     records = stitched(raw, resumes, spec.dt)
     recovery = measure_recovery(records, push, spec.dt, normal_return)
     summary = summary_dict(recovery, options.task, wall_s, settings)
