@@ -303,6 +303,15 @@ def _given(args: argparse.Namespace, dests: tuple[str, ...]) -> list[str]:
             if getattr(args, dest) is not None and getattr(args, dest) is not False]
 
 
+MEMORY_OPTIONS = {"train": ("replay", "batch_size", "hidden", "mc_samples"), "retrain": ("replay", "batch_size")}
+"""The options (dests) that size what a command holds in memory."""
+
+
+def _out_of_memory(error: BaseException) -> bool:
+    """numpy's MemoryError, or torch's allocation failure (a RuntimeError)."""
+    return isinstance(error, MemoryError) or "can't allocate memory" in str(error) or "out of memory" in str(error)
+
+
 def _run_options(args, method: str):
     from sero_ros.offline import RunOptions
 
@@ -342,16 +351,27 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.command == "train":
-            from sero_ros.offline import train
+            from sero_ros.nodes.parameters import POLICY_NODE, by_name
+            from sero_ros.offline import replay_memory_problem, train
 
-            final = train(_run_options(args, "sac"), args.hidden, args.dropout, args.mc_samples)
+            # d^u's passes grow with --mc-samples (sigma_max's, at the run's end, too): the nodes' own bound.
+            most = int(by_name(POLICY_NODE)["mc_samples"].value_range[1])
+            if args.mc_samples > most:
+                parser.error(f"--mc-samples {args.mc_samples}: at most {most}, as policy_node and ood_monitor_node "
+                             "take (their mc_samples)")
+            options = _run_options(args, "sac")
+            if problem := replay_memory_problem(options):
+                return _refused(problem)
+            final = train(options, args.hidden, args.dropout, args.mc_samples)
             print(f"trained policy: {final}")
         elif args.command == "retrain":
-            from sero_ros.offline import retrain
+            from sero_ros.offline import replay_memory_problem, retrain
 
             checkpoint = args.checkpoint or shipped_checkpoint(args.task)
-            final = retrain(_run_options(args, args.method), checkpoint, args.method, args.divergence,
-                            args.keep_learner_state)
+            options = _run_options(args, args.method)
+            if problem := replay_memory_problem(options):
+                return _refused(problem)
+            final = retrain(options, checkpoint, args.method, args.divergence, args.keep_learner_state)
             print(f"retrained policy: {final}")
         elif args.command == "eval":
             from sero_ros.offline import evaluate_checkpoint
@@ -510,6 +530,13 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{key:>28}: {value}")
     except (CheckpointError, OSError) as error:   # OSError: a missing file, a read-only or full disk, ...
         return _refused(str(error))
+    except (MemoryError, RuntimeError) as error:
+        if not _out_of_memory(error):
+            raise
+        sizes = ", ".join(f"--{dest.replace('_', '-')} {getattr(args, dest)}"
+                          for dest in MEMORY_OPTIONS.get(args.command, ()))
+        return _refused(f"out of memory ({str(error).splitlines()[0]})" + (f"; it holds what {sizes} ask for: "
+                                                                           "give smaller ones" if sizes else ""))
     except KeyboardInterrupt as stopped:  # train/retrain say where they stopped (offline.RunInterrupted)
         print(f"sero: {str(stopped) or 'interrupted'}", file=sys.stderr)
         return 130

@@ -37,6 +37,11 @@ from sim_bridge.envs import SeROEnv, make_env
 RESUME_FILE = "resume.safetensors"
 FINAL_FILE = "final.safetensors"
 LOCK_FILE = "run.lock"
+SIGMA_MAX_CHUNK_STATES = 1024
+"""States per batch of sigma_max's MC-dropout passes (sigma_max_over's default, which the shipped
+checkpoints were made with), unless ``sigma_max_chunk`` takes fewer."""
+SIGMA_MAX_CHUNK_BYTES = 256 * 2 ** 20
+"""The most memory one batch of sigma_max's passes takes (``sigma_max_chunk``)."""
 
 
 @dataclass
@@ -447,6 +452,26 @@ def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], start
 
 
 
+def sigma_max_chunk(mc_samples: int, hidden_size: int) -> int:
+    """States per batch of sigma_max's passes: each state's take two keep-masks and the
+    features, ``mc_samples`` x ``hidden_size`` float32 each, so a batch stays within
+    SIGMA_MAX_CHUNK_BYTES (a run's last step never fails for the memory of its sigma_max)."""
+    per_state = 3 * 4 * mc_samples * hidden_size
+    return max(1, min(SIGMA_MAX_CHUNK_STATES, SIGMA_MAX_CHUNK_BYTES // per_state))
+
+
+def replay_memory_problem(options: RunOptions) -> str | None:
+    """Why the run's replay buffer cannot fit in this machine's memory (``--replay``), else None:
+    found before the run starts, not when the buffer has filled up."""
+    spec = get_task(options.task).spec
+    row_bytes = sum(array.nbytes for array in ReplayBuffer(spec.obs_size, spec.action_size, 1).arrays.values())
+    needed, memory = options.replay_capacity * row_bytes, os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if needed <= memory:
+        return None
+    return (f"--replay {options.replay_capacity}: the buffer would take {needed / 2 ** 30:.1f} GiB "
+            f"({row_bytes} bytes a transition), more than this machine's memory ({memory / 2 ** 30:.1f} GiB)")
+
+
 def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, mc_samples: int = 30) -> Path:
     """Training phase: SAC on the Normal task; sigma_max from every visited state at the end."""
     def build() -> Agent:
@@ -465,7 +490,8 @@ def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, m
         agent.training_steps = options.steps
         # The replay buffer holds every visited state while steps <= capacity (1e6 by default).
         states = torch.from_numpy(replay.state_dict()["obs"])
-        agent.sigma_max = sigma_max_over(agent.policy, states, agent.spec.mc_samples)
+        agent.sigma_max = sigma_max_over(agent.policy, states, agent.spec.mc_samples,
+                                         sigma_max_chunk(agent.spec.mc_samples, agent.spec.hidden_size))
         return agent.save(options.out_dir / FINAL_FILE, "sac",
                           extra={"sigma_max_states": len(states), "seed": options.seed, "run_step": options.steps})
 

@@ -690,3 +690,49 @@ def test_a_run_directory_in_use_by_another_process_is_refused(trained: Path, tmp
     finally:
         holder.kill()
         holder.wait()
+
+
+# -- what a run holds in memory -----------------------------------------------------------------------------
+
+def test_sigma_max_is_computed_in_batches_whose_passes_fit_the_budget(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """Once one batch of 1024 states: --mc-samples 1000000000 trained every step, then failed
+    at sigma_max, and the run could never finish (another --mc-samples is another run)."""
+    from sero_ros import offline
+
+    assert offline.sigma_max_chunk(30, 256) == offline.SIGMA_MAX_CHUNK_STATES == 1024   # the shipped ones'
+    assert offline.sigma_max_chunk(1000, 256) == offline.SIGMA_MAX_CHUNK_BYTES // (12 * 1000 * 256) == 87
+    assert offline.sigma_max_chunk(10 ** 9, 256) == 1
+    chunks = []
+
+    def recorded(policy, states, n_samples, chunk_size=1024):
+        chunks.append(chunk_size)
+        return sigma_max_over(policy, states, n_samples, chunk_size)
+    sigma_max_over = offline.sigma_max_over
+    monkeypatch.setattr(offline, "sigma_max_over", recorded)
+    monkeypatch.setattr(offline, "SIGMA_MAX_CHUNK_BYTES", 12 * 4 * 32 * 10)   # 10 states of 4 samples, hidden 32
+    assert cli.main(["train", "--task", "hopper", "--steps", "30", "--random-steps", "30", "--eval-every", "30",
+                     "--hidden", "32", "--mc-samples", "4", "--out", str(tmp_path), *TINY]) == 0
+    assert chunks == [10]
+    assert read_header(tmp_path / FINAL_FILE).mc_samples == 4
+
+
+@pytest.mark.parametrize("option, value, said", [
+    ("--replay", "100000000000", "--replay 100000000000: the buffer would take 11175.9 GiB (120 bytes a transition), "
+                                 "more than this machine's memory"),
+    ("--hidden", "1000000000", "out of memory ("),   # the networks: what the allocation failure says
+    ("--mc-samples", "1000000000", "--mc-samples 1000000000: at most 1000"),
+])
+def test_sizes_too_large_for_memory_are_refused_naming_the_option(option: str, value: str, said: str, tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture) -> None:
+    """Once a MemoryError or RuntimeError traceback, or (--mc-samples) a failure after the last step."""
+    argv = ["train", "--task", "hopper", "--steps", "10", "--no-progress", "--threads", "1",
+            "--out", str(tmp_path / "run"), option, value]
+    try:
+        code = cli.main(argv)
+    except SystemExit as parser_error:
+        code = parser_error.code
+    assert code == 2
+    error = capsys.readouterr().err
+    assert said in error and f"{option} {value}" in error and "Traceback" not in error, error
+    assert not (tmp_path / "run" / "progress.csv").exists()
