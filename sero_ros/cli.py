@@ -172,7 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     recovery.add_argument("--until-recovered", action="store_true",
                           help="run until recovered or --max-steps (lock-step unless --real-time)")
     recovery.add_argument("--max-steps", type=_positive_int, default=None,
-                          help="control steps after the flip before it gives up (default 1000000)")
+                          help="control steps after the flip before it gives up, at the end of the episode that "
+                               "reaches them (default 1000000)")
     recovery.add_argument("--random-steps", type=_non_negative_int, default=None,
                           help="retraining's random-action warm-up, no update before it ends (default 10000, "
                                "the study's start)")
