@@ -30,6 +30,7 @@ from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_che
 from sero_ros.core.methods import method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, sigma_max_over
+from sero_ros.resources import shown_path
 from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import get_task
 from sim_bridge.envs import SeROEnv, make_env
@@ -541,16 +542,6 @@ def learner_start(keep_learner_state: bool) -> str:
     return "kept" if keep_learner_state else "fresh"
 
 
-def _shown_path(path: Path) -> str:
-    """``path`` relative to the working directory when it lies below it: what a result file
-    records, so that it names no directory of the machine that made it."""
-    resolved = Path(path).resolve()
-    try:
-        return str(resolved.relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
-
-
 def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: int = 0) -> dict:
     """Mean and std of the return on the Normal and the OOD task (the study's Table 1 layout),
     with OOD states zeroed (the env's reward) and under the raw task reward; and how d^u is
@@ -563,7 +554,7 @@ def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: i
     estimator = (agent.uncertainty_estimator(torch.Generator().manual_seed(seed))
                  if agent.sigma_max is not None else None)
     threshold = task.spec.own_criterion_epsilon   # the share a SeRO+OC run would call OOD
-    result = {"checkpoint": _shown_path(checkpoint), "task": task_name, "episodes": episodes,
+    result = {"checkpoint": shown_path(checkpoint), "task": task_name, "episodes": episodes,
               "training_steps": header.training_steps, "method": header.method}
     for variant in ("normal", "ood"):
         evaluation = evaluate(agent, make_env(task_name, variant), episodes, seed,

@@ -64,3 +64,12 @@ def shipped_checkpoint(task: str, retrained: bool = False) -> Path:
 def params_file(task: str) -> Path:
     """The ROS parameter file of ``task`` (``params/<task>.yaml``)."""
     return _shipped("params", f"{task}.yaml")
+
+
+def shown_path(path: Path) -> str:
+    """``path`` relative to the working directory when it lies below it: what a result file
+    records, so that it names no directory of the machine that made it."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)

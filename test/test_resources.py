@@ -90,3 +90,9 @@ def test_what_only_acts_or_measures_builds_no_optimiser() -> None:
             "assert 'torch._dynamo' not in sys.modules\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
+
+
+def test_a_result_names_a_path_below_the_working_directory_relative_to_it(monkeypatch, tmp_path) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert resources.shown_path(tmp_path / "runs" / "policy.safetensors") == "runs/policy.safetensors"
+    assert resources.shown_path(tmp_path.parent / "elsewhere") == str(tmp_path.parent / "elsewhere")

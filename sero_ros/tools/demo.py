@@ -29,7 +29,7 @@ from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
 from sero_ros.runtime.episode_log import EpisodeRecord, read_episode_log
-from sero_ros.resources import params_file, shipped_checkpoint
+from sero_ros.resources import params_file, shipped_checkpoint, shown_path
 from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import EPISODE_STEPS, get_task
 from sero_ros.tools.graph import GraphProbe, parameter_service
@@ -754,7 +754,7 @@ def _run_settings(options: DemoOptions, checkpoint: Path) -> dict:
     """What an ``until_recovered`` run is (its summary's ``settings``)."""
     from sero_ros.nodes.parameters import policy_node_value
 
-    settings = {"checkpoint": _relative(checkpoint), "checkpoint_sha256": _sha256(checkpoint),
+    settings = {"checkpoint": shown_path(checkpoint), "checkpoint_sha256": _sha256(checkpoint),
                 "training_steps": read_header(checkpoint).training_steps,
                 "random_steps": options.random_steps, "min_retraining_steps": options.min_retraining_steps,
                 "updates_per_step": options.updates_per_step, "seed": options.seed,
@@ -861,7 +861,7 @@ def _until_recovered(options: DemoOptions, status: _Status, stack: Stack, out_di
         summary["resumes"] = [asdict(resume) for resume in resumes]
     saved = out_dir / "policy.safetensors"
     # Nothing learned (no update yet): the policy is still the one the demo started from.
-    summary["checkpoint"] = _relative(saved if saved.exists() else checkpoint)
+    summary["checkpoint"] = shown_path(saved if saved.exists() else checkpoint)
     figures = {"episodes.png": lambda path: plot_episodes(records, recovery, path)}
     # The GIF is rendered from the states this segment of the run kept.
     row = next((i for i, record in enumerate(records) if record is recovery.getting_up), None)
@@ -996,11 +996,3 @@ def _recovery_line(elapsed: float, status: _Status, recovery: Recovery, records:
     return (f"t={elapsed:6.0f}s  steps after flip={steps:>8}  mode={status.mode:<10} "
             f"d^u={status.uncertainty:5.3f}  last episode return={last:8.1f}  "
             f"updates/s={float(p.get('updates_per_s', 'nan')):6.1f}  ({reached})")
-
-
-def _relative(path: Path) -> str:
-    """``path`` relative to the working directory when inside it (results carry no machine's paths)."""
-    try:
-        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
