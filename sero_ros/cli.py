@@ -12,9 +12,9 @@ from pathlib import Path
 # Offscreen MuJoCo rendering (sero render); MuJoCo reads this when it is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from sero_ros.core.methods import DIVERGENCES, RETRAIN_METHODS
+from sero_ros.core.methods import CRITERIA, DIVERGENCES, RETRAIN_METHODS
 from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, shipped_checkpoint
-from sero_ros.tasks import TASK_NAMES
+from sero_ros.tasks import TASK_NAMES, VARIANTS
 
 
 def _in_range(kind: type, check: Callable[[float], bool], rule: str) -> Callable[[str], float]:
@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--falls", type=_non_negative_int, default=50,
                            help="falls (random-action knocks that leave the robot down) to choose on, and as many "
                                 "to measure on (default 50)")
-    calibrate.add_argument("--criterion", choices=("own", "explicit"), default="own",
+    calibrate.add_argument("--criterion", choices=CRITERIA, default="own",
                            help="policy_node's criterion the rule is for (default own: the threshold is at "
                                 "least the task's epsilon, else the switch back would fight the rule)")
     calibrate.add_argument("--seed", type=_seed, default=0,
@@ -126,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(render)
     render.add_argument("--checkpoint", type=Path, default=None,
                         help="policy (default: the shipped checkpoints/<task>.safetensors)")
-    render.add_argument("--variant", choices=("normal", "ood"), default="ood",
+    render.add_argument("--variant", choices=VARIANTS, default="ood",
                         help="the task variant, i.e. where the episode starts (default ood)")
     render.add_argument("--out", type=Path, required=True, help="GIF file to write")
     render.add_argument("--steps", type=_positive_int, default=300, help="control steps to render (default 300)")
@@ -182,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     recovery.add_argument("--min-retraining-steps", type=_non_negative_int, default=None,
                           help="retraining lasts at least this many steps before going back to task mode "
                                "(policy_node's min_retraining_steps; default 0)")
-    recovery.add_argument("--criterion", choices=("own", "explicit"), default=None,
+    recovery.add_argument("--criterion", choices=CRITERIA, default=None,
                           help="policy_node's criterion for the reward and the way back to task mode: own "
                                "(d^u < epsilon) or explicit (the task's predicate); default: the params file's")
     recovery.add_argument("--real-time", action="store_true",
