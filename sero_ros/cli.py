@@ -78,7 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(train, steps=1_000_000, random_steps=10_000)
     train.add_argument("--hidden", type=_positive_int, default=256, help="hidden layer width (default 256)")
     train.add_argument("--dropout", type=_dropout, default=0.1, help="dropout p, in (0, 1): d^u needs it (default 0.1)")
-    train.add_argument("--mc-samples", type=_mc_samples, default=30, help="MC-dropout samples of d^u (>= 2; default 30)")
+    train.add_argument("--mc-samples", type=_mc_samples, default=30,
+                       help="MC-dropout samples of d^u (>= 2, and at most 1000, the nodes' mc_samples range; "
+                            "default 30)")
 
     retrain = commands.add_parser("retrain", help="retraining phase on the OOD task from a trained checkpoint")
     _add_common(retrain)
