@@ -12,9 +12,9 @@ from pathlib import Path
 # Offscreen MuJoCo rendering (sero render); MuJoCo reads this when it is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from sero_ros.core.methods import DIVERGENCES, RETRAIN_METHODS
+from sero_ros.core.methods import CRITERIA, DIVERGENCES, RETRAIN_METHODS
 from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, shipped_checkpoint
-from sero_ros.tasks import TASK_NAMES
+from sero_ros.tasks import TASK_NAMES, VARIANTS
 
 
 def _in_range(kind: type, check: Callable[[float], bool], rule: str) -> Callable[[str], float]:
@@ -36,7 +36,8 @@ _mc_samples = _in_range(int, lambda v: v >= 2, ">= 2 (a variance needs two sampl
 _domain_id = _in_range(int, lambda v: 0 <= v <= MAX_ROS_DOMAIN_ID, f"a ROS domain id in [0, {MAX_ROS_DOMAIN_ID}]")
 _positive_float = _in_range(float, lambda v: math.isfinite(v) and v > 0, "finite and > 0")
 _non_negative_float = _in_range(float, lambda v: math.isfinite(v) and v >= 0, "finite and >= 0")
-_dropout = _in_range(float, lambda v: 0 <= v < 1, "in [0, 1)")
+_dropout = _in_range(float, lambda v: 0 < v < 1, "in (0, 1): d^u is the variance over dropout masks, "
+                                                "so without dropout it never flags a state")
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
@@ -76,8 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(train)
     _add_run_options(train, steps=1_000_000, random_steps=10_000)
     train.add_argument("--hidden", type=_positive_int, default=256, help="hidden layer width (default 256)")
-    train.add_argument("--dropout", type=_dropout, default=0.1, help="dropout p, in [0, 1) (default 0.1)")
-    train.add_argument("--mc-samples", type=_mc_samples, default=30, help="MC-dropout samples of d^u (>= 2; default 30)")
+    train.add_argument("--dropout", type=_dropout, default=0.1, help="dropout p, in (0, 1): d^u needs it (default 0.1)")
+    train.add_argument("--mc-samples", type=_mc_samples, default=30,
+                       help="MC-dropout samples of d^u (>= 2, and at most 1000, the nodes' mc_samples range; "
+                            "default 30)")
 
     retrain = commands.add_parser("retrain", help="retraining phase on the OOD task from a trained checkpoint")
     _add_common(retrain)
@@ -112,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--falls", type=_non_negative_int, default=50,
                            help="falls (random-action knocks that leave the robot down) to choose on, and as many "
                                 "to measure on (default 50)")
-    calibrate.add_argument("--criterion", choices=("own", "explicit"), default="own",
+    calibrate.add_argument("--criterion", choices=CRITERIA, default="own",
                            help="policy_node's criterion the rule is for (default own: the threshold is at "
                                 "least the task's epsilon, else the switch back would fight the rule)")
     calibrate.add_argument("--seed", type=_seed, default=0,
@@ -125,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(render)
     render.add_argument("--checkpoint", type=Path, default=None,
                         help="policy (default: the shipped checkpoints/<task>.safetensors)")
-    render.add_argument("--variant", choices=("normal", "ood"), default="ood",
+    render.add_argument("--variant", choices=VARIANTS, default="ood",
                         help="the task variant, i.e. where the episode starts (default ood)")
     render.add_argument("--out", type=Path, required=True, help="GIF file to write")
     render.add_argument("--steps", type=_positive_int, default=300, help="control steps to render (default 300)")
@@ -145,8 +148,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--task", choices=TASK_NAMES, default="half_cheetah", help="the robot (default half_cheetah)")
     demo.add_argument("--checkpoint", type=Path, default=None,
                       help="policy to run (default: the shipped checkpoints/<task>.safetensors)")
-    demo.add_argument("--duration", type=_positive_float, default=90.0, help="seconds from the stack being up (the policy acting) to the stop (default 90)")
-    demo.add_argument("--push-after", type=_non_negative_float, default=8.0,
+    # The options of one kind of demo default to None (or False), so that one given to the other
+    # kind is told from one left out (main refuses it: it would have no effect); DemoOptions
+    # holds the defaults.
+    demo.add_argument("--duration", type=_positive_float, default=None,
+                      help="seconds from the stack being up (the policy acting) to the stop (default 90)")
+    demo.add_argument("--push-after", type=_non_negative_float, default=None,
                       help="seconds of normal running, from the stack being up, before the robot is flipped "
                            "(default 8)")
     demo.add_argument("--no-push", action="store_true", help="never flip the robot")
@@ -166,22 +173,24 @@ def build_parser() -> argparse.ArgumentParser:
                            "on a whole task-mode episode")
     recovery.add_argument("--until-recovered", action="store_true",
                           help="run until recovered or --max-steps (lock-step unless --real-time)")
-    recovery.add_argument("--max-steps", type=_positive_int, default=1_000_000,
-                          help="control steps after the flip before it gives up (default 1000000)")
-    recovery.add_argument("--random-steps", type=_non_negative_int, default=10_000,
+    recovery.add_argument("--max-steps", type=_positive_int, default=None,
+                          help="control steps after the flip before it gives up, at the end of the episode that "
+                               "reaches them (default 1000000)")
+    recovery.add_argument("--random-steps", type=_non_negative_int, default=None,
                           help="retraining's random-action warm-up, no update before it ends (default 10000, "
                                "the study's start)")
-    recovery.add_argument("--updates-per-step", type=_positive_float, default=1.0,
+    recovery.add_argument("--updates-per-step", type=_positive_float, default=None,
                           help="learner updates per stored transition (default 1, the study's)")
-    recovery.add_argument("--min-retraining-steps", type=_non_negative_int, default=0,
+    recovery.add_argument("--min-retraining-steps", type=_non_negative_int, default=None,
                           help="retraining lasts at least this many steps before going back to task mode "
                                "(policy_node's min_retraining_steps; default 0)")
-    recovery.add_argument("--criterion", choices=("own", "explicit"), default=None,
+    recovery.add_argument("--criterion", choices=CRITERIA, default=None,
                           help="policy_node's criterion for the reward and the way back to task mode: own "
                                "(d^u < epsilon) or explicit (the task's predicate); default: the params file's")
     recovery.add_argument("--real-time", action="store_true",
                           help="the simulator at the robot's rate (lockstep false) instead of lock-step")
-    recovery.add_argument("--seed", type=_node_seed, default=0, help="seed of the nodes (spawn noise, learner)")
+    recovery.add_argument("--seed", type=_node_seed, default=None,
+                          help="seed of the nodes (spawn noise, learner; default 0)")
     recovery.add_argument("--json", action="store_true", help="print the summary as JSON (the last line)")
     recovery.add_argument("--resume", action="store_true",
                           help="continue the cut-off run in --out (the command that started it, plus --resume; "
@@ -260,6 +269,52 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_SHORT_DEMO_ONLY = ("duration", "push_after", "no_push", "no_retraining", "recovered")
+_UNTIL_RECOVERED_ONLY = ("max_steps", "random_steps", "updates_per_step", "min_retraining_steps", "criterion",
+                         "real_time", "seed", "json")
+"""The demo options (argparse dests) of one kind of demo only; each defaults to None or False."""
+_DEMO_VALUES = {"duration": "duration_s", "push_after": "push_after_s", "max_steps": "max_steps",
+                "random_steps": "random_steps", "updates_per_step": "updates_per_step",
+                "min_retraining_steps": "min_retraining_steps", "seed": "seed", "criterion": "criterion"}
+"""The demo's value options (default None: left out, DemoOptions's default) -> DemoOptions's field."""
+
+
+def _refused(message: str) -> int:
+    """Says why the command is refused (bad input: one line, no traceback); its exit status, 2."""
+    print(f"sero: error: {message}", file=sys.stderr)
+    return 2
+
+
+DIRECTORY_OPTIONS = {"train": ("--out", "out", "a run directory"), "retrain": ("--out", "out", "a run directory"),
+                     "demo": ("--out", "out", "a run directory"),
+                     "bench": ("--log-dir", "log_dir", "a directory for the node logs")}
+"""The option (with its dest) of each command that writes a directory of files, and what it names."""
+
+
+def _not_a_directory(path: Path) -> str | None:
+    """Why no directory can be (made) at ``path``, else None: a file is there or above it."""
+    path = path.absolute()
+    existing = next(folder for folder in (path, *path.parents) if folder.exists())
+    if existing.is_dir():
+        return None
+    return "is a file" if existing == path else f"lies in {existing}, a file"
+
+
+def _given(args: argparse.Namespace, dests: tuple[str, ...]) -> list[str]:
+    """The options among ``dests`` given on the command line (not None or False: a given 0 counts)."""
+    return ["--" + dest.replace("_", "-") for dest in dests
+            if getattr(args, dest) is not None and getattr(args, dest) is not False]
+
+
+MEMORY_OPTIONS = {"train": ("replay", "batch_size", "hidden", "mc_samples"), "retrain": ("replay", "batch_size")}
+"""The options (dests) that size what a command holds in memory."""
+
+
+def _out_of_memory(error: BaseException) -> bool:
+    """numpy's MemoryError, or torch's allocation failure (a RuntimeError)."""
+    return isinstance(error, MemoryError) or "can't allocate memory" in str(error) or "out of memory" in str(error)
+
+
 def _run_options(args, method: str):
     from sero_ros.offline import RunOptions
 
@@ -283,6 +338,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in ("train", "retrain") and args.batch_size > args.replay:
         parser.error(f"--batch-size {args.batch_size} is larger than --replay {args.replay}: "
                      "the buffer would never hold a batch, so no update would happen")
+    if getattr(args, "bench", None) == "ros" and args.pin_learner and args.learner != "remote":
+        parser.error("--pin-learner pins learner_node, which runs only with --learner remote")
+    if args.command in DIRECTORY_OPTIONS:
+        # Checked before anything runs: the mkdir that fails later says only "[Errno 17] File exists".
+        option, dest, needed = DIRECTORY_OPTIONS[args.command]
+        folder = getattr(args, dest, None)   # None: the default (or bench learner, which writes none)
+        if folder is not None and (problem := _not_a_directory(folder)):
+            return _refused(f"{option} {folder} {problem}; {needed} is needed")
     # bench ros and soak hand --threads to the nodes they start; the other commands that take it
     # compute here. torch takes seconds to import, so what does not compute never loads it.
     if getattr(args, "threads", None) and getattr(args, "bench", None) not in ("ros", "soak"):
@@ -291,16 +354,27 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.command == "train":
-            from sero_ros.offline import train
+            from sero_ros.nodes.parameters import POLICY_NODE, by_name
+            from sero_ros.offline import replay_memory_problem, train
 
-            final = train(_run_options(args, "sac"), args.hidden, args.dropout, args.mc_samples)
+            # d^u's passes grow with --mc-samples (sigma_max's, at the run's end, too): the nodes' own bound.
+            most = int(by_name(POLICY_NODE)["mc_samples"].value_range[1])
+            if args.mc_samples > most:
+                parser.error(f"--mc-samples {args.mc_samples}: at most {most}, as policy_node and ood_monitor_node "
+                             "take (their mc_samples)")
+            options = _run_options(args, "sac")
+            if problem := replay_memory_problem(options):
+                return _refused(problem)
+            final = train(options, args.hidden, args.dropout, args.mc_samples)
             print(f"trained policy: {final}")
         elif args.command == "retrain":
-            from sero_ros.offline import retrain
+            from sero_ros.offline import replay_memory_problem, retrain
 
             checkpoint = args.checkpoint or shipped_checkpoint(args.task)
-            final = retrain(_run_options(args, args.method), checkpoint, args.method, args.divergence,
-                            args.keep_learner_state)
+            options = _run_options(args, args.method)
+            if problem := replay_memory_problem(options):
+                return _refused(problem)
+            final = retrain(options, checkpoint, args.method, args.divergence, args.keep_learner_state)
             print(f"retrained policy: {final}")
         elif args.command == "eval":
             from sero_ros.offline import evaluate_checkpoint
@@ -326,8 +400,7 @@ def main(argv: list[str] | None = None) -> int:
             from sero_ros.tools.calibrate import CalibrationError, calibrate as run_calibration
 
             if args.out and (problem := unwritable(args.out)):
-                print(f"sero: error: --out {args.out} {problem}", file=sys.stderr)
-                return 2
+                return _refused(f"--out {args.out} {problem}")
             _set_torch_threads(1)
             say = (lambda text: print(text, file=sys.stderr)) if args.json else print
             try:
@@ -335,8 +408,7 @@ def main(argv: list[str] | None = None) -> int:
                                          args.pushes, args.seed, progress=not args.no_progress, say=say,
                                          falls=args.falls, criterion=args.criterion)
             except CalibrationError as error:
-                print(f"sero: error: {error}", file=sys.stderr)
-                return 2
+                return _refused(str(error))
             text = json.dumps(result, indent=2)
             if args.out:
                 try:
@@ -366,11 +438,9 @@ def main(argv: list[str] | None = None) -> int:
             from sero_ros.tools.render import render_episode
 
             if problem := unwritable(args.out):
-                print(f"sero: error: --out {args.out} {problem}", file=sys.stderr)
-                return 2
+                return _refused(f"--out {args.out} {problem}")
             if args.out.suffix.lower() != ".gif":   # found out after the episode otherwise
-                print(f"sero: error: --out {args.out}: a GIF file is written, name it *.gif", file=sys.stderr)
-                return 2
+                return _refused(f"--out {args.out}: a GIF file is written, name it *.gif")
             result = render_episode(args.checkpoint or shipped_checkpoint(args.task), args.task, args.variant,
                                     args.out, args.steps, args.every, seed=args.seed)
             print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "
@@ -383,49 +453,51 @@ def main(argv: list[str] | None = None) -> int:
                 notes = collect(args.collect, args.results) if args.collect else []
                 notes += build_report(args.results, args.doc, args.media)
             except ReportError as error:
-                print(f"sero: error: {error}", file=sys.stderr)
-                return 2
+                return _refused(str(error))
             print("\n".join(notes))
         elif args.command == "demo":
             from sero_ros.tools.demo import DemoError, DemoOptions, run_demo
 
             if args.recovered and args.checkpoint is not None:
                 parser.error("--recovered runs the shipped retrained checkpoint: leave out --checkpoint")
-            short_only = [flag for flag, given in (("--recovered", args.recovered), ("--no-push", args.no_push),
-                                                   ("--no-retraining", args.no_retraining)) if given]
-            if args.until_recovered and short_only:
-                parser.error(f"--until-recovered flips the robot and retrains: {short_only[0]} does not go with it")
-            if args.criterion is not None and not args.until_recovered:
-                parser.error("--criterion is a setting of an --until-recovered run")
             if args.resume and not (args.until_recovered and args.out):
                 parser.error("--resume continues an --until-recovered run: give --until-recovered and its --out")
+            if args.until_recovered and (misplaced := _given(args, _SHORT_DEMO_ONLY)):
+                parser.error(f"--until-recovered flips the robot and retrains until recovered or --max-steps: "
+                             f"{misplaced[0]} does not go with it")
+            if not args.until_recovered and (misplaced := _given(args, _UNTIL_RECOVERED_ONLY)):
+                parser.error(f"{misplaced[0]} is a setting of an --until-recovered run")
+            if args.no_push and args.push_after is not None:
+                parser.error("--push-after is when the robot is flipped: it does not go with --no-push")
             checkpoint = shipped_checkpoint(args.task, retrained=True) if args.recovered else args.checkpoint
             if args.recovered and not checkpoint.exists():
                 shipped = [task for task in TASK_NAMES if shipped_checkpoint(task, retrained=True).exists()]
                 parser.error(f"--recovered: no retrained policy is shipped for {args.task} (its retraining has "
                              f"not recovered yet: docs/RESULTS.md); shipped for: {', '.join(shipped) or 'none'}")
+            given = {field: getattr(args, dest) for dest, field in _DEMO_VALUES.items()
+                     if getattr(args, dest) is not None}
+            options = DemoOptions(task=args.task, checkpoint=checkpoint,
+                                  retraining=not (args.no_retraining or args.recovered), out_dir=args.out,
+                                  until_recovered=args.until_recovered, real_time=args.real_time,
+                                  learner=args.learner, json=args.json, resume=args.resume, **given)
+            if args.no_push:
+                options.push_after_s = None
+            if (not options.until_recovered and options.push_after_s is not None
+                    and options.push_after_s >= options.duration_s):
+                parser.error(f"--push-after {options.push_after_s:g} is not before the end (--duration "
+                             f"{options.duration_s:g}): the robot would never be flipped; give a shorter "
+                             "--push-after or a longer --duration, or --no-push")
             try:
-                return run_demo(DemoOptions(task=args.task, checkpoint=checkpoint, duration_s=args.duration,
-                                            push_after_s=None if args.no_push else args.push_after,
-                                            retraining=not (args.no_retraining or args.recovered),
-                                            out_dir=args.out, until_recovered=args.until_recovered,
-                                            max_steps=args.max_steps, random_steps=args.random_steps,
-                                            updates_per_step=args.updates_per_step, real_time=args.real_time,
-                                            min_retraining_steps=args.min_retraining_steps,
-                                            seed=args.seed, learner=args.learner, criterion=args.criterion,
-                                            json=args.json,
-                                            resume=args.resume))
+                return run_demo(options)
             except DemoError as error:
-                print(f"sero: error: {error}", file=sys.stderr)
-                return 2
+                return _refused(str(error))
         elif args.command == "sweep":
             from sero_ros.sweep import SpecError, load_spec, progress_line, run_sweep
 
             try:
                 runs = load_spec(args.spec, args.runs_dir)
             except SpecError as error:
-                print(f"sero: error: {error}", file=sys.stderr)
-                return 2
+                return _refused(str(error))
             if args.dry_run:
                 for run in runs:
                     state = "finished" if run.finished else "to run"
@@ -460,8 +532,14 @@ def main(argv: list[str] | None = None) -> int:
                 for key, value in result.items():
                     print(f"{key:>28}: {value}")
     except (CheckpointError, OSError) as error:   # OSError: a missing file, a read-only or full disk, ...
-        print(f"sero: error: {error}", file=sys.stderr)
-        return 2
+        return _refused(str(error))
+    except (MemoryError, RuntimeError) as error:
+        if not _out_of_memory(error):
+            raise
+        sizes = ", ".join(f"--{dest.replace('_', '-')} {getattr(args, dest)}"
+                          for dest in MEMORY_OPTIONS.get(args.command, ()))
+        return _refused(f"out of memory ({str(error).splitlines()[0]})" + (f"; it holds what {sizes} ask for: "
+                                                                           "give smaller ones" if sizes else ""))
     except KeyboardInterrupt as stopped:  # train/retrain say where they stopped (offline.RunInterrupted)
         print(f"sero: {str(stopped) or 'interrupted'}", file=sys.stderr)
         return 130

@@ -30,6 +30,7 @@ from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_che
 from sero_ros.core.methods import method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, sigma_max_over
+from sero_ros.resources import shown_path
 from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import get_task
 from sim_bridge.envs import SeROEnv, make_env
@@ -37,6 +38,11 @@ from sim_bridge.envs import SeROEnv, make_env
 RESUME_FILE = "resume.safetensors"
 FINAL_FILE = "final.safetensors"
 LOCK_FILE = "run.lock"
+SIGMA_MAX_CHUNK_STATES = 1024
+"""States per batch of sigma_max's MC-dropout passes (sigma_max_over's default, which the shipped
+checkpoints were made with), unless ``sigma_max_chunk`` takes fewer."""
+SIGMA_MAX_CHUNK_BYTES = 256 * 2 ** 20
+"""The most memory one batch of sigma_max's passes takes (``sigma_max_chunk``)."""
 
 
 @dataclass
@@ -447,6 +453,26 @@ def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], start
 
 
 
+def sigma_max_chunk(mc_samples: int, hidden_size: int) -> int:
+    """States per batch of sigma_max's passes: each state's take two keep-masks and the
+    features, ``mc_samples`` x ``hidden_size`` float32 each, so a batch stays within
+    SIGMA_MAX_CHUNK_BYTES (a run's last step never fails for the memory of its sigma_max)."""
+    per_state = 3 * 4 * mc_samples * hidden_size
+    return max(1, min(SIGMA_MAX_CHUNK_STATES, SIGMA_MAX_CHUNK_BYTES // per_state))
+
+
+def replay_memory_problem(options: RunOptions) -> str | None:
+    """Why the run's replay buffer cannot fit in this machine's memory (``--replay``), else None:
+    found before the run starts, not when the buffer has filled up."""
+    spec = get_task(options.task).spec
+    row_bytes = sum(array.nbytes for array in ReplayBuffer(spec.obs_size, spec.action_size, 1).arrays.values())
+    needed, memory = options.replay_capacity * row_bytes, os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if needed <= memory:
+        return None
+    return (f"--replay {options.replay_capacity}: the buffer would take {needed / 2 ** 30:.1f} GiB "
+            f"({row_bytes} bytes a transition), more than this machine's memory ({memory / 2 ** 30:.1f} GiB)")
+
+
 def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, mc_samples: int = 30) -> Path:
     """Training phase: SAC on the Normal task; sigma_max from every visited state at the end."""
     def build() -> Agent:
@@ -465,7 +491,8 @@ def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, m
         agent.training_steps = options.steps
         # The replay buffer holds every visited state while steps <= capacity (1e6 by default).
         states = torch.from_numpy(replay.state_dict()["obs"])
-        agent.sigma_max = sigma_max_over(agent.policy, states, agent.spec.mc_samples)
+        agent.sigma_max = sigma_max_over(agent.policy, states, agent.spec.mc_samples,
+                                         sigma_max_chunk(agent.spec.mc_samples, agent.spec.hidden_size))
         return agent.save(options.out_dir / FINAL_FILE, "sac",
                           extra={"sigma_max_states": len(states), "seed": options.seed, "run_step": options.steps})
 
@@ -515,16 +542,6 @@ def learner_start(keep_learner_state: bool) -> str:
     return "kept" if keep_learner_state else "fresh"
 
 
-def _shown_path(path: Path) -> str:
-    """``path`` relative to the working directory when it lies below it: what a result file
-    records, so that it names no directory of the machine that made it."""
-    resolved = Path(path).resolve()
-    try:
-        return str(resolved.relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
-
-
 def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: int = 0) -> dict:
     """Mean and std of the return on the Normal and the OOD task (the study's Table 1 layout),
     with OOD states zeroed (the env's reward) and under the raw task reward; and how d^u is
@@ -537,7 +554,7 @@ def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: i
     estimator = (agent.uncertainty_estimator(torch.Generator().manual_seed(seed))
                  if agent.sigma_max is not None else None)
     threshold = task.spec.own_criterion_epsilon   # the share a SeRO+OC run would call OOD
-    result = {"checkpoint": _shown_path(checkpoint), "task": task_name, "episodes": episodes,
+    result = {"checkpoint": shown_path(checkpoint), "task": task_name, "episodes": episodes,
               "training_steps": header.training_steps, "method": header.method}
     for variant in ("normal", "ood"):
         evaluation = evaluate(agent, make_env(task_name, variant), episodes, seed,
