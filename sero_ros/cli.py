@@ -12,7 +12,8 @@ from pathlib import Path
 # Offscreen MuJoCo rendering (sero render); MuJoCo reads this when it is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from sero_ros.core.methods import CRITERIA, DIVERGENCES, RETRAIN_METHODS
+from sero_ros.core.methods import (BATCH_SIZE, CRITERIA, DIVERGENCES, DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES,
+                                   RETRAIN_METHODS)
 from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, VARIANTS
 
@@ -62,7 +63,7 @@ def _add_run_options(parser: argparse.ArgumentParser, steps: int, random_steps: 
                         help=f"uniform random actions before the policy acts (default {random_steps})")
     parser.add_argument("--replay", type=_positive_int, default=1_000_000,
                         help="replay capacity in transitions (default 1000000)")
-    parser.add_argument("--batch-size", type=_positive_int, default=256, help="minibatch size (default 256)")
+    parser.add_argument("--batch-size", type=_positive_int, default=BATCH_SIZE, help=f"minibatch size (default {BATCH_SIZE})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--bf16", action="store_true",
                         help="the learner's hidden-layer products in bfloat16 (output layers stay float32); "
@@ -76,11 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
     train = commands.add_parser("train", help="training phase: SAC on the Normal task, records sigma_max")
     _add_common(train)
     _add_run_options(train, steps=1_000_000, random_steps=10_000)
-    train.add_argument("--hidden", type=_positive_int, default=256, help="hidden layer width (default 256)")
-    train.add_argument("--dropout", type=_dropout, default=0.1, help="dropout p, in (0, 1): d^u needs it (default 0.1)")
-    train.add_argument("--mc-samples", type=_mc_samples, default=30,
+    train.add_argument("--hidden", type=_positive_int, default=HIDDEN_SIZE, help=f"hidden layer width (default {HIDDEN_SIZE})")
+    train.add_argument("--dropout", type=_dropout, default=DROPOUT_P,
+                       help=f"dropout p, in (0, 1): d^u needs it (default {DROPOUT_P})")
+    train.add_argument("--mc-samples", type=_mc_samples, default=MC_SAMPLES,
                        help="MC-dropout samples of d^u (>= 2, and at most 1000, the nodes' mc_samples range; "
-                            "default 30)")
+                            f"default {MC_SAMPLES})")
 
     retrain = commands.add_parser("retrain", help="retraining phase on the OOD task from a trained checkpoint")
     _add_common(retrain)
@@ -500,7 +502,7 @@ def main(argv: list[str] | None = None) -> int:
                 return _refused(str(error))
             if args.dry_run:
                 for run in runs:
-                    state = "finished" if run.finished else "to run"
+                    state = run.state
                     after = f" after {', '.join(run.needs)}" if run.needs else ""
                     where = f" ({progress_line(run)})" if state == "to run" and progress_line(run) else ""
                     print(f"{run.name}: {state}{after}{where}: sero {' '.join(run.argv)}")

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from sero_ros.core.agent import ACTING_ONLY, Agent, AgentSpec
 from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_checkpoint, read_header
-from sero_ros.core.methods import method_config
+from sero_ros.core.methods import BATCH_SIZE, DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES, method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, sigma_max_over
 from sero_ros.resources import shown_path
@@ -59,7 +59,7 @@ class RunOptions:
     replay_capacity: int = 1_000_000
     random_steps: int = 10_000
     """Uniform random actions before the policy acts (the study's start steps)."""
-    batch_size: int = 256
+    batch_size: int = BATCH_SIZE
     progress: bool = True
     bf16_matmuls: bool = False
     """The learner's hidden products in bfloat16 (``LearnerConfig.bf16_matmuls``)."""
@@ -473,7 +473,8 @@ def replay_memory_problem(options: RunOptions) -> str | None:
             f"({row_bytes} bytes a transition), more than this machine's memory ({memory / 2 ** 30:.1f} GiB)")
 
 
-def train(options: RunOptions, hidden_size: int = 256, dropout_p: float = 0.1, mc_samples: int = 30) -> Path:
+def train(options: RunOptions, hidden_size: int = HIDDEN_SIZE, dropout_p: float = DROPOUT_P,
+          mc_samples: int = MC_SAMPLES) -> Path:
     """Training phase: SAC on the Normal task; sigma_max from every visited state at the end."""
     def build() -> Agent:
         _seed_everything(options.seed)

@@ -297,7 +297,7 @@ def test_a_resume_file_the_run_would_refuse_is_refused_at_load(tmp_path: Path) -
         load_spec(spec, tmp_path / "runs")
 
 
-def test_a_run_another_process_runs_is_not_started_and_says_by_whom(tmp_path: Path) -> None:
+def test_a_run_another_process_runs_is_not_started_and_says_by_whom(tmp_path: Path, capsys) -> None:
     import fcntl
 
     from sero_ros.sweep import run_sweep
@@ -312,6 +312,9 @@ def test_a_run_another_process_runs_is_not_started_and_says_by_whom(tmp_path: Pa
         assert run.state == "running (process 4242)"
         assert run_sweep([run], max_parallel=1, say=lambda line: None) == {
             run.name: "not started (running (process 4242))"}
+        spec = tmp_path / "spec.yaml"
+        assert cli.main(["sweep", str(spec), "--runs-dir", str(tmp_path / "runs"), "--dry-run"]) == 0
+        assert f"{run.name}: running (process 4242): sero " in capsys.readouterr().out
     assert run.state == "to run"
 
 
