@@ -84,13 +84,14 @@ runs:
   #   {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
   #   {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors, steps: 400000}
   #   (both go on to 600k below)
-  - {task: ant, method: sero, seed: 1, checkpoint: checkpoints/ant.safetensors}
+  # finished (docs/results/retrain_ant_sero_seed1.csv; session 32: never back in 200k):
+  #   {task: ant, method: sero, seed: 1, checkpoint: checkpoints/ant.safetensors}
   # HalfCheetah's SeRO on to 600k before Ant's last SeRO seed (session 32): at 400k seeds 0 and
   # 1 were at 89 % and 87 % of the Normal return and still rising, seed 2 had just left its
   # d^u = 1 plateau; the study retrains 1M. A finding is judged within the shortest run, so
   # seed 0 (its resume file was lost with runs/ in session 29) runs again from step 0; its
   # 400k CSV stays committed until this run replaces it. Ant's seed 0 was never back in 400k and
-  # seed 1 not by 135k: if seed 1 stays down, seed 2 cannot change Ant's SeRO verdict.
+  # seed 1 never in 200k: seed 2 cannot change Ant's SeRO verdict.
   - {task: half_cheetah, method: sero, seed: 1, checkpoint: checkpoints/half_cheetah.safetensors, steps: 600000}
   - {task: half_cheetah, method: sero, seed: 2, checkpoint: checkpoints/half_cheetah.safetensors, steps: 600000}
   - {task: half_cheetah, method: sero, seed: 0, checkpoint: checkpoints/half_cheetah.safetensors, steps: 600000}
