@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from sero_ros.core.checkpoint import load_checkpoint
-from sero_ros.offline import RESUME_FILE
+from sero_ros.run_dir import RESUME_FILE
 
 WINDOWS = ((0, 20_000), (20_000, 50_000), (50_000, 100_000), (100_000, 200_000), (200_000, 300_000),
            (300_000, 400_000), (400_000, 600_000), (600_000, 1_000_000))   # those a run reached

@@ -23,7 +23,8 @@ import torch
 
 from sero_ros import tasks
 from sero_ros.core.methods import RETRAIN_METHODS
-from sero_ros.offline import FINAL_FILE, RunOptions, retrain, train
+from sero_ros.offline import RunOptions, retrain, train
+from sero_ros.run_dir import FINAL_FILE, run_dir_name
 from sero_ros.tasks import Walker2d
 from sim_bridge.simulation import model_path
 
@@ -63,15 +64,15 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     register(write_study_model(args.runs_dir / "models"))
-    trained = args.runs_dir / f"{NAME}-sac-seed0" / FINAL_FILE
+    trained = args.runs_dir / run_dir_name(NAME, "sac", 0) / FINAL_FILE
     if args.phase == "train":
-        out = args.runs_dir / f"{NAME}-sac-seed{args.seed}"
+        out = args.runs_dir / run_dir_name(NAME, "sac", args.seed)
         train(RunOptions(task=NAME, steps=args.steps or 1_000_000, out_dir=out, seed=args.seed,
                          save_every=args.save_every, progress=False))
     else:
         if not trained.is_file():
             raise SystemExit(f"{trained} does not exist: train first")
-        out = args.runs_dir / f"{NAME}-{args.method}-seed{args.seed}"
+        out = args.runs_dir / run_dir_name(NAME, args.method, args.seed)
         retrain(RunOptions(task=NAME, steps=args.steps or 200_000, out_dir=out, seed=args.seed,
                            save_every=args.save_every, progress=False), trained, args.method)
     print(f"{args.phase}: {out / FINAL_FILE}")

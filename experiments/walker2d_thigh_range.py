@@ -21,7 +21,7 @@ import torch
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import load_checkpoint
-from sero_ros.offline import RESUME_FILE
+from sero_ros.run_dir import RESUME_FILE
 from sero_ros.tasks import get_task
 from sim_bridge.envs import make_env
 

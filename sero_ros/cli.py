@@ -319,8 +319,9 @@ def _out_of_memory(error: BaseException) -> bool:
 
 def _run_options(args, method: str):
     from sero_ros.offline import RunOptions
+    from sero_ros.run_dir import run_dir_name
 
-    out = args.out or Path("runs") / f"{args.task}-{method}-seed{args.seed}"
+    out = args.out or Path("runs") / run_dir_name(args.task, method, args.seed)
     return RunOptions(task=args.task, steps=args.steps, out_dir=out, seed=args.seed,
                       eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                       save_every=args.save_every, replay_capacity=args.replay,

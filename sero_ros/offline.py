@@ -1,9 +1,6 @@
 """The study's two phases run offline on the gymnasium envs (no ROS): train, retrain, evaluate.
 
-A run directory holds ``progress.csv`` (one row per evaluation), TensorBoard event files,
-``resume.safetensors`` (everything, replay buffer included, written periodically) and
-``final.safetensors`` (the policy, critic, learner state and sigma_max: small, shippable)
-and ``run.lock``, which a running process holds so that no second one runs there.
+Each run writes a run directory (its files: ``sero_ros.run_dir``).
 """
 from __future__ import annotations
 
@@ -26,18 +23,17 @@ import torch
 from tqdm import tqdm
 
 from sero_ros.core.agent import ACTING_ONLY, Agent, AgentSpec
-from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_checkpoint, read_header
+from sero_ros.core.checkpoint import CheckpointError, load_checkpoint, read_header
 from sero_ros.core.methods import BATCH_SIZE, DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES, method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, sigma_max_over
 from sero_ros.resources import shown_path
+from sero_ros.run_dir import (FINAL_FILE, LOCK_FILE, PROGRESS_FILE, RESUME_FILE, check_resume, learner_start,
+                              progress_rows)
 from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import get_task
 from sim_bridge.envs import SeROEnv, make_env
 
-RESUME_FILE = "resume.safetensors"
-FINAL_FILE = "final.safetensors"
-LOCK_FILE = "run.lock"
 SIGMA_MAX_CHUNK_STATES = 1024
 """States per batch of sigma_max's MC-dropout passes (sigma_max_over's default, which the shipped
 checkpoints were made with), unless ``sigma_max_chunk`` takes fewer."""
@@ -130,10 +126,10 @@ class RunLog:
     def __init__(self, out_dir: Path, start_step: int = 0):
         from torch.utils.tensorboard import SummaryWriter
 
-        self.path = out_dir / "progress.csv"
+        self.path = out_dir / PROGRESS_FILE
         # Per step the last row logged is the one of the run that went on (a log written
         # before this rule may hold a lost part's rows twice).
-        kept = {int(row["step"]): row for row in _read_rows(self.path) if int(row["step"]) <= start_step}
+        kept = {int(row["step"]): row for row in progress_rows(self.path) if int(row["step"]) <= start_step}
         scratch = self.path.with_suffix(".csv.tmp")
         with scratch.open("w", newline="") as file:
             writer = csv.DictWriter(file, fieldnames=self.FIELDS)
@@ -155,39 +151,6 @@ class RunLog:
     def close(self) -> None:
         self.file.close()
         self.tensorboard.close()
-
-
-def _read_rows(path: Path) -> list[dict]:
-    """The rows of a progress.csv ([] when there is none); a cut-off last line is left out."""
-    if not path.exists():
-        return []
-    with path.open(newline="") as file:
-        return [row for row in csv.DictReader(file) if row.get("step") and row.get("wall_s")]
-
-
-def last_progress(out_dir: Path) -> dict | None:
-    """The last row of a run directory's progress.csv (None before its first evaluation)."""
-    rows = _read_rows(Path(out_dir) / "progress.csv")
-    return rows[-1] if rows else None
-
-
-def run_finished(out_dir: Path) -> bool:
-    """Whether the run in ``out_dir`` ended: its final checkpoint is there and the run was not
-    continued past it (asked for more steps, a run goes on from its resume file and logs
-    beyond the final's step, and its next resume file holds more updates than the final)."""
-    out_dir = Path(out_dir)
-    final, resume = out_dir / FINAL_FILE, out_dir / RESUME_FILE
-    if not final.is_file():
-        return False
-    try:
-        header = read_header(final)
-        if resume.is_file() and read_header(resume).updates > header.updates:
-            return False
-    except CheckpointError:
-        return False
-    row = last_progress(out_dir)
-    final_step = header.extra.get("run_step")   # older finals do not record it
-    return final_step is None or row is None or int(row["step"]) <= int(final_step)
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -333,31 +296,6 @@ def _resume_extra(options: RunOptions, step: int) -> dict:
             "random_steps": options.random_steps}
 
 
-def _resume_settings(header: CheckpointHeader) -> dict[str, object]:
-    """What a resume file's header says of its run; None where an older file does not record it."""
-    return {"task": header.task, "method": header.method, "seed": header.extra.get("seed"),
-            "replay capacity": header.extra.get("replay_capacity"),
-            "random steps": header.extra.get("random_steps"),
-            "learner start": header.extra.get("learner_start"),
-            "batch size": header.learner_config.get("batch_size"),
-            "UPC divergence": header.learner_config.get("divergence"),
-            "bf16 matmuls": header.learner_config.get("bf16_matmuls", False),  # older files: all float32
-            "hidden size": header.hidden_size, "dropout p": header.dropout_p, "MC samples": header.mc_samples}
-
-
-def _check_resume(resume: Path, header: CheckpointHeader, requested: dict[str, tuple[str, object]]) -> None:
-    """Stop unless the run in ``resume`` is the one requested: ``requested`` maps settings
-    named as ``_resume_settings`` names them to (the option that asks, the value asked for).
-    The step count and how a run is watched (--save-every, --threads, ...) may change."""
-    stored = _resume_settings(header)
-    mismatches = [f"{what} {stored[what]!r} where {option} asks for {wanted!r}"
-                  for what, (option, wanted) in requested.items()
-                  if stored[what] is not None and stored[what] != wanted]
-    if mismatches:
-        raise CheckpointError(f"{resume} holds another run ({'; '.join(mismatches)}); "
-                              "use a new --out, or the options the run was started with")
-
-
 def _check_started_from(resume: Path, agent: Agent, checkpoint: Path, task: str) -> None:
     """A retraining run's pi_org and sigma_max are the trained policy's it started from:
     ``checkpoint`` must hold the same."""
@@ -397,7 +335,7 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
     """Continue from the run directory's resume file when there is one, else ``build()``.
 
     The resume file must hold the requested run: the task, seed, replay capacity, batch
-    size and bf16 setting of ``options``, the phase's own ``requested`` settings (see ``_check_resume``) and,
+    size and bf16 setting of ``options``, the phase's own ``requested`` settings (see ``run_dir.check_resume``) and,
     for retraining, the trained policy ``started_from``. A new run needs a directory without
     another run's log. Nothing of the run is changed before these checks (``run.lock``, which
     holds the directory for this process, aside).
@@ -415,8 +353,8 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
         except BaseException:
             claim.close()
             raise
-    progress = options.out_dir / "progress.csv"
-    if _read_rows(progress):
+    progress = options.out_dir / PROGRESS_FILE
+    if progress_rows(progress):
         raise FileExistsError(f"{progress} logs a run that has no {RESUME_FILE} to continue from; use a new "
                               "--out, or remove that file to start over there")
     if final.exists():
@@ -439,7 +377,7 @@ def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], start
     if step == options.steps and (options.out_dir / FINAL_FILE).exists():
         raise FileExistsError(f"the run in {options.out_dir} finished at step {step} "
                               f"({options.out_dir / FINAL_FILE}); give more --steps to continue it")
-    _check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
+    check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
                                    "replay capacity": ("--replay", options.replay_capacity),
                                    "random steps": ("--random-steps", options.random_steps),
                                    "batch size": ("--batch-size", options.batch_size),
@@ -536,11 +474,6 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
         return agent.save(options.out_dir / FINAL_FILE, method,
                           extra={"seed": options.seed, "checkpoint": str(checkpoint), "run_step": options.steps,
                                  "learner_start": learner_start(keep_learner_state)})
-
-
-def learner_start(keep_learner_state: bool) -> str:
-    """How a retraining run's learner started, as its resume file records it."""
-    return "kept" if keep_learner_state else "fresh"
 
 
 def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: int = 0) -> dict:

@@ -32,12 +32,11 @@ from pathlib import Path
 
 import yaml
 
-from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import CheckpointError, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
-from sero_ros.offline import (FINAL_FILE, LOCK_FILE, RESUME_FILE, _check_resume, last_progress, learner_start,
-                              run_finished)
 from sero_ros.resources import shipped_checkpoint
+from sero_ros.run_dir import (FINAL_FILE, LOCK_FILE, RESUME_FILE, check_resume, last_progress, learner_start,
+                              run_dir_name, run_finished)
 from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import TASK_NAMES, get_task
 
@@ -75,7 +74,7 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        """It ended (``offline.run_finished``) and its log reached ``steps`` (a SPEC that asks a
+        """It ended (``run_dir.run_finished``) and its log reached ``steps`` (a SPEC that asks a
         finished run for more steps continues it from its resume file)."""
         row = last_progress(self.out)
         return run_finished(self.out) and row is not None and int(row["step"]) >= self.steps
@@ -182,6 +181,8 @@ def _check_trained(where: str, checkpoint: Path, task: str) -> None:
     """A retraining run's checkpoint must be a finished training checkpoint of its task, which
     ``sero retrain`` checks only once the run has started (offline.retrain): loaded as it
     loads it, with the same reasons."""
+    from sero_ros.core.agent import Agent   # torch: only where a checkpoint is loaded
+
     spec = get_task(task).spec
     try:
         agent, _ = Agent.load(checkpoint, task, spec.obs_size, spec.action_size, learning=False)
@@ -242,7 +243,7 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
     if training and "checkpoint" in run:
         raise SpecError(f"{where}: 'checkpoint' is for retraining runs; method sac trains from scratch")
     seed = run.get("seed", 0)
-    out = Path(run["out"]) if "out" in run else runs_dir / f"{run['task']}-{run['method']}-seed{seed}"
+    out = Path(run["out"]) if "out" in run else runs_dir / run_dir_name(run["task"], run["method"], seed)
     argv = ["train" if training else "retrain", "--task", run["task"], "--seed", str(seed),
             "--steps", str(run["steps"]), "--out", str(out), "--threads", "1", "--no-progress"]
     if not training:
@@ -353,14 +354,14 @@ def _check_resume_file(where: str, run: Run, parsed) -> None:
         if step > run.steps:
             raise CheckpointError(f"{resume} is at step {step}, beyond --steps {run.steps}: give steps: {step} "
                                   "or more to continue the run")
-        _check_resume(resume, header, _asked_of_resume(parsed))
+        check_resume(resume, header, _asked_of_resume(parsed))
     except CheckpointError as error:
         raise SpecError(f"{where}: {error}") from None
 
 
 def _asked_of_resume(parsed) -> dict[str, tuple[str, object]]:
     """What ``sero train`` / ``retrain`` with the arguments ``parsed`` ask of a resume file,
-    as offline._resume, train and retrain ask it (``offline._check_resume``'s ``requested``)."""
+    as offline._resume, train and retrain ask it (``run_dir.check_resume``'s ``requested``)."""
     asked = {"task": ("--task", parsed.task), "seed": ("--seed", parsed.seed),
              "replay capacity": ("--replay", parsed.replay), "random steps": ("--random-steps", parsed.random_steps),
              "batch size": ("--batch-size", parsed.batch_size), "bf16 matmuls": ("--bf16", parsed.bf16)}

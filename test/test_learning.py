@@ -22,7 +22,8 @@ from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import load_checkpoint, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
 from sero_ros.core.uncertainty import UncertaintyEstimator
-from sero_ros.offline import FINAL_FILE, RESUME_FILE, RunLog, RunOptions, train
+from sero_ros.offline import RunLog, RunOptions, train
+from sero_ros.run_dir import FINAL_FILE, RESUME_FILE
 from sero_ros.tasks import get_task
 from sim_bridge.envs import make_env
 

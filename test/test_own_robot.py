@@ -10,7 +10,8 @@ import pytest
 
 from sero_ros import tasks
 from sero_ros.core.checkpoint import read_header
-from sero_ros.offline import RunOptions, last_progress, retrain, train
+from sero_ros.offline import RunOptions, retrain, train
+from sero_ros.run_dir import last_progress
 from sero_ros.tasks import Task, TaskSpec
 from sim_bridge import Simulation, make_env, model_path
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from sero_ros.run_dir import parse_run_dir_name
 from sero_ros.tools import report
 from sero_ros.tools.report import ReportError
 
@@ -244,12 +245,12 @@ def _final(run: Path, training_steps: int = 0, updates: int = 100, task: str | N
     unless ``task`` or ``extra`` say otherwise: what collect reads of it."""
     from sero_ros.core.checkpoint import CheckpointHeader, save_checkpoint
 
-    named = report._RUN_DIR.fullmatch(run.name)
+    task_named, method, seed = parse_run_dir_name(run.name)
     run.mkdir(parents=True, exist_ok=True)
     save_checkpoint(run / "final.safetensors", CheckpointHeader(
-        task=task or named["task"], obs_size=11, action_size=3, hidden_size=8, dropout_p=0.1, mc_samples=2,
-        training_steps=training_steps, updates=updates, method=report.RUN_METHODS.get(named["method"], "sac"),
-        extra={"seed": int(named["seed"]), **extra}), {})
+        task=task or task_named, obs_size=11, action_size=3, hidden_size=8, dropout_p=0.1, mc_samples=2,
+        training_steps=training_steps, updates=updates, method=report.RUN_METHODS.get(method, "sac"),
+        extra={"seed": seed, **extra}), {})
 
 
 def test_collect_copies_finished_runs_under_the_scheme(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ import pytest
 
 from sero_ros import cli
 from sero_ros.core.checkpoint import CheckpointHeader, save_checkpoint
-from sero_ros.offline import FINAL_FILE, RESUME_FILE
+from sero_ros.run_dir import FINAL_FILE, RESUME_FILE
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.sweep import SpecError, load_spec
 
@@ -295,6 +295,26 @@ def test_a_resume_file_the_run_would_refuse_is_refused_at_load(tmp_path: Path) -
     with pytest.raises(SpecError, match=r"spec.yaml:2: .*resume.safetensors holds another run \(seed 3 where --seed asks "
                                         r"for 0; method 'sac-env' where --method asks for 'sero'\)"):
         load_spec(spec, tmp_path / "runs")
+
+
+def test_a_spec_loads_and_its_runs_say_where_they_stand_without_torch(tmp_path: Path) -> None:
+    """`sero sweep --dry-run` computes nothing, so it loads no torch (seconds to import): its runs'
+    final and resume files are read by their headers. Only a --checkpoint outside the SPEC is
+    loaded as `sero retrain` loads it, with torch."""
+    spec = _spec(tmp_path, f"""\
+runs:
+  - {{task: hopper, method: sac, steps: 200}}
+  - {{task: hopper, method: sero, steps: 100, checkpoint: {tmp_path}/runs/hopper-sac-seed0/final.safetensors}}
+""")
+    train, retrain = tmp_path / "runs" / "hopper-sac-seed0", tmp_path / "runs" / "hopper-sero-seed0"
+    _checkpoint(train / FINAL_FILE, seed=0, run_step=200)
+    (train / "progress.csv").write_text("step,eval_return_mean,wall_s\n200,12.5,2.0\n")
+    _checkpoint(retrain / RESUME_FILE, method="sero", seed=0, run_step=50)
+    code = ("import sys; from pathlib import Path; from sero_ros.sweep import load_spec; "
+            f"runs = load_spec(Path({str(spec)!r}), Path({str(tmp_path / 'runs')!r})); "
+            "print('|'.join(run.state for run in runs), 'torch' in sys.modules)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert result.stdout == "finished|to run False\n", result.stdout + result.stderr
 
 
 def test_a_run_another_process_runs_is_not_started_and_says_by_whom(tmp_path: Path, capsys) -> None:

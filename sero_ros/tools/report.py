@@ -30,6 +30,8 @@ matplotlib.use("Agg")
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from sero_ros.core.checkpoint import read_header, write_atomically  # noqa: E402 - no torch
+from sero_ros.run_dir import FINAL_FILE, PROGRESS_FILE, parse_run_dir_name, run_finished  # noqa: E402 - no torch
 from sero_ros.tasks import TASK_NAMES, get_task  # noqa: E402 - numpy only, no torch
 
 # The study's Table 1 (average return after 1M training steps of SAC, 100 episodes x 5 seeds),
@@ -79,7 +81,6 @@ CALIBRATE_KEYS = ("auroc", "false_switches_per_hour", "normal_hours", "pushes", 
 _ONLINE_NAME = re.compile(rf"online_recovery_(?P<task>{'|'.join(TASK_NAMES)})(?:_(?P<variant>[a-z0-9_]+))?\.json")
 ONLINE_KEYS = ("recovered", "steps_to_detect", "steps_to_in_distribution", "steps_to_task", "steps_since_push",
                "wall_s", "final_task_return", "normal_return", "settings")
-_RUN_DIR = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<method>[a-z0-9-]+)-seed(?P<seed>\d+)")
 _MARKER = re.compile(r"<!-- (/?)report:([a-z0-9-]+) -->")
 
 
@@ -312,19 +313,17 @@ def collect(runs: Path, results: Path) -> list[str]:
     than its name (it would be filed under the wrong name), and one whose log is
     malformed (not UTF-8, a step that is no integer, ...: the note names the file and line).
     Returns one line per run."""
-    from sero_ros.offline import run_finished   # torch and MuJoCo: only for --collect
-
     runs, results = Path(runs), Path(results)
     if not runs.is_dir():
         raise ReportError(f"runs directory {runs} does not exist")
     results.mkdir(parents=True, exist_ok=True)
     notes = []
     for run in sorted(p for p in runs.iterdir() if p.is_dir()):
-        match = _RUN_DIR.fullmatch(run.name)
-        progress = run / "progress.csv"
-        if not match or not progress.is_file():
+        named = parse_run_dir_name(run.name)
+        progress = run / PROGRESS_FILE
+        if named is None or not progress.is_file():
             continue
-        task, method, seed = match["task"], match["method"], int(match["seed"])
+        task, method, seed = named
         if task not in TASK_TITLES or method not in RUN_METHODS:
             notes.append(f"skipped {run}: its name says task {task!r}, method {method!r}; known tasks: "
                          f"{', '.join(TASK_TITLES)}; methods: {', '.join(RUN_METHODS)}")
@@ -362,9 +361,6 @@ def collect(runs: Path, results: Path) -> list[str]:
 def _not_collected(run: Path, named: tuple[str, str, int], evaluated: Path, rows: list[dict]) -> str | None:
     """Why the finished run in ``run`` is not collected, None when it is; ``named``: the task,
     method and seed of its directory's name."""
-    from sero_ros.core.checkpoint import read_header
-    from sero_ros.offline import FINAL_FILE
-
     final = read_header(run / FINAL_FILE)
     task, method, seed = named
     recorded = {"task": (final.task, task), "method": (final.method, RUN_METHODS[method]),
@@ -934,8 +930,6 @@ def _curve_csv(rows: list[tuple[str, Point]]) -> bytes:
 
 
 def _write_if_changed(path: Path, data: bytes) -> bool:
-    from sero_ros.core.checkpoint import write_atomically
-
     if path.exists() and path.read_bytes() == data:
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
