@@ -330,12 +330,13 @@ def _claim(out_dir: Path) -> IO[str]:
     return lock
 
 
-def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, object]],
+def _resume_or_new(options: RunOptions, build, phase: dict[str, object],
                    started_from: Path | None = None) -> tuple[Agent, ReplayBuffer, int, IO[str]]:
     """Continue from the run directory's resume file when there is one, else ``build()``.
 
     The resume file must hold the requested run: the task, seed, replay capacity, batch
-    size and bf16 setting of ``options``, the phase's own ``requested`` settings (see ``run_dir.check_resume``) and,
+    size and bf16 setting of ``options``, the phase's own settings ``phase`` (the method and what
+    ``run_dir.check_resume`` takes beyond ``options``) and,
     for retraining, the trained policy ``started_from``. A new run needs a directory without
     another run's log. Nothing of the run is changed before these checks (``run.lock``, which
     holds the directory for this process, aside).
@@ -349,7 +350,7 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
     if resume.exists():
         claim = _claim(options.out_dir)
         try:
-            return (*_resume(options, requested, started_from, replay), claim)
+            return (*_resume(options, phase, started_from, replay), claim)
         except BaseException:
             claim.close()
             raise
@@ -364,7 +365,7 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
     return agent, replay, 0, _claim(options.out_dir)
 
 
-def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], started_from: Path | None,
+def _resume(options: RunOptions, phase: dict[str, object], started_from: Path | None,
             replay: ReplayBuffer) -> tuple[Agent, ReplayBuffer, int]:
     """The agent, replay buffer and step of the resume file, once it is the run requested."""
     resume = options.out_dir / RESUME_FILE
@@ -377,11 +378,9 @@ def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], start
     if step == options.steps and (options.out_dir / FINAL_FILE).exists():
         raise FileExistsError(f"the run in {options.out_dir} finished at step {step} "
                               f"({options.out_dir / FINAL_FILE}); give more --steps to continue it")
-    check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
-                                   "replay capacity": ("--replay", options.replay_capacity),
-                                   "random steps": ("--random-steps", options.random_steps),
-                                   "batch size": ("--batch-size", options.batch_size),
-                                   "bf16 matmuls": ("--bf16", options.bf16_matmuls), **requested})
+    check_resume(resume, header, task=options.task, seed=options.seed, replay_capacity=options.replay_capacity,
+                 random_steps=options.random_steps, batch_size=options.batch_size,
+                 bf16_matmuls=options.bf16_matmuls, **phase)
     agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
     if started_from is not None:
         _check_started_from(resume, agent, started_from, options.task)
@@ -422,8 +421,7 @@ def train(options: RunOptions, hidden_size: int = HIDDEN_SIZE, dropout_p: float 
                                          bf16_matmuls=options.bf16_matmuls))
 
     agent, replay, start, claim = _resume_or_new(options, build, {
-        "method": ("sero train", "sac"), "hidden size": ("--hidden", hidden_size),
-        "dropout p": ("--dropout", dropout_p), "MC samples": ("--mc-samples", mc_samples)})
+        "method": "sac", "hidden_size": hidden_size, "dropout_p": dropout_p, "mc_samples": mc_samples})
     # The signals wait from the loop to the final file: a stop during the last saves loses nothing.
     with claim, _stop_requests() as stop_requested:
         agent = _run(agent, "sac", options, "normal", replay, start, stop_requested)
@@ -462,11 +460,9 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
         agent.begin_retraining(config, keep_learner_state)
         return agent
 
-    agent, replay, start, claim = _resume_or_new(options, build, {"method": ("--method", method),
-                                                           "UPC divergence": ("--divergence", divergence),
-                                                           "learner start": ("--keep-learner-state",
-                                                                             learner_start(keep_learner_state))},
-                                          started_from=checkpoint)
+    agent, replay, start, claim = _resume_or_new(options, build, {
+        "method": method, "divergence": divergence, "keep_learner_state": keep_learner_state},
+        started_from=checkpoint)
     with claim, _stop_requests() as stop_requested:
         agent = _run(agent, method, options, "ood", replay, start, stop_requested,
                      agent.uncertainty_estimator(),

@@ -85,10 +85,26 @@ def resume_settings(header: CheckpointHeader) -> dict[str, object]:
             "hidden size": header.hidden_size, "dropout p": header.dropout_p, "MC samples": header.mc_samples}
 
 
-def check_resume(resume: Path, header: CheckpointHeader, requested: dict[str, tuple[str, object]]) -> None:
-    """Stop unless the run in ``resume`` is the one requested: ``requested`` maps settings
-    named as ``resume_settings`` names them to (the option that asks, the value asked for).
-    The step count and how a run is watched (--save-every, --threads, ...) may change."""
+def check_resume(resume: Path, header: CheckpointHeader, *, task: str, seed: int, replay_capacity: int,
+                 random_steps: int, batch_size: int, bf16_matmuls: bool, method: str,
+                 hidden_size: int | None = None, dropout_p: float | None = None, mc_samples: int | None = None,
+                 divergence: str | None = None, keep_learner_state: bool = False) -> None:
+    """Raise ``CheckpointError`` unless the run in ``resume`` (its ``header``) is the one these
+    settings ask for: those of ``sero train`` (``method`` 'sac', with the network's sizes
+    ``hidden_size``, ``dropout_p``, ``mc_samples``) or of ``sero retrain --method`` (with
+    ``divergence`` and ``keep_learner_state``). The message names each setting that differs
+    by the option that asks for it. The step count and how a run is watched (--save-every,
+    --threads, ...) may change; what an older file does not record is not checked."""
+    requested: dict[str, tuple[str, object]] = {
+        "task": ("--task", task), "seed": ("--seed", seed), "replay capacity": ("--replay", replay_capacity),
+        "random steps": ("--random-steps", random_steps), "batch size": ("--batch-size", batch_size),
+        "bf16 matmuls": ("--bf16", bf16_matmuls)}
+    if method == "sac":
+        requested |= {"method": ("sero train", "sac"), "hidden size": ("--hidden", hidden_size),
+                      "dropout p": ("--dropout", dropout_p), "MC samples": ("--mc-samples", mc_samples)}
+    else:
+        requested |= {"method": ("--method", method), "UPC divergence": ("--divergence", divergence),
+                      "learner start": ("--keep-learner-state", learner_start(keep_learner_state))}
     stored = resume_settings(header)
     mismatches = [f"{what} {stored[what]!r} where {option} asks for {wanted!r}"
                   for what, (option, wanted) in requested.items()

@@ -354,22 +354,15 @@ def _check_resume_file(where: str, run: Run, parsed) -> None:
         if step > run.steps:
             raise CheckpointError(f"{resume} is at step {step}, beyond --steps {run.steps}: give steps: {step} "
                                   "or more to continue the run")
-        check_resume(resume, header, _asked_of_resume(parsed))
+        phase = ({"method": "sac", "hidden_size": parsed.hidden, "dropout_p": parsed.dropout,
+                  "mc_samples": parsed.mc_samples} if parsed.command == "train" else
+                 {"method": parsed.method, "divergence": parsed.divergence,
+                  "keep_learner_state": parsed.keep_learner_state})
+        check_resume(resume, header, task=parsed.task, seed=parsed.seed, replay_capacity=parsed.replay,
+                     random_steps=parsed.random_steps, batch_size=parsed.batch_size, bf16_matmuls=parsed.bf16,
+                     **phase)
     except CheckpointError as error:
         raise SpecError(f"{where}: {error}") from None
-
-
-def _asked_of_resume(parsed) -> dict[str, tuple[str, object]]:
-    """What ``sero train`` / ``retrain`` with the arguments ``parsed`` ask of a resume file,
-    as offline._resume, train and retrain ask it (``run_dir.check_resume``'s ``requested``)."""
-    asked = {"task": ("--task", parsed.task), "seed": ("--seed", parsed.seed),
-             "replay capacity": ("--replay", parsed.replay), "random steps": ("--random-steps", parsed.random_steps),
-             "batch size": ("--batch-size", parsed.batch_size), "bf16 matmuls": ("--bf16", parsed.bf16)}
-    if parsed.command == "train":
-        return {**asked, "method": ("sero train", "sac"), "hidden size": ("--hidden", parsed.hidden),
-                "dropout p": ("--dropout", parsed.dropout), "MC samples": ("--mc-samples", parsed.mc_samples)}
-    return {**asked, "method": ("--method", parsed.method), "UPC divergence": ("--divergence", parsed.divergence),
-            "learner start": ("--keep-learner-state", learner_start(parsed.keep_learner_state))}
 
 
 class StopFlag:
