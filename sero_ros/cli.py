@@ -13,7 +13,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sero_ros.core.methods import (BATCH_SIZE, CRITERIA, DIVERGENCES, DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES,
-                                   RETRAIN_METHODS)
+                                   RECOVERED_FRACTION, RETRAIN_METHODS)
 from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, VARIANTS
 
@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="log directory (default runs/demo-<task>-<time>, runs/recovery-<task>-<time>)")
     recovery = demo.add_argument_group(
         "until recovered", "--until-recovered: Normal episode, flip, and on until the policy has retrained "
-                           "online, gone back to task mode by itself and scored 90 % of the Normal return "
+                           f"online, gone back to task mode by itself and scored {RECOVERED_FRACTION:.0%} of the Normal return "
                            "on a whole task-mode episode")
     recovery.add_argument("--until-recovered", action="store_true",
                           help="run until recovered or --max-steps (lock-step unless --real-time)")

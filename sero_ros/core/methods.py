@@ -22,6 +22,10 @@ DROPOUT_P = 0.1
 MC_SAMPLES = 30
 """N: MC-dropout passes per state for d^u."""
 BATCH_SIZE = 256
+RECOVERED_FRACTION = 0.9
+"""Recovered: a return at this share of the trained policy's Normal-task return or more (offline,
+an evaluation of a retraining run; online, ``sero demo --until-recovered``, a whole task-mode
+episode)."""
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,8 @@ The short demo (the default) runs the task a few seconds, flips the robot (/sim/
 and shows the policy noticing it and retraining, for ``duration_s``. ``--until-recovered``
 is the long one: it measures the robot's Normal return on a first whole episode, flips it,
 and runs until the policy has switched to retraining by itself, got the robot up, gone back
-to task mode by itself and scored at least 90 % of that return on a whole task-mode episode
-(or ``max_steps`` after the flip); policy_node's ``task_return_floor``, set to that share,
+to task mode by itself and scored at least ``RECOVERED_FRACTION`` (90 %) of that return on a
+whole task-mode episode (or ``max_steps`` after the flip); policy_node's ``task_return_floor``, set to that share,
 sends it back to retraining after a whole task-mode episode below it. Its run directory then holds the node's per-episode CSV,
 a PNG of it, the retrained checkpoint, a GIF of the moment the robot got up and
 ``summary.json``. Either way every node is stopped with SIGINT at the end (the policy saves
@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from sero_ros.core.checkpoint import read_header
+from sero_ros.core.methods import RECOVERED_FRACTION
 from sero_ros.runtime.episode_log import EpisodeRecord, read_episode_log
 from sero_ros.resources import params_file, shipped_checkpoint, shown_path
 from sero_ros.stop_signals import after_hangup, stop_signals
@@ -36,9 +37,6 @@ from sero_ros.tools.graph import GraphProbe, parameter_service
 from sero_ros.tools.processes import DEMO_DOMAIN_IDS, Stack, domain_from_environment
 
 STARTUP_TIMEOUT_S = 60.0
-RECOVERED_SHARE = 0.9
-"""Recovered: a whole task-mode episode scores at least this share of the Normal return (the
-offline runs' criterion, report.REACH_FRACTION)."""
 GIF_BEFORE_S, GIF_AFTER_S = 3.0, 4.0
 """The recovery GIF: robot time before and after the first in-distribution state of the
 episode that went back to task mode."""
@@ -301,7 +299,7 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
     switch to retraining, the first in-distribution state of a retraining episode, the switch
     back to task mode. Recovered: after a switch back that was kept (the robot stayed in
     distribution to that episode's end), a whole task-mode episode of full length that stayed
-    in distribution, at ``RECOVERED_SHARE`` of ``normal_return`` or more
+    in distribution, at ``RECOVERED_FRACTION`` of ``normal_return`` or more
     (``steps_to_recovered``: its end). In simulation a task-mode episode starts at the Normal
     spawn, so the kept switch is what shows the robot up and running from where it fell.
     """
@@ -344,7 +342,7 @@ def measure_recovery(records: list[EpisodeRecord], push: Push, dt: float, normal
         elif back_in_task and record.whole_task_mode and record.steps >= episode_steps:
             result.final_task_return = record.episode_return
             stayed_in = record.left_distribution_step is None or record.left_distribution_step < 0
-            if kept and stayed_in and record.episode_return >= RECOVERED_SHARE * normal_return:
+            if kept and stayed_in and record.episode_return >= RECOVERED_FRACTION * normal_return:
                 result.recovered = True
                 result.steps_to_recovered = since(record.total_steps)
                 break
@@ -516,7 +514,7 @@ def summary_lines(summary: dict) -> list[str]:
         at("detected (switch to retraining)", "detect"),
         at("first in-distribution state", "in_distribution"),
         at("back in task mode by itself", "task"),
-        f"  {'recovered (90 % episode ends)':<32} " + (
+        f"  {f'recovered ({RECOVERED_FRACTION:.0%} episode ends)':<32} " + (
             "not reached" if summary["steps_to_recovered"] is None else f"{summary['steps_to_recovered']:>8} steps"),
         f"  {'last whole task-mode episode':<32} "
         + ("none" if final is None else f"return {final:.1f} of the Normal {summary['normal_return']:.1f} "
@@ -539,8 +537,8 @@ def plot_episodes(records: list[EpisodeRecord], recovery: Recovery, out: Path) -
         chosen = [r for r in records if r.start_mode == mode and r.end != "stopped"]   # a cut one: no return
         axes.plot([r.total_steps for r in chosen], [r.episode_return for r in chosen], "o", ms=3,
                   color=colour, label=f"episode started in {mode} mode")
-    axes.axhline(RECOVERED_SHARE * recovery.normal_return, color="grey", ls="--", lw=1,
-                 label=f"{RECOVERED_SHARE:.0%} of the Normal return")
+    axes.axhline(RECOVERED_FRACTION * recovery.normal_return, color="grey", ls="--", lw=1,
+                 label=f"{RECOVERED_FRACTION:.0%} of the Normal return")
     push_total = recovery.push_total_steps
     if push_total is not None:
         axes.axvline(push_total, color="tab:red", lw=1, label="flip")
@@ -923,9 +921,9 @@ def _flip_after_a_normal_episode(status: _Status, stack: Stack, out_dir: Path, l
         announced = len(records)
     normal_return = first.episode_return
     _wait_for_the_next_episode(status, stack, first, spec)
-    # Upright is not yet back at the task: a whole task-mode episode below 90 % of this
+    # Upright is not yet back at the task: a whole task-mode episode below this share of the
     # return sends the policy back to retraining (policy_node's task_return_floor).
-    floor = RECOVERED_SHARE * normal_return
+    floor = RECOVERED_FRACTION * normal_return
     refused = status.set_parameter("policy_node", "task_return_floor", floor)
     if refused is not None:
         raise DemoError(f"could not set policy_node's task_return_floor: {refused}")

@@ -31,6 +31,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from sero_ros.core.checkpoint import read_header, write_atomically  # noqa: E402 - no torch
+from sero_ros.core.methods import RECOVERED_FRACTION  # noqa: E402 - no torch
 from sero_ros.run_dir import FINAL_FILE, PROGRESS_FILE, parse_run_dir_name, run_finished  # noqa: E402 - no torch
 from sero_ros.tasks import TASK_NAMES, get_task  # noqa: E402 - numpy only, no torch
 
@@ -52,9 +53,6 @@ METHOD_TITLES = {"sero": "SeRO", "sero-oc": "SeRO+OC", "sac-zero": "SAC-zero", "
 RUN_METHODS = {"sac": "sac", **{method: method for method in METHOD_ORDER}, "sero-bf16": "sero"}
 """The method of a run directory's name (``sac``: a training run), and the method its final
 checkpoint records."""
-REACH_FRACTION = 0.9
-"""A retraining run has recovered once its evaluation return reaches this share of the
-trained policy's Normal-task return."""
 BACK_FRACTION = 0.1
 """A retraining run has come back (the robot in-distribution and scoring: the OOD task pays
 nothing out of distribution) once its evaluation return reaches this share of it."""
@@ -450,7 +448,7 @@ class RetrainSummary:
     best_mean: float
     """Mean over seeds of each seed's best evaluation."""
     reach: tuple[int | None, ...] | None
-    """Per seed, the first step at REACH_FRACTION of the reference return (None: not reached);
+    """Per seed, the first step at RECOVERED_FRACTION of the reference return (None: not reached);
     None when there is no reference return."""
     back: tuple[int | None, ...] | None
     """Per seed, the first step at BACK_FRACTION of it, likewise."""
@@ -464,7 +462,7 @@ def retrain_summary(results: Results, task: str, method: str) -> RetrainSummary:
     reference = reference_return(results, task)
     reach = back = None
     if reference is not None:
-        reach = tuple(first_reach(c, REACH_FRACTION * reference[0]) for c in curves)
+        reach = tuple(first_reach(c, RECOVERED_FRACTION * reference[0]) for c in curves)
         back = tuple(first_reach(c, BACK_FRACTION * reference[0]) for c in curves)
     return RetrainSummary(task, method, seeds, tuple(c.last_step for c in curves), sum(finals) / len(finals),
                           min(finals), max(finals), sum(max(c.returns) for c in curves) / len(curves), reach, back)
@@ -510,8 +508,8 @@ def findings(results: Results, task: str, min_steps: int = FINDING_STEPS) -> lis
             continue
         steps_to = {fraction: {m: [_reach_within(c, fraction * reference[0], horizon) for c in cs]
                                for m, cs in curves.items()}
-                    for fraction in (BACK_FRACTION, REACH_FRACTION)}
-        evidence, verdict = judge(steps_to[REACH_FRACTION], steps_to[BACK_FRACTION], f"within {kilo(horizon)}")
+                    for fraction in (BACK_FRACTION, RECOVERED_FRACTION)}
+        evidence, verdict = judge(steps_to[RECOVERED_FRACTION], steps_to[BACK_FRACTION], f"within {kilo(horizon)}")
         out.append(Finding(task, claim, evidence, verdict))
     return out
 
@@ -522,7 +520,7 @@ Steps = dict[str, list[int | None]]
 
 def _finding_judges(task: str):
     """(claim, the methods it compares, its judge) per finding; a judge takes the steps to
-    REACH_FRACTION and to BACK_FRACTION and the horizon's words, and gives the evidence and
+    RECOVERED_FRACTION and to BACK_FRACTION and the horizon's words, and gives the evidence and
     the verdict."""
     sac_zero = (("SAC-zero fails to recover", ("sac-zero",), _judge_sac_zero_fails) if task == "half_cheetah" else
                 ("SAC-zero recovers slower than SeRO", ("sac-zero", "sero"), _judge_sac_zero_slower))
@@ -539,7 +537,7 @@ def _judge_sac_env_stuck(reach: Steps, back: Steps, within: str) -> tuple[str, s
 
 def _judge_sac_zero_fails(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
     failed = sum(s is None for s in reach["sac-zero"])
-    evidence = (f"{failed} of {len(reach['sac-zero'])} seeds never at {REACH_FRACTION:.0%} {within} "
+    evidence = (f"{failed} of {len(reach['sac-zero'])} seeds never at {RECOVERED_FRACTION:.0%} {within} "
                 f"(first at it: {_per_seed(reach['sac-zero'])})")
     if failed < len(reach["sac-zero"]):
         return evidence, _verdict(False)
@@ -548,7 +546,7 @@ def _judge_sac_zero_fails(reach: Steps, back: Steps, within: str) -> tuple[str, 
 
 def _judge_sac_zero_slower(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
     sac_zero, sero = _median_steps(reach["sac-zero"]), _median_steps(reach["sero"])
-    evidence = (f"median step to {REACH_FRACTION:.0%} {within}: SAC-zero {_steps_or_never(sac_zero)} "
+    evidence = (f"median step to {RECOVERED_FRACTION:.0%} {within}: SAC-zero {_steps_or_never(sac_zero)} "
                 f"({_per_seed(reach['sac-zero'])}), SeRO {_steps_or_never(sero)} ({_per_seed(reach['sero'])})")
     # Each median over the grid's seeds lies between its value with the seeds still to run
     # all at once (step 0) and all never.
@@ -568,7 +566,7 @@ def _judge_sac_zero_slower(reach: Steps, back: Steps, within: str) -> tuple[str,
 
 def _judge_sero_recovers(reach: Steps, back: Steps, within: str) -> tuple[str, str]:
     recovered, seeds = sum(s is not None for s in reach["sero"]), len(reach["sero"])
-    evidence = f"{recovered} of {seeds} seeds at {REACH_FRACTION:.0%} {within} (first at it: {_per_seed(reach['sero'])})"
+    evidence = f"{recovered} of {seeds} seeds at {RECOVERED_FRACTION:.0%} {within} (first at it: {_per_seed(reach['sero'])})"
     # at least 2 seeds and a majority, counting the grid's seeds still to run either way
     to_run = max(GRID_SEEDS["sero"] - seeds, 0)
     if recovered >= 2 and 2 * recovered > seeds + to_run:
@@ -582,7 +580,7 @@ def _judge_sero_oc_matches(reach: Steps, back: Steps, within: str) -> tuple[str,
     sero = [math.inf if s is None else s for s in reach["sero"]]
     oc = [math.inf if s is None else s for s in reach["sero-oc"]]
     inside = all(min(sero) <= s <= max(sero) for s in oc)
-    evidence = (f"step to {REACH_FRACTION:.0%} {within}: SeRO+OC {_per_seed(reach['sero-oc'])}, "
+    evidence = (f"step to {RECOVERED_FRACTION:.0%} {within}: SeRO+OC {_per_seed(reach['sero-oc'])}, "
                 f"SeRO {_per_seed(reach['sero'])} (inside SeRO's seed range: {'yes' if inside else 'no'})")
     if inside and not all(math.isinf(s) for s in sero + oc):
         return evidence, _verdict(True)
@@ -728,7 +726,7 @@ def detection_table(results: Results) -> str:
 def online_recovery_table(results: Results) -> str:
     """``sero demo --until-recovered`` per robot and loop, beside the offline run of the same
     settings and seed (``offline_run``: a progress CSV in the results directory), judged by
-    the same bar: 90 % of the online run's Normal return."""
+    the same bar: RECOVERED_FRACTION of the online run's Normal return."""
     known = list(STUDY_TABLE1)
 
     def order(item: tuple[str, dict]) -> tuple:
@@ -754,7 +752,7 @@ def online_recovery_table(results: Results) -> str:
             curve = read_curve(path)
             # The online run's own bar: its Normal return is the policy it started from, which
             # need not be the one shipped now (eval_<task>.json).
-            reached = first_reach(curve, REACH_FRACTION * summary["normal_return"])
+            reached = first_reach(curve, RECOVERED_FRACTION * summary["normal_return"])
             offline = (f"{reached:,}" if reached is not None else
                        f"not within {curve.last_step:,} (best {max(curve.returns):.0f})")
         rows.append([
@@ -771,7 +769,7 @@ def online_recovery_table(results: Results) -> str:
                    "to first in-distribution state", "to task mode by itself",
                    "switches back not kept (the robot left distribution before the episode's end)",
                    "last whole task-mode episode",
-                   "steps run after the flip", "wall time", f"offline, same settings and seed: first evaluation at {REACH_FRACTION:.0%} of the online run's Normal return"],
+                   "steps run after the flip", "wall time", f"offline, same settings and seed: first evaluation at {RECOVERED_FRACTION:.0%} of the online run's Normal return"],
                   rows)
 
 
@@ -825,7 +823,7 @@ def retraining_table(results: Results) -> str:
             per_seed = lambda values: (  # noqa: E731
                 "no Normal return" if values is None else
                 " / ".join(kilo(s) if s is not None else "not reached" for s in values))
-            target = f"{_ret(REACH_FRACTION * reference[0])}" if reference else "–"
+            target = f"{_ret(RECOVERED_FRACTION * reference[0])}" if reference else "–"
             rows.append([_title(task), METHOD_TITLES.get(method, method),
                          ", ".join(str(s) for s in summary.seeds), _span(summary.last_steps), final,
                          _ret(summary.best_mean), per_seed(summary.back), target, per_seed(summary.reach)])
@@ -833,7 +831,7 @@ def retraining_table(results: Results) -> str:
         return "No retraining runs in the results yet."
     table = _table(["robot", "method", "seeds", "steps so far", "last evaluation (mean; min to max over seeds)",
                     "best evaluation (mean over seeds of each seed's best)",
-                    f"first step at {BACK_FRACTION:.0%} of Normal (per seed)", f"{REACH_FRACTION:.0%} of Normal",
+                    f"first step at {BACK_FRACTION:.0%} of Normal (per seed)", f"{RECOVERED_FRACTION:.0%} of Normal",
                     "first step at it (per seed)"], rows)
     sources = []
     for task in _task_order(results.retrain):
