@@ -1,9 +1,11 @@
 """The signals that ask a sero process (a node, a run, the demo, a sweep) to stop cleanly."""
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import stat
+from collections.abc import Iterator
 
 
 def stop_signals() -> tuple[signal.Signals, ...]:
@@ -30,3 +32,24 @@ def after_hangup(signum: int) -> None:
                 pass   # closed already
     finally:
         os.close(null)
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    after_hangup(signum)
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def interrupt_on_stop_signals() -> Iterator[None]:
+    """While open, SIGTERM and SIGHUP (unless ignored: ``stop_signals``) stop the process as
+    Ctrl-C does, with a KeyboardInterrupt, so that the code that stops cleanly on Ctrl-C
+    stops cleanly on them too; SIGINT keeps its handler. The handlers before are restored
+    as it closes. (A training run and ``sero demo`` take the signals with handlers of their
+    own, which only set a flag: the run finishes its step, the demo leaves rclpy's callbacks.)"""
+    previous = {signum: signal.signal(signum, _raise_interrupt) for signum in stop_signals()
+                if signum != signal.SIGINT}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)

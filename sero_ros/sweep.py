@@ -37,7 +37,7 @@ from sero_ros.core.methods import RETRAIN_METHODS
 from sero_ros.resources import shipped_checkpoint
 from sero_ros.run_dir import (FINAL_FILE, LOCK_FILE, RESUME_FILE, check_resume, last_progress, learner_start,
                               run_dir_name, run_finished)
-from sero_ros.stop_signals import after_hangup, stop_signals
+from sero_ros.stop_signals import interrupt_on_stop_signals
 from sero_ros.tasks import TASK_NAMES, get_task
 
 RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
@@ -423,11 +423,6 @@ def _run_command(argv: list[str], log: str, cwd: str, stop_flag, nice: int = 0) 
         return child.returncode
 
 
-def _interrupt(signum, frame) -> None:
-    after_hangup(signum)
-    raise KeyboardInterrupt
-
-
 def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
               report_every_s: float = 60.0, nice: int = 0, say=print) -> dict[str, str]:
     """Run ``runs`` on Ray, at most ``max_parallel`` at once; returns each run's outcome
@@ -452,60 +447,58 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
              log_to_driver=False, configure_logging=False)
     task = ray.remote(num_cpus=1, max_retries=0)(_run_command)
     stop_flag = ray.remote(num_cpus=0)(StopFlag).remote()
-    # SIGTERM (a `kill`, a job scheduler) and SIGHUP (a closed terminal, unless under nohup) stop
-    # the sweep as Ctrl-C does: resume files written.
-    previous = {signum: signal.signal(signum, _interrupt) for signum in stop_signals() if signum != signal.SIGINT}
     running: dict[object, Run] = {}
     last_report = time.monotonic()
-    try:
-        while waiting or running:
-            for run in [r for r in waiting if all(outcome.get(n, "").startswith(("finished", "skipped"))
-                                                   for n in r.needs)]:
-                if len(running) >= max_parallel:
+    # SIGTERM (a `kill`, a job scheduler) and SIGHUP (a closed terminal, unless under nohup) stop
+    # the sweep as Ctrl-C does: resume files written.
+    with interrupt_on_stop_signals():
+        try:
+            while waiting or running:
+                for run in [r for r in waiting if all(outcome.get(n, "").startswith(("finished", "skipped"))
+                                                       for n in r.needs)]:
+                    if len(running) >= max_parallel:
+                        break
+                    waiting.remove(run)
+                    say(f"sweep: {run.name}: started (sero {' '.join(run.argv)})")
+                    running[task.remote(run.argv, str(run.out / "sweep.log"), os.getcwd(), stop_flag, nice)] = run
+                blocked = [r for r in waiting if any(outcome.get(n, "").startswith(("failed", "not started"))
+                                                     for n in r.needs)]
+                for run in blocked:
+                    waiting.remove(run)
+                    outcome[run.name] = "not started (a run it starts from failed or did not start)"
+                if not running:
                     break
-                waiting.remove(run)
-                say(f"sweep: {run.name}: started (sero {' '.join(run.argv)})")
-                running[task.remote(run.argv, str(run.out / "sweep.log"), os.getcwd(), stop_flag, nice)] = run
-            blocked = [r for r in waiting if any(outcome.get(n, "").startswith(("failed", "not started"))
-                                                 for n in r.needs)]
-            for run in blocked:
-                waiting.remove(run)
-                outcome[run.name] = "not started (a run it starts from failed or did not start)"
-            if not running:
-                break
-            done, _ = ray.wait(list(running), num_returns=1, timeout=5.0)
-            for ref in done:
-                run = running.pop(ref)
+                done, _ = ray.wait(list(running), num_returns=1, timeout=5.0)
+                for ref in done:
+                    run = running.pop(ref)
+                    try:
+                        code = ray.get(ref)
+                    except Exception as error:  # noqa: BLE001 - the task itself failed: that run only, the others go on
+                        cause = getattr(error, "cause", None) or error   # a RayTaskError carries the task's exception
+                        outcome[run.name] = f"failed (error {type(cause).__name__}: {cause})"
+                        say(f"sweep: {run.name}: {outcome[run.name]}")
+                        continue
+                    outcome[run.name] = "finished" if code == 0 and run.finished else f"failed (exit {code})"
+                    say(f"sweep: {run.name}: {outcome[run.name]}; log {run.out / 'sweep.log'}")
+                if time.monotonic() - last_report >= report_every_s:
+                    last_report = time.monotonic()
+                    for run in running.values():
+                        say(f"sweep: {run.name}: {progress_line(run) or f'step 0 of {run.steps}'}")
+        except KeyboardInterrupt:
+            ray.get(stop_flag.set.remote())   # first: a message could fail (a terminal gone)
+            say(f"sweep: stopping {len(running)} run(s); each writes its resume file (up to {STOP_TIMEOUT_S:.0f} s)")
+            for ref, run in running.items():
                 try:
-                    code = ray.get(ref)
-                except Exception as error:  # noqa: BLE001 - the task itself failed: that run only, the others go on
-                    cause = getattr(error, "cause", None) or error   # a RayTaskError carries the task's exception
-                    outcome[run.name] = f"failed (error {type(cause).__name__}: {cause})"
-                    say(f"sweep: {run.name}: {outcome[run.name]}")
-                    continue
-                outcome[run.name] = "finished" if code == 0 and run.finished else f"failed (exit {code})"
-                say(f"sweep: {run.name}: {outcome[run.name]}; log {run.out / 'sweep.log'}")
-            if time.monotonic() - last_report >= report_every_s:
-                last_report = time.monotonic()
-                for run in running.values():
-                    say(f"sweep: {run.name}: {progress_line(run) or f'step 0 of {run.steps}'}")
-    except KeyboardInterrupt:
-        ray.get(stop_flag.set.remote())   # first: a message could fail (a terminal gone)
-        say(f"sweep: stopping {len(running)} run(s); each writes its resume file (up to {STOP_TIMEOUT_S:.0f} s)")
-        for ref, run in running.items():
-            try:
-                code = ray.get(ref, timeout=STOP_TIMEOUT_S + 10 * POLL_S)
-            except Exception as error:  # noqa: BLE001 - report each run, whatever became of it
-                code = f"no exit code: {type(error).__name__}"
-            outcome[run.name] = (f"stopped at {progress_line(run) or f'step 0 of {run.steps}'} (exit {code}); the same command "
-                                 "continues it")
-            say(f"sweep: {run.name}: {outcome[run.name]}")
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-        for run in waiting:
-            outcome.setdefault(run.name, "not started")
-        ray.shutdown()
+                    code = ray.get(ref, timeout=STOP_TIMEOUT_S + 10 * POLL_S)
+                except Exception as error:  # noqa: BLE001 - report each run, whatever became of it
+                    code = f"no exit code: {type(error).__name__}"
+                outcome[run.name] = (f"stopped at {progress_line(run) or f'step 0 of {run.steps}'} (exit {code}); "
+                                     "the same command continues it")
+                say(f"sweep: {run.name}: {outcome[run.name]}")
+        finally:
+            for run in waiting:
+                outcome.setdefault(run.name, "not started")
+            ray.shutdown()
     return outcome
 
 

@@ -68,7 +68,6 @@ from __future__ import annotations
 import bisect
 import math
 import os
-import signal
 import sys
 import tempfile
 import time
@@ -84,7 +83,7 @@ from sero_ros.tools.processes import use_fast_discovery
 from sero_ros.nodes.parameters import POLICY_NODE, by_name
 from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.resources import STACK_NODES
-from sero_ros.stop_signals import after_hangup, stop_signals
+from sero_ros.stop_signals import interrupt_on_stop_signals
 from sero_ros.tasks import get_task
 
 MONITOR_STATUS = "ood_monitor_node: uncertainty"
@@ -487,28 +486,19 @@ def _progress(elapsed: float, window_s: float, rss: dict[str, float], counters: 
 
 
 # --- the command -------------------------------------------------------------------------------------
-def _stop_on_signals() -> None:
-    """SIGTERM and SIGHUP end the window as Ctrl-C does (the nodes run in sessions of their own)."""
-    def interrupt(signum, frame) -> None:
-        after_hangup(signum)
-        raise KeyboardInterrupt
-
-    for signum in stop_signals():
-        if signum != signal.SIGINT:
-            signal.signal(signum, interrupt)
-
-
 def run_cli(args) -> int:
     """``sero bench soak`` (arguments from sero_ros.cli)."""
     def say(message: str) -> None:
         print(f"sero bench soak: {message}", file=sys.stderr, flush=True)
 
-    _stop_on_signals()   # `kill PID` or a closed terminal ends it like Ctrl-C: the nodes are stopped, not orphaned
     options = SoakOptions(task=args.task, minutes=args.minutes, checkpoint=args.checkpoint,
                           torch_threads=args.threads, log_dir=args.log_dir, domain_id=args.domain_id,
                           progress=say)
     try:
-        result = bench_soak(options)
+        # `kill PID` or a closed terminal ends it like Ctrl-C (the nodes run in sessions of their
+        # own): they are stopped, not orphaned.
+        with interrupt_on_stop_signals():
+            result = bench_soak(options)
     except BENCH_ERRORS as error:
         print(f"sero bench soak: error: {error}", file=sys.stderr)
         return 1

@@ -10,11 +10,8 @@ choice was made on.
 """
 from __future__ import annotations
 
-import contextlib
 import itertools
-import signal
 import sys
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +21,7 @@ from tqdm import tqdm
 
 from sero_ros.core.agent import Agent
 from sero_ros.core.detection import DetectionSettings
-from sero_ros.stop_signals import after_hangup, stop_signals
+from sero_ros.stop_signals import interrupt_on_stop_signals
 from sero_ros.tasks import get_task
 from sim_bridge.envs import make_env, spawn
 
@@ -342,27 +339,10 @@ def check_falls(agent: Agent, task_name: str, seed: int) -> None:
                                "for none (--falls 0)") from None
 
 
-def _interrupt(signum, frame) -> None:
-    after_hangup(signum)
-    raise KeyboardInterrupt
-
-
-@contextlib.contextmanager
-def _stopped_as_by_ctrl_c() -> Iterator[None]:
-    """While open, SIGTERM (and SIGHUP unless ignored: ``stop_signals``) stop the calibration as
-    Ctrl-C does (a KeyboardInterrupt: ``sero: interrupted``, exit 130), not silently."""
-    previous = {signum: signal.signal(signum, _interrupt) for signum in stop_signals() if signum != signal.SIGINT}
-    try:
-        yield
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-
-
 def calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed: int,
               progress: bool = True, say=print, *, falls: int, criterion: str = "own") -> dict:
     """``_calibrate`` (see there), stopped by SIGTERM as by Ctrl-C."""
-    with _stopped_as_by_ctrl_c():
+    with interrupt_on_stop_signals():
         return _calibrate(checkpoint, task_name, hours, pushes, seed, progress, say, falls=falls, criterion=criterion)
 
 
