@@ -237,6 +237,9 @@ def test_checkpoint_of_another_task(saved: Path) -> None:
         Agent.load(saved, "hopper", 11, 3)
     with pytest.raises(CheckpointError, match="half_cheetah.*hopper"):
         load_checkpoint(saved, task="hopper")
+    with pytest.raises(CheckpointError, match=re.escape(f"{saved}: checkpoint is for task 'half_cheetah', not 'hopper'")):
+        read_header(saved, task="hopper")   # the header alone, as `sero demo` checks it
+    assert read_header(saved, task="half_cheetah").task == "half_cheetah"
 
 
 def _truncation_offsets(path: Path) -> list[int]:

@@ -131,9 +131,13 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
     return removed
 
 
-def read_header(path: str | os.PathLike) -> CheckpointHeader:
-    """The header alone (cheap: reads the safetensors preamble)."""
-    return _parse_header(_read_metadata(Path(path)), Path(path))
+def read_header(path: str | os.PathLike, task: str | None = None) -> CheckpointHeader:
+    """The header alone (cheap: reads the safetensors preamble); ``task`` (if given) must match
+    the header's, else a ``CheckpointError`` names both."""
+    header = _parse_header(_read_metadata(Path(path)), Path(path))
+    if task is not None and header.task != task:
+        raise CheckpointError(f"{path}: checkpoint is for task '{header.task}', not '{task}'")
+    return header
 
 
 def unwritable(path: Path) -> str | None:
@@ -156,9 +160,7 @@ def unwritable(path: Path) -> str | None:
 def load_checkpoint(path: str | os.PathLike, task: str | None = None) -> tuple[CheckpointHeader, dict[str, torch.Tensor]]:
     """Header and tensors of a checkpoint; ``task`` (if given) must match the header's."""
     path = Path(path)
-    header = read_header(path)
-    if task is not None and header.task != task:
-        raise CheckpointError(f"{path}: checkpoint is for task '{header.task}', not '{task}'")
+    header = read_header(path, task)
     from safetensors.torch import load_file
 
     try:

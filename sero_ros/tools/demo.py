@@ -601,9 +601,9 @@ def run_demo(options: DemoOptions) -> int:
     from sero_ros.nodes.parameters import node_arguments, with_learner
 
     checkpoint = (options.checkpoint or shipped_checkpoint(options.task)).resolve()
-    header = read_header(checkpoint)  # fails early, with the reason, on a bad checkpoint
-    if header.task != options.task:   # else the policy node refuses it, and the demo waits for it
-        raise DemoError(f"{checkpoint}: checkpoint is for task '{header.task}', not '{options.task}'")
+    # Fails early, with the reason, on a bad checkpoint or one of another task (else the policy
+    # node refuses it, and the demo waits for it).
+    header = read_header(checkpoint, options.task)
     params = params_file(options.task)
     if not params.is_file():
         raise FileNotFoundError(f"parameter file not found: {params}")
