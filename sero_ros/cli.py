@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sero_ros.core.methods import (BATCH_SIZE, CRITERIA, DIVERGENCES, DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES,
                                    RECOVERED_FRACTION, RETRAIN_METHODS)
-from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, shipped_checkpoint
+from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, checkpoint_or_shipped, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, VARIANTS
 
 
@@ -373,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "retrain":
             from sero_ros.offline import replay_memory_problem, retrain
 
-            checkpoint = args.checkpoint or shipped_checkpoint(args.task)
+            checkpoint = checkpoint_or_shipped(args.checkpoint, args.task)
             options = _run_options(args, args.method)
             if problem := replay_memory_problem(options):
                 return _refused(problem)
@@ -382,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "eval":
             from sero_ros.offline import evaluate_checkpoint
 
-            result = evaluate_checkpoint(args.checkpoint or shipped_checkpoint(args.task), args.task,
+            result = evaluate_checkpoint(checkpoint_or_shipped(args.checkpoint, args.task), args.task,
                                          args.episodes, args.seed)
             if args.json:
                 print(json.dumps(result, indent=2))
@@ -407,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
             _set_torch_threads(1)
             say = (lambda text: print(text, file=sys.stderr)) if args.json else print
             try:
-                result = run_calibration(args.checkpoint or shipped_checkpoint(args.task), args.task, args.hours,
+                result = run_calibration(checkpoint_or_shipped(args.checkpoint, args.task), args.task, args.hours,
                                          args.pushes, args.seed, progress=not args.no_progress, say=say,
                                          falls=args.falls, criterion=args.criterion)
             except CalibrationError as error:
@@ -444,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
                 return _refused(f"--out {args.out} {problem}")
             if args.out.suffix.lower() != ".gif":   # found out after the episode otherwise
                 return _refused(f"--out {args.out}: a GIF file is written, name it *.gif")
-            result = render_episode(args.checkpoint or shipped_checkpoint(args.task), args.task, args.variant,
+            result = render_episode(checkpoint_or_shipped(args.checkpoint, args.task), args.task, args.variant,
                                     args.out, args.steps, args.every, seed=args.seed)
             print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "
                   f"in-distribution at the end: {result['in_distribution_at_end']}")

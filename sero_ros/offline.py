@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sero_ros.core.agent import ACTING_ONLY, Agent, AgentSpec
+from sero_ros.core.agent import ACTING_ONLY, Agent, AgentSpec, load_for_task
 from sero_ros.core.checkpoint import CheckpointError, load_checkpoint, read_header
 from sero_ros.core.methods import BATCH_SIZE, DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES, method_config
 from sero_ros.core.replay import ReplayBuffer
@@ -369,7 +369,6 @@ def _resume(options: RunOptions, phase: dict[str, object], started_from: Path | 
             replay: ReplayBuffer) -> tuple[Agent, ReplayBuffer, int]:
     """The agent, replay buffer and step of the resume file, once it is the run requested."""
     resume = options.out_dir / RESUME_FILE
-    task = get_task(options.task).spec
     header = read_header(resume)
     step = int(header.extra.get("run_step", 0))
     if step > options.steps:
@@ -381,7 +380,7 @@ def _resume(options: RunOptions, phase: dict[str, object], started_from: Path | 
     check_resume(resume, header, task=options.task, seed=options.seed, replay_capacity=options.replay_capacity,
                  random_steps=options.random_steps, batch_size=options.batch_size,
                  bf16_matmuls=options.bf16_matmuls, **phase)
-    agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
+    agent, header = load_for_task(resume, options.task, learning=True, replay=replay, sigma_max_required=False)
     if started_from is not None:
         _check_started_from(resume, agent, started_from, options.task)
     print(f"resuming {resume} at step {step} ({len(replay)} transitions, {agent.learner.updates} updates)")
@@ -449,14 +448,10 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
                                uncertainty_threshold=task.spec.own_criterion_epsilon,
                                batch_size=options.batch_size, divergence=divergence,
                                bf16_matmuls=options.bf16_matmuls)
-        agent, header = Agent.load(checkpoint, options.task, task.spec.obs_size, task.spec.action_size)
+        agent, header = load_for_task(checkpoint, options.task, learning=True)
         if keep_learner_state and header.extra.get(ACTING_ONLY):
             raise CheckpointError(f"{checkpoint}: holds the acting policy only (saved by a policy_node beside a "
                                   "remote learner): there is no learner state for --keep-learner-state to keep")
-        if agent.sigma_max is None:
-            raise CheckpointError(f"{checkpoint}: checkpoint has no sigma_max, so it is not a finished training "
-                                  "checkpoint (a mid-training resume.safetensors, for instance); retrain from "
-                                  "the final.safetensors of sero train")
         agent.begin_retraining(config, keep_learner_state)
         return agent
 
@@ -477,7 +472,7 @@ def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: i
     with OOD states zeroed (the env's reward) and under the raw task reward; and how d^u is
     spread over the visited states (what an uncertainty threshold would see)."""
     task = get_task(task_name)
-    agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size, learning=False)
+    agent, header = load_for_task(checkpoint, task_name, sigma_max_required=False)
     _seed_everything(seed)
     # d^u's dropout masks come from a generator of their own, so the episodes (whose policy
     # draws dropout from torch's global one) are the same with or without it.

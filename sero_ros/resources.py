@@ -5,6 +5,7 @@ share directory of a colcon workspace (``share/sero_ros/...`` via the ament inde
 """
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -59,6 +60,12 @@ def _shipped(folder: str, filename: str) -> Path:
 def shipped_checkpoint(task: str, retrained: bool = False) -> Path:
     """The trained policy shipped for ``task``, or its version retrained on the OOD task."""
     return _shipped("checkpoints", f"{task}{'_retrained' if retrained else ''}.safetensors")
+
+
+def checkpoint_or_shipped(given: str | os.PathLike | None, task: str) -> Path:
+    """The checkpoint ``given`` (an option, a node's parameter), or the one shipped for ``task``
+    when none is (None or empty: a node's parameter defaults to '')."""
+    return Path(given) if given else shipped_checkpoint(task)
 
 
 def params_file(task: str) -> Path:

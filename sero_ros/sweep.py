@@ -34,11 +34,11 @@ import yaml
 
 from sero_ros.core.checkpoint import CheckpointError, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
-from sero_ros.resources import shipped_checkpoint
+from sero_ros.resources import checkpoint_or_shipped
 from sero_ros.run_dir import (FINAL_FILE, LOCK_FILE, RESUME_FILE, check_resume, last_progress, learner_start,
                               run_dir_name, run_finished)
 from sero_ros.stop_signals import interrupt_on_stop_signals
-from sero_ros.tasks import TASK_NAMES, get_task
+from sero_ros.tasks import TASK_NAMES
 
 RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
               "options": dict}
@@ -181,17 +181,12 @@ def _check_trained(where: str, checkpoint: Path, task: str) -> None:
     """A retraining run's checkpoint must be a finished training checkpoint of its task, which
     ``sero retrain`` checks only once the run has started (offline.retrain): loaded as it
     loads it, with the same reasons."""
-    from sero_ros.core.agent import Agent   # torch: only where a checkpoint is loaded
+    from sero_ros.core.agent import load_for_task   # torch: only where a checkpoint is loaded
 
-    spec = get_task(task).spec
     try:
-        agent, _ = Agent.load(checkpoint, task, spec.obs_size, spec.action_size, learning=False)
+        load_for_task(checkpoint, task)
     except CheckpointError as error:
         raise SpecError(f"{where}: {error}") from None
-    if agent.sigma_max is None:
-        raise SpecError(f"{where}: {checkpoint}: checkpoint has no sigma_max, so it is not a finished training "
-                        "checkpoint (a mid-training resume.safetensors, for instance); retrain from the "
-                        "final.safetensors of sero train")
 
 
 def _cycle(run: Run, by_name: dict[str, Run], path: list[str]) -> list[str]:
@@ -332,7 +327,7 @@ def _check_final(where: str, run: Run, parsed) -> None:
     if parsed.command == "retrain":
         wanted["learner start"] = learner_start(parsed.keep_learner_state)
         found["learner start"] = header.extra.get("learner_start")
-        wanted["checkpoint"] = Path(parsed.checkpoint or shipped_checkpoint(parsed.task)).resolve()
+        wanted["checkpoint"] = checkpoint_or_shipped(parsed.checkpoint, parsed.task).resolve()
         found["checkpoint"] = Path(header.extra["checkpoint"]).resolve() if "checkpoint" in header.extra else None
     differ = [f"{what} {found[what]!r} (this run: {wanted[what]!r})" for what in wanted
               if found[what] is not None and found[what] != wanted[what]]

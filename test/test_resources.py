@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 from sero_ros import resources
 
@@ -13,6 +14,13 @@ def test_shipped_files_in_the_source_tree() -> None:
     assert resources.shipped_checkpoint("half_cheetah", retrained=True).is_file()
     for task in ("half_cheetah", "hopper", "walker2d", "ant"):
         assert resources.params_file(task).is_file()
+
+
+def test_a_given_checkpoint_or_else_the_shipped_one() -> None:
+    """An option left out (None) and a node's parameter left at its default ('') both mean the shipped one."""
+    for none_given in (None, ""):
+        assert resources.checkpoint_or_shipped(none_given, "hopper") == resources.shipped_checkpoint("hopper")
+    assert resources.checkpoint_or_shipped("runs/x/final.safetensors", "hopper") == Path("runs/x/final.safetensors")
 
 
 def test_missing_file_without_ament_environment_gives_the_source_path(monkeypatch) -> None:

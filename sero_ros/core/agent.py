@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sero_ros.tasks import get_task   # numpy only: the sizes of a registered robot
+
 from .checkpoint import (CheckpointError, CheckpointHeader, check_finite, check_sizes, load_checkpoint,
                          load_module_state, module_tensors, save_checkpoint)
 from .learner import Learner
@@ -288,3 +290,20 @@ class Agent:
         optimizer_state = self.learner.optimizer.state_dict()
         optimizer_state["state"] = state
         self.learner.optimizer.load_state_dict(optimizer_state)
+
+
+def load_for_task(path: str | os.PathLike, task_name: str, *, learning: bool = False,
+                  replay: ReplayBuffer | None = None, mc_samples: int | None = None,
+                  sigma_max_required: bool = True) -> tuple[Agent, CheckpointHeader]:
+    """``Agent.load`` of ``path`` for the registered task ``task_name``, with its observation
+    and action sizes (``sero_ros.tasks``). ``sigma_max_required``: a ``CheckpointError``
+    unless the checkpoint holds sigma_max, which d^u needs and only the end of ``sero train``
+    computes (a mid-training resume file has none)."""
+    spec = get_task(task_name).spec
+    agent, header = Agent.load(path, task_name, spec.obs_size, spec.action_size, replay=replay,
+                               mc_samples=mc_samples, learning=learning)
+    if sigma_max_required and agent.sigma_max is None:
+        raise CheckpointError(f"{path}: checkpoint has no sigma_max, so it is no finished training checkpoint "
+                              "(a mid-training resume.safetensors, for instance): use the final.safetensors "
+                              "of `sero train`")
+    return agent, header

@@ -33,10 +33,10 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32
 
-from sero_ros.core.agent import Agent
+from sero_ros.core.agent import load_for_task
 from sero_ros.core.detection import OodDetector
 from sero_ros.core.rates import RateMeter
-from sero_ros.nodes.node_support import (EVERY_STATE_QOS, WARN_THROTTLE_S, StartupError, StateAssembler,
+from sero_ros.nodes.node_support import (EVERY_STATE_QOS, WARN_THROTTLE_S, StateAssembler,
                                          configure_and_activate, configure_or_refuse, declare_parameters,
                                          destroy_entities, parameter_values, run_node)
 from sero_ros.nodes.parameters import (OOD_MONITOR_NODE, by_name, refused_choice, detection_settings,
@@ -44,7 +44,7 @@ from sero_ros.nodes.parameters import (OOD_MONITOR_NODE, by_name, refused_choice
 from sero_ros.nodes.ros_conversions import (DIAGNOSTICS_TOPIC, IS_OOD_TOPIC, JOINT_STATES_TOPIC,
                                             ODOM_TOPIC, UNCERTAINTY_TOPIC, diagnostic_array,
                                             diagnostic_status, status_name)
-from sero_ros.resources import shipped_checkpoint
+from sero_ros.resources import checkpoint_or_shipped
 from sero_ros.runtime.recovery import RobotState
 from sero_ros.tasks import get_task
 
@@ -96,10 +96,8 @@ class OodMonitorNode(LifecycleNode):
         torch.set_num_threads(value("torch_threads"))
         self._task = get_task(value("task"))
         spec = self._task.spec
-        checkpoint = value("checkpoint") or str(shipped_checkpoint(spec.name))
-        agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size, learning=False)
-        if agent.sigma_max is None:
-            raise StartupError(f"{checkpoint}: has no sigma_max (train it with `sero train` to get one)")
+        checkpoint = checkpoint_or_shipped(value("checkpoint"), spec.name)
+        agent, header = load_for_task(checkpoint, spec.name)
         self._estimator = agent.uncertainty_estimator()
         self._estimator.n_samples = value("mc_samples")
         self._flag = OodDetector(settings)

@@ -13,14 +13,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sero_ros.core.agent import ACTING_ONLY, Agent
+from sero_ros.core.agent import ACTING_ONLY, Agent, load_for_task
 from sero_ros.core.checkpoint import CheckpointHeader, unwritable
 from sero_ros.core.detection import DetectionSettings, OodDetector
 from sero_ros.core.methods import LearnerConfig, method_config
 from sero_ros.core.networks import GaussianPolicy
 from sero_ros.core.online import OnlineLearner
 from sero_ros.core.replay import ReplayBuffer
-from sero_ros.resources import shipped_checkpoint
+from sero_ros.resources import checkpoint_or_shipped
 from sero_ros.runtime.episode_log import EpisodeLog
 from sero_ros.runtime.recovery import RETRAINING_MODE, LoopSettings, RecoveryLoop, method_name
 from sero_ros.runtime.remote import RemoteLearner
@@ -46,26 +46,23 @@ def _load_agent(values: Mapping[str, object], replay: ReplayBuffer | None, save_
     loaded to act only (``Agent.load``)."""
     torch.set_num_threads(values["torch_threads"])
     torch.manual_seed(values["seed"])
-    spec = get_task(values["task"]).spec
+    task_name = values["task"]
     if save_path is not None and (problem := unwritable(save_path)):
         # found now, not at the first save (with save_every_updates 0: at shutdown, all learned lost)
         raise ValueError(f"save_path {save_path} {problem}: the node could not save what it learns")
     if values["resume"] and save_path is not None and save_path.exists():
-        agent, header = Agent.load(save_path, spec.name, spec.obs_size, spec.action_size,
-                                   replay=replay, mc_samples=values.get("mc_samples"), learning=learning)
+        agent, header = load_for_task(save_path, task_name, learning=learning, replay=replay,
+                                      mc_samples=values.get("mc_samples"))
         held = f", {len(replay)} transitions" if replay is not None else ""
         source = f"{save_path} (resumed: {header.updates} updates{held})"
     else:
-        checkpoint = values["checkpoint"] or str(shipped_checkpoint(spec.name))
-        agent, header = Agent.load(checkpoint, spec.name, spec.obs_size, spec.action_size,
-                                   mc_samples=values.get("mc_samples"), learning=learning)
+        checkpoint = checkpoint_or_shipped(values["checkpoint"], task_name)
+        agent, header = load_for_task(checkpoint, task_name, learning=learning, mc_samples=values.get("mc_samples"))
         source = f"{checkpoint} ({header.method}, {header.training_steps} training steps)"
         if values["resume"]:   # asked to resume, and nothing to resume from: said, not silent
             source += f"; resume asked, but there is no save at {save_path} yet: started from the checkpoint"
     if learning and header.extra.get(ACTING_ONLY):
         source += "; it holds the acting policy only (saved beside a remote learner): the learner starts fresh"
-    if agent.sigma_max is None:
-        raise ValueError(f"{source}: the checkpoint has no sigma_max (train it with `sero train`)")
     return agent, header, source
 
 

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sero_ros.core.agent import Agent
+from sero_ros.core.agent import Agent, load_for_task
 from sero_ros.core.detection import DetectionSettings
 from sero_ros.stop_signals import interrupt_on_stop_signals
 from sero_ros.tasks import get_task
@@ -354,10 +354,7 @@ def _calibrate(checkpoint: Path, task_name: str, hours: float, pushes: int, seed
     switch to retraining on states the criterion counts as in distribution for the switch back."""
     task = get_task(task_name)
     min_threshold = task.spec.own_criterion_epsilon if criterion == "own" else 0.0
-    agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size, learning=False)
-    if agent.sigma_max is None:
-        raise CalibrationError(f"{checkpoint}: has no sigma_max, so it is no finished training checkpoint "
-                               "(a resume.safetensors, say): calibrate the run's final.safetensors")
+    agent, header = load_for_task(checkpoint, task_name)
     if falls:
         check_falls(agent, task_name, seed)
     say(f"calibrate {task_name}: choosing on {hours:g} h of Normal running, {pushes} pushes and {falls} falls "

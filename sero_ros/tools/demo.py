@@ -30,7 +30,7 @@ from pathlib import Path
 from sero_ros.core.checkpoint import read_header
 from sero_ros.core.methods import RECOVERED_FRACTION
 from sero_ros.runtime.episode_log import EpisodeRecord, read_episode_log
-from sero_ros.resources import params_file, shipped_checkpoint, shown_path
+from sero_ros.resources import checkpoint_or_shipped, params_file, shown_path
 from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import EPISODE_STEPS, get_task
 from sero_ros.tools.graph import GraphProbe, parameter_service
@@ -600,7 +600,7 @@ def cpu_model() -> str:
 def run_demo(options: DemoOptions) -> int:
     from sero_ros.nodes.parameters import node_arguments, with_learner
 
-    checkpoint = (options.checkpoint or shipped_checkpoint(options.task)).resolve()
+    checkpoint = checkpoint_or_shipped(options.checkpoint, options.task).resolve()
     # Fails early, with the reason, on a bad checkpoint or one of another task (else the policy
     # node refuses it, and the demo waits for it).
     header = read_header(checkpoint, options.task)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sero_ros.core.agent import Agent
+from sero_ros.core.agent import load_for_task
 from sero_ros.tasks import get_task
 
 
@@ -51,7 +51,7 @@ def render_episode(checkpoint: Path, task_name: str, variant: str, out: Path, st
     from sim_bridge.envs import make_env
 
     task = get_task(task_name)
-    agent, _ = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size, learning=False)
+    agent, _ = load_for_task(checkpoint, task_name, sigma_max_required=False)
     env = make_env(task_name, variant, render_mode="rgb_array", width=width, height=height)
     obs, info = env.reset(seed=seed)
     frames = [env.render()]
