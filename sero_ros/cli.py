@@ -13,8 +13,8 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sero_ros.core.methods import (BATCH_SIZE, CRITERIA, DIVERGENCES, DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES,
-                                   RETRAIN_METHODS)
-from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, shipped_checkpoint
+                                   RECOVERED_FRACTION, RETRAIN_METHODS)
+from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, checkpoint_or_shipped, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, VARIANTS
 
 
@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="log directory (default runs/demo-<task>-<time>, runs/recovery-<task>-<time>)")
     recovery = demo.add_argument_group(
         "until recovered", "--until-recovered: Normal episode, flip, and on until the policy has retrained "
-                           "online, gone back to task mode by itself and scored 90 % of the Normal return "
+                           f"online, gone back to task mode by itself and scored {RECOVERED_FRACTION:.0%} of the Normal return "
                            "on a whole task-mode episode")
     recovery.add_argument("--until-recovered", action="store_true",
                           help="run until recovered or --max-steps (lock-step unless --real-time)")
@@ -319,8 +319,9 @@ def _out_of_memory(error: BaseException) -> bool:
 
 def _run_options(args, method: str):
     from sero_ros.offline import RunOptions
+    from sero_ros.run_dir import run_dir_name
 
-    out = args.out or Path("runs") / f"{args.task}-{method}-seed{args.seed}"
+    out = args.out or Path("runs") / run_dir_name(args.task, method, args.seed)
     return RunOptions(task=args.task, steps=args.steps, out_dir=out, seed=args.seed,
                       eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                       save_every=args.save_every, replay_capacity=args.replay,
@@ -372,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "retrain":
             from sero_ros.offline import replay_memory_problem, retrain
 
-            checkpoint = args.checkpoint or shipped_checkpoint(args.task)
+            checkpoint = checkpoint_or_shipped(args.checkpoint, args.task)
             options = _run_options(args, args.method)
             if problem := replay_memory_problem(options):
                 return _refused(problem)
@@ -381,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "eval":
             from sero_ros.offline import evaluate_checkpoint
 
-            result = evaluate_checkpoint(args.checkpoint or shipped_checkpoint(args.task), args.task,
+            result = evaluate_checkpoint(checkpoint_or_shipped(args.checkpoint, args.task), args.task,
                                          args.episodes, args.seed)
             if args.json:
                 print(json.dumps(result, indent=2))
@@ -406,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
             _set_torch_threads(1)
             say = (lambda text: print(text, file=sys.stderr)) if args.json else print
             try:
-                result = run_calibration(args.checkpoint or shipped_checkpoint(args.task), args.task, args.hours,
+                result = run_calibration(checkpoint_or_shipped(args.checkpoint, args.task), args.task, args.hours,
                                          args.pushes, args.seed, progress=not args.no_progress, say=say,
                                          falls=args.falls, criterion=args.criterion)
             except CalibrationError as error:
@@ -443,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
                 return _refused(f"--out {args.out} {problem}")
             if args.out.suffix.lower() != ".gif":   # found out after the episode otherwise
                 return _refused(f"--out {args.out}: a GIF file is written, name it *.gif")
-            result = render_episode(args.checkpoint or shipped_checkpoint(args.task), args.task, args.variant,
+            result = render_episode(checkpoint_or_shipped(args.checkpoint, args.task), args.task, args.variant,
                                     args.out, args.steps, args.every, seed=args.seed)
             print(f"wrote {result['out']}: {result['frames']} frames, return {result['return']:.1f}, "
                   f"in-distribution at the end: {result['in_distribution_at_end']}")

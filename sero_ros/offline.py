@@ -1,9 +1,6 @@
 """The study's two phases run offline on the gymnasium envs (no ROS): train, retrain, evaluate.
 
-A run directory holds ``progress.csv`` (one row per evaluation), TensorBoard event files,
-``resume.safetensors`` (everything, replay buffer included, written periodically) and
-``final.safetensors`` (the policy, critic, learner state and sigma_max: small, shippable)
-and ``run.lock``, which a running process holds so that no second one runs there.
+Each run writes a run directory (its files: ``sero_ros.run_dir``).
 """
 from __future__ import annotations
 
@@ -25,19 +22,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sero_ros.core.agent import ACTING_ONLY, Agent, AgentSpec
-from sero_ros.core.checkpoint import CheckpointError, CheckpointHeader, load_checkpoint, read_header
+from sero_ros.core.agent import ACTING_ONLY, Agent, AgentSpec, load_for_task
+from sero_ros.core.checkpoint import CheckpointError, load_checkpoint, read_header
 from sero_ros.core.methods import BATCH_SIZE, DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES, method_config
 from sero_ros.core.replay import ReplayBuffer
 from sero_ros.core.uncertainty import UncertaintyEstimator, sigma_max_over
 from sero_ros.resources import shown_path
+from sero_ros.run_dir import (FINAL_FILE, LOCK_FILE, PROGRESS_FILE, RESUME_FILE, check_resume, learner_start,
+                              progress_rows)
 from sero_ros.stop_signals import after_hangup, stop_signals
 from sero_ros.tasks import get_task
 from sim_bridge.envs import SeROEnv, make_env
 
-RESUME_FILE = "resume.safetensors"
-FINAL_FILE = "final.safetensors"
-LOCK_FILE = "run.lock"
 SIGMA_MAX_CHUNK_STATES = 1024
 """States per batch of sigma_max's MC-dropout passes (sigma_max_over's default, which the shipped
 checkpoints were made with), unless ``sigma_max_chunk`` takes fewer."""
@@ -130,10 +126,10 @@ class RunLog:
     def __init__(self, out_dir: Path, start_step: int = 0):
         from torch.utils.tensorboard import SummaryWriter
 
-        self.path = out_dir / "progress.csv"
+        self.path = out_dir / PROGRESS_FILE
         # Per step the last row logged is the one of the run that went on (a log written
         # before this rule may hold a lost part's rows twice).
-        kept = {int(row["step"]): row for row in _read_rows(self.path) if int(row["step"]) <= start_step}
+        kept = {int(row["step"]): row for row in progress_rows(self.path) if int(row["step"]) <= start_step}
         scratch = self.path.with_suffix(".csv.tmp")
         with scratch.open("w", newline="") as file:
             writer = csv.DictWriter(file, fieldnames=self.FIELDS)
@@ -155,39 +151,6 @@ class RunLog:
     def close(self) -> None:
         self.file.close()
         self.tensorboard.close()
-
-
-def _read_rows(path: Path) -> list[dict]:
-    """The rows of a progress.csv ([] when there is none); a cut-off last line is left out."""
-    if not path.exists():
-        return []
-    with path.open(newline="") as file:
-        return [row for row in csv.DictReader(file) if row.get("step") and row.get("wall_s")]
-
-
-def last_progress(out_dir: Path) -> dict | None:
-    """The last row of a run directory's progress.csv (None before its first evaluation)."""
-    rows = _read_rows(Path(out_dir) / "progress.csv")
-    return rows[-1] if rows else None
-
-
-def run_finished(out_dir: Path) -> bool:
-    """Whether the run in ``out_dir`` ended: its final checkpoint is there and the run was not
-    continued past it (asked for more steps, a run goes on from its resume file and logs
-    beyond the final's step, and its next resume file holds more updates than the final)."""
-    out_dir = Path(out_dir)
-    final, resume = out_dir / FINAL_FILE, out_dir / RESUME_FILE
-    if not final.is_file():
-        return False
-    try:
-        header = read_header(final)
-        if resume.is_file() and read_header(resume).updates > header.updates:
-            return False
-    except CheckpointError:
-        return False
-    row = last_progress(out_dir)
-    final_step = header.extra.get("run_step")   # older finals do not record it
-    return final_step is None or row is None or int(row["step"]) <= int(final_step)
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -333,31 +296,6 @@ def _resume_extra(options: RunOptions, step: int) -> dict:
             "random_steps": options.random_steps}
 
 
-def _resume_settings(header: CheckpointHeader) -> dict[str, object]:
-    """What a resume file's header says of its run; None where an older file does not record it."""
-    return {"task": header.task, "method": header.method, "seed": header.extra.get("seed"),
-            "replay capacity": header.extra.get("replay_capacity"),
-            "random steps": header.extra.get("random_steps"),
-            "learner start": header.extra.get("learner_start"),
-            "batch size": header.learner_config.get("batch_size"),
-            "UPC divergence": header.learner_config.get("divergence"),
-            "bf16 matmuls": header.learner_config.get("bf16_matmuls", False),  # older files: all float32
-            "hidden size": header.hidden_size, "dropout p": header.dropout_p, "MC samples": header.mc_samples}
-
-
-def _check_resume(resume: Path, header: CheckpointHeader, requested: dict[str, tuple[str, object]]) -> None:
-    """Stop unless the run in ``resume`` is the one requested: ``requested`` maps settings
-    named as ``_resume_settings`` names them to (the option that asks, the value asked for).
-    The step count and how a run is watched (--save-every, --threads, ...) may change."""
-    stored = _resume_settings(header)
-    mismatches = [f"{what} {stored[what]!r} where {option} asks for {wanted!r}"
-                  for what, (option, wanted) in requested.items()
-                  if stored[what] is not None and stored[what] != wanted]
-    if mismatches:
-        raise CheckpointError(f"{resume} holds another run ({'; '.join(mismatches)}); "
-                              "use a new --out, or the options the run was started with")
-
-
 def _check_started_from(resume: Path, agent: Agent, checkpoint: Path, task: str) -> None:
     """A retraining run's pi_org and sigma_max are the trained policy's it started from:
     ``checkpoint`` must hold the same."""
@@ -392,12 +330,13 @@ def _claim(out_dir: Path) -> IO[str]:
     return lock
 
 
-def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, object]],
+def _resume_or_new(options: RunOptions, build, phase: dict[str, object],
                    started_from: Path | None = None) -> tuple[Agent, ReplayBuffer, int, IO[str]]:
     """Continue from the run directory's resume file when there is one, else ``build()``.
 
     The resume file must hold the requested run: the task, seed, replay capacity, batch
-    size and bf16 setting of ``options``, the phase's own ``requested`` settings (see ``_check_resume``) and,
+    size and bf16 setting of ``options``, the phase's own settings ``phase`` (the method and what
+    ``run_dir.check_resume`` takes beyond ``options``) and,
     for retraining, the trained policy ``started_from``. A new run needs a directory without
     another run's log. Nothing of the run is changed before these checks (``run.lock``, which
     holds the directory for this process, aside).
@@ -411,12 +350,12 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
     if resume.exists():
         claim = _claim(options.out_dir)
         try:
-            return (*_resume(options, requested, started_from, replay), claim)
+            return (*_resume(options, phase, started_from, replay), claim)
         except BaseException:
             claim.close()
             raise
-    progress = options.out_dir / "progress.csv"
-    if _read_rows(progress):
+    progress = options.out_dir / PROGRESS_FILE
+    if progress_rows(progress):
         raise FileExistsError(f"{progress} logs a run that has no {RESUME_FILE} to continue from; use a new "
                               "--out, or remove that file to start over there")
     if final.exists():
@@ -426,11 +365,10 @@ def _resume_or_new(options: RunOptions, build, requested: dict[str, tuple[str, o
     return agent, replay, 0, _claim(options.out_dir)
 
 
-def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], started_from: Path | None,
+def _resume(options: RunOptions, phase: dict[str, object], started_from: Path | None,
             replay: ReplayBuffer) -> tuple[Agent, ReplayBuffer, int]:
     """The agent, replay buffer and step of the resume file, once it is the run requested."""
     resume = options.out_dir / RESUME_FILE
-    task = get_task(options.task).spec
     header = read_header(resume)
     step = int(header.extra.get("run_step", 0))
     if step > options.steps:
@@ -439,12 +377,10 @@ def _resume(options: RunOptions, requested: dict[str, tuple[str, object]], start
     if step == options.steps and (options.out_dir / FINAL_FILE).exists():
         raise FileExistsError(f"the run in {options.out_dir} finished at step {step} "
                               f"({options.out_dir / FINAL_FILE}); give more --steps to continue it")
-    _check_resume(resume, header, {"task": ("--task", options.task), "seed": ("--seed", options.seed),
-                                   "replay capacity": ("--replay", options.replay_capacity),
-                                   "random steps": ("--random-steps", options.random_steps),
-                                   "batch size": ("--batch-size", options.batch_size),
-                                   "bf16 matmuls": ("--bf16", options.bf16_matmuls), **requested})
-    agent, header = Agent.load(resume, options.task, task.obs_size, task.action_size, replay=replay)
+    check_resume(resume, header, task=options.task, seed=options.seed, replay_capacity=options.replay_capacity,
+                 random_steps=options.random_steps, batch_size=options.batch_size,
+                 bf16_matmuls=options.bf16_matmuls, **phase)
+    agent, header = load_for_task(resume, options.task, learning=True, replay=replay, sigma_max_required=False)
     if started_from is not None:
         _check_started_from(resume, agent, started_from, options.task)
     print(f"resuming {resume} at step {step} ({len(replay)} transitions, {agent.learner.updates} updates)")
@@ -484,8 +420,7 @@ def train(options: RunOptions, hidden_size: int = HIDDEN_SIZE, dropout_p: float 
                                          bf16_matmuls=options.bf16_matmuls))
 
     agent, replay, start, claim = _resume_or_new(options, build, {
-        "method": ("sero train", "sac"), "hidden size": ("--hidden", hidden_size),
-        "dropout p": ("--dropout", dropout_p), "MC samples": ("--mc-samples", mc_samples)})
+        "method": "sac", "hidden_size": hidden_size, "dropout_p": dropout_p, "mc_samples": mc_samples})
     # The signals wait from the loop to the final file: a stop during the last saves loses nothing.
     with claim, _stop_requests() as stop_requested:
         agent = _run(agent, "sac", options, "normal", replay, start, stop_requested)
@@ -513,22 +448,16 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
                                uncertainty_threshold=task.spec.own_criterion_epsilon,
                                batch_size=options.batch_size, divergence=divergence,
                                bf16_matmuls=options.bf16_matmuls)
-        agent, header = Agent.load(checkpoint, options.task, task.spec.obs_size, task.spec.action_size)
+        agent, header = load_for_task(checkpoint, options.task, learning=True)
         if keep_learner_state and header.extra.get(ACTING_ONLY):
             raise CheckpointError(f"{checkpoint}: holds the acting policy only (saved by a policy_node beside a "
                                   "remote learner): there is no learner state for --keep-learner-state to keep")
-        if agent.sigma_max is None:
-            raise CheckpointError(f"{checkpoint}: checkpoint has no sigma_max, so it is not a finished training "
-                                  "checkpoint (a mid-training resume.safetensors, for instance); retrain from "
-                                  "the final.safetensors of sero train")
         agent.begin_retraining(config, keep_learner_state)
         return agent
 
-    agent, replay, start, claim = _resume_or_new(options, build, {"method": ("--method", method),
-                                                           "UPC divergence": ("--divergence", divergence),
-                                                           "learner start": ("--keep-learner-state",
-                                                                             learner_start(keep_learner_state))},
-                                          started_from=checkpoint)
+    agent, replay, start, claim = _resume_or_new(options, build, {
+        "method": method, "divergence": divergence, "keep_learner_state": keep_learner_state},
+        started_from=checkpoint)
     with claim, _stop_requests() as stop_requested:
         agent = _run(agent, method, options, "ood", replay, start, stop_requested,
                      agent.uncertainty_estimator(),
@@ -538,17 +467,12 @@ def retrain(options: RunOptions, checkpoint: Path, method: str, divergence: str 
                                  "learner_start": learner_start(keep_learner_state)})
 
 
-def learner_start(keep_learner_state: bool) -> str:
-    """How a retraining run's learner started, as its resume file records it."""
-    return "kept" if keep_learner_state else "fresh"
-
-
 def evaluate_checkpoint(checkpoint: Path, task_name: str, episodes: int, seed: int = 0) -> dict:
     """Mean and std of the return on the Normal and the OOD task (the study's Table 1 layout),
     with OOD states zeroed (the env's reward) and under the raw task reward; and how d^u is
     spread over the visited states (what an uncertainty threshold would see)."""
     task = get_task(task_name)
-    agent, header = Agent.load(checkpoint, task_name, task.spec.obs_size, task.spec.action_size, learning=False)
+    agent, header = load_for_task(checkpoint, task_name, sigma_max_required=False)
     _seed_everything(seed)
     # d^u's dropout masks come from a generator of their own, so the episodes (whose policy
     # draws dropout from torch's global one) are the same with or without it.

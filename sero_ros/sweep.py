@@ -32,14 +32,13 @@ from pathlib import Path
 
 import yaml
 
-from sero_ros.core.agent import Agent
 from sero_ros.core.checkpoint import CheckpointError, read_header
 from sero_ros.core.methods import RETRAIN_METHODS
-from sero_ros.offline import (FINAL_FILE, LOCK_FILE, RESUME_FILE, _check_resume, last_progress, learner_start,
-                              run_finished)
-from sero_ros.resources import shipped_checkpoint
-from sero_ros.stop_signals import after_hangup, stop_signals
-from sero_ros.tasks import TASK_NAMES, get_task
+from sero_ros.resources import checkpoint_or_shipped
+from sero_ros.run_dir import (FINAL_FILE, LOCK_FILE, RESUME_FILE, check_resume, last_progress, learner_start,
+                              run_dir_name, run_finished)
+from sero_ros.stop_signals import interrupt_on_stop_signals
+from sero_ros.tasks import TASK_NAMES
 
 RUN_FIELDS = {"task": str, "method": str, "seed": int, "steps": int, "checkpoint": str, "out": str,
               "options": dict}
@@ -75,7 +74,7 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        """It ended (``offline.run_finished``) and its log reached ``steps`` (a SPEC that asks a
+        """It ended (``run_dir.run_finished``) and its log reached ``steps`` (a SPEC that asks a
         finished run for more steps continues it from its resume file)."""
         row = last_progress(self.out)
         return run_finished(self.out) and row is not None and int(row["step"]) >= self.steps
@@ -182,15 +181,12 @@ def _check_trained(where: str, checkpoint: Path, task: str) -> None:
     """A retraining run's checkpoint must be a finished training checkpoint of its task, which
     ``sero retrain`` checks only once the run has started (offline.retrain): loaded as it
     loads it, with the same reasons."""
-    spec = get_task(task).spec
+    from sero_ros.core.agent import load_for_task   # torch: only where a checkpoint is loaded
+
     try:
-        agent, _ = Agent.load(checkpoint, task, spec.obs_size, spec.action_size, learning=False)
+        load_for_task(checkpoint, task)
     except CheckpointError as error:
         raise SpecError(f"{where}: {error}") from None
-    if agent.sigma_max is None:
-        raise SpecError(f"{where}: {checkpoint}: checkpoint has no sigma_max, so it is not a finished training "
-                        "checkpoint (a mid-training resume.safetensors, for instance); retrain from the "
-                        "final.safetensors of sero train")
 
 
 def _cycle(run: Run, by_name: dict[str, Run], path: list[str]) -> list[str]:
@@ -242,7 +238,7 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
     if training and "checkpoint" in run:
         raise SpecError(f"{where}: 'checkpoint' is for retraining runs; method sac trains from scratch")
     seed = run.get("seed", 0)
-    out = Path(run["out"]) if "out" in run else runs_dir / f"{run['task']}-{run['method']}-seed{seed}"
+    out = Path(run["out"]) if "out" in run else runs_dir / run_dir_name(run["task"], run["method"], seed)
     argv = ["train" if training else "retrain", "--task", run["task"], "--seed", str(seed),
             "--steps", str(run["steps"]), "--out", str(out), "--threads", "1", "--no-progress"]
     if not training:
@@ -331,7 +327,7 @@ def _check_final(where: str, run: Run, parsed) -> None:
     if parsed.command == "retrain":
         wanted["learner start"] = learner_start(parsed.keep_learner_state)
         found["learner start"] = header.extra.get("learner_start")
-        wanted["checkpoint"] = Path(parsed.checkpoint or shipped_checkpoint(parsed.task)).resolve()
+        wanted["checkpoint"] = checkpoint_or_shipped(parsed.checkpoint, parsed.task).resolve()
         found["checkpoint"] = Path(header.extra["checkpoint"]).resolve() if "checkpoint" in header.extra else None
     differ = [f"{what} {found[what]!r} (this run: {wanted[what]!r})" for what in wanted
               if found[what] is not None and found[what] != wanted[what]]
@@ -353,22 +349,15 @@ def _check_resume_file(where: str, run: Run, parsed) -> None:
         if step > run.steps:
             raise CheckpointError(f"{resume} is at step {step}, beyond --steps {run.steps}: give steps: {step} "
                                   "or more to continue the run")
-        _check_resume(resume, header, _asked_of_resume(parsed))
+        phase = ({"method": "sac", "hidden_size": parsed.hidden, "dropout_p": parsed.dropout,
+                  "mc_samples": parsed.mc_samples} if parsed.command == "train" else
+                 {"method": parsed.method, "divergence": parsed.divergence,
+                  "keep_learner_state": parsed.keep_learner_state})
+        check_resume(resume, header, task=parsed.task, seed=parsed.seed, replay_capacity=parsed.replay,
+                     random_steps=parsed.random_steps, batch_size=parsed.batch_size, bf16_matmuls=parsed.bf16,
+                     **phase)
     except CheckpointError as error:
         raise SpecError(f"{where}: {error}") from None
-
-
-def _asked_of_resume(parsed) -> dict[str, tuple[str, object]]:
-    """What ``sero train`` / ``retrain`` with the arguments ``parsed`` ask of a resume file,
-    as offline._resume, train and retrain ask it (``offline._check_resume``'s ``requested``)."""
-    asked = {"task": ("--task", parsed.task), "seed": ("--seed", parsed.seed),
-             "replay capacity": ("--replay", parsed.replay), "random steps": ("--random-steps", parsed.random_steps),
-             "batch size": ("--batch-size", parsed.batch_size), "bf16 matmuls": ("--bf16", parsed.bf16)}
-    if parsed.command == "train":
-        return {**asked, "method": ("sero train", "sac"), "hidden size": ("--hidden", parsed.hidden),
-                "dropout p": ("--dropout", parsed.dropout), "MC samples": ("--mc-samples", parsed.mc_samples)}
-    return {**asked, "method": ("--method", parsed.method), "UPC divergence": ("--divergence", parsed.divergence),
-            "learner start": ("--keep-learner-state", learner_start(parsed.keep_learner_state))}
 
 
 class StopFlag:
@@ -429,11 +418,6 @@ def _run_command(argv: list[str], log: str, cwd: str, stop_flag, nice: int = 0) 
         return child.returncode
 
 
-def _interrupt(signum, frame) -> None:
-    after_hangup(signum)
-    raise KeyboardInterrupt
-
-
 def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
               report_every_s: float = 60.0, nice: int = 0, say=print) -> dict[str, str]:
     """Run ``runs`` on Ray, at most ``max_parallel`` at once; returns each run's outcome
@@ -458,60 +442,58 @@ def run_sweep(runs: list[Run], max_parallel: int, address: str | None = None,
              log_to_driver=False, configure_logging=False)
     task = ray.remote(num_cpus=1, max_retries=0)(_run_command)
     stop_flag = ray.remote(num_cpus=0)(StopFlag).remote()
-    # SIGTERM (a `kill`, a job scheduler) and SIGHUP (a closed terminal, unless under nohup) stop
-    # the sweep as Ctrl-C does: resume files written.
-    previous = {signum: signal.signal(signum, _interrupt) for signum in stop_signals() if signum != signal.SIGINT}
     running: dict[object, Run] = {}
     last_report = time.monotonic()
-    try:
-        while waiting or running:
-            for run in [r for r in waiting if all(outcome.get(n, "").startswith(("finished", "skipped"))
-                                                   for n in r.needs)]:
-                if len(running) >= max_parallel:
+    # SIGTERM (a `kill`, a job scheduler) and SIGHUP (a closed terminal, unless under nohup) stop
+    # the sweep as Ctrl-C does: resume files written.
+    with interrupt_on_stop_signals():
+        try:
+            while waiting or running:
+                for run in [r for r in waiting if all(outcome.get(n, "").startswith(("finished", "skipped"))
+                                                       for n in r.needs)]:
+                    if len(running) >= max_parallel:
+                        break
+                    waiting.remove(run)
+                    say(f"sweep: {run.name}: started (sero {' '.join(run.argv)})")
+                    running[task.remote(run.argv, str(run.out / "sweep.log"), os.getcwd(), stop_flag, nice)] = run
+                blocked = [r for r in waiting if any(outcome.get(n, "").startswith(("failed", "not started"))
+                                                     for n in r.needs)]
+                for run in blocked:
+                    waiting.remove(run)
+                    outcome[run.name] = "not started (a run it starts from failed or did not start)"
+                if not running:
                     break
-                waiting.remove(run)
-                say(f"sweep: {run.name}: started (sero {' '.join(run.argv)})")
-                running[task.remote(run.argv, str(run.out / "sweep.log"), os.getcwd(), stop_flag, nice)] = run
-            blocked = [r for r in waiting if any(outcome.get(n, "").startswith(("failed", "not started"))
-                                                 for n in r.needs)]
-            for run in blocked:
-                waiting.remove(run)
-                outcome[run.name] = "not started (a run it starts from failed or did not start)"
-            if not running:
-                break
-            done, _ = ray.wait(list(running), num_returns=1, timeout=5.0)
-            for ref in done:
-                run = running.pop(ref)
+                done, _ = ray.wait(list(running), num_returns=1, timeout=5.0)
+                for ref in done:
+                    run = running.pop(ref)
+                    try:
+                        code = ray.get(ref)
+                    except Exception as error:  # noqa: BLE001 - the task itself failed: that run only, the others go on
+                        cause = getattr(error, "cause", None) or error   # a RayTaskError carries the task's exception
+                        outcome[run.name] = f"failed (error {type(cause).__name__}: {cause})"
+                        say(f"sweep: {run.name}: {outcome[run.name]}")
+                        continue
+                    outcome[run.name] = "finished" if code == 0 and run.finished else f"failed (exit {code})"
+                    say(f"sweep: {run.name}: {outcome[run.name]}; log {run.out / 'sweep.log'}")
+                if time.monotonic() - last_report >= report_every_s:
+                    last_report = time.monotonic()
+                    for run in running.values():
+                        say(f"sweep: {run.name}: {progress_line(run) or f'step 0 of {run.steps}'}")
+        except KeyboardInterrupt:
+            ray.get(stop_flag.set.remote())   # first: a message could fail (a terminal gone)
+            say(f"sweep: stopping {len(running)} run(s); each writes its resume file (up to {STOP_TIMEOUT_S:.0f} s)")
+            for ref, run in running.items():
                 try:
-                    code = ray.get(ref)
-                except Exception as error:  # noqa: BLE001 - the task itself failed: that run only, the others go on
-                    cause = getattr(error, "cause", None) or error   # a RayTaskError carries the task's exception
-                    outcome[run.name] = f"failed (error {type(cause).__name__}: {cause})"
-                    say(f"sweep: {run.name}: {outcome[run.name]}")
-                    continue
-                outcome[run.name] = "finished" if code == 0 and run.finished else f"failed (exit {code})"
-                say(f"sweep: {run.name}: {outcome[run.name]}; log {run.out / 'sweep.log'}")
-            if time.monotonic() - last_report >= report_every_s:
-                last_report = time.monotonic()
-                for run in running.values():
-                    say(f"sweep: {run.name}: {progress_line(run) or f'step 0 of {run.steps}'}")
-    except KeyboardInterrupt:
-        ray.get(stop_flag.set.remote())   # first: a message could fail (a terminal gone)
-        say(f"sweep: stopping {len(running)} run(s); each writes its resume file (up to {STOP_TIMEOUT_S:.0f} s)")
-        for ref, run in running.items():
-            try:
-                code = ray.get(ref, timeout=STOP_TIMEOUT_S + 10 * POLL_S)
-            except Exception as error:  # noqa: BLE001 - report each run, whatever became of it
-                code = f"no exit code: {type(error).__name__}"
-            outcome[run.name] = (f"stopped at {progress_line(run) or f'step 0 of {run.steps}'} (exit {code}); the same command "
-                                 "continues it")
-            say(f"sweep: {run.name}: {outcome[run.name]}")
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-        for run in waiting:
-            outcome.setdefault(run.name, "not started")
-        ray.shutdown()
+                    code = ray.get(ref, timeout=STOP_TIMEOUT_S + 10 * POLL_S)
+                except Exception as error:  # noqa: BLE001 - report each run, whatever became of it
+                    code = f"no exit code: {type(error).__name__}"
+                outcome[run.name] = (f"stopped at {progress_line(run) or f'step 0 of {run.steps}'} (exit {code}); "
+                                     "the same command continues it")
+                say(f"sweep: {run.name}: {outcome[run.name]}")
+        finally:
+            for run in waiting:
+                outcome.setdefault(run.name, "not started")
+            ray.shutdown()
     return outcome
 
 
