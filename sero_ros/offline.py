@@ -311,19 +311,30 @@ def _check_started_from(resume: Path, agent: Agent, checkpoint: Path, task: str)
                               "checkpoint the run was started from")
 
 
+CLAIM_TRIES = 10
+"""Tries, 0.1 s apart, to take a run directory's lock before it counts as another run's."""
+
+
 def _claim(out_dir: Path) -> IO[str]:
     """Hold the run directory until the returned file is closed: two processes on one run
     would interleave their logs and overwrite each other's resume files."""
     out_dir.mkdir(parents=True, exist_ok=True)
     lock = (out_dir / LOCK_FILE).open("a+")
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        lock.seek(0)
-        holder = lock.read().strip() or "?"
-        lock.close()
-        raise FileExistsError(f"{out_dir} is in use by another run (process {holder}); wait for it to end, "
-                              "or stop it (Ctrl-C or SIGTERM saves its resume file)") from None
+    # A few tries: a sweep asking who holds the directory (sweep.Run.holder) takes a shared lock
+    # for a moment; a run holds its exclusive one for as long as it runs.
+    for attempt in range(CLAIM_TRIES):
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            if attempt + 1 < CLAIM_TRIES:
+                time.sleep(0.1)
+                continue
+            lock.seek(0)
+            holder = lock.read().strip() or "?"
+            lock.close()
+            raise FileExistsError(f"{out_dir} is in use by another run (process {holder}); wait for it to end, "
+                                  "or stop it (Ctrl-C or SIGTERM saves its resume file)") from None
     lock.truncate(0)
     lock.write(str(os.getpid()))
     lock.flush()

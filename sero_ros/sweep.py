@@ -270,7 +270,8 @@ def _run(path: Path, line: int, defaults: dict, entry: object, runs_dir: Path) -
     result = Run(name=str(out), argv=argv, out=out, steps=run["steps"], line=line)
     _check_out(where, out)
     _check_final(where, result, parsed)
-    _check_resume_file(where, result, parsed)
+    if not result.finished:   # a finished run is skipped: its resume file is at its last step, whatever steps asks
+        _check_resume_file(where, result, parsed)
     return result
 
 

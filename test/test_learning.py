@@ -671,6 +671,20 @@ def test_quieter_bad_input_gets_one_line_and_exit_2(trained: Path, tmp_path: Pat
         capsys.readouterr().err
 
 
+def test_a_lock_held_for_a_moment_by_a_sweeps_probe_does_not_refuse_the_run(tmp_path: Path) -> None:
+    """`sero sweep` asks who holds a run directory with a shared lock for a moment
+    (sweep.Run.holder): a run starting just then waits for it instead of giving up."""
+    import fcntl
+    import threading
+
+    from sero_ros.offline import _claim
+
+    probe = (tmp_path / "run.lock").open("a+")
+    fcntl.flock(probe, fcntl.LOCK_SH)
+    threading.Timer(0.3, probe.close).start()
+    _claim(tmp_path).close()
+
+
 def test_a_run_directory_in_use_by_another_process_is_refused(trained: Path, tmp_path: Path) -> None:
     import subprocess
     import sys

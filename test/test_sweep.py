@@ -297,6 +297,18 @@ def test_a_resume_file_the_run_would_refuse_is_refused_at_load(tmp_path: Path) -
         load_spec(spec, tmp_path / "runs")
 
 
+def test_a_finished_run_asked_for_fewer_steps_is_skipped_not_refused(tmp_path: Path) -> None:
+    """A finished run's resume file is at its last step: a SPEC asking fewer steps starts
+    nothing for it, so its resume file is no reason to refuse the SPEC."""
+    out = tmp_path / "runs" / "hopper-sac-seed0"
+    spec = _spec(tmp_path, "runs:\n  - {task: hopper, method: sac, steps: 100}\n")
+    _checkpoint(out / FINAL_FILE, seed=0, run_step=200)
+    _checkpoint(out / RESUME_FILE, seed=0, run_step=200)
+    (out / "progress.csv").write_text("step,eval_return_mean,wall_s\n200,12.5,2.0\n")
+    (run,) = load_spec(spec, tmp_path / "runs")
+    assert run.state == "finished"
+
+
 def test_a_spec_loads_and_its_runs_say_where_they_stand_without_torch(tmp_path: Path) -> None:
     """`sero sweep --dry-run` computes nothing, so it loads no torch (seconds to import): its runs'
     final and resume files are read by their headers. Only a --checkpoint outside the SPEC is
