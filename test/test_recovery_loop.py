@@ -459,8 +459,8 @@ def test_an_operator_switch_to_task_keeps_the_step_in_flight_in_the_episode() ->
     assert driver.loop.episode_steps == 6
 
 
-def test_leaving_the_distribution_across_a_jump_ends_the_episode_and_stores_nothing() -> None:
-    driver = Driver()
+def test_leaving_the_distribution_across_a_jump_ends_the_episode_and_stores_nothing(tmp_path) -> None:
+    driver = Driver(tmp_path)
     driver.loop.set_mode(RETRAINING_MODE, "test")
     driver.feed(FLIPPED, 0.9)
     driver.run(UPRIGHT, [0.1, 0.1])   # came back
@@ -470,16 +470,21 @@ def test_leaving_the_distribution_across_a_jump_ends_the_episode_and_stores_noth
     result = driver.loop.step(RobotState(FLIPPED.copy(), np.zeros(9), driver.stamp_ns), driver.sent.append)
     assert result.episode_over and result.terminated
     assert len(driver.online.replay) == stored
+    (episode,) = read_episode_log(driver.log_path)
+    assert episode.end == "terminated" and episode.first_in_distribution_step == 1
+    assert episode.left_distribution_step == 2 == episode.steps   # the episode log says where it left
 
 
-def test_a_jump_into_the_distribution_counts_as_having_been_in() -> None:
-    driver = Driver()
+def test_a_jump_into_the_distribution_counts_as_having_been_in(tmp_path) -> None:
+    driver = Driver(tmp_path)
     driver.loop.set_mode(RETRAINING_MODE, "test")
     driver.run(FLIPPED, [0.9, 0.9])
     driver.distance.script.append(0.1)
     driver.loop.step(RobotState(UPRIGHT.copy(), np.zeros(9), driver.stamp_ns), driver.sent.append)   # jump in
     result = driver.feed(FLIPPED, 0.9)
     assert result.episode_over and result.terminated
+    (episode,) = read_episode_log(driver.log_path)
+    assert episode.first_in_distribution_step == 1 and episode.left_distribution_step == 2
 
 
 def test_a_non_finite_d_u_is_warned_of_and_counted() -> None:

@@ -340,6 +340,7 @@ class RecoveryLoop:
             # The OOD task's rule still sees the state (no step, so no reward): out again after
             # having been in ends a retraining episode, with nothing stored (no transition leads here).
             _, leaves_again = self._ood_episode.step(0.0, in_distribution)
+            self._note_distribution(in_distribution, leaves_again)
             terminated = self.settings.episodic and self.mode == RETRAINING_MODE and leaves_again
         elif self._pending is not None:
             terminated, truncated, completed = self._complete_step(state, in_distribution)
@@ -501,15 +502,19 @@ class RecoveryLoop:
         # (in task mode a robot that falls is not reset away: noticing it is the loop's job).
         score, leaves_again = self._ood_episode.step(task_reward, in_distribution)
         self.episode_return += score
-        if leaves_again and self._left_distribution_step < 0:
-            self._left_distribution_step = self.episode_steps
-        if in_distribution and self._first_in_distribution is None:
-            self._first_in_distribution = (self.episode_steps, time.time())
+        self._note_distribution(in_distribution, leaves_again)
         episodic = self.settings.episodic
         terminated = episodic and self.mode == RETRAINING_MODE and leaves_again
         truncated = episodic and not terminated and self.episode_steps >= self.settings.max_episode_steps
         stored = pending.mode == RETRAINING_MODE and self.mode == RETRAINING_MODE
         return terminated, truncated, (pending, task_reward) if stored else None
+
+    def _note_distribution(self, in_distribution: bool, leaves_again: bool) -> None:
+        """The episode log's milestones: the first in-distribution state, the first exit after it."""
+        if leaves_again and self._left_distribution_step < 0:
+            self._left_distribution_step = self.episode_steps
+        if in_distribution and self._first_in_distribution is None:
+            self._first_in_distribution = (self.episode_steps, time.time())
 
     def _store(self, completed: tuple[_Pending, float] | None, next_obs: np.ndarray, terminated: bool,
                next_distance: float) -> None:
