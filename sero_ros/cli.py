@@ -13,7 +13,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from sero_ros.core.methods import (BATCH_SIZE, CRITERIA, DIVERGENCES, DROPOUT_P, HIDDEN_SIZE, MC_SAMPLES,
-                                   RECOVERED_FRACTION, RETRAIN_METHODS)
+                                   MC_SAMPLES_MAX, RECOVERED_FRACTION, RETRAIN_METHODS)
 from sero_ros.resources import LEARNER_PLACES, MAX_ROS_DOMAIN_ID, checkpoint_or_shipped, shipped_checkpoint
 from sero_ros.tasks import TASK_NAMES, VARIANTS
 
@@ -33,7 +33,8 @@ _positive_int = _in_range(int, lambda v: v >= 1, ">= 1")
 _non_negative_int = _in_range(int, lambda v: v >= 0, ">= 0")
 _seed = _in_range(int, lambda v: 0 <= v < 2 ** 32, "in [0, 2^32)")
 _node_seed = _in_range(int, lambda v: 0 <= v < 2 ** 31, "in [0, 2^31)")
-_mc_samples = _in_range(int, lambda v: v >= 2, ">= 2 (a variance needs two samples)")
+_mc_samples = _in_range(int, lambda v: 2 <= v <= MC_SAMPLES_MAX,
+                        f">= 2 (a variance needs two samples) and <= {MC_SAMPLES_MAX} (the nodes' mc_samples range)")
 _domain_id = _in_range(int, lambda v: 0 <= v <= MAX_ROS_DOMAIN_ID, f"a ROS domain id in [0, {MAX_ROS_DOMAIN_ID}]")
 _positive_float = _in_range(float, lambda v: math.isfinite(v) and v > 0, "finite and > 0")
 _non_negative_float = _in_range(float, lambda v: math.isfinite(v) and v >= 0, "finite and >= 0")
@@ -81,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--dropout", type=_dropout, default=DROPOUT_P,
                        help=f"dropout p, in (0, 1): d^u needs it (default {DROPOUT_P})")
     train.add_argument("--mc-samples", type=_mc_samples, default=MC_SAMPLES,
-                       help="MC-dropout samples of d^u (>= 2, and at most 1000, the nodes' mc_samples range; "
+                       help=f"MC-dropout samples of d^u (>= 2, and at most {MC_SAMPLES_MAX}, the nodes' mc_samples range; "
                             f"default {MC_SAMPLES})")
 
     retrain = commands.add_parser("retrain", help="retraining phase on the OOD task from a trained checkpoint")
@@ -357,14 +358,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if args.command == "train":
-            from sero_ros.nodes.parameters import POLICY_NODE, by_name
             from sero_ros.offline import replay_memory_problem, train
 
-            # d^u's passes grow with --mc-samples (sigma_max's, at the run's end, too): the nodes' own bound.
-            most = int(by_name(POLICY_NODE)["mc_samples"].value_range[1])
-            if args.mc_samples > most:
-                parser.error(f"--mc-samples {args.mc_samples}: at most {most}, as policy_node and ood_monitor_node "
-                             "take (their mc_samples)")
             options = _run_options(args, "sac")
             if problem := replay_memory_problem(options):
                 return _refused(problem)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import io
 import math
 import os
@@ -180,13 +181,22 @@ def _argument(run: Run, flag: str) -> str:
 def _check_trained(where: str, checkpoint: Path, task: str) -> None:
     """A retraining run's checkpoint must be a finished training checkpoint of its task, which
     ``sero retrain`` checks only once the run has started (offline.retrain): loaded as it
-    loads it, with the same reasons."""
+    loads it (to learn: its learner state is checked too), with the same reasons."""
+    reason = _why_not_trained(checkpoint.resolve(), task)
+    if reason is not None:
+        raise SpecError(f"{where}: {reason}")
+
+
+@functools.cache
+def _why_not_trained(checkpoint: Path, task: str) -> str | None:
+    """Once per checkpoint and task: a grid names the same few policies in many runs."""
     from sero_ros.core.agent import load_for_task   # torch: only where a checkpoint is loaded
 
     try:
-        load_for_task(checkpoint, task)
+        load_for_task(checkpoint, task, learning=True)
     except CheckpointError as error:
-        raise SpecError(f"{where}: {error}") from None
+        return str(error)
+    return None
 
 
 def _cycle(run: Run, by_name: dict[str, Run], path: list[str]) -> list[str]:

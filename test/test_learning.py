@@ -736,7 +736,7 @@ def test_sigma_max_is_computed_in_batches_whose_passes_fit_the_budget(tmp_path: 
     ("--replay", "100000000000", "--replay 100000000000: the buffer would take 11175.9 GiB (120 bytes a transition), "
                                  "more than this machine's memory"),
     ("--hidden", "1000000000", "out of memory ("),   # the networks: what the allocation failure says
-    ("--mc-samples", "1000000000", "--mc-samples 1000000000: at most 1000"),
+    ("--mc-samples", "1000000000", "--mc-samples: must be >= 2 (a variance needs two samples) and <= 1000"),
 ])
 def test_sizes_too_large_for_memory_are_refused_naming_the_option(option: str, value: str, said: str, tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture) -> None:
@@ -749,5 +749,5 @@ def test_sizes_too_large_for_memory_are_refused_naming_the_option(option: str, v
         code = parser_error.code
     assert code == 2
     error = capsys.readouterr().err
-    assert said in error and f"{option} {value}" in error and "Traceback" not in error, error
+    assert said in error and option in error and value in error and "Traceback" not in error, error
     assert not (tmp_path / "run" / "progress.csv").exists()

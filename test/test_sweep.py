@@ -252,6 +252,7 @@ def test_a_final_checkpoint_of_another_run_in_the_runs_directory_is_refused(tmp_
     (lambda tmp: _written(tmp / "three.safetensors", b"abc"), "three.safetensors: truncated checkpoint (3 bytes)"),
     (lambda tmp: _without_sigma_max(tmp / "resume.safetensors"), "resume.safetensors: checkpoint has no sigma_max"),
     (lambda tmp: _made_dir(tmp / "adir"), "checkpoint " + "{tmp}/adir is a directory, not a checkpoint file"),
+    (lambda tmp: _with_diverged_critic(tmp / "diverged.safetensors"), "the learner had diverged when it was saved"),
 ])
 def test_a_checkpoint_no_run_could_start_from_is_refused_at_load(tmp_path: Path, make, reason: str) -> None:
     """What `sero retrain` would refuse the moment the run starts: a checkpoint of another robot,
@@ -279,6 +280,17 @@ def _without_sigma_max(path: Path) -> Path:
 
     header, tensors = load_checkpoint(SHIPPED)
     save_checkpoint(path, header, {name: t for name, t in tensors.items() if name != "sigma_max"})
+    return path
+
+
+def _with_diverged_critic(path: Path) -> Path:
+    import torch
+
+    from sero_ros.core.checkpoint import load_checkpoint
+
+    header, tensors = load_checkpoint(SHIPPED)
+    critic = next(name for name in tensors if name.startswith("critic."))
+    save_checkpoint(path, header, {**tensors, critic: torch.full_like(tensors[critic], float("nan"))})
     return path
 
 

@@ -21,6 +21,8 @@ HIDDEN_SIZE = 256
 DROPOUT_P = 0.1
 MC_SAMPLES = 30
 """N: MC-dropout passes per state for d^u."""
+MC_SAMPLES_MAX = 1000
+"""The most N the nodes and `sero train` take: d^u's passes (and sigma_max's) grow with it."""
 BATCH_SIZE = 256
 RECOVERED_FRACTION = 0.9
 """Recovered: a return at this share of the trained policy's Normal-task return or more (offline,

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import yaml
 
 from sero_ros.core.detection import DetectionSettings
-from sero_ros.core.methods import BATCH_SIZE, CRITERIA, DIVERGENCES, MC_SAMPLES
+from sero_ros.core.methods import BATCH_SIZE, CRITERIA, DIVERGENCES, MC_SAMPLES, MC_SAMPLES_MAX
 from sero_ros.nodes.ros_conversions import RESET_SERVICE, SIM_NODE
 from sero_ros.resources import LEARNER_PLACES
 from sero_ros.runtime.recovery import MODES, TASK_MODE
@@ -138,7 +138,7 @@ POLICY_NODE = (
                   "UPC divergence: sampled (-log pi(a_org|s), the study's code) or kl", choices=DIVERGENCES),
     ParameterSpec("bf16_matmuls", False,
                   "The learner's hidden-layer products in bfloat16 (output layers stay float32)"),
-    ParameterSpec("mc_samples", MC_SAMPLES, "MC-dropout passes per state for d^u (N)", value_range=(2, 1000)),
+    ParameterSpec("mc_samples", MC_SAMPLES, "MC-dropout passes per state for d^u (N)", value_range=(2, MC_SAMPLES_MAX)),
     ParameterSpec("batch_size", BATCH_SIZE, "Minibatch size of an update", value_range=(1, 65536)),
     ParameterSpec("keep_learner_state", False,
                   "Retrain with the trained critic, target critic, alpha and optimiser state; false: only the "
@@ -244,7 +244,7 @@ LEARNER_NODE = (
 
 OOD_MONITOR_NODE = (
     TASK, CHECKPOINT, *DETECTION,
-    ParameterSpec("mc_samples", MC_SAMPLES, "MC-dropout passes per state (N)", run_time=True, value_range=(2, 1000)),
+    ParameterSpec("mc_samples", MC_SAMPLES, "MC-dropout passes per state (N)", run_time=True, value_range=(2, MC_SAMPLES_MAX)),
     DIAGNOSTICS_PERIOD,
     ParameterSpec("stale_timeout_s", 2.0, "No valid state for this long: the input is reported stale",
                   value_range=(0.05, 600.0)),
